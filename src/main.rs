@@ -1,0 +1,202 @@
+//! The `fbm` command line: wires the library's modules together. Logs and progress go to stderr,
+//! machine-readable output to stdout.
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+use fbm::env::{Domain, Dynamics, Occlusion, Task, mujoco_version};
+
+/// Zero-shot RL under partial observability: behaviour foundation models on the ExORL DeepMind-Control tasks.
+#[derive(Parser, Debug)]
+#[command(name = "fbm", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Roll out a uniform random policy and print every task's return (mean and IQM over episodes).
+    Rollout(RolloutArgs),
+    /// Inspect the simulator: replay actions from a physics state, relabel stored states, list tasks.
+    #[command(subcommand)]
+    Env(EnvCommand),
+    /// Throughput benchmarks of the hot paths (single thread).
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(clap::Args, Debug)]
+struct RolloutArgs {
+    /// Domain to roll out: walker, cheetah or quadruped.
+    #[arg(long, default_value = "walker")]
+    domain: Domain,
+    /// Number of 1000-step episodes (run in parallel over the available cores).
+    #[arg(long, default_value_t = 10)]
+    episodes: usize,
+    /// Seed of the reset, occlusion and policy streams.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Observation occlusion: none, noisy[:std] (default std 0.2) or flickering[:p] (default p 0.2).
+    #[arg(long, default_value = "none")]
+    occlusion: Occlusion,
+    /// Changed dynamics: `mass=K,damping=K[,set_const=false]` or a bare K for both.
+    #[arg(long, default_value = "1.0")]
+    dynamics: Dynamics,
+    /// Print the table as JSON on stdout instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Subcommand, Debug)]
+enum EnvCommand {
+    /// Impose a physics state, apply normalised actions, print observation, physics and every task's reward per
+    /// step. Input: `{"domain": "walker", "physics": [..], "actions": [[..], ..]}`.
+    Replay {
+        /// JSON input file.
+        #[arg(long)]
+        input: PathBuf,
+    },
+    /// Relabel stored physics states with every task's reward and the observation there. Input:
+    /// `{"domain": "quadruped", "states": [[..], ..]}`.
+    Relabel {
+        /// JSON input file.
+        #[arg(long)]
+        input: PathBuf,
+    },
+    /// List the registered tasks with their dimensions and the linked MuJoCo version.
+    Tasks,
+}
+
+#[derive(Subcommand, Debug)]
+enum BenchCommand {
+    /// Control steps per second of raw physics and of the full env step, per domain.
+    Env {
+        /// Control steps timed per round and domain.
+        #[arg(long, default_value_t = 20_000)]
+        steps: usize,
+        /// Rounds (raw and env interleaved); the best of each is reported.
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
+        /// Domains to benchmark (default: all three).
+        #[arg(long, value_delimiter = ',')]
+        domains: Vec<Domain>,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// A progress bar on stderr, hidden when stderr is not a terminal.
+fn progress(len: u64, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    if !std::io::stderr().is_terminal() {
+        bar.set_draw_target(ProgressDrawTarget::hidden());
+    }
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {per_sec} eta {eta}").unwrap().progress_chars("=> "),
+    );
+    bar.set_message(what.to_string());
+    bar
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+/// Interquartile mean (scipy `trim_mean(·, 0.25)`).
+fn iqm(v: &[f64]) -> f64 {
+    let mut s = v.to_vec();
+    s.sort_by(f64::total_cmp);
+    let cut = s.len() / 4;
+    mean(&s[cut..s.len() - cut])
+}
+
+fn rollout(a: RolloutArgs) -> Result<()> {
+    anyhow::ensure!(a.episodes > 0, "--episodes must be at least 1");
+    let task = Task { domain: a.domain, index: 0 };
+    let bar = progress(a.episodes as u64, &format!("{} random policy", a.domain));
+    let episodes = fbm::rollout::random_policy_returns(task, a.episodes, a.seed, a.occlusion, a.dynamics, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    let rows: Vec<(String, f64, f64)> = a
+        .domain
+        .tasks()
+        .map(|t| {
+            let r: Vec<f64> = episodes.iter().map(|e| e.per_task[t.index]).collect();
+            (t.name(), mean(&r), iqm(&r))
+        })
+        .collect();
+    if a.json {
+        let v: Vec<_> = rows.iter().map(|(t, m, i)| serde_json::json!({"task": t, "mean": m, "iqm": i})).collect();
+        println!("{}", serde_json::to_string_pretty(&serde_json::json!({"episodes": a.episodes, "returns": v}))?);
+    } else {
+        println!(
+            "random policy, {} episodes, occlusion {}, mass ×{} damping ×{}",
+            a.episodes, a.occlusion, a.dynamics.mass, a.dynamics.damping
+        );
+        println!("{:<26} {:>10} {:>10}", "task", "mean", "IQM");
+        for (t, m, i) in rows {
+            println!("{t:<26} {m:>10.2} {i:>10.2}");
+        }
+    }
+    Ok(())
+}
+
+fn env_command(c: EnvCommand) -> Result<()> {
+    match c {
+        EnvCommand::Replay { input } => println!("{}", serde_json::to_string(&fbm::inspect::replay(&input)?)?),
+        EnvCommand::Relabel { input } => println!("{}", serde_json::to_string(&fbm::inspect::relabel(&input)?)?),
+        EnvCommand::Tasks => {
+            println!("MuJoCo {}", mujoco_version());
+            println!("{:<26} {:>4} {:>4} {:>6} {:>6}", "task", "obs", "act", "state", "substeps");
+            for t in Task::all() {
+                let d = t.domain;
+                println!("{:<26} {:>4} {:>4} {:>6} {:>6}", t.name(), d.obs_dim(), d.act_dim(), d.state_dim(), d.n_sub_steps());
+            }
+        }
+    }
+    Ok(())
+}
+
+fn bench_command(c: BenchCommand) -> Result<()> {
+    match c {
+        BenchCommand::Env { steps, rounds, domains, json } => {
+            let domains = if domains.is_empty() { Domain::ALL.to_vec() } else { domains };
+            let mut out = Vec::new();
+            for d in domains {
+                let r = fbm::bench::env_steps(d, steps, rounds.max(1)).with_context(|| format!("benchmarking {d}"))?;
+                if !json {
+                    println!(
+                        "{:<10} raw physics {:>9.0} steps/s   fbm env {:>9.0} steps/s   overhead {:>5.1}%",
+                        r.domain,
+                        r.raw_physics_steps_per_s,
+                        r.env_steps_per_s,
+                        100.0 * r.overhead
+                    );
+                }
+                out.push(r);
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&out)?);
+            }
+        }
+    }
+    Ok(())
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Rollout(a) => rollout(a),
+        Command::Env(c) => env_command(c),
+        Command::Bench(c) => bench_command(c),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
