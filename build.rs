@@ -8,7 +8,10 @@ fn main() {
         .map(PathBuf::from)
         .unwrap_or_else(|_| root.join(".mujoco/lib"));
     println!("cargo::rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
-    println!("cargo::rerun-if-changed={}", lib_dir.join("libmujoco.so").display());
+    println!(
+        "cargo::rerun-if-changed={}",
+        lib_dir.join("libmujoco.so").display()
+    );
     if !lib_dir.join("libmujoco.so").exists() {
         panic!(
             "MuJoCo 3.17.0 is missing from {}: run `scripts/setup.sh` (it fetches the PyPI wheel) and build again",
@@ -16,5 +19,8 @@ fn main() {
         );
     }
     println!("cargo::rustc-link-arg=-Wl,-rpath,{}", lib_dir.display());
-    println!("cargo::rustc-env=FBM_DEFAULT_MUJOCO_DIR={}", lib_dir.parent().unwrap().display());
+    println!(
+        "cargo::rustc-env=FBM_DEFAULT_MUJOCO_DIR={}",
+        lib_dir.parent().unwrap().display()
+    );
 }

@@ -48,17 +48,25 @@ pub struct RelabelOutput {
 }
 
 fn read_json<T: for<'de> Deserialize<'de>>(path: &Path) -> Result<T> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{} is not a valid input file", path.display()))
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("{} is not a valid input file", path.display()))
 }
 
 fn reward_map(sim: &Simulator) -> Map<String, Value> {
     let names = sim.domain().task_names();
-    names.iter().zip(sim.rewards()).map(|(n, r)| (n.to_string(), Value::from(r))).collect()
+    names
+        .iter()
+        .zip(sim.rewards())
+        .map(|(n, r)| (n.to_string(), Value::from(r)))
+        .collect()
 }
 
 fn simulator(domain: &str, path: &Path) -> Result<Simulator> {
-    let domain: Domain = domain.parse().with_context(|| format!("in {}", path.display()))?;
+    let domain: Domain = domain
+        .parse()
+        .with_context(|| format!("in {}", path.display()))?;
     Ok(Simulator::new(domain, Dynamics::default())?)
 }
 
@@ -66,14 +74,23 @@ fn simulator(domain: &str, path: &Path) -> Result<Simulator> {
 pub fn replay(path: &Path) -> Result<ReplayOutput> {
     let input: ReplayInput = read_json(path)?;
     let mut sim = simulator(&input.domain, path)?;
-    sim.set_state(&input.physics).with_context(|| format!("{}: field 'physics'", path.display()))?;
+    sim.set_state(&input.physics)
+        .with_context(|| format!("{}: field 'physics'", path.display()))?;
     let mut steps = Vec::with_capacity(input.actions.len());
     for (t, a) in input.actions.iter().enumerate() {
         if let Some(x) = a.iter().find(|x| !x.is_finite()) {
-            bail!("{}: action {t} holds a non-finite value {x}", path.display());
+            bail!(
+                "{}: action {t} holds a non-finite value {x}",
+                path.display()
+            );
         }
-        sim.step(a).with_context(|| format!("{}: action {t}", path.display()))?;
-        steps.push(ReplayStep { observation: sim.observation(), physics: sim.state(), rewards: reward_map(&sim) });
+        sim.step(a)
+            .with_context(|| format!("{}: action {t}", path.display()))?;
+        steps.push(ReplayStep {
+            observation: sim.observation(),
+            physics: sim.state(),
+            rewards: reward_map(&sim),
+        });
     }
     Ok(ReplayOutput { steps })
 }
@@ -82,9 +99,13 @@ pub fn replay(path: &Path) -> Result<ReplayOutput> {
 pub fn relabel(path: &Path) -> Result<RelabelOutput> {
     let input: RelabelInput = read_json(path)?;
     let mut sim = simulator(&input.domain, path)?;
-    let mut out = RelabelOutput { rewards: Vec::new(), observations: Vec::new() };
+    let mut out = RelabelOutput {
+        rewards: Vec::new(),
+        observations: Vec::new(),
+    };
     for (i, s) in input.states.iter().enumerate() {
-        sim.set_state(s).with_context(|| format!("{}: state {i}", path.display()))?;
+        sim.set_state(s)
+            .with_context(|| format!("{}: state {i}", path.display()))?;
         out.rewards.push(reward_map(&sim));
         out.observations.push(sim.observation());
     }

@@ -98,7 +98,9 @@ fn progress(len: u64, what: &str) -> ProgressBar {
         bar.set_draw_target(ProgressDrawTarget::hidden());
     }
     bar.set_style(
-        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {per_sec} eta {eta}").unwrap().progress_chars("=> "),
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {per_sec} eta {eta}")
+            .unwrap()
+            .progress_chars("=> "),
     );
     bar.set_message(what.to_string());
     bar
@@ -118,9 +120,19 @@ fn iqm(v: &[f64]) -> f64 {
 
 fn rollout(a: RolloutArgs) -> Result<()> {
     anyhow::ensure!(a.episodes > 0, "--episodes must be at least 1");
-    let task = Task { domain: a.domain, index: 0 };
+    let task = Task {
+        domain: a.domain,
+        index: 0,
+    };
     let bar = progress(a.episodes as u64, &format!("{} random policy", a.domain));
-    let episodes = fbm::rollout::random_policy_returns(task, a.episodes, a.seed, a.occlusion, a.dynamics, &|| bar.inc(1))?;
+    let episodes = fbm::rollout::random_policy_returns(
+        task,
+        a.episodes,
+        a.seed,
+        a.occlusion,
+        a.dynamics,
+        &|| bar.inc(1),
+    )?;
     bar.finish_and_clear();
     let rows: Vec<(String, f64, f64)> = a
         .domain
@@ -131,8 +143,16 @@ fn rollout(a: RolloutArgs) -> Result<()> {
         })
         .collect();
     if a.json {
-        let v: Vec<_> = rows.iter().map(|(t, m, i)| serde_json::json!({"task": t, "mean": m, "iqm": i})).collect();
-        println!("{}", serde_json::to_string_pretty(&serde_json::json!({"episodes": a.episodes, "returns": v}))?);
+        let v: Vec<_> = rows
+            .iter()
+            .map(|(t, m, i)| serde_json::json!({"task": t, "mean": m, "iqm": i}))
+            .collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &serde_json::json!({"episodes": a.episodes, "returns": v})
+            )?
+        );
     } else {
         println!(
             "random policy, {} episodes, occlusion {}, mass ×{} damping ×{}",
@@ -148,14 +168,29 @@ fn rollout(a: RolloutArgs) -> Result<()> {
 
 fn env_command(c: EnvCommand) -> Result<()> {
     match c {
-        EnvCommand::Replay { input } => println!("{}", serde_json::to_string(&fbm::inspect::replay(&input)?)?),
-        EnvCommand::Relabel { input } => println!("{}", serde_json::to_string(&fbm::inspect::relabel(&input)?)?),
+        EnvCommand::Replay { input } => {
+            println!("{}", serde_json::to_string(&fbm::inspect::replay(&input)?)?)
+        }
+        EnvCommand::Relabel { input } => println!(
+            "{}",
+            serde_json::to_string(&fbm::inspect::relabel(&input)?)?
+        ),
         EnvCommand::Tasks => {
             println!("MuJoCo {}", mujoco_version());
-            println!("{:<26} {:>4} {:>4} {:>6} {:>6}", "task", "obs", "act", "state", "substeps");
+            println!(
+                "{:<26} {:>4} {:>4} {:>6} {:>6}",
+                "task", "obs", "act", "state", "substeps"
+            );
             for t in Task::all() {
                 let d = t.domain;
-                println!("{:<26} {:>4} {:>4} {:>6} {:>6}", t.name(), d.obs_dim(), d.act_dim(), d.state_dim(), d.n_sub_steps());
+                println!(
+                    "{:<26} {:>4} {:>4} {:>6} {:>6}",
+                    t.name(),
+                    d.obs_dim(),
+                    d.act_dim(),
+                    d.state_dim(),
+                    d.n_sub_steps()
+                );
             }
         }
     }
@@ -164,16 +199,27 @@ fn env_command(c: EnvCommand) -> Result<()> {
 
 fn bench_command(c: BenchCommand) -> Result<()> {
     match c {
-        BenchCommand::Env { steps, rounds, domains, json } => {
-            let domains = if domains.is_empty() { Domain::ALL.to_vec() } else { domains };
+        BenchCommand::Env {
+            steps,
+            rounds,
+            domains,
+            json,
+        } => {
+            let domains = if domains.is_empty() {
+                Domain::ALL.to_vec()
+            } else {
+                domains
+            };
             let mut out = Vec::new();
             for d in domains {
-                let r = fbm::bench::env_steps(d, steps, rounds.max(1)).with_context(|| format!("benchmarking {d}"))?;
+                let r = fbm::bench::env_steps(d, steps, rounds.max(1))
+                    .with_context(|| format!("benchmarking {d}"))?;
                 if !json {
                     println!(
-                        "{:<10} raw physics {:>9.0} steps/s   fbm env {:>9.0} steps/s   overhead {:>5.1}%",
+                        "{:<10} mj_step×n {:>8.0}/s   legacy step {:>8.0}/s   fbm env step {:>8.0}/s   overhead {:>5.1}%",
                         r.domain,
                         r.raw_physics_steps_per_s,
+                        r.raw_legacy_steps_per_s,
                         r.env_steps_per_s,
                         100.0 * r.overhead
                     );

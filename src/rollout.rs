@@ -34,7 +34,11 @@ pub fn random_policy_returns(
         .into_par_iter()
         .map(|episode| {
             let (reset_seed, occlusion_seed, policy_seed) = episode_seeds(seed, episode);
-            let mut env = Occluded::new(Env::new(task, reset_seed, dynamics)?, occlusion, occlusion_seed);
+            let mut env = Occluded::new(
+                Env::new(task, reset_seed, dynamics)?,
+                occlusion,
+                occlusion_seed,
+            );
             let mut policy = StdRng::seed_from_u64(policy_seed);
             let mut obs = vec![0.0f32; env.obs_dim()];
             let mut action = vec![0.0f32; env.act_dim()];
@@ -42,7 +46,9 @@ pub fn random_policy_returns(
             let mut per_task = vec![0.0; n_tasks];
             env.reset(&mut obs)?;
             for _ in 0..EPISODE_STEPS {
-                action.iter_mut().for_each(|a| *a = policy.random_range(-1.0..=1.0));
+                action
+                    .iter_mut()
+                    .for_each(|a| *a = policy.random_range(-1.0..=1.0));
                 let info = env.step(&action, &mut obs)?;
                 let sim = env.simulator();
                 for (i, r) in per_task.iter_mut().enumerate() {

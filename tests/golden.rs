@@ -8,12 +8,17 @@ use fbm::env::{Domain, Dynamics, ResetSampler, Simulator};
 use serde_json::Value;
 
 fn fixture(domain: Domain) -> Value {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(format!("tests/fixtures/golden_{}.json", domain.name()));
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join(format!("tests/fixtures/golden_{}.json", domain.name()));
     serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap()
 }
 
 fn f64s(v: &Value) -> Vec<f64> {
-    v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect()
 }
 
 /// 1e-6 absolute, or relative for values above 1 in magnitude.
@@ -36,12 +41,17 @@ struct Replayed {
 
 impl ResetSampler for Replayed {
     fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
-        let x = self.uniform.pop_front().expect("fbm drew more uniforms than dm_control");
+        let x = self
+            .uniform
+            .pop_front()
+            .expect("fbm drew more uniforms than dm_control");
         assert!(lo <= x && x < hi, "recorded draw {x} outside [{lo}, {hi})");
         x
     }
     fn normal(&mut self) -> f64 {
-        self.normal.pop_front().expect("fbm drew more normals than dm_control")
+        self.normal
+            .pop_front()
+            .expect("fbm drew more normals than dm_control")
     }
 }
 
@@ -58,12 +68,28 @@ fn reset_parity(domain: Domain) {
     let g = fixture(domain);
     let mut sim = Simulator::new(domain, Dynamics::default()).unwrap();
     for r in g["resets"].as_array().unwrap() {
-        let mut draws = Replayed { uniform: f64s(&r["uniform"]).into(), normal: f64s(&r["normal"]).into() };
+        let mut draws = Replayed {
+            uniform: f64s(&r["uniform"]).into(),
+            normal: f64s(&r["normal"]).into(),
+        };
         sim.reset(&mut draws).unwrap();
-        assert!(draws.uniform.is_empty() && draws.normal.is_empty(), "fbm used fewer draws than dm_control");
+        assert!(
+            draws.uniform.is_empty() && draws.normal.is_empty(),
+            "fbm used fewer draws than dm_control"
+        );
         let seed = &r["seed"];
-        assert_close(&format!("{domain} reset seed {seed} physics"), &sim.state(), &f64s(&r["physics"]), 1e-9);
-        assert_close(&format!("{domain} reset seed {seed} observation"), &obs_as_f64(&sim), &want_obs(&r["observation"]), 1e-6);
+        assert_close(
+            &format!("{domain} reset seed {seed} physics"),
+            &sim.state(),
+            &f64s(&r["physics"]),
+            1e-9,
+        );
+        assert_close(
+            &format!("{domain} reset seed {seed} observation"),
+            &obs_as_f64(&sim),
+            &want_obs(&r["observation"]),
+            1e-6,
+        );
     }
 }
 
@@ -75,13 +101,30 @@ fn replay_parity(domain: Domain) {
         sim.set_state(&f64s(&rep["physics"])).unwrap();
         let actions = rep["actions"].as_array().unwrap();
         assert!(actions.len() >= 50);
-        for (t, (a, want)) in actions.iter().zip(rep["steps"].as_array().unwrap()).enumerate() {
+        for (t, (a, want)) in actions
+            .iter()
+            .zip(rep["steps"].as_array().unwrap())
+            .enumerate()
+        {
             let a: Vec<f32> = f64s(a).into_iter().map(|x| x as f32).collect();
             sim.step(&a).unwrap();
             let what = format!("{domain} replay {k} step {t}");
-            assert_close(&format!("{what} physics"), &sim.state(), &f64s(&want["physics"]), 1e-6);
-            assert_close(&format!("{what} observation"), &obs_as_f64(&sim), &want_obs(&want["observation"]), 1e-6);
-            let want_r: Vec<f64> = tasks.iter().map(|n| want["rewards"][n].as_f64().unwrap()).collect();
+            assert_close(
+                &format!("{what} physics"),
+                &sim.state(),
+                &f64s(&want["physics"]),
+                1e-6,
+            );
+            assert_close(
+                &format!("{what} observation"),
+                &obs_as_f64(&sim),
+                &want_obs(&want["observation"]),
+                1e-6,
+            );
+            let want_r: Vec<f64> = tasks
+                .iter()
+                .map(|n| want["rewards"][n].as_f64().unwrap())
+                .collect();
             assert_close(&format!("{what} rewards"), &sim.rewards(), &want_r, 1e-6);
         }
     }
@@ -97,9 +140,17 @@ fn relabel_parity(domain: Domain) {
         sim.set_state(&f64s(s)).unwrap();
         for (n, r) in domain.task_names().iter().zip(sim.rewards()) {
             let want = rl["rewards"][i][n].as_f64().unwrap();
-            assert!((r - want).abs() <= 1e-9, "{domain} relabel state {i} task {n}: fbm {r} vs dm_control {want}");
+            assert!(
+                (r - want).abs() <= 1e-9,
+                "{domain} relabel state {i} task {n}: fbm {r} vs dm_control {want}"
+            );
         }
-        assert_close(&format!("{domain} relabel {i} observation"), &obs_as_f64(&sim), &want_obs(&rl["observations"][i]), 1e-6);
+        assert_close(
+            &format!("{domain} relabel {i} observation"),
+            &obs_as_f64(&sim),
+            &want_obs(&rl["observations"][i]),
+            1e-6,
+        );
     }
 }
 
@@ -136,29 +187,72 @@ fn cli_replay_and_relabel_match_dm_control() {
         let input = dir.join(format!("{domain}_replay.json"));
         let body = serde_json::json!({"domain": domain.name(), "physics": rep["physics"], "actions": rep["actions"]});
         std::fs::write(&input, body.to_string()).unwrap();
-        let out = Command::new(exe).args(["env", "replay", "--input"]).arg(&input).output().unwrap();
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let out = Command::new(exe)
+            .args(["env", "replay", "--input"])
+            .arg(&input)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let got: Value = serde_json::from_slice(&out.stdout).unwrap();
         let steps = got["steps"].as_array().unwrap();
         assert_eq!(steps.len(), rep["steps"].as_array().unwrap().len());
-        for (t, (s, w)) in steps.iter().zip(rep["steps"].as_array().unwrap()).enumerate() {
-            assert_close(&format!("cli {domain} step {t} physics"), &f64s(&s["physics"]), &f64s(&w["physics"]), 1e-6);
-            let got_obs: Vec<f64> = f64s(&s["observation"]).into_iter().map(|x| x as f32 as f64).collect();
-            assert_close(&format!("cli {domain} step {t} observation"), &got_obs, &want_obs(&w["observation"]), 1e-6);
+        for (t, (s, w)) in steps
+            .iter()
+            .zip(rep["steps"].as_array().unwrap())
+            .enumerate()
+        {
+            assert_close(
+                &format!("cli {domain} step {t} physics"),
+                &f64s(&s["physics"]),
+                &f64s(&w["physics"]),
+                1e-6,
+            );
+            let got_obs: Vec<f64> = f64s(&s["observation"])
+                .into_iter()
+                .map(|x| x as f32 as f64)
+                .collect();
+            assert_close(
+                &format!("cli {domain} step {t} observation"),
+                &got_obs,
+                &want_obs(&w["observation"]),
+                1e-6,
+            );
             for n in domain.task_names() {
-                assert!(close(s["rewards"][n].as_f64().unwrap(), w["rewards"][n].as_f64().unwrap(), 1e-6));
+                assert!(close(
+                    s["rewards"][n].as_f64().unwrap(),
+                    w["rewards"][n].as_f64().unwrap(),
+                    1e-6
+                ));
             }
         }
         let input = dir.join(format!("{domain}_relabel.json"));
         let body = serde_json::json!({"domain": domain.name(), "states": g["relabel"]["states"]});
         std::fs::write(&input, body.to_string()).unwrap();
-        let out = Command::new(exe).args(["env", "relabel", "--input"]).arg(&input).output().unwrap();
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let out = Command::new(exe)
+            .args(["env", "relabel", "--input"])
+            .arg(&input)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         let got: Value = serde_json::from_slice(&out.stdout).unwrap();
         for (i, r) in got["rewards"].as_array().unwrap().iter().enumerate() {
             for n in domain.task_names() {
-                let (a, b) = (r[n].as_f64().unwrap(), g["relabel"]["rewards"][i][n].as_f64().unwrap());
-                assert!((a - b).abs() <= 1e-9, "cli relabel {domain} {i} {n}: {a} vs {b}");
+                let (a, b) = (
+                    r[n].as_f64().unwrap(),
+                    g["relabel"]["rewards"][i][n].as_f64().unwrap(),
+                );
+                assert!(
+                    (a - b).abs() <= 1e-9,
+                    "cli relabel {domain} {i} {n}: {a} vs {b}"
+                );
             }
         }
     }

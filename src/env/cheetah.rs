@@ -22,9 +22,15 @@ pub struct Cheetah {
 impl Cheetah {
     pub fn new(p: &Physics) -> Result<Self, EnvError> {
         if p.nq() != 9 || p.nq() != p.joint_types().len() || p.nu() != 6 {
-            return Err(EnvError::Model(format!("cheetah.xml: expected 9 one-dof joints and 6 actuators; got nq {}, nu {}", p.nq(), p.nu())));
+            return Err(EnvError::Model(format!(
+                "cheetah.xml: expected 9 one-dof joints and 6 actuators; got nq {}, nu {}",
+                p.nq(),
+                p.nu()
+            )));
         }
-        Ok(Self { subtreelinvel: p.sensor("torso_subtreelinvel")?.0 })
+        Ok(Self {
+            subtreelinvel: p.sensor("torso_subtreelinvel")?.0,
+        })
     }
 
     /// World-frame x velocity of the cheetah's centre of mass.
@@ -33,7 +39,11 @@ impl Cheetah {
     }
 
     /// Limited joints uniform in range (joint order), then 200 legacy physics steps with zero control, then t = 0.
-    pub fn initialize_episode(&self, p: &mut Physics, rng: &mut dyn ResetSampler) -> Result<(), EnvError> {
+    pub fn initialize_episode(
+        &self,
+        p: &mut Physics,
+        rng: &mut dyn ResetSampler,
+    ) -> Result<(), EnvError> {
         let limited = p.joint_limited().to_vec();
         for (j, &lim) in limited.iter().enumerate() {
             if lim {
@@ -65,6 +75,13 @@ impl Cheetah {
             "run_backward" => (-1.0, RUN_SPEED),
             other => unreachable!("cheetah task {other}"),
         };
-        tolerance(sign * self.speed(p), speed, f64::INFINITY, speed, Sigmoid::Linear, 0.0)
+        tolerance(
+            sign * self.speed(p),
+            speed,
+            f64::INFINITY,
+            speed,
+            Sigmoid::Linear,
+            0.0,
+        )
     }
 }

@@ -32,13 +32,17 @@ pub enum EnvError {
     UnknownDomain(String),
     #[error("unknown task '{0}': expected one of {names}", names = Task::all().map(|t| t.name()).collect::<Vec<_>>().join(", "))]
     UnknownTask(String),
-    #[error("a physics state must have {expected} entries (qpos | qvel | act) for this domain, got {got}")]
+    #[error(
+        "a physics state must have {expected} entries (qpos | qvel | act) for this domain, got {got}"
+    )]
     StateLength { expected: usize, got: usize },
     #[error("an action must have {expected} entries for this domain, got {got}")]
     ActionLength { expected: usize, got: usize },
     #[error("non-finite input: {0}")]
     NonFinite(String),
-    #[error("the DMC model files are missing from {0}: run `scripts/setup.sh` (or set FBM_MUJOCO_DIR to its output folder)")]
+    #[error(
+        "the DMC model files are missing from {0}: run `scripts/setup.sh` (or set FBM_MUJOCO_DIR to its output folder)"
+    )]
     MissingAssets(PathBuf),
     #[error("MuJoCo model error: {0}")]
     Model(String),
@@ -72,7 +76,10 @@ impl Domain {
         }
     }
     pub fn tasks(self) -> impl Iterator<Item = Task> {
-        (0..self.task_names().len()).map(move |index| Task { domain: self, index })
+        (0..self.task_names().len()).map(move |index| Task {
+            domain: self,
+            index,
+        })
     }
     pub fn obs_dim(self) -> usize {
         match self {
@@ -120,7 +127,10 @@ impl fmt::Display for Domain {
 impl FromStr for Domain {
     type Err = EnvError;
     fn from_str(s: &str) -> Result<Self, EnvError> {
-        Domain::ALL.into_iter().find(|d| d.name() == s).ok_or_else(|| EnvError::UnknownDomain(s.to_string()))
+        Domain::ALL
+            .into_iter()
+            .find(|d| d.name() == s)
+            .ok_or_else(|| EnvError::UnknownDomain(s.to_string()))
     }
 }
 
@@ -157,9 +167,17 @@ impl FromStr for Task {
     type Err = EnvError;
     /// Splits at the first underscore, as ExORL does (`name.split('_', 1)`).
     fn from_str(s: &str) -> Result<Self, EnvError> {
-        let (d, t) = s.split_once('_').ok_or_else(|| EnvError::UnknownTask(s.to_string()))?;
-        let domain: Domain = d.parse().map_err(|_| EnvError::UnknownTask(s.to_string()))?;
-        let index = domain.task_names().iter().position(|n| *n == t).ok_or_else(|| EnvError::UnknownTask(s.to_string()))?;
+        let (d, t) = s
+            .split_once('_')
+            .ok_or_else(|| EnvError::UnknownTask(s.to_string()))?;
+        let domain: Domain = d
+            .parse()
+            .map_err(|_| EnvError::UnknownTask(s.to_string()))?;
+        let index = domain
+            .task_names()
+            .iter()
+            .position(|n| *n == t)
+            .ok_or_else(|| EnvError::UnknownTask(s.to_string()))?;
         Ok(Task { domain, index })
     }
 }
@@ -184,7 +202,11 @@ fn default_true() -> bool {
 
 impl Default for Dynamics {
     fn default() -> Self {
-        Dynamics { mass: 1.0, damping: 1.0, set_const: true }
+        Dynamics {
+            mass: 1.0,
+            damping: 1.0,
+            set_const: true,
+        }
     }
 }
 
@@ -204,17 +226,32 @@ impl FromStr for Dynamics {
             d.damping = k;
         } else {
             for part in s.split(',') {
-                let (k, v) = part.split_once('=').ok_or_else(|| format!("expected key=value in '{part}'"))?;
+                let (k, v) = part
+                    .split_once('=')
+                    .ok_or_else(|| format!("expected key=value in '{part}'"))?;
                 match k.trim() {
                     "mass" => d.mass = v.trim().parse().map_err(|_| format!("bad mass '{v}'"))?,
-                    "damping" => d.damping = v.trim().parse().map_err(|_| format!("bad damping '{v}'"))?,
-                    "set_const" => d.set_const = v.trim().parse().map_err(|_| format!("bad set_const '{v}'"))?,
-                    other => return Err(format!("unknown dynamics key '{other}' (expected mass, damping, set_const)")),
+                    "damping" => {
+                        d.damping = v.trim().parse().map_err(|_| format!("bad damping '{v}'"))?
+                    }
+                    "set_const" => {
+                        d.set_const = v
+                            .trim()
+                            .parse()
+                            .map_err(|_| format!("bad set_const '{v}'"))?
+                    }
+                    other => {
+                        return Err(format!(
+                            "unknown dynamics key '{other}' (expected mass, damping, set_const)"
+                        ));
+                    }
                 }
             }
         }
         if !(d.mass > 0.0 && d.mass.is_finite() && d.damping >= 0.0 && d.damping.is_finite()) {
-            return Err(format!("multipliers must be finite, mass > 0 and damping ≥ 0 (got '{s}')"));
+            return Err(format!(
+                "multipliers must be finite, mass > 0 and damping ≥ 0 (got '{s}')"
+            ));
         }
         Ok(d)
     }
@@ -279,7 +316,8 @@ impl Simulator {
         let path = dir.join(domain.xml_name());
         let model = match domain {
             Domain::Quadruped => quadruped::load_model(&path)?,
-            _ => MjModel::from_xml(&path).map_err(|e| EnvError::Model(format!("{}: {e}", path.display())))?,
+            _ => MjModel::from_xml(&path)
+                .map_err(|e| EnvError::Model(format!("{}: {e}", path.display())))?,
         };
         let mut physics = Physics::new(model)?;
         if !dynamics.is_nominal() {
@@ -291,14 +329,32 @@ impl Simulator {
             Domain::Quadruped => DomainModel::Quadruped(quadruped::Quadruped::new(&physics)?),
         };
         if physics.state_dim() != domain.state_dim() || physics.nu() != domain.act_dim() {
-            return Err(EnvError::Model(format!("{}: unexpected state or action size", path.display())));
+            return Err(EnvError::Model(format!(
+                "{}: unexpected state or action size",
+                path.display()
+            )));
         }
         let range = physics.ctrl_range();
-        let lo: Vec<f64> = (0..physics.nu()).map(|i| range[2 * i] as f32 as f64).collect();
-        let hi: Vec<f64> = (0..physics.nu()).map(|i| range[2 * i + 1] as f32 as f64).collect();
+        let lo: Vec<f64> = (0..physics.nu())
+            .map(|i| range[2 * i] as f32 as f64)
+            .collect();
+        let hi: Vec<f64> = (0..physics.nu())
+            .map(|i| range[2 * i + 1] as f32 as f64)
+            .collect();
         // numpy: `(orig_max - orig_min)` is a float32 difference, then divided by the float64 `(1 - (-1))`.
-        let half: Vec<f64> = lo.iter().zip(&hi).map(|(l, h)| (*h as f32 - *l as f32) as f64 / 2.0).collect();
-        let mut sim = Simulator { domain, model, physics, ctrl_lo: lo, ctrl_half_range: half, dynamics };
+        let half: Vec<f64> = lo
+            .iter()
+            .zip(&hi)
+            .map(|(l, h)| (*h as f32 - *l as f32) as f64 / 2.0)
+            .collect();
+        let mut sim = Simulator {
+            domain,
+            model,
+            physics,
+            ctrl_lo: lo,
+            ctrl_half_range: half,
+            dynamics,
+        };
         sim.physics.reset_data();
         sim.physics.forward_without_actuation();
         Ok(sim)
@@ -334,21 +390,35 @@ impl Simulator {
 
     /// One control step: map the normalised action to ctrl, then the legacy step over `n_sub_steps` (§1.3, §1.4).
     pub fn step(&mut self, action: &[f32]) -> Result<(), EnvError> {
+        self.set_ctrl(action)?;
+        self.physics.legacy_step(self.domain.n_sub_steps());
+        Ok(())
+    }
+
+    /// Writes `ctrl` from a normalised action exactly as ExORL's wrapper stack does (spec §1.4).
+    pub fn set_ctrl(&mut self, action: &[f32]) -> Result<(), EnvError> {
         if action.len() != self.ctrl_lo.len() {
-            return Err(EnvError::ActionLength { expected: self.ctrl_lo.len(), got: action.len() });
+            return Err(EnvError::ActionLength {
+                expected: self.ctrl_lo.len(),
+                got: action.len(),
+            });
         }
         let ctrl = self.physics.ctrl_mut();
         for i in 0..ctrl.len() {
             // numpy computes in float64 and casts to float32 (the wrapped spec's dtype), then to float64.
-            ctrl[i] = (self.ctrl_lo[i] + self.ctrl_half_range[i] * (action[i] as f64 + 1.0)) as f32 as f64;
+            ctrl[i] = (self.ctrl_lo[i] + self.ctrl_half_range[i] * (action[i] as f64 + 1.0)) as f32
+                as f64;
         }
-        self.physics.legacy_step(self.domain.n_sub_steps());
         Ok(())
     }
 
     /// The flat float32 observation of the current state.
     pub fn observe(&self, out: &mut [f32]) {
-        assert_eq!(out.len(), self.domain.obs_dim(), "observation buffer of the wrong size");
+        assert_eq!(
+            out.len(),
+            self.domain.obs_dim(),
+            "observation buffer of the wrong size"
+        );
         match &self.model {
             DomainModel::Walker(w) => w.observe(&self.physics, out),
             DomainModel::Cheetah(c) => c.observe(&self.physics, out),
@@ -371,7 +441,9 @@ impl Simulator {
     }
     /// The reward of every task of the domain, in registry order.
     pub fn rewards(&self) -> Vec<f64> {
-        (0..self.domain.task_names().len()).map(|i| self.reward(i)).collect()
+        (0..self.domain.task_names().len())
+            .map(|i| self.reward(i))
+            .collect()
     }
 
     pub fn state(&self) -> Vec<f64> {
@@ -414,7 +486,12 @@ pub struct Env {
 
 impl Env {
     pub fn new(task: Task, seed: u64, dynamics: Dynamics) -> Result<Self, EnvError> {
-        Ok(Env { sim: Simulator::new(task.domain, dynamics)?, task, rng: StdRng::seed_from_u64(seed), steps: 0 })
+        Ok(Env {
+            sim: Simulator::new(task.domain, dynamics)?,
+            task,
+            rng: StdRng::seed_from_u64(seed),
+            steps: 0,
+        })
     }
     pub fn task(&self) -> Task {
         self.task
@@ -438,11 +515,17 @@ impl Environment for Env {
         Ok(())
     }
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepInfo, EnvError> {
-        assert!(self.steps < EPISODE_STEPS, "step called after the episode ended; call reset first");
+        assert!(
+            self.steps < EPISODE_STEPS,
+            "step called after the episode ended; call reset first"
+        );
         self.sim.step(action)?;
         self.steps += 1;
         self.sim.observe(obs);
-        Ok(StepInfo { reward: self.sim.reward(self.task.index), last: self.steps >= EPISODE_STEPS })
+        Ok(StepInfo {
+            reward: self.sim.reward(self.task.index),
+            last: self.steps >= EPISODE_STEPS,
+        })
     }
     fn simulator(&self) -> &Simulator {
         &self.sim

@@ -78,17 +78,32 @@ impl FromStr for Occlusion {
             None => (s, None),
         };
         let num = |default: f64| -> Result<f64, String> {
-            arg.map_or(Ok(default), |a| a.parse::<f64>().map_err(|_| format!("bad number '{a}' in occlusion '{s}'")))
+            arg.map_or(Ok(default), |a| {
+                a.parse::<f64>()
+                    .map_err(|_| format!("bad number '{a}' in occlusion '{s}'"))
+            })
         };
         let o = match kind {
             "none" if arg.is_none() => Occlusion::None,
-            "noisy" => Occlusion::Noisy { std: num(DEFAULT_NOISE_STD)? },
-            "flickering" => Occlusion::Flickering { p: num(DEFAULT_FLICKER_PROB)? },
-            _ => return Err(format!("unknown occlusion '{s}': expected none, noisy[:std] or flickering[:p]")),
+            "noisy" => Occlusion::Noisy {
+                std: num(DEFAULT_NOISE_STD)?,
+            },
+            "flickering" => Occlusion::Flickering {
+                p: num(DEFAULT_FLICKER_PROB)?,
+            },
+            _ => {
+                return Err(format!(
+                    "unknown occlusion '{s}': expected none, noisy[:std] or flickering[:p]"
+                ));
+            }
         };
         match o {
-            Occlusion::Noisy { std } if !(std >= 0.0 && std.is_finite()) => Err(format!("noise std must be ≥ 0, got {std}")),
-            Occlusion::Flickering { p } if !(0.0..=1.0).contains(&p) => Err(format!("flicker probability must be in [0, 1], got {p}")),
+            Occlusion::Noisy { std } if !(std >= 0.0 && std.is_finite()) => {
+                Err(format!("noise std must be ≥ 0, got {std}"))
+            }
+            Occlusion::Flickering { p } if !(0.0..=1.0).contains(&p) => {
+                Err(format!("flicker probability must be in [0, 1], got {p}"))
+            }
             _ => Ok(o),
         }
     }
@@ -103,7 +118,11 @@ pub struct Occluded<E> {
 
 impl<E: Environment> Occluded<E> {
     pub fn new(inner: E, occlusion: Occlusion, seed: u64) -> Self {
-        Occluded { inner, occlusion, rng: StdRng::seed_from_u64(seed) }
+        Occluded {
+            inner,
+            occlusion,
+            rng: StdRng::seed_from_u64(seed),
+        }
     }
     pub fn inner(&self) -> &E {
         &self.inner

@@ -33,7 +33,8 @@ impl Physics {
     pub fn new(model: MjModel) -> Result<Self, EnvError> {
         // SAFETY: the model pointer is valid for the lifetime of `model`, which `Physics` keeps.
         let raw = unsafe { ffi::mj_makeData(model.ffi()) };
-        let data = NonNull::new(raw).ok_or_else(|| EnvError::Model("mj_makeData returned null".into()))?;
+        let data =
+            NonNull::new(raw).ok_or_else(|| EnvError::Model("mj_makeData returned null".into()))?;
         let m = model.ffi();
         Ok(Self {
             nq: m.nq as usize,
@@ -136,7 +137,9 @@ impl Physics {
             let t = std::slice::from_raw_parts(self.m().sensor_type, n);
             let a = std::slice::from_raw_parts(self.m().sensor_adr, n);
             let d = std::slice::from_raw_parts(self.m().sensor_dim, n);
-            (0..n).map(|i| (t[i], a[i] as usize, d[i] as usize)).collect()
+            (0..n)
+                .map(|i| (t[i], a[i] as usize, d[i] as usize))
+                .collect()
         }
     }
     /// `(adr, dim)` of a named sensor.
@@ -257,7 +260,11 @@ impl Physics {
     }
     /// Total number of MuJoCo warnings raised on this data so far (dm_control raises PhysicsError on any).
     pub fn warning_count(&self) -> u64 {
-        self.d().warning.iter().map(|w| w.number.max(0) as u64).sum()
+        self.d()
+            .warning
+            .iter()
+            .map(|w| w.number.max(0) as u64)
+            .sum()
     }
 
     /// The physics state `qpos | qvel | act`, as dm_control's `physics.get_state()`.
@@ -318,10 +325,16 @@ impl Physics {
     /// `set_state`): reset, forward, write `qpos | qvel | act`, forward, all with actuation disabled.
     pub fn set_state_reset_context(&mut self, state: &[f64]) -> Result<(), EnvError> {
         if state.len() != self.state_dim() {
-            return Err(EnvError::StateLength { expected: self.state_dim(), got: state.len() });
+            return Err(EnvError::StateLength {
+                expected: self.state_dim(),
+                got: state.len(),
+            });
         }
         if let Some(i) = state.iter().position(|x| !x.is_finite()) {
-            return Err(EnvError::NonFinite(format!("physics state entry {i} is {}", state[i])));
+            return Err(EnvError::NonFinite(format!(
+                "physics state entry {i} is {}",
+                state[i]
+            )));
         }
         let (nq, nv) = (self.nq, self.nv);
         self.reset_data();
@@ -347,10 +360,16 @@ pub(crate) fn install_log_handler() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     fn handler(msg: &mujoco_rs::prelude::MjLogMessage) {
         let subject = msg.subject();
-        if (msg.level() as i32) < (ffi::mjtLogLevel::mjLOG_WARNING as i32) || subject.contains("'settotalmass' is deprecated") {
+        if (msg.level() as i32) < (ffi::mjtLogLevel::mjLOG_WARNING as i32)
+            || subject.contains("'settotalmass' is deprecated")
+        {
             return;
         }
-        eprintln!("mujoco {:?}: {subject}{}", msg.level(), msg.body().map(|b| format!("\n{b}")).unwrap_or_default());
+        eprintln!(
+            "mujoco {:?}: {subject}{}",
+            msg.level(),
+            msg.body().map(|b| format!("\n{b}")).unwrap_or_default()
+        );
     }
     // SAFETY: `Once` runs this before any model of this crate is loaded; the handler is thread-safe.
     ONCE.call_once(|| unsafe { mujoco_rs::prelude::set_log_handler(handler) });
@@ -359,5 +378,9 @@ pub(crate) fn install_log_handler() {
 /// The MuJoCo version string of the linked library (e.g. "3.17.0").
 pub fn mujoco_version() -> String {
     // SAFETY: mj_versionString returns a static NUL-terminated string.
-    unsafe { std::ffi::CStr::from_ptr(ffi::mj_versionString()).to_string_lossy().into_owned() }
+    unsafe {
+        std::ffi::CStr::from_ptr(ffi::mj_versionString())
+            .to_string_lossy()
+            .into_owned()
+    }
 }

@@ -31,7 +31,10 @@ const WALLS: [&str; 4] = ["wall_px", "wall_py", "wall_nx", "wall_ny"];
 pub fn load_model(path: &Path) -> Result<MjModel, EnvError> {
     let err = |e: &dyn std::fmt::Display| EnvError::Model(format!("{}: {e}", path.display()));
     let mut spec = MjSpec::from_xml(path).map_err(|e| err(&e))?;
-    *spec.geom_mut("floor").ok_or_else(|| err(&"no geom named floor"))?.size_mut() = [FLOOR_SIZE, FLOOR_SIZE, 0.5];
+    *spec
+        .geom_mut("floor")
+        .ok_or_else(|| err(&"no geom named floor"))?
+        .size_mut() = [FLOOR_SIZE, FLOOR_SIZE, 0.5];
     let rangefinders: Vec<String> = spec
         .sensor_iter()
         .filter(|s| s.type_() == mjtSensor::mjSENS_RANGEFINDER)
@@ -40,12 +43,32 @@ pub fn load_model(path: &Path) -> Result<MjModel, EnvError> {
     // SAFETY (every delete below): each element is looked up afresh by name and deleted once; no handle into
     // the spec outlives its statement.
     for wall in WALLS.iter().copied().chain(["terrain"]) {
-        unsafe { spec.geom_mut(wall).ok_or_else(|| err(&format!("no geom named {wall}")))?.delete() }.map_err(|e| err(&e))?;
+        unsafe {
+            spec.geom_mut(wall)
+                .ok_or_else(|| err(&format!("no geom named {wall}")))?
+                .delete()
+        }
+        .map_err(|e| err(&e))?;
     }
-    unsafe { spec.body_mut("ball").ok_or_else(|| err(&"no body named ball"))?.delete() }.map_err(|e| err(&e))?;
-    unsafe { spec.site_mut("target").ok_or_else(|| err(&"no site named target"))?.delete() }.map_err(|e| err(&e))?;
+    unsafe {
+        spec.body_mut("ball")
+            .ok_or_else(|| err(&"no body named ball"))?
+            .delete()
+    }
+    .map_err(|e| err(&e))?;
+    unsafe {
+        spec.site_mut("target")
+            .ok_or_else(|| err(&"no site named target"))?
+            .delete()
+    }
+    .map_err(|e| err(&e))?;
     for name in &rangefinders {
-        unsafe { spec.sensor_mut(name).ok_or_else(|| err(&format!("no sensor named {name}")))?.delete() }.map_err(|e| err(&e))?;
+        unsafe {
+            spec.sensor_mut(name)
+                .ok_or_else(|| err(&format!("no sensor named {name}")))?
+                .delete()
+        }
+        .map_err(|e| err(&e))?;
     }
     spec.compile().map_err(|e| err(&e))
 }
@@ -70,7 +93,11 @@ impl Quadruped {
             .map(|j| (p.joint_qpos_adr(j), p.joint_dof_adr(j)))
             .collect();
         let by_type = |types: &[mjtSensor]| -> Vec<(usize, usize)> {
-            p.sensors().into_iter().filter(|(t, _, _)| types.iter().any(|&x| x as i32 == *t)).map(|(_, a, d)| (a, d)).collect()
+            p.sensors()
+                .into_iter()
+                .filter(|(t, _, _)| types.iter().any(|&x| x as i32 == *t))
+                .map(|(_, a, d)| (a, d))
+                .collect()
         };
         let q = Self {
             torso: p.id(MjtObjBase::mjOBJ_BODY, "torso")?,
@@ -109,11 +136,22 @@ impl Quadruped {
     /// 1 when the torso is upright, 0 upside down.
     fn upright_reward(&self, p: &Physics) -> f64 {
         let deviation = 0.0f64.to_radians().cos();
-        tolerance(self.torso_upright(p), deviation, f64::INFINITY, 1.0 + deviation, Sigmoid::Linear, 0.0)
+        tolerance(
+            self.torso_upright(p),
+            deviation,
+            f64::INFINITY,
+            1.0 + deviation,
+            Sigmoid::Linear,
+            0.0,
+        )
     }
 
     /// A uniformly random orientation, then the lowest contact-free height on a 1 cm grid (spec §6.2).
-    pub fn initialize_episode(&self, p: &mut Physics, rng: &mut dyn ResetSampler) -> Result<(), EnvError> {
+    pub fn initialize_episode(
+        &self,
+        p: &mut Physics,
+        rng: &mut dyn ResetSampler,
+    ) -> Result<(), EnvError> {
         let mut q = [rng.normal(), rng.normal(), rng.normal(), rng.normal()];
         let norm = q.iter().map(|x| x * x).sum::<f64>().sqrt();
         for x in &mut q {
@@ -132,7 +170,9 @@ impl Quadruped {
             }
             z += HEIGHT_STEP;
         }
-        Err(EnvError::Model(format!("quadruped: no contact-free start height after {MAX_HEIGHT_ATTEMPTS} attempts")))
+        Err(EnvError::Model(format!(
+            "quadruped: no contact-free start height after {MAX_HEIGHT_ATTEMPTS} attempts"
+        )))
     }
 
     /// egocentric state (hinge qpos 16 | hinge qvel 16 | act 12) | torso velocity 3 | upright 1 | imu 6 |
@@ -160,7 +200,8 @@ impl Quadruped {
 
     pub fn reward(&self, p: &Physics, task: usize) -> f64 {
         let upright = self.upright_reward(p);
-        let linear_half = |x: f64, target: f64| tolerance(x, target, f64::INFINITY, target, Sigmoid::Linear, 0.5);
+        let linear_half =
+            |x: f64, target: f64| tolerance(x, target, f64::INFINITY, target, Sigmoid::Linear, 0.5);
         match TASKS[task] {
             "stand" => upright,
             "walk" => upright * linear_half(self.torso_velocity(p)[0], WALK_SPEED),

@@ -36,7 +36,11 @@ impl Sigmoid {
             Sigmoid::Cosine => {
                 let s = (2.0 * v - 1.0).acos() / std::f64::consts::PI;
                 let xs = x * s;
-                if xs.abs() < 1.0 { (1.0 + (std::f64::consts::PI * xs).cos()) / 2.0 } else { 0.0 }
+                if xs.abs() < 1.0 {
+                    (1.0 + (std::f64::consts::PI * xs).cos()) / 2.0
+                } else {
+                    0.0
+                }
             }
             Sigmoid::Linear => {
                 let s = 1.0 - v;
@@ -58,7 +62,14 @@ impl Sigmoid {
 
 /// `tolerance(x, bounds=(lo, hi), margin, sigmoid, value_at_margin)`: 1 inside `[lo, hi]`, falling off with the
 /// sigmoid outside, reaching `value_at_margin` at a distance of `margin`.
-pub fn tolerance(x: f64, lo: f64, hi: f64, margin: f64, sigmoid: Sigmoid, value_at_margin: f64) -> f64 {
+pub fn tolerance(
+    x: f64,
+    lo: f64,
+    hi: f64,
+    margin: f64,
+    sigmoid: Sigmoid,
+    value_at_margin: f64,
+) -> f64 {
     debug_assert!(lo <= hi, "tolerance: lower bound above upper bound");
     debug_assert!(margin >= 0.0, "tolerance: negative margin");
     let in_bounds = lo <= x && x <= hi;
@@ -68,7 +79,11 @@ pub fn tolerance(x: f64, lo: f64, hi: f64, margin: f64, sigmoid: Sigmoid, value_
     if in_bounds {
         return 1.0;
     }
-    let d = if x < lo { (lo - x) / margin } else { (x - hi) / margin };
+    let d = if x < lo {
+        (lo - x) / margin
+    } else {
+        (x - hi) / margin
+    };
     sigmoid.eval(d, value_at_margin)
 }
 
@@ -79,9 +94,22 @@ mod tests {
     #[test]
     fn every_sigmoid_is_one_at_zero_and_value_at_margin_at_one() {
         use Sigmoid::*;
-        for s in [Gaussian, Hyperbolic, LongTail, Reciprocal, Cosine, Linear, Quadratic, TanhSquared] {
+        for s in [
+            Gaussian,
+            Hyperbolic,
+            LongTail,
+            Reciprocal,
+            Cosine,
+            Linear,
+            Quadratic,
+            TanhSquared,
+        ] {
             assert!((s.eval(0.0, 0.1) - 1.0).abs() < 1e-12, "{s:?}");
-            assert!((s.eval(1.0, 0.1) - 0.1).abs() < 1e-12, "{s:?} at 1: {}", s.eval(1.0, 0.1));
+            assert!(
+                (s.eval(1.0, 0.1) - 0.1).abs() < 1e-12,
+                "{s:?} at 1: {}",
+                s.eval(1.0, 0.1)
+            );
         }
     }
 
@@ -106,7 +134,10 @@ mod tests {
         // linear, v = 0.5, margin lo: clip(0.5 + 0.5 x/lo, 0, 1)
         for x in [-2.0, -0.5, 0.0, 0.3, 0.5, 3.0] {
             let t = tolerance(x, 0.5, f64::INFINITY, 0.5, Sigmoid::Linear, 0.5);
-            assert!((t - (0.5 + 0.5 * x / 0.5).clamp(0.0, 1.0)).abs() < 1e-14, "x={x}");
+            assert!(
+                (t - (0.5 + 0.5 * x / 0.5).clamp(0.0, 1.0)).abs() < 1e-14,
+                "x={x}"
+            );
         }
         // margin 0: indicator
         assert_eq!(tolerance(0.5, 0.0, 1.0, 0.0, Sigmoid::Gaussian, 0.1), 1.0);

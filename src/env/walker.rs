@@ -32,9 +32,17 @@ impl Walker {
         let (subtreelinvel, _) = p.sensor("torso_subtreelinvel")?;
         let nbody = p.body_mass().len();
         if nbody != 8 || p.nq() != 9 || p.nu() != 6 {
-            return Err(EnvError::Model(format!("walker.xml: expected 8 bodies, 9 dofs, 6 actuators; got {nbody}, {}, {}", p.nq(), p.nu())));
+            return Err(EnvError::Model(format!(
+                "walker.xml: expected 8 bodies, 9 dofs, 6 actuators; got {nbody}, {}, {}",
+                p.nq(),
+                p.nu()
+            )));
         }
-        Ok(Self { torso: p.id(MjtObjBase::mjOBJ_BODY, "torso")?, nbody, subtreelinvel })
+        Ok(Self {
+            torso: p.id(MjtObjBase::mjOBJ_BODY, "torso")?,
+            nbody,
+            subtreelinvel,
+        })
     }
 
     /// Torso height above the floor, metres.
@@ -56,7 +64,11 @@ impl Walker {
 
     /// `randomize_limited_and_rotational_joints`: limited joints uniform in range, the unlimited hinge `rooty`
     /// uniform in [-π, π], unlimited slides left at 0; joints in model order.
-    pub fn initialize_episode(&self, p: &mut Physics, rng: &mut dyn ResetSampler) -> Result<(), EnvError> {
+    pub fn initialize_episode(
+        &self,
+        p: &mut Physics,
+        rng: &mut dyn ResetSampler,
+    ) -> Result<(), EnvError> {
         let hinge = mjtJoint::mjJNT_HINGE as i32;
         let slide = mjtJoint::mjJNT_SLIDE as i32;
         let types = p.joint_types().to_vec();
@@ -69,7 +81,9 @@ impl Walker {
             } else if !lim && t == hinge {
                 p.qpos_mut()[adr] = rng.uniform(-std::f64::consts::PI, std::f64::consts::PI);
             } else if t != slide {
-                return Err(EnvError::Model(format!("walker: joint {j} has an unsupported type {t}")));
+                return Err(EnvError::Model(format!(
+                    "walker: joint {j} has an unsupported type {t}"
+                )));
             }
         }
         Ok(())
@@ -90,16 +104,41 @@ impl Walker {
     }
 
     pub fn reward(&self, p: &Physics, task: usize) -> f64 {
-        let standing = tolerance(self.torso_height(p), STAND_HEIGHT, f64::INFINITY, STAND_HEIGHT / 2.0, Sigmoid::Gaussian, 0.1);
+        let standing = tolerance(
+            self.torso_height(p),
+            STAND_HEIGHT,
+            f64::INFINITY,
+            STAND_HEIGHT / 2.0,
+            Sigmoid::Gaussian,
+            0.1,
+        );
         let upright = (1.0 + self.torso_upright(p)) / 2.0;
         let stand_reward = (3.0 * standing + upright) / 4.0;
         let move_reward = match TASKS[task] {
             "stand" => return stand_reward,
             "walk" | "run" => {
-                let speed = if TASKS[task] == "walk" { WALK_SPEED } else { RUN_SPEED };
-                tolerance(self.horizontal_velocity(p), speed, f64::INFINITY, speed / 2.0, Sigmoid::Linear, 0.5)
+                let speed = if TASKS[task] == "walk" {
+                    WALK_SPEED
+                } else {
+                    RUN_SPEED
+                };
+                tolerance(
+                    self.horizontal_velocity(p),
+                    speed,
+                    f64::INFINITY,
+                    speed / 2.0,
+                    Sigmoid::Linear,
+                    0.5,
+                )
             }
-            "flip" => tolerance(self.angmomentum(p), SPIN_SPEED, f64::INFINITY, SPIN_SPEED, Sigmoid::Linear, 0.0),
+            "flip" => tolerance(
+                self.angmomentum(p),
+                SPIN_SPEED,
+                f64::INFINITY,
+                SPIN_SPEED,
+                Sigmoid::Linear,
+                0.0,
+            ),
             other => unreachable!("walker task {other}"),
         };
         stand_reward * (5.0 * move_reward + 1.0) / 6.0
