@@ -3,11 +3,14 @@
 //! Module map (see `docs/architecture.md` for the data flow and the dependency rules):
 //! - [`env`]: the ExORL DeepMind-Control tasks on MuJoCo 3.17 (physics, observations, rewards, resets,
 //!   occlusions, changed dynamics). Knows MuJoCo, nothing of tensors.
+//! - [`data`]: datasets (Parquet store, ExORL import, collection, occluded views, samplers). Knows episodes
+//!   and windows, nothing of networks.
 //! - [`inspect`]: the JSON replay / relabel harness behind `fbm env`.
 //! - [`rollout`]: running policies in environments, episodes in parallel.
 //! - [`bench`]: throughput benchmarks behind `fbm bench`.
 
 pub mod bench;
+pub mod data;
 pub mod env;
 pub mod inspect;
 pub mod rollout;
