@@ -6,7 +6,15 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
-use crate::env::{Domain, Dynamics, EPISODE_STEPS, Env, EnvError, Environment, Simulator, Task};
+use crate::data::sampler::{
+    Padding, TransitionBatch, WindowBatch, WindowSpec, gather_transitions, gather_windows,
+    plan_transitions, plan_windows,
+};
+use crate::data::views::Views;
+use crate::data::{DataError, Dataset, DatasetMeta, store};
+use crate::env::{
+    Domain, Dynamics, EPISODE_STEPS, Env, EnvError, Environment, Occlusion, Simulator, Task,
+};
 
 #[derive(Debug, Serialize)]
 pub struct EnvBench {
@@ -90,5 +98,132 @@ pub fn env_steps(domain: Domain, steps: usize, rounds: usize) -> Result<EnvBench
         raw_legacy_steps_per_s: legacy_rate,
         env_steps_per_s: env_rate,
         overhead: legacy_rate / env_rate - 1.0,
+    })
+}
+
+#[derive(Debug, Serialize)]
+pub struct DataBench {
+    pub episodes: usize,
+    pub transitions: usize,
+    /// Bytes of the loaded arrays.
+    pub array_bytes: usize,
+    pub file_bytes: u64,
+    pub save_s: f64,
+    pub load_s: f64,
+    /// Peak resident-memory growth while loading, over the arrays' bytes.
+    pub load_peak_rss_ratio: Option<f64>,
+    /// FB-M windows (L = L_B = 32, batch 512) sampled per second, F and B views noisy.
+    pub windows_per_s: f64,
+    /// Transitions (batch 512) sampled per second.
+    pub transitions_per_s: f64,
+}
+
+/// Resident set size and its peak, in bytes, from /proc (Linux).
+fn rss() -> Option<(usize, usize)> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let field = |k: &str| -> Option<usize> {
+        let line = s.lines().find(|l| l.starts_with(k))?;
+        Some(line.split_whitespace().nth(1)?.parse::<usize>().ok()? * 1024)
+    };
+    Some((field("VmRSS:")?, field("VmHWM:")?))
+}
+
+/// A walker-sized dataset of random values (the layout and sizes of real data).
+pub fn synthetic_walker(episodes: usize, seed: u64) -> Dataset {
+    let d = Domain::Walker;
+    let meta = DatasetMeta {
+        domain: d,
+        obs_dim: d.obs_dim(),
+        act_dim: d.act_dim(),
+        physics_dim: d.state_dim(),
+        collector: "synthetic".into(),
+        seed: Some(seed),
+        dynamics: Dynamics::default(),
+        mujoco_version: "none".into(),
+    };
+    let mut ds = Dataset::new(meta);
+    let mut r = StdRng::seed_from_u64(seed);
+    let rows = EPISODE_STEPS + 1;
+    let mut obs = vec![0.0f32; rows * d.obs_dim()];
+    let mut act = vec![0.0f32; rows * d.act_dim()];
+    let mut phys = vec![0.0f64; rows * d.state_dim()];
+    for _ in 0..episodes {
+        obs.iter_mut().for_each(|x| *x = r.random_range(-2.0..2.0));
+        act.iter_mut()
+            .skip(d.act_dim())
+            .for_each(|x| *x = r.random_range(-1.0..=1.0));
+        phys.iter_mut().for_each(|x| *x = r.random_range(-2.0..2.0));
+        ds.push_episode(&obs, &act, &phys);
+    }
+    ds
+}
+
+/// Save and load times and memory of an `episodes × 1000`-transition walker dataset, then sampling rates.
+pub fn data(episodes: usize, dir: &std::path::Path) -> Result<DataBench, DataError> {
+    let path = dir.join(format!("fbm-bench-{}.parquet", std::process::id()));
+    let (save_s, file_bytes) = {
+        let ds = synthetic_walker(episodes, 1);
+        let t = Instant::now();
+        store::save(&ds, &path)?;
+        (
+            t.elapsed().as_secs_f64(),
+            std::fs::metadata(&path)
+                .map_err(|e| DataError::io(&path, e))?
+                .len(),
+        )
+    };
+    // reset the peak-RSS counter so that it measures the load alone
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+    let before = rss();
+    let t = Instant::now();
+    let ds = store::load(&path)?;
+    let load_s = t.elapsed().as_secs_f64();
+    let after = rss();
+    let _ = std::fs::remove_file(&path);
+    let load_peak_rss_ratio = match (before, after) {
+        (Some((rss0, _)), Some((_, peak))) => {
+            Some(peak.saturating_sub(rss0) as f64 / ds.array_bytes() as f64)
+        }
+        _ => None,
+    };
+    let views = Views::new(
+        &ds,
+        Occlusion::Noisy { std: 0.2 },
+        Occlusion::Noisy { std: 0.2 },
+        0,
+    );
+    let spec = WindowSpec {
+        l: 32,
+        l_b: 32,
+        padding: Padding::Zeros,
+    };
+    let mut rng = StdRng::seed_from_u64(0);
+    let mut wb = WindowBatch::default();
+    let batches = 50;
+    let t = Instant::now();
+    for _ in 0..batches {
+        let plan = plan_windows(&ds, 512, &mut rng);
+        gather_windows(&ds, &views, spec, &plan, &mut wb);
+        std::hint::black_box(&wb);
+    }
+    let windows_per_s = (batches * 512) as f64 / t.elapsed().as_secs_f64();
+    let mut tb = TransitionBatch::default();
+    let t = Instant::now();
+    for _ in 0..batches * 20 {
+        let plan = plan_transitions(&ds, 512, 0, &mut rng);
+        gather_transitions(&ds, &views, &plan, &mut tb);
+        std::hint::black_box(&tb);
+    }
+    let transitions_per_s = (batches * 20 * 512) as f64 / t.elapsed().as_secs_f64();
+    Ok(DataBench {
+        episodes,
+        transitions: ds.transitions(),
+        array_bytes: ds.array_bytes(),
+        file_bytes,
+        save_s,
+        load_s,
+        load_peak_rss_ratio,
+        windows_per_s,
+        transitions_per_s,
     })
 }

@@ -127,6 +127,18 @@ enum EnvCommand {
 
 #[derive(Subcommand, Debug)]
 enum BenchCommand {
+    /// Dataset save/load time and memory (a walker-sized dataset), and window / transition sampling rates.
+    Data {
+        /// Episodes of 1000 transitions (1000 = 1M transitions).
+        #[arg(long, default_value_t = 1000)]
+        episodes: usize,
+        /// Folder for the temporary dataset file.
+        #[arg(long, default_value = "datasets")]
+        dir: PathBuf,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// Control steps per second of raw physics and of the full env step, per domain.
     Env {
         /// Control steps timed per round and domain.
@@ -335,6 +347,40 @@ fn env_command(c: EnvCommand) -> Result<()> {
 
 fn bench_command(c: BenchCommand) -> Result<()> {
     match c {
+        BenchCommand::Data {
+            episodes,
+            dir,
+            json,
+        } => {
+            let r = fbm::bench::data(episodes, &dir)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "dataset: {} transitions, {:.0} MB of arrays, {:.0} MB on disk",
+                    r.transitions,
+                    r.array_bytes as f64 / 1e6,
+                    r.file_bytes as f64 / 1e6
+                );
+                println!(
+                    "  save {:.2} s, load {:.2} s, peak RSS growth while loading {}",
+                    r.save_s,
+                    r.load_s,
+                    r.load_peak_rss_ratio
+                        .map_or("unknown".into(), |x| format!("{x:.3} × the arrays"))
+                );
+                println!(
+                    "  FB-M windows (batch 512, L = L_B = 32): {:.0} windows/s ({:.1} ms per batch)",
+                    r.windows_per_s,
+                    512e3 / r.windows_per_s
+                );
+                println!(
+                    "  transitions (batch 512): {:.0} transitions/s ({:.3} ms per batch)",
+                    r.transitions_per_s,
+                    512e3 / r.transitions_per_s
+                );
+            }
+        }
         BenchCommand::Env {
             steps,
             rounds,
