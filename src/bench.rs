@@ -227,3 +227,80 @@ pub fn data(episodes: usize, dir: &std::path::Path) -> Result<DataBench, DataErr
         transitions_per_s,
     })
 }
+
+/// Synthetic evaluation records: `methods` methods of increasing skill on the 12 tasks (3 domains, setting
+/// `noisy`), `seeds` seeds, `steps` evaluation steps (learning curves that rise), 10 episodes each.
+pub fn synthetic_scores(
+    methods: usize,
+    seeds: u64,
+    steps: u64,
+    seed: u64,
+) -> Vec<crate::report::Record> {
+    let mut r = StdRng::seed_from_u64(seed);
+    let mut out = Vec::new();
+    for m in 0..methods {
+        for task in Task::all() {
+            let difficulty = 0.3 + 0.6 * r.random::<f64>();
+            for s in 0..seeds {
+                let seed_skill = 0.9 + 0.2 * r.random::<f64>();
+                for k in 1..=steps {
+                    let progress = 1.0 - (-(k as f64) / 2.0).exp();
+                    for episode in 0..10 {
+                        let mean =
+                            1000.0 * difficulty * seed_skill * progress * (0.4 + 0.1 * m as f64);
+                        let ret = (mean + 60.0 * (r.random::<f64>() - 0.5)).clamp(0.0, 1000.0);
+                        out.push(crate::report::Record {
+                            method: format!("method{m}"),
+                            domain: task.domain.name().into(),
+                            setting: "noisy".into(),
+                            task: task.task_name().into(),
+                            seed: s,
+                            step: k * 20_000,
+                            episode,
+                            ret,
+                        });
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+#[derive(Debug, Serialize)]
+pub struct ReportBench {
+    pub records: usize,
+    pub reps: usize,
+    /// Scores, step selection and every summary row (all and each domain/setting), with CIs.
+    pub summary_s: f64,
+    /// The `all` row alone (one method, 60 values).
+    pub one_ci_ms: f64,
+}
+
+pub fn report(reps: usize) -> Result<ReportBench, crate::report::ReportError> {
+    use crate::report::{self, stats};
+    let records = synthetic_scores(6, 5, 5, 1);
+    let b = stats::Bootstrap {
+        reps,
+        ci: 0.95,
+        seed: 0,
+    };
+    let t = Instant::now();
+    let results = report::evaluate(&report::Scores::from_records(&records), None)?;
+    let rows = report::summary(&results, b);
+    std::hint::black_box(&rows);
+    let summary_s = t.elapsed().as_secs_f64();
+    let cols: Vec<Vec<f64>> = results
+        .iter()
+        .filter(|r| r.method == "method0")
+        .flat_map(|r| r.task_scores.values().cloned())
+        .collect();
+    let t = Instant::now();
+    std::hint::black_box(stats::iqm_ci(&cols, b));
+    Ok(ReportBench {
+        records: records.len(),
+        reps,
+        summary_s,
+        one_ci_ms: t.elapsed().as_secs_f64() * 1e3,
+    })
+}

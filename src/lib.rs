@@ -6,6 +6,8 @@
 //! - [`data`]: datasets (Parquet store, ExORL import, collection, occluded views, samplers). Knows episodes
 //!   and windows, nothing of networks.
 //! - [`inspect`]: the JSON replay / relabel harness behind `fbm env`.
+//! - [`report`]: IQM, stratified bootstrap CIs, the paper's tables and figures from evaluation scores.
+//!   Knows numbers, nothing of Burn.
 //! - [`rollout`]: running policies in environments, episodes in parallel.
 //! - [`bench`]: throughput benchmarks behind `fbm bench`.
 
@@ -13,4 +15,5 @@ pub mod bench;
 pub mod data;
 pub mod env;
 pub mod inspect;
+pub mod report;
 pub mod rollout;

@@ -30,6 +30,8 @@ enum Command {
     /// Datasets: import ExORL data, show what a dataset holds.
     #[command(subcommand)]
     Dataset(DatasetCommand),
+    /// Reports from evaluation scores: IQM with stratified bootstrap CIs, the paper's tables, figures.
+    Report(ReportArgs),
     /// Throughput benchmarks of the hot paths (single thread).
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -77,6 +79,42 @@ struct CollectArgs {
     /// Seed of the reset and policy streams.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+}
+
+#[derive(clap::Args, Debug)]
+struct ReportArgs {
+    /// Run directories (each with eval.csv and run.json).
+    runs: Vec<PathBuf>,
+    /// A tidy scores file instead: columns method,domain,setting,task,seed,step,episode,return.
+    #[arg(long, conflicts_with = "runs")]
+    scores: Option<PathBuf>,
+    /// Output folder: tables.md, summary.csv, summary.json, report.json and figures (SVG and PNG).
+    #[arg(long)]
+    out: PathBuf,
+    /// Normalise every score by this (oracle, MDP) method's per-task score.
+    #[arg(long)]
+    normalise_by: Option<String>,
+    /// Bootstrap replicates of the aggregate CIs.
+    #[arg(long, default_value_t = 50_000)]
+    reps: usize,
+    /// Bootstrap replicates per step of the learning-curve bands.
+    #[arg(long, default_value_t = 2_000)]
+    curve_reps: usize,
+    /// Bootstrap replicates of probabilities of improvement (rliable's README uses 2,000).
+    #[arg(long, default_value_t = 2_000)]
+    poi_reps: usize,
+    /// Seed of the bootstrap.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Probability of improvement of method A over method B, as `A:B` (repeatable).
+    #[arg(long)]
+    poi: Vec<String>,
+    /// Skip the figures.
+    #[arg(long)]
+    no_figures: bool,
+    /// Print the summary as JSON on stdout.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -127,6 +165,18 @@ enum EnvCommand {
 
 #[derive(Subcommand, Debug)]
 enum BenchCommand {
+    /// Report statistics on 6 methods × 12 tasks × 5 seeds (synthetic scores): the full summary with CIs.
+    Report {
+        /// Bootstrap replicates.
+        #[arg(long, default_value_t = 50_000)]
+        reps: usize,
+        /// Also write the synthetic scores as a tidy CSV here (input for `fbm report --scores`).
+        #[arg(long)]
+        write_scores: Option<PathBuf>,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// Dataset save/load time and memory (a walker-sized dataset), and window / transition sampling rates.
     Data {
         /// Episodes of 1000 transitions (1000 = 1M transitions).
@@ -314,6 +364,146 @@ fn dataset_command(c: DatasetCommand) -> Result<()> {
     Ok(())
 }
 
+fn report(a: ReportArgs) -> Result<()> {
+    use fbm::report::{self, stats::Bootstrap};
+    let records = match (&a.scores, a.runs.is_empty()) {
+        (Some(f), _) => report::read_scores_csv(f)?,
+        (None, false) => report::read_run_dirs(&a.runs)?,
+        (None, true) => anyhow::bail!("give run directories or --scores FILE.csv"),
+    };
+    let t = std::time::Instant::now();
+    let scores = report::Scores::from_records(&records);
+    let results = report::evaluate(&scores, a.normalise_by.as_deref())?;
+    let boot = Bootstrap {
+        reps: a.reps.max(1),
+        ci: 0.95,
+        seed: a.seed,
+    };
+    let summary = report::summary(&results, boot);
+    let mut poi = Vec::new();
+    for p in &a.poi {
+        let (x, y) = p
+            .split_once(':')
+            .with_context(|| format!("--poi '{p}': expected METHOD_A:METHOD_B"))?;
+        poi.push(report::improvement(
+            &results,
+            x,
+            y,
+            Bootstrap {
+                reps: a.poi_reps.max(1),
+                ..boot
+            },
+        )?);
+    }
+    let stats_s = t.elapsed().as_secs_f64();
+    // everything goes into OUT.partial first, which replaces OUT at the end
+    let name = a
+        .out
+        .file_name()
+        .context("--out must name a folder")?
+        .to_string_lossy()
+        .into_owned();
+    let tmp = a.out.with_file_name(format!(".{name}.partial"));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+    let written = (|| -> Result<Vec<String>> {
+        let norm = a.normalise_by.as_deref();
+        report::write_file(
+            &tmp,
+            "tables.md",
+            report::tables_md(&results, &summary, norm).as_bytes(),
+        )?;
+        report::write_file(
+            &tmp,
+            "summary.csv",
+            report::summary_csv(&summary).as_bytes(),
+        )?;
+        report::write_file(
+            &tmp,
+            "summary.json",
+            serde_json::to_string_pretty(&summary)?.as_bytes(),
+        )?;
+        let selected: Vec<_> = results
+            .iter()
+            .map(|r| serde_json::json!({"method": r.method, "domain": r.domain, "setting": r.setting, "selected_step": r.selected_step, "seeds": r.seeds}))
+            .collect();
+        let meta = serde_json::json!({
+            "bootstrap": {"method": "percentile", "ci": boot.ci, "reps": boot.reps, "seed": boot.seed, "stratified_over": "runs within each (domain, setting, task)"},
+            "curve_reps": a.curve_reps, "normalised_by": norm, "records": records.len(), "groups": selected,
+            "probability_of_improvement": poi,
+        });
+        report::write_file(
+            &tmp,
+            "report.json",
+            serde_json::to_string_pretty(&meta)?.as_bytes(),
+        )?;
+        let mut files = vec![
+            "tables.md".into(),
+            "summary.csv".into(),
+            "summary.json".into(),
+            "report.json".into(),
+        ];
+        if !a.no_figures {
+            files.extend(report::plots::write_figures(
+                &tmp,
+                &results,
+                &summary,
+                norm.is_some(),
+                Bootstrap {
+                    reps: a.curve_reps.max(1),
+                    ..boot
+                },
+            )?);
+        }
+        Ok(files)
+    })();
+    let written = match written {
+        Ok(w) => w,
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
+    };
+    if a.out.exists() {
+        std::fs::remove_dir_all(&a.out)
+            .with_context(|| format!("cannot replace {}", a.out.display()))?;
+    }
+    std::fs::rename(&tmp, &a.out)
+        .with_context(|| format!("cannot move the report into {}", a.out.display()))?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "{:<16} {:<24} {:>10} {:>22} {:>6}",
+            "method", "group", "IQM", "95% CI", "runs"
+        );
+        for r in &summary {
+            println!(
+                "{:<16} {:<24} {:>10.3} {:>22} {:>6}",
+                r.method,
+                r.group,
+                r.iqm,
+                format!("[{:.3}, {:.3}]", r.ci_low, r.ci_high),
+                r.n_runs
+            );
+        }
+        for p in &poi {
+            println!(
+                "P({} > {}) = {:.3} [{:.3}, {:.3}] over {} task columns",
+                p.a, p.b, p.probability, p.ci_low, p.ci_high, p.columns
+            );
+        }
+    }
+    eprintln!(
+        "report: {} records, statistics in {:.2} s, wrote {} files to {}",
+        records.len(),
+        stats_s,
+        written.len(),
+        a.out.display()
+    );
+    Ok(())
+}
+
 fn env_command(c: EnvCommand) -> Result<()> {
     match c {
         EnvCommand::Replay { input } => {
@@ -347,6 +537,32 @@ fn env_command(c: EnvCommand) -> Result<()> {
 
 fn bench_command(c: BenchCommand) -> Result<()> {
     match c {
+        BenchCommand::Report {
+            reps,
+            write_scores,
+            json,
+        } => {
+            if let Some(path) = write_scores {
+                let mut s = String::from("method,domain,setting,task,seed,step,episode,return\n");
+                for r in fbm::bench::synthetic_scores(6, 5, 5, 1) {
+                    s += &format!(
+                        "{},{},{},{},{},{},{},{}\n",
+                        r.method, r.domain, r.setting, r.task, r.seed, r.step, r.episode, r.ret
+                    );
+                }
+                std::fs::write(&path, s)
+                    .with_context(|| format!("cannot write {}", path.display()))?;
+            }
+            let r = fbm::bench::report(reps)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "report: {} records, {} replicates: full summary (6 methods × 4 groups) in {:.2} s; one aggregate CI in {:.1} ms",
+                    r.records, r.reps, r.summary_s, r.one_ci_ms
+                );
+            }
+        }
         BenchCommand::Data {
             episodes,
             dir,
@@ -423,6 +639,7 @@ fn main() {
         Command::Env(c) => env_command(c),
         Command::Collect(a) => collect(a),
         Command::Dataset(c) => dataset_command(c),
+        Command::Report(a) => report(a),
         Command::Bench(c) => bench_command(c),
     };
     if let Err(e) = result {

@@ -1,0 +1,173 @@
+//! Reading evaluation records: a tidy scores file, or run directories.
+//!
+//! Tidy file: a CSV with a header holding (in any order) `method,domain,setting,task,seed,step,episode,return`,
+//! one row per evaluation episode. Run directory: `eval.csv` (`step,task,episode,return`) plus `run.json`
+//! (`{"method", "domain", "setting", "seed"}`), which `fbm train` writes beside its resolved config.
+
+use std::path::Path;
+
+use super::ReportError;
+
+/// One evaluation episode.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Record {
+    pub method: String,
+    pub domain: String,
+    pub setting: String,
+    pub task: String,
+    pub seed: u64,
+    pub step: u64,
+    pub episode: u64,
+    pub ret: f64,
+}
+
+fn input(path: &Path, line: usize, msg: impl Into<String>) -> ReportError {
+    ReportError::Input {
+        path: path.to_path_buf(),
+        line,
+        msg: msg.into(),
+    }
+}
+
+/// Parses a CSV with a header; returns, per data line, the fields named in `columns` (in that order).
+fn read_csv(path: &Path, columns: &[&str]) -> Result<Vec<(usize, Vec<String>)>, ReportError> {
+    let text = std::fs::read_to_string(path).map_err(|e| ReportError::Io {
+        path: path.to_path_buf(),
+        source: e,
+    })?;
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    let (_, header) = lines
+        .next()
+        .ok_or_else(|| input(path, 1, "empty file: expected a header line"))?;
+    let names: Vec<&str> = header.split(',').map(str::trim).collect();
+    let mut idx = Vec::new();
+    for c in columns {
+        match names.iter().position(|n| n == c) {
+            Some(i) => idx.push(i),
+            None => {
+                return Err(input(
+                    path,
+                    1,
+                    format!(
+                        "missing column '{c}' (the header needs {})",
+                        columns.join(",")
+                    ),
+                ));
+            }
+        }
+    }
+    let mut rows = Vec::new();
+    for (i, l) in lines {
+        if l.contains('"') {
+            return Err(input(path, i + 1, "quoted fields are not supported"));
+        }
+        let fields: Vec<&str> = l.split(',').map(str::trim).collect();
+        if fields.len() != names.len() {
+            return Err(input(
+                path,
+                i + 1,
+                format!(
+                    "{} fields, but the header has {}",
+                    fields.len(),
+                    names.len()
+                ),
+            ));
+        }
+        rows.push((i + 1, idx.iter().map(|&k| fields[k].to_string()).collect()));
+    }
+    if rows.is_empty() {
+        return Err(input(path, 2, "no data rows"));
+    }
+    Ok(rows)
+}
+
+fn int(path: &Path, line: usize, what: &str, s: &str) -> Result<u64, ReportError> {
+    s.parse::<u64>().map_err(|_| {
+        input(
+            path,
+            line,
+            format!("{what} '{s}' is not a non-negative integer"),
+        )
+    })
+}
+
+fn number(path: &Path, line: usize, s: &str) -> Result<f64, ReportError> {
+    match s.parse::<f64>() {
+        Ok(x) if x.is_finite() => Ok(x),
+        _ => Err(input(
+            path,
+            line,
+            format!("return '{s}' is not a finite number"),
+        )),
+    }
+}
+
+/// Reads a tidy scores file.
+pub fn read_scores_csv(path: &Path) -> Result<Vec<Record>, ReportError> {
+    let cols = [
+        "method", "domain", "setting", "task", "seed", "step", "episode", "return",
+    ];
+    read_csv(path, &cols)?
+        .into_iter()
+        .map(|(line, f)| {
+            Ok(Record {
+                method: f[0].clone(),
+                domain: f[1].clone(),
+                setting: f[2].clone(),
+                task: f[3].clone(),
+                seed: int(path, line, "seed", &f[4])?,
+                step: int(path, line, "step", &f[5])?,
+                episode: int(path, line, "episode", &f[6])?,
+                ret: number(path, line, &f[7])?,
+            })
+        })
+        .collect()
+}
+
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RunManifest {
+    method: String,
+    domain: String,
+    setting: String,
+    seed: u64,
+}
+
+/// Reads `eval.csv` and `run.json` of every run directory.
+pub fn read_run_dirs(dirs: &[impl AsRef<Path>]) -> Result<Vec<Record>, ReportError> {
+    let mut out = Vec::new();
+    for d in dirs {
+        let d = d.as_ref();
+        let eval = d.join("eval.csv");
+        if !eval.is_file() {
+            return Err(input(
+                &eval,
+                0,
+                "missing: not a run directory (a run writes eval.csv at its first evaluation)",
+            ));
+        }
+        let manifest = d.join("run.json");
+        let text = std::fs::read_to_string(&manifest).map_err(|e| ReportError::Io {
+            path: manifest.clone(),
+            source: e,
+        })?;
+        let m: RunManifest =
+            serde_json::from_str(&text).map_err(|e| input(&manifest, e.line(), e.to_string()))?;
+        for (line, f) in read_csv(&eval, &["step", "task", "episode", "return"])? {
+            out.push(Record {
+                method: m.method.clone(),
+                domain: m.domain.clone(),
+                setting: m.setting.clone(),
+                task: f[1].clone(),
+                seed: m.seed,
+                step: int(&eval, line, "step", &f[0])?,
+                episode: int(&eval, line, "episode", &f[2])?,
+                ret: number(&eval, line, &f[3])?,
+            });
+        }
+    }
+    Ok(out)
+}

@@ -1,0 +1,531 @@
+//! Reports from evaluation scores: the paper's protocol (§5.1), IQM aggregates with stratified bootstrap CIs,
+//! Tables 3–4 in markdown, a summary in CSV and JSON, and figures. Knows numbers, nothing of Burn.
+//!
+//! Protocol: per (run, task, step) the IQM over evaluation episodes is the score; per (method, domain,
+//! setting) the selected step is the one where the all-task score (mean over tasks, then mean over seeds) is
+//! highest; task scores are read at that step; tables show mean ± std over seeds; aggregates over tasks,
+//! domains and settings are IQMs with 95% stratified bootstrap CIs over seeds.
+
+pub mod load;
+pub mod plots;
+pub mod stats;
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+pub use load::{Record, read_run_dirs, read_scores_csv};
+use stats::{Bootstrap, Interval};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error("{path}:{line}: {msg}")]
+    Input {
+        path: PathBuf,
+        line: usize,
+        msg: String,
+    },
+    #[error("{0}")]
+    Protocol(String),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{0}")]
+    Plot(String),
+}
+
+/// A run: one training seed of one method in one (domain, setting).
+#[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]
+pub struct RunKey {
+    pub method: String,
+    pub domain: String,
+    pub setting: String,
+    pub seed: u64,
+}
+
+/// A (method, domain, setting) group of runs over seeds.
+#[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub struct GroupKey {
+    pub method: String,
+    pub domain: String,
+    pub setting: String,
+}
+
+/// Per-episode records reduced to the protocol's scores.
+#[derive(Clone, Debug)]
+pub struct Scores {
+    /// (run, task, step) → IQM over episodes.
+    pub cells: BTreeMap<(RunKey, String, u64), f64>,
+}
+
+impl Scores {
+    pub fn from_records(records: &[Record]) -> Scores {
+        let mut eps: BTreeMap<(RunKey, String, u64), Vec<f64>> = BTreeMap::new();
+        for r in records {
+            let run = RunKey {
+                method: r.method.clone(),
+                domain: r.domain.clone(),
+                setting: r.setting.clone(),
+                seed: r.seed,
+            };
+            eps.entry((run, r.task.clone(), r.step))
+                .or_default()
+                .push(r.ret);
+        }
+        Scores {
+            cells: eps.into_iter().map(|(k, v)| (k, stats::iqm(&v))).collect(),
+        }
+    }
+}
+
+/// What the protocol selected for one group.
+#[derive(Clone, Debug, Serialize)]
+pub struct GroupResult {
+    pub method: String,
+    pub domain: String,
+    pub setting: String,
+    pub selected_step: u64,
+    /// task → per-seed scores at the selected step (seed order).
+    pub task_scores: BTreeMap<String, Vec<f64>>,
+    pub seeds: Vec<u64>,
+    /// step → all-task score (mean over tasks, then seeds), normalised if asked: the learning curve.
+    pub curve: BTreeMap<u64, f64>,
+    /// step → task → per-seed scores (for curve bands).
+    #[serde(skip)]
+    pub per_step: BTreeMap<u64, BTreeMap<String, Vec<f64>>>,
+}
+
+/// The protocol over every group. `normalise_by` names the oracle (MDP) method whose per-task score (mean over
+/// its seeds at its selected step) divides every score of that domain and task.
+pub fn evaluate(
+    scores: &Scores,
+    normalise_by: Option<&str>,
+) -> Result<Vec<GroupResult>, ReportError> {
+    // group → run seeds, tasks, steps present per (seed, task)
+    let mut groups: BTreeMap<GroupKey, BTreeMap<(u64, String), BTreeMap<u64, f64>>> =
+        BTreeMap::new();
+    for ((run, task, step), s) in &scores.cells {
+        let g = GroupKey {
+            method: run.method.clone(),
+            domain: run.domain.clone(),
+            setting: run.setting.clone(),
+        };
+        groups
+            .entry(g)
+            .or_default()
+            .entry((run.seed, task.clone()))
+            .or_default()
+            .insert(*step, *s);
+    }
+    let mut results = Vec::new();
+    for (g, cells) in &groups {
+        let seeds: Vec<u64> = cells
+            .keys()
+            .map(|(s, _)| *s)
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        let tasks: Vec<String> = cells
+            .keys()
+            .map(|(_, t)| t.clone())
+            .collect::<BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        for s in &seeds {
+            for t in &tasks {
+                if !cells.contains_key(&(*s, t.clone())) {
+                    return Err(ReportError::Protocol(format!(
+                        "{}/{}/{}: seed {s} has no evaluation of task {t}; every run of a group must evaluate the same tasks",
+                        g.method, g.domain, g.setting
+                    )));
+                }
+            }
+        }
+        // steps evaluated by every (seed, task)
+        let mut common: Option<BTreeSet<u64>> = None;
+        for steps in cells.values() {
+            let s: BTreeSet<u64> = steps.keys().copied().collect();
+            common = Some(match common {
+                None => s,
+                Some(c) => c.intersection(&s).copied().collect(),
+            });
+        }
+        let common = common.unwrap_or_default();
+        if common.is_empty() {
+            return Err(ReportError::Protocol(format!(
+                "{}/{}/{}: no step is evaluated by every run and task",
+                g.method, g.domain, g.setting
+            )));
+        }
+        let mut per_step: BTreeMap<u64, BTreeMap<String, Vec<f64>>> = BTreeMap::new();
+        for &step in &common {
+            let m = per_step.entry(step).or_default();
+            for t in &tasks {
+                m.insert(
+                    t.clone(),
+                    seeds
+                        .iter()
+                        .map(|s| cells[&(*s, t.clone())][&step])
+                        .collect(),
+                );
+            }
+        }
+        results.push(GroupResult {
+            method: g.method.clone(),
+            domain: g.domain.clone(),
+            setting: g.setting.clone(),
+            selected_step: 0,
+            task_scores: BTreeMap::new(),
+            seeds,
+            curve: BTreeMap::new(),
+            per_step,
+        });
+    }
+    // step selection on raw scores, so that raw and normalised reports agree on the step
+    select(&mut results);
+    if let Some(oracle) = normalise_by {
+        normalise(&mut results, oracle)?;
+        for r in &mut results {
+            r.curve = curve(r);
+        }
+    }
+    Ok(results)
+}
+
+/// Divides every score by the oracle's per-task score (its selected step, mean over its seeds), matching the
+/// oracle group by domain and setting, or by domain alone when the oracle has one setting there.
+fn normalise(results: &mut [GroupResult], oracle: &str) -> Result<(), ReportError> {
+    let oracle_groups: Vec<GroupResult> = results
+        .iter()
+        .filter(|r| r.method == oracle)
+        .cloned()
+        .collect();
+    if oracle_groups.is_empty() {
+        return Err(ReportError::Protocol(format!(
+            "--normalise-by {oracle}: no runs of method '{oracle}'"
+        )));
+    }
+    let mut reference: BTreeMap<(String, String), BTreeMap<String, f64>> = BTreeMap::new();
+    for o in &oracle_groups {
+        let per_task = o
+            .task_scores
+            .iter()
+            .map(|(t, v)| (t.clone(), stats::mean(v)))
+            .collect();
+        reference.insert((o.domain.clone(), o.setting.clone()), per_task);
+    }
+    for r in results.iter_mut() {
+        let key = (r.domain.clone(), r.setting.clone());
+        let per_task = match reference.get(&key) {
+            Some(p) => p,
+            None => {
+                let mut in_domain = reference.iter().filter(|((d, _), _)| *d == r.domain);
+                match (in_domain.next(), in_domain.next()) {
+                    (Some((_, p)), None) => p,
+                    (None, _) => {
+                        return Err(ReportError::Protocol(format!(
+                            "--normalise-by {oracle}: no {oracle} runs on {}",
+                            r.domain
+                        )));
+                    }
+                    _ => {
+                        return Err(ReportError::Protocol(format!(
+                            "--normalise-by {oracle}: {oracle} has several settings on {} but not '{}'",
+                            r.domain, r.setting
+                        )));
+                    }
+                }
+            }
+        };
+        for tasks in r
+            .per_step
+            .values_mut()
+            .chain(std::iter::once(&mut r.task_scores))
+        {
+            for (t, v) in tasks.iter_mut() {
+                let o = *per_task.get(t).ok_or_else(|| {
+                    ReportError::Protocol(format!(
+                        "--normalise-by {oracle}: no {oracle} score for {}/{t}",
+                        r.domain
+                    ))
+                })?;
+                if o <= 0.0 {
+                    return Err(ReportError::Protocol(format!(
+                        "--normalise-by {oracle}: its score on {}/{t} is {o}, cannot divide by it",
+                        r.domain
+                    )));
+                }
+                v.iter_mut().for_each(|x| *x /= o);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The learning curve: per step, the all-task score (mean over tasks per seed, then mean over seeds).
+fn curve(r: &GroupResult) -> BTreeMap<u64, f64> {
+    let n = r.seeds.len();
+    r.per_step
+        .iter()
+        .map(|(step, tasks)| {
+            let per_seed: Vec<f64> = (0..n)
+                .map(|i| tasks.values().map(|v| v[i]).sum::<f64>() / tasks.len() as f64)
+                .collect();
+            (*step, stats::mean(&per_seed))
+        })
+        .collect()
+}
+
+/// Selects each group's step: the highest all-task score, ties to the earliest step.
+fn select(results: &mut [GroupResult]) {
+    for r in results {
+        r.curve = curve(r);
+        let (best, _) = r
+            .curve
+            .iter()
+            .fold((0u64, f64::NEG_INFINITY), |acc, (s, v)| {
+                if *v > acc.1 { (*s, *v) } else { acc }
+            });
+        r.selected_step = best;
+        r.task_scores = r.per_step[&best].clone();
+    }
+}
+
+/// One row of `summary.json` / `summary.csv`.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct SummaryRow {
+    pub method: String,
+    /// `all`, or `domain/setting`.
+    pub group: String,
+    pub iqm: f64,
+    pub ci_low: f64,
+    pub ci_high: f64,
+    pub n_runs: usize,
+}
+
+/// The columns (strata) of one method over a set of groups: one per (domain, setting, task), holding its seeds.
+fn strata<'a>(results: impl Iterator<Item = &'a GroupResult>) -> (Vec<Vec<f64>>, usize) {
+    let mut cols = Vec::new();
+    let mut runs = 0;
+    for r in results {
+        cols.extend(r.task_scores.values().cloned());
+        runs += r.seeds.len();
+    }
+    (cols, runs)
+}
+
+pub fn methods(results: &[GroupResult]) -> Vec<String> {
+    results
+        .iter()
+        .map(|r| r.method.clone())
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect()
+}
+
+/// IQM and CI per method, for `all` and for every `domain/setting`.
+pub fn summary(results: &[GroupResult], b: Bootstrap) -> Vec<SummaryRow> {
+    let mut rows = Vec::new();
+    let groups: BTreeSet<(String, String)> = results
+        .iter()
+        .map(|r| (r.domain.clone(), r.setting.clone()))
+        .collect();
+    for m in methods(results) {
+        let mut push = |group: String, sel: Vec<&GroupResult>| {
+            if sel.is_empty() {
+                return;
+            }
+            let (cols, n_runs) = strata(sel.into_iter());
+            let Interval { point, low, high } = stats::iqm_ci(&cols, b);
+            rows.push(SummaryRow {
+                method: m.clone(),
+                group,
+                iqm: point,
+                ci_low: low,
+                ci_high: high,
+                n_runs,
+            });
+        };
+        push(
+            "all".into(),
+            results.iter().filter(|r| r.method == m).collect(),
+        );
+        for (d, s) in &groups {
+            push(
+                format!("{d}/{s}"),
+                results
+                    .iter()
+                    .filter(|r| r.method == m && &r.domain == d && &r.setting == s)
+                    .collect(),
+            );
+        }
+    }
+    rows
+}
+
+/// P(A > B) over every (domain, setting, task) column both methods have, with a 2,000-replicate interval.
+#[derive(Clone, Debug, Serialize)]
+pub struct Improvement {
+    pub a: String,
+    pub b: String,
+    pub probability: f64,
+    pub ci_low: f64,
+    pub ci_high: f64,
+    pub columns: usize,
+}
+
+pub fn improvement(
+    results: &[GroupResult],
+    a: &str,
+    b_name: &str,
+    b: Bootstrap,
+) -> Result<Improvement, ReportError> {
+    let (mut xa, mut xb) = (Vec::new(), Vec::new());
+    for ra in results.iter().filter(|r| r.method == a) {
+        if let Some(rb) = results
+            .iter()
+            .find(|r| r.method == b_name && r.domain == ra.domain && r.setting == ra.setting)
+        {
+            for (t, v) in &ra.task_scores {
+                if let Some(w) = rb.task_scores.get(t) {
+                    xa.push(v.clone());
+                    xb.push(w.clone());
+                }
+            }
+        }
+    }
+    if xa.is_empty() {
+        return Err(ReportError::Protocol(format!(
+            "probability of improvement: methods '{a}' and '{b_name}' share no task"
+        )));
+    }
+    let i = stats::probability_of_improvement_ci(&xa, &xb, b);
+    Ok(Improvement {
+        a: a.into(),
+        b: b_name.into(),
+        probability: i.point,
+        ci_low: i.low,
+        ci_high: i.high,
+        columns: xa.len(),
+    })
+}
+
+/// The layout of the paper's Tables 3 and 4: environment × setting × task rows, one column per method
+/// (mean ± std over seeds at the selected step), the best mean of each row in bold, then the IQM rows.
+pub fn tables_md(
+    results: &[GroupResult],
+    summary: &[SummaryRow],
+    normalised: Option<&str>,
+) -> String {
+    let ms = methods(results);
+    let mut out = String::new();
+    out += &match normalised {
+        Some(o) => format!(
+            "Scores normalised by {o} (its per-task mean at its selected step); mean ± std over seeds.\n\n"
+        ),
+        None => "Returns (mean ± std over seeds) at each method's selected step.\n\n".to_string(),
+    };
+    out += &format!("| environment | setting | task | {} |\n", ms.join(" | "));
+    out += &format!("|---|---|---|{}\n", "---|".repeat(ms.len()));
+    let groups: BTreeSet<(String, String)> = results
+        .iter()
+        .map(|r| (r.domain.clone(), r.setting.clone()))
+        .collect();
+    let fmt = |x: f64| {
+        if normalised.is_some() {
+            format!("{x:.2}")
+        } else {
+            format!("{x:.1}")
+        }
+    };
+    for (d, s) in &groups {
+        let tasks: BTreeSet<String> = results
+            .iter()
+            .filter(|r| &r.domain == d && &r.setting == s)
+            .flat_map(|r| r.task_scores.keys().cloned())
+            .collect();
+        for t in &tasks {
+            let cells: Vec<Option<(f64, f64)>> = ms
+                .iter()
+                .map(|m| {
+                    results
+                        .iter()
+                        .find(|r| &r.method == m && &r.domain == d && &r.setting == s)
+                        .and_then(|r| r.task_scores.get(t))
+                        .map(|v| (stats::mean(v), stats::std(v)))
+                })
+                .collect();
+            let best = cells
+                .iter()
+                .flatten()
+                .map(|c| c.0)
+                .fold(f64::NEG_INFINITY, f64::max);
+            let cells: Vec<String> = cells
+                .iter()
+                .map(|c| match c {
+                    Some((m, sd)) if *m == best => format!("**{} ± {}**", fmt(*m), fmt(*sd)),
+                    Some((m, sd)) => format!("{} ± {}", fmt(*m), fmt(*sd)),
+                    None => "–".into(),
+                })
+                .collect();
+            out += &format!("| {d} | {s} | {t} | {} |\n", cells.join(" | "));
+        }
+    }
+    let mut groups_in_summary: Vec<String> = summary
+        .iter()
+        .map(|r| r.group.clone())
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    groups_in_summary.retain(|g| g != "all");
+    groups_in_summary.push("all".into());
+    for g in groups_in_summary {
+        let cells: Vec<Option<&SummaryRow>> = ms
+            .iter()
+            .map(|m| summary.iter().find(|r| &r.method == m && r.group == g))
+            .collect();
+        let best = cells
+            .iter()
+            .flatten()
+            .map(|r| r.iqm)
+            .fold(f64::NEG_INFINITY, f64::max);
+        let cells: Vec<String> = cells
+            .iter()
+            .map(|c| match c {
+                Some(r) => {
+                    let s = format!("{} [{}, {}]", fmt(r.iqm), fmt(r.ci_low), fmt(r.ci_high));
+                    if r.iqm == best { format!("**{s}**") } else { s }
+                }
+                None => "–".into(),
+            })
+            .collect();
+        let (d, s) = g.split_once('/').unwrap_or(("all", "all"));
+        out += &format!("| {d} | {s} | **IQM (95% CI)** | {} |\n", cells.join(" | "));
+    }
+    out
+}
+
+pub fn summary_csv(rows: &[SummaryRow]) -> String {
+    let mut s = String::from("method,group,iqm,ci_low,ci_high,n_runs\n");
+    for r in rows {
+        s += &format!(
+            "{},{},{},{},{},{}\n",
+            r.method, r.group, r.iqm, r.ci_low, r.ci_high, r.n_runs
+        );
+    }
+    s
+}
+
+/// Writes `text` to `dir/name` through a temporary file.
+pub fn write_file(dir: &Path, name: &str, bytes: &[u8]) -> Result<(), ReportError> {
+    let path = dir.join(name);
+    let tmp = dir.join(format!(".{name}.partial"));
+    std::fs::write(&tmp, bytes).map_err(|e| ReportError::Io {
+        path: tmp.clone(),
+        source: e,
+    })?;
+    std::fs::rename(&tmp, &path).map_err(|e| ReportError::Io { path, source: e })
+}

@@ -1,0 +1,360 @@
+//! Figures as SVG and PNG (plotters): IQM learning curves with bootstrap CI bands, and aggregate interval
+//! plots in the manner of the paper's Figures 3 and 4.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+use std::sync::OnceLock;
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+
+use super::stats::{self, Bootstrap};
+use super::{GroupResult, ReportError, SummaryRow, methods};
+
+const FONT_CANDIDATES: &[&str] = &[
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+];
+
+/// Registers a TrueType font as "sans-serif" once: `$FBM_FONT`, else a system DejaVu or Liberation font.
+fn ensure_font() -> Result<(), ReportError> {
+    static FONT: OnceLock<Result<(), String>> = OnceLock::new();
+    FONT.get_or_init(|| {
+        let from_env = std::env::var("FBM_FONT").ok();
+        let path = from_env.iter().map(String::as_str).chain(FONT_CANDIDATES.iter().copied()).find(|p| Path::new(p).is_file()).ok_or_else(|| {
+            "no TrueType font for the figures: install Debian's fonts-dejavu-core or set FBM_FONT to a .ttf file".to_string()
+        })?;
+        let bytes: &'static [u8] = Box::leak(std::fs::read(path).map_err(|e| format!("{path}: {e}"))?.into_boxed_slice());
+        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).map_err(|_| format!("{path}: not a usable TrueType font"))
+    })
+    .clone()
+    .map_err(ReportError::Plot)
+}
+
+fn palette(i: usize) -> RGBColor {
+    const C: [RGBColor; 8] = [
+        RGBColor(31, 119, 180),
+        RGBColor(255, 127, 14),
+        RGBColor(44, 160, 44),
+        RGBColor(214, 39, 40),
+        RGBColor(148, 103, 189),
+        RGBColor(140, 86, 75),
+        RGBColor(227, 119, 194),
+        RGBColor(127, 127, 127),
+    ];
+    C[i % C.len()]
+}
+
+/// One method's curve: (step, IQM, CI low, CI high).
+type Curve = Vec<(f64, f64, f64, f64)>;
+
+/// IQM over runs × (domain, setting, task) columns at every step common to `groups`, with CIs.
+fn iqm_curve(groups: &[&GroupResult], b: Bootstrap) -> Curve {
+    let mut steps: Option<BTreeSet<u64>> = None;
+    for g in groups {
+        let s: BTreeSet<u64> = g.per_step.keys().copied().collect();
+        steps = Some(match steps {
+            None => s,
+            Some(c) => c.intersection(&s).copied().collect(),
+        });
+    }
+    steps
+        .unwrap_or_default()
+        .into_iter()
+        .map(|step| {
+            let cols: Vec<Vec<f64>> = groups
+                .iter()
+                .flat_map(|g| g.per_step[&step].values().cloned())
+                .collect();
+            let i = stats::iqm_ci(&cols, b);
+            (step as f64, i.point, i.low, i.high)
+        })
+        .collect()
+}
+
+fn plot_err<E: std::fmt::Debug>(e: E) -> ReportError {
+    ReportError::Plot(format!("drawing failed: {e:?}"))
+}
+
+fn draw_curves<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    y_desc: &str,
+    curves: &[(String, Curve)],
+) -> Result<(), ReportError> {
+    root.fill(&WHITE).map_err(plot_err)?;
+    let pts = curves.iter().flat_map(|(_, c)| c.iter());
+    let (mut x0, mut x1, mut y0, mut y1) = (
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+    );
+    for &(x, _, lo, hi) in pts {
+        x0 = x0.min(x);
+        x1 = x1.max(x);
+        y0 = y0.min(lo);
+        y1 = y1.max(hi);
+    }
+    if !x0.is_finite() {
+        return Ok(());
+    }
+    if x1 <= x0 {
+        x1 = x0 + 1.0;
+    }
+    let pad = ((y1 - y0) * 0.08).max(1e-3);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 24))
+        .margin(16)
+        .x_label_area_size(48)
+        .y_label_area_size(70)
+        .build_cartesian_2d(x0..x1, (y0 - pad).min(0.0)..y1 + pad)
+        .map_err(plot_err)?;
+    chart
+        .configure_mesh()
+        .x_desc("training step")
+        .x_label_formatter(&|x| {
+            if x.abs() >= 1000.0 {
+                format!("{}k", (x / 1000.0).round())
+            } else {
+                format!("{x:.0}")
+            }
+        })
+        .y_desc(y_desc)
+        .label_style(("sans-serif", 15))
+        .axis_desc_style(("sans-serif", 17))
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(plot_err)?;
+    for (i, (name, c)) in curves.iter().enumerate() {
+        let color = palette(i);
+        let mut band: Vec<(f64, f64)> = c.iter().map(|p| (p.0, p.3)).collect();
+        band.extend(c.iter().rev().map(|p| (p.0, p.2)));
+        chart
+            .draw_series(std::iter::once(Polygon::new(
+                band,
+                color.mix(0.25).filled(),
+            )))
+            .map_err(plot_err)?;
+        chart
+            .draw_series(LineSeries::new(
+                c.iter().map(|p| (p.0, p.1)),
+                color.stroke_width(3),
+            ))
+            .map_err(plot_err)?
+            .label(name.clone())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 24, y)], color.stroke_width(3))
+            });
+        chart
+            .draw_series(c.iter().map(|p| Circle::new((p.0, p.1), 3, color.filled())))
+            .map_err(plot_err)?;
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .label_font(("sans-serif", 16))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(plot_err)?;
+    root.present().map_err(plot_err)
+}
+
+fn draw_intervals<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    x_desc: &str,
+    rows: &[SummaryRow],
+    methods: &[String],
+) -> Result<(), ReportError> {
+    root.fill(&WHITE).map_err(plot_err)?;
+    let mut groups: Vec<String> = rows
+        .iter()
+        .map(|r| r.group.clone())
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .filter(|g| g != "all")
+        .collect();
+    groups.insert(0, "all".into());
+    let lo = rows
+        .iter()
+        .map(|r| r.ci_low)
+        .fold(f64::INFINITY, f64::min)
+        .min(0.0);
+    let hi = rows
+        .iter()
+        .map(|r| r.ci_high)
+        .fold(f64::NEG_INFINITY, f64::max);
+    let span = (hi - lo).max(1e-6);
+    let n = groups.len() as f64;
+    let mut chart = ChartBuilder::on(&root)
+        .caption("IQM with 95% stratified bootstrap CIs", ("sans-serif", 24))
+        .margin(16)
+        .x_label_area_size(48)
+        .y_label_area_size(170)
+        .build_cartesian_2d(lo..hi + 0.4 * span, -0.5..n - 0.5)
+        .map_err(plot_err)?;
+    let labels = groups.clone();
+    chart
+        .configure_mesh()
+        .disable_y_mesh()
+        .y_labels(groups.len())
+        .y_label_formatter(&|y| {
+            let i = y.round();
+            // "all" on top: row i of the plot is group n - 1 - i
+            if (y - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < labels.len() {
+                labels[labels.len() - 1 - i as usize].clone()
+            } else {
+                String::new()
+            }
+        })
+        .light_line_style(WHITE)
+        .x_desc(x_desc)
+        .label_style(("sans-serif", 15))
+        .axis_desc_style(("sans-serif", 17))
+        .draw()
+        .map_err(plot_err)?;
+    let k = methods.len().max(1) as f64;
+    for (mi, m) in methods.iter().enumerate() {
+        let color = palette(mi);
+        let offset = |gi: usize| (n - 1.0 - gi as f64) + 0.35 - 0.7 * (mi as f64 + 0.5) / k;
+        let mine: Vec<(usize, &SummaryRow)> = rows
+            .iter()
+            .filter(|r| &r.method == m)
+            .filter_map(|r| groups.iter().position(|g| *g == r.group).map(|gi| (gi, r)))
+            .collect();
+        chart
+            .draw_series(mine.iter().map(|(gi, r)| {
+                let y = offset(*gi);
+                let h = 0.25 / k;
+                Rectangle::new(
+                    [
+                        (r.ci_low, y - h),
+                        (r.ci_high.max(r.ci_low + span * 0.002), y + h),
+                    ],
+                    color.mix(0.75).filled(),
+                )
+            }))
+            .map_err(plot_err)?
+            .label(m.clone())
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 20, y + 5)], color.filled()));
+        chart
+            .draw_series(mine.iter().map(|(gi, r)| {
+                let y = offset(*gi);
+                let h = 0.35 / k;
+                PathElement::new(vec![(r.iqm, y - h), (r.iqm, y + h)], BLACK.stroke_width(2))
+            }))
+            .map_err(plot_err)?;
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .label_font(("sans-serif", 16))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(plot_err)?;
+    root.present().map_err(plot_err)
+}
+
+/// Writes `curves_all`, `curves_<domain>_<setting>` and `aggregate` figures (SVG and PNG) into `dir`.
+/// Returns the files written.
+pub fn write_figures(
+    dir: &Path,
+    results: &[GroupResult],
+    summary: &[SummaryRow],
+    normalised: bool,
+    curve_boot: Bootstrap,
+) -> Result<Vec<String>, ReportError> {
+    ensure_font()?;
+    let ms = methods(results);
+    let y_desc = if normalised {
+        "IQM normalised score"
+    } else {
+        "IQM return"
+    };
+    let mut groups: BTreeMap<String, Vec<&GroupResult>> = BTreeMap::new();
+    for r in results {
+        groups
+            .entry(format!("{}_{}", r.domain, r.setting))
+            .or_default()
+            .push(r);
+    }
+    let mut figures: Vec<(String, String, Vec<(String, Curve)>)> = Vec::new();
+    let all: Vec<(String, Curve)> = ms
+        .iter()
+        .map(|m| {
+            (
+                m.clone(),
+                iqm_curve(
+                    &results
+                        .iter()
+                        .filter(|r| &r.method == m)
+                        .collect::<Vec<_>>(),
+                    curve_boot,
+                ),
+            )
+        })
+        .collect();
+    figures.push(("curves_all".into(), "All domains and settings".into(), all));
+    for (key, rs) in &groups {
+        let curves = ms
+            .iter()
+            .filter_map(|m| {
+                let mine: Vec<&GroupResult> =
+                    rs.iter().copied().filter(|r| &r.method == m).collect();
+                (!mine.is_empty()).then(|| (m.clone(), iqm_curve(&mine, curve_boot)))
+            })
+            .collect();
+        let (d, s) = (rs[0].domain.clone(), rs[0].setting.clone());
+        figures.push((format!("curves_{key}"), format!("{d} / {s}"), curves));
+    }
+    let mut written = Vec::new();
+    for (name, title, curves) in &figures {
+        let svg = dir.join(format!("{name}.svg"));
+        draw_curves(
+            SVGBackend::new(&svg, (900, 560)).into_drawing_area(),
+            title,
+            y_desc,
+            curves,
+        )?;
+        let png = dir.join(format!("{name}.png"));
+        draw_curves(
+            BitMapBackend::new(&png, (900, 560)).into_drawing_area(),
+            title,
+            y_desc,
+            curves,
+        )?;
+        written.push(format!("{name}.svg"));
+        written.push(format!("{name}.png"));
+    }
+    let n_groups = summary
+        .iter()
+        .map(|r| &r.group)
+        .collect::<BTreeSet<_>>()
+        .len() as u32;
+    let size = (900, 140 + 70 * n_groups.max(1));
+    let x_desc = if normalised {
+        "normalised score"
+    } else {
+        "return"
+    };
+    draw_intervals(
+        SVGBackend::new(&dir.join("aggregate.svg"), size).into_drawing_area(),
+        x_desc,
+        summary,
+        &ms,
+    )?;
+    draw_intervals(
+        BitMapBackend::new(&dir.join("aggregate.png"), size).into_drawing_area(),
+        x_desc,
+        summary,
+        &ms,
+    )?;
+    written.push("aggregate.svg".into());
+    written.push("aggregate.png".into());
+    Ok(written)
+}

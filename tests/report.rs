@@ -1,0 +1,303 @@
+//! `fbm report`: the paper's protocol on hand-computed cases, outputs, and bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use fbm::report::{self, Scores, evaluate, stats::Bootstrap, summary};
+
+fn tmpdir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("fbm-report-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Two methods on walker/noisy, tasks stand and run, seeds 0 and 1, steps 10 and 20, 4 episodes each.
+/// Episode returns are chosen so each cell's IQM (cut 1 of 4 each side → mean of the middle two) is `v`.
+fn tidy_csv() -> String {
+    let mut s = String::from("step,method,domain,setting,task,seed,episode,return,extra\n");
+    let cells = [
+        // method, task, seed, step, IQM
+        ("fb", "stand", 0, 10, 100.0),
+        ("fb", "stand", 1, 10, 200.0),
+        ("fb", "run", 0, 10, 10.0),
+        ("fb", "run", 1, 10, 30.0),
+        ("fb", "stand", 0, 20, 300.0),
+        ("fb", "stand", 1, 20, 100.0),
+        ("fb", "run", 0, 20, 50.0),
+        ("fb", "run", 1, 20, 70.0),
+        ("fbm", "stand", 0, 10, 400.0),
+        ("fbm", "stand", 1, 10, 600.0),
+        ("fbm", "run", 0, 10, 60.0),
+        ("fbm", "run", 1, 10, 80.0),
+        ("fbm", "stand", 0, 20, 300.0),
+        ("fbm", "stand", 1, 20, 500.0),
+        ("fbm", "run", 0, 20, 40.0),
+        ("fbm", "run", 1, 20, 40.0),
+    ];
+    for (m, t, seed, step, v) in cells {
+        // outliers at both ends are cut by the IQM
+        for (e, r) in [v - 1000.0, v - 1.0, v + 1.0, v + 5000.0]
+            .into_iter()
+            .enumerate()
+        {
+            s += &format!("{step},{m},walker,noisy,{t},{seed},{e},{r},x\n");
+        }
+    }
+    s
+}
+
+#[test]
+fn protocol_selects_steps_and_aggregates_as_specified() {
+    let dir = tmpdir("protocol");
+    let f = dir.join("scores.csv");
+    std::fs::write(&f, tidy_csv()).unwrap();
+    let records = report::read_scores_csv(&f).unwrap();
+    assert_eq!(records.len(), 64);
+    let results = evaluate(&Scores::from_records(&records), None).unwrap();
+    let fb = results.iter().find(|r| r.method == "fb").unwrap();
+    let fbm = results.iter().find(|r| r.method == "fbm").unwrap();
+    // fb: step 10 all-task = mean over seeds of (stand+run)/2 = ((100+10)/2 + (200+30)/2)/2 = 85;
+    //     step 20 = ((300+50)/2 + (100+70)/2)/2 = 130 → 20
+    assert_eq!(fb.curve[&10], 85.0);
+    assert_eq!(fb.curve[&20], 130.0);
+    assert_eq!(fb.selected_step, 20);
+    assert_eq!(fb.task_scores["stand"], vec![300.0, 100.0]);
+    // fbm: step 10 = ((400+60)/2 + (600+80)/2)/2 = 285; step 20 = ((300+40)/2 + (500+40)/2)/2 = 220 → 10
+    assert_eq!(fbm.selected_step, 10);
+    assert_eq!(fbm.task_scores["run"], vec![60.0, 80.0]);
+    // aggregate IQM over the 4 values (2 tasks × 2 seeds): n = 4, cut 1 each side
+    let rows = summary(
+        &results,
+        Bootstrap {
+            reps: 3000,
+            ci: 0.95,
+            seed: 1,
+        },
+    );
+    let all_fb = rows
+        .iter()
+        .find(|r| r.method == "fb" && r.group == "all")
+        .unwrap();
+    assert_eq!(all_fb.iqm, (70.0 + 100.0) / 2.0); // sorted 50, 70, 100, 300
+    assert!(all_fb.ci_low <= all_fb.iqm && all_fb.iqm <= all_fb.ci_high);
+    assert_eq!(all_fb.n_runs, 2);
+    assert!(
+        rows.iter()
+            .any(|r| r.method == "fbm" && r.group == "walker/noisy")
+    );
+    // the table: mean ± std (population) over seeds, best in bold
+    let md = report::tables_md(&results, &rows, None);
+    assert!(
+        md.contains("| walker | noisy | stand | 200.0 ± 100.0 | **500.0 ± 100.0** |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("| walker | noisy | run | 60.0 ± 10.0 | **70.0 ± 10.0** |"),
+        "{md}"
+    );
+    // normalised by fb: fb's per-task means at its step are stand 200, run 60
+    let norm = evaluate(&Scores::from_records(&records), Some("fb")).unwrap();
+    let fbm_n = norm.iter().find(|r| r.method == "fbm").unwrap();
+    assert_eq!(
+        fbm_n.selected_step, 10,
+        "step selection is made on raw scores"
+    );
+    assert_eq!(fbm_n.task_scores["stand"], vec![2.0, 3.0]);
+    assert!((fbm_n.task_scores["run"][0] - 1.0).abs() < 1e-12);
+    let fb_n = norm.iter().find(|r| r.method == "fb").unwrap();
+    assert_eq!(fb_n.task_scores["stand"], vec![1.5, 0.5]);
+    // probability of improvement fbm over fb at the selected steps: stand {400,600} vs {300,100} → 1;
+    // run {60,80} vs {50,70} → (1 + 1 + 0 + 1)/4 = 0.75; mean 0.875
+    let p = report::improvement(
+        &results,
+        "fbm",
+        "fb",
+        Bootstrap {
+            reps: 500,
+            ci: 0.95,
+            seed: 0,
+        },
+    )
+    .unwrap();
+    assert_eq!(p.probability, 0.875);
+    assert_eq!(p.columns, 2);
+}
+
+fn fbm_cmd(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_fbm"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn is_png(p: &Path) -> bool {
+    std::fs::read(p)
+        .map(|b| b.starts_with(b"\x89PNG\r\n\x1a\n") && b.len() > 5000)
+        .unwrap_or(false)
+}
+
+#[test]
+fn cli_report_writes_tables_summary_and_figures() {
+    let dir = tmpdir("cli");
+    let f = dir.join("scores.csv");
+    std::fs::write(&f, tidy_csv()).unwrap();
+    let out = dir.join("report");
+    let o = fbm_cmd(&[
+        "report",
+        "--scores",
+        f.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--reps",
+        "2000",
+        "--poi",
+        "fbm:fb",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let printed: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let written: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(printed, written);
+    for row in written.as_array().unwrap() {
+        let keys: Vec<&str> = row
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(String::as_str)
+            .collect();
+        assert_eq!(
+            keys,
+            ["method", "group", "iqm", "ci_low", "ci_high", "n_runs"]
+        );
+    }
+    let csv = std::fs::read_to_string(out.join("summary.csv")).unwrap();
+    assert!(csv.starts_with("method,group,iqm,ci_low,ci_high,n_runs\n"));
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(meta["bootstrap"]["reps"], 2000);
+    assert_eq!(meta["probability_of_improvement"][0]["probability"], 0.875);
+    for name in ["curves_all", "curves_walker_noisy", "aggregate"] {
+        assert!(is_png(&out.join(format!("{name}.png"))), "{name}.png");
+        let svg = std::fs::read_to_string(out.join(format!("{name}.svg"))).unwrap();
+        assert!(
+            svg.contains("<svg") && svg.contains("fbm"),
+            "{name}.svg has no legend"
+        );
+    }
+    // the same run directories give the same summary
+    let runs = dir.join("runs");
+    let mut run_dirs = Vec::new();
+    for rec in report::read_scores_csv(&f).unwrap() {
+        let d = runs.join(format!("{}_{}", rec.method, rec.seed));
+        if !d.exists() {
+            std::fs::create_dir_all(&d).unwrap();
+            std::fs::write(
+                d.join("run.json"),
+                serde_json::json!({"method": rec.method, "domain": rec.domain, "setting": rec.setting, "seed": rec.seed}).to_string(),
+            )
+            .unwrap();
+            std::fs::write(d.join("eval.csv"), "step,task,episode,return\n").unwrap();
+            run_dirs.push(d.clone());
+        }
+        let mut text = std::fs::read_to_string(d.join("eval.csv")).unwrap();
+        text += &format!("{},{},{},{}\n", rec.step, rec.task, rec.episode, rec.ret);
+        std::fs::write(d.join("eval.csv"), text).unwrap();
+    }
+    let out2 = dir.join("report2");
+    let mut args = vec!["report".to_string()];
+    args.extend(run_dirs.iter().map(|d| d.to_string_lossy().into_owned()));
+    args.extend(
+        [
+            "--out",
+            out2.to_str().unwrap(),
+            "--reps",
+            "2000",
+            "--json",
+            "--no-figures",
+        ]
+        .map(String::from),
+    );
+    let o = Command::new(env!("CARGO_BIN_EXE_fbm"))
+        .args(&args)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let from_runs: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(from_runs, printed);
+}
+
+#[test]
+fn bad_input_names_file_and_line() {
+    let dir = tmpdir("bad");
+    let cases = [
+        (
+            "nocol.csv",
+            "method,domain,setting,task,seed,step,episode\nfb,walker,noisy,stand,0,10,0\n",
+            "nocol.csv:1: missing column 'return'",
+        ),
+        (
+            "nonnum.csv",
+            "method,domain,setting,task,seed,step,episode,return\nfb,walker,noisy,stand,0,10,0,5\nfb,walker,noisy,stand,0,10,1,abc\n",
+            "nonnum.csv:3: return 'abc' is not a finite number",
+        ),
+        (
+            "fields.csv",
+            "method,domain,setting,task,seed,step,episode,return\nfb,walker,noisy\n",
+            "fields.csv:2: 3 fields",
+        ),
+        (
+            "seed.csv",
+            "method,domain,setting,task,seed,step,episode,return\nfb,walker,noisy,stand,-1,10,0,5\n",
+            "seed.csv:2: seed '-1'",
+        ),
+        (
+            "nan.csv",
+            "method,domain,setting,task,seed,step,episode,return\nfb,walker,noisy,stand,0,10,0,NaN\n",
+            "nan.csv:2: return 'NaN'",
+        ),
+    ];
+    for (name, body, want) in cases {
+        let f = dir.join(name);
+        std::fs::write(&f, body).unwrap();
+        let out = dir.join(format!("out_{name}"));
+        let o = fbm_cmd(&[
+            "report",
+            "--scores",
+            f.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert_eq!(o.status.code(), Some(1));
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(want), "{err}");
+        assert!(!out.exists(), "no report folder on failure");
+    }
+    let empty_run = dir.join("run_without_eval");
+    std::fs::create_dir_all(&empty_run).unwrap();
+    let o = fbm_cmd(&[
+        "report",
+        empty_run.to_str().unwrap(),
+        "--out",
+        dir.join("o").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("run_without_eval/eval.csv") && err.contains("not a run directory"),
+        "{err}"
+    );
+    // a missing task in one seed is a protocol error, named
+    let f = dir.join("ragged.csv");
+    std::fs::write(&f, "method,domain,setting,task,seed,step,episode,return\nfb,walker,noisy,stand,0,10,0,5\nfb,walker,noisy,run,0,10,0,5\nfb,walker,noisy,stand,1,10,0,5\n").unwrap();
+    let o = fbm_cmd(&[
+        "report",
+        "--scores",
+        f.to_str().unwrap(),
+        "--out",
+        dir.join("o2").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("seed 1 has no evaluation of task run"));
+}
