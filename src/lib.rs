@@ -1,6 +1,9 @@
 //! fbm: zero-shot reinforcement learning under partial observability.
 //!
 //! Module map (see `docs/architecture.md` for the data flow and the dependency rules):
+//! - [`agents`]: FB in Burn (networks, losses, the training agent and the inference model). Knows tensors,
+//!   nothing of files.
+//! - [`backend`]: the one place naming Burn backends (`--backend ndarray|flex|wgpu`).
 //! - [`env`]: the ExORL DeepMind-Control tasks on MuJoCo 3.17 (physics, observations, rewards, resets,
 //!   occlusions, changed dynamics). Knows MuJoCo, nothing of tensors.
 //! - [`data`]: datasets (Parquet store, ExORL import, collection, occluded views, samplers). Knows episodes
@@ -11,6 +14,8 @@
 //! - [`rollout`]: running policies in environments, episodes in parallel.
 //! - [`bench`]: throughput benchmarks behind `fbm bench`.
 
+pub mod agents;
+pub mod backend;
 pub mod bench;
 pub mod data;
 pub mod env;

@@ -1,0 +1,413 @@
+//! FB: forward–backward representations (algorithms §2), as the paper's bfms-with-memory code defines them.
+//!
+//! [`FbModel`] is the inference-only model (F, B, actor; sample z, project z, infer z from labelled samples,
+//! act) used by `fbm eval`. [`FbAgent`] is the training agent: the model on an autodiff backend, target copies
+//! of F and B on the inner backend (so their forward passes build no graph), two Adam optimisers and
+//! `update(batch) -> metrics`.
+
+use burn::module::{AutodiffModule, Module, ModuleMapper, ModuleVisitor, Param, ParamId};
+use burn::optim::adaptor::OptimizerAdaptor;
+use burn::optim::{Adam, AdamConfig, GradientsParams, Optimizer};
+use burn::prelude::*;
+use burn::tensor::TensorData;
+use burn::tensor::backend::AutodiffBackend;
+use rand::rngs::StdRng;
+use rand::Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+use super::nets::{Actor, Archi, BackwardMap, ForwardMap, normalize_sqrt_d};
+
+/// FB hyper-parameters; the defaults are the paper's (algorithms §7).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FbConfig {
+    pub archi: Archi,
+    /// Adam learning rate of F, B and the actor.
+    pub lr: f64,
+    /// Adam epsilon (PyTorch's 1e-8; Burn's default 1e-5 would differ).
+    pub adam_epsilon: f32,
+    /// Element-wise gradient clamp before each Adam step (`None`: off).
+    pub grad_clip: Option<f32>,
+    /// Discount γ.
+    pub discount: f64,
+    /// Polyak coefficient τ of the F and B targets.
+    pub tau: f64,
+    /// Weight λ of the orthonormality loss.
+    pub ortho_coef: f64,
+    /// Probability that a row's z is B of another batch state instead of the sphere prior.
+    pub z_mix_ratio: f64,
+    /// Policy smoothing noise σ and its clip c.
+    pub actor_noise_std: f64,
+    pub actor_noise_clip: f64,
+    /// Minibatch size N.
+    pub batch_size: usize,
+}
+
+impl Default for FbConfig {
+    fn default() -> Self {
+        FbConfig {
+            archi: Archi::default(),
+            lr: 1e-4,
+            adam_epsilon: 1e-8,
+            grad_clip: Some(1.0),
+            discount: 0.98,
+            tau: 0.01,
+            ortho_coef: 1.0,
+            z_mix_ratio: 0.5,
+            actor_noise_std: 0.2,
+            actor_noise_clip: 0.3,
+            batch_size: 512,
+        }
+    }
+}
+
+/// F and B together: the modules the FB loss steps with one optimiser.
+#[derive(Module, Debug)]
+pub struct FbNets<B: Backend> {
+    pub f: ForwardMap<B>,
+    pub b: BackwardMap<B>,
+}
+
+/// The inference model: F, B and the actor.
+#[derive(Module, Debug)]
+pub struct FbModel<B: Backend> {
+    pub nets: FbNets<B>,
+    pub actor: Actor<B>,
+    #[module(skip)]
+    pub z_dim: usize,
+}
+
+fn tensor2<B: Backend>(v: &[f32], rows: usize, cols: usize, device: &B::Device) -> Tensor<B, 2> {
+    assert_eq!(v.len(), rows * cols, "tensor data of the wrong size");
+    Tensor::from_data(TensorData::new(v.to_vec(), [rows, cols]), device)
+}
+
+fn to_vec<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().into_vec::<f32>().expect("float tensor")
+}
+
+/// `n` samples of the z prior: uniform on the sphere of radius √d. `[n·d]` row-major.
+pub fn sample_z_prior(n: usize, d: usize, rng: &mut StdRng) -> Vec<f32> {
+    let mut z: Vec<f32> = (0..n * d).map(|_| rng.sample::<f64, _>(StandardNormal) as f32).collect();
+    for row in z.chunks_exact_mut(d) {
+        let norm = row.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+        row.iter_mut().for_each(|x| *x *= (d as f32).sqrt() / norm);
+    }
+    z
+}
+
+impl<B: Backend> FbModel<B> {
+    pub fn new(obs_dim: usize, act_dim: usize, goal_dim: usize, archi: &Archi, device: &B::Device) -> Self {
+        FbModel {
+            nets: FbNets { f: ForwardMap::new(obs_dim, act_dim, archi, device), b: BackwardMap::new(goal_dim, archi, device) },
+            actor: Actor::new(obs_dim, act_dim, archi, device),
+            z_dim: archi.z_dim,
+        }
+    }
+
+    /// `normalize_sqrt_d` of z rows. `[n·d] -> [n·d]`.
+    pub fn project_z(&self, z: &[f32], device: &B::Device) -> Vec<f32> {
+        let n = z.len() / self.z_dim;
+        to_vec(normalize_sqrt_d(tensor2::<B>(z, n, self.z_dim, device)))
+    }
+
+    /// B of goals. `goals [n·g] -> [n·d]`.
+    pub fn backward(&self, goals: &[f32], goal_dim: usize, device: &B::Device) -> Vec<f32> {
+        let n = goals.len() / goal_dim;
+        to_vec(self.nets.b.forward(tensor2::<B>(goals, n, goal_dim, device)))
+    }
+
+    /// Zero-shot task inference (§2.8): `z_R = normalize_sqrt_d(mean_k r_k B(g_k))`, over chunks of goals so that
+    /// large K fits in memory. `goals [K·g]`, `rewards [K]` -> `[d]`.
+    pub fn infer_z(&self, goals: &[f32], goal_dim: usize, rewards: &[f32], device: &B::Device) -> Vec<f32> {
+        let k = rewards.len();
+        assert_eq!(goals.len(), k * goal_dim);
+        let mut acc = vec![0.0f64; self.z_dim];
+        for (g, r) in goals.chunks(4096 * goal_dim).zip(rewards.chunks(4096)) {
+            let b = self.backward(g, goal_dim, device); // [chunk·d]
+            for (row, &w) in b.chunks_exact(self.z_dim).zip(r) {
+                for (a, x) in acc.iter_mut().zip(row) {
+                    *a += w as f64 * *x as f64;
+                }
+            }
+        }
+        let mean: Vec<f32> = acc.iter().map(|a| (a / k as f64) as f32).collect();
+        self.project_z(&mean, device)
+    }
+
+    /// The deterministic action μ(o, z) for a batch. `obs [n·o]`, `z [n·d]` -> `[n·a]`.
+    pub fn act(&self, obs: &[f32], obs_dim: usize, z: &[f32], device: &B::Device) -> Vec<f32> {
+        let n = obs.len() / obs_dim;
+        to_vec(self.actor.mean(tensor2::<B>(obs, n, obs_dim, device), tensor2::<B>(z, n, self.z_dim, device)))
+    }
+
+    /// `Q_k(s, a, z) = F_k(s, a, z) · z` for both heads. -> `([n], [n])`.
+    pub fn q_values(&self, obs: &[f32], obs_dim: usize, action: &[f32], act_dim: usize, z: &[f32], device: &B::Device) -> (Vec<f32>, Vec<f32>) {
+        let n = obs.len() / obs_dim;
+        let zt = tensor2::<B>(z, n, self.z_dim, device);
+        let (f1, f2) = self.nets.f.forward(tensor2(obs, n, obs_dim, device), tensor2(action, n, act_dim, device), zt.clone());
+        (to_vec((f1 * zt.clone()).sum_dim(1)), to_vec((f2 * zt).sum_dim(1)))
+    }
+
+    /// `F_1(s, a, z)ᵀ B(g)` matrices for inspection (tests): `[n·m]` for n (s, a) rows and m goals.
+    pub fn successor_measure(&self, obs: &[f32], obs_dim: usize, action: &[f32], act_dim: usize, z: &[f32], goals: &[f32], goal_dim: usize, device: &B::Device) -> Vec<f32> {
+        let n = obs.len() / obs_dim;
+        let m = goals.len() / goal_dim;
+        let (f1, _) = self.nets.f.forward(tensor2(obs, n, obs_dim, device), tensor2(action, n, act_dim, device), tensor2(z, n, self.z_dim, device));
+        let b = self.nets.b.forward(tensor2::<B>(goals, m, goal_dim, device));
+        to_vec(f1.matmul(b.transpose()))
+    }
+}
+
+/// One training batch, row-major on the CPU (see `data::sampler`).
+#[derive(Clone, Debug, Default)]
+pub struct FbBatch {
+    /// `[N, obs]` F/π view of s.
+    pub obs: Vec<f32>,
+    /// `[N, act]` a.
+    pub action: Vec<f32>,
+    /// `[N, obs]` F/π view of s'.
+    pub next_obs: Vec<f32>,
+    /// `[N, g]` B view of s (the z-mixing source).
+    pub goal: Vec<f32>,
+    /// `[N, g]` B view of s' (the measure's target states).
+    pub next_goal: Vec<f32>,
+    /// `[N]` dataset discount (1 in ExORL); γ_i = discount · discount_i.
+    pub discount: Vec<f32>,
+}
+
+/// The scalars one update reports.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct FbMetrics {
+    pub fb_loss: f32,
+    pub fb_diag: f32,
+    pub fb_offdiag: f32,
+    pub ortho_loss: f32,
+    pub ortho_offdiag: f32,
+    pub actor_loss: f32,
+    pub q: f32,
+}
+
+/// The random draws of one update, made on the CPU so that every backend sees the same numbers.
+#[derive(Clone, Debug)]
+pub struct FbNoise {
+    /// `[N·d]` sphere prior.
+    pub z_prior: Vec<f32>,
+    /// `[N]` which rows take B of another batch state.
+    pub mix: Vec<bool>,
+    /// `[N]` the permutation giving that other state.
+    pub perm: Vec<usize>,
+    /// `[N·act]` σ ε for the target action and for the actor-loss action.
+    pub target_noise: Vec<f32>,
+    pub actor_noise: Vec<f32>,
+}
+
+impl FbNoise {
+    pub fn draw(n: usize, d: usize, act_dim: usize, cfg: &FbConfig, rng: &mut StdRng) -> Self {
+        let z_prior = sample_z_prior(n, d, rng);
+        let mix = (0..n).map(|_| rng.random::<f64>() < cfg.z_mix_ratio).collect();
+        let mut perm: Vec<usize> = (0..n).collect();
+        for i in (1..n).rev() {
+            perm.swap(i, rng.random_range(0..=i));
+        }
+        let mut noise = |k: usize| -> Vec<f32> { (0..k).map(|_| (cfg.actor_noise_std * rng.sample::<f64, _>(StandardNormal)) as f32).collect() };
+        let target_noise = noise(n * act_dim);
+        let actor_noise = noise(n * act_dim);
+        FbNoise { z_prior, mix, perm, target_noise, actor_noise }
+    }
+}
+
+type Inner<B> = <B as AutodiffBackend>::InnerBackend;
+
+/// The training agent.
+pub struct FbAgent<B: AutodiffBackend> {
+    pub cfg: FbConfig,
+    pub model: FbModel<B>,
+    pub f_target: ForwardMap<Inner<B>>,
+    pub b_target: BackwardMap<Inner<B>>,
+    pub fb_optim: OptimizerAdaptor<Adam, FbNets<B>, B>,
+    pub actor_optim: OptimizerAdaptor<Adam, Actor<B>, B>,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub goal_dim: usize,
+    pub device: B::Device,
+    /// Constant masks `[N, N]`: the identity and its complement.
+    eye: Tensor<B, 2>,
+    off: Tensor<B, 2>,
+}
+
+fn adam<B: AutodiffBackend, M: AutodiffModule<B>>(cfg: &FbConfig) -> OptimizerAdaptor<Adam, M, B> {
+    let mut c = AdamConfig::new().with_epsilon(cfg.adam_epsilon).with_beta_1(0.9).with_beta_2(0.999);
+    if let Some(v) = cfg.grad_clip {
+        c = c.with_grad_clipping(Some(burn::optim::grad_clipping::GradientClippingConfig::Value(v)));
+    }
+    c.init()
+}
+
+/// Collects every float parameter of a module, flattened, in visit order.
+struct Collect<B: Backend>(Vec<Tensor<B, 1>>);
+impl<B: Backend> ModuleVisitor<B> for Collect<B> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        self.0.push(param.val().flatten(0, D - 1));
+    }
+}
+
+/// `θ_tgt ← τ θ + (1 - τ) θ_tgt` over the parameters, in the same visit order.
+struct Polyak<B: Backend> {
+    online: std::vec::IntoIter<Tensor<B, 1>>,
+    tau: f64,
+}
+impl<B: Backend> ModuleMapper<B> for Polyak<B> {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
+        let (id, target, mapper): (ParamId, Tensor<B, D>, _) = param.consume();
+        let online = self.online.next().expect("online and target modules differ").reshape(target.shape());
+        Param::from_mapped_value(id, target.mul_scalar(1.0 - self.tau) + online.mul_scalar(self.tau), mapper)
+    }
+}
+
+pub fn polyak<B: Backend, M: Module<B>>(target: M, online: &M, tau: f64) -> M {
+    let mut c = Collect(Vec::new());
+    online.visit(&mut c);
+    let mut p = Polyak { online: c.0.into_iter(), tau };
+    let out = target.map(&mut p);
+    assert!(p.online.next().is_none(), "online and target modules differ");
+    out
+}
+
+impl<B: AutodiffBackend> FbAgent<B> {
+    pub fn new(cfg: FbConfig, obs_dim: usize, act_dim: usize, goal_dim: usize, seed: u64, device: &B::Device) -> Self {
+        B::seed(device, seed);
+        let model = FbModel::new(obs_dim, act_dim, goal_dim, &cfg.archi, device);
+        let valid = model.nets.valid();
+        Self::assemble(cfg, model, valid.f, valid.b, obs_dim, act_dim, goal_dim, device)
+    }
+
+    /// Builds an agent from its parts (a checkpoint's modules), with fresh optimisers.
+    #[allow(clippy::too_many_arguments)]
+    pub fn assemble(
+        cfg: FbConfig,
+        model: FbModel<B>,
+        f_target: ForwardMap<Inner<B>>,
+        b_target: BackwardMap<Inner<B>>,
+        obs_dim: usize,
+        act_dim: usize,
+        goal_dim: usize,
+        device: &B::Device,
+    ) -> Self {
+        let n = cfg.batch_size;
+        let eye = Tensor::<B, 2>::eye(n, device);
+        let off = eye.clone().neg().add_scalar(1.0);
+        FbAgent {
+            cfg,
+            model,
+            f_target,
+            b_target,
+            fb_optim: adam(&cfg),
+            actor_optim: adam(&cfg),
+            obs_dim,
+            act_dim,
+            goal_dim,
+            device: device.clone(),
+            eye,
+            off,
+        }
+    }
+
+    /// The FB measure loss and the orthonormality loss (§2.3, §2.4) for one batch, on the autodiff graph.
+    /// Returns (total, metrics-so-far, z used).
+    pub fn fb_loss(&self, batch: &FbBatch, noise: &FbNoise) -> (Tensor<B, 1>, FbMetrics, Tensor<B, 2>) {
+        let (n, d, dev) = (batch.discount.len(), self.cfg.archi.z_dim, &self.device);
+        let (od, ad, gd) = (self.obs_dim, self.act_dim, self.goal_dim);
+        assert_eq!(n, self.cfg.batch_size, "batch of the wrong size");
+        let obs = tensor2::<B>(&batch.obs, n, od, dev); // [N, obs]
+        let action = tensor2::<B>(&batch.action, n, ad, dev); // [N, act]
+        let next_obs = tensor2::<Inner<B>>(&batch.next_obs, n, od, dev); // [N, obs]
+        let next_goal = tensor2::<B>(&batch.next_goal, n, gd, dev); // [N, g]
+
+        // z: the sphere prior, with masked rows replaced by B (online, no grad) of another batch state g_{P(i)}
+        let perm = Tensor::<Inner<B>, 1, Int>::from_data(TensorData::new(noise.perm.iter().map(|&i| i as i64).collect::<Vec<_>>(), [n]), dev);
+        let goal = tensor2::<Inner<B>>(&batch.goal, n, gd, dev).select(0, perm); // [N, g]
+        let b_mix = self.model.nets.b.valid().forward(goal); // [N, d]
+        let mask = Tensor::<Inner<B>, 2, Bool>::from_data(
+            TensorData::new(noise.mix.iter().flat_map(|&m| std::iter::repeat_n(m, d)).collect::<Vec<_>>(), [n, d]),
+            dev,
+        );
+        let z_inner = tensor2::<Inner<B>>(&noise.z_prior, n, d, dev).mask_where(mask, b_mix); // [N, d]
+
+        // target: M̄ = min_k F̄_k(s', a', z) B̄(g')ᵀ with a' ~ π(s', z) smoothed, all without a graph
+        let actor = self.model.actor.valid();
+        let a_next = actor.noisy(next_obs.clone(), z_inner.clone(), tensor2(&noise.target_noise, n, ad, dev), self.cfg.actor_noise_clip); // [N, act]
+        let (tf1, tf2) = self.f_target.forward(next_obs, a_next, z_inner.clone()); // [N, d] each
+        let tb = self.b_target.forward(tensor2::<Inner<B>>(&batch.next_goal, n, gd, dev)); // [N, d]
+        let m_bar = tf1.matmul(tb.clone().transpose()).min_pair(tf2.matmul(tb.transpose())); // [N, N]
+        let gamma: Vec<f32> = batch.discount.iter().map(|&x| x * self.cfg.discount as f32).collect();
+        let target = m_bar * tensor2::<Inner<B>>(&gamma, n, 1, dev); // [N, N], row i scaled by γ_i
+        let target = Tensor::<B, 2>::from_inner(target);
+
+        // online
+        let z = Tensor::<B, 2>::from_inner(z_inner);
+        let (f1, f2) = self.model.nets.f.forward(obs, action, z.clone()); // [N, d] each
+        let b_next = self.model.nets.b.forward(next_goal); // [N, d]
+        let pairs = (n * (n - 1)) as f64;
+        let mut fb = Tensor::<B, 1>::zeros([1], dev);
+        let (mut diag_sum, mut off_sum) = (0.0f32, 0.0f32);
+        for f in [f1, f2] {
+            let m = f.matmul(b_next.clone().transpose()); // [N, N]
+            let off = (m.clone() - target.clone()).powi_scalar(2).mul(self.off.clone()).sum().div_scalar(pairs).mul_scalar(0.5); // [1]
+            let diag = m.mul(self.eye.clone()).sum().div_scalar(n as f64); // [1]
+            off_sum += off.clone().into_scalar().elem::<f32>();
+            diag_sum += diag.clone().into_scalar().elem::<f32>();
+            fb = fb + off - diag;
+        }
+        let c = b_next.clone().matmul(b_next.transpose()); // [N, N]
+        let ortho_off = c.clone().powi_scalar(2).mul(self.off.clone()).sum().div_scalar(pairs); // [1]
+        let ortho_diag = c.mul(self.eye.clone()).sum().div_scalar(n as f64); // [1]
+        let ortho = ortho_off.clone() - ortho_diag.mul_scalar(2.0);
+        let fb_value = fb.clone().into_scalar().elem::<f32>();
+        let metrics = FbMetrics {
+            fb_loss: fb_value,
+            fb_diag: diag_sum,
+            fb_offdiag: off_sum,
+            ortho_loss: ortho.clone().into_scalar().elem::<f32>(),
+            ortho_offdiag: ortho_off.into_scalar().elem::<f32>(),
+            ..Default::default()
+        };
+        (fb + ortho.mul_scalar(self.cfg.ortho_coef), metrics, z)
+    }
+
+    /// The actor loss (§2.6): `-mean_i min_k F_k(s'_i, a_i, z_i) · z_i` with `a_i` the smoothed action on the
+    /// next observation (bfms-with-memory trains the actor on s').
+    pub fn actor_loss(&self, batch: &FbBatch, noise: &FbNoise, z: Tensor<B, 2>) -> Tensor<B, 1> {
+        let (n, dev) = (batch.discount.len(), &self.device);
+        let next_obs = tensor2::<B>(&batch.next_obs, n, self.obs_dim, dev); // [N, obs]
+        let z = z.detach();
+        let a = self.model.actor.noisy(next_obs.clone(), z.clone(), tensor2(&noise.actor_noise, n, self.act_dim, dev), self.cfg.actor_noise_clip); // [N, act]
+        let (f1, f2) = self.model.nets.f.forward(next_obs, a, z.clone()); // [N, d] each
+        let q = (f1 * z.clone()).sum_dim(1).min_pair((f2 * z).sum_dim(1)); // [N, 1]
+        q.mean().neg()
+    }
+
+    /// One training step (§2.7): FB loss and step on F ∪ B; the actor loss with the updated F and a step on the
+    /// actor alone; Polyak updates of the targets.
+    pub fn update(&mut self, batch: &FbBatch, noise: &FbNoise) -> FbMetrics {
+        let lr = self.cfg.lr;
+        let (loss, mut metrics, z) = self.fb_loss(batch, noise);
+        let grads = GradientsParams::from_grads(loss.backward(), &self.model.nets);
+        let nets = self.model.nets.clone();
+        self.model.nets = self.fb_optim.step(lr, nets, grads);
+
+        let actor_loss = self.actor_loss(batch, noise, z);
+        metrics.actor_loss = actor_loss.clone().into_scalar().elem::<f32>();
+        metrics.q = -metrics.actor_loss;
+        // F receives gradients from this loss too; only the actor's are kept
+        let grads = GradientsParams::from_grads(actor_loss.backward(), &self.model.actor);
+        let actor = self.model.actor.clone();
+        self.model.actor = self.actor_optim.step(lr, actor, grads);
+
+        let valid = self.model.nets.valid();
+        self.f_target = polyak(self.f_target.clone(), &valid.f, self.cfg.tau);
+        self.b_target = polyak(self.b_target.clone(), &valid.b, self.cfg.tau);
+        metrics
+    }
+}

@@ -1,0 +1,226 @@
+//! FB against independent computations: the losses on a fixed batch written out with loops, a tabular chain
+//! whose successor measure is known in closed form, and zero-shot task inference on a synthetic reward.
+
+use burn::backend::{Autodiff, NdArray};
+use burn::module::AutodiffModule;
+use burn::prelude::*;
+use burn::tensor::TensorData;
+use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise, polyak};
+use fbm::agents::nets::Archi;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+type B = Autodiff<NdArray>;
+type I = NdArray;
+
+fn t2(v: &[f32], r: usize, c: usize) -> Tensor<I, 2> {
+    Tensor::from_data(TensorData::new(v.to_vec(), [r, c]), &Default::default())
+}
+fn rows(t: Tensor<I, 2>) -> Vec<Vec<f64>> {
+    let [r, c] = t.dims();
+    let v = t.into_data().convert::<f32>().into_vec::<f32>().unwrap();
+    (0..r).map(|i| v[i * c..(i + 1) * c].iter().map(|&x| x as f64).collect()).collect()
+}
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+fn small_cfg(n: usize) -> FbConfig {
+    FbConfig {
+        archi: Archi { z_dim: 4, preprocessor_dim: 16, forward_hidden: 24, backward_hidden: 16, actor_hidden: 24 },
+        batch_size: n,
+        ..FbConfig::default()
+    }
+}
+
+fn random_batch(n: usize, od: usize, ad: usize, rng: &mut StdRng) -> FbBatch {
+    let mut v = |k: usize| (0..k).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<_>>();
+    FbBatch { obs: v(n * od), action: v(n * ad), next_obs: v(n * od), goal: v(n * od), next_goal: v(n * od), discount: vec![1.0; n] }
+}
+
+#[test]
+fn losses_equal_a_direct_computation() {
+    let (n, od, ad) = (7, 5, 3);
+    let cfg = small_cfg(n);
+    let dev = Default::default();
+    let mut agent = FbAgent::<B>::new(cfg, od, ad, od, 3, &dev);
+    // make the targets differ from the online networks, as after training
+    let perturbed = FbAgent::<B>::new(cfg, od, ad, od, 4, &dev).model.nets.valid();
+    agent.f_target = polyak(agent.f_target.clone(), &perturbed.f, 0.5);
+    agent.b_target = polyak(agent.b_target.clone(), &perturbed.b, 0.5);
+    let mut rng = StdRng::seed_from_u64(1);
+    let mut batch = random_batch(n, od, ad, &mut rng);
+    batch.discount[2] = 0.0; // a terminal row: γ_i = 0
+    let noise = FbNoise::draw(n, 4, ad, &cfg, &mut rng);
+    assert!(noise.mix.iter().any(|&m| m) && noise.mix.iter().any(|&m| !m));
+    let (total, metrics, z_used) = agent.fb_loss(&batch, &noise);
+    let total = total.into_scalar().elem::<f32>() as f64;
+
+    // ---- the same loss, written out
+    let m = agent.model.valid();
+    let b_goal = rows(m.nets.b.forward(t2(&batch.goal, n, od)));
+    let z: Vec<Vec<f64>> = (0..n)
+        .map(|i| if noise.mix[i] { b_goal[noise.perm[i]].clone() } else { noise.z_prior[i * 4..(i + 1) * 4].iter().map(|&x| x as f64).collect() })
+        .collect();
+    let zf: Vec<f32> = z.iter().flatten().map(|&x| x as f32).collect();
+    let used = rows(z_used.clone().inner());
+    for i in 0..n {
+        for k in 0..4 {
+            assert!((used[i][k] - z[i][k]).abs() < 1e-6, "z mixing row {i}");
+        }
+    }
+    // target action: tanh head + clamped noise, clamped to ±(1 - 1e-6)
+    let mu = rows(m.actor.mean(t2(&batch.next_obs, n, od), t2(&zf, n, 4)));
+    let a_next: Vec<f32> = (0..n * ad)
+        .map(|j| (mu[j / ad][j % ad] + (noise.target_noise[j] as f64).clamp(-0.3, 0.3)).clamp(-1.0 + 1e-6, 1.0 - 1e-6) as f32)
+        .collect();
+    let (tf1, tf2) = agent.f_target.forward(t2(&batch.next_obs, n, od), t2(&a_next, n, ad), t2(&zf, n, 4));
+    let (tf1, tf2) = (rows(tf1), rows(tf2));
+    let tb = rows(agent.b_target.forward(t2(&batch.next_goal, n, od)));
+    let (f1, f2) = m.nets.f.forward(t2(&batch.obs, n, od), t2(&batch.action, n, ad), t2(&zf, n, 4));
+    let bn = rows(m.nets.b.forward(t2(&batch.next_goal, n, od)));
+    for row in &bn {
+        assert!((dot(row, row) - 4.0).abs() < 1e-4, "B rows have norm √d");
+    }
+    let mut fb = 0.0;
+    let (mut diag_sum, mut off_sum) = (0.0, 0.0);
+    for f in [rows(f1), rows(f2)] {
+        let (mut off, mut diag) = (0.0, 0.0);
+        for i in 0..n {
+            let gamma = 0.98 * batch.discount[i] as f64;
+            for j in 0..n {
+                let mij = dot(&f[i], &bn[j]);
+                let target = dot(&tf1[i], &tb[j]).min(dot(&tf2[i], &tb[j]));
+                if i == j {
+                    diag += mij;
+                } else {
+                    off += (mij - gamma * target).powi(2);
+                }
+            }
+        }
+        let off = 0.5 * off / (n * (n - 1)) as f64;
+        let diag = diag / n as f64;
+        fb += off - diag;
+        off_sum += off;
+        diag_sum += diag;
+    }
+    let (mut c_off, mut c_diag) = (0.0, 0.0);
+    for i in 0..n {
+        for j in 0..n {
+            let c = dot(&bn[i], &bn[j]);
+            if i == j { c_diag += c } else { c_off += c * c }
+        }
+    }
+    let ortho = c_off / (n * (n - 1)) as f64 - 2.0 * c_diag / n as f64;
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * b.abs().max(1.0);
+    assert!(close(metrics.fb_loss as f64, fb), "FB loss {} vs direct {fb}", metrics.fb_loss);
+    assert!(close(metrics.fb_diag as f64, diag_sum) && close(metrics.fb_offdiag as f64, off_sum));
+    assert!(close(metrics.ortho_loss as f64, ortho), "ortho {} vs {ortho}", metrics.ortho_loss);
+    assert!(close(total, fb + ortho));
+
+    // ---- the actor loss: -mean min_k F_k(s', a, z)·z with a the smoothed action on s'
+    let actor_loss = agent.actor_loss(&batch, &noise, z_used).into_scalar().elem::<f32>() as f64;
+    let a: Vec<f32> = (0..n * ad)
+        .map(|j| (mu[j / ad][j % ad] + (noise.actor_noise[j] as f64).clamp(-0.3, 0.3)).clamp(-1.0 + 1e-6, 1.0 - 1e-6) as f32)
+        .collect();
+    let (g1, g2) = m.nets.f.forward(t2(&batch.next_obs, n, od), t2(&a, n, ad), t2(&zf, n, 4));
+    let (g1, g2) = (rows(g1), rows(g2));
+    let direct = -(0..n).map(|i| dot(&g1[i], &z[i]).min(dot(&g2[i], &z[i]))).sum::<f64>() / n as f64;
+    assert!(close(actor_loss, direct), "actor loss {actor_loss} vs direct {direct}");
+
+    // ---- an update moves F, B and the actor, and the targets by τ
+    let before = agent.f_target.clone();
+    let metrics = agent.update(&batch, &noise);
+    assert!(metrics.fb_loss.is_finite() && metrics.actor_loss.is_finite());
+    let online = agent.model.nets.valid();
+    let expect = polyak(before, &online.f, 0.01);
+    let (e1, _) = expect.forward(t2(&batch.obs, n, od), t2(&batch.action, n, ad), t2(&zf, n, 4));
+    let (g1, _) = agent.f_target.forward(t2(&batch.obs, n, od), t2(&batch.action, n, ad), t2(&zf, n, 4));
+    let (e1, g1) = (rows(e1), rows(g1));
+    for i in 0..n {
+        for k in 0..4 {
+            assert!((e1[i][k] - g1[i][k]).abs() < 1e-5);
+        }
+    }
+}
+
+/// A deterministic cycle of `n` one-hot states (s → s+1 mod n, actions irrelevant), data uniform over states:
+/// the successor measure of any policy is `M(s, s') = Σ_{t≥0} γ^t 1[s_{t+1} = s'] = γ^k / (1 - γ^n)` with
+/// `k = (s' - s - 1) mod n`, and FB's fixed point is `F(s, a, z)ᵀ B(s') = M(s, s') / ρ(s') = n M(s, s')`.
+#[test]
+fn tabular_chain_successor_measure() {
+    let (n_states, gamma) = (6usize, 0.8f64);
+    let bsz = 64;
+    let cfg = FbConfig {
+        archi: Archi { z_dim: n_states, preprocessor_dim: 64, forward_hidden: 64, backward_hidden: 64, actor_hidden: 32 },
+        batch_size: bsz,
+        discount: gamma,
+        lr: 1e-3,
+        tau: 0.05,
+        ..FbConfig::default()
+    };
+    let dev = Default::default();
+    let mut agent = FbAgent::<B>::new(cfg, n_states, 1, n_states, 0, &dev);
+    let onehot = |s: usize| (0..n_states).map(|i| if i == s { 1.0f32 } else { 0.0 }).collect::<Vec<_>>();
+    let mut rng = StdRng::seed_from_u64(5);
+    for _ in 0..3000 {
+        let mut b = FbBatch::default();
+        for _ in 0..bsz {
+            let s = rng.random_range(0..n_states);
+            let s2 = (s + 1) % n_states;
+            b.obs.extend(onehot(s));
+            b.goal.extend(onehot(s));
+            b.next_obs.extend(onehot(s2));
+            b.next_goal.extend(onehot(s2));
+            b.action.push(rng.random_range(-1.0..1.0));
+            b.discount.push(1.0);
+        }
+        let noise = FbNoise::draw(bsz, n_states, 1, &cfg, &mut rng);
+        agent.update(&b, &noise);
+    }
+    let m = agent.model.valid();
+    let (mut err2, mut norm2) = (0.0, 0.0);
+    let z = fbm::agents::fb::sample_z_prior(1, n_states, &mut rng);
+    for s in 0..n_states {
+        let goals: Vec<f32> = (0..n_states).flat_map(onehot).collect();
+        let fb = m.successor_measure(&onehot(s), n_states, &[0.3], 1, &z, &goals, n_states, &dev);
+        for (s2, &v) in fb.iter().enumerate() {
+            let k = (s2 + n_states - s - 1) % n_states;
+            let truth = n_states as f64 * gamma.powi(k as i32) / (1.0 - gamma.powi(n_states as i32));
+            err2 += (v as f64 - truth).powi(2);
+            norm2 += truth * truth;
+        }
+    }
+    let rel = (err2 / norm2).sqrt();
+    eprintln!("tabular chain: relative error of FᵀB against n·M^π = {rel:.4}");
+    assert!(rel < 0.15, "relative error {rel}");
+
+    // zero-shot inference: rewards r(s) = w·B(s) on uniform states give z ∝ E[B Bᵀ] w ≈ w (B orthonormal under ρ)
+    let w: Vec<f32> = vec![0.5, -1.0, 0.2, 0.0, 0.8, -0.3];
+    let mut goals = Vec::new();
+    let mut rewards = Vec::new();
+    for k in 0..600 {
+        let g = onehot(k % n_states);
+        let bg = m.backward(&g, n_states, &dev);
+        rewards.push(bg.iter().zip(&w).map(|(a, b)| a * b).sum::<f32>());
+        goals.extend(g);
+    }
+    let z = m.infer_z(&goals, n_states, &rewards, &dev);
+    let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    assert!((norm(&z) - (n_states as f32).sqrt()).abs() < 1e-3, "z on the √d sphere");
+    let cos = z.iter().zip(&w).map(|(a, b)| a * b).sum::<f32>() / (norm(&z) * norm(&w));
+    eprintln!("z inference: cosine(z, w) = {cos:.4}");
+    assert!(cos > 0.95, "cosine {cos}");
+    // and infer_z is exactly normalize(mean r B)
+    let bs = m.backward(&goals, n_states, &dev);
+    let mut mean = vec![0.0f64; n_states];
+    for (row, r) in bs.chunks(n_states).zip(&rewards) {
+        for (a, x) in mean.iter_mut().zip(row) {
+            *a += (*r * *x) as f64 / rewards.len() as f64;
+        }
+    }
+    let nm = mean.iter().map(|x| x * x).sum::<f64>().sqrt();
+    for (a, b) in z.iter().zip(&mean) {
+        assert!((*a as f64 - b / nm * (n_states as f64).sqrt()).abs() < 1e-4);
+    }
+}
