@@ -12,6 +12,7 @@
 //! - [`report`]: IQM, stratified bootstrap CIs, the paper's tables and figures from evaluation scores.
 //!   Knows numbers, nothing of Burn.
 //! - [`rollout`]: running policies in environments, episodes in parallel.
+//! - [`train`]: `fbm train` / `fbm eval`: configs, the training loop, evaluation, checkpoints, run files.
 //! - [`bench`]: throughput benchmarks behind `fbm bench`.
 
 pub mod agents;
@@ -22,3 +23,4 @@ pub mod env;
 pub mod inspect;
 pub mod report;
 pub mod rollout;
+pub mod train;

@@ -59,7 +59,7 @@ pub fn plan_transitions(
         .collect()
 }
 
-/// `(s, a, s')` in the F view, and `s'` in the B view.
+/// `(s, a, s')` in the F view, and `s`, `s'` in the B view.
 #[derive(Clone, Debug, Default)]
 pub struct TransitionBatch {
     /// `[N, obs]` F view of s.
@@ -68,6 +68,8 @@ pub struct TransitionBatch {
     pub action: Vec<f32>,
     /// `[N, obs]` F view of s'.
     pub next_obs: Vec<f32>,
+    /// `[N, obs]` B view of s (FB's z-mixing source).
+    pub goal: Vec<f32>,
     /// `[N, obs]` B view of s'.
     pub next_goal: Vec<f32>,
     /// Dataset row of s' (its physics state labels rewards).
@@ -92,6 +94,7 @@ pub fn gather_transitions(
         push_row(&mut out.obs, f, r - 1, od);
         push_row(&mut out.action, &ds.actions, r, ad);
         push_row(&mut out.next_obs, f, r, od);
+        push_row(&mut out.goal, b, r - 1, od);
         push_row(&mut out.next_goal, b, r, od);
         out.next_rows.push(r);
     }

@@ -20,8 +20,9 @@ pub const DEFAULT_NOISE_STD: f64 = 0.2;
 pub const DEFAULT_FLICKER_PROB: f64 = 0.2;
 
 /// How observations are corrupted.
+/// Written as a string in configs and JSON: `none`, `noisy:0.2`, `flickering:0.2`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, Default)]
-#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+#[serde(try_from = "String", into = "String")]
 pub enum Occlusion {
     /// The true observation.
     #[default]
@@ -66,6 +67,19 @@ impl fmt::Display for Occlusion {
             Occlusion::Noisy { std } => write!(f, "noisy:{std}"),
             Occlusion::Flickering { p } => write!(f, "flickering:{p}"),
         }
+    }
+}
+
+impl TryFrom<String> for Occlusion {
+    type Error = String;
+    fn try_from(s: String) -> Result<Self, String> {
+        s.parse()
+    }
+}
+
+impl From<Occlusion> for String {
+    fn from(o: Occlusion) -> String {
+        o.to_string()
     }
 }
 

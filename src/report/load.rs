@@ -31,6 +31,11 @@ fn input(path: &Path, line: usize, msg: impl Into<String>) -> ReportError {
 
 /// Parses a CSV with a header; returns, per data line, the fields named in `columns` (in that order).
 fn read_csv(path: &Path, columns: &[&str]) -> Result<Vec<(usize, Vec<String>)>, ReportError> {
+    read_csv_opt(path, columns, &[]).map(|rows| rows.into_iter().map(|(l, f, _)| (l, f)).collect())
+}
+
+/// As [`read_csv`], plus optional columns (`None` where the header lacks them).
+fn read_csv_opt(path: &Path, columns: &[&str], optional: &[&str]) -> Result<Vec<(usize, Vec<String>, Vec<Option<String>>)>, ReportError> {
     let text = std::fs::read_to_string(path).map_err(|e| ReportError::Io {
         path: path.to_path_buf(),
         source: e,
@@ -59,6 +64,7 @@ fn read_csv(path: &Path, columns: &[&str]) -> Result<Vec<(usize, Vec<String>)>, 
             }
         }
     }
+    let opt_idx: Vec<Option<usize>> = optional.iter().map(|c| names.iter().position(|n| n == c)).collect();
     let mut rows = Vec::new();
     for (i, l) in lines {
         if l.contains('"') {
@@ -76,7 +82,11 @@ fn read_csv(path: &Path, columns: &[&str]) -> Result<Vec<(usize, Vec<String>)>, 
                 ),
             ));
         }
-        rows.push((i + 1, idx.iter().map(|&k| fields[k].to_string()).collect()));
+        rows.push((
+            i + 1,
+            idx.iter().map(|&k| fields[k].to_string()).collect(),
+            opt_idx.iter().map(|k| k.map(|k| fields[k].to_string())).collect(),
+        ));
     }
     if rows.is_empty() {
         return Err(input(path, 2, "no data rows"));
@@ -156,11 +166,12 @@ pub fn read_run_dirs(dirs: &[impl AsRef<Path>]) -> Result<Vec<Record>, ReportErr
         })?;
         let m: RunManifest =
             serde_json::from_str(&text).map_err(|e| input(&manifest, e.line(), e.to_string()))?;
-        for (line, f) in read_csv(&eval, &["step", "task", "episode", "return"])? {
+        // an optional `setting` column (changed-dynamics runs evaluate several settings) overrides run.json's
+        for (line, f, opt) in read_csv_opt(&eval, &["step", "task", "episode", "return"], &["setting"])? {
             out.push(Record {
                 method: m.method.clone(),
                 domain: m.domain.clone(),
-                setting: m.setting.clone(),
+                setting: opt[0].clone().unwrap_or_else(|| m.setting.clone()),
                 task: f[1].clone(),
                 seed: m.seed,
                 step: int(&eval, line, "step", &f[0])?,

@@ -1,0 +1,80 @@
+//! Zero-shot evaluation (algorithms §2.8): per task, z inferred from K labelled dataset states (rewards
+//! relabelled from physics under the evaluation dynamics), then rollouts with the occlusion applied online,
+//! all episodes of all tasks stepped in lockstep so that one actor forward serves them all.
+
+use burn::prelude::Backend;
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use rayon::prelude::*;
+
+use crate::agents::fb::FbModel;
+use crate::data::sampler::{gather_transitions, plan_transitions, relabel_rows};
+use crate::data::views::Views;
+use crate::data::{DataError, Dataset};
+use crate::env::{Dynamics, EPISODE_STEPS, Env, EnvError, Environment, Occluded, Occlusion, Task};
+
+/// One evaluation episode's return.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeReturn {
+    pub task: Task,
+    pub episode: usize,
+    pub ret: f64,
+}
+
+/// What an evaluation needs besides the model.
+pub struct EvalSpec<'a> {
+    pub dataset: &'a Dataset,
+    pub views: &'a Views,
+    pub tasks: &'a [Task],
+    pub episodes: usize,
+    pub labels: usize,
+    /// Occlusion of the actor's observations during rollouts.
+    pub occlusion: Occlusion,
+    pub dynamics: Dynamics,
+    /// Seeds the label sample, resets and occlusion streams.
+    pub seed: u64,
+}
+
+/// z for one task from K labelled states: B of their B-view observations, weighted by their rewards.
+pub fn infer_task_z<B: Backend>(model: &FbModel<B>, spec: &EvalSpec, task: Task, device: &B::Device) -> Result<Vec<f32>, DataError> {
+    let ds = spec.dataset;
+    let mut rng = StdRng::seed_from_u64(spec.seed ^ 0x5EED_0000 ^ task.index as u64);
+    let plan = plan_transitions(ds, spec.labels, 0, &mut rng);
+    let mut batch = Default::default();
+    gather_transitions(ds, spec.views, &plan, &mut batch);
+    let rewards = relabel_rows(ds, task, spec.dynamics, &batch.next_rows)?;
+    Ok(model.infer_z(&batch.next_goal, ds.meta.obs_dim, &rewards, device))
+}
+
+/// Runs `episodes` rollouts of every task with μ(o_t, z_task); returns every episode's return.
+pub fn evaluate<B: Backend>(model: &FbModel<B>, spec: &EvalSpec, device: &B::Device) -> Result<Vec<EpisodeReturn>, DataError> {
+    let od = spec.dataset.meta.obs_dim;
+    let zs: Vec<Vec<f32>> = spec.tasks.iter().map(|&t| infer_task_z(model, spec, t, device)).collect::<Result<_, _>>()?;
+    // one env per (task, episode), each with its own reset and occlusion seeds
+    let mut envs: Vec<(usize, usize, Occluded<Env>)> = Vec::new();
+    for (ti, &task) in spec.tasks.iter().enumerate() {
+        for e in 0..spec.episodes {
+            let (reset_seed, occ_seed, _) = crate::rollout::episode_seeds(spec.seed ^ (ti as u64 + 1) << 32, e);
+            envs.push((ti, e, Occluded::new(Env::new(task, reset_seed, spec.dynamics)?, spec.occlusion, occ_seed)));
+        }
+    }
+    let n = envs.len();
+    let mut obs = vec![0.0f32; n * od];
+    let z: Vec<f32> = envs.iter().flat_map(|(ti, _, _)| zs[*ti].iter().copied()).collect();
+    envs.par_iter_mut().zip(obs.par_chunks_mut(od)).try_for_each(|((_, _, env), o)| env.reset(o))?;
+    let mut returns = vec![0.0f64; n];
+    for _ in 0..EPISODE_STEPS {
+        let actions = model.act(&obs, od, &z, device); // [n · act]
+        let ad = actions.len() / n;
+        envs.par_iter_mut()
+            .zip(obs.par_chunks_mut(od))
+            .zip(actions.par_chunks(ad))
+            .zip(returns.par_iter_mut())
+            .try_for_each(|((((_, _, env), o), a), ret)| -> Result<(), EnvError> {
+                let info = env.step(a, o)?;
+                *ret += info.reward;
+                Ok(())
+            })?;
+    }
+    Ok(envs.iter().zip(returns).map(|((ti, e, _), ret)| EpisodeReturn { task: spec.tasks[*ti], episode: *e, ret }).collect())
+}

@@ -1,0 +1,300 @@
+//! `fbm train` and `fbm eval`: datasets in, run directories out (config, metrics CSVs, checkpoints).
+//! This layer wires `data`, `agents` and `env` together and is the only one that writes run files.
+
+pub mod checkpoint;
+pub mod config;
+pub mod eval;
+
+use std::fs::OpenOptions;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use burn::module::AutodiffModule;
+use burn::tensor::backend::AutodiffBackend;
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+
+use crate::agents::fb::{FbAgent, FbBatch, FbMetrics, FbNoise};
+use crate::backend::{BackendTask, dispatch};
+use crate::data::sampler::{TransitionBatch, gather_transitions, plan_transitions};
+use crate::data::views::Views;
+use crate::data::{Dataset, collect, store};
+use config::TrainConfig;
+use eval::{EpisodeReturn, EvalSpec};
+
+/// Hooks for progress display (the CLI draws bars; tests pass no-ops).
+pub trait Progress: Sync {
+    fn collect_start(&self, _path: &Path, _episodes: usize) {}
+    fn collect_tick(&self) {}
+    fn collect_end(&self) {}
+    fn train_start(&self, _start: u64, _steps: u64) {}
+    fn train_tick(&self, _step: u64, _metrics: &FbMetrics, _last_eval: Option<f64>) {}
+    fn train_end(&self) {}
+    fn eval_start(&self, _step: u64) {}
+}
+
+pub struct NoProgress;
+impl Progress for NoProgress {}
+
+/// Loads (collecting first where the config says how) every dataset and returns their union.
+pub fn prepare_datasets(cfg: &TrainConfig, config_path: &Path, progress: &dyn Progress) -> Result<Dataset> {
+    let mut union: Option<Dataset> = None;
+    for spec in &cfg.data.datasets {
+        if !spec.path.exists() {
+            let Some(c) = &spec.collect else {
+                bail!(
+                    "{}: dataset {} is missing; make it with `fbm collect --domain {} --episodes N --out {}` (or `fbm dataset import-exorl`), or add `collect = {{ agent = \"random\", episodes = 200 }}` to its [[data.datasets]] entry",
+                    config_path.display(),
+                    spec.path.display(),
+                    cfg.env.domain,
+                    spec.path.display()
+                );
+            };
+            progress.collect_start(&spec.path, c.episodes);
+            let ds = collect::collect(cfg.env.domain, c.agent, c.episodes, c.seed, spec.dynamics.unwrap_or_default(), &|| progress.collect_tick())?;
+            progress.collect_end();
+            store::save(&ds, &spec.path)?;
+        }
+        let ds = store::load(&spec.path)?;
+        if ds.meta.domain != cfg.env.domain {
+            bail!(
+                "{}: a {} dataset, but the config trains on {} ({}): point [[data.datasets]] at a {} dataset",
+                spec.path.display(),
+                ds.meta.domain,
+                cfg.env.domain,
+                config_path.display(),
+                cfg.env.domain
+            );
+        }
+        match &mut union {
+            None => union = Some(ds),
+            Some(u) => u.extend(&ds),
+        }
+    }
+    Ok(union.expect("validated: at least one dataset"))
+}
+
+/// A per-step random stream derived from (seed, step), so that a resumed run draws what an uninterrupted one
+/// would have.
+pub fn step_rng(seed: u64, step: u64) -> StdRng {
+    StdRng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step.wrapping_add(1).wrapping_mul(0xBF58_476D_1CE4_E5B9))
+}
+
+fn fb_batch(t: TransitionBatch) -> FbBatch {
+    let n = t.next_rows.len();
+    FbBatch { obs: t.obs, action: t.action, next_obs: t.next_obs, goal: t.goal, next_goal: t.next_goal, discount: vec![1.0; n] }
+}
+
+/// Appends a line to a CSV, writing the header first when the file is new.
+fn append_csv(path: &Path, header: &str, line: &str) -> Result<()> {
+    let new = !path.exists();
+    let mut f = OpenOptions::new().create(true).append(true).open(path).with_context(|| format!("cannot write {}", path.display()))?;
+    if new {
+        writeln!(f, "{header}")?;
+    }
+    writeln!(f, "{line}")?;
+    Ok(())
+}
+
+/// Keeps the header and the rows whose first field (the step) is ≤ `step`.
+fn truncate_csv(path: &Path, step: u64) -> Result<()> {
+    if !path.exists() {
+        return Ok(());
+    }
+    let text = std::fs::read_to_string(path)?;
+    let mut out = String::new();
+    for (i, line) in text.lines().enumerate() {
+        let keep = i == 0 || line.split(',').next().and_then(|s| s.parse::<u64>().ok()).is_some_and(|s| s <= step);
+        if keep {
+            out += line;
+            out.push('\n');
+        }
+    }
+    std::fs::write(path, out)?;
+    Ok(())
+}
+
+const TRAIN_HEADER: &str = "step,fb_loss,fb_diag,fb_offdiag,ortho_loss,ortho_offdiag,actor_loss,q,steps_per_s";
+const EVAL_HEADER: &str = "step,task,episode,return,setting";
+
+/// Everything a run needs, backend-independent.
+pub struct RunPlan<'a> {
+    pub cfg: TrainConfig,
+    pub run_dir: PathBuf,
+    pub dataset: Dataset,
+    pub views: Views,
+    /// Resume from this checkpoint.
+    pub resume: Option<PathBuf>,
+    pub progress: &'a dyn Progress,
+}
+
+/// The scores of the last evaluation: (setting, task, per-episode returns).
+pub type EvalScores = Vec<(String, String, Vec<f64>)>;
+
+struct TrainTask<'a>(RunPlan<'a>);
+
+impl BackendTask for TrainTask<'_> {
+    type Output = Result<EvalScores>;
+    fn run<B: AutodiffBackend>(self, device: B::Device) -> Result<EvalScores> {
+        run_loop::<B>(self.0, &device)
+    }
+}
+
+fn run_eval<B: AutodiffBackend>(agent: &FbAgent<B>, plan: &RunPlan, step: u64, device: &B::Device) -> Result<EvalScores> {
+    let cfg = &plan.cfg;
+    plan.progress.eval_start(step);
+    let model = agent.model.valid();
+    let tasks = cfg.tasks().map_err(anyhow::Error::msg)?;
+    let mut scores = Vec::new();
+    for d in cfg.eval_dynamics() {
+        let spec = EvalSpec {
+            dataset: &plan.dataset,
+            views: &plan.views,
+            tasks: &tasks,
+            episodes: cfg.eval.episodes,
+            labels: cfg.eval.labels,
+            occlusion: cfg.views().0,
+            dynamics: d,
+            seed: cfg.run.seed ^ step.wrapping_mul(0x2545_F491_4F6C_DD1D),
+        };
+        let returns: Vec<EpisodeReturn> = eval::evaluate(&model, &spec, device)?;
+        let setting = cfg.setting(&d);
+        let eval_csv = plan.run_dir.join("eval.csv");
+        for r in &returns {
+            append_csv(&eval_csv, EVAL_HEADER, &format!("{step},{},{},{},{setting}", r.task, r.episode, r.ret))?;
+        }
+        for &t in &tasks {
+            let v: Vec<f64> = returns.iter().filter(|r| r.task == t).map(|r| r.ret).collect();
+            scores.push((setting.clone(), t.name(), v));
+        }
+    }
+    Ok(scores)
+}
+
+fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<EvalScores> {
+    let cfg = plan.cfg.clone();
+    let ds = &plan.dataset;
+    let (od, ad) = (ds.meta.obs_dim, ds.meta.act_dim);
+    let (mut agent, start) = match &plan.resume {
+        Some(dir) => {
+            let (agent, state, _) = checkpoint::load_agent::<B>(dir, device)?;
+            truncate_csv(&plan.run_dir.join("train.csv"), state.step)?;
+            truncate_csv(&plan.run_dir.join("eval.csv"), state.step)?;
+            (agent, state.step)
+        }
+        None => (FbAgent::<B>::new(cfg.agent, od, ad, od, cfg.run.seed, device), 0),
+    };
+    let ckpt = plan.run_dir.join("checkpoints");
+    let mut last = Vec::new();
+    let mut last_score = None;
+    let all_task = |s: &EvalScores| -> f64 {
+        let per: Vec<f64> = s.iter().map(|(_, _, v)| crate::report::stats::iqm(v)).collect();
+        per.iter().sum::<f64>() / per.len() as f64
+    };
+    if start == 0 && cfg.eval.every > 0 {
+        last = run_eval(&agent, &plan, 0, device)?;
+        last_score = Some(all_task(&last));
+    }
+    plan.progress.train_start(start, cfg.run.steps);
+    let (n, d) = (cfg.agent.batch_size, cfg.agent.archi.z_dim);
+    let mut window = Instant::now();
+    let mut window_steps = 0u64;
+    let mut tb = TransitionBatch::default();
+    for step in start..cfg.run.steps {
+        let mut rng = step_rng(cfg.run.seed, step);
+        let p = plan_transitions(ds, n, 0, &mut rng);
+        gather_transitions(ds, &plan.views, &p, &mut tb);
+        let batch = fb_batch(std::mem::take(&mut tb));
+        let noise = FbNoise::draw(n, d, ad, &cfg.agent, &mut rng);
+        let m = agent.update(&batch, &noise);
+        if !(m.fb_loss.is_finite() && m.actor_loss.is_finite()) {
+            bail!("training diverged at step {}: fb loss {}, actor loss {} (lower agent.lr or check the dataset)", step + 1, m.fb_loss, m.actor_loss);
+        }
+        window_steps += 1;
+        let done = step + 1;
+        if done % cfg.run.log_every.max(1) == 0 || done == cfg.run.steps {
+            let sps = window_steps as f64 / window.elapsed().as_secs_f64();
+            append_csv(
+                &plan.run_dir.join("train.csv"),
+                TRAIN_HEADER,
+                &format!("{done},{},{},{},{},{},{},{},{sps:.2}", m.fb_loss, m.fb_diag, m.fb_offdiag, m.ortho_loss, m.ortho_offdiag, m.actor_loss, m.q),
+            )?;
+            window = Instant::now();
+            window_steps = 0;
+        }
+        let eval_now = (cfg.eval.every > 0 && done % cfg.eval.every == 0) || done == cfg.run.steps;
+        if eval_now {
+            last = run_eval(&agent, &plan, done, device)?;
+            last_score = Some(all_task(&last));
+            checkpoint::save(&agent, &cfg, done, &ckpt.join(format!("step_{done}")))?;
+            checkpoint::save(&agent, &cfg, done, &ckpt.join("latest"))?;
+        }
+        plan.progress.train_tick(done, &m, last_score);
+    }
+    plan.progress.train_end();
+    Ok(last)
+}
+
+/// Runs a training plan on the configured backend.
+pub fn run(plan: RunPlan) -> Result<EvalScores> {
+    let kind = plan.cfg.run.backend;
+    dispatch(kind, TrainTask(plan))?
+}
+
+/// The run directory name: `{domain}__{method}__{setting}__{seed}__{unix time}`.
+pub fn default_run_dir(cfg: &TrainConfig) -> PathBuf {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let setting = cfg.setting(&cfg.eval_dynamics()[0]);
+    PathBuf::from("runs").join(format!("{}__{}__{}__{}__{t}", cfg.env.domain, cfg.run.method.name(), setting, cfg.run.seed))
+}
+
+/// Creates the run directory with its resolved config and `run.json` (what `fbm report` reads).
+pub fn init_run_dir(cfg: &TrainConfig, dir: &Path) -> Result<()> {
+    if dir.exists() {
+        bail!("{} already exists: pass another --out, or --resume {} to continue that run", dir.display(), dir.display());
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    std::fs::write(dir.join("config.toml"), cfg.to_toml())?;
+    let setting = cfg.setting(&cfg.eval_dynamics()[0]);
+    let run = serde_json::json!({"method": cfg.run.method.name(), "domain": cfg.env.domain.name(), "setting": setting, "seed": cfg.run.seed});
+    std::fs::write(dir.join("run.json"), serde_json::to_string_pretty(&run)?)?;
+    Ok(())
+}
+
+/// `fbm eval`: the model alone, fresh labels and rollouts.
+pub struct EvalTask<'a> {
+    pub checkpoint: PathBuf,
+    pub dataset: &'a Dataset,
+    pub views: &'a Views,
+    pub cfg: &'a TrainConfig,
+    pub tasks: Vec<crate::env::Task>,
+    pub episodes: usize,
+    pub labels: usize,
+    pub occlusion: crate::env::Occlusion,
+    pub dynamics: crate::env::Dynamics,
+    pub seed: u64,
+}
+
+impl BackendTask for EvalTask<'_> {
+    type Output = Result<Vec<EpisodeReturn>>;
+    fn run<B: AutodiffBackend>(self, device: B::Device) -> Result<Vec<EpisodeReturn>> {
+        let (model, _, _) = checkpoint::load_model::<B::InnerBackend>(&self.checkpoint, &device)?;
+        let spec = EvalSpec {
+            dataset: self.dataset,
+            views: self.views,
+            tasks: &self.tasks,
+            episodes: self.episodes,
+            labels: self.labels,
+            occlusion: self.occlusion,
+            dynamics: self.dynamics,
+            seed: self.seed,
+        };
+        Ok(eval::evaluate(&model, &spec, &device)?)
+    }
+}
+
+pub fn run_eval_task(kind: crate::backend::BackendKind, task: EvalTask) -> Result<Vec<EpisodeReturn>> {
+    dispatch(kind, task)?
+}
