@@ -51,7 +51,9 @@ impl FromStr for BackendKind {
             "ndarray" => Ok(BackendKind::Ndarray),
             "flex" => Ok(BackendKind::Flex),
             "wgpu" => Ok(BackendKind::Wgpu),
-            _ => Err(format!("unknown backend '{s}': expected ndarray, flex or wgpu")),
+            _ => Err(format!(
+                "unknown backend '{s}': expected ndarray, flex or wgpu"
+            )),
         }
     }
 }
@@ -63,18 +65,26 @@ pub trait BackendTask {
 }
 
 #[derive(Debug, thiserror::Error)]
-#[error("this fbm was built without the {0} backend: rebuild with `cargo build --release --features {0}`")]
+#[error(
+    "this fbm was built without the {0} backend: rebuild with `cargo build --release --features {0}`"
+)]
 pub struct MissingBackend(pub BackendKind);
 
 /// Runs `task` on the backend `kind`.
 pub fn dispatch<T: BackendTask>(kind: BackendKind, task: T) -> Result<T::Output, MissingBackend> {
     match kind {
         #[cfg(feature = "ndarray")]
-        BackendKind::Ndarray => Ok(task.run::<burn::backend::Autodiff<burn::backend::NdArray>>(Default::default())),
+        BackendKind::Ndarray => {
+            Ok(task.run::<burn::backend::Autodiff<burn::backend::NdArray>>(Default::default()))
+        }
         #[cfg(feature = "flex")]
-        BackendKind::Flex => Ok(task.run::<burn::backend::Autodiff<burn::backend::Flex>>(Default::default())),
+        BackendKind::Flex => {
+            Ok(task.run::<burn::backend::Autodiff<burn::backend::Flex>>(Default::default()))
+        }
         #[cfg(feature = "wgpu")]
-        BackendKind::Wgpu => Ok(task.run::<burn::backend::Autodiff<burn::backend::Wgpu>>(Default::default())),
+        BackendKind::Wgpu => {
+            Ok(task.run::<burn::backend::Autodiff<burn::backend::Wgpu>>(Default::default()))
+        }
         #[allow(unreachable_patterns)]
         other => Err(MissingBackend(other)),
     }

@@ -343,7 +343,10 @@ struct Bars {
 
 impl fbm::train::Progress for Bars {
     fn collect_start(&self, path: &std::path::Path, episodes: usize) {
-        *self.collect.lock().unwrap() = Some(progress(episodes as u64, &format!("collecting {}", path.display())));
+        *self.collect.lock().unwrap() = Some(progress(
+            episodes as u64,
+            &format!("collecting {}", path.display()),
+        ));
     }
     fn collect_tick(&self) {
         if let Some(b) = &*self.collect.lock().unwrap() {
@@ -358,7 +361,9 @@ impl fbm::train::Progress for Bars {
     fn train_start(&self, start: u64, steps: u64) {
         let bar = progress(steps, "training");
         bar.set_style(
-            ProgressStyle::with_template("{msg} [{bar:25}] {pos}/{len} {per_sec} eta {eta}").unwrap().progress_chars("=> "),
+            ProgressStyle::with_template("{msg} [{bar:25}] {pos}/{len} {per_sec} eta {eta}")
+                .unwrap()
+                .progress_chars("=> "),
         );
         bar.set_position(start);
         *self.train.lock().unwrap() = Some(bar);
@@ -368,7 +373,10 @@ impl fbm::train::Progress for Bars {
             b.set_position(step);
             if step % 10 == 0 {
                 let ev = last_eval.map_or("–".to_string(), |x| format!("{x:.1}"));
-                b.set_message(format!("fb {:.2} ortho {:.2} actor {:.2} | eval {ev}", m.fb_loss, m.ortho_loss, m.actor_loss));
+                b.set_message(format!(
+                    "fb {:.2} ortho {:.2} actor {:.2} | eval {ev}",
+                    m.fb_loss, m.ortho_loss, m.actor_loss
+                ));
             }
         }
     }
@@ -386,9 +394,17 @@ impl fbm::train::Progress for Bars {
 
 fn print_scores(title: &str, rows: &[(String, String, Vec<f64>)]) {
     println!("{title}");
-    println!("{:<16} {:<26} {:>10} {:>10} {:>9}", "setting", "task", "mean", "IQM", "episodes");
+    println!(
+        "{:<16} {:<26} {:>10} {:>10} {:>9}",
+        "setting", "task", "mean", "IQM", "episodes"
+    );
     for (s, t, v) in rows {
-        println!("{s:<16} {t:<26} {:>10.1} {:>10.1} {:>9}", mean(v), iqm(v), v.len());
+        println!(
+            "{s:<16} {t:<26} {:>10.1} {:>10.1} {:>9}",
+            mean(v),
+            iqm(v),
+            v.len()
+        );
     }
 }
 
@@ -403,17 +419,29 @@ fn train(a: TrainArgs) -> Result<()> {
             (cfg, path, dir.clone(), Some(ckpt))
         }
         None => {
-            let path = a.config.clone().expect("clap requires --config without --resume");
+            let path = a
+                .config
+                .clone()
+                .expect("clap requires --config without --resume");
             let cfg = TrainConfig::load(&path, &a.set)?;
-            let dir = a.out.clone().unwrap_or_else(|| train::default_run_dir(&cfg));
+            let dir = a
+                .out
+                .clone()
+                .unwrap_or_else(|| train::default_run_dir(&cfg));
             (cfg, path, dir, None)
         }
     };
     if let Some(b) = a.backend {
         cfg.run.backend = b;
     }
-    anyhow::ensure!(cfg.run.backend.compiled(), fbm::backend::MissingBackend(cfg.run.backend));
-    let bars = Bars { collect: Default::default(), train: Default::default() };
+    anyhow::ensure!(
+        cfg.run.backend.compiled(),
+        fbm::backend::MissingBackend(cfg.run.backend)
+    );
+    let bars = Bars {
+        collect: Default::default(),
+        train: Default::default(),
+    };
     let dataset = train::prepare_datasets(&cfg, &config_path, &bars)?;
     let (f, b) = cfg.views();
     let views = fbm::data::views::Views::new(&dataset, f, b, cfg.run.seed);
@@ -429,8 +457,18 @@ fn train(a: TrainArgs) -> Result<()> {
         cfg.run.backend,
         run_dir.display()
     );
-    let scores = train::run(train::RunPlan { cfg, run_dir: run_dir.clone(), dataset, views, resume, progress: &bars })?;
-    print_scores(&format!("final evaluation ({})", run_dir.display()), &scores);
+    let scores = train::run(train::RunPlan {
+        cfg,
+        run_dir: run_dir.clone(),
+        dataset,
+        views,
+        resume,
+        progress: &bars,
+    })?;
+    print_scores(
+        &format!("final evaluation ({})", run_dir.display()),
+        &scores,
+    );
     Ok(())
 }
 
@@ -442,7 +480,11 @@ fn evaluate(a: EvalArgs) -> Result<()> {
     anyhow::ensure!(kind.compiled(), fbm::backend::MissingBackend(kind));
     let mut missing = cfg.data.datasets.iter().filter(|d| !d.path.exists());
     if let Some(d) = missing.next() {
-        anyhow::bail!("{}: the run's dataset {} is missing; task inference needs its labelled states", ckpt.display(), d.path.display());
+        anyhow::bail!(
+            "{}: the run's dataset {} is missing; task inference needs its labelled states",
+            ckpt.display(),
+            d.path.display()
+        );
     }
     let dataset = train::prepare_datasets(&cfg, &ckpt.join("config.toml"), &train::NoProgress)?;
     let (f, b) = cfg.views();
@@ -450,10 +492,16 @@ fn evaluate(a: EvalArgs) -> Result<()> {
     let tasks = if a.tasks.is_empty() {
         cfg.tasks().map_err(anyhow::Error::msg)?
     } else {
-        a.tasks.iter().map(|t| t.parse::<Task>()).collect::<Result<Vec<_>, _>>()?
+        a.tasks
+            .iter()
+            .map(|t| t.parse::<Task>())
+            .collect::<Result<Vec<_>, _>>()?
     };
     if let Some(t) = tasks.iter().find(|t| t.domain != cfg.env.domain) {
-        anyhow::bail!("task {t} is not a {} task (the checkpoint's domain)", cfg.env.domain);
+        anyhow::bail!(
+            "task {t} is not a {} task (the checkpoint's domain)",
+            cfg.env.domain
+        );
     }
     let task = train::EvalTask {
         checkpoint: ckpt.clone(),
@@ -480,7 +528,12 @@ fn evaluate(a: EvalArgs) -> Result<()> {
             .iter()
             .map(|(s, t, v)| serde_json::json!({"setting": s, "task": t, "mean": mean(v), "iqm": iqm(v), "returns": v}))
             .collect();
-        println!("{}", serde_json::to_string_pretty(&serde_json::json!({"checkpoint": ckpt, "step": state.step, "tasks": v}))?);
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &serde_json::json!({"checkpoint": ckpt, "step": state.step, "tasks": v})
+            )?
+        );
     } else {
         print_scores(&format!("{} at step {}", ckpt.display(), state.step), &rows);
     }

@@ -19,7 +19,9 @@ fn t2(v: &[f32], r: usize, c: usize) -> Tensor<I, 2> {
 fn rows(t: Tensor<I, 2>) -> Vec<Vec<f64>> {
     let [r, c] = t.dims();
     let v = t.into_data().convert::<f32>().into_vec::<f32>().unwrap();
-    (0..r).map(|i| v[i * c..(i + 1) * c].iter().map(|&x| x as f64).collect()).collect()
+    (0..r)
+        .map(|i| v[i * c..(i + 1) * c].iter().map(|&x| x as f64).collect())
+        .collect()
 }
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
@@ -27,15 +29,32 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 
 fn small_cfg(n: usize) -> FbConfig {
     FbConfig {
-        archi: Archi { z_dim: 4, preprocessor_dim: 16, forward_hidden: 24, backward_hidden: 16, actor_hidden: 24 },
+        archi: Archi {
+            z_dim: 4,
+            preprocessor_dim: 16,
+            forward_hidden: 24,
+            backward_hidden: 16,
+            actor_hidden: 24,
+        },
         batch_size: n,
         ..FbConfig::default()
     }
 }
 
 fn random_batch(n: usize, od: usize, ad: usize, rng: &mut StdRng) -> FbBatch {
-    let mut v = |k: usize| (0..k).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<_>>();
-    FbBatch { obs: v(n * od), action: v(n * ad), next_obs: v(n * od), goal: v(n * od), next_goal: v(n * od), discount: vec![1.0; n] }
+    let mut v = |k: usize| {
+        (0..k)
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect::<Vec<_>>()
+    };
+    FbBatch {
+        obs: v(n * od),
+        action: v(n * ad),
+        next_obs: v(n * od),
+        goal: v(n * od),
+        next_goal: v(n * od),
+        discount: vec![1.0; n],
+    }
 }
 
 #[test]
@@ -45,7 +64,10 @@ fn losses_equal_a_direct_computation() {
     let dev = Default::default();
     let mut agent = FbAgent::<B>::new(cfg, od, ad, od, 3, &dev);
     // make the targets differ from the online networks, as after training
-    let perturbed = FbAgent::<B>::new(cfg, od, ad, od, 4, &dev).model.nets.valid();
+    let perturbed = FbAgent::<B>::new(cfg, od, ad, od, 4, &dev)
+        .model
+        .nets
+        .valid();
     agent.f_target = polyak(agent.f_target.clone(), &perturbed.f, 0.5);
     agent.b_target = polyak(agent.b_target.clone(), &perturbed.b, 0.5);
     let mut rng = StdRng::seed_from_u64(1);
@@ -60,7 +82,16 @@ fn losses_equal_a_direct_computation() {
     let m = agent.model.valid();
     let b_goal = rows(m.nets.b.forward(t2(&batch.goal, n, od)));
     let z: Vec<Vec<f64>> = (0..n)
-        .map(|i| if noise.mix[i] { b_goal[noise.perm[i]].clone() } else { noise.z_prior[i * 4..(i + 1) * 4].iter().map(|&x| x as f64).collect() })
+        .map(|i| {
+            if noise.mix[i] {
+                b_goal[noise.perm[i]].clone()
+            } else {
+                noise.z_prior[i * 4..(i + 1) * 4]
+                    .iter()
+                    .map(|&x| x as f64)
+                    .collect()
+            }
+        })
         .collect();
     let zf: Vec<f32> = z.iter().flatten().map(|&x| x as f32).collect();
     let used = rows(z_used.clone().inner());
@@ -72,12 +103,23 @@ fn losses_equal_a_direct_computation() {
     // target action: tanh head + clamped noise, clamped to ±(1 - 1e-6)
     let mu = rows(m.actor.mean(t2(&batch.next_obs, n, od), t2(&zf, n, 4)));
     let a_next: Vec<f32> = (0..n * ad)
-        .map(|j| (mu[j / ad][j % ad] + (noise.target_noise[j] as f64).clamp(-0.3, 0.3)).clamp(-1.0 + 1e-6, 1.0 - 1e-6) as f32)
+        .map(|j| {
+            (mu[j / ad][j % ad] + (noise.target_noise[j] as f64).clamp(-0.3, 0.3))
+                .clamp(-1.0 + 1e-6, 1.0 - 1e-6) as f32
+        })
         .collect();
-    let (tf1, tf2) = agent.f_target.forward(t2(&batch.next_obs, n, od), t2(&a_next, n, ad), t2(&zf, n, 4));
+    let (tf1, tf2) = agent.f_target.forward(
+        t2(&batch.next_obs, n, od),
+        t2(&a_next, n, ad),
+        t2(&zf, n, 4),
+    );
     let (tf1, tf2) = (rows(tf1), rows(tf2));
     let tb = rows(agent.b_target.forward(t2(&batch.next_goal, n, od)));
-    let (f1, f2) = m.nets.f.forward(t2(&batch.obs, n, od), t2(&batch.action, n, ad), t2(&zf, n, 4));
+    let (f1, f2) = m.nets.f.forward(
+        t2(&batch.obs, n, od),
+        t2(&batch.action, n, ad),
+        t2(&zf, n, 4),
+    );
     let bn = rows(m.nets.b.forward(t2(&batch.next_goal, n, od)));
     for row in &bn {
         assert!((dot(row, row) - 4.0).abs() < 1e-4, "B rows have norm √d");
@@ -113,20 +155,43 @@ fn losses_equal_a_direct_computation() {
     }
     let ortho = c_off / (n * (n - 1)) as f64 - 2.0 * c_diag / n as f64;
     let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * b.abs().max(1.0);
-    assert!(close(metrics.fb_loss as f64, fb), "FB loss {} vs direct {fb}", metrics.fb_loss);
+    assert!(
+        close(metrics.fb_loss as f64, fb),
+        "FB loss {} vs direct {fb}",
+        metrics.fb_loss
+    );
     assert!(close(metrics.fb_diag as f64, diag_sum) && close(metrics.fb_offdiag as f64, off_sum));
-    assert!(close(metrics.ortho_loss as f64, ortho), "ortho {} vs {ortho}", metrics.ortho_loss);
+    assert!(
+        close(metrics.ortho_loss as f64, ortho),
+        "ortho {} vs {ortho}",
+        metrics.ortho_loss
+    );
     assert!(close(total, fb + ortho));
 
     // ---- the actor loss: -mean min_k F_k(s', a, z)·z with a the smoothed action on s'
-    let actor_loss = agent.actor_loss(&batch, &noise, z_used).into_scalar().elem::<f32>() as f64;
+    let actor_loss = agent
+        .actor_loss(&batch, &noise, z_used)
+        .into_scalar()
+        .elem::<f32>() as f64;
     let a: Vec<f32> = (0..n * ad)
-        .map(|j| (mu[j / ad][j % ad] + (noise.actor_noise[j] as f64).clamp(-0.3, 0.3)).clamp(-1.0 + 1e-6, 1.0 - 1e-6) as f32)
+        .map(|j| {
+            (mu[j / ad][j % ad] + (noise.actor_noise[j] as f64).clamp(-0.3, 0.3))
+                .clamp(-1.0 + 1e-6, 1.0 - 1e-6) as f32
+        })
         .collect();
-    let (g1, g2) = m.nets.f.forward(t2(&batch.next_obs, n, od), t2(&a, n, ad), t2(&zf, n, 4));
+    let (g1, g2) = m
+        .nets
+        .f
+        .forward(t2(&batch.next_obs, n, od), t2(&a, n, ad), t2(&zf, n, 4));
     let (g1, g2) = (rows(g1), rows(g2));
-    let direct = -(0..n).map(|i| dot(&g1[i], &z[i]).min(dot(&g2[i], &z[i]))).sum::<f64>() / n as f64;
-    assert!(close(actor_loss, direct), "actor loss {actor_loss} vs direct {direct}");
+    let direct = -(0..n)
+        .map(|i| dot(&g1[i], &z[i]).min(dot(&g2[i], &z[i])))
+        .sum::<f64>()
+        / n as f64;
+    assert!(
+        close(actor_loss, direct),
+        "actor loss {actor_loss} vs direct {direct}"
+    );
 
     // ---- an update moves F, B and the actor, and the targets by τ
     let before = agent.f_target.clone();
@@ -134,8 +199,16 @@ fn losses_equal_a_direct_computation() {
     assert!(metrics.fb_loss.is_finite() && metrics.actor_loss.is_finite());
     let online = agent.model.nets.valid();
     let expect = polyak(before, &online.f, 0.01);
-    let (e1, _) = expect.forward(t2(&batch.obs, n, od), t2(&batch.action, n, ad), t2(&zf, n, 4));
-    let (g1, _) = agent.f_target.forward(t2(&batch.obs, n, od), t2(&batch.action, n, ad), t2(&zf, n, 4));
+    let (e1, _) = expect.forward(
+        t2(&batch.obs, n, od),
+        t2(&batch.action, n, ad),
+        t2(&zf, n, 4),
+    );
+    let (g1, _) = agent.f_target.forward(
+        t2(&batch.obs, n, od),
+        t2(&batch.action, n, ad),
+        t2(&zf, n, 4),
+    );
     let (e1, g1) = (rows(e1), rows(g1));
     for i in 0..n {
         for k in 0..4 {
@@ -152,7 +225,13 @@ fn tabular_chain_successor_measure() {
     let (n_states, gamma) = (6usize, 0.8f64);
     let bsz = 64;
     let cfg = FbConfig {
-        archi: Archi { z_dim: n_states, preprocessor_dim: 64, forward_hidden: 64, backward_hidden: 64, actor_hidden: 32 },
+        archi: Archi {
+            z_dim: n_states,
+            preprocessor_dim: 64,
+            forward_hidden: 64,
+            backward_hidden: 64,
+            actor_hidden: 32,
+        },
         batch_size: bsz,
         discount: gamma,
         lr: 1e-3,
@@ -161,7 +240,11 @@ fn tabular_chain_successor_measure() {
     };
     let dev = Default::default();
     let mut agent = FbAgent::<B>::new(cfg, n_states, 1, n_states, 0, &dev);
-    let onehot = |s: usize| (0..n_states).map(|i| if i == s { 1.0f32 } else { 0.0 }).collect::<Vec<_>>();
+    let onehot = |s: usize| {
+        (0..n_states)
+            .map(|i| if i == s { 1.0f32 } else { 0.0 })
+            .collect::<Vec<_>>()
+    };
     let mut rng = StdRng::seed_from_u64(5);
     for _ in 0..3000 {
         let mut b = FbBatch::default();
@@ -186,7 +269,8 @@ fn tabular_chain_successor_measure() {
         let fb = m.successor_measure(&onehot(s), n_states, &[0.3], 1, &z, &goals, n_states, &dev);
         for (s2, &v) in fb.iter().enumerate() {
             let k = (s2 + n_states - s - 1) % n_states;
-            let truth = n_states as f64 * gamma.powi(k as i32) / (1.0 - gamma.powi(n_states as i32));
+            let truth =
+                n_states as f64 * gamma.powi(k as i32) / (1.0 - gamma.powi(n_states as i32));
             err2 += (v as f64 - truth).powi(2);
             norm2 += truth * truth;
         }
@@ -207,7 +291,10 @@ fn tabular_chain_successor_measure() {
     }
     let z = m.infer_z(&goals, n_states, &rewards, &dev);
     let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
-    assert!((norm(&z) - (n_states as f32).sqrt()).abs() < 1e-3, "z on the √d sphere");
+    assert!(
+        (norm(&z) - (n_states as f32).sqrt()).abs() < 1e-3,
+        "z on the √d sphere"
+    );
     let cos = z.iter().zip(&w).map(|(a, b)| a * b).sum::<f32>() / (norm(&z) * norm(&w));
     eprintln!("z inference: cosine(z, w) = {cos:.4}");
     assert!(cos > 0.95, "cosine {cos}");

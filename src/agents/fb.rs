@@ -11,8 +11,8 @@ use burn::optim::{Adam, AdamConfig, GradientsParams, Optimizer};
 use burn::prelude::*;
 use burn::tensor::TensorData;
 use burn::tensor::backend::AutodiffBackend;
-use rand::rngs::StdRng;
 use rand::Rng;
+use rand::rngs::StdRng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
@@ -84,12 +84,17 @@ fn tensor2<B: Backend>(v: &[f32], rows: usize, cols: usize, device: &B::Device) 
 }
 
 fn to_vec<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().into_vec::<f32>().expect("float tensor")
+    t.into_data()
+        .convert::<f32>()
+        .into_vec::<f32>()
+        .expect("float tensor")
 }
 
 /// `n` samples of the z prior: uniform on the sphere of radius √d. `[n·d]` row-major.
 pub fn sample_z_prior(n: usize, d: usize, rng: &mut StdRng) -> Vec<f32> {
-    let mut z: Vec<f32> = (0..n * d).map(|_| rng.sample::<f64, _>(StandardNormal) as f32).collect();
+    let mut z: Vec<f32> = (0..n * d)
+        .map(|_| rng.sample::<f64, _>(StandardNormal) as f32)
+        .collect();
     for row in z.chunks_exact_mut(d) {
         let norm = row.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
         row.iter_mut().for_each(|x| *x *= (d as f32).sqrt() / norm);
@@ -98,9 +103,18 @@ pub fn sample_z_prior(n: usize, d: usize, rng: &mut StdRng) -> Vec<f32> {
 }
 
 impl<B: Backend> FbModel<B> {
-    pub fn new(obs_dim: usize, act_dim: usize, goal_dim: usize, archi: &Archi, device: &B::Device) -> Self {
+    pub fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        goal_dim: usize,
+        archi: &Archi,
+        device: &B::Device,
+    ) -> Self {
         FbModel {
-            nets: FbNets { f: ForwardMap::new(obs_dim, act_dim, archi, device), b: BackwardMap::new(goal_dim, archi, device) },
+            nets: FbNets {
+                f: ForwardMap::new(obs_dim, act_dim, archi, device),
+                b: BackwardMap::new(goal_dim, archi, device),
+            },
             actor: Actor::new(obs_dim, act_dim, archi, device),
             z_dim: archi.z_dim,
         }
@@ -115,12 +129,22 @@ impl<B: Backend> FbModel<B> {
     /// B of goals. `goals [n·g] -> [n·d]`.
     pub fn backward(&self, goals: &[f32], goal_dim: usize, device: &B::Device) -> Vec<f32> {
         let n = goals.len() / goal_dim;
-        to_vec(self.nets.b.forward(tensor2::<B>(goals, n, goal_dim, device)))
+        to_vec(
+            self.nets
+                .b
+                .forward(tensor2::<B>(goals, n, goal_dim, device)),
+        )
     }
 
     /// Zero-shot task inference (§2.8): `z_R = normalize_sqrt_d(mean_k r_k B(g_k))`, over chunks of goals so that
     /// large K fits in memory. `goals [K·g]`, `rewards [K]` -> `[d]`.
-    pub fn infer_z(&self, goals: &[f32], goal_dim: usize, rewards: &[f32], device: &B::Device) -> Vec<f32> {
+    pub fn infer_z(
+        &self,
+        goals: &[f32],
+        goal_dim: usize,
+        rewards: &[f32],
+        device: &B::Device,
+    ) -> Vec<f32> {
         let k = rewards.len();
         assert_eq!(goals.len(), k * goal_dim);
         let mut acc = vec![0.0f64; self.z_dim];
@@ -139,23 +163,58 @@ impl<B: Backend> FbModel<B> {
     /// The deterministic action μ(o, z) for a batch. `obs [n·o]`, `z [n·d]` -> `[n·a]`.
     pub fn act(&self, obs: &[f32], obs_dim: usize, z: &[f32], device: &B::Device) -> Vec<f32> {
         let n = obs.len() / obs_dim;
-        to_vec(self.actor.mean(tensor2::<B>(obs, n, obs_dim, device), tensor2::<B>(z, n, self.z_dim, device)))
+        to_vec(self.actor.mean(
+            tensor2::<B>(obs, n, obs_dim, device),
+            tensor2::<B>(z, n, self.z_dim, device),
+        ))
     }
 
     /// `Q_k(s, a, z) = F_k(s, a, z) · z` for both heads. -> `([n], [n])`.
-    pub fn q_values(&self, obs: &[f32], obs_dim: usize, action: &[f32], act_dim: usize, z: &[f32], device: &B::Device) -> (Vec<f32>, Vec<f32>) {
+    pub fn q_values(
+        &self,
+        obs: &[f32],
+        obs_dim: usize,
+        action: &[f32],
+        act_dim: usize,
+        z: &[f32],
+        device: &B::Device,
+    ) -> (Vec<f32>, Vec<f32>) {
         let n = obs.len() / obs_dim;
         let zt = tensor2::<B>(z, n, self.z_dim, device);
-        let (f1, f2) = self.nets.f.forward(tensor2(obs, n, obs_dim, device), tensor2(action, n, act_dim, device), zt.clone());
-        (to_vec((f1 * zt.clone()).sum_dim(1)), to_vec((f2 * zt).sum_dim(1)))
+        let (f1, f2) = self.nets.f.forward(
+            tensor2(obs, n, obs_dim, device),
+            tensor2(action, n, act_dim, device),
+            zt.clone(),
+        );
+        (
+            to_vec((f1 * zt.clone()).sum_dim(1)),
+            to_vec((f2 * zt).sum_dim(1)),
+        )
     }
 
     /// `F_1(s, a, z)ᵀ B(g)` matrices for inspection (tests): `[n·m]` for n (s, a) rows and m goals.
-    pub fn successor_measure(&self, obs: &[f32], obs_dim: usize, action: &[f32], act_dim: usize, z: &[f32], goals: &[f32], goal_dim: usize, device: &B::Device) -> Vec<f32> {
+    pub fn successor_measure(
+        &self,
+        obs: &[f32],
+        obs_dim: usize,
+        action: &[f32],
+        act_dim: usize,
+        z: &[f32],
+        goals: &[f32],
+        goal_dim: usize,
+        device: &B::Device,
+    ) -> Vec<f32> {
         let n = obs.len() / obs_dim;
         let m = goals.len() / goal_dim;
-        let (f1, _) = self.nets.f.forward(tensor2(obs, n, obs_dim, device), tensor2(action, n, act_dim, device), tensor2(z, n, self.z_dim, device));
-        let b = self.nets.b.forward(tensor2::<B>(goals, m, goal_dim, device));
+        let (f1, _) = self.nets.f.forward(
+            tensor2(obs, n, obs_dim, device),
+            tensor2(action, n, act_dim, device),
+            tensor2(z, n, self.z_dim, device),
+        );
+        let b = self
+            .nets
+            .b
+            .forward(tensor2::<B>(goals, m, goal_dim, device));
         to_vec(f1.matmul(b.transpose()))
     }
 }
@@ -206,15 +265,27 @@ pub struct FbNoise {
 impl FbNoise {
     pub fn draw(n: usize, d: usize, act_dim: usize, cfg: &FbConfig, rng: &mut StdRng) -> Self {
         let z_prior = sample_z_prior(n, d, rng);
-        let mix = (0..n).map(|_| rng.random::<f64>() < cfg.z_mix_ratio).collect();
+        let mix = (0..n)
+            .map(|_| rng.random::<f64>() < cfg.z_mix_ratio)
+            .collect();
         let mut perm: Vec<usize> = (0..n).collect();
         for i in (1..n).rev() {
             perm.swap(i, rng.random_range(0..=i));
         }
-        let mut noise = |k: usize| -> Vec<f32> { (0..k).map(|_| (cfg.actor_noise_std * rng.sample::<f64, _>(StandardNormal)) as f32).collect() };
+        let mut noise = |k: usize| -> Vec<f32> {
+            (0..k)
+                .map(|_| (cfg.actor_noise_std * rng.sample::<f64, _>(StandardNormal)) as f32)
+                .collect()
+        };
         let target_noise = noise(n * act_dim);
         let actor_noise = noise(n * act_dim);
-        FbNoise { z_prior, mix, perm, target_noise, actor_noise }
+        FbNoise {
+            z_prior,
+            mix,
+            perm,
+            target_noise,
+            actor_noise,
+        }
     }
 }
 
@@ -238,9 +309,14 @@ pub struct FbAgent<B: AutodiffBackend> {
 }
 
 fn adam<B: AutodiffBackend, M: AutodiffModule<B>>(cfg: &FbConfig) -> OptimizerAdaptor<Adam, M, B> {
-    let mut c = AdamConfig::new().with_epsilon(cfg.adam_epsilon).with_beta_1(0.9).with_beta_2(0.999);
+    let mut c = AdamConfig::new()
+        .with_epsilon(cfg.adam_epsilon)
+        .with_beta_1(0.9)
+        .with_beta_2(0.999);
     if let Some(v) = cfg.grad_clip {
-        c = c.with_grad_clipping(Some(burn::optim::grad_clipping::GradientClippingConfig::Value(v)));
+        c = c.with_grad_clipping(Some(
+            burn::optim::grad_clipping::GradientClippingConfig::Value(v),
+        ));
     }
     c.init()
 }
@@ -261,26 +337,49 @@ struct Polyak<B: Backend> {
 impl<B: Backend> ModuleMapper<B> for Polyak<B> {
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
         let (id, target, mapper): (ParamId, Tensor<B, D>, _) = param.consume();
-        let online = self.online.next().expect("online and target modules differ").reshape(target.shape());
-        Param::from_mapped_value(id, target.mul_scalar(1.0 - self.tau) + online.mul_scalar(self.tau), mapper)
+        let online = self
+            .online
+            .next()
+            .expect("online and target modules differ")
+            .reshape(target.shape());
+        Param::from_mapped_value(
+            id,
+            target.mul_scalar(1.0 - self.tau) + online.mul_scalar(self.tau),
+            mapper,
+        )
     }
 }
 
 pub fn polyak<B: Backend, M: Module<B>>(target: M, online: &M, tau: f64) -> M {
     let mut c = Collect(Vec::new());
     online.visit(&mut c);
-    let mut p = Polyak { online: c.0.into_iter(), tau };
+    let mut p = Polyak {
+        online: c.0.into_iter(),
+        tau,
+    };
     let out = target.map(&mut p);
-    assert!(p.online.next().is_none(), "online and target modules differ");
+    assert!(
+        p.online.next().is_none(),
+        "online and target modules differ"
+    );
     out
 }
 
 impl<B: AutodiffBackend> FbAgent<B> {
-    pub fn new(cfg: FbConfig, obs_dim: usize, act_dim: usize, goal_dim: usize, seed: u64, device: &B::Device) -> Self {
+    pub fn new(
+        cfg: FbConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        goal_dim: usize,
+        seed: u64,
+        device: &B::Device,
+    ) -> Self {
         B::seed(device, seed);
         let model = FbModel::new(obs_dim, act_dim, goal_dim, &cfg.archi, device);
         let valid = model.nets.valid();
-        Self::assemble(cfg, model, valid.f, valid.b, obs_dim, act_dim, goal_dim, device)
+        Self::assemble(
+            cfg, model, valid.f, valid.b, obs_dim, act_dim, goal_dim, device,
+        )
     }
 
     /// Builds an agent from its parts (a checkpoint's modules), with fresh optimisers.
@@ -316,7 +415,11 @@ impl<B: AutodiffBackend> FbAgent<B> {
 
     /// The FB measure loss and the orthonormality loss (§2.3, §2.4) for one batch, on the autodiff graph.
     /// Returns (total, metrics-so-far, z used).
-    pub fn fb_loss(&self, batch: &FbBatch, noise: &FbNoise) -> (Tensor<B, 1>, FbMetrics, Tensor<B, 2>) {
+    pub fn fb_loss(
+        &self,
+        batch: &FbBatch,
+        noise: &FbNoise,
+    ) -> (Tensor<B, 1>, FbMetrics, Tensor<B, 2>) {
         let (n, d, dev) = (batch.discount.len(), self.cfg.archi.z_dim, &self.device);
         let (od, ad, gd) = (self.obs_dim, self.act_dim, self.goal_dim);
         assert_eq!(n, self.cfg.batch_size, "batch of the wrong size");
@@ -326,22 +429,48 @@ impl<B: AutodiffBackend> FbAgent<B> {
         let next_goal = tensor2::<B>(&batch.next_goal, n, gd, dev); // [N, g]
 
         // z: the sphere prior, with masked rows replaced by B (online, no grad) of another batch state g_{P(i)}
-        let perm = Tensor::<Inner<B>, 1, Int>::from_data(TensorData::new(noise.perm.iter().map(|&i| i as i64).collect::<Vec<_>>(), [n]), dev);
+        let perm = Tensor::<Inner<B>, 1, Int>::from_data(
+            TensorData::new(
+                noise.perm.iter().map(|&i| i as i64).collect::<Vec<_>>(),
+                [n],
+            ),
+            dev,
+        );
         let goal = tensor2::<Inner<B>>(&batch.goal, n, gd, dev).select(0, perm); // [N, g]
         let b_mix = self.model.nets.b.valid().forward(goal); // [N, d]
         let mask = Tensor::<Inner<B>, 2, Bool>::from_data(
-            TensorData::new(noise.mix.iter().flat_map(|&m| std::iter::repeat_n(m, d)).collect::<Vec<_>>(), [n, d]),
+            TensorData::new(
+                noise
+                    .mix
+                    .iter()
+                    .flat_map(|&m| std::iter::repeat_n(m, d))
+                    .collect::<Vec<_>>(),
+                [n, d],
+            ),
             dev,
         );
         let z_inner = tensor2::<Inner<B>>(&noise.z_prior, n, d, dev).mask_where(mask, b_mix); // [N, d]
 
         // target: M̄ = min_k F̄_k(s', a', z) B̄(g')ᵀ with a' ~ π(s', z) smoothed, all without a graph
         let actor = self.model.actor.valid();
-        let a_next = actor.noisy(next_obs.clone(), z_inner.clone(), tensor2(&noise.target_noise, n, ad, dev), self.cfg.actor_noise_clip); // [N, act]
+        let a_next = actor.noisy(
+            next_obs.clone(),
+            z_inner.clone(),
+            tensor2(&noise.target_noise, n, ad, dev),
+            self.cfg.actor_noise_clip,
+        ); // [N, act]
         let (tf1, tf2) = self.f_target.forward(next_obs, a_next, z_inner.clone()); // [N, d] each
-        let tb = self.b_target.forward(tensor2::<Inner<B>>(&batch.next_goal, n, gd, dev)); // [N, d]
-        let m_bar = tf1.matmul(tb.clone().transpose()).min_pair(tf2.matmul(tb.transpose())); // [N, N]
-        let gamma: Vec<f32> = batch.discount.iter().map(|&x| x * self.cfg.discount as f32).collect();
+        let tb = self
+            .b_target
+            .forward(tensor2::<Inner<B>>(&batch.next_goal, n, gd, dev)); // [N, d]
+        let m_bar = tf1
+            .matmul(tb.clone().transpose())
+            .min_pair(tf2.matmul(tb.transpose())); // [N, N]
+        let gamma: Vec<f32> = batch
+            .discount
+            .iter()
+            .map(|&x| x * self.cfg.discount as f32)
+            .collect();
         let target = m_bar * tensor2::<Inner<B>>(&gamma, n, 1, dev); // [N, N], row i scaled by γ_i
         let target = Tensor::<B, 2>::from_inner(target);
 
@@ -354,14 +483,24 @@ impl<B: AutodiffBackend> FbAgent<B> {
         let (mut diag_sum, mut off_sum) = (0.0f32, 0.0f32);
         for f in [f1, f2] {
             let m = f.matmul(b_next.clone().transpose()); // [N, N]
-            let off = (m.clone() - target.clone()).powi_scalar(2).mul(self.off.clone()).sum().div_scalar(pairs).mul_scalar(0.5); // [1]
+            let off = (m.clone() - target.clone())
+                .powi_scalar(2)
+                .mul(self.off.clone())
+                .sum()
+                .div_scalar(pairs)
+                .mul_scalar(0.5); // [1]
             let diag = m.mul(self.eye.clone()).sum().div_scalar(n as f64); // [1]
             off_sum += off.clone().into_scalar().elem::<f32>();
             diag_sum += diag.clone().into_scalar().elem::<f32>();
             fb = fb + off - diag;
         }
         let c = b_next.clone().matmul(b_next.transpose()); // [N, N]
-        let ortho_off = c.clone().powi_scalar(2).mul(self.off.clone()).sum().div_scalar(pairs); // [1]
+        let ortho_off = c
+            .clone()
+            .powi_scalar(2)
+            .mul(self.off.clone())
+            .sum()
+            .div_scalar(pairs); // [1]
         let ortho_diag = c.mul(self.eye.clone()).sum().div_scalar(n as f64); // [1]
         let ortho = ortho_off.clone() - ortho_diag.mul_scalar(2.0);
         let fb_value = fb.clone().into_scalar().elem::<f32>();
@@ -382,7 +521,12 @@ impl<B: AutodiffBackend> FbAgent<B> {
         let (n, dev) = (batch.discount.len(), &self.device);
         let next_obs = tensor2::<B>(&batch.next_obs, n, self.obs_dim, dev); // [N, obs]
         let z = z.detach();
-        let a = self.model.actor.noisy(next_obs.clone(), z.clone(), tensor2(&noise.actor_noise, n, self.act_dim, dev), self.cfg.actor_noise_clip); // [N, act]
+        let a = self.model.actor.noisy(
+            next_obs.clone(),
+            z.clone(),
+            tensor2(&noise.actor_noise, n, self.act_dim, dev),
+            self.cfg.actor_noise_clip,
+        ); // [N, act]
         let (f1, f2) = self.model.nets.f.forward(next_obs, a, z.clone()); // [N, d] each
         let q = (f1 * z.clone()).sum_dim(1).min_pair((f2 * z).sum_dim(1)); // [N, 1]
         q.mean().neg()

@@ -26,7 +26,15 @@ pub struct Mlp<B: Backend> {
 }
 
 impl<B: Backend> Mlp<B> {
-    pub fn new(input: usize, hidden: usize, n_hidden: usize, output: usize, ln: bool, relu_out: bool, device: &B::Device) -> Self {
+    pub fn new(
+        input: usize,
+        hidden: usize,
+        n_hidden: usize,
+        output: usize,
+        ln: bool,
+        relu_out: bool,
+        device: &B::Device,
+    ) -> Self {
         assert!(n_hidden >= 1);
         let mut layers = vec![LinearConfig::new(input, hidden).init(device)];
         for _ in 1..n_hidden {
@@ -34,7 +42,11 @@ impl<B: Backend> Mlp<B> {
         }
         layers.push(LinearConfig::new(hidden, output).init(device));
         let ln = ln.then(|| LayerNormConfig::new(hidden).init(device));
-        Mlp { layers, ln, relu_out }
+        Mlp {
+            layers,
+            ln,
+            relu_out,
+        }
     }
 
     /// # Shapes
@@ -73,7 +85,13 @@ pub struct Archi {
 
 impl Default for Archi {
     fn default() -> Self {
-        Archi { z_dim: 50, preprocessor_dim: 512, forward_hidden: 1024, backward_hidden: 512, actor_hidden: 1024 }
+        Archi {
+            z_dim: 50,
+            preprocessor_dim: 512,
+            forward_hidden: 1024,
+            backward_hidden: 512,
+            actor_hidden: 1024,
+        }
     }
 }
 
@@ -104,7 +122,12 @@ impl<B: Backend> ForwardMap<B> {
 
     /// # Shapes
     /// obs `[N, obs]`, action `[N, act]`, z `[N, d]` -> (F1 `[N, d]`, F2 `[N, d]`)
-    pub fn forward(&self, obs: Tensor<B, 2>, action: Tensor<B, 2>, z: Tensor<B, 2>) -> (Tensor<B, 2>, Tensor<B, 2>) {
+    pub fn forward(
+        &self,
+        obs: Tensor<B, 2>,
+        action: Tensor<B, 2>,
+        z: Tensor<B, 2>,
+    ) -> (Tensor<B, 2>, Tensor<B, 2>) {
         let e_sa = self.sa.forward(Tensor::cat(vec![obs.clone(), action], 1)); // [N, p]
         let e_sz = self.sz.forward(Tensor::cat(vec![obs, z], 1)); // [N, p]
         let h = Tensor::cat(vec![e_sa, e_sz], 1); // [N, 2p]
@@ -120,7 +143,9 @@ pub struct BackwardMap<B: Backend> {
 
 impl<B: Backend> BackwardMap<B> {
     pub fn new(goal_dim: usize, a: &Archi, device: &B::Device) -> Self {
-        BackwardMap { mlp: Mlp::new(goal_dim, a.backward_hidden, 2, a.z_dim, true, false, device) }
+        BackwardMap {
+            mlp: Mlp::new(goal_dim, a.backward_hidden, 2, a.z_dim, true, false, device),
+        }
     }
 
     /// # Shapes
@@ -159,7 +184,13 @@ impl<B: Backend> Actor<B> {
 
     /// The smoothed action of §1.3: `x = μ + clamp(σ ε, -c, c)`, clamped to ±(1 - 1e-6) with a straight-through
     /// gradient (`x + stopgrad(clamp(x) - x)`). `noise` is `σ ε` drawn by the caller, `[N, act]`.
-    pub fn noisy(&self, obs: Tensor<B, 2>, z: Tensor<B, 2>, noise: Tensor<B, 2>, clip: f64) -> Tensor<B, 2> {
+    pub fn noisy(
+        &self,
+        obs: Tensor<B, 2>,
+        z: Tensor<B, 2>,
+        noise: Tensor<B, 2>,
+        clip: f64,
+    ) -> Tensor<B, 2> {
         let x = self.mean(obs, z) + noise.clamp(-clip, clip); // [N, act]
         let clamped = x.clone().clamp(-1.0 + 1e-6, 1.0 - 1e-6);
         x.clone() + (clamped - x).detach()

@@ -35,7 +35,11 @@ fn read_csv(path: &Path, columns: &[&str]) -> Result<Vec<(usize, Vec<String>)>, 
 }
 
 /// As [`read_csv`], plus optional columns (`None` where the header lacks them).
-fn read_csv_opt(path: &Path, columns: &[&str], optional: &[&str]) -> Result<Vec<(usize, Vec<String>, Vec<Option<String>>)>, ReportError> {
+fn read_csv_opt(
+    path: &Path,
+    columns: &[&str],
+    optional: &[&str],
+) -> Result<Vec<(usize, Vec<String>, Vec<Option<String>>)>, ReportError> {
     let text = std::fs::read_to_string(path).map_err(|e| ReportError::Io {
         path: path.to_path_buf(),
         source: e,
@@ -64,7 +68,10 @@ fn read_csv_opt(path: &Path, columns: &[&str], optional: &[&str]) -> Result<Vec<
             }
         }
     }
-    let opt_idx: Vec<Option<usize>> = optional.iter().map(|c| names.iter().position(|n| n == c)).collect();
+    let opt_idx: Vec<Option<usize>> = optional
+        .iter()
+        .map(|c| names.iter().position(|n| n == c))
+        .collect();
     let mut rows = Vec::new();
     for (i, l) in lines {
         if l.contains('"') {
@@ -85,7 +92,10 @@ fn read_csv_opt(path: &Path, columns: &[&str], optional: &[&str]) -> Result<Vec<
         rows.push((
             i + 1,
             idx.iter().map(|&k| fields[k].to_string()).collect(),
-            opt_idx.iter().map(|k| k.map(|k| fields[k].to_string())).collect(),
+            opt_idx
+                .iter()
+                .map(|k| k.map(|k| fields[k].to_string()))
+                .collect(),
         ));
     }
     if rows.is_empty() {
@@ -167,7 +177,9 @@ pub fn read_run_dirs(dirs: &[impl AsRef<Path>]) -> Result<Vec<Record>, ReportErr
         let m: RunManifest =
             serde_json::from_str(&text).map_err(|e| input(&manifest, e.line(), e.to_string()))?;
         // an optional `setting` column (changed-dynamics runs evaluate several settings) overrides run.json's
-        for (line, f, opt) in read_csv_opt(&eval, &["step", "task", "episode", "return"], &["setting"])? {
+        for (line, f, opt) in
+            read_csv_opt(&eval, &["step", "task", "episode", "return"], &["setting"])?
+        {
             out.push(Record {
                 method: m.method.clone(),
                 domain: m.domain.clone(),

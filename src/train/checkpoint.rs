@@ -34,7 +34,10 @@ pub enum CheckpointError {
 }
 
 fn invalid(path: &Path, msg: impl Into<String>) -> CheckpointError {
-    CheckpointError::Invalid { path: path.to_path_buf(), msg: msg.into() }
+    CheckpointError::Invalid {
+        path: path.to_path_buf(),
+        msg: msg.into(),
+    }
 }
 
 fn recorder() -> NamedMpkFileRecorder<FullPrecisionSettings> {
@@ -42,16 +45,43 @@ fn recorder() -> NamedMpkFileRecorder<FullPrecisionSettings> {
 }
 
 /// Writes a checkpoint into `dir` (through `dir.partial`, renamed at the end).
-pub fn save<B: AutodiffBackend>(agent: &FbAgent<B>, cfg: &TrainConfig, step: u64, dir: &Path) -> Result<(), CheckpointError> {
+pub fn save<B: AutodiffBackend>(
+    agent: &FbAgent<B>,
+    cfg: &TrainConfig,
+    step: u64,
+    dir: &Path,
+) -> Result<(), CheckpointError> {
     let tmp = dir.with_extension("partial");
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| invalid(&tmp, e.to_string()))?;
     let err = |e: burn::record::RecorderError| invalid(&tmp, format!("cannot write weights: {e}"));
-    agent.model.clone().save_file(tmp.join("model"), &recorder()).map_err(err)?;
-    agent.f_target.clone().save_file(tmp.join("f_target"), &recorder()).map_err(err)?;
-    agent.b_target.clone().save_file(tmp.join("b_target"), &recorder()).map_err(err)?;
-    Recorder::<B>::record(&recorder(), agent.fb_optim.to_record(), tmp.join("fb_optim")).map_err(err)?;
-    Recorder::<B>::record(&recorder(), agent.actor_optim.to_record(), tmp.join("actor_optim")).map_err(err)?;
+    agent
+        .model
+        .clone()
+        .save_file(tmp.join("model"), &recorder())
+        .map_err(err)?;
+    agent
+        .f_target
+        .clone()
+        .save_file(tmp.join("f_target"), &recorder())
+        .map_err(err)?;
+    agent
+        .b_target
+        .clone()
+        .save_file(tmp.join("b_target"), &recorder())
+        .map_err(err)?;
+    Recorder::<B>::record(
+        &recorder(),
+        agent.fb_optim.to_record(),
+        tmp.join("fb_optim"),
+    )
+    .map_err(err)?;
+    Recorder::<B>::record(
+        &recorder(),
+        agent.actor_optim.to_record(),
+        tmp.join("actor_optim"),
+    )
+    .map_err(err)?;
     let state = CheckpointState {
         step,
         method: cfg.run.method.name().into(),
@@ -61,8 +91,13 @@ pub fn save<B: AutodiffBackend>(agent: &FbAgent<B>, cfg: &TrainConfig, step: u64
         goal_dim: agent.goal_dim,
         format: 1,
     };
-    std::fs::write(tmp.join("state.json"), serde_json::to_string_pretty(&state).unwrap()).map_err(|e| invalid(&tmp, e.to_string()))?;
-    std::fs::write(tmp.join("config.toml"), cfg.to_toml()).map_err(|e| invalid(&tmp, e.to_string()))?;
+    std::fs::write(
+        tmp.join("state.json"),
+        serde_json::to_string_pretty(&state).unwrap(),
+    )
+    .map_err(|e| invalid(&tmp, e.to_string()))?;
+    std::fs::write(tmp.join("config.toml"), cfg.to_toml())
+        .map_err(|e| invalid(&tmp, e.to_string()))?;
     let _ = std::fs::remove_dir_all(dir);
     std::fs::rename(&tmp, dir).map_err(|e| invalid(dir, e.to_string()))
 }
@@ -74,19 +109,35 @@ pub fn resolve(dir: &Path) -> Result<PathBuf, CheckpointError> {
             return Ok(c);
         }
     }
-    Err(invalid(dir, "no checkpoint here (expected state.json, or checkpoints/latest/ of a run directory)"))
+    Err(invalid(
+        dir,
+        "no checkpoint here (expected state.json, or checkpoints/latest/ of a run directory)",
+    ))
 }
 
 /// Reads and checks `state.json` and `config.toml` of a checkpoint.
 pub fn read_state(dir: &Path) -> Result<(CheckpointState, TrainConfig), CheckpointError> {
     let p = dir.join("state.json");
     let text = std::fs::read_to_string(&p).map_err(|e| invalid(&p, e.to_string()))?;
-    let state: CheckpointState = serde_json::from_str(&text).map_err(|e| invalid(&p, format!("corrupt checkpoint state: {e}")))?;
+    let state: CheckpointState = serde_json::from_str(&text)
+        .map_err(|e| invalid(&p, format!("corrupt checkpoint state: {e}")))?;
     if state.burn != BURN_VERSION {
-        return Err(invalid(&p, format!("written by Burn {}, this fbm uses Burn {BURN_VERSION}: retrain or use a matching fbm", state.burn)));
+        return Err(invalid(
+            &p,
+            format!(
+                "written by Burn {}, this fbm uses Burn {BURN_VERSION}: retrain or use a matching fbm",
+                state.burn
+            ),
+        ));
     }
     if state.method != "fb" && state.method != "mdp" {
-        return Err(invalid(&p, format!("a checkpoint of agent '{}', which this fbm cannot load", state.method)));
+        return Err(invalid(
+            &p,
+            format!(
+                "a checkpoint of agent '{}', which this fbm cannot load",
+                state.method
+            ),
+        ));
     }
     let c = dir.join("config.toml");
     let cfg = TrainConfig::load(&c, &[]).map_err(|e| invalid(&c, e.to_string()))?;
@@ -94,7 +145,10 @@ pub fn read_state(dir: &Path) -> Result<(CheckpointState, TrainConfig), Checkpoi
 }
 
 /// Loads the inference model alone.
-pub fn load_model<B: burn::prelude::Backend>(dir: &Path, device: &B::Device) -> Result<(FbModel<B>, CheckpointState, TrainConfig), CheckpointError> {
+pub fn load_model<B: burn::prelude::Backend>(
+    dir: &Path,
+    device: &B::Device,
+) -> Result<(FbModel<B>, CheckpointState, TrainConfig), CheckpointError> {
     let (state, cfg) = read_state(dir)?;
     let model = FbModel::<B>::new(state.obs_dim, state.act_dim, state.goal_dim, &cfg.agent.archi, device)
         .load_file(dir.join("model"), &recorder(), device)
@@ -103,9 +157,14 @@ pub fn load_model<B: burn::prelude::Backend>(dir: &Path, device: &B::Device) -> 
 }
 
 /// Loads a whole training agent (weights, targets, optimiser states).
-pub fn load_agent<B: AutodiffBackend>(dir: &Path, device: &B::Device) -> Result<(FbAgent<B>, CheckpointState, TrainConfig), CheckpointError> {
+pub fn load_agent<B: AutodiffBackend>(
+    dir: &Path,
+    device: &B::Device,
+) -> Result<(FbAgent<B>, CheckpointState, TrainConfig), CheckpointError> {
     let (model, state, cfg) = load_model::<B>(dir, device)?;
-    let err = |what: &str, e: burn::record::RecorderError| invalid(&dir.join(what), format!("cannot load ({e})"));
+    let err = |what: &str, e: burn::record::RecorderError| {
+        invalid(&dir.join(what), format!("cannot load ({e})"))
+    };
     let a = &cfg.agent.archi;
     let f_target = ForwardMap::<B::InnerBackend>::new(state.obs_dim, state.act_dim, a, device)
         .load_file(dir.join("f_target"), &recorder(), device)
@@ -113,9 +172,20 @@ pub fn load_agent<B: AutodiffBackend>(dir: &Path, device: &B::Device) -> Result<
     let b_target = BackwardMap::<B::InnerBackend>::new(state.goal_dim, a, device)
         .load_file(dir.join("b_target"), &recorder(), device)
         .map_err(|e| err("b_target.mpk", e))?;
-    let mut agent = FbAgent::assemble(cfg.agent, model, f_target, b_target, state.obs_dim, state.act_dim, state.goal_dim, device);
-    let fb = Recorder::<B>::load(&recorder(), dir.join("fb_optim"), device).map_err(|e| err("fb_optim.mpk", e))?;
-    let actor = Recorder::<B>::load(&recorder(), dir.join("actor_optim"), device).map_err(|e| err("actor_optim.mpk", e))?;
+    let mut agent = FbAgent::assemble(
+        cfg.agent,
+        model,
+        f_target,
+        b_target,
+        state.obs_dim,
+        state.act_dim,
+        state.goal_dim,
+        device,
+    );
+    let fb = Recorder::<B>::load(&recorder(), dir.join("fb_optim"), device)
+        .map_err(|e| err("fb_optim.mpk", e))?;
+    let actor = Recorder::<B>::load(&recorder(), dir.join("actor_optim"), device)
+        .map_err(|e| err("actor_optim.mpk", e))?;
     agent.fb_optim = agent.fb_optim.load_record(fb);
     agent.actor_optim = agent.actor_optim.load_record(actor);
     Ok((agent, state, cfg))

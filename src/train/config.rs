@@ -148,13 +148,18 @@ pub enum ConfigError {
 }
 
 fn invalid(path: &Path, msg: impl Into<String>) -> ConfigError {
-    ConfigError::Invalid { path: path.to_path_buf(), msg: msg.into() }
+    ConfigError::Invalid {
+        path: path.to_path_buf(),
+        msg: msg.into(),
+    }
 }
 
 /// Applies `a.b.c=value` to a TOML table; the value is read as TOML (`1e-4`, `true`, `"x"`, `[1, 2]`), or as
 /// a string when it is not valid TOML.
 pub fn apply_override(root: &mut toml::Table, assignment: &str) -> Result<(), String> {
-    let (key, value) = assignment.split_once('=').ok_or_else(|| format!("--set '{assignment}': expected section.key=value"))?;
+    let (key, value) = assignment
+        .split_once('=')
+        .ok_or_else(|| format!("--set '{assignment}': expected section.key=value"))?;
     let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
         .ok()
         .and_then(|t| t.get("v").cloned())
@@ -175,32 +180,49 @@ pub fn apply_override(root: &mut toml::Table, assignment: &str) -> Result<(), St
 impl TrainConfig {
     /// Reads, overrides and validates a config file.
     pub fn load(path: &Path, overrides: &[String]) -> Result<TrainConfig, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|e| invalid(path, format!("cannot read the config: {e}")))?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| invalid(path, format!("cannot read the config: {e}")))?;
         Self::parse(&text, path, overrides)
     }
 
-    pub fn parse(text: &str, path: &Path, overrides: &[String]) -> Result<TrainConfig, ConfigError> {
-        let mut table: toml::Table = toml::from_str(text).map_err(|e| invalid(path, format!("not valid TOML: {e}")))?;
+    pub fn parse(
+        text: &str,
+        path: &Path,
+        overrides: &[String],
+    ) -> Result<TrainConfig, ConfigError> {
+        let mut table: toml::Table =
+            toml::from_str(text).map_err(|e| invalid(path, format!("not valid TOML: {e}")))?;
         for o in overrides {
             apply_override(&mut table, o).map_err(|m| invalid(path, m))?;
         }
-        let cfg: TrainConfig = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| invalid(path, e.message().to_string()))?;
+        let cfg: TrainConfig = toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| invalid(path, e.message().to_string()))?;
         cfg.validate(path)?;
         Ok(cfg)
     }
 
     pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
         if self.run.method == Method::FbStack {
-            return Err(invalid(path, "method fb_stack is not implemented yet in this build; use fb or mdp"));
+            return Err(invalid(
+                path,
+                "method fb_stack is not implemented yet in this build; use fb or mdp",
+            ));
         }
         if self.data.datasets.is_empty() {
-            return Err(invalid(path, "[data] datasets is empty: name at least one dataset"));
+            return Err(invalid(
+                path,
+                "[data] datasets is empty: name at least one dataset",
+            ));
         }
         if self.agent.batch_size < 2 {
             return Err(invalid(path, "agent.batch_size must be at least 2"));
         }
         if self.eval.episodes == 0 || self.eval.labels == 0 {
-            return Err(invalid(path, "eval.episodes and eval.labels must be positive"));
+            return Err(invalid(
+                path,
+                "eval.episodes and eval.labels must be positive",
+            ));
         }
         self.tasks().map_err(|m| invalid(path, m))?;
         Ok(())
@@ -234,7 +256,11 @@ impl TrainConfig {
 
     /// Evaluation dynamics (nominal when none are given).
     pub fn eval_dynamics(&self) -> Vec<Dynamics> {
-        if self.eval.dynamics.is_empty() { vec![Dynamics::default()] } else { self.eval.dynamics.clone() }
+        if self.eval.dynamics.is_empty() {
+            vec![Dynamics::default()]
+        } else {
+            self.eval.dynamics.clone()
+        }
     }
 
     /// The setting label of reports for evaluation dynamics `d`.
@@ -242,7 +268,13 @@ impl TrainConfig {
         if let Some(s) = &self.run.setting {
             return s.clone();
         }
-        if !self.eval.dynamics.is_empty() || self.data.datasets.iter().any(|s| s.dynamics.is_some_and(|x| !x.is_nominal())) {
+        if !self.eval.dynamics.is_empty()
+            || self
+                .data
+                .datasets
+                .iter()
+                .any(|s| s.dynamics.is_some_and(|x| !x.is_nominal()))
+        {
             return format!("dynamics_{}x", d.mass);
         }
         let (f, b) = (self.env.occlusion_f, self.env.occlusion_b);

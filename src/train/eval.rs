@@ -36,7 +36,12 @@ pub struct EvalSpec<'a> {
 }
 
 /// z for one task from K labelled states: B of their B-view observations, weighted by their rewards.
-pub fn infer_task_z<B: Backend>(model: &FbModel<B>, spec: &EvalSpec, task: Task, device: &B::Device) -> Result<Vec<f32>, DataError> {
+pub fn infer_task_z<B: Backend>(
+    model: &FbModel<B>,
+    spec: &EvalSpec,
+    task: Task,
+    device: &B::Device,
+) -> Result<Vec<f32>, DataError> {
     let ds = spec.dataset;
     let mut rng = StdRng::seed_from_u64(spec.seed ^ 0x5EED_0000 ^ task.index as u64);
     let plan = plan_transitions(ds, spec.labels, 0, &mut rng);
@@ -47,21 +52,43 @@ pub fn infer_task_z<B: Backend>(model: &FbModel<B>, spec: &EvalSpec, task: Task,
 }
 
 /// Runs `episodes` rollouts of every task with μ(o_t, z_task); returns every episode's return.
-pub fn evaluate<B: Backend>(model: &FbModel<B>, spec: &EvalSpec, device: &B::Device) -> Result<Vec<EpisodeReturn>, DataError> {
+pub fn evaluate<B: Backend>(
+    model: &FbModel<B>,
+    spec: &EvalSpec,
+    device: &B::Device,
+) -> Result<Vec<EpisodeReturn>, DataError> {
     let od = spec.dataset.meta.obs_dim;
-    let zs: Vec<Vec<f32>> = spec.tasks.iter().map(|&t| infer_task_z(model, spec, t, device)).collect::<Result<_, _>>()?;
+    let zs: Vec<Vec<f32>> = spec
+        .tasks
+        .iter()
+        .map(|&t| infer_task_z(model, spec, t, device))
+        .collect::<Result<_, _>>()?;
     // one env per (task, episode), each with its own reset and occlusion seeds
     let mut envs: Vec<(usize, usize, Occluded<Env>)> = Vec::new();
     for (ti, &task) in spec.tasks.iter().enumerate() {
         for e in 0..spec.episodes {
-            let (reset_seed, occ_seed, _) = crate::rollout::episode_seeds(spec.seed ^ (ti as u64 + 1) << 32, e);
-            envs.push((ti, e, Occluded::new(Env::new(task, reset_seed, spec.dynamics)?, spec.occlusion, occ_seed)));
+            let (reset_seed, occ_seed, _) =
+                crate::rollout::episode_seeds(spec.seed ^ (ti as u64 + 1) << 32, e);
+            envs.push((
+                ti,
+                e,
+                Occluded::new(
+                    Env::new(task, reset_seed, spec.dynamics)?,
+                    spec.occlusion,
+                    occ_seed,
+                ),
+            ));
         }
     }
     let n = envs.len();
     let mut obs = vec![0.0f32; n * od];
-    let z: Vec<f32> = envs.iter().flat_map(|(ti, _, _)| zs[*ti].iter().copied()).collect();
-    envs.par_iter_mut().zip(obs.par_chunks_mut(od)).try_for_each(|((_, _, env), o)| env.reset(o))?;
+    let z: Vec<f32> = envs
+        .iter()
+        .flat_map(|(ti, _, _)| zs[*ti].iter().copied())
+        .collect();
+    envs.par_iter_mut()
+        .zip(obs.par_chunks_mut(od))
+        .try_for_each(|((_, _, env), o)| env.reset(o))?;
     let mut returns = vec![0.0f64; n];
     for _ in 0..EPISODE_STEPS {
         let actions = model.act(&obs, od, &z, device); // [n · act]
@@ -76,5 +103,13 @@ pub fn evaluate<B: Backend>(model: &FbModel<B>, spec: &EvalSpec, device: &B::Dev
                 Ok(())
             })?;
     }
-    Ok(envs.iter().zip(returns).map(|((ti, e, _), ret)| EpisodeReturn { task: spec.tasks[*ti], episode: *e, ret }).collect())
+    Ok(envs
+        .iter()
+        .zip(returns)
+        .map(|((ti, e, _), ret)| EpisodeReturn {
+            task: spec.tasks[*ti],
+            episode: *e,
+            ret,
+        })
+        .collect())
 }

@@ -39,7 +39,11 @@ pub struct NoProgress;
 impl Progress for NoProgress {}
 
 /// Loads (collecting first where the config says how) every dataset and returns their union.
-pub fn prepare_datasets(cfg: &TrainConfig, config_path: &Path, progress: &dyn Progress) -> Result<Dataset> {
+pub fn prepare_datasets(
+    cfg: &TrainConfig,
+    config_path: &Path,
+    progress: &dyn Progress,
+) -> Result<Dataset> {
     let mut union: Option<Dataset> = None;
     for spec in &cfg.data.datasets {
         if !spec.path.exists() {
@@ -53,7 +57,14 @@ pub fn prepare_datasets(cfg: &TrainConfig, config_path: &Path, progress: &dyn Pr
                 );
             };
             progress.collect_start(&spec.path, c.episodes);
-            let ds = collect::collect(cfg.env.domain, c.agent, c.episodes, c.seed, spec.dynamics.unwrap_or_default(), &|| progress.collect_tick())?;
+            let ds = collect::collect(
+                cfg.env.domain,
+                c.agent,
+                c.episodes,
+                c.seed,
+                spec.dynamics.unwrap_or_default(),
+                &|| progress.collect_tick(),
+            )?;
             progress.collect_end();
             store::save(&ds, &spec.path)?;
         }
@@ -79,18 +90,32 @@ pub fn prepare_datasets(cfg: &TrainConfig, config_path: &Path, progress: &dyn Pr
 /// A per-step random stream derived from (seed, step), so that a resumed run draws what an uninterrupted one
 /// would have.
 pub fn step_rng(seed: u64, step: u64) -> StdRng {
-    StdRng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step.wrapping_add(1).wrapping_mul(0xBF58_476D_1CE4_E5B9))
+    StdRng::seed_from_u64(
+        seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            ^ step.wrapping_add(1).wrapping_mul(0xBF58_476D_1CE4_E5B9),
+    )
 }
 
 fn fb_batch(t: TransitionBatch) -> FbBatch {
     let n = t.next_rows.len();
-    FbBatch { obs: t.obs, action: t.action, next_obs: t.next_obs, goal: t.goal, next_goal: t.next_goal, discount: vec![1.0; n] }
+    FbBatch {
+        obs: t.obs,
+        action: t.action,
+        next_obs: t.next_obs,
+        goal: t.goal,
+        next_goal: t.next_goal,
+        discount: vec![1.0; n],
+    }
 }
 
 /// Appends a line to a CSV, writing the header first when the file is new.
 fn append_csv(path: &Path, header: &str, line: &str) -> Result<()> {
     let new = !path.exists();
-    let mut f = OpenOptions::new().create(true).append(true).open(path).with_context(|| format!("cannot write {}", path.display()))?;
+    let mut f = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("cannot write {}", path.display()))?;
     if new {
         writeln!(f, "{header}")?;
     }
@@ -106,7 +131,12 @@ fn truncate_csv(path: &Path, step: u64) -> Result<()> {
     let text = std::fs::read_to_string(path)?;
     let mut out = String::new();
     for (i, line) in text.lines().enumerate() {
-        let keep = i == 0 || line.split(',').next().and_then(|s| s.parse::<u64>().ok()).is_some_and(|s| s <= step);
+        let keep = i == 0
+            || line
+                .split(',')
+                .next()
+                .and_then(|s| s.parse::<u64>().ok())
+                .is_some_and(|s| s <= step);
         if keep {
             out += line;
             out.push('\n');
@@ -116,7 +146,8 @@ fn truncate_csv(path: &Path, step: u64) -> Result<()> {
     Ok(())
 }
 
-const TRAIN_HEADER: &str = "step,fb_loss,fb_diag,fb_offdiag,ortho_loss,ortho_offdiag,actor_loss,q,steps_per_s";
+const TRAIN_HEADER: &str =
+    "step,fb_loss,fb_diag,fb_offdiag,ortho_loss,ortho_offdiag,actor_loss,q,steps_per_s";
 const EVAL_HEADER: &str = "step,task,episode,return,setting";
 
 /// Everything a run needs, backend-independent.
@@ -142,7 +173,12 @@ impl BackendTask for TrainTask<'_> {
     }
 }
 
-fn run_eval<B: AutodiffBackend>(agent: &FbAgent<B>, plan: &RunPlan, step: u64, device: &B::Device) -> Result<EvalScores> {
+fn run_eval<B: AutodiffBackend>(
+    agent: &FbAgent<B>,
+    plan: &RunPlan,
+    step: u64,
+    device: &B::Device,
+) -> Result<EvalScores> {
     let cfg = &plan.cfg;
     plan.progress.eval_start(step);
     let model = agent.model.valid();
@@ -163,10 +199,18 @@ fn run_eval<B: AutodiffBackend>(agent: &FbAgent<B>, plan: &RunPlan, step: u64, d
         let setting = cfg.setting(&d);
         let eval_csv = plan.run_dir.join("eval.csv");
         for r in &returns {
-            append_csv(&eval_csv, EVAL_HEADER, &format!("{step},{},{},{},{setting}", r.task, r.episode, r.ret))?;
+            append_csv(
+                &eval_csv,
+                EVAL_HEADER,
+                &format!("{step},{},{},{},{setting}", r.task, r.episode, r.ret),
+            )?;
         }
         for &t in &tasks {
-            let v: Vec<f64> = returns.iter().filter(|r| r.task == t).map(|r| r.ret).collect();
+            let v: Vec<f64> = returns
+                .iter()
+                .filter(|r| r.task == t)
+                .map(|r| r.ret)
+                .collect();
             scores.push((setting.clone(), t.name(), v));
         }
     }
@@ -184,13 +228,19 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
             truncate_csv(&plan.run_dir.join("eval.csv"), state.step)?;
             (agent, state.step)
         }
-        None => (FbAgent::<B>::new(cfg.agent, od, ad, od, cfg.run.seed, device), 0),
+        None => (
+            FbAgent::<B>::new(cfg.agent, od, ad, od, cfg.run.seed, device),
+            0,
+        ),
     };
     let ckpt = plan.run_dir.join("checkpoints");
     let mut last = Vec::new();
     let mut last_score = None;
     let all_task = |s: &EvalScores| -> f64 {
-        let per: Vec<f64> = s.iter().map(|(_, _, v)| crate::report::stats::iqm(v)).collect();
+        let per: Vec<f64> = s
+            .iter()
+            .map(|(_, _, v)| crate::report::stats::iqm(v))
+            .collect();
         per.iter().sum::<f64>() / per.len() as f64
     };
     if start == 0 && cfg.eval.every > 0 {
@@ -210,7 +260,12 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
         let noise = FbNoise::draw(n, d, ad, &cfg.agent, &mut rng);
         let m = agent.update(&batch, &noise);
         if !(m.fb_loss.is_finite() && m.actor_loss.is_finite()) {
-            bail!("training diverged at step {}: fb loss {}, actor loss {} (lower agent.lr or check the dataset)", step + 1, m.fb_loss, m.actor_loss);
+            bail!(
+                "training diverged at step {}: fb loss {}, actor loss {} (lower agent.lr or check the dataset)",
+                step + 1,
+                m.fb_loss,
+                m.actor_loss
+            );
         }
         window_steps += 1;
         let done = step + 1;
@@ -219,7 +274,16 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
             append_csv(
                 &plan.run_dir.join("train.csv"),
                 TRAIN_HEADER,
-                &format!("{done},{},{},{},{},{},{},{},{sps:.2}", m.fb_loss, m.fb_diag, m.fb_offdiag, m.ortho_loss, m.ortho_offdiag, m.actor_loss, m.q),
+                &format!(
+                    "{done},{},{},{},{},{},{},{},{sps:.2}",
+                    m.fb_loss,
+                    m.fb_diag,
+                    m.fb_offdiag,
+                    m.ortho_loss,
+                    m.ortho_offdiag,
+                    m.actor_loss,
+                    m.q
+                ),
             )?;
             window = Instant::now();
             window_steps = 0;
@@ -245,15 +309,28 @@ pub fn run(plan: RunPlan) -> Result<EvalScores> {
 
 /// The run directory name: `{domain}__{method}__{setting}__{seed}__{unix time}`.
 pub fn default_run_dir(cfg: &TrainConfig) -> PathBuf {
-    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let t = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0);
     let setting = cfg.setting(&cfg.eval_dynamics()[0]);
-    PathBuf::from("runs").join(format!("{}__{}__{}__{}__{t}", cfg.env.domain, cfg.run.method.name(), setting, cfg.run.seed))
+    PathBuf::from("runs").join(format!(
+        "{}__{}__{}__{}__{t}",
+        cfg.env.domain,
+        cfg.run.method.name(),
+        setting,
+        cfg.run.seed
+    ))
 }
 
 /// Creates the run directory with its resolved config and `run.json` (what `fbm report` reads).
 pub fn init_run_dir(cfg: &TrainConfig, dir: &Path) -> Result<()> {
     if dir.exists() {
-        bail!("{} already exists: pass another --out, or --resume {} to continue that run", dir.display(), dir.display());
+        bail!(
+            "{} already exists: pass another --out, or --resume {} to continue that run",
+            dir.display(),
+            dir.display()
+        );
     }
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     std::fs::write(dir.join("config.toml"), cfg.to_toml())?;
@@ -295,6 +372,9 @@ impl BackendTask for EvalTask<'_> {
     }
 }
 
-pub fn run_eval_task(kind: crate::backend::BackendKind, task: EvalTask) -> Result<Vec<EpisodeReturn>> {
+pub fn run_eval_task(
+    kind: crate::backend::BackendKind,
+    task: EvalTask,
+) -> Result<Vec<EpisodeReturn>> {
     dispatch(kind, task)?
 }

@@ -1,0 +1,69 @@
+//! Memory stays flat over many updates: every forward pass not followed by `backward()` runs on `.valid()` or
+//! detached tensors, so no autodiff graph outlives its step. Its own test binary, so that no other test's
+//! allocations share the process.
+
+use burn::backend::NdArray;
+
+fn rss_kb() -> usize {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap();
+    s.lines()
+        .find(|l| l.starts_with("VmRSS:"))
+        .unwrap()
+        .split_whitespace()
+        .nth(1)
+        .unwrap()
+        .parse()
+        .unwrap()
+}
+
+/// 5,000 updates: resident memory grows by less than 5% after warm-up (no autodiff graph kept alive).
+#[test]
+fn memory_stays_flat_over_5000_updates() {
+    use burn::backend::Autodiff;
+    use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise};
+    use fbm::agents::nets::Archi;
+    use rand::{Rng, SeedableRng};
+    let n = 32;
+    let cfg = FbConfig {
+        archi: Archi {
+            z_dim: 8,
+            preprocessor_dim: 128,
+            forward_hidden: 128,
+            backward_hidden: 128,
+            actor_hidden: 128,
+        },
+        batch_size: n,
+        ..FbConfig::default()
+    };
+    let dev = Default::default();
+    let mut agent = FbAgent::<Autodiff<NdArray>>::new(cfg, 17, 6, 17, 0, &dev);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let v = |k: usize, rng: &mut rand::rngs::StdRng| {
+        (0..k)
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect::<Vec<_>>()
+    };
+    let batch = FbBatch {
+        obs: v(n * 17, &mut rng),
+        action: v(n * 6, &mut rng),
+        next_obs: v(n * 17, &mut rng),
+        goal: v(n * 17, &mut rng),
+        next_goal: v(n * 17, &mut rng),
+        discount: vec![1.0; n],
+    };
+    let mut after_warmup = 0;
+    for i in 0..5000 {
+        let noise = FbNoise::draw(n, 8, 6, &cfg, &mut rng);
+        agent.update(&batch, &noise);
+        if i == 999 {
+            after_warmup = rss_kb();
+        }
+    }
+    let end = rss_kb();
+    let growth = end as f64 / after_warmup as f64 - 1.0;
+    eprintln!(
+        "RSS after 1000 updates {after_warmup} kB, after 5000 {end} kB: growth {:.2}%",
+        100.0 * growth
+    );
+    assert!(growth < 0.05, "RSS grew {:.1}%", 100.0 * growth);
+}

@@ -1,0 +1,331 @@
+//! `fbm train` / `fbm eval` end to end: the smoke config, exact resume, bad input, flat memory.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use burn::backend::NdArray;
+use fbm::train::checkpoint;
+
+fn tmpdir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("fbm-train-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn fbm(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_fbm"))
+        .args(args)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .unwrap()
+}
+
+fn ok(o: &Output) {
+    assert!(
+        o.status.success(),
+        "stdout: {}\nstderr: {}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// A tiny config whose dataset lives in `dir`.
+fn tiny_config(dir: &Path, steps: u64, every: u64) -> String {
+    format!(
+        r#"
+[run]
+method = "fb"
+seed = 3
+steps = {steps}
+log_every = 5
+
+[env]
+domain = "cheetah"
+occlusion_f = "flickering:0.2"
+occlusion_b = "noisy:0.1"
+
+[[data.datasets]]
+path = "{}"
+collect = {{ agent = "random", episodes = 2, seed = 1 }}
+
+[agent]
+batch_size = 32
+
+[agent.archi]
+z_dim = 8
+preprocessor_dim = 32
+forward_hidden = 32
+backward_hidden = 32
+actor_hidden = 32
+
+[eval]
+every = {every}
+episodes = 1
+labels = 200
+tasks = ["cheetah_run"]
+"#,
+        dir.join("data.parquet").display()
+    )
+}
+
+#[test]
+fn smoke_config_trains_evaluates_and_reports() {
+    let dir = tmpdir("smoke");
+    let run = dir.join("run");
+    let o = fbm(&[
+        "train",
+        "--config",
+        "configs/smoke.toml",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    ok(&o);
+    for f in [
+        "config.toml",
+        "run.json",
+        "train.csv",
+        "eval.csv",
+        "checkpoints/latest/model.mpk",
+        "checkpoints/step_100/state.json",
+    ] {
+        assert!(run.join(f).exists(), "{f} missing");
+    }
+    let train = std::fs::read_to_string(run.join("train.csv")).unwrap();
+    assert!(train.starts_with("step,fb_loss,"));
+    assert_eq!(train.lines().count(), 1 + 4, "rows at 50, 100, 150, 200");
+    let eval = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+    // steps 0, 100, 200 × 2 tasks × 2 episodes
+    assert_eq!(eval.lines().count(), 1 + 3 * 2 * 2);
+    let o = fbm(&[
+        "eval",
+        "--checkpoint",
+        run.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--json",
+    ]);
+    ok(&o);
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["step"], 200);
+    assert_eq!(v["tasks"].as_array().unwrap().len(), 2);
+    let r = v["tasks"][0]["mean"].as_f64().unwrap();
+    assert!((0.0..=1000.0).contains(&r));
+    let o = fbm(&[
+        "report",
+        run.to_str().unwrap(),
+        "--out",
+        dir.join("report").to_str().unwrap(),
+        "--reps",
+        "500",
+        "--no-figures",
+    ]);
+    ok(&o);
+    assert!(
+        std::fs::read_to_string(dir.join("report/tables.md"))
+            .unwrap()
+            .contains("| walker | noisy | walker_stand |")
+    );
+}
+
+/// Same weights after N + M steps whether or not the run was interrupted at N.
+#[test]
+fn resume_continues_exactly() {
+    let dir = tmpdir("resume");
+    let cfg = dir.join("c.toml");
+    std::fs::write(&cfg, tiny_config(&dir, 40, 20)).unwrap();
+    let a = dir.join("a");
+    ok(&fbm(&[
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        a.to_str().unwrap(),
+    ]));
+    // b: stops at 30 (checkpoints at 20 and 30); then, as after a crash past step 20, latest is step 20
+    let b = dir.join("b");
+    ok(&fbm(&[
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        b.to_str().unwrap(),
+        "--set",
+        "run.steps=30",
+    ]));
+    let latest = b.join("checkpoints/latest");
+    std::fs::remove_dir_all(&latest).unwrap();
+    copy_dir(&b.join("checkpoints/step_20"), &latest);
+    ok(&fbm(&[
+        "train",
+        "--resume",
+        b.to_str().unwrap(),
+        "--set",
+        "run.steps=40",
+    ]));
+    // the CSVs were truncated to step 20 and continued: identical rows (bar the timing column)
+    let strip = |p: &Path| -> Vec<String> {
+        std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .map(|l| l.rsplit_once(',').map_or(l, |x| x.0).to_string())
+            .collect()
+    };
+    assert_eq!(strip(&a.join("train.csv")), strip(&b.join("train.csv")));
+    assert_eq!(
+        std::fs::read_to_string(a.join("eval.csv")).unwrap(),
+        std::fs::read_to_string(b.join("eval.csv")).unwrap()
+    );
+    // and identical weights
+    let dev = Default::default();
+    let (ma, sa, _) =
+        checkpoint::load_model::<NdArray>(&a.join("checkpoints/latest"), &dev).unwrap();
+    let (mb, sb, _) =
+        checkpoint::load_model::<NdArray>(&b.join("checkpoints/latest"), &dev).unwrap();
+    assert_eq!((sa.step, sb.step), (40, 40));
+    let obs: Vec<f32> = (0..17 * 3).map(|i| (i as f32 * 0.37).sin()).collect();
+    let z: Vec<f32> = (0..8 * 3).map(|i| (i as f32 * 0.11).cos()).collect();
+    assert_eq!(ma.act(&obs, 17, &z, &dev), mb.act(&obs, 17, &z, &dev));
+    let goals: Vec<f32> = (0..17 * 4).map(|i| (i as f32 * 0.05).cos()).collect();
+    assert_eq!(ma.backward(&goals, 17, &dev), mb.backward(&goals, 17, &dev));
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+    }
+}
+
+#[test]
+fn bad_input_is_one_clear_error_and_leaves_no_run_directory() {
+    let dir = tmpdir("bad");
+    let run = dir.join("run");
+    let write = |name: &str, text: String| {
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    };
+    let base = tiny_config(&dir, 10, 0);
+    let cases: Vec<(PathBuf, Vec<&str>, &str)> = vec![
+        (
+            write(
+                "unknown.toml",
+                base.replace("log_every = 5", "log_every = 5\nlearning_rate = 3"),
+            ),
+            vec![],
+            "unknown field `learning_rate`",
+        ),
+        (
+            write(
+                "nodata.toml",
+                base.replace(
+                    "collect = { agent = \"random\", episodes = 2, seed = 1 }",
+                    "",
+                ),
+            ),
+            vec![],
+            "is missing; make it with `fbm collect",
+        ),
+        (
+            write("badtask.toml", base.replace("cheetah_run", "walker_run")),
+            vec![],
+            "not a cheetah task",
+        ),
+        (
+            write("badocc.toml", base.replace("noisy:0.1", "foggy")),
+            vec![],
+            "unknown occlusion 'foggy'",
+        ),
+        (
+            write("ok.toml", base.clone()),
+            vec!["--set", "agent.nonsense=1"],
+            "unknown field `nonsense`",
+        ),
+    ];
+    for (cfg, extra, want) in cases {
+        let mut args = vec![
+            "train",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            run.to_str().unwrap(),
+        ];
+        args.extend(extra);
+        let o = fbm(&args);
+        assert_eq!(o.status.code(), Some(1), "{}", cfg.display());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains(want) && err.contains(cfg.file_name().unwrap().to_str().unwrap()),
+            "{err}"
+        );
+        assert!(!run.exists(), "no run directory after a bad config");
+    }
+    // a dataset of another domain
+    let other = dir.join("walker.parquet");
+    ok(&fbm(&[
+        "collect",
+        "--domain",
+        "walker",
+        "--episodes",
+        "1",
+        "--out",
+        other.to_str().unwrap(),
+    ]));
+    let cfg = write(
+        "otherdomain.toml",
+        base.replace(
+            &dir.join("data.parquet").display().to_string(),
+            &other.display().to_string(),
+        ),
+    );
+    let o = fbm(&[
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&o.stderr)
+            .contains("a walker dataset, but the config trains on cheetah")
+    );
+    assert!(!run.exists());
+    // missing checkpoint, and checkpoints of another Burn version or agent
+    let o = fbm(&[
+        "eval",
+        "--checkpoint",
+        dir.join("nothing").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no checkpoint here"));
+    let cfg = write("good.toml", tiny_config(&dir, 5, 0));
+    ok(&fbm(&[
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+    ]));
+    let state = run.join("checkpoints/latest/state.json");
+    let text = std::fs::read_to_string(&state).unwrap();
+    std::fs::write(&state, text.replace("\"0.21.0\"", "\"0.19.1\"")).unwrap();
+    let o = fbm(&["eval", "--checkpoint", run.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("written by Burn 0.19.1"));
+    std::fs::write(&state, text.replace("\"fb\"", "\"hilp\"")).unwrap();
+    let o = fbm(&["eval", "--checkpoint", run.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("a checkpoint of agent 'hilp'"));
+    // an existing run directory is not overwritten
+    let o = fbm(&[
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("already exists"));
+}
