@@ -304,3 +304,36 @@ pub fn report(reps: usize) -> Result<ReportBench, crate::report::ReportError> {
         one_ci_ms: t.elapsed().as_secs_f64() * 1e3,
     })
 }
+
+/// The FB update step, timed on the backend `B` at one size (walker dimensions).
+pub struct FbStepBench {
+    pub archi: crate::agents::nets::Archi,
+    pub batch: usize,
+    pub steps: usize,
+}
+
+impl crate::backend::BackendTask for FbStepBench {
+    type Output = f64;
+    /// Milliseconds per update (after two warm-up updates).
+    fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> f64 {
+        use crate::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise};
+        let n = self.batch;
+        let cfg = FbConfig { archi: self.archi, batch_size: n, ..FbConfig::default() };
+        let (od, ad) = (24, 6);
+        let mut agent = FbAgent::<B>::new(cfg, od, ad, od, 0, &device);
+        let mut r = StdRng::seed_from_u64(0);
+        let mut v = |k: usize| (0..k).map(|_| r.random_range(-1.0f32..1.0)).collect::<Vec<_>>();
+        let batch = FbBatch { obs: v(n * od), action: v(n * ad), next_obs: v(n * od), goal: v(n * od), next_goal: v(n * od), discount: vec![1.0; n] };
+        let mut rng = StdRng::seed_from_u64(1);
+        for _ in 0..2 {
+            let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
+            agent.update(&batch, &noise);
+        }
+        let t = Instant::now();
+        for _ in 0..self.steps {
+            let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
+            std::hint::black_box(agent.update(&batch, &noise));
+        }
+        1e3 * t.elapsed().as_secs_f64() / self.steps as f64
+    }
+}

@@ -219,6 +219,19 @@ enum EnvCommand {
 
 #[derive(Subcommand, Debug)]
 enum BenchCommand {
+    /// The FB update step (ms/step) at the paper's sizes and at a small CPU size (widths 256, batch 256), per
+    /// backend; compare with benches/reference/fb_step.py (PyTorch) via scripts/bench_fb.sh.
+    Fb {
+        /// Backends to time (those compiled in; default: all compiled).
+        #[arg(long, value_delimiter = ',')]
+        backends: Vec<fbm::backend::BackendKind>,
+        /// Timed updates per size.
+        #[arg(long, default_value_t = 10)]
+        steps: usize,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// Report statistics on 6 methods × 12 tasks × 5 seeds (synthetic scores): the full summary with CIs.
     Report {
         /// Bootstrap replicates.
@@ -796,6 +809,32 @@ fn env_command(c: EnvCommand) -> Result<()> {
 
 fn bench_command(c: BenchCommand) -> Result<()> {
     match c {
+        BenchCommand::Fb { backends, steps, json } => {
+            use fbm::agents::nets::Archi;
+            use fbm::backend::BackendKind;
+            let backends: Vec<BackendKind> = if backends.is_empty() {
+                [BackendKind::Ndarray, BackendKind::Flex, BackendKind::Wgpu].into_iter().filter(|b| b.compiled()).collect()
+            } else {
+                backends
+            };
+            let sizes = [
+                ("paper", Archi::default(), 512usize),
+                ("small", Archi { z_dim: 50, preprocessor_dim: 256, forward_hidden: 256, backward_hidden: 256, actor_hidden: 256 }, 256usize),
+            ];
+            let mut rows = Vec::new();
+            for b in backends {
+                for (name, archi, batch) in sizes {
+                    let ms = fbm::backend::dispatch(b, fbm::bench::FbStepBench { archi, batch, steps })?;
+                    if !json {
+                        println!("{:<8} {:<6} batch {:>4}: {:>8.1} ms/step", b, name, batch, ms);
+                    }
+                    rows.push(serde_json::json!({"backend": b.name(), "size": name, "batch": batch, "ms_per_step": ms}));
+                }
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            }
+        }
         BenchCommand::Report {
             reps,
             write_scores,

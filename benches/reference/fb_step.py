@@ -1,0 +1,123 @@
+#!/usr/bin/env python3
+"""The FB update step of algorithms §2 in PyTorch, timed on the CPU: the reference for `fbm bench fb`.
+
+Same architecture (preprocessors, two F heads, B normalised to √d, actor), same losses (measure loss with the
+min of the target heads, orthonormality, DDPG actor with the straight-through clamp), element-wise gradient
+clamp ±1, Adam (eps 1e-8), Polyak 0.01. Prints JSON: ms per step at the paper's size and at a small CPU size.
+
+Usage: benches/reference/fb_step.py [--steps 10] [--threads 2]   (needs `pip install torch`)
+"""
+import argparse
+import copy
+import json
+import math
+import time
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+
+def preprocessor(i, p):
+    return nn.Sequential(nn.Linear(i, p), nn.LayerNorm(p), nn.Tanh(), nn.Linear(p, p), nn.ReLU())
+
+
+class Forward(nn.Module):
+    def __init__(self, od, ad, d, p, h):
+        super().__init__()
+        self.sa, self.sz = preprocessor(od + ad, p), preprocessor(od + d, p)
+        self.h1 = nn.Sequential(nn.Linear(2 * p, h), nn.ReLU(), nn.Linear(h, d))
+        self.h2 = nn.Sequential(nn.Linear(2 * p, h), nn.ReLU(), nn.Linear(h, d))
+
+    def forward(self, o, a, z):
+        h = torch.cat([self.sa(torch.cat([o, a], 1)), self.sz(torch.cat([o, z], 1))], 1)
+        return self.h1(h), self.h2(h)
+
+
+class Backward(nn.Module):
+    def __init__(self, gd, d, h):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(gd, h), nn.LayerNorm(h), nn.Tanh(), nn.Linear(h, h), nn.ReLU(), nn.Linear(h, d))
+        self.d = d
+
+    def forward(self, g):
+        return math.sqrt(self.d) * F.normalize(self.net(g), dim=1)
+
+
+class Actor(nn.Module):
+    def __init__(self, od, ad, d, p, h):
+        super().__init__()
+        self.s, self.sz = preprocessor(od, p), preprocessor(od + d, p)
+        self.head = nn.Sequential(nn.Linear(2 * p, h), nn.ReLU(), nn.Linear(h, ad))
+
+    def forward(self, o, z, noise):
+        mu = torch.tanh(self.head(torch.cat([self.s(o), self.sz(torch.cat([o, z], 1))], 1)))
+        x = mu + noise.clamp(-0.3, 0.3)
+        return x + (x.clamp(-1 + 1e-6, 1 - 1e-6) - x).detach()
+
+
+def bench(od, ad, d, p, fh, bh, ah, n, steps):
+    f, b, actor = Forward(od, ad, d, p, fh), Backward(od, d, bh), Actor(od, ad, d, p, ah)
+    f_t, b_t = copy.deepcopy(f), copy.deepcopy(b)
+    opt_fb = torch.optim.Adam(list(f.parameters()) + list(b.parameters()), lr=1e-4, eps=1e-8)
+    opt_a = torch.optim.Adam(actor.parameters(), lr=1e-4, eps=1e-8)
+    off = 1 - torch.eye(n)
+    obs, act, nobs, goal, ngoal = torch.randn(n, od), torch.rand(n, ad) * 2 - 1, torch.randn(n, od), torch.randn(n, od), torch.randn(n, od)
+
+    def step():
+        z = math.sqrt(d) * F.normalize(torch.randn(n, d), dim=1)
+        with torch.no_grad():
+            mix = torch.rand(n) < 0.5
+            z[mix] = b(goal[torch.randperm(n)])[mix]
+            a_next = actor(nobs, z, 0.2 * torch.randn(n, ad))
+            tf1, tf2 = f_t(nobs, a_next, z)
+            tb = b_t(ngoal)
+            target = 0.98 * torch.min(tf1 @ tb.T, tf2 @ tb.T)
+        f1, f2 = f(obs, act, z)
+        bn = b(ngoal)
+        loss = 0
+        for fk in (f1, f2):
+            m = fk @ bn.T
+            loss = loss + 0.5 * ((m - target).pow(2) * off).sum() / (n * (n - 1)) - m.diag().mean()
+        c = bn @ bn.T
+        loss = loss + (c.pow(2) * off).sum() / (n * (n - 1)) - 2 * c.diag().mean()
+        opt_fb.zero_grad(set_to_none=True)
+        loss.backward()
+        for prm in list(f.parameters()) + list(b.parameters()):
+            prm.grad.clamp_(-1, 1)
+        opt_fb.step()
+        a = actor(nobs, z, 0.2 * torch.randn(n, ad))
+        q1, q2 = f(nobs, a, z)
+        actor_loss = -torch.min((q1 * z).sum(1), (q2 * z).sum(1)).mean()
+        opt_a.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        for prm in actor.parameters():
+            prm.grad.clamp_(-1, 1)
+        opt_a.step()
+        with torch.no_grad():
+            for tgt, src in ((f_t, f), (b_t, b)):
+                for pt, ps in zip(tgt.parameters(), src.parameters()):
+                    pt.mul_(0.99).add_(0.01 * ps)
+
+    for _ in range(2):
+        step()
+    t = time.perf_counter()
+    for _ in range(steps):
+        step()
+    return 1e3 * (time.perf_counter() - t) / steps
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    paper = bench(24, 6, 50, 512, 1024, 512, 1024, 512, args.steps)
+    small = bench(24, 6, 50, 256, 256, 256, 256, 256, args.steps)
+    print(json.dumps({"torch": torch.__version__, "threads": args.threads, "paper_ms": paper, "small_ms": small}))
+
+
+if __name__ == "__main__":
+    main()
