@@ -809,24 +809,51 @@ fn env_command(c: EnvCommand) -> Result<()> {
 
 fn bench_command(c: BenchCommand) -> Result<()> {
     match c {
-        BenchCommand::Fb { backends, steps, json } => {
+        BenchCommand::Fb {
+            backends,
+            steps,
+            json,
+        } => {
             use fbm::agents::nets::Archi;
             use fbm::backend::BackendKind;
             let backends: Vec<BackendKind> = if backends.is_empty() {
-                [BackendKind::Ndarray, BackendKind::Flex, BackendKind::Wgpu].into_iter().filter(|b| b.compiled()).collect()
+                [BackendKind::Ndarray, BackendKind::Flex, BackendKind::Wgpu]
+                    .into_iter()
+                    .filter(|b| b.compiled())
+                    .collect()
             } else {
                 backends
             };
             let sizes = [
                 ("paper", Archi::default(), 512usize),
-                ("small", Archi { z_dim: 50, preprocessor_dim: 256, forward_hidden: 256, backward_hidden: 256, actor_hidden: 256 }, 256usize),
+                (
+                    "small",
+                    Archi {
+                        z_dim: 50,
+                        preprocessor_dim: 256,
+                        forward_hidden: 256,
+                        backward_hidden: 256,
+                        actor_hidden: 256,
+                    },
+                    256usize,
+                ),
             ];
             let mut rows = Vec::new();
             for b in backends {
                 for (name, archi, batch) in sizes {
-                    let ms = fbm::backend::dispatch(b, fbm::bench::FbStepBench { archi, batch, steps })?;
+                    let ms = fbm::backend::dispatch(
+                        b,
+                        fbm::bench::FbStepBench {
+                            archi,
+                            batch,
+                            steps,
+                        },
+                    )?;
                     if !json {
-                        println!("{:<8} {:<6} batch {:>4}: {:>8.1} ms/step", b, name, batch, ms);
+                        println!(
+                            "{:<8} {:<6} batch {:>4}: {:>8.1} ms/step",
+                            b, name, batch, ms
+                        );
                     }
                     rows.push(serde_json::json!({"backend": b.name(), "size": name, "batch": batch, "ms_per_step": ms}));
                 }

@@ -1,0 +1,75 @@
+//! The wgpu backend runs the FB update and agrees with ndarray on the same batch. On a machine without a GPU
+//! it runs on Mesa's software Vulkan driver (lavapipe / llvmpipe), which `.ci/run` installs.
+#![cfg(feature = "wgpu")]
+
+use burn::backend::{Autodiff, NdArray, Wgpu};
+use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise};
+use fbm::agents::nets::Archi;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+#[test]
+fn fb_update_on_wgpu_matches_ndarray() {
+    let n = 16;
+    let cfg = FbConfig {
+        archi: Archi {
+            z_dim: 8,
+            preprocessor_dim: 32,
+            forward_hidden: 32,
+            backward_hidden: 32,
+            actor_hidden: 32,
+        },
+        batch_size: n,
+        ..FbConfig::default()
+    };
+    let mut rng = StdRng::seed_from_u64(0);
+    let mut v = |k: usize| {
+        (0..k)
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect::<Vec<_>>()
+    };
+    let batch = FbBatch {
+        obs: v(n * 17),
+        action: v(n * 6),
+        next_obs: v(n * 17),
+        goal: v(n * 17),
+        next_goal: v(n * 17),
+        discount: vec![1.0; n],
+    };
+    let noise = FbNoise::draw(n, 8, 6, &cfg, &mut StdRng::seed_from_u64(1));
+
+    // same initial weights on both backends: build on ndarray, copy the record over
+    let cpu_dev = Default::default();
+    let mut cpu = FbAgent::<Autodiff<NdArray>>::new(cfg, 17, 6, 17, 0, &cpu_dev);
+    let gpu_dev = Default::default();
+    let record = burn::module::Module::into_record(cpu.model.clone());
+    let tmp = std::env::temp_dir().join(format!("fbm-wgpu-{}", std::process::id()));
+    let rec = burn::record::NamedMpkFileRecorder::<burn::record::FullPrecisionSettings>::new();
+    burn::record::Recorder::<Autodiff<NdArray>>::record(&rec, record, tmp.clone()).unwrap();
+    let loaded =
+        burn::record::Recorder::<Autodiff<Wgpu>>::load(&rec, tmp.clone(), &gpu_dev).unwrap();
+    let model = burn::module::Module::load_record(
+        fbm::agents::fb::FbModel::<Autodiff<Wgpu>>::new(17, 6, 17, &cfg.archi, &gpu_dev),
+        loaded,
+    );
+    let valid = burn::module::AutodiffModule::valid(&model.nets);
+    let mut gpu =
+        FbAgent::<Autodiff<Wgpu>>::assemble(cfg, model, valid.f, valid.b, 17, 6, 17, &gpu_dev);
+    let valid = burn::module::AutodiffModule::valid(&cpu.model.nets);
+    cpu.f_target = valid.f;
+    cpu.b_target = valid.b;
+
+    let a = cpu.update(&batch, &noise);
+    let b = gpu.update(&batch, &noise);
+    eprintln!("ndarray {a:?}\nwgpu    {b:?}");
+    let close = |x: f32, y: f32| (x - y).abs() <= 1e-3 * x.abs().max(1.0);
+    assert!(
+        close(a.fb_loss, b.fb_loss)
+            && close(a.ortho_loss, b.ortho_loss)
+            && close(a.actor_loss, b.actor_loss),
+        "{a:?} vs {b:?}"
+    );
+    let b2 = gpu.update(&batch, &noise);
+    assert!(b2.fb_loss.is_finite() && b2.actor_loss.is_finite());
+    let _ = std::fs::remove_file(tmp.with_extension("mpk"));
+}
