@@ -1,6 +1,15 @@
 #!/usr/bin/env bash
-# The test command of README.md (and of .ci/run): set up MuJoCo when missing, then run every test.
+# The test command of README.md (and of .ci/run): set up MuJoCo when missing, run every test in release mode,
+# then the wgpu smoke test on whatever Vulkan driver the machine has (Mesa's lavapipe on a CPU-only machine;
+# .ci/run installs it). Extra arguments go to the first `cargo test` and skip the wgpu step.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 scripts/setup.sh
 cargo test --release --locked "$@"
+if [ $# -eq 0 ]; then
+  if compgen -G "/usr/share/vulkan/icd.d/*.json" > /dev/null; then
+    cargo test --release --locked --features wgpu --test wgpu_smoke
+  else
+    echo "test.sh: no Vulkan driver found, skipping the wgpu smoke test (apt-get install mesa-vulkan-drivers libvulkan1)" >&2
+  fi
+fi

@@ -131,16 +131,7 @@ fn rss() -> Option<(usize, usize)> {
 /// A walker-sized dataset of random values (the layout and sizes of real data).
 pub fn synthetic_walker(episodes: usize, seed: u64) -> Dataset {
     let d = Domain::Walker;
-    let meta = DatasetMeta {
-        domain: d,
-        obs_dim: d.obs_dim(),
-        act_dim: d.act_dim(),
-        physics_dim: d.state_dim(),
-        collector: "synthetic".into(),
-        seed: Some(seed),
-        dynamics: Dynamics::default(),
-        mujoco_version: "none".into(),
-    };
+    let meta = DatasetMeta::new(d, "synthetic", Some(seed), Dynamics::default(), "none");
     let mut ds = Dataset::new(meta);
     let mut r = StdRng::seed_from_u64(seed);
     let rows = EPISODE_STEPS + 1;

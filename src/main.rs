@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use fbm::env::{Domain, Dynamics, Occlusion, Task, mujoco_version};
+use fbm::report::stats::{iqm, mean};
 
 /// Zero-shot RL under partial observability: behaviour foundation models on the ExORL DeepMind-Control tasks.
 #[derive(Parser, Debug)]
@@ -286,18 +287,6 @@ fn progress(len: u64, what: &str) -> ProgressBar {
     );
     bar.set_message(what.to_string());
     bar
-}
-
-fn mean(v: &[f64]) -> f64 {
-    v.iter().sum::<f64>() / v.len().max(1) as f64
-}
-
-/// Interquartile mean (scipy `trim_mean(·, 0.25)`).
-fn iqm(v: &[f64]) -> f64 {
-    let mut s = v.to_vec();
-    s.sort_by(f64::total_cmp);
-    let cut = s.len() / 4;
-    mean(&s[cut..s.len() - cut])
 }
 
 fn rollout(a: RolloutArgs) -> Result<()> {

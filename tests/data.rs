@@ -18,16 +18,7 @@ fn tmpdir(name: &str) -> PathBuf {
 }
 
 fn meta(domain: Domain) -> DatasetMeta {
-    DatasetMeta {
-        domain,
-        obs_dim: domain.obs_dim(),
-        act_dim: domain.act_dim(),
-        physics_dim: domain.state_dim(),
-        collector: "synthetic".into(),
-        seed: Some(1),
-        dynamics: Dynamics::default(),
-        mujoco_version: "none".into(),
-    }
+    DatasetMeta::new(domain, "synthetic", Some(1), Dynamics::default(), "none")
 }
 
 /// Random episodes of the given lengths (in transitions); every value distinct so misplaced copies show.

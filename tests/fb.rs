@@ -311,3 +311,48 @@ fn tabular_chain_successor_measure() {
         assert!((*a as f64 - b / nm * (n_states as f64).sqrt()).abs() < 1e-4);
     }
 }
+
+/// Targets start as exact copies of the online networks, and a saved model loads back to the same weights
+/// (Burn initialises parameters lazily; an unmaterialised clone would draw other values).
+#[test]
+fn targets_start_as_copies_and_records_round_trip() {
+    let (n, od, ad) = (5, 4, 2);
+    let cfg = small_cfg(n);
+    let dev = Default::default();
+    let agent = FbAgent::<B>::new(cfg, od, ad, od, 9, &dev);
+    let mut rng = StdRng::seed_from_u64(2);
+    let batch = random_batch(n, od, ad, &mut rng);
+    let z: Vec<f32> = (0..n * 4).map(|i| (i as f32 * 0.3).sin()).collect();
+    let m = agent.model.valid();
+    let (f_on, _) = m.nets.f.forward(
+        t2(&batch.obs, n, od),
+        t2(&batch.action, n, ad),
+        t2(&z, n, 4),
+    );
+    let (f_tg, _) = agent.f_target.forward(
+        t2(&batch.obs, n, od),
+        t2(&batch.action, n, ad),
+        t2(&z, n, 4),
+    );
+    assert_eq!(rows(f_on), rows(f_tg));
+    assert_eq!(
+        rows(m.nets.b.forward(t2(&batch.goal, n, od))),
+        rows(agent.b_target.forward(t2(&batch.goal, n, od)))
+    );
+    let path = std::env::temp_dir().join(format!("fbm-fb-record-{}", std::process::id()));
+    let rec = burn::record::NamedMpkFileRecorder::<burn::record::FullPrecisionSettings>::new();
+    burn::module::Module::save_file(agent.model.clone(), path.clone(), &rec).unwrap();
+    let back = burn::module::Module::load_file(
+        fbm::agents::fb::FbModel::<B>::new(od, ad, od, &cfg.archi, &dev),
+        path.clone(),
+        &rec,
+        &dev,
+    )
+    .unwrap();
+    let obs = &batch.obs;
+    assert_eq!(
+        agent.model.valid().act(obs, od, &z, &dev),
+        back.valid().act(obs, od, &z, &dev)
+    );
+    let _ = std::fs::remove_file(path.with_extension("mpk"));
+}

@@ -1,4 +1,4 @@
-//! The wgpu backend runs the FB update and agrees with ndarray on the same batch. On a machine without a GPU
+//! The wgpu backend runs the FB update and agrees with ndarray on the same batch and weights. On a machine without a GPU
 //! it runs on Mesa's software Vulkan driver (lavapipe / llvmpipe), which `.ci/run` installs.
 #![cfg(feature = "wgpu")]
 
@@ -63,12 +63,14 @@ fn fb_update_on_wgpu_matches_ndarray() {
     let b = gpu.update(&batch, &noise);
     eprintln!("ndarray {a:?}\nwgpu    {b:?}");
     let close = |x: f32, y: f32| (x - y).abs() <= 1e-3 * x.abs().max(1.0);
-    assert!(
-        close(a.fb_loss, b.fb_loss)
-            && close(a.ortho_loss, b.ortho_loss)
-            && close(a.actor_loss, b.actor_loss),
-        "{a:?} vs {b:?}"
-    );
+    for (name, x, y) in [
+        ("fb_loss", a.fb_loss, b.fb_loss),
+        ("fb_offdiag", a.fb_offdiag, b.fb_offdiag),
+        ("ortho_loss", a.ortho_loss, b.ortho_loss),
+        ("actor_loss", a.actor_loss, b.actor_loss),
+    ] {
+        assert!(close(x, y), "{name}: ndarray {x} vs wgpu {y}");
+    }
     let b2 = gpu.update(&batch, &noise);
     assert!(b2.fb_loss.is_finite() && b2.actor_loss.is_finite());
     let _ = std::fs::remove_file(tmp.with_extension("mpk"));

@@ -102,6 +102,20 @@ pub fn sample_z_prior(n: usize, d: usize, rng: &mut StdRng) -> Vec<f32> {
     z
 }
 
+/// Initialises every lazily-initialised parameter now. Burn initialises a parameter at its first use, and a
+/// clone of a not-yet-initialised module initialises *independently* (other random values), so targets
+/// copied with `valid()`, checkpoints and records of a fresh model would otherwise not hold its weights.
+struct Materialize;
+impl<B: Backend> ModuleVisitor<B> for Materialize {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        let _ = param.val();
+    }
+}
+
+pub fn materialize<B: Backend, M: Module<B>>(module: &M) {
+    module.visit(&mut Materialize);
+}
+
 impl<B: Backend> FbModel<B> {
     pub fn new(
         obs_dim: usize,
@@ -110,14 +124,16 @@ impl<B: Backend> FbModel<B> {
         archi: &Archi,
         device: &B::Device,
     ) -> Self {
-        FbModel {
+        let model = FbModel {
             nets: FbNets {
                 f: ForwardMap::new(obs_dim, act_dim, archi, device),
                 b: BackwardMap::new(goal_dim, archi, device),
             },
             actor: Actor::new(obs_dim, act_dim, archi, device),
             z_dim: archi.z_dim,
-        }
+        };
+        materialize(&model);
+        model
     }
 
     /// `normalize_sqrt_d` of z rows. `[n·d] -> [n·d]`.

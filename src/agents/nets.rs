@@ -158,9 +158,9 @@ impl<B: Backend> BackwardMap<B> {
 /// π(s, z) → μ = tanh(head(concat[pre_s(o), pre_sz(o, z)])).
 #[derive(Module, Debug)]
 pub struct Actor<B: Backend> {
-    s: Mlp<B>,
-    sz: Mlp<B>,
-    head: Mlp<B>,
+    pub s: Mlp<B>,
+    pub sz: Mlp<B>,
+    pub head: Mlp<B>,
 }
 
 impl<B: Backend> Actor<B> {

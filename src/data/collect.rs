@@ -97,16 +97,13 @@ pub fn collect(
             r
         })
         .collect::<Result<_, _>>()?;
-    let meta = DatasetMeta {
+    let meta = DatasetMeta::new(
         domain,
-        obs_dim: domain.obs_dim(),
-        act_dim: domain.act_dim(),
-        physics_dim: domain.state_dim(),
-        collector: collector.name().into(),
-        seed: Some(seed),
+        collector.name(),
+        Some(seed),
         dynamics,
-        mujoco_version: mujoco_version(),
-    };
+        mujoco_version(),
+    );
     let mut ds = Dataset::new(meta);
     for e in &eps {
         ds.push_episode(&e.obs, &e.actions, &e.physics);

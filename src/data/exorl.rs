@@ -184,16 +184,13 @@ pub fn import(
             e
         })
         .collect::<Result<_, _>>()?;
-    let meta = DatasetMeta {
+    let meta = DatasetMeta::new(
         domain,
-        obs_dim: domain.obs_dim(),
-        act_dim: domain.act_dim(),
-        physics_dim: domain.state_dim(),
-        collector: format!("exorl:{}", src.display()),
-        seed: None,
-        dynamics: Dynamics::default(),
-        mujoco_version: "unknown (ExORL)".into(),
-    };
+        format!("exorl:{}", src.display()),
+        None,
+        Dynamics::default(),
+        "unknown (ExORL)",
+    );
     let mut ds = Dataset::new(meta);
     let rows: usize = episodes
         .iter()

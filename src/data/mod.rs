@@ -63,6 +63,28 @@ pub struct DatasetMeta {
     pub mujoco_version: String,
 }
 
+impl DatasetMeta {
+    /// The metadata of a `domain` dataset, with the domain's dimensions.
+    pub fn new(
+        domain: Domain,
+        collector: impl Into<String>,
+        seed: Option<u64>,
+        dynamics: Dynamics,
+        mujoco_version: impl Into<String>,
+    ) -> Self {
+        DatasetMeta {
+            domain,
+            obs_dim: domain.obs_dim(),
+            act_dim: domain.act_dim(),
+            physics_dim: domain.state_dim(),
+            collector: collector.into(),
+            seed,
+            dynamics,
+            mujoco_version: mujoco_version.into(),
+        }
+    }
+}
+
 /// A dataset in memory: contiguous row-major arrays, one row per stored timestep.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Dataset {
