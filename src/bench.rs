@@ -316,20 +316,7 @@ impl crate::backend::BackendTask for FbStepBench {
         };
         let (od, ad) = (24, 6);
         let mut agent = FbAgent::<B>::new(cfg, od, ad, od, 0, &device);
-        let mut r = StdRng::seed_from_u64(0);
-        let mut v = |k: usize| {
-            (0..k)
-                .map(|_| r.random_range(-1.0f32..1.0))
-                .collect::<Vec<_>>()
-        };
-        let batch = FbBatch {
-            obs: v(n * od),
-            action: v(n * ad),
-            next_obs: v(n * od),
-            goal: v(n * od),
-            next_goal: v(n * od),
-            discount: vec![1.0; n],
-        };
+        let batch = FbBatch::random(n, od, ad, od, &mut StdRng::seed_from_u64(0));
         let mut rng = StdRng::seed_from_u64(1);
         for _ in 0..2 {
             let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);

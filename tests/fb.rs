@@ -41,22 +41,6 @@ fn small_cfg(n: usize) -> FbConfig {
     }
 }
 
-fn random_batch(n: usize, od: usize, ad: usize, rng: &mut StdRng) -> FbBatch {
-    let mut v = |k: usize| {
-        (0..k)
-            .map(|_| rng.random_range(-1.0f32..1.0))
-            .collect::<Vec<_>>()
-    };
-    FbBatch {
-        obs: v(n * od),
-        action: v(n * ad),
-        next_obs: v(n * od),
-        goal: v(n * od),
-        next_goal: v(n * od),
-        discount: vec![1.0; n],
-    }
-}
-
 #[test]
 fn losses_equal_a_direct_computation() {
     let (n, od, ad) = (7, 5, 3);
@@ -71,7 +55,7 @@ fn losses_equal_a_direct_computation() {
     agent.f_target = polyak(agent.f_target.clone(), &perturbed.f, 0.5);
     agent.b_target = polyak(agent.b_target.clone(), &perturbed.b, 0.5);
     let mut rng = StdRng::seed_from_u64(1);
-    let mut batch = random_batch(n, od, ad, &mut rng);
+    let mut batch = FbBatch::random(n, od, ad, od, &mut rng);
     batch.discount[2] = 0.0; // a terminal row: γ_i = 0
     let noise = FbNoise::draw(n, 4, ad, &cfg, &mut rng);
     assert!(noise.mix.iter().any(|&m| m) && noise.mix.iter().any(|&m| !m));
@@ -321,7 +305,7 @@ fn targets_start_as_copies_and_records_round_trip() {
     let dev = Default::default();
     let agent = FbAgent::<B>::new(cfg, od, ad, od, 9, &dev);
     let mut rng = StdRng::seed_from_u64(2);
-    let batch = random_batch(n, od, ad, &mut rng);
+    let batch = FbBatch::random(n, od, ad, od, &mut rng);
     let z: Vec<f32> = (0..n * 4).map(|i| (i as f32 * 0.3).sin()).collect();
     let m = agent.model.valid();
     let (f_on, _) = m.nets.f.forward(

@@ -22,7 +22,7 @@ fn memory_stays_flat_over_5000_updates() {
     use burn::backend::Autodiff;
     use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise};
     use fbm::agents::nets::Archi;
-    use rand::{Rng, SeedableRng};
+    use rand::SeedableRng;
     let n = 32;
     let cfg = FbConfig {
         archi: Archi {
@@ -38,19 +38,7 @@ fn memory_stays_flat_over_5000_updates() {
     let dev = Default::default();
     let mut agent = FbAgent::<Autodiff<NdArray>>::new(cfg, 17, 6, 17, 0, &dev);
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-    let v = |k: usize, rng: &mut rand::rngs::StdRng| {
-        (0..k)
-            .map(|_| rng.random_range(-1.0f32..1.0))
-            .collect::<Vec<_>>()
-    };
-    let batch = FbBatch {
-        obs: v(n * 17, &mut rng),
-        action: v(n * 6, &mut rng),
-        next_obs: v(n * 17, &mut rng),
-        goal: v(n * 17, &mut rng),
-        next_goal: v(n * 17, &mut rng),
-        discount: vec![1.0; n],
-    };
+    let batch = FbBatch::random(n, 17, 6, 17, &mut rng);
     let mut after_warmup = 0;
     for i in 0..5000 {
         let noise = FbNoise::draw(n, 8, 6, &cfg, &mut rng);

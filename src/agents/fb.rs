@@ -252,6 +252,32 @@ pub struct FbBatch {
     pub discount: Vec<f32>,
 }
 
+impl FbBatch {
+    /// A synthetic batch of uniform values in [-1, 1) (benchmarks and tests), drawn in the order obs, action,
+    /// next_obs, goal, next_goal; discounts 1.
+    pub fn random(
+        n: usize,
+        obs_dim: usize,
+        act_dim: usize,
+        goal_dim: usize,
+        rng: &mut StdRng,
+    ) -> Self {
+        let mut v = |k: usize| {
+            (0..k)
+                .map(|_| rng.random_range(-1.0f32..1.0))
+                .collect::<Vec<_>>()
+        };
+        FbBatch {
+            obs: v(n * obs_dim),
+            action: v(n * act_dim),
+            next_obs: v(n * obs_dim),
+            goal: v(n * goal_dim),
+            next_goal: v(n * goal_dim),
+            discount: vec![1.0; n],
+        }
+    }
+}
+
 /// The scalars one update reports.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct FbMetrics {

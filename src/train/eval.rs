@@ -8,7 +8,7 @@ use rand::rngs::StdRng;
 use rayon::prelude::*;
 
 use crate::agents::fb::FbModel;
-use crate::data::sampler::{gather_transitions, plan_transitions, relabel_rows};
+use crate::data::sampler::{plan_transitions, relabel_rows};
 use crate::data::views::Views;
 use crate::data::{DataError, Dataset};
 use crate::env::{Dynamics, EPISODE_STEPS, Env, EnvError, Environment, Occluded, Occlusion, Task};
@@ -45,10 +45,18 @@ pub fn infer_task_z<B: Backend>(
     let ds = spec.dataset;
     let mut rng = StdRng::seed_from_u64(spec.seed ^ 0x5EED_0000 ^ task.index as u64);
     let plan = plan_transitions(ds, spec.labels, 0, &mut rng);
-    let mut batch = Default::default();
-    gather_transitions(ds, spec.views, &plan, &mut batch);
-    let rewards = relabel_rows(ds, task, spec.dynamics, &batch.next_rows)?;
-    Ok(model.infer_z(&batch.next_goal, ds.meta.obs_dim, &rewards, device))
+    // the labelled states s' = o_j: their B-view observations (B sees them) and their relabelled rewards
+    let rows: Vec<usize> = plan
+        .iter()
+        .map(|p| ds.episode_starts[p.episode] + p.j)
+        .collect();
+    let (od, b) = (ds.meta.obs_dim, spec.views.b.obs(ds));
+    let goals: Vec<f32> = rows
+        .iter()
+        .flat_map(|&r| b[r * od..(r + 1) * od].iter().copied())
+        .collect();
+    let rewards = relabel_rows(ds, task, spec.dynamics, &rows)?;
+    Ok(model.infer_z(&goals, od, &rewards, device))
 }
 
 /// Runs `episodes` rollouts of every task with μ(o_t, z_task); returns every episode's return.
