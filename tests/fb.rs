@@ -5,7 +5,7 @@ use burn::backend::{Autodiff, NdArray};
 use burn::module::AutodiffModule;
 use burn::prelude::*;
 use burn::tensor::TensorData;
-use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise, polyak};
+use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbNoise, concat_rows, polyak};
 use fbm::agents::nets::Archi;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -41,6 +41,11 @@ fn small_cfg(n: usize) -> FbConfig {
     }
 }
 
+/// F's (s, a) input `[o, a]`.
+fn sa(obs: &[f32], act: &[f32], od: usize, ad: usize) -> Tensor<I, 2> {
+    t2(&concat_rows(obs, od, act, ad), obs.len() / od, od + ad)
+}
+
 #[test]
 fn losses_equal_a_direct_computation() {
     let (n, od, ad) = (7, 5, 3);
@@ -59,7 +64,8 @@ fn losses_equal_a_direct_computation() {
     batch.discount[2] = 0.0; // a terminal row: γ_i = 0
     let noise = FbNoise::draw(n, 4, ad, &cfg, &mut rng);
     assert!(noise.mix.iter().any(|&m| m) && noise.mix.iter().any(|&m| !m));
-    let (total, metrics, z_used) = agent.fb_loss(&batch, &noise);
+    let inputs = FbInputs::flat(&batch, od, ad);
+    let (total, metrics, z_used) = agent.fb_loss(&inputs, &noise);
     let total = total.into_scalar().elem::<f32>() as f64;
 
     // ---- the same loss, written out
@@ -85,7 +91,11 @@ fn losses_equal_a_direct_computation() {
         }
     }
     // target action: tanh head + clamped noise, clamped to ±(1 - 1e-6)
-    let mu = rows(m.actor.mean(t2(&batch.next_obs, n, od), t2(&zf, n, 4)));
+    let mu = rows(m.actor.mean(
+        t2(&batch.next_obs, n, od),
+        t2(&batch.next_obs, n, od),
+        t2(&zf, n, 4),
+    ));
     let a_next: Vec<f32> = (0..n * ad)
         .map(|j| {
             (mu[j / ad][j % ad] + (noise.target_noise[j] as f64).clamp(-0.3, 0.3))
@@ -93,15 +103,15 @@ fn losses_equal_a_direct_computation() {
         })
         .collect();
     let (tf1, tf2) = agent.f_target.forward(
+        sa(&batch.next_obs, &a_next, od, ad),
         t2(&batch.next_obs, n, od),
-        t2(&a_next, n, ad),
         t2(&zf, n, 4),
     );
     let (tf1, tf2) = (rows(tf1), rows(tf2));
     let tb = rows(agent.b_target.forward(t2(&batch.next_goal, n, od)));
     let (f1, f2) = m.nets.f.forward(
+        sa(&batch.obs, &batch.action, od, ad),
         t2(&batch.obs, n, od),
-        t2(&batch.action, n, ad),
         t2(&zf, n, 4),
     );
     let bn = rows(m.nets.b.forward(t2(&batch.next_goal, n, od)));
@@ -154,7 +164,7 @@ fn losses_equal_a_direct_computation() {
 
     // ---- the actor loss: -mean min_k F_k(s', a, z)·z with a the smoothed action on s'
     let actor_loss = agent
-        .actor_loss(&batch, &noise, z_used)
+        .actor_loss(&inputs, &noise, z_used)
         .into_scalar()
         .elem::<f32>() as f64;
     let a: Vec<f32> = (0..n * ad)
@@ -166,7 +176,7 @@ fn losses_equal_a_direct_computation() {
     let (g1, g2) = m
         .nets
         .f
-        .forward(t2(&batch.next_obs, n, od), t2(&a, n, ad), t2(&zf, n, 4));
+        .forward(sa(&batch.next_obs, &a, od, ad), t2(&batch.next_obs, n, od), t2(&zf, n, 4));
     let (g1, g2) = (rows(g1), rows(g2));
     let direct = -(0..n)
         .map(|i| dot(&g1[i], &z[i]).min(dot(&g2[i], &z[i])))
@@ -184,13 +194,13 @@ fn losses_equal_a_direct_computation() {
     let online = agent.model.nets.valid();
     let expect = polyak(before, &online.f, 0.01);
     let (e1, _) = expect.forward(
+        sa(&batch.obs, &batch.action, od, ad),
         t2(&batch.obs, n, od),
-        t2(&batch.action, n, ad),
         t2(&zf, n, 4),
     );
     let (g1, _) = agent.f_target.forward(
+        sa(&batch.obs, &batch.action, od, ad),
         t2(&batch.obs, n, od),
-        t2(&batch.action, n, ad),
         t2(&zf, n, 4),
     );
     let (e1, g1) = (rows(e1), rows(g1));
@@ -309,13 +319,13 @@ fn targets_start_as_copies_and_records_round_trip() {
     let z: Vec<f32> = (0..n * 4).map(|i| (i as f32 * 0.3).sin()).collect();
     let m = agent.model.valid();
     let (f_on, _) = m.nets.f.forward(
+        sa(&batch.obs, &batch.action, od, ad),
         t2(&batch.obs, n, od),
-        t2(&batch.action, n, ad),
         t2(&z, n, 4),
     );
     let (f_tg, _) = agent.f_target.forward(
+        sa(&batch.obs, &batch.action, od, ad),
         t2(&batch.obs, n, od),
-        t2(&batch.action, n, ad),
         t2(&z, n, 4),
     );
     assert_eq!(rows(f_on), rows(f_tg));

@@ -131,9 +131,20 @@ fn smoke_config_trains_evaluates_and_reports() {
 /// Same weights after N + M steps whether or not the run was interrupted at N.
 #[test]
 fn resume_continues_exactly() {
-    let dir = tmpdir("resume");
+    resume_check("fb");
+}
+
+/// FB-stack too (windows, stacked inputs, sliding-window evaluation).
+#[test]
+fn fb_stack_resume_continues_exactly() {
+    resume_check("fb_stack");
+}
+
+fn resume_check(method: &str) {
+    let dir = tmpdir(&format!("resume-{method}"));
     let cfg = dir.join("c.toml");
-    std::fs::write(&cfg, tiny_config(&dir, 40, 20)).unwrap();
+    let text = tiny_config(&dir, 40, 20).replace("method = \"fb\"", &format!("method = \"{method}\""));
+    std::fs::write(&cfg, text).unwrap();
     let a = dir.join("a");
     ok(&fbm(&[
         "train",
@@ -185,9 +196,18 @@ fn resume_continues_exactly() {
     assert_eq!((sa.step, sb.step), (40, 40));
     let obs: Vec<f32> = (0..17 * 3).map(|i| (i as f32 * 0.37).sin()).collect();
     let z: Vec<f32> = (0..8 * 3).map(|i| (i as f32 * 0.11).cos()).collect();
-    assert_eq!(ma.act(&obs, 17, &z, &dev), mb.act(&obs, 17, &z, &dev));
-    let goals: Vec<f32> = (0..17 * 4).map(|i| (i as f32 * 0.05).cos()).collect();
-    assert_eq!(ma.backward(&goals, 17, &dev), mb.backward(&goals, 17, &dev));
+    // FB-stack: windows of 4 (obs 17 + act 6) pairs
+    let (pd, gd) = if method == "fb" { (17, 17) } else { (4 * 23, 4 * 23) };
+    let pi: Vec<f32> = (0..pd * 3).map(|i| (i as f32 * 0.21).sin()).collect();
+    assert_eq!(
+        ma.act_windows(&pi, pd, &obs, 17, &z, &dev),
+        mb.act_windows(&pi, pd, &obs, 17, &z, &dev)
+    );
+    let goals: Vec<f32> = (0..gd * 4).map(|i| (i as f32 * 0.05).cos()).collect();
+    assert_eq!(ma.backward(&goals, gd, &dev), mb.backward(&goals, gd, &dev));
+    // fbm eval runs the checkpoint (FB-stack: sliding windows)
+    let o = fbm(&["eval", "--checkpoint", a.to_str().unwrap(), "--episodes", "1", "--labels", "100", "--json"]);
+    ok(&o);
 }
 
 fn copy_dir(from: &Path, to: &Path) {

@@ -6,7 +6,7 @@ use burn::backend::{Autodiff, NdArray, Wgpu};
 use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise};
 use fbm::agents::nets::Archi;
 use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 
 #[test]
 fn fb_update_on_wgpu_matches_ndarray() {
@@ -22,20 +22,7 @@ fn fb_update_on_wgpu_matches_ndarray() {
         batch_size: n,
         ..FbConfig::default()
     };
-    let mut rng = StdRng::seed_from_u64(0);
-    let mut v = |k: usize| {
-        (0..k)
-            .map(|_| rng.random_range(-1.0f32..1.0))
-            .collect::<Vec<_>>()
-    };
-    let batch = FbBatch {
-        obs: v(n * 17),
-        action: v(n * 6),
-        next_obs: v(n * 17),
-        goal: v(n * 17),
-        next_goal: v(n * 17),
-        discount: vec![1.0; n],
-    };
+    let batch = FbBatch::random(n, 17, 6, 17, &mut StdRng::seed_from_u64(0));
     let noise = FbNoise::draw(n, 8, 6, &cfg, &mut StdRng::seed_from_u64(1));
 
     // same initial weights on both backends: build on ndarray, copy the record over

@@ -16,7 +16,8 @@ use rand::rngs::StdRng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use super::nets::{Actor, Archi, BackwardMap, ForwardMap, normalize_sqrt_d};
+use super::nets::{Actor, Archi, BackwardMap, ForwardMap, Inputs, StackConfig, normalize_sqrt_d};
+use crate::data::sampler::{WindowBatch, stack_pairs};
 
 /// FB hyper-parameters; the defaults are the paper's (algorithms §7).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -42,6 +43,8 @@ pub struct FbConfig {
     pub actor_noise_clip: f64,
     /// Minibatch size N.
     pub batch_size: usize,
+    /// FB-stack's windows (used when `run.method = "fb_stack"`).
+    pub stack: StackConfig,
 }
 
 impl Default for FbConfig {
@@ -58,6 +61,7 @@ impl Default for FbConfig {
             actor_noise_std: 0.2,
             actor_noise_clip: 0.3,
             batch_size: 512,
+            stack: StackConfig::default(),
         }
     }
 }
@@ -76,6 +80,9 @@ pub struct FbModel<B: Backend> {
     pub actor: Actor<B>,
     #[module(skip)]
     pub z_dim: usize,
+    /// Flat (FB) or stacked (FB-stack) inputs.
+    #[module(skip)]
+    pub inputs: Inputs,
 }
 
 fn tensor2<B: Backend>(v: &[f32], rows: usize, cols: usize, device: &B::Device) -> Tensor<B, 2> {
@@ -117,6 +124,7 @@ pub fn materialize<B: Backend, M: Module<B>>(module: &M) {
 }
 
 impl<B: Backend> FbModel<B> {
+    /// FB's model on flat inputs.
     pub fn new(
         obs_dim: usize,
         act_dim: usize,
@@ -124,13 +132,25 @@ impl<B: Backend> FbModel<B> {
         archi: &Archi,
         device: &B::Device,
     ) -> Self {
+        Self::with_inputs(obs_dim, act_dim, goal_dim, archi, Inputs::Flat, device)
+    }
+
+    pub fn with_inputs(
+        obs_dim: usize,
+        act_dim: usize,
+        goal_dim: usize,
+        archi: &Archi,
+        inputs: Inputs,
+        device: &B::Device,
+    ) -> Self {
         let model = FbModel {
             nets: FbNets {
-                f: ForwardMap::new(obs_dim, act_dim, archi, device),
-                b: BackwardMap::new(goal_dim, archi, device),
+                f: ForwardMap::new(obs_dim, act_dim, archi, inputs, device),
+                b: BackwardMap::new(goal_dim, act_dim, archi, inputs, device),
             },
-            actor: Actor::new(obs_dim, act_dim, archi, device),
+            actor: Actor::new(obs_dim, act_dim, archi, inputs, device),
             z_dim: archi.z_dim,
+            inputs,
         };
         materialize(&model);
         model
@@ -142,7 +162,7 @@ impl<B: Backend> FbModel<B> {
         to_vec(normalize_sqrt_d(tensor2::<B>(z, n, self.z_dim, device)))
     }
 
-    /// B of goals. `goals [n·g] -> [n·d]`.
+    /// B of goals (B's inputs: goal rows, or FB-stack's goal windows of width `goal_dim`). `goals [n·g] -> [n·d]`.
     pub fn backward(&self, goals: &[f32], goal_dim: usize, device: &B::Device) -> Vec<f32> {
         let n = goals.len() / goal_dim;
         to_vec(
@@ -176,16 +196,32 @@ impl<B: Backend> FbModel<B> {
         self.project_z(&mean, device)
     }
 
-    /// The deterministic action μ(o, z) for a batch. `obs [n·o]`, `z [n·d]` -> `[n·a]`.
+    /// The deterministic action μ(o, z) of FB (flat inputs) for a batch. `obs [n·o]`, `z [n·d]` -> `[n·a]`.
     pub fn act(&self, obs: &[f32], obs_dim: usize, z: &[f32], device: &B::Device) -> Vec<f32> {
+        assert_eq!(self.inputs, Inputs::Flat, "FB-stack acts on windows: use act_windows");
+        self.act_windows(obs, obs_dim, obs, obs_dim, z, device)
+    }
+
+    /// μ(π input, o_last, z) for a batch: `pi [n·pi_dim]` (FB-stack's staggered windows), `obs [n·o]` the
+    /// last observations, `z [n·d]` -> `[n·a]`.
+    pub fn act_windows(
+        &self,
+        pi: &[f32],
+        pi_dim: usize,
+        obs: &[f32],
+        obs_dim: usize,
+        z: &[f32],
+        device: &B::Device,
+    ) -> Vec<f32> {
         let n = obs.len() / obs_dim;
         to_vec(self.actor.mean(
+            tensor2::<B>(pi, n, pi_dim, device),
             tensor2::<B>(obs, n, obs_dim, device),
             tensor2::<B>(z, n, self.z_dim, device),
         ))
     }
 
-    /// `Q_k(s, a, z) = F_k(s, a, z) · z` for both heads. -> `([n], [n])`.
+    /// `Q_k(s, a, z) = F_k(s, a, z) · z` for both heads (flat inputs). -> `([n], [n])`.
     pub fn q_values(
         &self,
         obs: &[f32],
@@ -198,8 +234,8 @@ impl<B: Backend> FbModel<B> {
         let n = obs.len() / obs_dim;
         let zt = tensor2::<B>(z, n, self.z_dim, device);
         let (f1, f2) = self.nets.f.forward(
+            tensor2(&concat_rows(obs, obs_dim, action, act_dim), n, obs_dim + act_dim, device),
             tensor2(obs, n, obs_dim, device),
-            tensor2(action, n, act_dim, device),
             zt.clone(),
         );
         (
@@ -208,7 +244,7 @@ impl<B: Backend> FbModel<B> {
         )
     }
 
-    /// `F_1(s, a, z)ᵀ B(g)` matrices for inspection (tests): `[n·m]` for n (s, a) rows and m goals.
+    /// `F_1(s, a, z)ᵀ B(g)` matrices for inspection (tests, flat inputs): `[n·m]` for n (s, a) rows and m goals.
     pub fn successor_measure(
         &self,
         obs: &[f32],
@@ -223,8 +259,8 @@ impl<B: Backend> FbModel<B> {
         let n = obs.len() / obs_dim;
         let m = goals.len() / goal_dim;
         let (f1, _) = self.nets.f.forward(
+            tensor2(&concat_rows(obs, obs_dim, action, act_dim), n, obs_dim + act_dim, device),
             tensor2(obs, n, obs_dim, device),
-            tensor2(action, n, act_dim, device),
             tensor2(z, n, self.z_dim, device),
         );
         let b = self
@@ -273,6 +309,84 @@ impl FbBatch {
             next_obs: v(n * obs_dim),
             goal: v(n * goal_dim),
             next_goal: v(n * goal_dim),
+            discount: vec![1.0; n],
+        }
+    }
+}
+
+/// Row-wise concatenation `[n, a] ++ [n, b] -> [n, a + b]`.
+pub fn concat_rows(x: &[f32], a: usize, y: &[f32], b: usize) -> Vec<f32> {
+    let n = x.len() / a;
+    assert_eq!(y.len(), n * b, "rows differ");
+    let mut out = Vec::with_capacity(n * (a + b));
+    for (u, v) in x.chunks_exact(a).zip(y.chunks_exact(b)) {
+        out.extend_from_slice(u);
+        out.extend_from_slice(v);
+    }
+    out
+}
+
+/// The last step of each window: `[n, l, dim] -> [n, dim]`.
+fn last_step(hist: &[f32], l: usize, dim: usize) -> Vec<f32> {
+    hist.chunks_exact(l * dim)
+        .flat_map(|w| w[(l - 1) * dim..].iter().copied())
+        .collect()
+}
+
+/// What the networks read for one batch, row-major (widths from [`Inputs`]).
+#[derive(Clone, Debug, Default)]
+pub struct FbInputs {
+    /// `[N, obs]` the last F/π-view observation of s (F's (s, z) preprocessor).
+    pub obs: Vec<f32>,
+    /// `[N, sa_dim]` F's (s, a) input at s.
+    pub sa: Vec<f32>,
+    /// `[N, obs]` the last observation of s'.
+    pub next_obs: Vec<f32>,
+    /// `[N, sa_dim - act]` F's (s', a') input without its final action, which the actor supplies.
+    pub next_sa_prefix: Vec<f32>,
+    /// `[N, pi_dim]` the actor's input at s'.
+    pub next_pi: Vec<f32>,
+    /// `[N, b_dim]` B's input at s (the z-mixing source) and at s' (the measure's targets).
+    pub goal: Vec<f32>,
+    pub next_goal: Vec<f32>,
+    /// `[N]` dataset discount.
+    pub discount: Vec<f32>,
+}
+
+impl FbInputs {
+    /// FB: `sa = [o, a]`, `next_sa_prefix = o'`, `next_pi = o'`, B reads g.
+    pub fn flat(b: &FbBatch, obs_dim: usize, act_dim: usize) -> Self {
+        FbInputs {
+            obs: b.obs.clone(),
+            sa: concat_rows(&b.obs, obs_dim, &b.action, act_dim),
+            next_obs: b.next_obs.clone(),
+            next_sa_prefix: b.next_obs.clone(),
+            next_pi: b.next_obs.clone(),
+            goal: b.goal.clone(),
+            next_goal: b.next_goal.clone(),
+            discount: b.discount.clone(),
+        }
+    }
+
+    /// FB-stack (algorithms §3, §5.4) from the §5.2 windows: F reads `(o_k, a_k)` ending at s; at s' F reads
+    /// `(o_{t-L+2}, a_{t-L+2}) … (o_t, a_t), (o_{t+1}, a')`, the actor `(o_{k+1}, a_k)` ending at
+    /// `(o_{t+1}, a_t)`; B reads `(g_k, a_k)` windows ending at s and at s'. Goals have the observation width.
+    pub fn stacked(w: &WindowBatch, l: usize, l_b: usize, obs_dim: usize, act_dim: usize) -> Self {
+        let n = w.positions.len();
+        let (od, ad) = (obs_dim, act_dim);
+        let next_full = stack_pairs(&w.next_obs_hist, &w.next_act_hist, n, l, od, ad);
+        let row = l * (od + ad);
+        FbInputs {
+            obs: last_step(&w.obs_hist, l, od),
+            sa: stack_pairs(&w.obs_hist, &w.act_hist, n, l, od, ad),
+            next_obs: last_step(&w.next_obs_hist, l, od),
+            next_sa_prefix: next_full
+                .chunks_exact(row)
+                .flat_map(|r| r[..row - ad].iter().copied())
+                .collect(),
+            next_pi: stack_pairs(&w.next_obs_hist, &w.act_hist, n, l, od, ad),
+            goal: stack_pairs(&w.goal_hist, &w.goal_act_hist, n, l_b, od, ad),
+            next_goal: stack_pairs(&w.next_goal_hist, &w.next_goal_act_hist, n, l_b, od, ad),
             discount: vec![1.0; n],
         }
     }
@@ -416,8 +530,20 @@ impl<B: AutodiffBackend> FbAgent<B> {
         seed: u64,
         device: &B::Device,
     ) -> Self {
+        Self::with_inputs(cfg, Inputs::Flat, obs_dim, act_dim, goal_dim, seed, device)
+    }
+
+    pub fn with_inputs(
+        cfg: FbConfig,
+        inputs: Inputs,
+        obs_dim: usize,
+        act_dim: usize,
+        goal_dim: usize,
+        seed: u64,
+        device: &B::Device,
+    ) -> Self {
         B::seed(device, seed);
-        let model = FbModel::new(obs_dim, act_dim, goal_dim, &cfg.archi, device);
+        let model = FbModel::with_inputs(obs_dim, act_dim, goal_dim, &cfg.archi, inputs, device);
         let valid = model.nets.valid();
         Self::assemble(
             cfg, model, valid.f, valid.b, obs_dim, act_dim, goal_dim, device,
@@ -459,16 +585,23 @@ impl<B: AutodiffBackend> FbAgent<B> {
     /// Returns (total, metrics-so-far, z used).
     pub fn fb_loss(
         &self,
-        batch: &FbBatch,
+        batch: &FbInputs,
         noise: &FbNoise,
     ) -> (Tensor<B, 1>, FbMetrics, Tensor<B, 2>) {
         let (n, d, dev) = (batch.discount.len(), self.cfg.archi.z_dim, &self.device);
-        let (od, ad, gd) = (self.obs_dim, self.act_dim, self.goal_dim);
+        let (od, ad, inputs) = (self.obs_dim, self.act_dim, self.model.inputs);
+        let (sd, pd, gd) = (
+            inputs.sa_dim(od, ad),
+            inputs.pi_dim(od, ad),
+            inputs.b_dim(self.goal_dim, ad),
+        );
         assert_eq!(n, self.cfg.batch_size, "batch of the wrong size");
         let obs = tensor2::<B>(&batch.obs, n, od, dev); // [N, obs]
-        let action = tensor2::<B>(&batch.action, n, ad, dev); // [N, act]
+        let sa = tensor2::<B>(&batch.sa, n, sd, dev); // [N, sa_dim]
         let next_obs = tensor2::<Inner<B>>(&batch.next_obs, n, od, dev); // [N, obs]
-        let next_goal = tensor2::<B>(&batch.next_goal, n, gd, dev); // [N, g]
+        let next_pi = tensor2::<Inner<B>>(&batch.next_pi, n, pd, dev); // [N, pi_dim]
+        let prefix = tensor2::<Inner<B>>(&batch.next_sa_prefix, n, sd - ad, dev); // [N, sa_dim - act]
+        let next_goal = tensor2::<B>(&batch.next_goal, n, gd, dev); // [N, b_dim]
 
         // z: the sphere prior, with masked rows replaced by B (online, no grad) of another batch state g_{P(i)}
         let perm = Tensor::<Inner<B>, 1, Int>::from_data(
@@ -478,7 +611,7 @@ impl<B: AutodiffBackend> FbAgent<B> {
             ),
             dev,
         );
-        let goal = tensor2::<Inner<B>>(&batch.goal, n, gd, dev).select(0, perm); // [N, g]
+        let goal = tensor2::<Inner<B>>(&batch.goal, n, gd, dev).select(0, perm); // [N, b_dim]
         let b_mix = self.model.nets.b.valid().forward(goal); // [N, d]
         let mask = Tensor::<Inner<B>, 2, Bool>::from_data(
             TensorData::new(
@@ -496,12 +629,14 @@ impl<B: AutodiffBackend> FbAgent<B> {
         // target: M̄ = min_k F̄_k(s', a', z) B̄(g')ᵀ with a' ~ π(s', z) smoothed, all without a graph
         let actor = self.model.actor.valid();
         let a_next = actor.noisy(
+            next_pi,
             next_obs.clone(),
             z_inner.clone(),
             tensor2(&noise.target_noise, n, ad, dev),
             self.cfg.actor_noise_clip,
         ); // [N, act]
-        let (tf1, tf2) = self.f_target.forward(next_obs, a_next, z_inner.clone()); // [N, d] each
+        let next_sa = Tensor::cat(vec![prefix, a_next], 1); // [N, sa_dim]
+        let (tf1, tf2) = self.f_target.forward(next_sa, next_obs, z_inner.clone()); // [N, d] each
         let tb = self
             .b_target
             .forward(tensor2::<Inner<B>>(&batch.next_goal, n, gd, dev)); // [N, d]
@@ -518,7 +653,7 @@ impl<B: AutodiffBackend> FbAgent<B> {
 
         // online
         let z = Tensor::<B, 2>::from_inner(z_inner);
-        let (f1, f2) = self.model.nets.f.forward(obs, action, z.clone()); // [N, d] each
+        let (f1, f2) = self.model.nets.f.forward(sa, obs, z.clone()); // [N, d] each
         let b_next = self.model.nets.b.forward(next_goal); // [N, d]
         let pairs = (n * (n - 1)) as f64;
         let mut fb = Tensor::<B, 1>::zeros([1], dev);
@@ -559,17 +694,23 @@ impl<B: AutodiffBackend> FbAgent<B> {
 
     /// The actor loss (§2.6): `-mean_i min_k F_k(s'_i, a_i, z_i) · z_i` with `a_i` the smoothed action on the
     /// next observation (bfms-with-memory trains the actor on s').
-    pub fn actor_loss(&self, batch: &FbBatch, noise: &FbNoise, z: Tensor<B, 2>) -> Tensor<B, 1> {
+    pub fn actor_loss(&self, batch: &FbInputs, noise: &FbNoise, z: Tensor<B, 2>) -> Tensor<B, 1> {
         let (n, dev) = (batch.discount.len(), &self.device);
-        let next_obs = tensor2::<B>(&batch.next_obs, n, self.obs_dim, dev); // [N, obs]
+        let (od, ad, inputs) = (self.obs_dim, self.act_dim, self.model.inputs);
+        let (sd, pd) = (inputs.sa_dim(od, ad), inputs.pi_dim(od, ad));
+        let next_obs = tensor2::<B>(&batch.next_obs, n, od, dev); // [N, obs]
+        let next_pi = tensor2::<B>(&batch.next_pi, n, pd, dev); // [N, pi_dim]
+        let prefix = tensor2::<B>(&batch.next_sa_prefix, n, sd - ad, dev); // [N, sa_dim - act]
         let z = z.detach();
         let a = self.model.actor.noisy(
+            next_pi,
             next_obs.clone(),
             z.clone(),
-            tensor2(&noise.actor_noise, n, self.act_dim, dev),
+            tensor2(&noise.actor_noise, n, ad, dev),
             self.cfg.actor_noise_clip,
         ); // [N, act]
-        let (f1, f2) = self.model.nets.f.forward(next_obs, a, z.clone()); // [N, d] each
+        let sa = Tensor::cat(vec![prefix, a], 1); // [N, sa_dim]
+        let (f1, f2) = self.model.nets.f.forward(sa, next_obs, z.clone()); // [N, d] each
         let q = (f1 * z.clone()).sum_dim(1).min_pair((f2 * z).sum_dim(1)); // [N, 1]
         q.mean().neg()
     }
@@ -577,6 +718,12 @@ impl<B: AutodiffBackend> FbAgent<B> {
     /// One training step (§2.7): FB loss and step on F ∪ B; the actor loss with the updated F and a step on the
     /// actor alone; Polyak updates of the targets.
     pub fn update(&mut self, batch: &FbBatch, noise: &FbNoise) -> FbMetrics {
+        assert_eq!(self.model.inputs, Inputs::Flat, "FB-stack updates on windows: use step");
+        self.step(&FbInputs::flat(batch, self.obs_dim, self.act_dim), noise)
+    }
+
+    /// [`FbAgent::update`] on prepared network inputs (FB or FB-stack).
+    pub fn step(&mut self, batch: &FbInputs, noise: &FbNoise) -> FbMetrics {
         let lr = self.cfg.lr;
         let (loss, mut metrics, z) = self.fb_loss(batch, noise);
         let grads = GradientsParams::from_grads(loss.backward(), &self.model.nets);

@@ -130,7 +130,7 @@ pub fn read_state(dir: &Path) -> Result<(CheckpointState, TrainConfig), Checkpoi
             ),
         ));
     }
-    if state.method != "fb" && state.method != "mdp" {
+    if !["fb", "mdp", "fb_stack"].contains(&state.method.as_str()) {
         return Err(invalid(
             &p,
             format!(
@@ -150,7 +150,7 @@ pub fn load_model<B: burn::prelude::Backend>(
     device: &B::Device,
 ) -> Result<(FbModel<B>, CheckpointState, TrainConfig), CheckpointError> {
     let (state, cfg) = read_state(dir)?;
-    let model = FbModel::<B>::new(state.obs_dim, state.act_dim, state.goal_dim, &cfg.agent.archi, device)
+    let model = FbModel::<B>::with_inputs(state.obs_dim, state.act_dim, state.goal_dim, &cfg.agent.archi, cfg.inputs(), device)
         .load_file(dir.join("model"), &recorder(), device)
         .map_err(|e| invalid(&dir.join("model.mpk"), format!("cannot load the weights ({e}): the checkpoint is corrupt or of another architecture")))?;
     Ok((model, state, cfg))
@@ -166,10 +166,10 @@ pub fn load_agent<B: AutodiffBackend>(
         invalid(&dir.join(what), format!("cannot load ({e})"))
     };
     let a = &cfg.agent.archi;
-    let f_target = ForwardMap::<B::InnerBackend>::new(state.obs_dim, state.act_dim, a, device)
+    let f_target = ForwardMap::<B::InnerBackend>::new(state.obs_dim, state.act_dim, a, cfg.inputs(), device)
         .load_file(dir.join("f_target"), &recorder(), device)
         .map_err(|e| err("f_target.mpk", e))?;
-    let b_target = BackwardMap::<B::InnerBackend>::new(state.goal_dim, a, device)
+    let b_target = BackwardMap::<B::InnerBackend>::new(state.goal_dim, state.act_dim, a, cfg.inputs(), device)
         .load_file(dir.join("b_target"), &recorder(), device)
         .map_err(|e| err("b_target.mpk", e))?;
     let mut agent = FbAgent::assemble(

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::agents::fb::FbConfig;
+use crate::agents::nets::Inputs;
 use crate::backend::BackendKind;
 use crate::data::collect::Collector;
 use crate::env::{Domain, Dynamics, Occlusion, Task};
@@ -17,7 +18,7 @@ pub enum Method {
     Fb,
     /// The oracle: FB trained and evaluated on the true states (no occlusion anywhere).
     Mdp,
-    /// FB on the 4 most recent observation-action pairs (not yet implemented).
+    /// FB on windows of the most recent observation-action pairs (`[agent.stack]`, algorithms §3).
     FbStack,
 }
 
@@ -203,11 +204,9 @@ impl TrainConfig {
     }
 
     pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
-        if self.run.method == Method::FbStack {
-            return Err(invalid(
-                path,
-                "method fb_stack is not implemented yet in this build; use fb or mdp",
-            ));
+        let s = self.agent.stack;
+        if self.run.method == Method::FbStack && (s.l == 0 || s.l_b == 0) {
+            return Err(invalid(path, "agent.stack.l and agent.stack.l_b must be at least 1"));
         }
         if self.data.datasets.is_empty() {
             return Err(invalid(
@@ -244,6 +243,14 @@ impl TrainConfig {
                 Ok(task)
             })
             .collect()
+    }
+
+    /// What the networks read: FB-stack's windows or flat transitions.
+    pub fn inputs(&self) -> Inputs {
+        match self.run.method {
+            Method::FbStack => Inputs::Stack(self.agent.stack),
+            _ => Inputs::Flat,
+        }
     }
 
     /// The occlusions actually used: the oracle sees true states everywhere.

@@ -16,9 +16,13 @@ use burn::tensor::backend::AutodiffBackend;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 
-use crate::agents::fb::{FbAgent, FbBatch, FbMetrics, FbNoise};
+use crate::agents::fb::{FbAgent, FbBatch, FbInputs, FbMetrics, FbNoise};
+use crate::agents::nets::Inputs;
 use crate::backend::{BackendTask, dispatch};
-use crate::data::sampler::{TransitionBatch, gather_transitions, plan_transitions};
+use crate::data::sampler::{
+    TransitionBatch, WindowBatch, WindowSpec, gather_transitions, gather_windows, plan_transitions,
+    plan_windows,
+};
 use crate::data::views::Views;
 use crate::data::{Dataset, collect, store};
 use config::TrainConfig;
@@ -229,7 +233,7 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
             (agent, state.step)
         }
         None => (
-            FbAgent::<B>::new(cfg.agent, od, ad, od, cfg.run.seed, device),
+            FbAgent::<B>::with_inputs(cfg.agent, cfg.inputs(), od, ad, od, cfg.run.seed, device),
             0,
         ),
     };
@@ -252,13 +256,28 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
     let mut window = Instant::now();
     let mut window_steps = 0u64;
     let mut tb = TransitionBatch::default();
+    let mut wb = WindowBatch::default();
     for step in start..cfg.run.steps {
         let mut rng = step_rng(cfg.run.seed, step);
-        let p = plan_transitions(ds, n, 0, &mut rng);
-        gather_transitions(ds, &plan.views, &p, &mut tb);
-        let batch = fb_batch(std::mem::take(&mut tb));
+        let inputs = match cfg.inputs() {
+            Inputs::Flat => {
+                let p = plan_transitions(ds, n, 0, &mut rng);
+                gather_transitions(ds, &plan.views, &p, &mut tb);
+                FbInputs::flat(&fb_batch(std::mem::take(&mut tb)), od, ad)
+            }
+            Inputs::Stack(s) => {
+                let p = plan_windows(ds, n, &mut rng);
+                let spec = WindowSpec {
+                    l: s.l,
+                    l_b: s.l_b,
+                    padding: s.padding,
+                };
+                gather_windows(ds, &plan.views, spec, &p, &mut wb);
+                FbInputs::stacked(&wb, s.l, s.l_b, od, ad)
+            }
+        };
         let noise = FbNoise::draw(n, d, ad, &cfg.agent, &mut rng);
-        let m = agent.update(&batch, &noise);
+        let m = agent.step(&inputs, &noise);
         if !(m.fb_loss.is_finite() && m.actor_loss.is_finite()) {
             bail!(
                 "training diverged at step {}: fb loss {}, actor loss {} (lower agent.lr or check the dataset)",
