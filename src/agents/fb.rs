@@ -464,7 +464,7 @@ pub struct FbAgent<B: AutodiffBackend> {
     off: Tensor<B, 2>,
 }
 
-fn adam<B: AutodiffBackend, M: AutodiffModule<B>>(cfg: &FbConfig) -> OptimizerAdaptor<Adam, M, B> {
+pub(crate) fn adam<B: AutodiffBackend, M: AutodiffModule<B>>(cfg: &FbConfig) -> OptimizerAdaptor<Adam, M, B> {
     let mut c = AdamConfig::new()
         .with_epsilon(cfg.adam_epsilon)
         .with_beta_1(0.9)

@@ -1,0 +1,134 @@
+//! The hand-written CPU step (`agents::fused`) against Burn's autodiff step (`FbAgent`, itself checked
+//! against direct loss computations in tests/fb.rs): the same metrics and the same weights, targets and Adam
+//! states after several steps, for FB and FB-stack, and a lossless round trip through an `FbAgent`.
+
+use burn::backend::{Autodiff, NdArray};
+use burn::module::AutodiffModule;
+use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbMetrics, FbNoise};
+use fbm::agents::fused::{FusedFb, parameters};
+use fbm::agents::nets::{Archi, Inputs, StackConfig};
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+
+type B = Autodiff<NdArray>;
+
+fn cfg(n: usize) -> FbConfig {
+    FbConfig {
+        archi: Archi {
+            z_dim: 6,
+            preprocessor_dim: 24,
+            forward_hidden: 40,
+            backward_hidden: 24,
+            actor_hidden: 40,
+        },
+        batch_size: n,
+        lr: 1e-3,
+        ..FbConfig::default()
+    }
+}
+
+fn all_params(a: &FbAgent<B>) -> Vec<f32> {
+    let mut v = parameters(&a.model.valid());
+    v.extend(parameters(&a.f_target));
+    v.extend(parameters(&a.b_target));
+    v
+}
+
+/// Inputs of width `inputs` from a random batch (for FB-stack: random windows of the right widths).
+fn batch(inputs: Inputs, n: usize, od: usize, ad: usize, rng: &mut StdRng) -> FbInputs {
+    match inputs {
+        Inputs::Flat => {
+            let mut b = FbBatch::random(n, od, ad, od, rng);
+            b.discount[1] = 0.0;
+            FbInputs::flat(&b, od, ad)
+        }
+        Inputs::Stack(s) => {
+            let w = FbBatch::random(n, s.l * (od + ad), s.l * (od + ad), s.l_b * (od + ad), rng);
+            FbInputs {
+                obs: FbBatch::random(n, od, 1, 1, rng).obs,
+                sa: w.obs,
+                next_obs: FbBatch::random(n, od, 1, 1, rng).obs,
+                next_sa_prefix: w.action.chunks_exact(s.l * (od + ad)).flat_map(|r| r[..r.len() - ad].to_vec()).collect(),
+                next_pi: w.next_obs,
+                goal: w.goal,
+                next_goal: w.next_goal,
+                discount: w.discount,
+            }
+        }
+    }
+}
+
+fn close_metrics(a: &FbMetrics, b: &FbMetrics, ctx: &str) {
+    let c = |x: f32, y: f32| (x - y).abs() <= 2e-4 * x.abs().max(1.0);
+    for (name, x, y) in [
+        ("fb_loss", a.fb_loss, b.fb_loss),
+        ("fb_diag", a.fb_diag, b.fb_diag),
+        ("fb_offdiag", a.fb_offdiag, b.fb_offdiag),
+        ("ortho_loss", a.ortho_loss, b.ortho_loss),
+        ("ortho_offdiag", a.ortho_offdiag, b.ortho_offdiag),
+        ("actor_loss", a.actor_loss, b.actor_loss),
+    ] {
+        assert!(c(x, y), "{ctx} {name}: burn {x} vs fused {y}");
+    }
+}
+
+/// Parameters agree to a small fraction of the total movement: Adam moves every parameter by about lr per
+/// step whatever its gradient, so a gradient whose sign flips with rounding can move one parameter the other
+/// way; allow that for a handful only.
+fn close_params(a: &[f32], b: &[f32], lr: f32, steps: usize, ctx: &str) {
+    assert_eq!(a.len(), b.len());
+    let tight = (0..a.len()).filter(|&i| (a[i] - b[i]).abs() > 0.01 * lr).count();
+    let worst = (0..a.len()).map(|i| (a[i] - b[i]).abs()).fold(0.0f32, f32::max);
+    eprintln!("{ctx}: {} parameters, {tight} differ by more than 1% of lr, worst {worst:e}", a.len());
+    assert!(tight * 1000 <= a.len(), "{ctx}: {tight} of {} parameters differ by more than 1% of lr", a.len());
+    assert!(worst <= 2.0 * lr * steps as f32, "{ctx}: worst parameter difference {worst}");
+}
+
+fn check(inputs: Inputs) {
+    let (n, od, ad) = (24, 9, 4);
+    let cfg = cfg(n);
+    let dev = Default::default();
+    let ctx = format!("{inputs:?}");
+    let mut burn = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 5, &dev);
+    let mut fused = FusedFb::from_agent(&burn);
+    let mut rng = StdRng::seed_from_u64(7);
+    let steps = 3;
+    for s in 0..steps {
+        let x = batch(inputs, n, od, ad, &mut rng);
+        let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
+        let a = burn.step(&x, &noise);
+        let b = fused.step(&x, &noise);
+        close_metrics(&a, &b, &format!("{ctx} step {s}"));
+    }
+    let mut out = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 99, &dev);
+    fused.export_into(&mut out);
+    close_params(&all_params(&burn), &all_params(&out), cfg.lr as f32, steps, &format!("{ctx} after {steps} steps"));
+
+    // from an agent with Adam states (t = 3): one more step each, then compare weights, targets and moments
+    // (the moments through one further Burn step of both)
+    let mut fused = FusedFb::from_agent(&burn);
+    let x = batch(inputs, n, od, ad, &mut rng);
+    let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
+    close_metrics(&burn.step(&x, &noise), &fused.step(&x, &noise), &format!("{ctx} resumed step"));
+    fused.export_into(&mut out);
+    close_params(&all_params(&burn), &all_params(&out), cfg.lr as f32, steps + 1, &format!("{ctx} resumed"));
+    let x = batch(inputs, n, od, ad, &mut rng);
+    let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
+    close_metrics(&burn.step(&x, &noise), &out.step(&x, &noise), &format!("{ctx} exported Adam step"));
+    close_params(&all_params(&burn), &all_params(&out), cfg.lr as f32, steps + 2, &format!("{ctx} exported Adam"));
+
+    // a round trip through an FbAgent loses nothing
+    let mut again = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 123, &dev);
+    FusedFb::from_agent(&out).export_into(&mut again);
+    assert_eq!(all_params(&out), all_params(&again));
+}
+
+#[test]
+fn fused_step_equals_burn_fb() {
+    check(Inputs::Flat);
+}
+
+#[test]
+fn fused_step_equals_burn_fb_stack() {
+    check(Inputs::Stack(StackConfig { l: 3, l_b: 2, b_relu: true, ..StackConfig::default() }));
+}
