@@ -1,6 +1,8 @@
 //! The one place that names Burn backends. Code elsewhere is generic over `B: AutodiffBackend` and runs
 //! through [`dispatch`], which picks the backend chosen on the command line (`--backend`) among those compiled
-//! in (cargo features `ndarray`, `flex`, `wgpu`).
+//! in (cargo features `ndarray`, `flex`, `wgpu`). `fused` is the hand-written CPU training step
+//! (`agents::fused`); it runs its tasks on ndarray, which serves evaluation and checkpoints, and tasks that
+//! train ask [`BackendKind::fused`] whether to step with it.
 
 use std::fmt;
 use std::str::FromStr;
@@ -18,6 +20,8 @@ pub enum BackendKind {
     Flex,
     /// burn-wgpu on the default GPU adapter (Vulkan; Mesa's llvmpipe on a CPU-only machine).
     Wgpu,
+    /// The hand-written CPU training step (`agents::fused`), with ndarray for evaluation and checkpoints.
+    Fused,
 }
 
 impl BackendKind {
@@ -26,7 +30,12 @@ impl BackendKind {
             BackendKind::Ndarray => "ndarray",
             BackendKind::Flex => "flex",
             BackendKind::Wgpu => "wgpu",
+            BackendKind::Fused => "fused",
         }
+    }
+    /// Whether training steps with the hand-written CPU step.
+    pub fn fused(self) -> bool {
+        self == BackendKind::Fused
     }
     /// Whether this build has the backend (its cargo feature).
     pub fn compiled(self) -> bool {
@@ -34,6 +43,7 @@ impl BackendKind {
             BackendKind::Ndarray => cfg!(feature = "ndarray"),
             BackendKind::Flex => cfg!(feature = "flex"),
             BackendKind::Wgpu => cfg!(feature = "wgpu"),
+            BackendKind::Fused => cfg!(feature = "ndarray"),
         }
     }
 }
@@ -51,8 +61,9 @@ impl FromStr for BackendKind {
             "ndarray" => Ok(BackendKind::Ndarray),
             "flex" => Ok(BackendKind::Flex),
             "wgpu" => Ok(BackendKind::Wgpu),
+            "fused" => Ok(BackendKind::Fused),
             _ => Err(format!(
-                "unknown backend '{s}': expected ndarray, flex or wgpu"
+                "unknown backend '{s}': expected ndarray, flex, wgpu or fused"
             )),
         }
     }
@@ -74,7 +85,7 @@ pub struct MissingBackend(pub BackendKind);
 pub fn dispatch<T: BackendTask>(kind: BackendKind, task: T) -> Result<T::Output, MissingBackend> {
     match kind {
         #[cfg(feature = "ndarray")]
-        BackendKind::Ndarray => {
+        BackendKind::Ndarray | BackendKind::Fused => {
             Ok(task.run::<burn::backend::Autodiff<burn::backend::NdArray>>(Default::default()))
         }
         #[cfg(feature = "flex")]

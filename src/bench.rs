@@ -301,13 +301,16 @@ pub struct FbStepBench {
     pub archi: crate::agents::nets::Archi,
     pub batch: usize,
     pub steps: usize,
+    /// Time the hand-written CPU step instead of Burn's.
+    pub fused: bool,
 }
 
 impl crate::backend::BackendTask for FbStepBench {
     type Output = f64;
     /// Milliseconds per update (after two warm-up updates).
     fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> f64 {
-        use crate::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise};
+        use crate::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbNoise};
+        use crate::agents::fused::FusedFb;
         let n = self.batch;
         let cfg = FbConfig {
             archi: self.archi,
@@ -317,15 +320,22 @@ impl crate::backend::BackendTask for FbStepBench {
         let (od, ad) = (24, 6);
         let mut agent = FbAgent::<B>::new(cfg, od, ad, od, 0, &device);
         let batch = FbBatch::random(n, od, ad, od, &mut StdRng::seed_from_u64(0));
+        let inputs = FbInputs::flat(&batch, od, ad);
+        let mut fused = self.fused.then(|| FusedFb::from_agent(&agent));
         let mut rng = StdRng::seed_from_u64(1);
+        let mut step = |rng: &mut StdRng| {
+            let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, rng);
+            match &mut fused {
+                Some(f) => f.step(&inputs, &noise),
+                None => agent.step(&inputs, &noise),
+            }
+        };
         for _ in 0..2 {
-            let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
-            agent.update(&batch, &noise);
+            step(&mut rng);
         }
         let t = Instant::now();
         for _ in 0..self.steps {
-            let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
-            std::hint::black_box(agent.update(&batch, &noise));
+            std::hint::black_box(step(&mut rng));
         }
         1e3 * t.elapsed().as_secs_f64() / self.steps as f64
     }

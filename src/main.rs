@@ -78,7 +78,7 @@ struct TrainArgs {
     /// Continue the run in this directory from its latest checkpoint (its config; `--set` may raise run.steps).
     #[arg(long, conflicts_with_all = ["config", "out"])]
     resume: Option<PathBuf>,
-    /// Backend override: ndarray, flex or wgpu.
+    /// Backend override: ndarray, flex, wgpu or fused (the hand-written CPU step).
     #[arg(long)]
     backend: Option<fbm::backend::BackendKind>,
 }
@@ -806,7 +806,7 @@ fn bench_command(c: BenchCommand) -> Result<()> {
             use fbm::agents::nets::Archi;
             use fbm::backend::BackendKind;
             let backends: Vec<BackendKind> = if backends.is_empty() {
-                [BackendKind::Ndarray, BackendKind::Flex, BackendKind::Wgpu]
+                [BackendKind::Fused, BackendKind::Ndarray, BackendKind::Flex, BackendKind::Wgpu]
                     .into_iter()
                     .filter(|b| b.compiled())
                     .collect()
@@ -836,6 +836,7 @@ fn bench_command(c: BenchCommand) -> Result<()> {
                             archi,
                             batch,
                             steps,
+                            fused: b.fused(),
                         },
                     )?;
                     if !json {

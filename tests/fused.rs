@@ -132,3 +132,21 @@ fn fused_step_equals_burn_fb() {
 fn fused_step_equals_burn_fb_stack() {
     check(Inputs::Stack(StackConfig { l: 3, l_b: 2, b_relu: true, ..StackConfig::default() }));
 }
+
+/// The rational tanh against f64 tanh on a dense grid: absolute error below 1e-6 everywhere (measured 4.4e-7,
+/// about 7 f32 ulps near ±1), odd, saturating.
+#[test]
+fn fast_tanh_is_accurate() {
+    let mut worst = 0.0f64;
+    for i in -2_000_000..=2_000_000 {
+        let x = i as f32 * 1e-5;
+        let e = (fbm::agents::fused::fast_tanh(x) as f64 - (x as f64).tanh()).abs();
+        worst = worst.max(e);
+    }
+    for x in [9.0f32, 20.0, 1e6, f32::MAX] {
+        assert!((fbm::agents::fused::fast_tanh(x) - 1.0).abs() < 1e-6);
+        assert_eq!(fbm::agents::fused::fast_tanh(-x), -fbm::agents::fused::fast_tanh(x));
+    }
+    eprintln!("fast_tanh: worst absolute error {worst:e} on [-20, 20]");
+    assert!(worst < 1e-6, "fast_tanh error {worst}");
+}

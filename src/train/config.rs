@@ -42,7 +42,8 @@ pub struct RunSection {
     pub seed: u64,
     /// Gradient steps.
     pub steps: u64,
-    /// Burn backend: `ndarray`, `flex` or `wgpu` (compiled in by the cargo feature of the same name).
+    /// Backend: `ndarray`, `flex` or `wgpu` (compiled in by the cargo feature of the same name), or `fused`
+    /// (the hand-written CPU training step, `agents::fused`, with ndarray for evaluation; the fastest on a CPU).
     #[serde(default)]
     pub backend: BackendKind,
     /// Write a train.csv row every this many steps.

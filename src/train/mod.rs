@@ -17,6 +17,7 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 
 use crate::agents::fb::{FbAgent, FbBatch, FbInputs, FbMetrics, FbNoise};
+use crate::agents::fused::FusedFb;
 use crate::agents::nets::Inputs;
 use crate::backend::{BackendTask, dispatch};
 use crate::data::sampler::{
@@ -252,6 +253,9 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
         last_score = Some(all_task(&last));
     }
     plan.progress.train_start(start, cfg.run.steps);
+    // the hand-written CPU step owns the state while training; the Burn agent is brought up to date before
+    // each evaluation and checkpoint
+    let mut fused = cfg.run.backend.fused().then(|| FusedFb::from_agent(&agent));
     let (n, d) = (cfg.agent.batch_size, cfg.agent.archi.z_dim);
     let mut window = Instant::now();
     let mut window_steps = 0u64;
@@ -277,7 +281,10 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
             }
         };
         let noise = FbNoise::draw(n, d, ad, &cfg.agent, &mut rng);
-        let m = agent.step(&inputs, &noise);
+        let m = match &mut fused {
+            Some(f) => f.step(&inputs, &noise),
+            None => agent.step(&inputs, &noise),
+        };
         if !(m.fb_loss.is_finite() && m.actor_loss.is_finite()) {
             bail!(
                 "training diverged at step {}: fb loss {}, actor loss {} (lower agent.lr or check the dataset)",
@@ -309,6 +316,9 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
         }
         let eval_now = (cfg.eval.every > 0 && done % cfg.eval.every == 0) || done == cfg.run.steps;
         if eval_now {
+            if let Some(f) = &fused {
+                f.export_into(&mut agent);
+            }
             last = run_eval(&agent, &plan, done, device)?;
             last_score = Some(all_task(&last));
             checkpoint::save(&agent, &cfg, done, &ckpt.join(format!("step_{done}")))?;
