@@ -20,6 +20,7 @@ use burn::prelude::*;
 use burn::tensor::TensorData;
 use burn::tensor::backend::AutodiffBackend;
 use gemm::{Parallelism, gemm};
+use rayon::prelude::*;
 
 use super::fb::{FbAgent, FbConfig, FbInputs, FbMetrics, FbNets, FbNoise};
 use super::nets::Inputs;
@@ -94,8 +95,15 @@ fn cat(x: &[f32], a: usize, y: &[f32], b: usize) -> Vec<f32> {
 
 /// Columns `from..from + w` of a `[n, cols]` matrix.
 fn cols(x: &[f32], cols: usize, from: usize, w: usize) -> Vec<f32> {
-    x.chunks_exact(cols).flat_map(|r| r[from..from + w].iter().copied()).collect()
+    let mut out = Vec::with_capacity(x.len() / cols * w);
+    for r in x.chunks_exact(cols) {
+        out.extend_from_slice(&r[from..from + w]);
+    }
+    out
 }
+
+/// Rows per rayon task in the element-wise passes (both cores on the paper's batch, one task on tiny ones).
+const ROWS: usize = 64;
 
 // ------------------------------------------------------------------------------------------------ layout
 
@@ -188,7 +196,21 @@ fn linear(p: &[f32], l: &Lin, x: &[f32], n: usize) -> Vec<f32> {
 }
 
 fn relu_inplace(v: &mut [f32]) {
-    v.iter_mut().for_each(|x| *x = x.max(0.0));
+    v.par_chunks_mut(ROWS * 256).for_each(|c| c.iter_mut().for_each(|x| *x = x.max(0.0)));
+}
+
+/// Zeroes `d` where the activation output `a` is ≤ 0 (ReLU's gradient).
+fn relu_mask(d: &mut [f32], a: &[f32]) {
+    d.par_chunks_mut(ROWS * 256)
+        .zip(a.par_chunks(ROWS * 256))
+        .for_each(|(d, a)| d.iter_mut().zip(a).for_each(|(d, a)| if *a <= 0.0 { *d = 0.0 }));
+}
+
+/// Column sums of a `[n, o]` matrix added to `out` `[o]`.
+fn add_col_sums(out: &mut [f32], d: &[f32], o: usize) {
+    for row in d.chunks_exact(o) {
+        out.iter_mut().zip(row).for_each(|(a, b)| *a += b);
+    }
 }
 
 fn mlp_forward(s: &MlpS, p: &[f32], x: Vec<f32>, n: usize) -> MlpCache {
@@ -201,18 +223,23 @@ fn mlp_forward(s: &MlpS, p: &[f32], x: Vec<f32>, n: usize) -> MlpCache {
         xs.push(h);
         if k == 0 && s.ln.is_some() {
             let (g, b) = s.ln.unwrap();
-            let (gamma, beta) = (&p[g..g + l.o], &p[b..b + l.o]);
-            xhat = vec![0.0; n * l.o];
+            let (gamma, beta, o) = (&p[g..g + l.o], &p[b..b + l.o], l.o);
+            xhat = vec![0.0; n * o];
             rstd = vec![0.0; n];
-            for ((row, xh), rs) in y.chunks_exact_mut(l.o).zip(xhat.chunks_exact_mut(l.o)).zip(rstd.iter_mut()) {
-                let mean = row.iter().sum::<f32>() / l.o as f32;
-                let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / l.o as f32;
-                *rs = 1.0 / (var + LN_EPS).sqrt();
-                for (((v, xv), g), b) in row.iter_mut().zip(xh.iter_mut()).zip(gamma).zip(beta) {
-                    *xv = (*v - mean) * *rs;
-                    *v = fast_tanh(*xv * g + b);
-                }
-            }
+            y.par_chunks_mut(ROWS * o)
+                .zip(xhat.par_chunks_mut(ROWS * o))
+                .zip(rstd.par_chunks_mut(ROWS))
+                .for_each(|((y, xhat), rstd)| {
+                    for ((row, xh), rs) in y.chunks_exact_mut(o).zip(xhat.chunks_exact_mut(o)).zip(rstd.iter_mut()) {
+                        let mean = row.iter().sum::<f32>() / o as f32;
+                        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / o as f32;
+                        *rs = 1.0 / (var + LN_EPS).sqrt();
+                        for (((v, xv), g), b) in row.iter_mut().zip(xh.iter_mut()).zip(gamma).zip(beta) {
+                            *xv = (*v - mean) * *rs;
+                            *v = fast_tanh(*xv * g + b);
+                        }
+                    }
+                });
         } else if k < last || s.relu_out {
             relu_inplace(&mut y);
         }
@@ -230,17 +257,14 @@ fn mlp_out(s: &MlpS, p: &[f32], x: Vec<f32>, n: usize) -> Vec<f32> {
 /// `g` when given; returns the input gradient when `want_dx`.
 fn mlp_backward(s: &MlpS, p: &[f32], mut g: Option<&mut [f32]>, c: &MlpCache, mut d: Vec<f32>, n: usize, want_dx: bool) -> Option<Vec<f32>> {
     if s.relu_out {
-        d.iter_mut().zip(&c.out).for_each(|(d, o)| if *o <= 0.0 { *d = 0.0 });
+        relu_mask(&mut d, &c.out);
     }
     for k in (0..s.lin.len()).rev() {
         let l = &s.lin[k];
         // d is the gradient w.r.t. this Linear's output y = x W + b
         if let Some(g) = g.as_deref_mut() {
             matmul(&mut g[l.w..l.w + l.i * l.o], &c.xs[k], &d, l.i, n, l.o, true, false, true);
-            let gb = &mut g[l.b..l.b + l.o];
-            for row in d.chunks_exact(l.o) {
-                gb.iter_mut().zip(row).for_each(|(a, b)| *a += b);
-            }
+            add_col_sums(&mut g[l.b..l.b + l.o], &d, l.o);
         }
         if k == 0 && !want_dx {
             return None;
@@ -256,31 +280,45 @@ fn mlp_backward(s: &MlpS, p: &[f32], mut g: Option<&mut [f32]>, c: &MlpCache, mu
             let (gi, bi) = s.ln.unwrap();
             let h = s.lin[0].o;
             let gamma = &p[gi..gi + h];
+            // per task: rows of dx in place, and partial (dγ, dβ) summed after
+            let parts: Vec<(Vec<f32>, Vec<f32>)> = dx
+                .par_chunks_mut(ROWS * h)
+                .zip(x.par_chunks(ROWS * h))
+                .zip(c.xhat.par_chunks(ROWS * h))
+                .zip(c.rstd.par_chunks(ROWS))
+                .map(|(((dx, x), xhat), rstd)| {
+                    let (mut dgam, mut dbet) = (vec![0.0f32; h], vec![0.0f32; h]);
+                    for (((dr, ar), xh), rs) in dx.chunks_exact_mut(h).zip(x.chunks_exact(h)).zip(xhat.chunks_exact(h)).zip(rstd) {
+                        // tanh'(u) = 1 - tanh²; then LN: dxhat = du γ
+                        let (mut m1, mut m2) = (0.0f32, 0.0f32);
+                        for j in 0..h {
+                            let du = dr[j] * (1.0 - ar[j] * ar[j]);
+                            dgam[j] += du * xh[j];
+                            dbet[j] += du;
+                            let dxh = du * gamma[j];
+                            dr[j] = dxh;
+                            m1 += dxh;
+                            m2 += dxh * xh[j];
+                        }
+                        let (m1, m2) = (m1 / h as f32, m2 / h as f32);
+                        for j in 0..h {
+                            dr[j] = rs * (dr[j] - m1 - xh[j] * m2);
+                        }
+                    }
+                    (dgam, dbet)
+                })
+                .collect();
             let (mut dgam, mut dbet) = (vec![0.0f32; h], vec![0.0f32; h]);
-            for r in 0..n {
-                let (dr, ar, xh) = (&mut dx[r * h..(r + 1) * h], &x[r * h..(r + 1) * h], &c.xhat[r * h..(r + 1) * h]);
-                // tanh'(u) = 1 - tanh²; then LN: dxhat = du γ
-                let (mut m1, mut m2) = (0.0f32, 0.0f32);
-                for j in 0..h {
-                    let du = dr[j] * (1.0 - ar[j] * ar[j]);
-                    dgam[j] += du * xh[j];
-                    dbet[j] += du;
-                    let dxh = du * gamma[j];
-                    dr[j] = dxh;
-                    m1 += dxh;
-                    m2 += dxh * xh[j];
-                }
-                let (m1, m2, rs) = (m1 / h as f32, m2 / h as f32, c.rstd[r]);
-                for j in 0..h {
-                    dr[j] = rs * (dr[j] - m1 - xh[j] * m2);
-                }
+            for (a, b) in &parts {
+                dgam.iter_mut().zip(a).for_each(|(x, y)| *x += y);
+                dbet.iter_mut().zip(b).for_each(|(x, y)| *x += y);
             }
             if let Some(g) = g.as_deref_mut() {
                 g[gi..gi + h].iter_mut().zip(&dgam).for_each(|(a, b)| *a += b);
                 g[bi..bi + h].iter_mut().zip(&dbet).for_each(|(a, b)| *a += b);
             }
         } else {
-            dx.iter_mut().zip(x).for_each(|(d, a)| if *a <= 0.0 { *d = 0.0 });
+            relu_mask(&mut dx, x);
         }
         d = dx;
     }
@@ -418,13 +456,20 @@ impl AdamBuf {
         let bc2 = (1.0 - b2.powi(t)).sqrt();
         let factor = bc2 / (1.0 - b1.powi(t));
         let clip = cfg.grad_clip.unwrap_or(f32::INFINITY);
-        for (((p, g), m), v) in p.iter_mut().zip(g.iter_mut()).zip(self.m.iter_mut()).zip(self.v.iter_mut()) {
-            let gr = g.clamp(-clip, clip);
-            *m = *m * b1 + gr * (1.0 - b1);
-            *v = *v * b2 + gr * gr * (1.0 - b2);
-            *p -= lr * (*m * factor) / (v.sqrt() + eps * bc2);
-            *g = 0.0;
-        }
+        const CHUNK: usize = 1 << 16;
+        p.par_chunks_mut(CHUNK)
+            .zip(g.par_chunks_mut(CHUNK))
+            .zip(self.m.par_chunks_mut(CHUNK))
+            .zip(self.v.par_chunks_mut(CHUNK))
+            .for_each(|(((p, g), m), v)| {
+                for (((p, g), m), v) in p.iter_mut().zip(g.iter_mut()).zip(m.iter_mut()).zip(v.iter_mut()) {
+                    let gr = g.clamp(-clip, clip);
+                    *m = *m * b1 + gr * (1.0 - b1);
+                    *v = *v * b2 + gr * gr * (1.0 - b2);
+                    *p -= lr * (*m * factor) / (v.sqrt() + eps * bc2);
+                    *g = 0.0;
+                }
+            });
     }
 }
 
@@ -783,9 +828,9 @@ impl FusedFb {
         self.actor_adam.step(&mut self.actor_p, &mut self.actor_g, &cfg);
 
         let tau = cfg.tau as f32;
-        for (t, o) in self.target.iter_mut().zip(&self.nets) {
-            *t = *t * (1.0 - tau) + o * tau;
-        }
+        self.target.par_chunks_mut(1 << 16).zip(self.nets.par_chunks(1 << 16)).for_each(|(t, o)| {
+            t.iter_mut().zip(o).for_each(|(t, o)| *t = *t * (1.0 - tau) + o * tau);
+        });
         m
     }
 
