@@ -947,7 +947,21 @@ fn bench_command(c: BenchCommand) -> Result<()> {
     Ok(())
 }
 
+/// Keeps freed memory in glibc's heap instead of handing large blocks back to the kernel: a training step
+/// allocates and frees the same large buffers every step, and fresh pages cost a page fault and a TLB
+/// shoot-down on first write (about 10% of the fused CPU step on 2 cores).
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator thresholds; called once before any other thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+        libc::mallopt(libc::M_TOP_PAD, 256 << 20);
+    }
+}
+
 fn main() {
+    keep_freed_memory();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Rollout(a) => rollout(a),

@@ -732,9 +732,10 @@ impl FusedFb {
             }
         }
 
-        // target M̄ = γ_i min_k F̄_k(s', a', z) B̄(g')ᵀ
-        let mu = actor_forward(&self.actor, &self.actor_p, x.next_pi.clone(), &x.next_obs, &z, n).mu;
-        let a_next = smoothed(&mu, &noise.target_noise, clip);
+        // target M̄ = γ_i min_k F̄_k(s', a', z) B̄(g')ᵀ. The actor is not updated before its own loss, so its
+        // forward pass at (s', z) serves both the target action and the actor loss.
+        let ac = actor_forward(&self.actor, &self.actor_p, x.next_pi.clone(), &x.next_obs, &z, n);
+        let a_next = smoothed(&ac.mu, &noise.target_noise, clip);
         let tf = f_forward(&self.f, &self.target, cat(&x.next_sa_prefix, sd - ad, &a_next, ad), &x.next_obs, &z, n);
         let tb = mlp_out(&self.b, &self.target, x.next_goal.clone(), n);
         let (tb, _) = normalize(&tb, d);
@@ -805,7 +806,6 @@ impl FusedFb {
         self.nets_adam.step(&mut self.nets, &mut self.nets_g, &cfg);
 
         // actor: -mean min_k F_k(s', a, z)·z with the updated F; gradients reach the actor only
-        let ac = actor_forward(&self.actor, &self.actor_p, x.next_pi.clone(), &x.next_obs, &z, n);
         let a = smoothed(&ac.mu, &noise.actor_noise, clip);
         let fa = f_forward(&self.f, &self.nets, cat(&x.next_sa_prefix, sd - ad, &a, ad), &x.next_obs, &z, n);
         let (mut d1, mut d2) = (vec![0.0; n * d], vec![0.0; n * d]);
