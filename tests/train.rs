@@ -131,19 +131,27 @@ fn smoke_config_trains_evaluates_and_reports() {
 /// Same weights after N + M steps whether or not the run was interrupted at N.
 #[test]
 fn resume_continues_exactly() {
-    resume_check("fb");
+    resume_check("fb", "ndarray");
 }
 
 /// FB-stack too (windows, stacked inputs, sliding-window evaluation).
 #[test]
 fn fb_stack_resume_continues_exactly() {
-    resume_check("fb_stack");
+    resume_check("fb_stack", "ndarray");
 }
 
-fn resume_check(method: &str) {
-    let dir = tmpdir(&format!("resume-{method}"));
+/// The hand-written CPU step: its state goes through the Burn agent at each checkpoint and comes back exactly.
+#[test]
+fn fused_backend_resume_continues_exactly() {
+    resume_check("fb", "fused");
+    resume_check("fb_stack", "fused");
+}
+
+fn resume_check(method: &str, backend: &str) {
+    let dir = tmpdir(&format!("resume-{method}-{backend}"));
     let cfg = dir.join("c.toml");
-    let text = tiny_config(&dir, 40, 20).replace("method = \"fb\"", &format!("method = \"{method}\""));
+    let text = tiny_config(&dir, 40, 20)
+        .replace("method = \"fb\"", &format!("method = \"{method}\"\nbackend = \"{backend}\""));
     std::fs::write(&cfg, text).unwrap();
     let a = dir.join("a");
     ok(&fbm(&[

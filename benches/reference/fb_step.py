@@ -3,7 +3,10 @@
 
 Same architecture (preprocessors, two F heads, B normalised to √d, actor), same losses (measure loss with the
 min of the target heads, orthonormality, DDPG actor with the straight-through clamp), element-wise gradient
-clamp ±1, Adam (eps 1e-8), Polyak 0.01. Prints JSON: ms per step at the paper's size and at a small CPU size.
+clamp ±1, Adam (eps 1e-8), Polyak 0.01. Prints JSON: ms per step at the paper's size and at a small CPU size,
+as the reference implementations write the step and "lean": with the two savings fbm's fused CPU step makes
+(one actor forward serves the target action and the actor loss, as the actor is not updated in between; the
+actor loss back-propagates through F without F's weight gradients), so that the comparison is like for like.
 
 Usage: benches/reference/fb_step.py [--steps 10] [--threads 2]   (needs `pip install torch`)
 """
@@ -50,13 +53,19 @@ class Actor(nn.Module):
         self.s, self.sz = preprocessor(od, p), preprocessor(od + d, p)
         self.head = nn.Sequential(nn.Linear(2 * p, h), nn.ReLU(), nn.Linear(h, ad))
 
+    def mu(self, o, z):
+        return torch.tanh(self.head(torch.cat([self.s(o), self.sz(torch.cat([o, z], 1))], 1)))
+
     def forward(self, o, z, noise):
-        mu = torch.tanh(self.head(torch.cat([self.s(o), self.sz(torch.cat([o, z], 1))], 1)))
-        x = mu + noise.clamp(-0.3, 0.3)
-        return x + (x.clamp(-1 + 1e-6, 1 - 1e-6) - x).detach()
+        return smooth(self.mu(o, z), noise)
 
 
-def bench(od, ad, d, p, fh, bh, ah, n, steps):
+def smooth(mu, noise):
+    x = mu + noise.clamp(-0.3, 0.3)
+    return x + (x.clamp(-1 + 1e-6, 1 - 1e-6) - x).detach()
+
+
+def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False):
     f, b, actor = Forward(od, ad, d, p, fh), Backward(od, d, bh), Actor(od, ad, d, p, ah)
     f_t, b_t = copy.deepcopy(f), copy.deepcopy(b)
     opt_fb = torch.optim.Adam(list(f.parameters()) + list(b.parameters()), lr=1e-4, eps=1e-8)
@@ -69,7 +78,10 @@ def bench(od, ad, d, p, fh, bh, ah, n, steps):
         with torch.no_grad():
             mix = torch.rand(n) < 0.5
             z[mix] = b(goal[torch.randperm(n)])[mix]
-            a_next = actor(nobs, z, 0.2 * torch.randn(n, ad))
+        if lean:
+            mu = actor.mu(nobs, z)
+        with torch.no_grad():
+            a_next = smooth(mu.detach(), 0.2 * torch.randn(n, ad)) if lean else actor(nobs, z, 0.2 * torch.randn(n, ad))
             tf1, tf2 = f_t(nobs, a_next, z)
             tb = b_t(ngoal)
             target = 0.98 * torch.min(tf1 @ tb.T, tf2 @ tb.T)
@@ -86,11 +98,14 @@ def bench(od, ad, d, p, fh, bh, ah, n, steps):
         for prm in list(f.parameters()) + list(b.parameters()):
             prm.grad.clamp_(-1, 1)
         opt_fb.step()
-        a = actor(nobs, z, 0.2 * torch.randn(n, ad))
+        a = smooth(mu, 0.2 * torch.randn(n, ad)) if lean else actor(nobs, z, 0.2 * torch.randn(n, ad))
+        if lean:
+            f.requires_grad_(False)
         q1, q2 = f(nobs, a, z)
         actor_loss = -torch.min((q1 * z).sum(1), (q2 * z).sum(1)).mean()
         opt_a.zero_grad(set_to_none=True)
         actor_loss.backward()
+        f.requires_grad_(True)
         for prm in actor.parameters():
             prm.grad.clamp_(-1, 1)
         opt_a.step()
@@ -114,9 +129,14 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    paper = bench(24, 6, 50, 512, 1024, 512, 1024, 512, args.steps)
-    small = bench(24, 6, 50, 256, 256, 256, 256, 256, args.steps)
-    print(json.dumps({"torch": torch.__version__, "threads": args.threads, "paper_ms": paper, "small_ms": small}))
+    paper_size = (24, 6, 50, 512, 1024, 512, 1024, 512)
+    small_size = (24, 6, 50, 256, 256, 256, 256, 256)
+    out = {"torch": torch.__version__, "threads": args.threads}
+    out["paper_ms"] = bench(*paper_size, args.steps)
+    out["small_ms"] = bench(*small_size, args.steps)
+    out["paper_lean_ms"] = bench(*paper_size, args.steps, lean=True)
+    out["small_lean_ms"] = bench(*small_size, args.steps, lean=True)
+    print(json.dumps(out))
 
 
 if __name__ == "__main__":
