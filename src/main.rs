@@ -571,10 +571,10 @@ fn dataset_command(c: DatasetCommand) -> Result<()> {
             out,
             max_episodes,
         } => {
-            let files = fbm::data::exorl::episode_files(&src)?.len();
-            let n = max_episodes.map_or(files, |m| m.min(files));
-            let bar = progress(n as u64, &format!("importing {domain} episodes"));
-            let ds = fbm::data::exorl::import(&src, domain, max_episodes, &|| bar.inc(1))?;
+            let mut files = fbm::data::exorl::episode_files(&src)?;
+            files.truncate(max_episodes.unwrap_or(usize::MAX));
+            let bar = progress(files.len() as u64, &format!("importing {domain} episodes"));
+            let ds = fbm::data::exorl::import_files(&src, &files, domain, &|| bar.inc(1))?;
             bar.finish_and_clear();
             fbm::data::store::save(&ds, &out)?;
             eprintln!(

@@ -176,6 +176,17 @@ pub fn import(
     if let Some(n) = max_episodes {
         files.truncate(n);
     }
+    import_files(src, &files, domain, on_file)
+}
+
+/// [`import`] of episode files already listed by [`episode_files`] (so that a caller can size a progress bar
+/// without listing the folder twice).
+pub fn import_files(
+    src: &Path,
+    files: &[PathBuf],
+    domain: Domain,
+    on_file: &(dyn Fn() + Sync),
+) -> Result<Dataset, DataError> {
     let episodes: Vec<Episode> = files
         .par_iter()
         .map(|p| {
