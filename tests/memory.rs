@@ -39,19 +39,29 @@ fn memory_stays_flat_over_5000_updates() {
     let mut agent = FbAgent::<Autodiff<NdArray>>::new(cfg, 17, 6, 17, 0, &dev);
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
     let batch = FbBatch::random(n, 17, 6, 17, &mut rng);
-    let mut after_warmup = 0;
-    for i in 0..5000 {
-        let noise = FbNoise::draw(n, 8, 6, &cfg, &mut rng);
-        agent.update(&batch, &noise);
-        if i == 999 {
-            after_warmup = rss_kb();
+    // Burn's agent, then the fused CPU step from the same state (sequentially: one process, one measurement
+    // at a time)
+    for fused in [false, true] {
+        let mut engine = fused.then(|| fbm::agents::fused::FusedFb::from_agent(&agent));
+        let inputs = fbm::agents::fb::FbInputs::flat(&batch, 17, 6);
+        let mut after_warmup = 0;
+        for i in 0..5000 {
+            let noise = FbNoise::draw(n, 8, 6, &cfg, &mut rng);
+            match &mut engine {
+                Some(e) => e.step(&inputs, &noise),
+                None => agent.update(&batch, &noise),
+            };
+            if i == 999 {
+                after_warmup = rss_kb();
+            }
         }
+        let end = rss_kb();
+        let growth = end as f64 / after_warmup as f64 - 1.0;
+        let what = if fused { "fused" } else { "burn" };
+        eprintln!(
+            "{what}: RSS after 1000 updates {after_warmup} kB, after 5000 {end} kB: growth {:.2}%",
+            100.0 * growth
+        );
+        assert!(growth < 0.05, "{what}: RSS grew {:.1}%", 100.0 * growth);
     }
-    let end = rss_kb();
-    let growth = end as f64 / after_warmup as f64 - 1.0;
-    eprintln!(
-        "RSS after 1000 updates {after_warmup} kB, after 5000 {end} kB: growth {:.2}%",
-        100.0 * growth
-    );
-    assert!(growth < 0.05, "RSS grew {:.1}%", 100.0 * growth);
 }
