@@ -229,6 +229,9 @@ enum BenchCommand {
         /// Timed updates per size.
         #[arg(long, default_value_t = 10)]
         steps: usize,
+        /// Sizes to time: paper, small (default: both).
+        #[arg(long, value_delimiter = ',')]
+        sizes: Vec<String>,
         /// Print JSON on stdout.
         #[arg(long)]
         json: bool,
@@ -801,6 +804,7 @@ fn bench_command(c: BenchCommand) -> Result<()> {
         BenchCommand::Fb {
             backends,
             steps,
+            sizes: only,
             json,
         } => {
             use fbm::agents::nets::Archi;
@@ -828,8 +832,14 @@ fn bench_command(c: BenchCommand) -> Result<()> {
                 ),
             ];
             let mut rows = Vec::new();
+            for s in &only {
+                anyhow::ensure!(
+                    sizes.iter().any(|(n, _, _)| n == s),
+                    "unknown size '{s}' for --sizes: expected paper or small"
+                );
+            }
             for b in backends {
-                for (name, archi, batch) in sizes {
+                for &(name, archi, batch) in sizes.iter().filter(|(n, _, _)| only.is_empty() || only.iter().any(|s| s == n)) {
                     let ms = fbm::backend::dispatch(
                         b,
                         fbm::bench::FbStepBench {
