@@ -810,10 +810,15 @@ fn bench_command(c: BenchCommand) -> Result<()> {
             use fbm::agents::nets::Archi;
             use fbm::backend::BackendKind;
             let backends: Vec<BackendKind> = if backends.is_empty() {
-                [BackendKind::Fused, BackendKind::Ndarray, BackendKind::Flex, BackendKind::Wgpu]
-                    .into_iter()
-                    .filter(|b| b.compiled())
-                    .collect()
+                [
+                    BackendKind::Fused,
+                    BackendKind::Ndarray,
+                    BackendKind::Flex,
+                    BackendKind::Wgpu,
+                ]
+                .into_iter()
+                .filter(|b| b.compiled())
+                .collect()
             } else {
                 backends
             };
@@ -839,7 +844,10 @@ fn bench_command(c: BenchCommand) -> Result<()> {
                 );
             }
             for b in backends {
-                for &(name, archi, batch) in sizes.iter().filter(|(n, _, _)| only.is_empty() || only.iter().any(|s| s == n)) {
+                for &(name, archi, batch) in sizes
+                    .iter()
+                    .filter(|(n, _, _)| only.is_empty() || only.iter().any(|s| s == n))
+                {
                     let ms = fbm::backend::dispatch(
                         b,
                         fbm::bench::FbStepBench {

@@ -173,10 +173,11 @@ fn losses_equal_a_direct_computation() {
                 .clamp(-1.0 + 1e-6, 1.0 - 1e-6) as f32
         })
         .collect();
-    let (g1, g2) = m
-        .nets
-        .f
-        .forward(sa(&batch.next_obs, &a, od, ad), t2(&batch.next_obs, n, od), t2(&zf, n, 4));
+    let (g1, g2) = m.nets.f.forward(
+        sa(&batch.next_obs, &a, od, ad),
+        t2(&batch.next_obs, n, od),
+        t2(&zf, n, 4),
+    );
     let (g1, g2) = (rows(g1), rows(g2));
     let direct = -(0..n)
         .map(|i| dot(&g1[i], &z[i]).min(dot(&g2[i], &z[i])))

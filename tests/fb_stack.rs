@@ -6,7 +6,9 @@ use fbm::agents::fb::{FbAgent, FbConfig, FbInputs, FbNoise};
 use fbm::agents::nets::{Archi, Inputs, StackConfig};
 use fbm::data::Dataset;
 use fbm::data::collect::{Collector, collect};
-use fbm::data::sampler::{Padding, TransitionIdx, WindowBatch, WindowSpec, gather_windows, plan_windows};
+use fbm::data::sampler::{
+    Padding, TransitionIdx, WindowBatch, WindowSpec, gather_windows, plan_windows,
+};
 use fbm::data::views::Views;
 use fbm::env::{Domain, Dynamics, Occlusion};
 use fbm::train::eval::ActorWindows;
@@ -14,7 +16,15 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 
 fn dataset() -> Dataset {
-    collect(Domain::Cheetah, Collector::Random, 2, 5, Dynamics::default(), &|| {}).unwrap()
+    collect(
+        Domain::Cheetah,
+        Collector::Random,
+        2,
+        5,
+        Dynamics::default(),
+        &|| {},
+    )
+    .unwrap()
 }
 
 /// `[o_k, a_m]` read straight from the episode, with zeros (or `o_0` and the zero action) before its start.
@@ -56,7 +66,12 @@ fn window(
 #[test]
 fn stacked_inputs_match_a_direct_construction() {
     let ds = dataset();
-    let views = Views::new(&ds, Occlusion::Noisy { std: 0.3 }, Occlusion::Flickering { p: 0.4 }, 3);
+    let views = Views::new(
+        &ds,
+        Occlusion::Noisy { std: 0.3 },
+        Occlusion::Flickering { p: 0.4 },
+        3,
+    );
     let (od, ad) = (ds.meta.obs_dim, ds.meta.act_dim);
     let (f, g) = (views.f.obs(&ds), views.b.obs(&ds));
     for padding in [Padding::Zeros, Padding::RepeatFirst] {
@@ -75,15 +90,37 @@ fn stacked_inputs_match_a_direct_construction() {
                 let (e, t) = (p.episode, p.j as isize - 1);
                 let ctx = format!("{padding:?} L={l} L_B={l_b} episode {e} j {}", p.j);
                 let row = |v: &[f32], dim: usize| v[i * dim..(i + 1) * dim].to_vec();
-                let o = |view: &[f32], k: isize| view[(ds.episode_starts[e] + k as usize) * od..][..od].to_vec();
+                let o = |view: &[f32], k: isize| {
+                    view[(ds.episode_starts[e] + k as usize) * od..][..od].to_vec()
+                };
                 assert_eq!(row(&x.obs, od), o(f, t), "{ctx} obs");
                 assert_eq!(row(&x.next_obs, od), o(f, t + 1), "{ctx} next_obs");
-                assert_eq!(row(&x.sa, sd), window(&ds, f, e, t, l, 0, padding), "{ctx} sa");
+                assert_eq!(
+                    row(&x.sa, sd),
+                    window(&ds, f, e, t, l, 0, padding),
+                    "{ctx} sa"
+                );
                 let next = window(&ds, f, e, t + 1, l, 0, padding);
-                assert_eq!(row(&x.next_sa_prefix, sd - ad), next[..sd - ad], "{ctx} next_sa_prefix");
-                assert_eq!(row(&x.next_pi, pd), window(&ds, f, e, t + 1, l, -1, padding), "{ctx} next_pi");
-                assert_eq!(row(&x.goal, bd), window(&ds, g, e, t, l_b, 0, padding), "{ctx} goal");
-                assert_eq!(row(&x.next_goal, bd), window(&ds, g, e, t + 1, l_b, 0, padding), "{ctx} next_goal");
+                assert_eq!(
+                    row(&x.next_sa_prefix, sd - ad),
+                    next[..sd - ad],
+                    "{ctx} next_sa_prefix"
+                );
+                assert_eq!(
+                    row(&x.next_pi, pd),
+                    window(&ds, f, e, t + 1, l, -1, padding),
+                    "{ctx} next_pi"
+                );
+                assert_eq!(
+                    row(&x.goal, bd),
+                    window(&ds, g, e, t, l_b, 0, padding),
+                    "{ctx} goal"
+                );
+                assert_eq!(
+                    row(&x.next_goal, bd),
+                    window(&ds, g, e, t + 1, l_b, 0, padding),
+                    "{ctx} next_goal"
+                );
             }
         }
     }
@@ -100,19 +137,33 @@ fn evaluation_windows_are_the_training_windows() {
     let start = ds.episode_starts[e];
     let obs = |k: usize| ds.obs[(start + k) * od..][..od].to_vec();
     for padding in [Padding::Zeros, Padding::RepeatFirst] {
-        let cfg = StackConfig { l: 4, l_b: 4, padding, b_relu: false };
-        let spec = WindowSpec { l: cfg.l, l_b: cfg.l_b, padding };
-        let plan: Vec<TransitionIdx> = (1..ds.episode_len(e)).map(|j| TransitionIdx { episode: e, j }).collect();
+        let cfg = StackConfig {
+            l: 4,
+            l_b: 4,
+            padding,
+            b_relu: false,
+        };
+        let plan: Vec<TransitionIdx> = (1..ds.episode_len(e))
+            .map(|j| TransitionIdx { episode: e, j })
+            .collect();
         let mut w = WindowBatch::default();
-        gather_windows(&ds, &views, spec, &plan, &mut w);
+        gather_windows(&ds, &views, cfg.window(), &plan, &mut w);
         let train = FbInputs::stacked(&w, cfg.l, cfg.l_b, od, ad).next_pi;
         let pd = cfg.l * (od + ad);
         let mut windows = ActorWindows::new(cfg, &obs(0), od, ad);
-        assert_eq!(windows.input(), window(&ds, views.f.obs(&ds), e, 0, cfg.l, -1, padding), "{padding:?} τ = 0");
+        assert_eq!(
+            windows.input(),
+            window(&ds, views.f.obs(&ds), e, 0, cfg.l, -1, padding),
+            "{padding:?} τ = 0"
+        );
         for tau in 1..ds.episode_len(e) {
             // the action a_{τ-1} taken at o_{τ-1} is stored action row τ
             windows.push(ds.action_row(start + tau), &obs(tau));
-            assert_eq!(windows.input(), train[(tau - 1) * pd..tau * pd], "{padding:?} τ = {tau}");
+            assert_eq!(
+                windows.input(),
+                train[(tau - 1) * pd..tau * pd],
+                "{padding:?} τ = {tau}"
+            );
         }
     }
 }
@@ -137,12 +188,24 @@ fn fb_stack_updates_reduce_the_loss_on_a_fixed_batch() {
         ..FbConfig::default()
     };
     let stack = StackConfig::default();
-    let mut agent =
-        FbAgent::<Autodiff<NdArray>>::with_inputs(cfg, Inputs::Stack(stack), od, ad, od, 0, &Default::default());
+    let mut agent = FbAgent::<Autodiff<NdArray>>::with_inputs(
+        cfg,
+        Inputs::Stack(stack),
+        od,
+        ad,
+        od,
+        0,
+        &Default::default(),
+    );
     let mut rng = StdRng::seed_from_u64(1);
     let mut w = WindowBatch::default();
-    let spec = WindowSpec { l: stack.l, l_b: stack.l_b, padding: stack.padding };
-    gather_windows(&ds, &views, spec, &plan_windows(&ds, n, &mut rng), &mut w);
+    gather_windows(
+        &ds,
+        &views,
+        stack.window(),
+        &plan_windows(&ds, n, &mut rng),
+        &mut w,
+    );
     let x = FbInputs::stacked(&w, stack.l, stack.l_b, od, ad);
     assert_eq!(x.sa.len(), n * 4 * (od + ad));
     let noise = FbNoise::draw(n, 8, ad, &cfg, &mut rng);

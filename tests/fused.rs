@@ -48,7 +48,11 @@ fn batch(inputs: Inputs, n: usize, od: usize, ad: usize, rng: &mut StdRng) -> Fb
                 obs: FbBatch::random(n, od, 1, 1, rng).obs,
                 sa: w.obs,
                 next_obs: FbBatch::random(n, od, 1, 1, rng).obs,
-                next_sa_prefix: w.action.chunks_exact(s.l * (od + ad)).flat_map(|r| r[..r.len() - ad].to_vec()).collect(),
+                next_sa_prefix: w
+                    .action
+                    .chunks_exact(s.l * (od + ad))
+                    .flat_map(|r| r[..r.len() - ad].to_vec())
+                    .collect(),
                 next_pi: w.next_obs,
                 goal: w.goal,
                 next_goal: w.next_goal,
@@ -77,11 +81,25 @@ fn close_metrics(a: &FbMetrics, b: &FbMetrics, ctx: &str) {
 /// way; allow that for a handful only.
 fn close_params(a: &[f32], b: &[f32], lr: f32, steps: usize, ctx: &str) {
     assert_eq!(a.len(), b.len());
-    let tight = (0..a.len()).filter(|&i| (a[i] - b[i]).abs() > 0.01 * lr).count();
-    let worst = (0..a.len()).map(|i| (a[i] - b[i]).abs()).fold(0.0f32, f32::max);
-    eprintln!("{ctx}: {} parameters, {tight} differ by more than 1% of lr, worst {worst:e}", a.len());
-    assert!(tight * 1000 <= a.len(), "{ctx}: {tight} of {} parameters differ by more than 1% of lr", a.len());
-    assert!(worst <= 2.0 * lr * steps as f32, "{ctx}: worst parameter difference {worst}");
+    let tight = (0..a.len())
+        .filter(|&i| (a[i] - b[i]).abs() > 0.01 * lr)
+        .count();
+    let worst = (0..a.len())
+        .map(|i| (a[i] - b[i]).abs())
+        .fold(0.0f32, f32::max);
+    eprintln!(
+        "{ctx}: {} parameters, {tight} differ by more than 1% of lr, worst {worst:e}",
+        a.len()
+    );
+    assert!(
+        tight * 1000 <= a.len(),
+        "{ctx}: {tight} of {} parameters differ by more than 1% of lr",
+        a.len()
+    );
+    assert!(
+        worst <= 2.0 * lr * steps as f32,
+        "{ctx}: worst parameter difference {worst}"
+    );
 }
 
 fn check(inputs: Inputs) {
@@ -102,20 +120,46 @@ fn check(inputs: Inputs) {
     }
     let mut out = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 99, &dev);
     fused.export_into(&mut out);
-    close_params(&all_params(&burn), &all_params(&out), cfg.lr as f32, steps, &format!("{ctx} after {steps} steps"));
+    close_params(
+        &all_params(&burn),
+        &all_params(&out),
+        cfg.lr as f32,
+        steps,
+        &format!("{ctx} after {steps} steps"),
+    );
 
     // from an agent with Adam states (t = 3): one more step each, then compare weights, targets and moments
     // (the moments through one further Burn step of both)
     let mut fused = FusedFb::from_agent(&burn);
     let x = batch(inputs, n, od, ad, &mut rng);
     let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
-    close_metrics(&burn.step(&x, &noise), &fused.step(&x, &noise), &format!("{ctx} resumed step"));
+    close_metrics(
+        &burn.step(&x, &noise),
+        &fused.step(&x, &noise),
+        &format!("{ctx} resumed step"),
+    );
     fused.export_into(&mut out);
-    close_params(&all_params(&burn), &all_params(&out), cfg.lr as f32, steps + 1, &format!("{ctx} resumed"));
+    close_params(
+        &all_params(&burn),
+        &all_params(&out),
+        cfg.lr as f32,
+        steps + 1,
+        &format!("{ctx} resumed"),
+    );
     let x = batch(inputs, n, od, ad, &mut rng);
     let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
-    close_metrics(&burn.step(&x, &noise), &out.step(&x, &noise), &format!("{ctx} exported Adam step"));
-    close_params(&all_params(&burn), &all_params(&out), cfg.lr as f32, steps + 2, &format!("{ctx} exported Adam"));
+    close_metrics(
+        &burn.step(&x, &noise),
+        &out.step(&x, &noise),
+        &format!("{ctx} exported Adam step"),
+    );
+    close_params(
+        &all_params(&burn),
+        &all_params(&out),
+        cfg.lr as f32,
+        steps + 2,
+        &format!("{ctx} exported Adam"),
+    );
 
     // a round trip through an FbAgent loses nothing
     let mut again = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 123, &dev);
@@ -130,7 +174,12 @@ fn fused_step_equals_burn_fb() {
 
 #[test]
 fn fused_step_equals_burn_fb_stack() {
-    check(Inputs::Stack(StackConfig { l: 3, l_b: 2, b_relu: true, ..StackConfig::default() }));
+    check(Inputs::Stack(StackConfig {
+        l: 3,
+        l_b: 2,
+        b_relu: true,
+        ..StackConfig::default()
+    }));
 }
 
 /// The rational tanh against f64 tanh on a dense grid: absolute error below 1e-6 everywhere (measured 4.4e-7,
@@ -145,7 +194,10 @@ fn fast_tanh_is_accurate() {
     }
     for x in [9.0f32, 20.0, 1e6, f32::MAX] {
         assert!((fbm::agents::fused::fast_tanh(x) - 1.0).abs() < 1e-6);
-        assert_eq!(fbm::agents::fused::fast_tanh(-x), -fbm::agents::fused::fast_tanh(x));
+        assert_eq!(
+            fbm::agents::fused::fast_tanh(-x),
+            -fbm::agents::fused::fast_tanh(x)
+        );
     }
     eprintln!("fast_tanh: worst absolute error {worst:e} on [-20, 20]");
     assert!(worst < 1e-6, "fast_tanh error {worst}");

@@ -150,8 +150,10 @@ fn fused_backend_resume_continues_exactly() {
 fn resume_check(method: &str, backend: &str) {
     let dir = tmpdir(&format!("resume-{method}-{backend}"));
     let cfg = dir.join("c.toml");
-    let text = tiny_config(&dir, 40, 20)
-        .replace("method = \"fb\"", &format!("method = \"{method}\"\nbackend = \"{backend}\""));
+    let text = tiny_config(&dir, 40, 20).replace(
+        "method = \"fb\"",
+        &format!("method = \"{method}\"\nbackend = \"{backend}\""),
+    );
     std::fs::write(&cfg, text).unwrap();
     let a = dir.join("a");
     ok(&fbm(&[
@@ -205,7 +207,11 @@ fn resume_check(method: &str, backend: &str) {
     let obs: Vec<f32> = (0..17 * 3).map(|i| (i as f32 * 0.37).sin()).collect();
     let z: Vec<f32> = (0..8 * 3).map(|i| (i as f32 * 0.11).cos()).collect();
     // FB-stack: windows of 4 (obs 17 + act 6) pairs
-    let (pd, gd) = if method == "fb" { (17, 17) } else { (4 * 23, 4 * 23) };
+    let (pd, gd) = if method == "fb" {
+        (17, 17)
+    } else {
+        (4 * 23, 4 * 23)
+    };
     let pi: Vec<f32> = (0..pd * 3).map(|i| (i as f32 * 0.21).sin()).collect();
     assert_eq!(
         ma.act_windows(&pi, pd, &obs, 17, &z, &dev),
@@ -214,7 +220,16 @@ fn resume_check(method: &str, backend: &str) {
     let goals: Vec<f32> = (0..gd * 4).map(|i| (i as f32 * 0.05).cos()).collect();
     assert_eq!(ma.backward(&goals, gd, &dev), mb.backward(&goals, gd, &dev));
     // fbm eval runs the checkpoint (FB-stack: sliding windows)
-    let o = fbm(&["eval", "--checkpoint", a.to_str().unwrap(), "--episodes", "1", "--labels", "100", "--json"]);
+    let o = fbm(&[
+        "eval",
+        "--checkpoint",
+        a.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--labels",
+        "100",
+        "--json",
+    ]);
     ok(&o);
 }
 

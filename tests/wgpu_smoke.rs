@@ -5,8 +5,8 @@
 use burn::backend::{Autodiff, NdArray, Wgpu};
 use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise};
 use fbm::agents::nets::Archi;
-use rand::rngs::StdRng;
 use rand::SeedableRng;
+use rand::rngs::StdRng;
 
 #[test]
 fn fb_update_on_wgpu_matches_ndarray() {

@@ -198,7 +198,11 @@ impl<B: Backend> FbModel<B> {
 
     /// The deterministic action μ(o, z) of FB (flat inputs) for a batch. `obs [n·o]`, `z [n·d]` -> `[n·a]`.
     pub fn act(&self, obs: &[f32], obs_dim: usize, z: &[f32], device: &B::Device) -> Vec<f32> {
-        assert_eq!(self.inputs, Inputs::Flat, "FB-stack acts on windows: use act_windows");
+        assert_eq!(
+            self.inputs,
+            Inputs::Flat,
+            "FB-stack acts on windows: use act_windows"
+        );
         self.act_windows(obs, obs_dim, obs, obs_dim, z, device)
     }
 
@@ -234,7 +238,12 @@ impl<B: Backend> FbModel<B> {
         let n = obs.len() / obs_dim;
         let zt = tensor2::<B>(z, n, self.z_dim, device);
         let (f1, f2) = self.nets.f.forward(
-            tensor2(&concat_rows(obs, obs_dim, action, act_dim), n, obs_dim + act_dim, device),
+            tensor2(
+                &concat_rows(obs, obs_dim, action, act_dim),
+                n,
+                obs_dim + act_dim,
+                device,
+            ),
             tensor2(obs, n, obs_dim, device),
             zt.clone(),
         );
@@ -259,7 +268,12 @@ impl<B: Backend> FbModel<B> {
         let n = obs.len() / obs_dim;
         let m = goals.len() / goal_dim;
         let (f1, _) = self.nets.f.forward(
-            tensor2(&concat_rows(obs, obs_dim, action, act_dim), n, obs_dim + act_dim, device),
+            tensor2(
+                &concat_rows(obs, obs_dim, action, act_dim),
+                n,
+                obs_dim + act_dim,
+                device,
+            ),
             tensor2(obs, n, obs_dim, device),
             tensor2(z, n, self.z_dim, device),
         );
@@ -464,7 +478,9 @@ pub struct FbAgent<B: AutodiffBackend> {
     off: Tensor<B, 2>,
 }
 
-pub(crate) fn adam<B: AutodiffBackend, M: AutodiffModule<B>>(cfg: &FbConfig) -> OptimizerAdaptor<Adam, M, B> {
+pub(crate) fn adam<B: AutodiffBackend, M: AutodiffModule<B>>(
+    cfg: &FbConfig,
+) -> OptimizerAdaptor<Adam, M, B> {
     let mut c = AdamConfig::new()
         .with_epsilon(cfg.adam_epsilon)
         .with_beta_1(0.9)
@@ -718,7 +734,11 @@ impl<B: AutodiffBackend> FbAgent<B> {
     /// One training step (§2.7): FB loss and step on F ∪ B; the actor loss with the updated F and a step on the
     /// actor alone; Polyak updates of the targets.
     pub fn update(&mut self, batch: &FbBatch, noise: &FbNoise) -> FbMetrics {
-        assert_eq!(self.model.inputs, Inputs::Flat, "FB-stack updates on windows: use step");
+        assert_eq!(
+            self.model.inputs,
+            Inputs::Flat,
+            "FB-stack updates on windows: use step"
+        );
         self.step(&FbInputs::flat(batch, self.obs_dim, self.act_dim), noise)
     }
 

@@ -14,15 +14,17 @@
 
 use burn::module::{AutodiffModule, Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::optim::adaptor::OptimizerAdaptor;
-use burn::optim::{Adam, AdamState, Optimizer};
 use burn::optim::record::AdaptorRecord;
+use burn::optim::{Adam, AdamState, Optimizer};
 use burn::prelude::*;
 use burn::tensor::TensorData;
 use burn::tensor::backend::AutodiffBackend;
 use gemm::{Parallelism, gemm};
 use rayon::prelude::*;
 
-use super::fb::{FbAgent, FbConfig, FbInputs, FbMetrics, FbNets, FbNoise};
+use super::fb::{
+    FbAgent, FbConfig, FbInputs, FbMetrics, FbNets, FbNoise, adam, concat_rows as cat,
+};
 use super::nets::Inputs;
 
 // ------------------------------------------------------------------------------------------------ kernels
@@ -30,8 +32,21 @@ use super::nets::Inputs;
 /// `c (+)= op(a) · op(b)`, all row-major: `op(a)` is `[m, k]` (stored `[k, m]` when `ta`), `op(b)` is
 /// `[k, n]` (stored `[n, k]` when `tb`), `c` is `[m, n]`; `acc` adds to `c` instead of overwriting it.
 #[allow(clippy::too_many_arguments)]
-fn matmul(c: &mut [f32], a: &[f32], b: &[f32], m: usize, k: usize, n: usize, ta: bool, tb: bool, acc: bool) {
-    assert!(c.len() == m * n && a.len() == m * k && b.len() == k * n, "matmul shapes");
+fn matmul(
+    c: &mut [f32],
+    a: &[f32],
+    b: &[f32],
+    m: usize,
+    k: usize,
+    n: usize,
+    ta: bool,
+    tb: bool,
+    acc: bool,
+) {
+    assert!(
+        c.len() == m * n && a.len() == m * k && b.len() == k * n,
+        "matmul shapes"
+    );
     if m == 0 || n == 0 {
         return;
     }
@@ -88,11 +103,6 @@ pub fn fast_tanh(x: f32) -> f32 {
     if x.abs() < 4e-4 { x } else { p / q }
 }
 
-/// Row-wise concatenation `[n, a] ++ [n, b]`.
-fn cat(x: &[f32], a: usize, y: &[f32], b: usize) -> Vec<f32> {
-    super::fb::concat_rows(x, a, y, b)
-}
-
 /// Columns `from..from + w` of a `[n, cols]` matrix.
 fn cols(x: &[f32], cols: usize, from: usize, w: usize) -> Vec<f32> {
     let mut out = Vec::with_capacity(x.len() / cols * w);
@@ -139,7 +149,15 @@ impl Layout {
         o
     }
 
-    fn mlp(&mut self, input: usize, hidden: usize, n_hidden: usize, output: usize, ln: bool, relu_out: bool) -> MlpS {
+    fn mlp(
+        &mut self,
+        input: usize,
+        hidden: usize,
+        n_hidden: usize,
+        output: usize,
+        ln: bool,
+        relu_out: bool,
+    ) -> MlpS {
         let mut dims = vec![input];
         dims.extend(std::iter::repeat_n(hidden, n_hidden));
         dims.push(output);
@@ -148,7 +166,12 @@ impl Layout {
             .map(|d| {
                 let w = self.take(vec![d[0], d[1]]);
                 let b = self.take(vec![d[1]]);
-                Lin { w, b, i: d[0], o: d[1] }
+                Lin {
+                    w,
+                    b,
+                    i: d[0],
+                    o: d[1],
+                }
             })
             .collect();
         let ln = ln.then(|| (self.take(vec![hidden]), self.take(vec![hidden])));
@@ -191,19 +214,36 @@ fn linear(p: &[f32], l: &Lin, x: &[f32], n: usize) -> Vec<f32> {
     for _ in 0..n {
         y.extend_from_slice(bias);
     }
-    matmul(&mut y, x, &p[l.w..l.w + l.i * l.o], n, l.i, l.o, false, false, true);
+    matmul(
+        &mut y,
+        x,
+        &p[l.w..l.w + l.i * l.o],
+        n,
+        l.i,
+        l.o,
+        false,
+        false,
+        true,
+    );
     y
 }
 
 fn relu_inplace(v: &mut [f32]) {
-    v.par_chunks_mut(ROWS * 256).for_each(|c| c.iter_mut().for_each(|x| *x = x.max(0.0)));
+    v.par_chunks_mut(ROWS * 256)
+        .for_each(|c| c.iter_mut().for_each(|x| *x = x.max(0.0)));
 }
 
 /// Zeroes `d` where the activation output `a` is ≤ 0 (ReLU's gradient).
 fn relu_mask(d: &mut [f32], a: &[f32]) {
     d.par_chunks_mut(ROWS * 256)
         .zip(a.par_chunks(ROWS * 256))
-        .for_each(|(d, a)| d.iter_mut().zip(a).for_each(|(d, a)| if *a <= 0.0 { *d = 0.0 }));
+        .for_each(|(d, a)| {
+            d.iter_mut().zip(a).for_each(|(d, a)| {
+                if *a <= 0.0 {
+                    *d = 0.0
+                }
+            })
+        });
 }
 
 /// Column sums of a `[n, o]` matrix added to `out` `[o]`.
@@ -230,11 +270,18 @@ fn mlp_forward(s: &MlpS, p: &[f32], x: Vec<f32>, n: usize) -> MlpCache {
                 .zip(xhat.par_chunks_mut(ROWS * o))
                 .zip(rstd.par_chunks_mut(ROWS))
                 .for_each(|((y, xhat), rstd)| {
-                    for ((row, xh), rs) in y.chunks_exact_mut(o).zip(xhat.chunks_exact_mut(o)).zip(rstd.iter_mut()) {
+                    for ((row, xh), rs) in y
+                        .chunks_exact_mut(o)
+                        .zip(xhat.chunks_exact_mut(o))
+                        .zip(rstd.iter_mut())
+                    {
                         let mean = row.iter().sum::<f32>() / o as f32;
-                        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / o as f32;
+                        let var =
+                            row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / o as f32;
                         *rs = 1.0 / (var + LN_EPS).sqrt();
-                        for (((v, xv), g), b) in row.iter_mut().zip(xh.iter_mut()).zip(gamma).zip(beta) {
+                        for (((v, xv), g), b) in
+                            row.iter_mut().zip(xh.iter_mut()).zip(gamma).zip(beta)
+                        {
                             *xv = (*v - mean) * *rs;
                             *v = fast_tanh(*xv * g + b);
                         }
@@ -245,7 +292,12 @@ fn mlp_forward(s: &MlpS, p: &[f32], x: Vec<f32>, n: usize) -> MlpCache {
         }
         h = y;
     }
-    MlpCache { xs, xhat, rstd, out: h }
+    MlpCache {
+        xs,
+        xhat,
+        rstd,
+        out: h,
+    }
 }
 
 /// Output only (no cache kept).
@@ -255,7 +307,15 @@ fn mlp_out(s: &MlpS, p: &[f32], x: Vec<f32>, n: usize) -> Vec<f32> {
 
 /// Back-propagates `dout` (the gradient of the output) through the trunk. Parameter gradients are added to
 /// `g` when given; returns the input gradient when `want_dx`.
-fn mlp_backward(s: &MlpS, p: &[f32], mut g: Option<&mut [f32]>, c: &MlpCache, mut d: Vec<f32>, n: usize, want_dx: bool) -> Option<Vec<f32>> {
+fn mlp_backward(
+    s: &MlpS,
+    p: &[f32],
+    mut g: Option<&mut [f32]>,
+    c: &MlpCache,
+    mut d: Vec<f32>,
+    n: usize,
+    want_dx: bool,
+) -> Option<Vec<f32>> {
     if s.relu_out {
         relu_mask(&mut d, &c.out);
     }
@@ -263,14 +323,34 @@ fn mlp_backward(s: &MlpS, p: &[f32], mut g: Option<&mut [f32]>, c: &MlpCache, mu
         let l = &s.lin[k];
         // d is the gradient w.r.t. this Linear's output y = x W + b
         if let Some(g) = g.as_deref_mut() {
-            matmul(&mut g[l.w..l.w + l.i * l.o], &c.xs[k], &d, l.i, n, l.o, true, false, true);
+            matmul(
+                &mut g[l.w..l.w + l.i * l.o],
+                &c.xs[k],
+                &d,
+                l.i,
+                n,
+                l.o,
+                true,
+                false,
+                true,
+            );
             add_col_sums(&mut g[l.b..l.b + l.o], &d, l.o);
         }
         if k == 0 && !want_dx {
             return None;
         }
         let mut dx = vec![0.0; n * l.i];
-        matmul(&mut dx, &d, &p[l.w..l.w + l.i * l.o], n, l.o, l.i, false, true, false);
+        matmul(
+            &mut dx,
+            &d,
+            &p[l.w..l.w + l.i * l.o],
+            n,
+            l.o,
+            l.i,
+            false,
+            true,
+            false,
+        );
         if k == 0 {
             return Some(dx);
         }
@@ -288,7 +368,12 @@ fn mlp_backward(s: &MlpS, p: &[f32], mut g: Option<&mut [f32]>, c: &MlpCache, mu
                 .zip(c.rstd.par_chunks(ROWS))
                 .map(|(((dx, x), xhat), rstd)| {
                     let (mut dgam, mut dbet) = (vec![0.0f32; h], vec![0.0f32; h]);
-                    for (((dr, ar), xh), rs) in dx.chunks_exact_mut(h).zip(x.chunks_exact(h)).zip(xhat.chunks_exact(h)).zip(rstd) {
+                    for (((dr, ar), xh), rs) in dx
+                        .chunks_exact_mut(h)
+                        .zip(x.chunks_exact(h))
+                        .zip(xhat.chunks_exact(h))
+                        .zip(rstd)
+                    {
                         // tanh'(u) = 1 - tanh²; then LN: dxhat = du γ
                         let (mut m1, mut m2) = (0.0f32, 0.0f32);
                         for j in 0..h {
@@ -314,8 +399,14 @@ fn mlp_backward(s: &MlpS, p: &[f32], mut g: Option<&mut [f32]>, c: &MlpCache, mu
                 dbet.iter_mut().zip(b).for_each(|(x, y)| *x += y);
             }
             if let Some(g) = g.as_deref_mut() {
-                g[gi..gi + h].iter_mut().zip(&dgam).for_each(|(a, b)| *a += b);
-                g[bi..bi + h].iter_mut().zip(&dbet).for_each(|(a, b)| *a += b);
+                g[gi..gi + h]
+                    .iter_mut()
+                    .zip(&dgam)
+                    .for_each(|(a, b)| *a += b);
+                g[bi..bi + h]
+                    .iter_mut()
+                    .zip(&dbet)
+                    .for_each(|(a, b)| *a += b);
             }
         } else {
             relu_mask(&mut dx, x);
@@ -345,7 +436,16 @@ fn f_forward(f: &FSpec, p: &[f32], sa: Vec<f32>, obs: &[f32], z: &[f32], n: usiz
 }
 
 /// F's backward from `(dF1, dF2)`; parameter gradients into `g` when given; returns d(sa input) when `want_dsa`.
-fn f_backward(f: &FSpec, p: &[f32], mut g: Option<&mut [f32]>, c: &FCache, d1: Vec<f32>, d2: Vec<f32>, n: usize, want_dsa: bool) -> Option<Vec<f32>> {
+fn f_backward(
+    f: &FSpec,
+    p: &[f32],
+    mut g: Option<&mut [f32]>,
+    c: &FCache,
+    d1: Vec<f32>,
+    d2: Vec<f32>,
+    n: usize,
+    want_dsa: bool,
+) -> Option<Vec<f32>> {
     let mut dh = mlp_backward(&f.h1, p, g.as_deref_mut(), &c.h1, d1, n, true).unwrap();
     let dh2 = mlp_backward(&f.h2, p, g.as_deref_mut(), &c.h2, d2, n, true).unwrap();
     dh.iter_mut().zip(&dh2).for_each(|(a, b)| *a += b);
@@ -387,11 +487,15 @@ fn b_backward(b: &MlpS, p: &[f32], g: &mut [f32], c: &BCache, dy: &[f32], n: usi
     let sd = (d as f32).sqrt();
     let mut dx = vec![0.0; n * d];
     for i in 0..n {
-        let (x, dyr, r) = (&c.mlp.out[i * d..(i + 1) * d], &dy[i * d..(i + 1) * d], c.norms[i]);
+        let (x, dyr, r) = (
+            &c.mlp.out[i * d..(i + 1) * d],
+            &dy[i * d..(i + 1) * d],
+            c.norms[i],
+        );
         let xdy: f32 = x.iter().zip(dyr).map(|(a, b)| a * b).sum();
-        let raw = x.iter().map(|v| v * v).sum::<f32>().sqrt();
+        // r is the clamped norm: above 1e-12 exactly when the raw norm is
         for j in 0..d {
-            dx[i * d + j] = if raw > 1e-12 {
+            dx[i * d + j] = if r > 1e-12 {
                 sd / r * (dyr[j] - x[j] * xdy / (r * r))
             } else {
                 sd / r * dyr[j]
@@ -409,7 +513,14 @@ struct ActorCache {
     mu: Vec<f32>,
 }
 
-fn actor_forward(a: &ActorS, p: &[f32], pi: Vec<f32>, obs: &[f32], z: &[f32], n: usize) -> ActorCache {
+fn actor_forward(
+    a: &ActorS,
+    p: &[f32],
+    pi: Vec<f32>,
+    obs: &[f32],
+    z: &[f32],
+    n: usize,
+) -> ActorCache {
     let (od, d) = (obs.len() / n, z.len() / n);
     let s = mlp_forward(&a.s, p, pi, n);
     let sz = mlp_forward(&a.sz, p, cat(obs, od, z, d), n);
@@ -419,10 +530,30 @@ fn actor_forward(a: &ActorS, p: &[f32], pi: Vec<f32>, obs: &[f32], z: &[f32], n:
 }
 
 fn actor_backward(a: &ActorS, p: &[f32], g: &mut [f32], c: &ActorCache, dmu: &[f32], n: usize) {
-    let du: Vec<f32> = dmu.iter().zip(&c.mu).map(|(d, m)| d * (1.0 - m * m)).collect();
+    let du: Vec<f32> = dmu
+        .iter()
+        .zip(&c.mu)
+        .map(|(d, m)| d * (1.0 - m * m))
+        .collect();
     let dh = mlp_backward(&a.head, p, Some(&mut *g), &c.head, du, n, true).unwrap();
-    mlp_backward(&a.s, p, Some(&mut *g), &c.s, cols(&dh, 2 * a.p, 0, a.p), n, false);
-    mlp_backward(&a.sz, p, Some(g), &c.sz, cols(&dh, 2 * a.p, a.p, a.p), n, false);
+    mlp_backward(
+        &a.s,
+        p,
+        Some(&mut *g),
+        &c.s,
+        cols(&dh, 2 * a.p, 0, a.p),
+        n,
+        false,
+    );
+    mlp_backward(
+        &a.sz,
+        p,
+        Some(g),
+        &c.sz,
+        cols(&dh, 2 * a.p, a.p, a.p),
+        n,
+        false,
+    );
 }
 
 /// `clamp(μ + clamp(noise, ±c), ±(1 - 1e-6))` (§1.3; the gradient passes straight through the outer clamp).
@@ -446,7 +577,11 @@ struct AdamBuf {
 
 impl AdamBuf {
     fn new(len: usize) -> Self {
-        AdamBuf { m: vec![0.0; len], v: vec![0.0; len], t: 0 }
+        AdamBuf {
+            m: vec![0.0; len],
+            v: vec![0.0; len],
+            t: 0,
+        }
     }
 
     fn step(&mut self, p: &mut [f32], g: &mut [f32], cfg: &FbConfig) {
@@ -462,7 +597,12 @@ impl AdamBuf {
             .zip(self.m.par_chunks_mut(CHUNK))
             .zip(self.v.par_chunks_mut(CHUNK))
             .for_each(|(((p, g), m), v)| {
-                for (((p, g), m), v) in p.iter_mut().zip(g.iter_mut()).zip(m.iter_mut()).zip(v.iter_mut()) {
+                for (((p, g), m), v) in p
+                    .iter_mut()
+                    .zip(g.iter_mut())
+                    .zip(m.iter_mut())
+                    .zip(v.iter_mut())
+                {
                     let gr = g.clamp(-clip, clip);
                     *m = *m * b1 + gr * (1.0 - b1);
                     *v = *v * b2 + gr * gr * (1.0 - b2);
@@ -510,8 +650,11 @@ struct Specs {
 
 fn specs(cfg: &FbConfig, inputs: Inputs, od: usize, ad: usize, gd: usize) -> Specs {
     let a = cfg.archi;
-    let (p, depth) = (a.preprocessor_dim, if inputs == Inputs::Flat { 1 } else { 3 });
-    let mut l = Layout { len: 0, params: Vec::new() };
+    let (p, depth) = (a.preprocessor_dim, inputs.depth());
+    let mut l = Layout {
+        len: 0,
+        params: Vec::new(),
+    };
     let f = FSpec {
         sa: l.mlp(inputs.sa_dim(od, ad), p, depth, p, true, true),
         sz: l.mlp(od + a.z_dim, p, 1, p, true, true),
@@ -520,16 +663,33 @@ fn specs(cfg: &FbConfig, inputs: Inputs, od: usize, ad: usize, gd: usize) -> Spe
         p,
     };
     let (f_len, f_count) = (l.len, l.params.len());
-    let relu = matches!(inputs, Inputs::Stack(s) if s.b_relu);
-    let b = l.mlp(inputs.b_dim(gd, ad), a.backward_hidden, 2, a.z_dim, true, relu);
-    let mut la = Layout { len: 0, params: Vec::new() };
+    let b = l.mlp(
+        inputs.b_dim(gd, ad),
+        a.backward_hidden,
+        2,
+        a.z_dim,
+        true,
+        inputs.b_relu(),
+    );
+    let mut la = Layout {
+        len: 0,
+        params: Vec::new(),
+    };
     let actor = ActorS {
         s: la.mlp(inputs.pi_dim(od, ad), p, depth, p, true, true),
         sz: la.mlp(od + a.z_dim, p, 1, p, true, true),
         head: la.mlp(2 * p, a.actor_hidden, 1, ad, false, false),
         p,
     };
-    Specs { nets: l, f, b, f_len, f_count, actor_l: la, actor }
+    Specs {
+        nets: l,
+        f,
+        b,
+        f_len,
+        f_count,
+        actor_l: la,
+        actor,
+    }
 }
 
 // ---- Burn conversion: every float parameter in visit order
@@ -539,7 +699,11 @@ impl<B: Backend> ModuleVisitor<B> for Gather {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
         let t = param.val();
         let shape = t.dims().to_vec();
-        let v = t.into_data().convert::<f32>().into_vec::<f32>().expect("float parameter");
+        let v = t
+            .into_data()
+            .convert::<f32>()
+            .into_vec::<f32>()
+            .expect("float parameter");
         self.0.push((param.id, shape, v));
     }
 }
@@ -581,11 +745,22 @@ fn scatter<B: Backend, M: Module<B>>(m: M, src: &[f32]) -> M {
     out
 }
 
-fn flatten(params: &[(ParamId, Vec<usize>, Vec<f32>)], layout: &[(usize, Vec<usize>)], what: &str) -> Vec<f32> {
-    assert_eq!(params.len(), layout.len(), "{what}: parameter count differs from the fused layout");
+fn flatten(
+    params: &[(ParamId, Vec<usize>, Vec<f32>)],
+    layout: &[(usize, Vec<usize>)],
+    what: &str,
+) -> Vec<f32> {
+    assert_eq!(
+        params.len(),
+        layout.len(),
+        "{what}: parameter count differs from the fused layout"
+    );
     let mut out = Vec::new();
     for ((_, shape, v), (off, s)) in params.iter().zip(layout) {
-        assert_eq!(shape, s, "{what}: parameter shape differs from the fused layout");
+        assert_eq!(
+            shape, s,
+            "{what}: parameter shape differs from the fused layout"
+        );
         assert_eq!(out.len(), *off);
         out.extend_from_slice(v);
     }
@@ -596,7 +771,11 @@ fn flatten(params: &[(ParamId, Vec<usize>, Vec<f32>)], layout: &[(usize, Vec<usi
 type Record<B> = <OptimizerAdaptor<Adam, FbNets<B>, B> as Optimizer<FbNets<B>, B>>::Record;
 
 /// Reads Burn's Adam states (per parameter id) into one buffer; a parameter without a state has m = v = 0.
-fn adam_from_burn<B: AutodiffBackend>(rec: &Record<B>, params: &[(ParamId, Vec<usize>, Vec<f32>)], len: usize) -> AdamBuf {
+fn adam_from_burn<B: AutodiffBackend>(
+    rec: &Record<B>,
+    params: &[(ParamId, Vec<usize>, Vec<f32>)],
+    len: usize,
+) -> AdamBuf {
     let mut a = AdamBuf::new(len);
     let mut at = 0;
     let mut times = Vec::new();
@@ -605,11 +784,19 @@ fn adam_from_burn<B: AutodiffBackend>(rec: &Record<B>, params: &[(ParamId, Vec<u
             let (t, m1, m2) = match shape.len() {
                 1 => {
                     let s: AdamState<B::InnerBackend, 1> = r.clone().into_state();
-                    (s.momentum.time, vec_of(s.momentum.moment_1), vec_of(s.momentum.moment_2))
+                    (
+                        s.momentum.time,
+                        vec_of(s.momentum.moment_1),
+                        vec_of(s.momentum.moment_2),
+                    )
                 }
                 2 => {
                     let s: AdamState<B::InnerBackend, 2> = r.clone().into_state();
-                    (s.momentum.time, vec_of(s.momentum.moment_1), vec_of(s.momentum.moment_2))
+                    (
+                        s.momentum.time,
+                        vec_of(s.momentum.moment_1),
+                        vec_of(s.momentum.moment_2),
+                    )
                 }
                 _ => unreachable!("FB has rank-1 and rank-2 parameters only"),
             };
@@ -620,16 +807,26 @@ fn adam_from_burn<B: AutodiffBackend>(rec: &Record<B>, params: &[(ParamId, Vec<u
         at += v.len();
     }
     times.dedup();
-    assert!(times.len() <= 1, "Adam states at different steps cannot be fused");
+    assert!(
+        times.len() <= 1,
+        "Adam states at different steps cannot be fused"
+    );
     a.t = times.first().copied().unwrap_or(0);
     a
 }
 
 fn vec_of<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().into_vec::<f32>().expect("float tensor")
+    t.into_data()
+        .convert::<f32>()
+        .into_vec::<f32>()
+        .expect("float tensor")
 }
 
-fn adam_to_burn<B: AutodiffBackend>(a: &AdamBuf, params: &[(ParamId, Vec<usize>, Vec<f32>)], dev: &B::Device) -> Record<B> {
+fn adam_to_burn<B: AutodiffBackend>(
+    a: &AdamBuf,
+    params: &[(ParamId, Vec<usize>, Vec<f32>)],
+    dev: &B::Device,
+) -> Record<B> {
     let mut rec = Record::<B>::default();
     if a.t == 0 {
         return rec;
@@ -640,8 +837,20 @@ fn adam_to_burn<B: AutodiffBackend>(a: &AdamBuf, params: &[(ParamId, Vec<usize>,
         let (m1, m2) = (a.m[at..at + n].to_vec(), a.v[at..at + n].to_vec());
         at += n;
         let r = match shape.len() {
-            1 => AdaptorRecord::from_state::<1>(state::<B::InnerBackend, 1>(a.t, m1, m2, [shape[0]], dev)),
-            2 => AdaptorRecord::from_state::<2>(state::<B::InnerBackend, 2>(a.t, m1, m2, [shape[0], shape[1]], dev)),
+            1 => AdaptorRecord::from_state::<1>(state::<B::InnerBackend, 1>(
+                a.t,
+                m1,
+                m2,
+                [shape[0]],
+                dev,
+            )),
+            2 => AdaptorRecord::from_state::<2>(state::<B::InnerBackend, 2>(
+                a.t,
+                m1,
+                m2,
+                [shape[0], shape[1]],
+                dev,
+            )),
             _ => unreachable!(),
         };
         rec.insert(*id, r);
@@ -649,7 +858,13 @@ fn adam_to_burn<B: AutodiffBackend>(a: &AdamBuf, params: &[(ParamId, Vec<usize>,
     rec
 }
 
-fn state<B: Backend, const D: usize>(t: usize, m1: Vec<f32>, m2: Vec<f32>, shape: [usize; D], dev: &B::Device) -> AdamState<B, D> {
+fn state<B: Backend, const D: usize>(
+    t: usize,
+    m1: Vec<f32>,
+    m2: Vec<f32>,
+    shape: [usize; D],
+    dev: &B::Device,
+) -> AdamState<B, D> {
     AdamState {
         momentum: burn::optim::AdaptiveMomentumState {
             time: t,
@@ -664,12 +879,29 @@ impl FusedFb {
     /// The engine holding exactly an agent's weights, targets and Adam states.
     pub fn from_agent<B: AutodiffBackend>(agent: &FbAgent<B>) -> Self {
         let cfg = agent.cfg;
-        let (od, ad, gd, inputs) = (agent.obs_dim, agent.act_dim, agent.goal_dim, agent.model.inputs);
-        let Specs { nets: l, f, b, f_len, f_count, actor_l: la, actor } = specs(&cfg, inputs, od, ad, gd);
+        let (od, ad, gd, inputs) = (
+            agent.obs_dim,
+            agent.act_dim,
+            agent.goal_dim,
+            agent.model.inputs,
+        );
+        let Specs {
+            nets: l,
+            f,
+            b,
+            f_len,
+            f_count,
+            actor_l: la,
+            actor,
+        } = specs(&cfg, inputs, od, ad, gd);
         let nets_p = gather(&agent.model.nets.valid());
         let actor_p = gather(&agent.model.actor.valid());
         let mut target = flatten(&gather(&agent.f_target), &l.params[..f_count], "F target");
-        target.extend(flatten(&gather(&agent.b_target), &rebase(&l.params[f_count..], f_len), "B target"));
+        target.extend(flatten(
+            &gather(&agent.b_target),
+            &rebase(&l.params[f_count..], f_len),
+            "B target",
+        ));
         let nets = flatten(&nets_p, &l.params, "F and B");
         let actor_buf = flatten(&actor_p, &la.params, "actor");
         let nets_adam = adam_from_burn::<B>(&agent.fb_optim.to_record(), &nets_p, l.len);
@@ -703,10 +935,11 @@ impl FusedFb {
         agent.model.actor = scatter(agent.model.actor.clone(), &self.actor_p);
         agent.f_target = scatter(agent.f_target.clone(), &self.target[..self.f_len]);
         agent.b_target = scatter(agent.b_target.clone(), &self.target[self.f_len..]);
-        let fb_optim = std::mem::replace(&mut agent.fb_optim, fresh_adam(&self.cfg));
+        let fb_optim = std::mem::replace(&mut agent.fb_optim, adam(&self.cfg));
         agent.fb_optim = fb_optim.load_record(adam_to_burn::<B>(&self.nets_adam, &nets_p, &dev));
-        let actor_optim = std::mem::replace(&mut agent.actor_optim, fresh_adam(&self.cfg));
-        agent.actor_optim = actor_optim.load_record(adam_to_burn::<B>(&self.actor_adam, &actor_p, &dev));
+        let actor_optim = std::mem::replace(&mut agent.actor_optim, adam(&self.cfg));
+        agent.actor_optim =
+            actor_optim.load_record(adam_to_burn::<B>(&self.actor_adam, &actor_p, &dev));
     }
 
     /// One training step (§2.7), the same as `FbAgent::step`.
@@ -714,7 +947,10 @@ impl FusedFb {
         let cfg = self.cfg;
         let (n, d) = (x.discount.len(), cfg.archi.z_dim);
         let (od, ad) = (self.obs_dim, self.act_dim);
-        let (sd, bd) = (self.inputs.sa_dim(od, ad), self.inputs.b_dim(self.goal_dim, ad));
+        let (sd, bd) = (
+            self.inputs.sa_dim(od, ad),
+            self.inputs.b_dim(self.goal_dim, ad),
+        );
         assert_eq!(n, cfg.batch_size, "batch of the wrong size");
         let clip = cfg.actor_noise_clip as f32;
 
@@ -724,7 +960,11 @@ impl FusedFb {
         if !rows.is_empty() {
             let goals: Vec<f32> = rows
                 .iter()
-                .flat_map(|&i| x.goal[noise.perm[i] * bd..(noise.perm[i] + 1) * bd].iter().copied())
+                .flat_map(|&i| {
+                    x.goal[noise.perm[i] * bd..(noise.perm[i] + 1) * bd]
+                        .iter()
+                        .copied()
+                })
                 .collect();
             let bz = b_forward(&self.b, &self.nets, goals, rows.len(), d).out;
             for (k, &i) in rows.iter().enumerate() {
@@ -734,16 +974,39 @@ impl FusedFb {
 
         // target M̄ = γ_i min_k F̄_k(s', a', z) B̄(g')ᵀ. The actor is not updated before its own loss, so its
         // forward pass at (s', z) serves both the target action and the actor loss.
-        let ac = actor_forward(&self.actor, &self.actor_p, x.next_pi.clone(), &x.next_obs, &z, n);
+        let ac = actor_forward(
+            &self.actor,
+            &self.actor_p,
+            x.next_pi.clone(),
+            &x.next_obs,
+            &z,
+            n,
+        );
         let a_next = smoothed(&ac.mu, &noise.target_noise, clip);
-        let tf = f_forward(&self.f, &self.target, cat(&x.next_sa_prefix, sd - ad, &a_next, ad), &x.next_obs, &z, n);
+        let tf = f_forward(
+            &self.f,
+            &self.target,
+            cat(&x.next_sa_prefix, sd - ad, &a_next, ad),
+            &x.next_obs,
+            &z,
+            n,
+        );
         let tb = mlp_out(&self.b, &self.target, x.next_goal.clone(), n);
         let (tb, _) = normalize(&tb, d);
         let (mut t1, mut t2) = (vec![0.0; n * n], vec![0.0; n * n]);
         matmul(&mut t1, &tf.h1.out, &tb, n, d, n, false, true, false);
         matmul(&mut t2, &tf.h2.out, &tb, n, d, n, false, true, false);
-        let gamma: Vec<f32> = x.discount.iter().map(|&g| g * cfg.discount as f32).collect();
-        let target: Vec<f32> = t1.iter().zip(&t2).enumerate().map(|(k, (a, b))| a.min(*b) * gamma[k / n]).collect();
+        let gamma: Vec<f32> = x
+            .discount
+            .iter()
+            .map(|&g| g * cfg.discount as f32)
+            .collect();
+        let target: Vec<f32> = t1
+            .iter()
+            .zip(&t2)
+            .enumerate()
+            .map(|(k, (a, b))| a.min(*b) * gamma[k / n])
+            .collect();
 
         // online F(s, a, z), B(g')
         let fc = f_forward(&self.f, &self.nets, x.sa.clone(), &x.obs, &z, n);
@@ -801,19 +1064,43 @@ impl FusedFb {
         matmul(&mut db, &c, &bc.out, n, n, d, false, false, true);
 
         let (d1, d2) = (df.remove(0), df.remove(0));
-        f_backward(&self.f, &self.nets, Some(&mut self.nets_g), &fc, d1, d2, n, false);
+        f_backward(
+            &self.f,
+            &self.nets,
+            Some(&mut self.nets_g),
+            &fc,
+            d1,
+            d2,
+            n,
+            false,
+        );
         b_backward(&self.b, &self.nets, &mut self.nets_g, &bc, &db, n, d);
         self.nets_adam.step(&mut self.nets, &mut self.nets_g, &cfg);
 
         // actor: -mean min_k F_k(s', a, z)·z with the updated F; gradients reach the actor only
         let a = smoothed(&ac.mu, &noise.actor_noise, clip);
-        let fa = f_forward(&self.f, &self.nets, cat(&x.next_sa_prefix, sd - ad, &a, ad), &x.next_obs, &z, n);
+        let fa = f_forward(
+            &self.f,
+            &self.nets,
+            cat(&x.next_sa_prefix, sd - ad, &a, ad),
+            &x.next_obs,
+            &z,
+            n,
+        );
         let (mut d1, mut d2) = (vec![0.0; n * d], vec![0.0; n * d]);
         let mut q_sum = 0.0f64;
         for i in 0..n {
             let zi = &z[i * d..(i + 1) * d];
-            let q1: f32 = fa.h1.out[i * d..(i + 1) * d].iter().zip(zi).map(|(a, b)| a * b).sum();
-            let q2: f32 = fa.h2.out[i * d..(i + 1) * d].iter().zip(zi).map(|(a, b)| a * b).sum();
+            let q1: f32 = fa.h1.out[i * d..(i + 1) * d]
+                .iter()
+                .zip(zi)
+                .map(|(a, b)| a * b)
+                .sum();
+            let q2: f32 = fa.h2.out[i * d..(i + 1) * d]
+                .iter()
+                .zip(zi)
+                .map(|(a, b)| a * b)
+                .sum();
             q_sum += q1.min(q2) as f64;
             let dst = if q1 <= q2 { &mut d1 } else { &mut d2 };
             for (o, zv) in dst[i * d..(i + 1) * d].iter_mut().zip(zi) {
@@ -825,28 +1112,23 @@ impl FusedFb {
         let dsa = f_backward(&self.f, &self.nets, None, &fa, d1, d2, n, true).unwrap();
         let da = cols(&dsa, sd, sd - ad, ad);
         actor_backward(&self.actor, &self.actor_p, &mut self.actor_g, &ac, &da, n);
-        self.actor_adam.step(&mut self.actor_p, &mut self.actor_g, &cfg);
+        self.actor_adam
+            .step(&mut self.actor_p, &mut self.actor_g, &cfg);
 
         let tau = cfg.tau as f32;
-        self.target.par_chunks_mut(1 << 16).zip(self.nets.par_chunks(1 << 16)).for_each(|(t, o)| {
-            t.iter_mut().zip(o).for_each(|(t, o)| *t = *t * (1.0 - tau) + o * tau);
-        });
+        self.target
+            .par_chunks_mut(1 << 16)
+            .zip(self.nets.par_chunks(1 << 16))
+            .for_each(|(t, o)| {
+                t.iter_mut()
+                    .zip(o)
+                    .for_each(|(t, o)| *t = *t * (1.0 - tau) + o * tau);
+            });
         m
     }
-
-    /// Parameters in F ∪ B and in the actor.
-    pub fn sizes(&self) -> (usize, usize) {
-        (self.nets.len(), self.actor_p.len())
-    }
-}
-
-fn fresh_adam<B: AutodiffBackend, M: AutodiffModule<B>>(cfg: &FbConfig) -> OptimizerAdaptor<Adam, M, B> {
-    super::fb::adam(cfg)
 }
 
 /// Shifts a layout's offsets down by `base`.
 fn rebase(l: &[(usize, Vec<usize>)], base: usize) -> Vec<(usize, Vec<usize>)> {
     l.iter().map(|(o, s)| (o - base, s.clone())).collect()
 }
-
-

@@ -7,7 +7,7 @@ use burn::prelude::*;
 use burn::tensor::activation::{relu, tanh};
 use serde::{Deserialize, Serialize};
 
-use crate::data::sampler::Padding;
+use crate::data::sampler::{Padding, WindowSpec};
 
 /// `normalize_sqrt_d`: `√d · x / max(‖x‖₂, 1e-12)` row-wise. `[N, d] -> [N, d]`.
 pub fn normalize_sqrt_d<B: Backend>(x: Tensor<B, 2>) -> Tensor<B, 2> {
@@ -129,6 +129,17 @@ pub struct StackConfig {
     pub b_relu: bool,
 }
 
+impl StackConfig {
+    /// The sampler's windows for these lengths and padding.
+    pub fn window(self) -> WindowSpec {
+        WindowSpec {
+            l: self.l,
+            l_b: self.l_b,
+            padding: self.padding,
+        }
+    }
+}
+
 impl Default for StackConfig {
     fn default() -> Self {
         StackConfig {
@@ -162,11 +173,16 @@ impl Inputs {
             Inputs::Stack(s) => s.l_b * (goal + act),
         }
     }
-    fn depth(self) -> usize {
+    /// Depth of F's (s, a) encoder and of the actor's s encoder.
+    pub fn depth(self) -> usize {
         match self {
             Inputs::Flat => 1,
             Inputs::Stack(_) => 3,
         }
+    }
+    /// Whether B ends in a ReLU before the √d normalisation.
+    pub fn b_relu(self) -> bool {
+        matches!(self, Inputs::Stack(s) if s.b_relu)
     }
 }
 
@@ -180,7 +196,13 @@ pub struct ForwardMap<B: Backend> {
 }
 
 impl<B: Backend> ForwardMap<B> {
-    pub fn new(obs_dim: usize, act_dim: usize, a: &Archi, inputs: Inputs, device: &B::Device) -> Self {
+    pub fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        a: &Archi,
+        inputs: Inputs,
+        device: &B::Device,
+    ) -> Self {
         let p = a.preprocessor_dim;
         ForwardMap {
             sa: preprocessor(inputs.sa_dim(obs_dim, act_dim), p, inputs.depth(), device),
@@ -214,10 +236,24 @@ pub struct BackwardMap<B: Backend> {
 }
 
 impl<B: Backend> BackwardMap<B> {
-    pub fn new(goal_dim: usize, act_dim: usize, a: &Archi, inputs: Inputs, device: &B::Device) -> Self {
-        let relu = matches!(inputs, Inputs::Stack(s) if s.b_relu);
+    pub fn new(
+        goal_dim: usize,
+        act_dim: usize,
+        a: &Archi,
+        inputs: Inputs,
+        device: &B::Device,
+    ) -> Self {
+        let relu = inputs.b_relu();
         BackwardMap {
-            mlp: Mlp::new(inputs.b_dim(goal_dim, act_dim), a.backward_hidden, 2, a.z_dim, true, relu, device),
+            mlp: Mlp::new(
+                inputs.b_dim(goal_dim, act_dim),
+                a.backward_hidden,
+                2,
+                a.z_dim,
+                true,
+                relu,
+                device,
+            ),
         }
     }
 
@@ -237,7 +273,13 @@ pub struct Actor<B: Backend> {
 }
 
 impl<B: Backend> Actor<B> {
-    pub fn new(obs_dim: usize, act_dim: usize, a: &Archi, inputs: Inputs, device: &B::Device) -> Self {
+    pub fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        a: &Archi,
+        inputs: Inputs,
+        device: &B::Device,
+    ) -> Self {
         let p = a.preprocessor_dim;
         Actor {
             s: preprocessor(inputs.pi_dim(obs_dim, act_dim), p, inputs.depth(), device),

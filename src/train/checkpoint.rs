@@ -166,12 +166,14 @@ pub fn load_agent<B: AutodiffBackend>(
         invalid(&dir.join(what), format!("cannot load ({e})"))
     };
     let a = &cfg.agent.archi;
-    let f_target = ForwardMap::<B::InnerBackend>::new(state.obs_dim, state.act_dim, a, cfg.inputs(), device)
-        .load_file(dir.join("f_target"), &recorder(), device)
-        .map_err(|e| err("f_target.mpk", e))?;
-    let b_target = BackwardMap::<B::InnerBackend>::new(state.goal_dim, state.act_dim, a, cfg.inputs(), device)
-        .load_file(dir.join("b_target"), &recorder(), device)
-        .map_err(|e| err("b_target.mpk", e))?;
+    let f_target =
+        ForwardMap::<B::InnerBackend>::new(state.obs_dim, state.act_dim, a, cfg.inputs(), device)
+            .load_file(dir.join("f_target"), &recorder(), device)
+            .map_err(|e| err("f_target.mpk", e))?;
+    let b_target =
+        BackwardMap::<B::InnerBackend>::new(state.goal_dim, state.act_dim, a, cfg.inputs(), device)
+            .load_file(dir.join("b_target"), &recorder(), device)
+            .map_err(|e| err("b_target.mpk", e))?;
     let mut agent = FbAgent::assemble(
         cfg.agent,
         model,

@@ -207,7 +207,10 @@ impl TrainConfig {
     pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
         let s = self.agent.stack;
         if self.run.method == Method::FbStack && (s.l == 0 || s.l_b == 0) {
-            return Err(invalid(path, "agent.stack.l and agent.stack.l_b must be at least 1"));
+            return Err(invalid(
+                path,
+                "agent.stack.l and agent.stack.l_b must be at least 1",
+            ));
         }
         if self.data.datasets.is_empty() {
             return Err(invalid(

@@ -9,7 +9,9 @@ use rayon::prelude::*;
 
 use crate::agents::fb::FbModel;
 use crate::agents::nets::{Inputs, StackConfig};
-use crate::data::sampler::{Padding, gather_goal_windows, plan_transitions, relabel_rows, stack_pairs};
+use crate::data::sampler::{
+    Padding, gather_goal_windows, plan_transitions, relabel_rows, stack_pairs,
+};
 use crate::data::views::Views;
 use crate::data::{DataError, Dataset};
 use crate::env::{Dynamics, EPISODE_STEPS, Env, EnvError, Environment, Occluded, Occlusion, Task};
@@ -115,11 +117,19 @@ impl ActorWindows {
     /// After taking `actions` and observing `obs`.
     pub fn push(&mut self, actions: &[f32], obs: &[f32]) {
         let l = self.cfg.l;
-        for (w, o) in self.obs.chunks_exact_mut(l * self.od).zip(obs.chunks_exact(self.od)) {
+        for (w, o) in self
+            .obs
+            .chunks_exact_mut(l * self.od)
+            .zip(obs.chunks_exact(self.od))
+        {
             w.rotate_left(self.od);
             w[(l - 1) * self.od..].copy_from_slice(o);
         }
-        for (w, a) in self.act.chunks_exact_mut(l * self.ad).zip(actions.chunks_exact(self.ad)) {
+        for (w, a) in self
+            .act
+            .chunks_exact_mut(l * self.ad)
+            .zip(actions.chunks_exact(self.ad))
+        {
             w.rotate_left(self.ad);
             w[(l - 1) * self.ad..].copy_from_slice(a);
         }

@@ -21,7 +21,7 @@ use crate::agents::fused::FusedFb;
 use crate::agents::nets::Inputs;
 use crate::backend::{BackendTask, dispatch};
 use crate::data::sampler::{
-    TransitionBatch, WindowBatch, WindowSpec, gather_transitions, gather_windows, plan_transitions,
+    TransitionBatch, WindowBatch, gather_transitions, gather_windows, plan_transitions,
     plan_windows,
 };
 use crate::data::views::Views;
@@ -271,12 +271,7 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
             }
             Inputs::Stack(s) => {
                 let p = plan_windows(ds, n, &mut rng);
-                let spec = WindowSpec {
-                    l: s.l,
-                    l_b: s.l_b,
-                    padding: s.padding,
-                };
-                gather_windows(ds, &plan.views, spec, &p, &mut wb);
+                gather_windows(ds, &plan.views, s.window(), &p, &mut wb);
                 FbInputs::stacked(&wb, s.l, s.l_b, od, ad)
             }
         };
