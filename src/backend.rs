@@ -1,8 +1,11 @@
 //! The one place that names Burn backends. Code elsewhere is generic over `B: AutodiffBackend` and runs
-//! through [`dispatch`], which picks the backend chosen on the command line (`--backend`) among those compiled
-//! in (cargo features `ndarray`, `flex`, `wgpu`). `fused` is the hand-written CPU training step
-//! (`agents::fused`); it runs its tasks on ndarray, which serves evaluation and checkpoints, and tasks that
-//! train ask [`BackendKind::fused`] whether to step with it.
+//! through [`dispatch`], which picks the backend chosen on the command line among those compiled in (cargo
+//! features `ndarray`, `flex`, `wgpu`).
+//!
+//! A backend is where tensors live; an engine ([`Engine`]) is what computes an agent's training step: Burn's
+//! autodiff on that backend, or the hand-written CPU layers of `nn::fused`. Users set both with one knob,
+//! [`Compute`] (`--backend fused|ndarray|flex|wgpu`): `fused` is the fused engine with ndarray serving
+//! evaluation and checkpoints.
 
 use std::fmt;
 use std::str::FromStr;
@@ -10,8 +13,10 @@ use std::str::FromStr;
 use burn::tensor::backend::AutodiffBackend;
 use serde::{Deserialize, Serialize};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
+pub use crate::agents::Engine;
+
+/// A Burn backend.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum BackendKind {
     /// burn-ndarray on the CPU (what CI uses).
     #[default]
@@ -20,8 +25,6 @@ pub enum BackendKind {
     Flex,
     /// burn-wgpu on the default GPU adapter (Vulkan; Mesa's llvmpipe on a CPU-only machine).
     Wgpu,
-    /// The hand-written CPU training step (`agents::fused`), with ndarray for evaluation and checkpoints.
-    Fused,
 }
 
 impl BackendKind {
@@ -30,12 +33,7 @@ impl BackendKind {
             BackendKind::Ndarray => "ndarray",
             BackendKind::Flex => "flex",
             BackendKind::Wgpu => "wgpu",
-            BackendKind::Fused => "fused",
         }
-    }
-    /// Whether training steps with the hand-written CPU step.
-    pub fn fused(self) -> bool {
-        self == BackendKind::Fused
     }
     /// Whether this build has the backend (its cargo feature).
     pub fn compiled(self) -> bool {
@@ -43,29 +41,88 @@ impl BackendKind {
             BackendKind::Ndarray => cfg!(feature = "ndarray"),
             BackendKind::Flex => cfg!(feature = "flex"),
             BackendKind::Wgpu => cfg!(feature = "wgpu"),
-            BackendKind::Fused => cfg!(feature = "ndarray"),
         }
     }
 }
 
-impl fmt::Display for BackendKind {
+/// The user's `--backend` / `run.backend`: an engine and the Burn backend beside it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub struct Compute {
+    pub engine: Engine,
+    pub backend: BackendKind,
+}
+
+impl Default for Compute {
+    fn default() -> Self {
+        Compute::burn(BackendKind::Ndarray)
+    }
+}
+
+impl Compute {
+    pub const FUSED: Compute = Compute {
+        engine: Engine::Fused,
+        backend: BackendKind::Ndarray,
+    };
+    pub fn burn(backend: BackendKind) -> Self {
+        Compute {
+            engine: Engine::Burn,
+            backend,
+        }
+    }
+    /// Every choice, in the order benchmarks list them.
+    pub const ALL: [Compute; 4] = [
+        Compute::FUSED,
+        Compute {
+            engine: Engine::Burn,
+            backend: BackendKind::Ndarray,
+        },
+        Compute {
+            engine: Engine::Burn,
+            backend: BackendKind::Flex,
+        },
+        Compute {
+            engine: Engine::Burn,
+            backend: BackendKind::Wgpu,
+        },
+    ];
+    pub fn name(self) -> &'static str {
+        match self.engine {
+            Engine::Fused => "fused",
+            Engine::Burn => self.backend.name(),
+        }
+    }
+    pub fn compiled(self) -> bool {
+        self.backend.compiled()
+    }
+}
+
+impl fmt::Display for Compute {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.name())
     }
 }
 
-impl FromStr for BackendKind {
+impl FromStr for Compute {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "ndarray" => Ok(BackendKind::Ndarray),
-            "flex" => Ok(BackendKind::Flex),
-            "wgpu" => Ok(BackendKind::Wgpu),
-            "fused" => Ok(BackendKind::Fused),
-            _ => Err(format!(
-                "unknown backend '{s}': expected ndarray, flex, wgpu or fused"
-            )),
-        }
+        Compute::ALL
+            .into_iter()
+            .find(|c| c.name() == s)
+            .ok_or_else(|| format!("unknown backend '{s}': expected ndarray, flex, wgpu or fused"))
+    }
+}
+
+impl TryFrom<String> for Compute {
+    type Error = String;
+    fn try_from(s: String) -> Result<Self, String> {
+        s.parse()
+    }
+}
+
+impl From<Compute> for String {
+    fn from(c: Compute) -> String {
+        c.name().to_string()
     }
 }
 
@@ -77,7 +134,7 @@ pub trait BackendTask {
 
 #[derive(Debug, thiserror::Error)]
 #[error(
-    "this fbm was built without the {0} backend: rebuild with `cargo build --release --features {0}`"
+    "this fbm was built without the {} backend: rebuild with `cargo build --release --features {}`", .0.name(), .0.name()
 )]
 pub struct MissingBackend(pub BackendKind);
 
@@ -85,7 +142,7 @@ pub struct MissingBackend(pub BackendKind);
 pub fn dispatch<T: BackendTask>(kind: BackendKind, task: T) -> Result<T::Output, MissingBackend> {
     match kind {
         #[cfg(feature = "ndarray")]
-        BackendKind::Ndarray | BackendKind::Fused => {
+        BackendKind::Ndarray => {
             Ok(task.run::<burn::backend::Autodiff<burn::backend::NdArray>>(Default::default()))
         }
         #[cfg(feature = "flex")]

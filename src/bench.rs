@@ -298,7 +298,7 @@ pub fn report(reps: usize) -> Result<ReportBench, crate::report::ReportError> {
 
 /// The FB update step, timed on the backend `B` at one size (walker dimensions).
 pub struct FbStepBench {
-    pub archi: crate::agents::nets::Archi,
+    pub archi: crate::agents::fb::nets::Archi,
     pub batch: usize,
     pub steps: usize,
     /// Time the hand-written CPU step instead of Burn's.
@@ -310,7 +310,7 @@ impl crate::backend::BackendTask for FbStepBench {
     /// Milliseconds per update (after two warm-up updates).
     fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> f64 {
         use crate::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbNoise};
-        use crate::agents::fused::FusedFb;
+        use crate::agents::fb::fused::FusedFb;
         let n = self.batch;
         let cfg = FbConfig {
             archi: self.archi,

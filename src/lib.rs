@@ -1,8 +1,10 @@
 //! fbm: zero-shot reinforcement learning under partial observability.
 //!
 //! Module map (see `docs/architecture.md` for the data flow and the dependency rules):
-//! - [`agents`]: FB in Burn (networks, losses, the training agent and the inference model). Knows tensors,
-//!   nothing of files.
+//! - [`agents`]: the agent interface (`Agent`, `ZeroShot`, `Policy`), the method registry and the agents
+//!   (FB, FB-stack, the oracle), each on Burn and on the fused CPU engine. Knows tensors and batches.
+//! - [`atomic`]: atomic file and folder writes.
+//! - [`nn`]: shared network blocks in Burn, and `nn::fused`, the hand-written CPU layer library.
 //! - [`backend`]: the one place naming Burn backends (`--backend ndarray|flex|wgpu`).
 //! - [`env`]: the ExORL DeepMind-Control tasks on MuJoCo 3.17 (physics, observations, rewards, resets,
 //!   occlusions, changed dynamics). Knows MuJoCo, nothing of tensors.
@@ -16,11 +18,13 @@
 //! - [`bench`]: throughput benchmarks behind `fbm bench`.
 
 pub mod agents;
+pub mod atomic;
 pub mod backend;
 pub mod bench;
 pub mod data;
 pub mod env;
 pub mod inspect;
+pub mod nn;
 pub mod report;
 pub mod rollout;
 pub mod train;

@@ -80,7 +80,7 @@ struct TrainArgs {
     resume: Option<PathBuf>,
     /// Backend override: ndarray, flex, wgpu or fused (the hand-written CPU step).
     #[arg(long)]
-    backend: Option<fbm::backend::BackendKind>,
+    backend: Option<fbm::backend::Compute>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -108,7 +108,7 @@ struct EvalArgs {
     seed: u64,
     /// Backend: ndarray, flex or wgpu (default: the run's).
     #[arg(long)]
-    backend: Option<fbm::backend::BackendKind>,
+    backend: Option<fbm::backend::Compute>,
     /// Print JSON on stdout.
     #[arg(long)]
     json: bool,
@@ -225,7 +225,7 @@ enum BenchCommand {
     Fb {
         /// Backends to time (those compiled in; default: all compiled).
         #[arg(long, value_delimiter = ',')]
-        backends: Vec<fbm::backend::BackendKind>,
+        backends: Vec<fbm::backend::Compute>,
         /// Timed updates per size.
         #[arg(long, default_value_t = 10)]
         steps: usize,
@@ -373,16 +373,24 @@ impl fbm::train::Progress for Bars {
         bar.set_position(start);
         *self.train.lock().unwrap() = Some(bar);
     }
-    fn train_tick(&self, step: u64, m: &fbm::agents::fb::FbMetrics, last_eval: Option<f64>) {
+    fn train_tick(&self, step: u64, m: &fbm::agents::Metrics, last_eval: Option<f64>) {
         if let Some(b) = &*self.train.lock().unwrap() {
             b.set_position(step);
             if step % 10 == 0 {
                 let ev = last_eval.map_or("–".to_string(), |x| format!("{x:.1}"));
-                b.set_message(format!(
-                    "fb {:.2} ortho {:.2} actor {:.2} | eval {ev}",
-                    m.fb_loss, m.ortho_loss, m.actor_loss
-                ));
+                // the agent's losses, by name
+                let losses: Vec<String> = m
+                    .0
+                    .iter()
+                    .filter_map(|(n, v)| n.strip_suffix("/loss").map(|n| format!("{n} {v:.2}")))
+                    .collect();
+                b.set_message(format!("{} | eval {ev}", losses.join(" ")));
             }
+        }
+    }
+    fn checkpoint(&self, step: u64) {
+        if let Some(b) = &*self.train.lock().unwrap() {
+            b.set_message(format!("checkpoint at step {step}"));
         }
     }
     fn train_end(&self) {
@@ -441,7 +449,7 @@ fn train(a: TrainArgs) -> Result<()> {
     }
     anyhow::ensure!(
         cfg.run.backend.compiled(),
-        fbm::backend::MissingBackend(cfg.run.backend)
+        fbm::backend::MissingBackend(cfg.run.backend.backend)
     );
     let bars = Bars {
         collect: Default::default(),
@@ -481,7 +489,8 @@ fn evaluate(a: EvalArgs) -> Result<()> {
     use fbm::train;
     let ckpt = train::checkpoint::resolve(&a.checkpoint)?;
     let (state, cfg) = train::checkpoint::read_state(&ckpt)?;
-    let kind = a.backend.unwrap_or(cfg.run.backend);
+    // evaluation runs on a Burn backend (the fused engine trains only)
+    let kind = a.backend.unwrap_or(cfg.run.backend).backend;
     anyhow::ensure!(kind.compiled(), fbm::backend::MissingBackend(kind));
     let mut missing = cfg.data.datasets.iter().filter(|d| !d.path.exists());
     if let Some(d) = missing.next() {
@@ -635,105 +644,34 @@ fn report(a: ReportArgs) -> Result<()> {
         (None, false) => report::read_run_dirs(&a.runs)?,
         (None, true) => anyhow::bail!("give run directories or --scores FILE.csv"),
     };
-    let t = std::time::Instant::now();
-    let scores = report::Scores::from_records(&records);
-    let results = report::evaluate(&scores, a.normalise_by.as_deref())?;
-    let boot = Bootstrap {
-        reps: a.reps.max(1),
-        ci: 0.95,
-        seed: a.seed,
+    let poi = a
+        .poi
+        .iter()
+        .map(|p| {
+            p.split_once(':')
+                .map(|(x, y)| (x.to_string(), y.to_string()))
+                .with_context(|| format!("--poi '{p}': expected METHOD_A:METHOD_B"))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    anyhow::ensure!(a.out.file_name().is_some(), "--out must name a folder");
+    let options = report::ReportOptions {
+        normalise_by: a.normalise_by.as_deref(),
+        boot: Bootstrap {
+            reps: a.reps.max(1),
+            ci: 0.95,
+            seed: a.seed,
+        },
+        curve_reps: a.curve_reps,
+        poi_reps: a.poi_reps,
+        poi,
+        figures: !a.no_figures,
     };
-    let summary = report::summary(&results, boot);
-    let mut poi = Vec::new();
-    for p in &a.poi {
-        let (x, y) = p
-            .split_once(':')
-            .with_context(|| format!("--poi '{p}': expected METHOD_A:METHOD_B"))?;
-        poi.push(report::improvement(
-            &results,
-            x,
-            y,
-            Bootstrap {
-                reps: a.poi_reps.max(1),
-                ..boot
-            },
-        )?);
-    }
-    let stats_s = t.elapsed().as_secs_f64();
-    // everything goes into OUT.partial first, which replaces OUT at the end
-    let name = a
-        .out
-        .file_name()
-        .context("--out must name a folder")?
-        .to_string_lossy()
-        .into_owned();
-    let tmp = a.out.with_file_name(format!(".{name}.partial"));
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
-    let written = (|| -> Result<Vec<String>> {
-        let norm = a.normalise_by.as_deref();
-        report::write_file(
-            &tmp,
-            "tables.md",
-            report::tables_md(&results, &summary, norm).as_bytes(),
-        )?;
-        report::write_file(
-            &tmp,
-            "summary.csv",
-            report::summary_csv(&summary).as_bytes(),
-        )?;
-        report::write_file(
-            &tmp,
-            "summary.json",
-            serde_json::to_string_pretty(&summary)?.as_bytes(),
-        )?;
-        let selected: Vec<_> = results
-            .iter()
-            .map(|r| serde_json::json!({"method": r.method, "domain": r.domain, "setting": r.setting, "selected_step": r.selected_step, "seeds": r.seeds}))
-            .collect();
-        let meta = serde_json::json!({
-            "bootstrap": {"method": "percentile", "ci": boot.ci, "reps": boot.reps, "seed": boot.seed, "stratified_over": "runs within each (domain, setting, task)"},
-            "curve_reps": a.curve_reps, "normalised_by": norm, "records": records.len(), "groups": selected,
-            "probability_of_improvement": poi,
-        });
-        report::write_file(
-            &tmp,
-            "report.json",
-            serde_json::to_string_pretty(&meta)?.as_bytes(),
-        )?;
-        let mut files = vec![
-            "tables.md".into(),
-            "summary.csv".into(),
-            "summary.json".into(),
-            "report.json".into(),
-        ];
-        if !a.no_figures {
-            files.extend(report::plots::write_figures(
-                &tmp,
-                &results,
-                &summary,
-                norm.is_some(),
-                Bootstrap {
-                    reps: a.curve_reps.max(1),
-                    ..boot
-                },
-            )?);
-        }
-        Ok(files)
-    })();
-    let written = match written {
-        Ok(w) => w,
-        Err(e) => {
-            let _ = std::fs::remove_dir_all(&tmp);
-            return Err(e);
-        }
-    };
-    if a.out.exists() {
-        std::fs::remove_dir_all(&a.out)
-            .with_context(|| format!("cannot replace {}", a.out.display()))?;
-    }
-    std::fs::rename(&tmp, &a.out)
-        .with_context(|| format!("cannot move the report into {}", a.out.display()))?;
+    let report::ReportOutput {
+        summary,
+        poi,
+        files: written,
+        stats_s,
+    } = report::write_report(&records, &a.out, &options)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
@@ -807,18 +745,10 @@ fn bench_command(c: BenchCommand) -> Result<()> {
             sizes: only,
             json,
         } => {
-            use fbm::agents::nets::Archi;
-            use fbm::backend::BackendKind;
-            let backends: Vec<BackendKind> = if backends.is_empty() {
-                [
-                    BackendKind::Fused,
-                    BackendKind::Ndarray,
-                    BackendKind::Flex,
-                    BackendKind::Wgpu,
-                ]
-                .into_iter()
-                .filter(|b| b.compiled())
-                .collect()
+            use fbm::agents::fb::nets::Archi;
+            use fbm::backend::Compute;
+            let backends: Vec<Compute> = if backends.is_empty() {
+                Compute::ALL.into_iter().filter(|b| b.compiled()).collect()
             } else {
                 backends
             };
@@ -849,12 +779,12 @@ fn bench_command(c: BenchCommand) -> Result<()> {
                     .filter(|(n, _, _)| only.is_empty() || only.iter().any(|s| s == n))
                 {
                     let ms = fbm::backend::dispatch(
-                        b,
+                        b.backend,
                         fbm::bench::FbStepBench {
                             archi,
                             batch,
                             steps,
-                            fused: b.fused(),
+                            fused: b.engine == fbm::agents::Engine::Fused,
                         },
                     )?;
                     if !json {

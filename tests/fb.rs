@@ -6,7 +6,7 @@ use burn::module::AutodiffModule;
 use burn::prelude::*;
 use burn::tensor::TensorData;
 use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbNoise, concat_rows, polyak};
-use fbm::agents::nets::Archi;
+use fbm::agents::fb::nets::Archi;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 

@@ -3,7 +3,7 @@
 
 use burn::backend::{Autodiff, NdArray};
 use fbm::agents::fb::{FbAgent, FbConfig, FbInputs, FbNoise};
-use fbm::agents::nets::{Archi, Inputs, StackConfig};
+use fbm::agents::fb::nets::{Archi, Inputs, StackConfig};
 use fbm::data::Dataset;
 use fbm::data::collect::{Collector, collect};
 use fbm::data::sampler::{
@@ -11,7 +11,7 @@ use fbm::data::sampler::{
 };
 use fbm::data::views::Views;
 use fbm::env::{Domain, Dynamics, Occlusion};
-use fbm::train::eval::ActorWindows;
+use fbm::agents::fb::policy::ActorWindows;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 

@@ -5,8 +5,9 @@
 use burn::backend::{Autodiff, NdArray};
 use burn::module::AutodiffModule;
 use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbMetrics, FbNoise};
-use fbm::agents::fused::{FusedFb, parameters};
-use fbm::agents::nets::{Archi, Inputs, StackConfig};
+use fbm::agents::fb::fused::FusedFb;
+use fbm::nn::fused::burn_io::parameters;
+use fbm::agents::fb::nets::{Archi, Inputs, StackConfig};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 
@@ -189,14 +190,14 @@ fn fast_tanh_is_accurate() {
     let mut worst = 0.0f64;
     for i in -2_000_000..=2_000_000 {
         let x = i as f32 * 1e-5;
-        let e = (fbm::agents::fused::fast_tanh(x) as f64 - (x as f64).tanh()).abs();
+        let e = (fbm::nn::fused::kernels::fast_tanh(x) as f64 - (x as f64).tanh()).abs();
         worst = worst.max(e);
     }
     for x in [9.0f32, 20.0, 1e6, f32::MAX] {
-        assert!((fbm::agents::fused::fast_tanh(x) - 1.0).abs() < 1e-6);
+        assert!((fbm::nn::fused::kernels::fast_tanh(x) - 1.0).abs() < 1e-6);
         assert_eq!(
-            fbm::agents::fused::fast_tanh(-x),
-            -fbm::agents::fused::fast_tanh(x)
+            fbm::nn::fused::kernels::fast_tanh(-x),
+            -fbm::nn::fused::kernels::fast_tanh(x)
         );
     }
     eprintln!("fast_tanh: worst absolute error {worst:e} on [-20, 20]");

@@ -21,7 +21,7 @@ fn rss_kb() -> usize {
 fn memory_stays_flat_over_5000_updates() {
     use burn::backend::Autodiff;
     use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise};
-    use fbm::agents::nets::Archi;
+    use fbm::agents::fb::nets::Archi;
     use rand::SeedableRng;
     let n = 32;
     let cfg = FbConfig {
@@ -42,7 +42,7 @@ fn memory_stays_flat_over_5000_updates() {
     // Burn's agent, then the fused CPU step from the same state (sequentially: one process, one measurement
     // at a time)
     for fused in [false, true] {
-        let mut engine = fused.then(|| fbm::agents::fused::FusedFb::from_agent(&agent));
+        let mut engine = fused.then(|| fbm::agents::fb::fused::FusedFb::from_agent(&agent));
         let inputs = fbm::agents::fb::FbInputs::flat(&batch, 17, 6);
         let mut after_warmup = 0;
         for i in 0..5000 {

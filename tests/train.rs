@@ -1,33 +1,28 @@
 //! `fbm train` / `fbm eval` end to end: the smoke config, exact resume, bad input, flat memory.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-use burn::backend::NdArray;
+use std::path::{Path, PathBuf};
+
+use burn::backend::{Autodiff, NdArray};
+use common::{fbm, fbm_command, ok, tmpdir};
+use fbm::agents::fb::FbModel;
 use fbm::train::checkpoint;
 
-fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fbm-train-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+type B = Autodiff<NdArray>;
 
-fn fbm(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_fbm"))
-        .args(args)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .unwrap()
-}
-
-fn ok(o: &Output) {
-    assert!(
-        o.status.success(),
-        "stdout: {}\nstderr: {}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
+/// The FB model and step of a checkpoint.
+fn load_model(dir: &Path) -> (FbModel<B>, u64) {
+    let (state, cfg) = checkpoint::read_state(dir).unwrap();
+    let agent = fbm::agents::fb::agent::load_fb_agent::<B>(
+        cfg.run.method,
+        &cfg.agent,
+        state.dims(),
+        dir,
+        &Default::default(),
+    )
+    .unwrap();
+    (agent.model, state.step)
 }
 
 /// A tiny config whose dataset lives in `dir`.
@@ -92,7 +87,7 @@ fn smoke_config_trains_evaluates_and_reports() {
         assert!(run.join(f).exists(), "{f} missing");
     }
     let train = std::fs::read_to_string(run.join("train.csv")).unwrap();
-    assert!(train.starts_with("step,fb_loss,"));
+    assert!(train.starts_with("step,fb/loss,fb/diag,"), "{train}");
     assert_eq!(train.lines().count(), 1 + 4, "rows at 50, 100, 150, 200");
     let eval = std::fs::read_to_string(run.join("eval.csv")).unwrap();
     // steps 0, 100, 200 × 2 tasks × 2 episodes
@@ -199,11 +194,9 @@ fn resume_check(method: &str, backend: &str) {
     );
     // and identical weights
     let dev = Default::default();
-    let (ma, sa, _) =
-        checkpoint::load_model::<NdArray>(&a.join("checkpoints/latest"), &dev).unwrap();
-    let (mb, sb, _) =
-        checkpoint::load_model::<NdArray>(&b.join("checkpoints/latest"), &dev).unwrap();
-    assert_eq!((sa.step, sb.step), (40, 40));
+    let (ma, sa) = load_model(&a.join("checkpoints/latest"));
+    let (mb, sb) = load_model(&b.join("checkpoints/latest"));
+    assert_eq!((sa, sb), (40, 40));
     let obs: Vec<f32> = (0..17 * 3).map(|i| (i as f32 * 0.37).sin()).collect();
     let z: Vec<f32> = (0..8 * 3).map(|i| (i as f32 * 0.11).cos()).collect();
     // FB-stack: windows of 4 (obs 17 + act 6) pairs
@@ -371,4 +364,95 @@ fn bad_input_is_one_clear_error_and_leaves_no_run_directory() {
     ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("already exists"));
+}
+
+/// A run killed with SIGKILL at a random moment between checkpoints (written every few milliseconds of wall
+/// time here) resumes from its last complete checkpoint, its CSVs truncated to it, and ends with exactly the
+/// weights and CSVs of an uninterrupted run.
+#[test]
+fn killed_run_resumes_from_its_last_checkpoint_exactly() {
+    use rand::{Rng, SeedableRng};
+    let dir = tmpdir("kill");
+    let cfg = dir.join("c.toml");
+    std::fs::write(&cfg, tiny_config(&dir, 400, 100)).unwrap();
+    let a = dir.join("a");
+    let t = std::time::Instant::now();
+    ok(&fbm(&["train", "--config", cfg.to_str().unwrap(), "--out", a.to_str().unwrap()]));
+    let run_ms = t.elapsed().as_millis() as u64;
+    let seed = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos() as u64;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let strip = |p: &Path| -> Vec<String> {
+        std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .map(|l| l.rsplit_once(',').map_or(l, |x| x.0).to_string())
+            .collect()
+    };
+    let mut killed_at = Vec::new();
+    for trial in 0..3 {
+        let b = dir.join(format!("b{trial}"));
+        let mut child = fbm_command(&[
+            "train",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            b.to_str().unwrap(),
+            "--set",
+            "run.checkpoint_minutes=0.0002",
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+        // wait for a first checkpoint, then kill at a random moment of the rest of the run
+        let latest = b.join("checkpoints/latest");
+        let started = std::time::Instant::now();
+        while !latest.join("state.json").exists() && started.elapsed().as_secs() < 120 {
+            std::thread::sleep(std::time::Duration::from_millis(2));
+        }
+        let delay = rng.random_range(0..run_ms.max(2));
+        std::thread::sleep(std::time::Duration::from_millis(delay));
+        let _ = child.kill(); // SIGKILL
+        child.wait().unwrap();
+        let ckpt = checkpoint::resolve(&b).unwrap();
+        let (state, _) = checkpoint::read_state(&ckpt).unwrap();
+        killed_at.push((delay, state.step));
+        ok(&fbm(&["train", "--resume", b.to_str().unwrap()]));
+        assert_eq!(
+            strip(&a.join("train.csv")),
+            strip(&b.join("train.csv")),
+            "trial {trial} (seed {seed}, killed {delay} ms after the first checkpoint, resumed at step {})",
+            state.step
+        );
+        assert_eq!(
+            std::fs::read_to_string(a.join("eval.csv")).unwrap(),
+            std::fs::read_to_string(b.join("eval.csv")).unwrap(),
+            "trial {trial} (seed {seed})"
+        );
+        let params = |d: &Path| {
+            let (state, cfg) = checkpoint::read_state(d).unwrap();
+            let agent = fbm::agents::fb::agent::load_fb_agent::<B>(
+                cfg.run.method,
+                &cfg.agent,
+                state.dims(),
+                d,
+                &Default::default(),
+            )
+            .unwrap();
+            use fbm::nn::fused::burn_io::parameters;
+            let mut v = parameters(&agent.model);
+            v.extend(parameters(&agent.f_target));
+            v.extend(parameters(&agent.b_target));
+            (state.step, v)
+        };
+        assert_eq!(
+            params(&a.join("checkpoints/latest")),
+            params(&b.join("checkpoints/latest")),
+            "trial {trial} (seed {seed}): weights differ"
+        );
+    }
+    eprintln!("kill test (seed {seed}, run {run_ms} ms): (delay ms, resumed at step) {killed_at:?}");
 }

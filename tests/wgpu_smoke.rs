@@ -4,7 +4,7 @@
 
 use burn::backend::{Autodiff, NdArray, Wgpu};
 use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise};
-use fbm::agents::nets::Archi;
+use fbm::agents::fb::nets::Archi;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 

@@ -1,10 +1,140 @@
-//! Behaviour foundation models in Burn. Knows tensors and networks, nothing of files or simulators.
+//! Behaviour foundation models and the one interface that the training loop, checkpoints, evaluation,
+//! progress display and metrics use without naming any agent.
 //!
-//! - [`nets`]: MLP trunks, preprocessors, F, B, the actor.
-//! - [`fb`]: FB / FB-stack's losses and training step (`FbAgent`) and the inference model (`FbModel`).
-//! - [`fused`]: the same training step written by hand for the CPU (`--backend fused`), convertible to and
-//!   from an `FbAgent`.
+//! - [`Agent`]: the training side. It says which batch it needs ([`BatchSpec`]), takes one update step on
+//!   it and reports named [`Metrics`], saves its whole state into a folder it is given, and hands out its
+//!   inference side.
+//! - [`ZeroShot`]: the inference side (Meta Motivo's split): infer z from labelled samples, and a per-episode
+//!   [`Policy`] (`reset`, `act`) that holds whatever the agent needs of the past (FB-stack's sliding window
+//!   today, a recurrent hidden state tomorrow).
+//! - [`registry`]: the one place that maps a method name to its agent; adding an agent is a folder here plus
+//!   one entry there, and the compiler's exhaustiveness checks find every arm to fill in.
+//!
+//! Agents know tensors and batches; they never read datasets or simulators. An agent writes its own files
+//! only into the folder that [`Agent::save`] is given.
 
 pub mod fb;
-pub mod fused;
-pub mod nets;
+pub mod registry;
+
+use std::path::Path;
+
+use rand::rngs::StdRng;
+use serde::{Deserialize, Serialize};
+
+use crate::data::sampler::{Padding, TransitionBatch, WindowBatch, WindowSpec};
+
+pub use registry::Method;
+
+/// Named scalars of one update, namespaced `component/quantity` (`fb/loss`, `ortho/loss`, `actor/loss`), so
+/// that agents' columns cannot clash. The order is the agent's: the training CSV keeps it.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Metrics(pub Vec<(&'static str, f32)>);
+
+impl Metrics {
+    pub fn push(&mut self, name: &'static str, value: f32) {
+        self.0.push((name, value));
+    }
+    pub fn get(&self, name: &str) -> Option<f32> {
+        self.0.iter().find(|(n, _)| *n == name).map(|(_, v)| *v)
+    }
+    pub fn names(&self) -> impl Iterator<Item = &'static str> + '_ {
+        self.0.iter().map(|(n, _)| *n)
+    }
+    /// The first metric that is NaN or infinite.
+    pub fn non_finite(&self) -> Option<(&'static str, f32)> {
+        self.0.iter().copied().find(|(_, v)| !v.is_finite())
+    }
+}
+
+/// The data dimensions an agent is built for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Dims {
+    pub obs: usize,
+    pub act: usize,
+    /// Width of B's (or φ's) goal observations.
+    pub goal: usize,
+}
+
+/// The batch an agent needs at every step; the training loop samples it (seeded by (seed, step)).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum BatchSpec {
+    /// `batch` transitions `(s, a, s')` with the B view of s and s' (`data::sampler::plan_transitions`).
+    Transitions { batch: usize },
+    /// `batch` windows of algorithms §5.2 with F/π length `window.l` and B length `window.l_b`.
+    Windows { batch: usize, window: WindowSpec },
+}
+
+/// A sampled batch, as [`BatchSpec`] asked.
+#[derive(Clone, Debug)]
+pub enum Batch {
+    Transitions(TransitionBatch),
+    Windows(WindowBatch),
+}
+
+/// Which training engine steps an agent: Burn's autodiff (on the chosen backend) or the hand-written CPU
+/// layers of `nn::fused`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Engine {
+    Burn,
+    Fused,
+}
+
+/// The training side of an agent.
+pub trait Agent {
+    /// What to sample for [`Agent::step`].
+    fn batch_spec(&self) -> BatchSpec;
+    /// One update on `batch`; the step's own random draws (z samples, policy noise) come from `rng`, which
+    /// the loop derives from (seed, step) after sampling the batch with it.
+    fn step(&mut self, batch: &Batch, rng: &mut StdRng) -> Metrics;
+    /// Writes the whole training state (weights, targets, optimiser states) into `dir`, which exists and is
+    /// empty; `registry::load_agent` reads it back.
+    fn save(&mut self, dir: &Path) -> Result<(), AgentError>;
+    /// The inference side, on the current weights.
+    fn zero_shot(&mut self) -> Box<dyn ZeroShot>;
+}
+
+/// What the task-inference network reads at a labelled state.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LabelInput {
+    /// The B view of the state itself.
+    State,
+    /// The `l_b` most recent (B-view observation, action) pairs ending there, padded like training
+    /// (`data::sampler::gather_goal_windows`), flattened time-major.
+    Windows { l_b: usize, padding: Padding },
+}
+
+/// The inference side: zero-shot task inference and acting.
+pub trait ZeroShot {
+    fn z_dim(&self) -> usize;
+    fn label_input(&self) -> LabelInput;
+    /// z for a task from K labelled samples: `labels [K · width]` as [`ZeroShot::label_input`] says, their
+    /// rewards `[K]` -> `[d]`.
+    fn infer_z(&self, labels: &[f32], rewards: &[f32]) -> Vec<f32>;
+    /// A policy for `z.len() / d` episodes stepped in lockstep, episode i acting for `z[i·d..(i+1)·d]`.
+    fn policy(&self, z: Vec<f32>) -> Box<dyn Policy + '_>;
+}
+
+/// A policy over a batch of episodes stepped together; it keeps what it needs of their past.
+pub trait Policy {
+    /// Forget the past: the next [`Policy::act`] sees the first observation of new episodes.
+    fn reset(&mut self);
+    /// Actions `[n · act]` for the current observations `[n · obs]`, remembering both.
+    fn act(&mut self, obs: &[f32]) -> Vec<f32>;
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    #[error("{path}: {msg}")]
+    File { path: std::path::PathBuf, msg: String },
+    #[error("{0}")]
+    Config(String),
+}
+
+impl AgentError {
+    pub fn file(path: &Path, msg: impl Into<String>) -> Self {
+        AgentError::File {
+            path: path.to_path_buf(),
+            msg: msg.into(),
+        }
+    }
+}

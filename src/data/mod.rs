@@ -228,29 +228,10 @@ impl Dataset {
     }
 }
 
-/// Writes `bytes` through a temporary sibling and renames it into place, so no partial file is ever left at
-/// `path`. `write` gets the temporary path.
+/// Writes a dataset file atomically (`crate::atomic::write_file`): `write` gets a temporary path.
 pub fn write_atomically(
     path: &std::path::Path,
     write: impl FnOnce(&std::path::Path) -> Result<(), DataError>,
 ) -> Result<(), DataError> {
-    let name = path
-        .file_name()
-        .ok_or_else(|| DataError::invalid(path, "not a file path"))?
-        .to_string_lossy()
-        .into_owned();
-    let tmp = path.with_file_name(format!(".{name}.partial-{}", std::process::id()));
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| DataError::io(dir, e))?;
-    }
-    match write(&tmp) {
-        Ok(()) => std::fs::rename(&tmp, path).map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            DataError::io(path, e)
-        }),
-        Err(e) => {
-            let _ = std::fs::remove_file(&tmp);
-            Err(e)
-        }
-    }
+    crate::atomic::write_file(path, write, |p, e| DataError::io(p, e))
 }

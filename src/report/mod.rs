@@ -519,13 +519,116 @@ pub fn summary_csv(rows: &[SummaryRow]) -> String {
     s
 }
 
-/// Writes `text` to `dir/name` through a temporary file.
+/// Writes `bytes` to `dir/name` atomically.
 pub fn write_file(dir: &Path, name: &str, bytes: &[u8]) -> Result<(), ReportError> {
-    let path = dir.join(name);
-    let tmp = dir.join(format!(".{name}.partial"));
-    std::fs::write(&tmp, bytes).map_err(|e| ReportError::Io {
-        path: tmp.clone(),
-        source: e,
-    })?;
-    std::fs::rename(&tmp, &path).map_err(|e| ReportError::Io { path, source: e })
+    crate::atomic::write_file(
+        &dir.join(name),
+        |tmp| std::fs::write(tmp, bytes).map_err(|e| io_err(tmp, e)),
+        io_err,
+    )
+}
+
+fn io_err(path: &Path, source: std::io::Error) -> ReportError {
+    ReportError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// What `fbm report` computes and writes.
+pub struct ReportOptions<'a> {
+    /// Normalise every score by this (oracle) method's per-task score.
+    pub normalise_by: Option<&'a str>,
+    /// Aggregate CIs, learning-curve bands and probabilities of improvement.
+    pub boot: Bootstrap,
+    pub curve_reps: usize,
+    pub poi_reps: usize,
+    /// `(A, B)`: the probability that A improves on B.
+    pub poi: Vec<(String, String)>,
+    pub figures: bool,
+}
+
+/// A written report.
+pub struct ReportOutput {
+    pub summary: Vec<SummaryRow>,
+    pub poi: Vec<Improvement>,
+    /// Files written into the output folder.
+    pub files: Vec<String>,
+    /// Seconds spent on the statistics.
+    pub stats_s: f64,
+}
+
+/// The whole report from `records` into the folder `out` (tables.md, summary.csv / .json, report.json and
+/// the figures), which appears complete or not at all.
+pub fn write_report(
+    records: &[Record],
+    out: &Path,
+    o: &ReportOptions,
+) -> Result<ReportOutput, ReportError> {
+    let t = std::time::Instant::now();
+    let scores = Scores::from_records(records);
+    let results = evaluate(&scores, o.normalise_by)?;
+    let summary = summary(&results, o.boot);
+    let poi = o
+        .poi
+        .iter()
+        .map(|(x, y)| {
+            improvement(
+                &results,
+                x,
+                y,
+                Bootstrap {
+                    reps: o.poi_reps.max(1),
+                    ..o.boot
+                },
+            )
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let stats_s = t.elapsed().as_secs_f64();
+    let files = crate::atomic::replace_dir(
+        out,
+        |tmp| -> Result<Vec<String>, ReportError> {
+            let norm = o.normalise_by;
+            write_file(tmp, "tables.md", tables_md(&results, &summary, norm).as_bytes())?;
+            write_file(tmp, "summary.csv", summary_csv(&summary).as_bytes())?;
+            write_file(tmp, "summary.json", pretty(&summary).as_bytes())?;
+            let selected: Vec<_> = results
+                .iter()
+                .map(|r| serde_json::json!({"method": r.method, "domain": r.domain, "setting": r.setting, "selected_step": r.selected_step, "seeds": r.seeds}))
+                .collect();
+            let meta = serde_json::json!({
+                "bootstrap": {"method": "percentile", "ci": o.boot.ci, "reps": o.boot.reps, "seed": o.boot.seed, "stratified_over": "runs within each (domain, setting, task)"},
+                "curve_reps": o.curve_reps, "normalised_by": norm, "records": records.len(), "groups": selected,
+                "probability_of_improvement": poi,
+            });
+            write_file(tmp, "report.json", pretty(&meta).as_bytes())?;
+            let mut files: Vec<String> = ["tables.md", "summary.csv", "summary.json", "report.json"]
+                .map(String::from)
+                .to_vec();
+            if o.figures {
+                files.extend(plots::write_figures(
+                    tmp,
+                    &results,
+                    &summary,
+                    norm.is_some(),
+                    Bootstrap {
+                        reps: o.curve_reps.max(1),
+                        ..o.boot
+                    },
+                )?);
+            }
+            Ok(files)
+        },
+        io_err,
+    )?;
+    Ok(ReportOutput {
+        summary,
+        poi,
+        files,
+        stats_s,
+    })
+}
+
+fn pretty<T: Serialize>(v: &T) -> String {
+    serde_json::to_string_pretty(v).expect("report values serialise")
 }

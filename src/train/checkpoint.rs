@@ -1,18 +1,18 @@
-//! Checkpoints: a directory holding the resolved config, the weights (model and targets), both optimiser
-//! states and `state.json` (step, method, dimensions, Burn version). Random streams are derived from
-//! `(seed, step)`, so no RNG state needs storing for an exact resume.
+//! Checkpoints: a directory holding the resolved config, `state.json` (step, method, dimensions, Burn
+//! version) and whatever the agent writes of itself (`Agent::save`: weights, targets, optimiser states).
+//! Random streams are derived from `(seed, step)`, so no RNG state needs storing for an exact resume.
+//!
+//! A checkpoint replaces the previous one atomically (`atomic::replace_dir`): until the new directory is
+//! complete the old one stays, as `latest` or `latest.previous`, and [`resolve`] finds whichever is there.
 
 use std::path::{Path, PathBuf};
 
-use burn::module::Module;
-use burn::optim::Optimizer;
-use burn::record::{FullPrecisionSettings, NamedMpkFileRecorder, Recorder};
+use burn::prelude::Backend;
 use burn::tensor::backend::AutodiffBackend;
 use serde::{Deserialize, Serialize};
 
 use super::config::TrainConfig;
-use crate::agents::fb::{FbAgent, FbModel};
-use crate::agents::nets::{BackwardMap, ForwardMap};
+use crate::agents::{Agent, AgentError, Dims, Engine, Method, ZeroShot, registry};
 
 pub const BURN_VERSION: &str = "0.21.0";
 
@@ -27,10 +27,22 @@ pub struct CheckpointState {
     pub format: u32,
 }
 
+impl CheckpointState {
+    pub fn dims(&self) -> Dims {
+        Dims {
+            obs: self.obs_dim,
+            act: self.act_dim,
+            goal: self.goal_dim,
+        }
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
     #[error("{path}: {msg}")]
     Invalid { path: PathBuf, msg: String },
+    #[error(transparent)]
+    Agent(#[from] AgentError),
 }
 
 fn invalid(path: &Path, msg: impl Into<String>) -> CheckpointError {
@@ -40,71 +52,47 @@ fn invalid(path: &Path, msg: impl Into<String>) -> CheckpointError {
     }
 }
 
-fn recorder() -> NamedMpkFileRecorder<FullPrecisionSettings> {
-    NamedMpkFileRecorder::new()
-}
-
-/// Writes a checkpoint into `dir` (through `dir.partial`, renamed at the end).
-pub fn save<B: AutodiffBackend>(
-    agent: &FbAgent<B>,
+/// Writes a checkpoint of `agent` at `step` into `dir`, replacing any there atomically.
+pub fn save(
+    agent: &mut dyn Agent,
     cfg: &TrainConfig,
+    dims: Dims,
     step: u64,
     dir: &Path,
 ) -> Result<(), CheckpointError> {
-    let tmp = dir.with_extension("partial");
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp).map_err(|e| invalid(&tmp, e.to_string()))?;
-    let err = |e: burn::record::RecorderError| invalid(&tmp, format!("cannot write weights: {e}"));
-    agent
-        .model
-        .clone()
-        .save_file(tmp.join("model"), &recorder())
-        .map_err(err)?;
-    agent
-        .f_target
-        .clone()
-        .save_file(tmp.join("f_target"), &recorder())
-        .map_err(err)?;
-    agent
-        .b_target
-        .clone()
-        .save_file(tmp.join("b_target"), &recorder())
-        .map_err(err)?;
-    Recorder::<B>::record(
-        &recorder(),
-        agent.fb_optim.to_record(),
-        tmp.join("fb_optim"),
+    crate::atomic::replace_dir(
+        dir,
+        |tmp| -> Result<(), CheckpointError> {
+            agent.save(tmp)?;
+            let state = CheckpointState {
+                step,
+                method: cfg.run.method.name().into(),
+                burn: BURN_VERSION.into(),
+                obs_dim: dims.obs,
+                act_dim: dims.act,
+                goal_dim: dims.goal,
+                format: 1,
+            };
+            let write = |name: &str, text: String| {
+                std::fs::write(tmp.join(name), text).map_err(|e| invalid(&tmp.join(name), e.to_string()))
+            };
+            write("state.json", serde_json::to_string_pretty(&state).expect("serialises"))?;
+            write("config.toml", cfg.to_toml())
+        },
+        |p, e| invalid(p, e.to_string()),
     )
-    .map_err(err)?;
-    Recorder::<B>::record(
-        &recorder(),
-        agent.actor_optim.to_record(),
-        tmp.join("actor_optim"),
-    )
-    .map_err(err)?;
-    let state = CheckpointState {
-        step,
-        method: cfg.run.method.name().into(),
-        burn: BURN_VERSION.into(),
-        obs_dim: agent.obs_dim,
-        act_dim: agent.act_dim,
-        goal_dim: agent.goal_dim,
-        format: 1,
-    };
-    std::fs::write(
-        tmp.join("state.json"),
-        serde_json::to_string_pretty(&state).unwrap(),
-    )
-    .map_err(|e| invalid(&tmp, e.to_string()))?;
-    std::fs::write(tmp.join("config.toml"), cfg.to_toml())
-        .map_err(|e| invalid(&tmp, e.to_string()))?;
-    let _ = std::fs::remove_dir_all(dir);
-    std::fs::rename(&tmp, dir).map_err(|e| invalid(dir, e.to_string()))
 }
 
-/// Finds the checkpoint directory: `DIR` itself, or `DIR/checkpoints/latest` for a run directory.
+/// Finds the checkpoint directory: `DIR` itself, or `DIR/checkpoints/latest` for a run directory (or the
+/// `.previous` copy that a checkpoint interrupted while replacing it left).
 pub fn resolve(dir: &Path) -> Result<PathBuf, CheckpointError> {
-    for c in [dir.to_path_buf(), dir.join("checkpoints/latest")] {
+    let latest = dir.join("checkpoints/latest");
+    for c in [
+        dir.to_path_buf(),
+        crate::atomic::previous_dir(dir),
+        latest.clone(),
+        crate::atomic::previous_dir(&latest),
+    ] {
         if c.join("state.json").is_file() {
             return Ok(c);
         }
@@ -130,7 +118,7 @@ pub fn read_state(dir: &Path) -> Result<(CheckpointState, TrainConfig), Checkpoi
             ),
         ));
     }
-    if !["fb", "mdp", "fb_stack"].contains(&state.method.as_str()) {
+    if state.method.parse::<Method>().is_err() {
         return Err(invalid(
             &p,
             format!(
@@ -144,51 +132,30 @@ pub fn read_state(dir: &Path) -> Result<(CheckpointState, TrainConfig), Checkpoi
     Ok((state, cfg))
 }
 
-/// Loads the inference model alone.
-pub fn load_model<B: burn::prelude::Backend>(
+/// Loads the inference side alone.
+pub fn load_zero_shot<B: Backend>(
     dir: &Path,
     device: &B::Device,
-) -> Result<(FbModel<B>, CheckpointState, TrainConfig), CheckpointError> {
+) -> Result<(Box<dyn ZeroShot>, CheckpointState, TrainConfig), CheckpointError> {
     let (state, cfg) = read_state(dir)?;
-    let model = FbModel::<B>::with_inputs(state.obs_dim, state.act_dim, state.goal_dim, &cfg.agent.archi, cfg.inputs(), device)
-        .load_file(dir.join("model"), &recorder(), device)
-        .map_err(|e| invalid(&dir.join("model.mpk"), format!("cannot load the weights ({e}): the checkpoint is corrupt or of another architecture")))?;
-    Ok((model, state, cfg))
+    let zs = registry::load_zero_shot::<B>(cfg.run.method, &cfg.agent, state.dims(), dir, device)?;
+    Ok((zs, state, cfg))
 }
 
-/// Loads a whole training agent (weights, targets, optimiser states).
+/// Loads a whole training agent (weights, targets, optimiser states) onto `engine`.
 pub fn load_agent<B: AutodiffBackend>(
     dir: &Path,
+    engine: Engine,
     device: &B::Device,
-) -> Result<(FbAgent<B>, CheckpointState, TrainConfig), CheckpointError> {
-    let (model, state, cfg) = load_model::<B>(dir, device)?;
-    let err = |what: &str, e: burn::record::RecorderError| {
-        invalid(&dir.join(what), format!("cannot load ({e})"))
-    };
-    let a = &cfg.agent.archi;
-    let f_target =
-        ForwardMap::<B::InnerBackend>::new(state.obs_dim, state.act_dim, a, cfg.inputs(), device)
-            .load_file(dir.join("f_target"), &recorder(), device)
-            .map_err(|e| err("f_target.mpk", e))?;
-    let b_target =
-        BackwardMap::<B::InnerBackend>::new(state.goal_dim, state.act_dim, a, cfg.inputs(), device)
-            .load_file(dir.join("b_target"), &recorder(), device)
-            .map_err(|e| err("b_target.mpk", e))?;
-    let mut agent = FbAgent::assemble(
-        cfg.agent,
-        model,
-        f_target,
-        b_target,
-        state.obs_dim,
-        state.act_dim,
-        state.goal_dim,
+) -> Result<(Box<dyn Agent>, CheckpointState, TrainConfig), CheckpointError> {
+    let (state, cfg) = read_state(dir)?;
+    let agent = registry::load_agent::<B>(
+        cfg.run.method,
+        &cfg.agent,
+        state.dims(),
+        engine,
+        dir,
         device,
-    );
-    let fb = Recorder::<B>::load(&recorder(), dir.join("fb_optim"), device)
-        .map_err(|e| err("fb_optim.mpk", e))?;
-    let actor = Recorder::<B>::load(&recorder(), dir.join("actor_optim"), device)
-        .map_err(|e| err("actor_optim.mpk", e))?;
-    agent.fb_optim = agent.fb_optim.load_record(fb);
-    agent.actor_optim = agent.actor_optim.load_record(actor);
+    )?;
     Ok((agent, state, cfg))
 }

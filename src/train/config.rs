@@ -4,48 +4,32 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::agents::fb::FbConfig;
-use crate::agents::nets::Inputs;
-use crate::backend::BackendKind;
+use crate::backend::Compute;
 use crate::data::collect::Collector;
 use crate::env::{Domain, Dynamics, Occlusion, Task};
 
-/// Which agent and which observations.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Method {
-    /// FB on the (occluded) observations.
-    Fb,
-    /// The oracle: FB trained and evaluated on the true states (no occlusion anywhere).
-    Mdp,
-    /// FB on windows of the most recent observation-action pairs (`[agent.stack]`, algorithms §3).
-    FbStack,
-}
-
-impl Method {
-    pub fn name(self) -> &'static str {
-        match self {
-            Method::Fb => "fb",
-            Method::Mdp => "mdp",
-            Method::FbStack => "fb_stack",
-        }
-    }
-}
+pub use crate::agents::Method;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunSection {
-    /// Agent: `fb`, `mdp` (the oracle on true states) or `fb_stack`.
+    /// Agent: `fb`, `mdp` (the oracle on true states) or `fb_stack` (`agents::registry`); its own
+    /// hyper-parameters are the `[agent]` section.
     pub method: Method,
     /// Seed of initialisation, sampling, noise and evaluation.
     #[serde(default)]
     pub seed: u64,
     /// Gradient steps.
     pub steps: u64,
-    /// Backend: `ndarray`, `flex` or `wgpu` (compiled in by the cargo feature of the same name), or `fused`
-    /// (the hand-written CPU training step, `agents::fused`, with ndarray for evaluation; the fastest on a CPU).
+    /// Backend: `ndarray`, `flex` or `wgpu` (Burn's autodiff there; compiled in by the cargo feature of the
+    /// same name), or `fused` (the hand-written CPU engine `nn::fused`, with ndarray for evaluation; the
+    /// fastest on a CPU).
     #[serde(default)]
-    pub backend: BackendKind,
+    pub backend: Compute,
+    /// Also write `checkpoints/latest` every this many minutes of wall time (besides every evaluation and
+    /// the end), so that a killed run resumes with little lost; 0 turns the timer off.
+    #[serde(default = "default_checkpoint_minutes")]
+    pub checkpoint_minutes: f64,
     /// Write a train.csv row every this many steps.
     #[serde(default = "default_log_every")]
     pub log_every: u64,
@@ -56,6 +40,10 @@ pub struct RunSection {
 
 fn default_log_every() -> u64 {
     1000
+}
+
+fn default_checkpoint_minutes() -> f64 {
+    10.0
 }
 
 /// How to make a missing dataset.
@@ -137,9 +125,10 @@ pub struct TrainConfig {
     pub run: RunSection,
     pub env: EnvSection,
     pub data: DataSection,
-    /// FB hyper-parameters (defaults: the paper's).
+    /// The method's own hyper-parameters (defaults: the paper's), checked and resolved by the method's entry
+    /// in `agents::registry` (FB, the oracle and FB-stack: `agents::fb::FbConfig`).
     #[serde(default)]
-    pub agent: FbConfig,
+    pub agent: toml::Table,
     pub eval: EvalSection,
 }
 
@@ -153,6 +142,48 @@ fn invalid(path: &Path, msg: impl Into<String>) -> ConfigError {
     ConfigError::Invalid {
         path: path.to_path_buf(),
         msg: msg.into(),
+    }
+}
+
+/// Reads a config file and the chain of files it `extends` (a path relative to the file): the base's tables
+/// first, this file's keys merged over them (tables key by key, any other value replaced).
+fn read_with_bases(path: &Path, seen: &mut Vec<PathBuf>) -> Result<toml::Table, ConfigError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| invalid(path, format!("cannot read the config: {e}")))?;
+    let mut table: toml::Table =
+        toml::from_str(&text).map_err(|e| invalid(path, format!("not valid TOML: {e}")))?;
+    let Some(base) = table.remove("extends") else {
+        return Ok(table);
+    };
+    let base = base
+        .as_str()
+        .ok_or_else(|| invalid(path, "`extends` must be a path (a string)"))?;
+    let base_path = path.parent().unwrap_or(Path::new("")).join(base);
+    let canon = base_path.canonicalize().unwrap_or(base_path.clone());
+    if seen.contains(&canon) {
+        return Err(invalid(path, format!("`extends` loops back to {}", base_path.display())));
+    }
+    seen.push(canon);
+    if !base_path.is_file() {
+        return Err(invalid(
+            path,
+            format!("extends {}, which does not exist", base_path.display()),
+        ));
+    }
+    let mut merged = read_with_bases(&base_path, seen)?;
+    merge(&mut merged, table);
+    Ok(merged)
+}
+
+/// `over`'s keys into `base`: tables merged key by key, anything else (values, arrays) replaced.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
     }
 }
 
@@ -182,9 +213,8 @@ pub fn apply_override(root: &mut toml::Table, assignment: &str) -> Result<(), St
 impl TrainConfig {
     /// Reads, overrides and validates a config file.
     pub fn load(path: &Path, overrides: &[String]) -> Result<TrainConfig, ConfigError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| invalid(path, format!("cannot read the config: {e}")))?;
-        Self::parse(&text, path, overrides)
+        let table = read_with_bases(path, &mut Vec::new())?;
+        Self::from_table(table, path, overrides)
     }
 
     pub fn parse(
@@ -192,34 +222,43 @@ impl TrainConfig {
         path: &Path,
         overrides: &[String],
     ) -> Result<TrainConfig, ConfigError> {
-        let mut table: toml::Table =
+        let table: toml::Table =
             toml::from_str(text).map_err(|e| invalid(path, format!("not valid TOML: {e}")))?;
+        if table.contains_key("extends") {
+            return Err(invalid(
+                path,
+                "`extends` is read from config files only (fbm train --config FILE)",
+            ));
+        }
+        Self::from_table(table, path, overrides)
+    }
+
+    fn from_table(
+        mut table: toml::Table,
+        path: &Path,
+        overrides: &[String],
+    ) -> Result<TrainConfig, ConfigError> {
         for o in overrides {
             apply_override(&mut table, o).map_err(|m| invalid(path, m))?;
         }
-        let cfg: TrainConfig = toml::Value::Table(table)
+        let mut cfg: TrainConfig = toml::Value::Table(table)
             .try_into()
             .map_err(|e: toml::de::Error| invalid(path, e.message().to_string()))?;
+        cfg.agent = crate::agents::registry::resolve_config(cfg.run.method, &cfg.agent)
+            .map_err(|m| invalid(path, m))?;
         cfg.validate(path)?;
         Ok(cfg)
     }
 
     pub fn validate(&self, path: &Path) -> Result<(), ConfigError> {
-        let s = self.agent.stack;
-        if self.run.method == Method::FbStack && (s.l == 0 || s.l_b == 0) {
-            return Err(invalid(
-                path,
-                "agent.stack.l and agent.stack.l_b must be at least 1",
-            ));
-        }
         if self.data.datasets.is_empty() {
             return Err(invalid(
                 path,
                 "[data] datasets is empty: name at least one dataset",
             ));
         }
-        if self.agent.batch_size < 2 {
-            return Err(invalid(path, "agent.batch_size must be at least 2"));
+        if !(self.run.checkpoint_minutes >= 0.0) {
+            return Err(invalid(path, "run.checkpoint_minutes must be 0 (off) or positive"));
         }
         if self.eval.episodes == 0 || self.eval.labels == 0 {
             return Err(invalid(
@@ -249,19 +288,12 @@ impl TrainConfig {
             .collect()
     }
 
-    /// What the networks read: FB-stack's windows or flat transitions.
-    pub fn inputs(&self) -> Inputs {
-        match self.run.method {
-            Method::FbStack => Inputs::Stack(self.agent.stack),
-            _ => Inputs::Flat,
-        }
-    }
-
     /// The occlusions actually used: the oracle sees true states everywhere.
     pub fn views(&self) -> (Occlusion, Occlusion) {
-        match self.run.method {
-            Method::Mdp => (Occlusion::None, Occlusion::None),
-            _ => (self.env.occlusion_f, self.env.occlusion_b),
+        if self.run.method.oracle() {
+            (Occlusion::None, Occlusion::None)
+        } else {
+            (self.env.occlusion_f, self.env.occlusion_b)
         }
     }
 

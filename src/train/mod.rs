@@ -11,14 +11,11 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use burn::module::AutodiffModule;
 use burn::tensor::backend::AutodiffBackend;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 
-use crate::agents::fb::{FbAgent, FbBatch, FbInputs, FbMetrics, FbNoise};
-use crate::agents::fused::FusedFb;
-use crate::agents::nets::Inputs;
+use crate::agents::{Agent, Batch, BatchSpec, Dims, Metrics, registry};
 use crate::backend::{BackendTask, dispatch};
 use crate::data::sampler::{
     TransitionBatch, WindowBatch, gather_transitions, gather_windows, plan_transitions,
@@ -35,7 +32,8 @@ pub trait Progress: Sync {
     fn collect_tick(&self) {}
     fn collect_end(&self) {}
     fn train_start(&self, _start: u64, _steps: u64) {}
-    fn train_tick(&self, _step: u64, _metrics: &FbMetrics, _last_eval: Option<f64>) {}
+    fn train_tick(&self, _step: u64, _metrics: &Metrics, _last_eval: Option<f64>) {}
+    fn checkpoint(&self, _step: u64) {}
     fn train_end(&self) {}
     fn eval_start(&self, _step: u64) {}
 }
@@ -101,18 +99,6 @@ pub fn step_rng(seed: u64, step: u64) -> StdRng {
     )
 }
 
-fn fb_batch(t: TransitionBatch) -> FbBatch {
-    let n = t.next_rows.len();
-    FbBatch {
-        obs: t.obs,
-        action: t.action,
-        next_obs: t.next_obs,
-        goal: t.goal,
-        next_goal: t.next_goal,
-        discount: vec![1.0; n],
-    }
-}
-
 /// Appends a line to a CSV, writing the header first when the file is new.
 fn append_csv(path: &Path, header: &str, line: &str) -> Result<()> {
     let new = !path.exists();
@@ -121,38 +107,68 @@ fn append_csv(path: &Path, header: &str, line: &str) -> Result<()> {
         .append(true)
         .open(path)
         .with_context(|| format!("cannot write {}", path.display()))?;
-    if new {
-        writeln!(f, "{header}")?;
-    }
-    writeln!(f, "{line}")?;
+    let text = if new {
+        format!("{header}\n{line}\n")
+    } else {
+        format!("{line}\n")
+    };
+    f.write_all(text.as_bytes())?;
     Ok(())
 }
 
-/// Keeps the header and the rows whose first field (the step) is ≤ `step`.
+/// Keeps the header and the complete rows (as many fields as the header, newline-terminated) whose first
+/// field, the step, is ≤ `step`: what a run killed at any moment after that checkpoint had written before
+/// it. Rewritten atomically.
 fn truncate_csv(path: &Path, step: u64) -> Result<()> {
     if !path.exists() {
         return Ok(());
     }
     let text = std::fs::read_to_string(path)?;
-    let mut out = String::new();
-    for (i, line) in text.lines().enumerate() {
-        let keep = i == 0
-            || line
+    let mut lines = text.split_inclusive('\n');
+    let Some(header) = lines.next().filter(|h| h.ends_with('\n')) else {
+        return Ok(std::fs::remove_file(path)?);
+    };
+    let fields = header.split(',').count();
+    let mut out = String::from(header);
+    for line in lines {
+        let complete = line.ends_with('\n') && line.split(',').count() == fields;
+        let keep = complete
+            && line
                 .split(',')
                 .next()
                 .and_then(|s| s.parse::<u64>().ok())
                 .is_some_and(|s| s <= step);
         if keep {
             out += line;
-            out.push('\n');
         }
     }
-    std::fs::write(path, out)?;
-    Ok(())
+    crate::atomic::write_file(
+        path,
+        |tmp| std::fs::write(tmp, &out).with_context(|| format!("cannot write {}", tmp.display())),
+        |p, e| anyhow::Error::new(e).context(format!("cannot replace {}", p.display())),
+    )
 }
 
-const TRAIN_HEADER: &str =
-    "step,fb_loss,fb_diag,fb_offdiag,ortho_loss,ortho_offdiag,actor_loss,q,steps_per_s";
+/// Removes the temporary folders of checkpoints that a killed run was writing.
+fn remove_partial_checkpoints(dir: &Path) {
+    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name.starts_with('.') && name.contains(".partial-") {
+            let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
+}
+
+/// `step,<the agent's metric names>,steps_per_s`.
+fn train_header(m: &Metrics) -> String {
+    let mut h = String::from("step");
+    for n in m.names() {
+        h.push(',');
+        h.push_str(n);
+    }
+    h + ",steps_per_s"
+}
+
 const EVAL_HEADER: &str = "step,task,episode,return,setting";
 
 /// Everything a run needs, backend-independent.
@@ -178,15 +194,10 @@ impl BackendTask for TrainTask<'_> {
     }
 }
 
-fn run_eval<B: AutodiffBackend>(
-    agent: &FbAgent<B>,
-    plan: &RunPlan,
-    step: u64,
-    device: &B::Device,
-) -> Result<EvalScores> {
+fn run_eval(agent: &mut dyn Agent, plan: &RunPlan, step: u64) -> Result<EvalScores> {
     let cfg = &plan.cfg;
     plan.progress.eval_start(step);
-    let model = agent.model.valid();
+    let model = agent.zero_shot();
     let tasks = cfg.tasks().map_err(anyhow::Error::msg)?;
     let mut scores = Vec::new();
     for d in cfg.eval_dynamics() {
@@ -200,15 +211,14 @@ fn run_eval<B: AutodiffBackend>(
             dynamics: d,
             seed: cfg.run.seed ^ step.wrapping_mul(0x2545_F491_4F6C_DD1D),
         };
-        let returns: Vec<EpisodeReturn> = eval::evaluate(&model, &spec, device)?;
+        let returns: Vec<EpisodeReturn> = eval::evaluate(model.as_ref(), &spec)?;
         let setting = cfg.setting(&d);
-        let eval_csv = plan.run_dir.join("eval.csv");
-        for r in &returns {
-            append_csv(
-                &eval_csv,
-                EVAL_HEADER,
-                &format!("{step},{},{},{},{setting}", r.task, r.episode, r.ret),
-            )?;
+        let lines: Vec<String> = returns
+            .iter()
+            .map(|r| format!("{step},{},{},{},{setting}", r.task, r.episode, r.ret))
+            .collect();
+        if !lines.is_empty() {
+            append_csv(&plan.run_dir.join("eval.csv"), EVAL_HEADER, &lines.join("\n"))?;
         }
         for &t in &tasks {
             let v: Vec<f64> = returns
@@ -222,19 +232,50 @@ fn run_eval<B: AutodiffBackend>(
     Ok(scores)
 }
 
+/// Samples the batch an agent asks for, reusing the previous batch's buffers.
+fn sample(spec: BatchSpec, plan: &RunPlan, rng: &mut StdRng, spare: &mut Option<Batch>) -> Batch {
+    let ds = &plan.dataset;
+    match spec {
+        BatchSpec::Transitions { batch } => {
+            let mut out = match spare.take() {
+                Some(Batch::Transitions(t)) => t,
+                _ => TransitionBatch::default(),
+            };
+            let p = plan_transitions(ds, batch, 0, rng);
+            gather_transitions(ds, &plan.views, &p, &mut out);
+            Batch::Transitions(out)
+        }
+        BatchSpec::Windows { batch, window } => {
+            let mut out = match spare.take() {
+                Some(Batch::Windows(w)) => w,
+                _ => WindowBatch::default(),
+            };
+            let p = plan_windows(ds, batch, rng);
+            gather_windows(ds, &plan.views, window, &p, &mut out);
+            Batch::Windows(out)
+        }
+    }
+}
+
 fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<EvalScores> {
     let cfg = plan.cfg.clone();
     let ds = &plan.dataset;
-    let (od, ad) = (ds.meta.obs_dim, ds.meta.act_dim);
+    let dims = Dims {
+        obs: ds.meta.obs_dim,
+        act: ds.meta.act_dim,
+        goal: ds.meta.obs_dim,
+    };
+    let engine = cfg.run.backend.engine;
     let (mut agent, start) = match &plan.resume {
         Some(dir) => {
-            let (agent, state, _) = checkpoint::load_agent::<B>(dir, device)?;
+            let (agent, state, _) = checkpoint::load_agent::<B>(dir, engine, device)?;
+            remove_partial_checkpoints(&plan.run_dir.join("checkpoints"));
             truncate_csv(&plan.run_dir.join("train.csv"), state.step)?;
             truncate_csv(&plan.run_dir.join("eval.csv"), state.step)?;
             (agent, state.step)
         }
         None => (
-            FbAgent::<B>::with_inputs(cfg.agent, cfg.inputs(), od, ad, od, cfg.run.seed, device),
+            registry::build::<B>(cfg.run.method, &cfg.agent, dims, engine, cfg.run.seed, device)?,
             0,
         ),
     };
@@ -249,75 +290,51 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
         per.iter().sum::<f64>() / per.len() as f64
     };
     if start == 0 && cfg.eval.every > 0 {
-        last = run_eval(&agent, &plan, 0, device)?;
+        last = run_eval(agent.as_mut(), &plan, 0)?;
         last_score = Some(all_task(&last));
     }
     plan.progress.train_start(start, cfg.run.steps);
-    // the hand-written CPU step owns the state while training; the Burn agent is brought up to date before
-    // each evaluation and checkpoint
-    let mut fused = cfg.run.backend.fused().then(|| FusedFb::from_agent(&agent));
-    let (n, d) = (cfg.agent.batch_size, cfg.agent.archi.z_dim);
+    let train_csv = plan.run_dir.join("train.csv");
+    let spec = agent.batch_spec();
+    let mut spare = None;
     let mut window = Instant::now();
     let mut window_steps = 0u64;
-    let mut tb = TransitionBatch::default();
-    let mut wb = WindowBatch::default();
+    let every = std::time::Duration::from_secs_f64(cfg.run.checkpoint_minutes * 60.0);
+    let mut last_checkpoint = Instant::now();
     for step in start..cfg.run.steps {
         let mut rng = step_rng(cfg.run.seed, step);
-        let inputs = match cfg.inputs() {
-            Inputs::Flat => {
-                let p = plan_transitions(ds, n, 0, &mut rng);
-                gather_transitions(ds, &plan.views, &p, &mut tb);
-                FbInputs::flat(&fb_batch(std::mem::take(&mut tb)), od, ad)
-            }
-            Inputs::Stack(s) => {
-                let p = plan_windows(ds, n, &mut rng);
-                gather_windows(ds, &plan.views, s.window(), &p, &mut wb);
-                FbInputs::stacked(&wb, s.l, s.l_b, od, ad)
-            }
-        };
-        let noise = FbNoise::draw(n, d, ad, &cfg.agent, &mut rng);
-        let m = match &mut fused {
-            Some(f) => f.step(&inputs, &noise),
-            None => agent.step(&inputs, &noise),
-        };
-        if !(m.fb_loss.is_finite() && m.actor_loss.is_finite()) {
+        let batch = sample(spec, &plan, &mut rng, &mut spare);
+        let m = agent.step(&batch, &mut rng);
+        spare = Some(batch);
+        if let Some((name, value)) = m.non_finite() {
             bail!(
-                "training diverged at step {}: fb loss {}, actor loss {} (lower agent.lr or check the dataset)",
-                step + 1,
-                m.fb_loss,
-                m.actor_loss
+                "training diverged at step {}: {name} is {value} (lower the agent's lr or check the dataset)",
+                step + 1
             );
         }
         window_steps += 1;
         let done = step + 1;
         if done % cfg.run.log_every.max(1) == 0 || done == cfg.run.steps {
             let sps = window_steps as f64 / window.elapsed().as_secs_f64();
-            append_csv(
-                &plan.run_dir.join("train.csv"),
-                TRAIN_HEADER,
-                &format!(
-                    "{done},{},{},{},{},{},{},{},{sps:.2}",
-                    m.fb_loss,
-                    m.fb_diag,
-                    m.fb_offdiag,
-                    m.ortho_loss,
-                    m.ortho_offdiag,
-                    m.actor_loss,
-                    m.q
-                ),
-            )?;
+            let mut line = done.to_string();
+            for (_, v) in &m.0 {
+                line += &format!(",{v}");
+            }
+            append_csv(&train_csv, &train_header(&m), &format!("{line},{sps:.2}"))?;
             window = Instant::now();
             window_steps = 0;
         }
         let eval_now = (cfg.eval.every > 0 && done % cfg.eval.every == 0) || done == cfg.run.steps;
         if eval_now {
-            if let Some(f) = &fused {
-                f.export_into(&mut agent);
-            }
-            last = run_eval(&agent, &plan, done, device)?;
+            last = run_eval(agent.as_mut(), &plan, done)?;
             last_score = Some(all_task(&last));
-            checkpoint::save(&agent, &cfg, done, &ckpt.join(format!("step_{done}")))?;
-            checkpoint::save(&agent, &cfg, done, &ckpt.join("latest"))?;
+            checkpoint::save(agent.as_mut(), &cfg, dims, done, &ckpt.join(format!("step_{done}")))?;
+        }
+        let timer = cfg.run.checkpoint_minutes > 0.0 && last_checkpoint.elapsed() >= every;
+        if eval_now || timer {
+            plan.progress.checkpoint(done);
+            checkpoint::save(agent.as_mut(), &cfg, dims, done, &ckpt.join("latest"))?;
+            last_checkpoint = Instant::now();
         }
         plan.progress.train_tick(done, &m, last_score);
     }
@@ -327,7 +344,7 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
 
 /// Runs a training plan on the configured backend.
 pub fn run(plan: RunPlan) -> Result<EvalScores> {
-    let kind = plan.cfg.run.backend;
+    let kind = plan.cfg.run.backend.backend;
     dispatch(kind, TrainTask(plan))?
 }
 
@@ -381,7 +398,8 @@ pub struct EvalTask<'a> {
 impl BackendTask for EvalTask<'_> {
     type Output = Result<Vec<EpisodeReturn>>;
     fn run<B: AutodiffBackend>(self, device: B::Device) -> Result<Vec<EpisodeReturn>> {
-        let (model, _, _) = checkpoint::load_model::<B::InnerBackend>(&self.checkpoint, &device)?;
+        let (model, _, _) =
+            checkpoint::load_zero_shot::<B::InnerBackend>(&self.checkpoint, &device)?;
         let spec = EvalSpec {
             dataset: self.dataset,
             views: self.views,
@@ -392,7 +410,7 @@ impl BackendTask for EvalTask<'_> {
             dynamics: self.dynamics,
             seed: self.seed,
         };
-        Ok(eval::evaluate(&model, &spec, &device)?)
+        Ok(eval::evaluate(model.as_ref(), &spec)?)
     }
 }
 

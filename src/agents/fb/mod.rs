@@ -5,9 +5,14 @@
 //! of F and B on the inner backend (so their forward passes build no graph), two Adam optimisers and
 //! `update(batch) -> metrics`.
 
-use burn::module::{AutodiffModule, Module, ModuleMapper, ModuleVisitor, Param, ParamId};
+pub mod agent;
+pub mod fused;
+pub mod nets;
+pub mod policy;
+
+use burn::module::{AutodiffModule, Module};
 use burn::optim::adaptor::OptimizerAdaptor;
-use burn::optim::{Adam, AdamConfig, GradientsParams, Optimizer};
+use burn::optim::{Adam, GradientsParams, Optimizer};
 use burn::prelude::*;
 use burn::tensor::TensorData;
 use burn::tensor::backend::AutodiffBackend;
@@ -16,8 +21,9 @@ use rand::rngs::StdRng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use super::nets::{Actor, Archi, BackwardMap, ForwardMap, Inputs, StackConfig, normalize_sqrt_d};
-use crate::data::sampler::{WindowBatch, stack_pairs};
+use crate::data::sampler::{TransitionBatch, WindowBatch, stack_pairs};
+use crate::nn::{AdamSettings, adam, materialize, polyak, tensor2, to_vec};
+use nets::{Actor, Archi, BackwardMap, ForwardMap, Inputs, StackConfig, normalize_sqrt_d};
 
 /// FB hyper-parameters; the defaults are the paper's (algorithms §7).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -45,6 +51,19 @@ pub struct FbConfig {
     pub batch_size: usize,
     /// FB-stack's windows (used when `run.method = "fb_stack"`).
     pub stack: StackConfig,
+}
+
+impl FbConfig {
+    /// The settings of both Adam optimisers.
+    pub fn adam(&self) -> AdamSettings {
+        AdamSettings {
+            lr: self.lr,
+            beta_1: 0.9,
+            beta_2: 0.999,
+            epsilon: self.adam_epsilon,
+            grad_clip: self.grad_clip,
+        }
+    }
 }
 
 impl Default for FbConfig {
@@ -85,18 +104,6 @@ pub struct FbModel<B: Backend> {
     pub inputs: Inputs,
 }
 
-fn tensor2<B: Backend>(v: &[f32], rows: usize, cols: usize, device: &B::Device) -> Tensor<B, 2> {
-    assert_eq!(v.len(), rows * cols, "tensor data of the wrong size");
-    Tensor::from_data(TensorData::new(v.to_vec(), [rows, cols]), device)
-}
-
-fn to_vec<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
-    t.into_data()
-        .convert::<f32>()
-        .into_vec::<f32>()
-        .expect("float tensor")
-}
-
 /// `n` samples of the z prior: uniform on the sphere of radius √d. `[n·d]` row-major.
 pub fn sample_z_prior(n: usize, d: usize, rng: &mut StdRng) -> Vec<f32> {
     let mut z: Vec<f32> = (0..n * d)
@@ -107,20 +114,6 @@ pub fn sample_z_prior(n: usize, d: usize, rng: &mut StdRng) -> Vec<f32> {
         row.iter_mut().for_each(|x| *x *= (d as f32).sqrt() / norm);
     }
     z
-}
-
-/// Initialises every lazily-initialised parameter now. Burn initialises a parameter at its first use, and a
-/// clone of a not-yet-initialised module initialises *independently* (other random values), so targets
-/// copied with `valid()`, checkpoints and records of a fresh model would otherwise not hold its weights.
-struct Materialize;
-impl<B: Backend> ModuleVisitor<B> for Materialize {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
-        let _ = param.val();
-    }
-}
-
-pub fn materialize<B: Backend, M: Module<B>>(module: &M) {
-    module.visit(&mut Materialize);
 }
 
 impl<B: Backend> FbModel<B> {
@@ -382,6 +375,20 @@ impl FbInputs {
         }
     }
 
+    /// FB from sampled transitions (dataset discounts 1, as in ExORL).
+    pub fn transitions(t: &TransitionBatch, obs_dim: usize, act_dim: usize) -> Self {
+        FbInputs {
+            obs: t.obs.clone(),
+            sa: concat_rows(&t.obs, obs_dim, &t.action, act_dim),
+            next_obs: t.next_obs.clone(),
+            next_sa_prefix: t.next_obs.clone(),
+            next_pi: t.next_obs.clone(),
+            goal: t.goal.clone(),
+            next_goal: t.next_goal.clone(),
+            discount: vec![1.0; t.next_rows.len()],
+        }
+    }
+
     /// FB-stack (algorithms §3, §5.4) from the §5.2 windows: F reads `(o_k, a_k)` ending at s; at s' F reads
     /// `(o_{t-L+2}, a_{t-L+2}) … (o_t, a_t), (o_{t+1}, a')`, the actor `(o_{k+1}, a_k)` ending at
     /// `(o_{t+1}, a_t)`; B reads `(g_k, a_k)` windows ending at s and at s'. Goals have the observation width.
@@ -478,65 +485,6 @@ pub struct FbAgent<B: AutodiffBackend> {
     off: Tensor<B, 2>,
 }
 
-pub(crate) fn adam<B: AutodiffBackend, M: AutodiffModule<B>>(
-    cfg: &FbConfig,
-) -> OptimizerAdaptor<Adam, M, B> {
-    let mut c = AdamConfig::new()
-        .with_epsilon(cfg.adam_epsilon)
-        .with_beta_1(0.9)
-        .with_beta_2(0.999);
-    if let Some(v) = cfg.grad_clip {
-        c = c.with_grad_clipping(Some(
-            burn::optim::grad_clipping::GradientClippingConfig::Value(v),
-        ));
-    }
-    c.init()
-}
-
-/// Collects every float parameter of a module, flattened, in visit order.
-struct Collect<B: Backend>(Vec<Tensor<B, 1>>);
-impl<B: Backend> ModuleVisitor<B> for Collect<B> {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
-        self.0.push(param.val().flatten(0, D - 1));
-    }
-}
-
-/// `θ_tgt ← τ θ + (1 - τ) θ_tgt` over the parameters, in the same visit order.
-struct Polyak<B: Backend> {
-    online: std::vec::IntoIter<Tensor<B, 1>>,
-    tau: f64,
-}
-impl<B: Backend> ModuleMapper<B> for Polyak<B> {
-    fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
-        let (id, target, mapper): (ParamId, Tensor<B, D>, _) = param.consume();
-        let online = self
-            .online
-            .next()
-            .expect("online and target modules differ")
-            .reshape(target.shape());
-        Param::from_mapped_value(
-            id,
-            target.mul_scalar(1.0 - self.tau) + online.mul_scalar(self.tau),
-            mapper,
-        )
-    }
-}
-
-pub fn polyak<B: Backend, M: Module<B>>(target: M, online: &M, tau: f64) -> M {
-    let mut c = Collect(Vec::new());
-    online.visit(&mut c);
-    let mut p = Polyak {
-        online: c.0.into_iter(),
-        tau,
-    };
-    let out = target.map(&mut p);
-    assert!(
-        p.online.next().is_none(),
-        "online and target modules differ"
-    );
-    out
-}
-
 impl<B: AutodiffBackend> FbAgent<B> {
     pub fn new(
         cfg: FbConfig,
@@ -586,8 +534,8 @@ impl<B: AutodiffBackend> FbAgent<B> {
             model,
             f_target,
             b_target,
-            fb_optim: adam(&cfg),
-            actor_optim: adam(&cfg),
+            fb_optim: adam(&cfg.adam()),
+            actor_optim: adam(&cfg.adam()),
             obs_dim,
             act_dim,
             goal_dim,

@@ -2,71 +2,12 @@
 //! backward map B normalised to √d, and the deterministic actor with its smoothing noise.
 
 use burn::module::Module;
-use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::{relu, tanh};
+use burn::tensor::activation::tanh;
 use serde::{Deserialize, Serialize};
 
+pub use crate::nn::{Mlp, normalize_sqrt_d};
 use crate::data::sampler::{Padding, WindowSpec};
-
-/// `normalize_sqrt_d`: `√d · x / max(‖x‖₂, 1e-12)` row-wise. `[N, d] -> [N, d]`.
-pub fn normalize_sqrt_d<B: Backend>(x: Tensor<B, 2>) -> Tensor<B, 2> {
-    let d = x.dims()[1] as f64;
-    let norm = x.clone().powi_scalar(2).sum_dim(1).sqrt().clamp_min(1e-12); // [N, 1]
-    x.div(norm).mul_scalar(d.sqrt())
-}
-
-/// An MLP trunk (§1.1): `Linear → LN → Tanh` (or `Linear → ReLU` without LN), `n - 1` blocks of
-/// `Linear → ReLU`, a final `Linear`, and an optional final ReLU. Weights and biases U(±1/√fan_in) (PyTorch's
-/// default, which is Burn's `LinearConfig` default too).
-#[derive(Module, Debug)]
-pub struct Mlp<B: Backend> {
-    layers: Vec<Linear<B>>,
-    ln: Option<LayerNorm<B>>,
-    #[module(skip)]
-    relu_out: bool,
-}
-
-impl<B: Backend> Mlp<B> {
-    pub fn new(
-        input: usize,
-        hidden: usize,
-        n_hidden: usize,
-        output: usize,
-        ln: bool,
-        relu_out: bool,
-        device: &B::Device,
-    ) -> Self {
-        assert!(n_hidden >= 1);
-        let mut layers = vec![LinearConfig::new(input, hidden).init(device)];
-        for _ in 1..n_hidden {
-            layers.push(LinearConfig::new(hidden, hidden).init(device));
-        }
-        layers.push(LinearConfig::new(hidden, output).init(device));
-        let ln = ln.then(|| LayerNormConfig::new(hidden).init(device));
-        Mlp {
-            layers,
-            ln,
-            relu_out,
-        }
-    }
-
-    /// # Shapes
-    /// `[N, input] -> [N, output]`
-    pub fn forward(&self, x: Tensor<B, 2>) -> Tensor<B, 2> {
-        let n = self.layers.len();
-        let mut h = self.layers[0].forward(x); // [N, hidden]
-        h = match &self.ln {
-            Some(ln) => tanh(ln.forward(h)),
-            None => relu(h),
-        };
-        for layer in &self.layers[1..n - 1] {
-            h = relu(layer.forward(h)); // [N, hidden]
-        }
-        let out = self.layers[n - 1].forward(h); // [N, output]
-        if self.relu_out { relu(out) } else { out }
-    }
-}
 
 /// Widths of the networks; the defaults are the paper's (F (1024, 1024), B (512, 512), preprocessors
 /// (512, 512), d = 50).
@@ -189,10 +130,10 @@ impl Inputs {
 /// F(s, a, z) → (F1, F2): shared (s,a) and (s,z) preprocessors, two heads `Linear(2p→h) → ReLU → Linear(h→d)`.
 #[derive(Module, Debug)]
 pub struct ForwardMap<B: Backend> {
-    sa: Mlp<B>,
-    sz: Mlp<B>,
-    head1: Mlp<B>,
-    head2: Mlp<B>,
+    pub sa: Mlp<B>,
+    pub sz: Mlp<B>,
+    pub head1: Mlp<B>,
+    pub head2: Mlp<B>,
 }
 
 impl<B: Backend> ForwardMap<B> {
@@ -232,7 +173,7 @@ impl<B: Backend> ForwardMap<B> {
 /// reference's ReLU here, off by default), then `normalize_sqrt_d`.
 #[derive(Module, Debug)]
 pub struct BackwardMap<B: Backend> {
-    mlp: Mlp<B>,
+    pub mlp: Mlp<B>,
 }
 
 impl<B: Backend> BackwardMap<B> {

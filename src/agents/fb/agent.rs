@@ -1,0 +1,303 @@
+//! FB, the oracle and FB-stack behind the agent interface: their `[agent]` section, construction, the
+//! training step on a sampled batch (Burn's autodiff or the fused CPU engine), and their checkpoint files.
+
+use std::path::Path;
+
+use burn::module::{AutodiffModule, Module};
+use burn::optim::Optimizer;
+use burn::prelude::Backend;
+use burn::record::{FullPrecisionSettings, NamedMpkFileRecorder, Recorder};
+use burn::tensor::backend::AutodiffBackend;
+use rand::rngs::StdRng;
+
+use super::fused::FusedFb;
+use super::nets::{BackwardMap, ForwardMap, Inputs};
+use super::policy::FbZeroShot;
+use super::{FbAgent, FbConfig, FbInputs, FbMetrics, FbModel, FbNoise};
+use crate::agents::{
+    Agent, AgentError, Batch, BatchSpec, Dims, Engine, Method, Metrics, ZeroShot,
+};
+
+/// `[agent]` of FB, the oracle and FB-stack: [`FbConfig`] with unknown keys rejected, defaults written out.
+pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Table, String> {
+    let cfg = parse(section)?;
+    let s = cfg.stack;
+    if method == Method::FbStack && (s.l == 0 || s.l_b == 0) {
+        return Err("agent.stack.l and agent.stack.l_b must be at least 1".into());
+    }
+    if cfg.batch_size < 2 {
+        return Err("agent.batch_size must be at least 2".into());
+    }
+    toml::Table::try_from(cfg).map_err(|e| format!("[agent]: {e}"))
+}
+
+fn parse(section: &toml::Table) -> Result<FbConfig, String> {
+    toml::Value::Table(section.clone())
+        .try_into()
+        .map_err(|e: toml::de::Error| format!("[agent]: {}", e.message()))
+}
+
+/// What the networks read: FB-stack's windows, or flat transitions.
+pub fn inputs(method: Method, cfg: &FbConfig) -> Inputs {
+    match method {
+        Method::FbStack => Inputs::Stack(cfg.stack),
+        Method::Fb | Method::Mdp => Inputs::Flat,
+    }
+}
+
+fn config(section: &toml::Table) -> Result<FbConfig, AgentError> {
+    parse(section).map_err(AgentError::Config)
+}
+
+pub fn build<B: AutodiffBackend>(
+    method: Method,
+    section: &toml::Table,
+    dims: Dims,
+    engine: Engine,
+    seed: u64,
+    device: &B::Device,
+) -> Result<Box<dyn Agent>, AgentError> {
+    let cfg = config(section)?;
+    let agent = FbAgent::<B>::with_inputs(
+        cfg,
+        inputs(method, &cfg),
+        dims.obs,
+        dims.act,
+        dims.goal,
+        seed,
+        device,
+    );
+    Ok(on_engine(agent, engine))
+}
+
+fn on_engine<B: AutodiffBackend>(agent: FbAgent<B>, engine: Engine) -> Box<dyn Agent> {
+    match engine {
+        Engine::Burn => Box::new(agent),
+        Engine::Fused => Box::new(FusedFbAgent {
+            engine: FusedFb::from_agent(&agent),
+            agent,
+        }),
+    }
+}
+
+impl FbMetrics {
+    /// The named metrics of the interface.
+    pub fn named(&self) -> Metrics {
+        Metrics(vec![
+            ("fb/loss", self.fb_loss),
+            ("fb/diag", self.fb_diag),
+            ("fb/offdiag", self.fb_offdiag),
+            ("ortho/loss", self.ortho_loss),
+            ("ortho/offdiag", self.ortho_offdiag),
+            ("actor/loss", self.actor_loss),
+            ("actor/q", self.q),
+        ])
+    }
+}
+
+impl<B: AutodiffBackend> FbAgent<B> {
+    fn batch_spec_of(&self) -> BatchSpec {
+        let batch = self.cfg.batch_size;
+        match self.model.inputs {
+            Inputs::Flat => BatchSpec::Transitions { batch },
+            Inputs::Stack(s) => BatchSpec::Windows {
+                batch,
+                window: s.window(),
+            },
+        }
+    }
+
+    /// The network inputs of a sampled batch and the step's random draws (drawn after the batch).
+    fn prepare(&self, batch: &Batch, rng: &mut StdRng) -> (FbInputs, FbNoise) {
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        let inputs = match (batch, self.model.inputs) {
+            (Batch::Transitions(t), Inputs::Flat) => FbInputs::transitions(t, od, ad),
+            (Batch::Windows(w), Inputs::Stack(s)) => FbInputs::stacked(w, s.l, s.l_b, od, ad),
+            _ => panic!("a batch of another kind than batch_spec asked for"),
+        };
+        let noise = FbNoise::draw(
+            self.cfg.batch_size,
+            self.cfg.archi.z_dim,
+            ad,
+            &self.cfg,
+            rng,
+        );
+        (inputs, noise)
+    }
+
+    fn zero_shot_model(&self) -> Box<dyn ZeroShot> {
+        Box::new(FbZeroShot {
+            model: self.model.valid(),
+            dims: Dims {
+                obs: self.obs_dim,
+                act: self.act_dim,
+                goal: self.goal_dim,
+            },
+            device: self.device.clone(),
+        })
+    }
+}
+
+impl<B: AutodiffBackend> Agent for FbAgent<B> {
+    fn batch_spec(&self) -> BatchSpec {
+        self.batch_spec_of()
+    }
+    fn step(&mut self, batch: &Batch, rng: &mut StdRng) -> Metrics {
+        let (inputs, noise) = self.prepare(batch, rng);
+        FbAgent::step(self, &inputs, &noise).named()
+    }
+    fn save(&mut self, dir: &Path) -> Result<(), AgentError> {
+        save_files(self, dir)
+    }
+    fn zero_shot(&mut self) -> Box<dyn ZeroShot> {
+        self.zero_shot_model()
+    }
+}
+
+/// FB on the fused CPU engine: the engine owns the state while training; the Burn agent beside it is
+/// brought up to date (losslessly) before it saves or serves evaluation.
+pub struct FusedFbAgent<B: AutodiffBackend> {
+    pub engine: FusedFb,
+    pub agent: FbAgent<B>,
+}
+
+impl<B: AutodiffBackend> Agent for FusedFbAgent<B> {
+    fn batch_spec(&self) -> BatchSpec {
+        self.agent.batch_spec_of()
+    }
+    fn step(&mut self, batch: &Batch, rng: &mut StdRng) -> Metrics {
+        let (inputs, noise) = self.agent.prepare(batch, rng);
+        self.engine.step(&inputs, &noise).named()
+    }
+    fn save(&mut self, dir: &Path) -> Result<(), AgentError> {
+        self.engine.export_into(&mut self.agent);
+        save_files(&self.agent, dir)
+    }
+    fn zero_shot(&mut self) -> Box<dyn ZeroShot> {
+        self.engine.export_into(&mut self.agent);
+        self.agent.zero_shot_model()
+    }
+}
+
+// ------------------------------------------------------------------------------------------ checkpoint files
+
+fn recorder() -> NamedMpkFileRecorder<FullPrecisionSettings> {
+    NamedMpkFileRecorder::new()
+}
+
+/// `model.mpk` (F, B, actor), `f_target.mpk`, `b_target.mpk`, `fb_optim.mpk`, `actor_optim.mpk`.
+fn save_files<B: AutodiffBackend>(agent: &FbAgent<B>, dir: &Path) -> Result<(), AgentError> {
+    let err = |e: burn::record::RecorderError| {
+        AgentError::file(dir, format!("cannot write weights: {e}"))
+    };
+    agent
+        .model
+        .clone()
+        .save_file(dir.join("model"), &recorder())
+        .map_err(err)?;
+    agent
+        .f_target
+        .clone()
+        .save_file(dir.join("f_target"), &recorder())
+        .map_err(err)?;
+    agent
+        .b_target
+        .clone()
+        .save_file(dir.join("b_target"), &recorder())
+        .map_err(err)?;
+    Recorder::<B>::record(&recorder(), agent.fb_optim.to_record(), dir.join("fb_optim"))
+        .map_err(err)?;
+    Recorder::<B>::record(
+        &recorder(),
+        agent.actor_optim.to_record(),
+        dir.join("actor_optim"),
+    )
+    .map_err(err)?;
+    Ok(())
+}
+
+fn load_model<B: Backend>(
+    method: Method,
+    cfg: &FbConfig,
+    dims: Dims,
+    dir: &Path,
+    device: &B::Device,
+) -> Result<FbModel<B>, AgentError> {
+    FbModel::<B>::with_inputs(
+        dims.obs,
+        dims.act,
+        dims.goal,
+        &cfg.archi,
+        inputs(method, cfg),
+        device,
+    )
+    .load_file(dir.join("model"), &recorder(), device)
+    .map_err(|e| {
+        AgentError::file(
+            &dir.join("model.mpk"),
+            format!(
+                "cannot load the weights ({e}): the checkpoint is corrupt or of another architecture"
+            ),
+        )
+    })
+}
+
+pub fn load_zero_shot<B: Backend>(
+    method: Method,
+    section: &toml::Table,
+    dims: Dims,
+    dir: &Path,
+    device: &B::Device,
+) -> Result<Box<dyn ZeroShot>, AgentError> {
+    let cfg = config(section)?;
+    Ok(Box::new(FbZeroShot {
+        model: load_model::<B>(method, &cfg, dims, dir, device)?,
+        dims,
+        device: device.clone(),
+    }))
+}
+
+/// The Burn training agent of a checkpoint (weights, targets, both Adam states).
+pub fn load_fb_agent<B: AutodiffBackend>(
+    method: Method,
+    section: &toml::Table,
+    dims: Dims,
+    dir: &Path,
+    device: &B::Device,
+) -> Result<FbAgent<B>, AgentError> {
+    let cfg = config(section)?;
+    let model = load_model::<B>(method, &cfg, dims, dir, device)?;
+    let err =
+        |what: &str, e: burn::record::RecorderError| AgentError::file(&dir.join(what), format!("cannot load ({e})"));
+    let (a, inp) = (&cfg.archi, inputs(method, &cfg));
+    let f_target = ForwardMap::<B::InnerBackend>::new(dims.obs, dims.act, a, inp, device)
+        .load_file(dir.join("f_target"), &recorder(), device)
+        .map_err(|e| err("f_target.mpk", e))?;
+    let b_target = BackwardMap::<B::InnerBackend>::new(dims.goal, dims.act, a, inp, device)
+        .load_file(dir.join("b_target"), &recorder(), device)
+        .map_err(|e| err("b_target.mpk", e))?;
+    let mut agent = FbAgent::assemble(
+        cfg, model, f_target, b_target, dims.obs, dims.act, dims.goal, device,
+    );
+    let fb = Recorder::<B>::load(&recorder(), dir.join("fb_optim"), device)
+        .map_err(|e| err("fb_optim.mpk", e))?;
+    let actor = Recorder::<B>::load(&recorder(), dir.join("actor_optim"), device)
+        .map_err(|e| err("actor_optim.mpk", e))?;
+    agent.fb_optim = agent.fb_optim.load_record(fb);
+    agent.actor_optim = agent.actor_optim.load_record(actor);
+    Ok(agent)
+}
+
+pub fn load<B: AutodiffBackend>(
+    method: Method,
+    section: &toml::Table,
+    dims: Dims,
+    engine: Engine,
+    dir: &Path,
+    device: &B::Device,
+) -> Result<Box<dyn Agent>, AgentError> {
+    Ok(on_engine(
+        load_fb_agent::<B>(method, section, dims, dir, device)?,
+        engine,
+    ))
+}

@@ -1,0 +1,387 @@
+//! FB's training step on the fused CPU engine (`--backend fused`): the same networks, losses, Adam and
+//! Polyak update as [`FbAgent`] (algorithms §2, §3), written as loss maths over the layers of
+//! `nn::fused`, with the backward pass spelled out.
+//!
+//! Every parameter of an optimiser lives in one buffer in Burn's visit order (F ∪ B, and the actor), with
+//! the layers' offsets read off the Burn modules, so an engine converts losslessly to and from an `FbAgent`
+//! (weights, targets and both Adam states): checkpoints, evaluation and resume go through the Burn agent,
+//! and `tests/fused.rs` checks one step of each against the other. Two savings over a plain autodiff step:
+//! the actor's forward pass at (s', z) serves both the target action and the actor loss (the actor is not
+//! updated in between), and the actor loss back-propagates through F to the action without F's weight
+//! gradients (they would be discarded).
+
+use burn::module::AutodiffModule;
+use burn::optim::Optimizer;
+use burn::prelude::*;
+use burn::tensor::backend::AutodiffBackend;
+
+use super::nets::{Actor, BackwardMap, ForwardMap, Inputs};
+use super::{FbAgent, FbConfig, FbInputs, FbMetrics, FbNoise};
+use crate::nn::adam;
+use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, buffer, parameters, scatter};
+use crate::nn::fused::kernels::{add_into, cols, concat_rows as cat, fast_tanh, matmul};
+use crate::nn::fused::layers::{Mlp, MlpCache, NormCache, ParamIndex, SqrtDNorm};
+use crate::nn::fused::optim::{Adam, polyak};
+
+// ------------------------------------------------------------------------------------------------ F, B, π
+
+/// F(s, a, z): the (s, a) and (s, z) preprocessors and two heads over their concatenation.
+struct FNet {
+    sa: Mlp,
+    sz: Mlp,
+    h1: Mlp,
+    h2: Mlp,
+    /// Preprocessor output width.
+    p: usize,
+}
+
+struct FCache {
+    sa: MlpCache,
+    sz: MlpCache,
+    h1: MlpCache,
+    h2: MlpCache,
+}
+
+impl FNet {
+    fn from_burn<B: Backend>(f: &ForwardMap<B>, ix: &ParamIndex, p: usize) -> Self {
+        FNet {
+            sa: Mlp::from_burn(&f.sa, ix),
+            sz: Mlp::from_burn(&f.sz, ix),
+            h1: Mlp::from_burn(&f.head1, ix),
+            h2: Mlp::from_burn(&f.head2, ix),
+            p,
+        }
+    }
+
+    fn forward(&self, w: &[f32], sa: Vec<f32>, obs: &[f32], z: &[f32], n: usize) -> FCache {
+        let (od, d) = (obs.len() / n, z.len() / n);
+        let sa = self.sa.forward(w, sa, n);
+        let sz = self.sz.forward(w, cat(obs, od, z, d), n);
+        let h = cat(&sa.out, self.p, &sz.out, self.p); // [N, 2p]
+        let h1 = self.h1.forward(w, h.clone(), n);
+        let h2 = self.h2.forward(w, h, n);
+        FCache { sa, sz, h1, h2 }
+    }
+
+    /// From `(dF1, dF2)`: parameter gradients into `g` when given; returns d(sa input) when `want_dsa`.
+    #[allow(clippy::too_many_arguments)]
+    fn backward(
+        &self,
+        w: &[f32],
+        mut g: Option<&mut [f32]>,
+        c: &FCache,
+        d1: Vec<f32>,
+        d2: Vec<f32>,
+        n: usize,
+        want_dsa: bool,
+    ) -> Option<Vec<f32>> {
+        let p = self.p;
+        let mut dh = self.h1.backward(w, g.as_deref_mut(), &c.h1, d1, n, true).unwrap();
+        let dh2 = self.h2.backward(w, g.as_deref_mut(), &c.h2, d2, n, true).unwrap();
+        add_into(&mut dh, &dh2);
+        let d_sa = cols(&dh, 2 * p, 0, p);
+        if g.is_some() {
+            let d_sz = cols(&dh, 2 * p, p, p);
+            self.sz.backward(w, g.as_deref_mut(), &c.sz, d_sz, n, false);
+        }
+        self.sa.backward(w, g, &c.sa, d_sa, n, want_dsa)
+    }
+}
+
+/// B(g): the trunk and the √d normalisation.
+struct BNet {
+    mlp: Mlp,
+    norm: SqrtDNorm,
+}
+
+struct BCache {
+    mlp: MlpCache,
+    norm: NormCache,
+    out: Vec<f32>,
+}
+
+impl BNet {
+    fn from_burn<B: Backend>(b: &BackwardMap<B>, ix: &ParamIndex, d: usize) -> Self {
+        BNet {
+            mlp: Mlp::from_burn(&b.mlp, ix),
+            norm: SqrtDNorm { d },
+        }
+    }
+
+    fn forward(&self, w: &[f32], goal: Vec<f32>, n: usize) -> BCache {
+        let mut mlp = self.mlp.forward(w, goal, n);
+        let (out, norm) = self.norm.forward(std::mem::take(&mut mlp.out));
+        BCache { mlp, norm, out }
+    }
+
+    fn output(&self, w: &[f32], goal: Vec<f32>, n: usize) -> Vec<f32> {
+        self.norm.forward(self.mlp.output(w, goal, n)).0
+    }
+
+    fn backward(&self, w: &[f32], g: &mut [f32], c: &BCache, dy: &[f32], n: usize) {
+        let dx = self.norm.backward(&c.norm, dy);
+        self.mlp.backward(w, Some(g), &c.mlp, dx, n, false);
+    }
+}
+
+/// π(s, z) = tanh(head([pre_s(s), pre_sz(o, z)])).
+struct ActorNet {
+    s: Mlp,
+    sz: Mlp,
+    head: Mlp,
+    p: usize,
+}
+
+struct ActorCache {
+    s: MlpCache,
+    sz: MlpCache,
+    head: MlpCache,
+    /// μ = tanh(head output)
+    mu: Vec<f32>,
+}
+
+impl ActorNet {
+    fn from_burn<B: Backend>(a: &Actor<B>, ix: &ParamIndex, p: usize) -> Self {
+        ActorNet {
+            s: Mlp::from_burn(&a.s, ix),
+            sz: Mlp::from_burn(&a.sz, ix),
+            head: Mlp::from_burn(&a.head, ix),
+            p,
+        }
+    }
+
+    fn forward(&self, w: &[f32], pi: Vec<f32>, obs: &[f32], z: &[f32], n: usize) -> ActorCache {
+        let (od, d) = (obs.len() / n, z.len() / n);
+        let s = self.s.forward(w, pi, n);
+        let sz = self.sz.forward(w, cat(obs, od, z, d), n);
+        let head = self.head.forward(w, cat(&s.out, self.p, &sz.out, self.p), n);
+        let mu = head.out.iter().map(|&v| fast_tanh(v)).collect();
+        ActorCache { s, sz, head, mu }
+    }
+
+    fn backward(&self, w: &[f32], g: &mut [f32], c: &ActorCache, dmu: &[f32], n: usize) {
+        let p = self.p;
+        let du: Vec<f32> = dmu.iter().zip(&c.mu).map(|(d, m)| d * (1.0 - m * m)).collect();
+        let dh = self.head.backward(w, Some(&mut *g), &c.head, du, n, true).unwrap();
+        self.s.backward(w, Some(&mut *g), &c.s, cols(&dh, 2 * p, 0, p), n, false);
+        self.sz.backward(w, Some(g), &c.sz, cols(&dh, 2 * p, p, p), n, false);
+    }
+}
+
+/// `clamp(μ + clamp(noise, ±c), ±(1 - 1e-6))` (§1.3; the gradient passes straight through the outer clamp).
+fn smoothed(mu: &[f32], noise: &[f32], clip: f32) -> Vec<f32> {
+    mu.iter()
+        .zip(noise)
+        .map(|(m, e)| (m + e.clamp(-clip, clip)).clamp(-1.0 + 1e-6, 1.0 - 1e-6))
+        .collect()
+}
+
+// ------------------------------------------------------------------------------------------------ engine
+
+/// The engine: F ∪ B parameters (Burn's `FbNets` visit order) with their targets and Adam, the actor's with
+/// its Adam.
+pub struct FusedFb {
+    pub cfg: FbConfig,
+    inputs: Inputs,
+    obs_dim: usize,
+    act_dim: usize,
+    goal_dim: usize,
+    f: FNet,
+    b: BNet,
+    actor: ActorNet,
+    /// Layouts of F ∪ B and of the actor.
+    nets_ix: ParamIndex,
+    actor_ix: ParamIndex,
+    /// Length of F's part of `nets` (B follows).
+    f_len: usize,
+    nets: Vec<f32>,
+    target: Vec<f32>,
+    actor_p: Vec<f32>,
+    nets_g: Vec<f32>,
+    actor_g: Vec<f32>,
+    nets_adam: Adam,
+    actor_adam: Adam,
+}
+
+impl FusedFb {
+    /// The engine holding exactly an agent's weights, targets and Adam states.
+    pub fn from_agent<B: AutodiffBackend>(agent: &FbAgent<B>) -> Self {
+        let cfg = agent.cfg;
+        let (p, d) = (cfg.archi.preprocessor_dim, cfg.archi.z_dim);
+        let nets = agent.model.nets.valid();
+        let actor = agent.model.actor.valid();
+        let nets_ix = ParamIndex::of(&nets);
+        let actor_ix = ParamIndex::of(&actor);
+        let f_len = ParamIndex::of(&nets.f).len;
+        let mut target = buffer(&agent.f_target, &ParamIndex::of(&nets.f), "F target");
+        target.extend(buffer(&agent.b_target, &ParamIndex::of(&nets.b), "B target"));
+        let settings = cfg.adam();
+        FusedFb {
+            cfg,
+            inputs: agent.model.inputs,
+            obs_dim: agent.obs_dim,
+            act_dim: agent.act_dim,
+            goal_dim: agent.goal_dim,
+            f: FNet::from_burn(&nets.f, &nets_ix, p),
+            b: BNet::from_burn(&nets.b, &nets_ix, d),
+            actor: ActorNet::from_burn(&actor, &actor_ix, p),
+            nets_g: vec![0.0; nets_ix.len],
+            actor_g: vec![0.0; actor_ix.len],
+            nets_adam: adam_from_burn::<B>(&agent.fb_optim.to_record(), &nets_ix, settings),
+            actor_adam: adam_from_burn::<B>(&agent.actor_optim.to_record(), &actor_ix, settings),
+            nets: parameters(&nets),
+            actor_p: parameters(&actor),
+            f_len,
+            target,
+            nets_ix,
+            actor_ix,
+        }
+    }
+
+    /// Writes the engine's weights, targets and Adam states into `agent` (same architecture).
+    pub fn export_into<B: AutodiffBackend>(&self, agent: &mut FbAgent<B>) {
+        let dev = agent.device.clone();
+        agent.model.nets = scatter(agent.model.nets.clone(), &self.nets);
+        agent.model.actor = scatter(agent.model.actor.clone(), &self.actor_p);
+        agent.f_target = scatter(agent.f_target.clone(), &self.target[..self.f_len]);
+        agent.b_target = scatter(agent.b_target.clone(), &self.target[self.f_len..]);
+        let fb_optim = std::mem::replace(&mut agent.fb_optim, adam(&self.cfg.adam()));
+        agent.fb_optim = fb_optim.load_record(adam_to_burn::<B>(&self.nets_adam, &self.nets_ix, &dev));
+        let actor_optim = std::mem::replace(&mut agent.actor_optim, adam(&self.cfg.adam()));
+        agent.actor_optim =
+            actor_optim.load_record(adam_to_burn::<B>(&self.actor_adam, &self.actor_ix, &dev));
+    }
+
+    /// One training step (§2.7), the same as `FbAgent::step`.
+    pub fn step(&mut self, x: &FbInputs, noise: &FbNoise) -> FbMetrics {
+        let cfg = self.cfg;
+        let (n, d) = (x.discount.len(), cfg.archi.z_dim);
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        let (sd, bd) = (
+            self.inputs.sa_dim(od, ad),
+            self.inputs.b_dim(self.goal_dim, ad),
+        );
+        assert_eq!(n, cfg.batch_size, "batch of the wrong size");
+        let clip = cfg.actor_noise_clip as f32;
+
+        // z: the prior, with mixed rows replaced by B (online) of the permuted batch goals
+        let mut z = noise.z_prior.clone();
+        let rows: Vec<usize> = (0..n).filter(|&i| noise.mix[i]).collect();
+        if !rows.is_empty() {
+            let goals: Vec<f32> = rows
+                .iter()
+                .flat_map(|&i| x.goal[noise.perm[i] * bd..(noise.perm[i] + 1) * bd].iter().copied())
+                .collect();
+            let bz = self.b.output(&self.nets, goals, rows.len());
+            for (k, &i) in rows.iter().enumerate() {
+                z[i * d..(i + 1) * d].copy_from_slice(&bz[k * d..(k + 1) * d]);
+            }
+        }
+
+        // target M̄ = γ_i min_k F̄_k(s', a', z) B̄(g')ᵀ. The actor is not updated before its own loss, so its
+        // forward pass at (s', z) serves both the target action and the actor loss.
+        let ac = self.actor.forward(&self.actor_p, x.next_pi.clone(), &x.next_obs, &z, n);
+        let a_next = smoothed(&ac.mu, &noise.target_noise, clip);
+        let next_sa = cat(&x.next_sa_prefix, sd - ad, &a_next, ad);
+        let tf = self.f.forward(&self.target, next_sa, &x.next_obs, &z, n);
+        let tb = self.b.output(&self.target, x.next_goal.clone(), n);
+        let (mut t1, mut t2) = (vec![0.0; n * n], vec![0.0; n * n]);
+        matmul(&mut t1, &tf.h1.out, &tb, n, d, n, false, true, false);
+        matmul(&mut t2, &tf.h2.out, &tb, n, d, n, false, true, false);
+        let gamma: Vec<f32> = x.discount.iter().map(|&g| g * cfg.discount as f32).collect();
+        let target: Vec<f32> = t1
+            .iter()
+            .zip(&t2)
+            .enumerate()
+            .map(|(k, (a, b))| a.min(*b) * gamma[k / n])
+            .collect();
+
+        // online F(s, a, z), B(g')
+        let fc = self.f.forward(&self.nets, x.sa.clone(), &x.obs, &z, n);
+        let bc = self.b.forward(&self.nets, x.next_goal.clone(), n);
+        let pairs = (n * (n - 1)) as f32;
+        let mut db = vec![0.0f32; n * d];
+        let mut df = Vec::new();
+        let mut m = FbMetrics::default();
+        for fo in [&fc.h1.out, &fc.h2.out] {
+            let mut mm = vec![0.0; n * n];
+            matmul(&mut mm, fo, &bc.out, n, d, n, false, true, false);
+            let (mut off, mut diag) = (0.0f64, 0.0f64);
+            // dM = (M - T)∘off / P - I / N
+            for i in 0..n {
+                for j in 0..n {
+                    let k = i * n + j;
+                    if i == j {
+                        diag += mm[k] as f64;
+                        mm[k] = -1.0 / n as f32;
+                    } else {
+                        let e = mm[k] - target[k];
+                        off += (e * e) as f64;
+                        mm[k] = e / pairs;
+                    }
+                }
+            }
+            let (off, diag) = (0.5 * off / pairs as f64, diag / n as f64);
+            m.fb_offdiag += off as f32;
+            m.fb_diag += diag as f32;
+            m.fb_loss += (off - diag) as f32;
+            let mut dfk = vec![0.0; n * d];
+            matmul(&mut dfk, &mm, &bc.out, n, n, d, false, false, false); // dF = dM B
+            matmul(&mut db, &mm, fo, n, n, d, true, false, true); // dB += dMᵀ F
+            df.push(dfk);
+        }
+        // orthonormality: C = B Bᵀ, dC = 2 C∘off / P - 2 I / N, dB += λ 2 dC B
+        let mut c = vec![0.0; n * n];
+        matmul(&mut c, &bc.out, &bc.out, n, d, n, false, true, false);
+        let (mut c_off, mut c_diag) = (0.0f64, 0.0f64);
+        let lam = cfg.ortho_coef as f32;
+        for i in 0..n {
+            for j in 0..n {
+                let k = i * n + j;
+                if i == j {
+                    c_diag += c[k] as f64;
+                    c[k] = lam * 2.0 * (-2.0 / n as f32);
+                } else {
+                    c_off += (c[k] * c[k]) as f64;
+                    c[k] = lam * 2.0 * (2.0 * c[k] / pairs);
+                }
+            }
+        }
+        m.ortho_offdiag = (c_off / pairs as f64) as f32;
+        m.ortho_loss = (c_off / pairs as f64 - 2.0 * c_diag / n as f64) as f32;
+        matmul(&mut db, &c, &bc.out, n, n, d, false, false, true);
+
+        let (d1, d2) = (df.remove(0), df.remove(0));
+        self.f
+            .backward(&self.nets, Some(&mut self.nets_g), &fc, d1, d2, n, false);
+        self.b.backward(&self.nets, &mut self.nets_g, &bc, &db, n);
+        self.nets_adam.step(&mut self.nets, &mut self.nets_g);
+
+        // actor: -mean min_k F_k(s', a, z)·z with the updated F; gradients reach the actor only
+        let a = smoothed(&ac.mu, &noise.actor_noise, clip);
+        let fa = self
+            .f
+            .forward(&self.nets, cat(&x.next_sa_prefix, sd - ad, &a, ad), &x.next_obs, &z, n);
+        let (mut d1, mut d2) = (vec![0.0; n * d], vec![0.0; n * d]);
+        let mut q_sum = 0.0f64;
+        for i in 0..n {
+            let zi = &z[i * d..(i + 1) * d];
+            let q = |f: &[f32]| -> f32 { f[i * d..(i + 1) * d].iter().zip(zi).map(|(a, b)| a * b).sum() };
+            let (q1, q2) = (q(&fa.h1.out), q(&fa.h2.out));
+            q_sum += q1.min(q2) as f64;
+            let dst = if q1 <= q2 { &mut d1 } else { &mut d2 };
+            for (o, zv) in dst[i * d..(i + 1) * d].iter_mut().zip(zi) {
+                *o = -zv / n as f32;
+            }
+        }
+        m.actor_loss = (-q_sum / n as f64) as f32;
+        m.q = -m.actor_loss;
+        let dsa = self.f.backward(&self.nets, None, &fa, d1, d2, n, true).unwrap();
+        let da = cols(&dsa, sd, sd - ad, ad);
+        self.actor.backward(&self.actor_p, &mut self.actor_g, &ac, &da, n);
+        self.actor_adam.step(&mut self.actor_p, &mut self.actor_g);
+
+        polyak(&mut self.target, &self.nets, cfg.tau as f32);
+        m
+    }
+}

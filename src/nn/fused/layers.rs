@@ -1,0 +1,431 @@
+//! The fused engine's layers. A layer holds the offsets of its parameters in a flat buffer (the buffer of
+//! the optimiser that steps it); `forward` returns what `backward` needs, and `backward` adds parameter
+//! gradients into a gradient buffer of the same layout (when given) and returns the input gradient (when
+//! asked). Offsets come from [`ParamIndex`], a visit of the Burn module the layer mirrors, so the layout is
+//! Burn's visit order by construction and the two engines convert losslessly.
+
+use std::collections::HashMap;
+
+use burn::module::{Module, ModuleVisitor, Param, ParamId};
+use burn::prelude::*;
+use rayon::prelude::*;
+
+use super::kernels::{ROWS, fast_tanh, matmul};
+
+/// Every float parameter of a Burn module in visit order: its offset in the flat buffer and its shape.
+#[derive(Clone, Debug, Default)]
+pub struct ParamIndex {
+    /// Total length of the buffer.
+    pub len: usize,
+    /// `(id, offset, shape)` in visit order.
+    pub params: Vec<(ParamId, usize, Vec<usize>)>,
+    offsets: HashMap<ParamId, usize>,
+}
+
+struct Visit<'a>(&'a mut ParamIndex);
+impl<B: Backend> ModuleVisitor<B> for Visit<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        let shape = param.val().dims().to_vec();
+        let ix = &mut *self.0;
+        ix.offsets.insert(param.id, ix.len);
+        ix.params.push((param.id, ix.len, shape.clone()));
+        ix.len += shape.iter().product::<usize>();
+    }
+}
+
+impl ParamIndex {
+    /// The layout of `module`'s parameters, in Burn's visit order.
+    pub fn of<B: Backend, M: Module<B>>(module: &M) -> Self {
+        let mut ix = ParamIndex::default();
+        module.visit(&mut Visit(&mut ix));
+        ix
+    }
+
+    /// The offset of a parameter of the visited module.
+    pub fn offset<B: Backend, const D: usize>(&self, p: &Param<Tensor<B, D>>) -> usize {
+        *self
+            .offsets
+            .get(&p.id)
+            .expect("a parameter outside the indexed module")
+    }
+}
+
+// ------------------------------------------------------------------------------------------------ Linear
+
+/// `y = x W + b` with W `[i, o]` (Burn's layout) and b `[o]`.
+#[derive(Clone, Debug)]
+pub struct Linear {
+    pub w: usize,
+    pub b: usize,
+    pub i: usize,
+    pub o: usize,
+}
+
+impl Linear {
+    pub fn from_burn<B: Backend>(l: &burn::nn::Linear<B>, ix: &ParamIndex) -> Self {
+        let [i, o] = l.weight.val().dims();
+        let bias = l.bias.as_ref().expect("the fused Linear has a bias");
+        Linear {
+            w: ix.offset(&l.weight),
+            b: ix.offset(bias),
+            i,
+            o,
+        }
+    }
+
+    /// `[n, i] -> [n, o]`.
+    pub fn forward(&self, p: &[f32], x: &[f32], n: usize) -> Vec<f32> {
+        let mut y = Vec::with_capacity(n * self.o);
+        let bias = &p[self.b..self.b + self.o];
+        for _ in 0..n {
+            y.extend_from_slice(bias);
+        }
+        let w = &p[self.w..self.w + self.i * self.o];
+        matmul(&mut y, x, w, n, self.i, self.o, false, false, true);
+        y
+    }
+
+    /// From `dy` `[n, o]` and the forward input `x`: `dW += xᵀ dy`, `db += Σ dy` into `g` when given;
+    /// returns `dx = dy Wᵀ` when `want_dx`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        p: &[f32],
+        g: Option<&mut [f32]>,
+        x: &[f32],
+        dy: &[f32],
+        n: usize,
+        want_dx: bool,
+    ) -> Option<Vec<f32>> {
+        let (i, o) = (self.i, self.o);
+        if let Some(g) = g {
+            matmul(&mut g[self.w..self.w + i * o], x, dy, i, n, o, true, false, true);
+            let db = &mut g[self.b..self.b + o];
+            for row in dy.chunks_exact(o) {
+                db.iter_mut().zip(row).for_each(|(a, b)| *a += b);
+            }
+        }
+        want_dx.then(|| {
+            let mut dx = vec![0.0; n * i];
+            matmul(&mut dx, dy, &p[self.w..self.w + i * o], n, o, i, false, true, false);
+            dx
+        })
+    }
+}
+
+// ------------------------------------------------------------------------------------------------ LayerNorm
+
+/// Burn's `LayerNormConfig` default ε.
+pub const LN_EPS: f32 = 1e-5;
+
+/// `y = γ (x - mean) / sqrt(var + ε) + β` over the last dimension.
+#[derive(Clone, Debug)]
+pub struct LayerNorm {
+    pub gamma: usize,
+    pub beta: usize,
+    pub dim: usize,
+}
+
+/// LayerNorm's normalised values and 1/σ per row.
+#[derive(Clone, Debug, Default)]
+pub struct LnCache {
+    xhat: Vec<f32>,
+    rstd: Vec<f32>,
+}
+
+impl LayerNorm {
+    pub fn from_burn<B: Backend>(ln: &burn::nn::LayerNorm<B>, ix: &ParamIndex) -> Self {
+        let beta = ln.beta.as_ref().expect("the fused LayerNorm has a bias");
+        LayerNorm {
+            gamma: ix.offset(&ln.gamma),
+            beta: ix.offset(beta),
+            dim: ln.gamma.val().dims()[0],
+        }
+    }
+
+    /// In place on `x` `[n, dim]`.
+    pub fn forward(&self, p: &[f32], x: &mut [f32], n: usize) -> LnCache {
+        let o = self.dim;
+        let (gamma, beta) = (&p[self.gamma..self.gamma + o], &p[self.beta..self.beta + o]);
+        let mut c = LnCache {
+            xhat: vec![0.0; n * o],
+            rstd: vec![0.0; n],
+        };
+        x.par_chunks_mut(ROWS * o)
+            .zip(c.xhat.par_chunks_mut(ROWS * o))
+            .zip(c.rstd.par_chunks_mut(ROWS))
+            .for_each(|((y, xhat), rstd)| {
+                for ((row, xh), rs) in y
+                    .chunks_exact_mut(o)
+                    .zip(xhat.chunks_exact_mut(o))
+                    .zip(rstd.iter_mut())
+                {
+                    let mean = row.iter().sum::<f32>() / o as f32;
+                    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / o as f32;
+                    *rs = 1.0 / (var + LN_EPS).sqrt();
+                    for (((v, xv), g), b) in row.iter_mut().zip(xh.iter_mut()).zip(gamma).zip(beta) {
+                        *xv = (*v - mean) * *rs;
+                        *v = *xv * g + b;
+                    }
+                }
+            });
+        c
+    }
+
+    /// In place: `d` holds dy and becomes dx; dγ, dβ are added into `g` when given.
+    pub fn backward(&self, p: &[f32], g: Option<&mut [f32]>, c: &LnCache, d: &mut [f32], n: usize) {
+        let h = self.dim;
+        let gamma = &p[self.gamma..self.gamma + h];
+        debug_assert_eq!(d.len(), n * h);
+        // per task: rows of d in place, and partial (dγ, dβ) summed after
+        let parts: Vec<(Vec<f32>, Vec<f32>)> = d
+            .par_chunks_mut(ROWS * h)
+            .zip(c.xhat.par_chunks(ROWS * h))
+            .zip(c.rstd.par_chunks(ROWS))
+            .map(|((d, xhat), rstd)| {
+                let (mut dgam, mut dbet) = (vec![0.0f32; h], vec![0.0f32; h]);
+                for ((dr, xh), rs) in d.chunks_exact_mut(h).zip(xhat.chunks_exact(h)).zip(rstd) {
+                    let (mut m1, mut m2) = (0.0f32, 0.0f32);
+                    for j in 0..h {
+                        let du = dr[j];
+                        dgam[j] += du * xh[j];
+                        dbet[j] += du;
+                        let dxh = du * gamma[j];
+                        dr[j] = dxh;
+                        m1 += dxh;
+                        m2 += dxh * xh[j];
+                    }
+                    let (m1, m2) = (m1 / h as f32, m2 / h as f32);
+                    for j in 0..h {
+                        dr[j] = rs * (dr[j] - m1 - xh[j] * m2);
+                    }
+                }
+                (dgam, dbet)
+            })
+            .collect();
+        if let Some(g) = g {
+            for (a, b) in &parts {
+                g[self.gamma..self.gamma + h]
+                    .iter_mut()
+                    .zip(a)
+                    .for_each(|(x, y)| *x += y);
+                g[self.beta..self.beta + h]
+                    .iter_mut()
+                    .zip(b)
+                    .for_each(|(x, y)| *x += y);
+            }
+        }
+    }
+}
+
+// ------------------------------------------------------------------------------------------------ activations
+
+const CHUNK: usize = ROWS * 256;
+
+/// tanh in place ([`fast_tanh`]).
+pub fn tanh_forward(x: &mut [f32]) {
+    x.par_chunks_mut(CHUNK)
+        .for_each(|c| c.iter_mut().for_each(|v| *v = fast_tanh(*v)));
+}
+
+/// `d *= 1 - y²` with `y` tanh's output.
+pub fn tanh_backward(d: &mut [f32], y: &[f32]) {
+    d.par_chunks_mut(CHUNK)
+        .zip(y.par_chunks(CHUNK))
+        .for_each(|(d, y)| d.iter_mut().zip(y).for_each(|(d, y)| *d *= 1.0 - y * y));
+}
+
+pub fn relu_forward(x: &mut [f32]) {
+    x.par_chunks_mut(CHUNK)
+        .for_each(|c| c.iter_mut().for_each(|v| *v = v.max(0.0)));
+}
+
+/// Zeroes `d` where ReLU's output `y` is ≤ 0.
+pub fn relu_backward(d: &mut [f32], y: &[f32]) {
+    d.par_chunks_mut(CHUNK)
+        .zip(y.par_chunks(CHUNK))
+        .for_each(|(d, y)| {
+            d.iter_mut().zip(y).for_each(|(d, y)| {
+                if *y <= 0.0 {
+                    *d = 0.0
+                }
+            })
+        });
+}
+
+// ------------------------------------------------------------------------------------------------ MLP
+
+#[derive(Clone, Debug)]
+pub enum Layer {
+    Linear(Linear),
+    LayerNorm(LayerNorm),
+    Tanh,
+    Relu,
+}
+
+/// A sequence of layers. Tanh and ReLU run in place and their backward passes read their output, so each is
+/// followed by a Linear (whose cached input it is) or ends the stack.
+#[derive(Clone, Debug)]
+pub struct Mlp {
+    pub layers: Vec<Layer>,
+}
+
+/// What an MLP's backward pass needs, per layer: a Linear's input, LayerNorm's statistics.
+pub struct MlpCache {
+    saved: Vec<Saved>,
+    pub out: Vec<f32>,
+}
+
+enum Saved {
+    Input(Vec<f32>),
+    Ln(LnCache),
+    Nothing,
+}
+
+impl Mlp {
+    pub fn new(layers: Vec<Layer>) -> Self {
+        for (k, l) in layers.iter().enumerate() {
+            if matches!(l, Layer::Tanh | Layer::Relu) {
+                assert!(
+                    k + 1 == layers.len() || matches!(layers[k + 1], Layer::Linear(_)),
+                    "an activation must be followed by a Linear or end the MLP"
+                );
+            }
+        }
+        Mlp { layers }
+    }
+
+    /// The trunk of `nn::Mlp`: `Linear → LayerNorm → Tanh` (or `Linear → ReLU` without LN), `Linear → ReLU`
+    /// blocks, a final `Linear`, an optional final ReLU; offsets from `ix`.
+    pub fn from_burn<B: Backend>(m: &crate::nn::Mlp<B>, ix: &ParamIndex) -> Self {
+        let (lins, ln, relu_out) = m.parts();
+        let last = lins.len() - 1;
+        let mut layers = Vec::new();
+        for (k, l) in lins.iter().enumerate() {
+            layers.push(Layer::Linear(Linear::from_burn(l, ix)));
+            if k == 0 && ln.is_some() {
+                layers.push(Layer::LayerNorm(LayerNorm::from_burn(ln.unwrap(), ix)));
+                layers.push(Layer::Tanh);
+            } else if k < last || relu_out {
+                layers.push(Layer::Relu);
+            }
+        }
+        Mlp::new(layers)
+    }
+
+    pub fn forward(&self, p: &[f32], x: Vec<f32>, n: usize) -> MlpCache {
+        let mut saved = Vec::with_capacity(self.layers.len());
+        let mut h = x;
+        for layer in &self.layers {
+            match layer {
+                Layer::Linear(l) => {
+                    let y = l.forward(p, &h, n);
+                    saved.push(Saved::Input(h));
+                    h = y;
+                }
+                Layer::LayerNorm(ln) => saved.push(Saved::Ln(ln.forward(p, &mut h, n))),
+                Layer::Tanh => {
+                    tanh_forward(&mut h);
+                    saved.push(Saved::Nothing);
+                }
+                Layer::Relu => {
+                    relu_forward(&mut h);
+                    saved.push(Saved::Nothing);
+                }
+            }
+        }
+        MlpCache { saved, out: h }
+    }
+
+    /// The output alone.
+    pub fn output(&self, p: &[f32], x: Vec<f32>, n: usize) -> Vec<f32> {
+        self.forward(p, x, n).out
+    }
+
+    /// The output of layer `k` in the forward pass that made `c`.
+    fn output_of<'c>(&self, c: &'c MlpCache, k: usize) -> &'c [f32] {
+        match c.saved.get(k + 1) {
+            None => &c.out,
+            Some(Saved::Input(x)) => x,
+            Some(_) => unreachable!("checked in Mlp::new"),
+        }
+    }
+
+    /// Back-propagates `d` (the output gradient): parameter gradients into `g` when given; returns the input
+    /// gradient when `want_dx`.
+    pub fn backward(
+        &self,
+        p: &[f32],
+        mut g: Option<&mut [f32]>,
+        c: &MlpCache,
+        mut d: Vec<f32>,
+        n: usize,
+        want_dx: bool,
+    ) -> Option<Vec<f32>> {
+        for k in (0..self.layers.len()).rev() {
+            match (&self.layers[k], &c.saved[k]) {
+                (Layer::Linear(l), Saved::Input(x)) => {
+                    let dx = k > 0 || want_dx;
+                    match l.backward(p, g.as_deref_mut(), x, &d, n, dx) {
+                        Some(v) => d = v,
+                        None => return None,
+                    }
+                }
+                (Layer::LayerNorm(ln), Saved::Ln(lc)) => ln.backward(p, g.as_deref_mut(), lc, &mut d, n),
+                (Layer::Tanh, _) => tanh_backward(&mut d, self.output_of(c, k)),
+                (Layer::Relu, _) => relu_backward(&mut d, self.output_of(c, k)),
+                _ => unreachable!("a cache of another MLP"),
+            }
+        }
+        Some(d)
+    }
+}
+
+// ------------------------------------------------------------------------------------------------ √d norm
+
+/// `normalize_sqrt_d`: `√d x / max(‖x‖, 1e-12)` row-wise.
+#[derive(Clone, Copy, Debug)]
+pub struct SqrtDNorm {
+    pub d: usize,
+}
+
+/// The input and the clamped norms of a forward pass.
+pub struct NormCache {
+    x: Vec<f32>,
+    norms: Vec<f32>,
+}
+
+impl SqrtDNorm {
+    pub fn forward(&self, x: Vec<f32>) -> (Vec<f32>, NormCache) {
+        let d = self.d;
+        let mut y = x.clone();
+        let mut norms = Vec::with_capacity(x.len() / d);
+        for row in y.chunks_exact_mut(d) {
+            let nr = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+            let s = (d as f32).sqrt() / nr;
+            row.iter_mut().for_each(|v| *v *= s);
+            norms.push(nr);
+        }
+        (y, NormCache { x, norms })
+    }
+
+    /// `y = s x / r`: `dx = (s / r) (dy - x (x·dy) / r²)`, with the clamp's zero gradient when r ≤ 1e-12.
+    pub fn backward(&self, c: &NormCache, dy: &[f32]) -> Vec<f32> {
+        let d = self.d;
+        let sd = (d as f32).sqrt();
+        let mut dx = vec![0.0; dy.len()];
+        for (i, r) in c.norms.iter().copied().enumerate() {
+            let (x, dyr) = (&c.x[i * d..(i + 1) * d], &dy[i * d..(i + 1) * d]);
+            let xdy: f32 = x.iter().zip(dyr).map(|(a, b)| a * b).sum();
+            // r is the clamped norm: above 1e-12 exactly when the raw norm is
+            for j in 0..d {
+                dx[i * d + j] = if r > 1e-12 {
+                    sd / r * (dyr[j] - x[j] * xdy / (r * r))
+                } else {
+                    sd / r * dyr[j]
+                };
+            }
+        }
+        dx
+    }
+}

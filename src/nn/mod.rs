@@ -1,0 +1,182 @@
+//! Building blocks shared by the agents, in Burn: MLP trunks, the √d normalisation, parameter
+//! materialisation, Polyak averaging, Adam with explicit settings, and tensor conversions. The `fused`
+//! submodule is the same set of layers written by hand for the CPU. Knows tensors, never files.
+
+pub mod fused;
+
+
+use burn::module::{AutodiffModule, Module, ModuleMapper, ModuleVisitor, Param, ParamId};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::optim::adaptor::OptimizerAdaptor;
+use burn::optim::{Adam, AdamConfig};
+use burn::prelude::*;
+use burn::tensor::TensorData;
+use burn::tensor::activation::{relu, tanh};
+use burn::tensor::backend::AutodiffBackend;
+use serde::{Deserialize, Serialize};
+
+/// `normalize_sqrt_d`: `√d · x / max(‖x‖₂, 1e-12)` row-wise. `[N, d] -> [N, d]`.
+pub fn normalize_sqrt_d<B: Backend>(x: Tensor<B, 2>) -> Tensor<B, 2> {
+    let d = x.dims()[1] as f64;
+    let norm = x.clone().powi_scalar(2).sum_dim(1).sqrt().clamp_min(1e-12); // [N, 1]
+    x.div(norm).mul_scalar(d.sqrt())
+}
+
+/// An MLP trunk (§1.1): `Linear → LN → Tanh` (or `Linear → ReLU` without LN), `n - 1` blocks of
+/// `Linear → ReLU`, a final `Linear`, and an optional final ReLU. Weights and biases U(±1/√fan_in) (PyTorch's
+/// default, which is Burn's `LinearConfig` default too).
+#[derive(Module, Debug)]
+pub struct Mlp<B: Backend> {
+    layers: Vec<Linear<B>>,
+    ln: Option<LayerNorm<B>>,
+    #[module(skip)]
+    relu_out: bool,
+}
+
+impl<B: Backend> Mlp<B> {
+    pub fn new(
+        input: usize,
+        hidden: usize,
+        n_hidden: usize,
+        output: usize,
+        ln: bool,
+        relu_out: bool,
+        device: &B::Device,
+    ) -> Self {
+        assert!(n_hidden >= 1);
+        let mut layers = vec![LinearConfig::new(input, hidden).init(device)];
+        for _ in 1..n_hidden {
+            layers.push(LinearConfig::new(hidden, hidden).init(device));
+        }
+        layers.push(LinearConfig::new(hidden, output).init(device));
+        let ln = ln.then(|| LayerNormConfig::new(hidden).init(device));
+        Mlp {
+            layers,
+            ln,
+            relu_out,
+        }
+    }
+
+    /// # Shapes
+    /// `[N, input] -> [N, output]`
+    pub fn forward(&self, x: Tensor<B, 2>) -> Tensor<B, 2> {
+        let n = self.layers.len();
+        let mut h = self.layers[0].forward(x); // [N, hidden]
+        h = match &self.ln {
+            Some(ln) => tanh(ln.forward(h)),
+            None => relu(h),
+        };
+        for layer in &self.layers[1..n - 1] {
+            h = relu(layer.forward(h)); // [N, hidden]
+        }
+        let out = self.layers[n - 1].forward(h); // [N, output]
+        if self.relu_out { relu(out) } else { out }
+    }
+}
+
+impl<B: Backend> Mlp<B> {
+    /// The Linears in order, the LayerNorm after the first (if any) and whether the output has a ReLU: what
+    /// the fused engine reads to build the same trunk.
+    pub fn parts(&self) -> (&[Linear<B>], Option<&LayerNorm<B>>, bool) {
+        (&self.layers, self.ln.as_ref(), self.relu_out)
+    }
+}
+
+/// Adam's settings (PyTorch's defaults but ε set explicitly: Burn's default 1e-5 would differ).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AdamSettings {
+    pub lr: f64,
+    pub beta_1: f32,
+    pub beta_2: f32,
+    pub epsilon: f32,
+    /// Element-wise gradient clamp to ±v before each step (`None`: off).
+    pub grad_clip: Option<f32>,
+}
+
+/// Burn's Adam with these settings (the learning rate is passed at each step).
+pub fn adam<B: AutodiffBackend, M: AutodiffModule<B>>(
+    s: &AdamSettings,
+) -> OptimizerAdaptor<Adam, M, B> {
+    let mut c = AdamConfig::new()
+        .with_epsilon(s.epsilon)
+        .with_beta_1(s.beta_1)
+        .with_beta_2(s.beta_2);
+    if let Some(v) = s.grad_clip {
+        c = c.with_grad_clipping(Some(
+            burn::optim::grad_clipping::GradientClippingConfig::Value(v),
+        ));
+    }
+    c.init()
+}
+
+/// Initialises every lazily-initialised parameter now. Burn initialises a parameter at its first use, and a
+/// clone of a not-yet-initialised module initialises *independently* (other random values), so targets
+/// copied with `valid()`, checkpoints and records of a fresh model would otherwise not hold its weights.
+struct Materialize;
+impl<B: Backend> ModuleVisitor<B> for Materialize {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        let _ = param.val();
+    }
+}
+
+pub fn materialize<B: Backend, M: Module<B>>(module: &M) {
+    module.visit(&mut Materialize);
+}
+
+/// Collects every float parameter of a module, flattened, in visit order.
+struct Collect<B: Backend>(Vec<Tensor<B, 1>>);
+impl<B: Backend> ModuleVisitor<B> for Collect<B> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        self.0.push(param.val().flatten(0, D - 1));
+    }
+}
+
+/// `θ_tgt ← τ θ + (1 - τ) θ_tgt` over the parameters, in the same visit order.
+struct Polyak<B: Backend> {
+    online: std::vec::IntoIter<Tensor<B, 1>>,
+    tau: f64,
+}
+impl<B: Backend> ModuleMapper<B> for Polyak<B> {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
+        let (id, target, mapper): (ParamId, Tensor<B, D>, _) = param.consume();
+        let online = self
+            .online
+            .next()
+            .expect("online and target modules differ")
+            .reshape(target.shape());
+        Param::from_mapped_value(
+            id,
+            target.mul_scalar(1.0 - self.tau) + online.mul_scalar(self.tau),
+            mapper,
+        )
+    }
+}
+
+pub fn polyak<B: Backend, M: Module<B>>(target: M, online: &M, tau: f64) -> M {
+    let mut c = Collect(Vec::new());
+    online.visit(&mut c);
+    let mut p = Polyak {
+        online: c.0.into_iter(),
+        tau,
+    };
+    let out = target.map(&mut p);
+    assert!(
+        p.online.next().is_none(),
+        "online and target modules differ"
+    );
+    out
+}
+
+/// A row-major `[rows, cols]` tensor from CPU data.
+pub fn tensor2<B: Backend>(v: &[f32], rows: usize, cols: usize, device: &B::Device) -> Tensor<B, 2> {
+    assert_eq!(v.len(), rows * cols, "tensor data of the wrong size");
+    Tensor::from_data(TensorData::new(v.to_vec(), [rows, cols]), device)
+}
+
+/// A tensor's values, row-major, on the CPU.
+pub fn to_vec<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .into_vec::<f32>()
+        .expect("float tensor")
+}
