@@ -16,7 +16,7 @@ use burn::prelude::*;
 use burn::tensor::backend::AutodiffBackend;
 
 use super::nets::{Actor, BackwardMap, ForwardMap, Inputs};
-use super::{FbAgent, FbConfig, FbInputs, FbMetrics, FbNoise};
+use super::{FbAgent, FbConfig, FbInputs, FbMetrics, FbNets, FbNoise};
 use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, buffer, parameters, scatter};
 use crate::nn::fused::kernels::{add_into, cols, concat_rows as cat, fast_tanh, matmul};
@@ -227,8 +227,8 @@ impl FusedFb {
             actor: ActorNet::from_burn(&actor, &actor_ix, p),
             nets_g: vec![0.0; nets_ix.len],
             actor_g: vec![0.0; actor_ix.len],
-            nets_adam: adam_from_burn::<B>(&agent.fb_optim.to_record(), &nets_ix, settings),
-            actor_adam: adam_from_burn::<B>(&agent.actor_optim.to_record(), &actor_ix, settings),
+            nets_adam: adam_from_burn::<B, FbNets<B>>(&agent.fb_optim.to_record(), &nets_ix, settings),
+            actor_adam: adam_from_burn::<B, Actor<B>>(&agent.actor_optim.to_record(), &actor_ix, settings),
             nets: parameters(&nets),
             actor_p: parameters(&actor),
             f_len,
@@ -246,10 +246,10 @@ impl FusedFb {
         agent.f_target = scatter(agent.f_target.clone(), &self.target[..self.f_len]);
         agent.b_target = scatter(agent.b_target.clone(), &self.target[self.f_len..]);
         let fb_optim = std::mem::replace(&mut agent.fb_optim, adam(&self.cfg.adam()));
-        agent.fb_optim = fb_optim.load_record(adam_to_burn::<B>(&self.nets_adam, &self.nets_ix, &dev));
+        agent.fb_optim = fb_optim.load_record(adam_to_burn::<B, FbNets<B>>(&self.nets_adam, &self.nets_ix, &dev));
         let actor_optim = std::mem::replace(&mut agent.actor_optim, adam(&self.cfg.adam()));
         agent.actor_optim =
-            actor_optim.load_record(adam_to_burn::<B>(&self.actor_adam, &self.actor_ix, &dev));
+            actor_optim.load_record(adam_to_burn::<B, Actor<B>>(&self.actor_adam, &self.actor_ix, &dev));
     }
 
     /// One training step (§2.7), the same as `FbAgent::step`.

@@ -1,11 +1,10 @@
 //! Lossless conversion between flat buffers and Burn: module parameters (in visit order, ids kept) and
 //! Adam's per-parameter records.
 
-use std::collections::HashMap;
-
-use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
+use burn::module::{AutodiffModule, Module, ModuleMapper, ModuleVisitor, Param};
+use burn::optim::adaptor::OptimizerAdaptor;
 use burn::optim::record::AdaptorRecord;
-use burn::optim::{Adam as BurnAdam, AdamState};
+use burn::optim::{Adam as BurnAdam, AdamState, Optimizer};
 use burn::prelude::*;
 use burn::tensor::TensorData;
 use burn::tensor::backend::AutodiffBackend;
@@ -14,8 +13,8 @@ use super::layers::ParamIndex;
 use super::optim::Adam;
 use crate::nn::AdamSettings;
 
-/// Burn's Adam record: one state per parameter id.
-pub type AdamRecord<B> = HashMap<ParamId, AdaptorRecord<BurnAdam, B>>;
+/// Burn's Adam record of a module `M`: one state per parameter id.
+pub type AdamRecord<M, B> = <OptimizerAdaptor<BurnAdam, M, B> as Optimizer<M, B>>::Record;
 
 struct Gather(Vec<f32>);
 impl<B: Backend> ModuleVisitor<B> for Gather {
@@ -73,8 +72,8 @@ pub fn scatter<B: Backend, M: Module<B>>(m: M, src: &[f32]) -> M {
 }
 
 /// Burn's Adam states (per parameter id of `ix`) as one buffer's; a parameter without a state has m = v = 0.
-pub fn adam_from_burn<B: AutodiffBackend>(
-    rec: &AdamRecord<B>,
+pub fn adam_from_burn<B: AutodiffBackend, M: AutodiffModule<B>>(
+    rec: &AdamRecord<M, B>,
     ix: &ParamIndex,
     settings: AdamSettings,
 ) -> Adam {
@@ -109,12 +108,12 @@ pub fn adam_from_burn<B: AutodiffBackend>(
 }
 
 /// The buffer's Adam state as Burn's record for the parameters of `ix`.
-pub fn adam_to_burn<B: AutodiffBackend>(
+pub fn adam_to_burn<B: AutodiffBackend, M: AutodiffModule<B>>(
     a: &Adam,
     ix: &ParamIndex,
     dev: &B::Device,
-) -> AdamRecord<B> {
-    let mut rec = AdamRecord::<B>::default();
+) -> AdamRecord<M, B> {
+    let mut rec = AdamRecord::<M, B>::default();
     if a.t == 0 {
         return rec;
     }
