@@ -109,8 +109,9 @@ impl BNet {
     }
 
     fn forward(&self, w: &[f32], goal: Vec<f32>, n: usize) -> BCache {
-        let mut mlp = self.mlp.forward(w, goal, n);
-        let (out, norm) = self.norm.forward(std::mem::take(&mut mlp.out));
+        // the trunk's output stays in its cache: a final ReLU's backward pass reads it
+        let mlp = self.mlp.forward(w, goal, n);
+        let (out, norm) = self.norm.forward(mlp.out.clone());
         BCache { mlp, norm, out }
     }
 
@@ -241,15 +242,19 @@ impl FusedFb {
     /// Writes the engine's weights, targets and Adam states into `agent` (same architecture).
     pub fn export_into<B: AutodiffBackend>(&self, agent: &mut FbAgent<B>) {
         let dev = agent.device.clone();
+        // the same layout, with the receiving agent's parameter ids (which its Adam records are keyed by)
+        let nets_ix = ParamIndex::of(&agent.model.nets.valid());
+        let actor_ix = ParamIndex::of(&agent.model.actor.valid());
+        assert_eq!((nets_ix.len, actor_ix.len), (self.nets_ix.len, self.actor_ix.len), "another architecture");
         agent.model.nets = scatter(agent.model.nets.clone(), &self.nets);
         agent.model.actor = scatter(agent.model.actor.clone(), &self.actor_p);
         agent.f_target = scatter(agent.f_target.clone(), &self.target[..self.f_len]);
         agent.b_target = scatter(agent.b_target.clone(), &self.target[self.f_len..]);
         let fb_optim = std::mem::replace(&mut agent.fb_optim, adam(&self.cfg.adam()));
-        agent.fb_optim = fb_optim.load_record(adam_to_burn::<B, FbNets<B>>(&self.nets_adam, &self.nets_ix, &dev));
+        agent.fb_optim = fb_optim.load_record(adam_to_burn::<B, FbNets<B>>(&self.nets_adam, &nets_ix, &dev));
         let actor_optim = std::mem::replace(&mut agent.actor_optim, adam(&self.cfg.adam()));
         agent.actor_optim =
-            actor_optim.load_record(adam_to_burn::<B, Actor<B>>(&self.actor_adam, &self.actor_ix, &dev));
+            actor_optim.load_record(adam_to_burn::<B, Actor<B>>(&self.actor_adam, &actor_ix, &dev));
     }
 
     /// One training step (§2.7), the same as `FbAgent::step`.
