@@ -23,6 +23,9 @@ struct Cli {
 enum Command {
     /// Train an agent offline from a config; writes a run directory (config, train.csv, eval.csv, checkpoints).
     Train(TrainArgs),
+    /// Print a config fully resolved (its `extends` chain, `--set` overrides and every default written out),
+    /// as `fbm train` would run it.
+    Config(ConfigArgs),
     /// Evaluate a checkpoint zero-shot: infer z per task from labelled dataset states, roll out, print returns.
     Eval(EvalArgs),
     /// Roll out a uniform random policy and print every task's return (mean and IQM over episodes).
@@ -81,6 +84,16 @@ struct TrainArgs {
     /// Backend override: ndarray, flex, wgpu or fused (the hand-written CPU step).
     #[arg(long)]
     backend: Option<fbm::backend::Compute>,
+}
+
+#[derive(clap::Args, Debug)]
+struct ConfigArgs {
+    /// Config file (TOML).
+    #[arg(long)]
+    config: PathBuf,
+    /// Override a config value: `section.key=value` (repeatable).
+    #[arg(long = "set")]
+    set: Vec<String>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -914,6 +927,9 @@ fn main() {
     let result = match cli.command {
         Command::Rollout(a) => rollout(a),
         Command::Train(a) => train(a),
+        Command::Config(a) => fbm::train::config::TrainConfig::load(&a.config, &a.set)
+            .map(|c| print!("{}", c.to_toml()))
+            .map_err(Into::into),
         Command::Eval(a) => evaluate(a),
         Command::Env(c) => env_command(c),
         Command::Collect(a) => collect(a),

@@ -456,3 +456,57 @@ fn killed_run_resumes_from_its_last_checkpoint_exactly() {
     }
     eprintln!("kill test (seed {seed}, run {run_ms} ms): (delay ms, resumed at step) {killed_at:?}");
 }
+
+/// Every shipped config resolves; `extends` merges tables key by key, replaces values and arrays, and
+/// refuses loops and missing bases with the file named.
+#[test]
+fn configs_resolve_through_their_bases() {
+    use fbm::train::config::TrainConfig;
+    let mut n = 0;
+    for e in std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/configs")).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "toml") {
+            TrainConfig::load(&p, &[]).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            n += 1;
+        }
+    }
+    assert!(n >= 13, "{n} configs");
+    let noisy = TrainConfig::load(
+        Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/cheetah_noisy.toml")),
+        &["agent.lr=3e-4".into()],
+    )
+    .unwrap();
+    assert_eq!(noisy.env.domain.name(), "cheetah");
+    assert_eq!(noisy.env.occlusion_f.to_string(), "noisy:0.2");
+    assert_eq!(noisy.run.steps, 1_000_000);
+    assert_eq!(noisy.eval.every, 20_000);
+    assert_eq!(noisy.agent["lr"].as_float(), Some(3e-4));
+    let dir = tmpdir("extends");
+    let write = |name: &str, text: &str| {
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    };
+    write(
+        "base.toml",
+        &tiny_config(&dir, 10, 0).replace("[agent]\nbatch_size = 32", "[agent]\nbatch_size = 32\nlr = 0.5"),
+    );
+    let child = write(
+        "child.toml",
+        "extends = \"base.toml\"\n[run]\nsteps = 77\n[agent]\nlr = 0.25\n[agent.archi]\nz_dim = 4\n[eval]\ntasks = [\"cheetah_walk\"]\n",
+    );
+    let c = TrainConfig::load(&child, &[]).unwrap();
+    assert_eq!((c.run.steps, c.run.seed), (77, 3), "run merged key by key");
+    assert_eq!(c.agent["lr"].as_float(), Some(0.25));
+    assert_eq!(c.agent["batch_size"].as_integer(), Some(32));
+    assert_eq!(c.agent["archi"]["z_dim"].as_integer(), Some(4));
+    assert_eq!(c.agent["archi"]["forward_hidden"].as_integer(), Some(32));
+    assert_eq!(c.eval.tasks, vec!["cheetah_walk".to_string()], "arrays replaced");
+    let a = write("a.toml", "extends = \"b.toml\"\n");
+    write("b.toml", "extends = \"a.toml\"\n");
+    let e = TrainConfig::load(&a, &[]).unwrap_err().to_string();
+    assert!(e.contains("loops back") && e.contains("b.toml"), "{e}");
+    let m = write("m.toml", "extends = \"nowhere.toml\"\n");
+    let e = TrainConfig::load(&m, &[]).unwrap_err().to_string();
+    assert!(e.contains("m.toml") && e.contains("nowhere.toml") && e.contains("does not exist"), "{e}");
+}

@@ -28,7 +28,9 @@ pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Tab
     if cfg.batch_size < 2 {
         return Err("agent.batch_size must be at least 2".into());
     }
-    toml::Table::try_from(cfg).map_err(|e| format!("[agent]: {e}"))
+    // through text, so that f32 fields are written as f32s (1e-8, not 9.99999993922529e-9)
+    let text = toml::to_string(&cfg).map_err(|e| format!("[agent]: {e}"))?;
+    toml::from_str(&text).map_err(|e| format!("[agent]: {e}"))
 }
 
 fn parse(section: &toml::Table) -> Result<FbConfig, String> {
