@@ -145,6 +145,12 @@ impl LayerNorm {
 
     /// In place on `x` `[n, dim]`.
     pub fn forward(&self, p: &[f32], x: &mut [f32], n: usize) -> LnCache {
+        self.forward_then(p, x, n, false)
+    }
+
+    /// In place on `x`, followed by tanh in the same pass when `tanh` (the `LayerNorm → Tanh` pair of every
+    /// trunk: one pass over memory instead of two).
+    pub fn forward_then(&self, p: &[f32], x: &mut [f32], n: usize, tanh: bool) -> LnCache {
         let o = self.dim;
         let (gamma, beta) = (&p[self.gamma..self.gamma + o], &p[self.beta..self.beta + o]);
         let mut c = LnCache {
@@ -155,18 +161,10 @@ impl LayerNorm {
             .zip(c.xhat.par_chunks_mut(ROWS * o))
             .zip(c.rstd.par_chunks_mut(ROWS))
             .for_each(|((y, xhat), rstd)| {
-                for ((row, xh), rs) in y
-                    .chunks_exact_mut(o)
-                    .zip(xhat.chunks_exact_mut(o))
-                    .zip(rstd.iter_mut())
-                {
-                    let mean = row.iter().sum::<f32>() / o as f32;
-                    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / o as f32;
-                    *rs = 1.0 / (var + LN_EPS).sqrt();
-                    for (((v, xv), g), b) in row.iter_mut().zip(xh.iter_mut()).zip(gamma).zip(beta) {
-                        *xv = (*v - mean) * *rs;
-                        *v = *xv * g + b;
-                    }
+                if tanh {
+                    ln_rows::<true>(y, xhat, rstd, gamma, beta)
+                } else {
+                    ln_rows::<false>(y, xhat, rstd, gamma, beta)
                 }
             });
         c
@@ -174,34 +172,41 @@ impl LayerNorm {
 
     /// In place: `d` holds dy and becomes dx; dγ, dβ are added into `g` when given.
     pub fn backward(&self, p: &[f32], g: Option<&mut [f32]>, c: &LnCache, d: &mut [f32], n: usize) {
+        self.backward_after(p, g, c, d, n, None)
+    }
+
+    /// [`LayerNorm::backward`], or with `tanh_out` the backward pass of the pair `LayerNorm → Tanh` from the
+    /// gradient of the tanh output `tanh_out`, in one pass.
+    pub fn backward_after(
+        &self,
+        p: &[f32],
+        g: Option<&mut [f32]>,
+        c: &LnCache,
+        d: &mut [f32],
+        n: usize,
+        tanh_out: Option<&[f32]>,
+    ) {
         let h = self.dim;
         let gamma = &p[self.gamma..self.gamma + h];
         debug_assert_eq!(d.len(), n * h);
         // per task: rows of d in place, and partial (dγ, dβ) summed after
+        let run = |(task, ((d, xhat), rstd)): (usize, ((&mut [f32], &[f32]), &[f32]))| {
+            let (mut dgam, mut dbet) = (vec![0.0f32; h], vec![0.0f32; h]);
+            match tanh_out {
+                Some(y) => {
+                    let y = &y[task * ROWS * h..task * ROWS * h + d.len()];
+                    ln_back_rows::<true>(d, y, xhat, rstd, gamma, &mut dgam, &mut dbet)
+                }
+                None => ln_back_rows::<false>(d, &[], xhat, rstd, gamma, &mut dgam, &mut dbet),
+            }
+            (dgam, dbet)
+        };
         let parts: Vec<(Vec<f32>, Vec<f32>)> = d
             .par_chunks_mut(ROWS * h)
             .zip(c.xhat.par_chunks(ROWS * h))
             .zip(c.rstd.par_chunks(ROWS))
-            .map(|((d, xhat), rstd)| {
-                let (mut dgam, mut dbet) = (vec![0.0f32; h], vec![0.0f32; h]);
-                for ((dr, xh), rs) in d.chunks_exact_mut(h).zip(xhat.chunks_exact(h)).zip(rstd) {
-                    let (mut m1, mut m2) = (0.0f32, 0.0f32);
-                    for j in 0..h {
-                        let du = dr[j];
-                        dgam[j] += du * xh[j];
-                        dbet[j] += du;
-                        let dxh = du * gamma[j];
-                        dr[j] = dxh;
-                        m1 += dxh;
-                        m2 += dxh * xh[j];
-                    }
-                    let (m1, m2) = (m1 / h as f32, m2 / h as f32);
-                    for j in 0..h {
-                        dr[j] = rs * (dr[j] - m1 - xh[j] * m2);
-                    }
-                }
-                (dgam, dbet)
-            })
+            .enumerate()
+            .map(run)
             .collect();
         if let Some(g) = g {
             for (a, b) in &parts {
@@ -214,6 +219,75 @@ impl LayerNorm {
                     .zip(b)
                     .for_each(|(x, y)| *x += y);
             }
+        }
+    }
+}
+
+/// LayerNorm (then tanh when `TANH`) of whole rows in place, keeping x̂ and 1/σ.
+fn ln_rows<const TANH: bool>(
+    y: &mut [f32],
+    xhat: &mut [f32],
+    rstd: &mut [f32],
+    gamma: &[f32],
+    beta: &[f32],
+) {
+    let o = gamma.len();
+    for ((row, xh), rs) in y
+        .chunks_exact_mut(o)
+        .zip(xhat.chunks_exact_mut(o))
+        .zip(rstd.iter_mut())
+    {
+        let mean = row.iter().sum::<f32>() / o as f32;
+        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / o as f32;
+        *rs = 1.0 / (var + LN_EPS).sqrt();
+        for (((v, xv), g), b) in row.iter_mut().zip(xh.iter_mut()).zip(gamma).zip(beta) {
+            *xv = (*v - mean) * *rs;
+            *v = if TANH {
+                fast_tanh(*xv * g + b)
+            } else {
+                *xv * g + b
+            };
+        }
+    }
+}
+
+/// LayerNorm's backward pass over whole rows of `d` in place (through tanh first, from its output `y`, when
+/// `TANH`), accumulating dγ and dβ.
+fn ln_back_rows<const TANH: bool>(
+    d: &mut [f32],
+    y: &[f32],
+    xhat: &[f32],
+    rstd: &[f32],
+    gamma: &[f32],
+    dgam: &mut [f32],
+    dbet: &mut [f32],
+) {
+    let h = gamma.len();
+    for (r, ((dr, xh), rs)) in d
+        .chunks_exact_mut(h)
+        .zip(xhat.chunks_exact(h))
+        .zip(rstd)
+        .enumerate()
+    {
+        let (mut m1, mut m2) = (0.0f32, 0.0f32);
+        for j in 0..h {
+            // tanh'(u) = 1 - y²; then LN: dx̂ = du γ
+            let du = if TANH {
+                let yj = y[r * h + j];
+                dr[j] * (1.0 - yj * yj)
+            } else {
+                dr[j]
+            };
+            dgam[j] += du * xh[j];
+            dbet[j] += du;
+            let dxh = du * gamma[j];
+            dr[j] = dxh;
+            m1 += dxh;
+            m2 += dxh * xh[j];
+        }
+        let (m1, m2) = (m1 / h as f32, m2 / h as f32);
+        for j in 0..h {
+            dr[j] = rs * (dr[j] - m1 - xh[j] * m2);
         }
     }
 }
@@ -316,14 +390,19 @@ impl Mlp {
     pub fn forward(&self, p: &[f32], x: Vec<f32>, n: usize) -> MlpCache {
         let mut saved = Vec::with_capacity(self.layers.len());
         let mut h = x;
-        for layer in &self.layers {
+        for (k, layer) in self.layers.iter().enumerate() {
             match layer {
                 Layer::Linear(l) => {
                     let y = l.forward(p, &h, n);
                     saved.push(Saved::Input(h));
                     h = y;
                 }
-                Layer::LayerNorm(ln) => saved.push(Saved::Ln(ln.forward(p, &mut h, n))),
+                Layer::LayerNorm(ln) => {
+                    let tanh = self.tanh_follows(k);
+                    saved.push(Saved::Ln(ln.forward_then(p, &mut h, n, tanh)));
+                }
+                // applied with the LayerNorm before it
+                Layer::Tanh if k > 0 && self.tanh_follows(k - 1) => saved.push(Saved::Nothing),
                 Layer::Tanh => {
                     tanh_forward(&mut h);
                     saved.push(Saved::Nothing);
@@ -340,6 +419,12 @@ impl Mlp {
     /// The output alone.
     pub fn output(&self, p: &[f32], x: Vec<f32>, n: usize) -> Vec<f32> {
         self.forward(p, x, n).out
+    }
+
+    /// Whether layer `k` is a LayerNorm followed by a Tanh (run as one pass).
+    fn tanh_follows(&self, k: usize) -> bool {
+        matches!(self.layers[k], Layer::LayerNorm(_))
+            && matches!(self.layers.get(k + 1), Some(Layer::Tanh))
     }
 
     /// The output of layer `k` in the forward pass that made `c`.
@@ -371,7 +456,12 @@ impl Mlp {
                         None => return None,
                     }
                 }
-                (Layer::LayerNorm(ln), Saved::Ln(lc)) => ln.backward(p, g.as_deref_mut(), lc, &mut d, n),
+                (Layer::LayerNorm(ln), Saved::Ln(lc)) => {
+                    let y = self.tanh_follows(k).then(|| self.output_of(c, k + 1));
+                    ln.backward_after(p, g.as_deref_mut(), lc, &mut d, n, y)
+                }
+                // back-propagated with the LayerNorm before it
+                (Layer::Tanh, _) if k > 0 && self.tanh_follows(k - 1) => {}
                 (Layer::Tanh, _) => tanh_backward(&mut d, self.output_of(c, k)),
                 (Layer::Relu, _) => relu_backward(&mut d, self.output_of(c, k)),
                 _ => unreachable!("a cache of another MLP"),
