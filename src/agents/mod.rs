@@ -23,6 +23,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::sampler::{Padding, TransitionBatch, WindowBatch, WindowSpec};
 
+pub use crate::rollout::Policy;
 pub use registry::Method;
 
 /// Named scalars of one update, namespaced `component/quantity` (`fb/loss`, `ortho/loss`, `actor/loss`), so
@@ -112,14 +113,6 @@ pub trait ZeroShot {
     fn infer_z(&self, labels: &[f32], rewards: &[f32]) -> Vec<f32>;
     /// A policy for `z.len() / d` episodes stepped in lockstep, episode i acting for `z[i·d..(i+1)·d]`.
     fn policy(&self, z: Vec<f32>) -> Box<dyn Policy + '_>;
-}
-
-/// A policy over a batch of episodes stepped together; it keeps what it needs of their past.
-pub trait Policy {
-    /// Forget the past: the next [`Policy::act`] sees the first observation of new episodes.
-    fn reset(&mut self);
-    /// Actions `[n · act]` for the current observations `[n · obs]`, remembering both.
-    fn act(&mut self, obs: &[f32]) -> Vec<f32>;
 }
 
 #[derive(Debug, thiserror::Error)]

@@ -1,13 +1,12 @@
-//! Collecting reward-free datasets in the simulator, episodes in parallel, deterministic under a seed.
+//! Collecting reward-free datasets in the simulator through the rollout runner (whole episodes in parallel),
+//! deterministic under a seed and free of the thread count.
 
-use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{DataError, Dataset, DatasetMeta};
 use crate::env::{Domain, Dynamics, EPISODE_STEPS, Env, Environment, Task, mujoco_version};
-use crate::rollout::episode_seeds;
+use crate::rollout::{RandomPolicy, episode_seeds};
 
 /// The behaviour policy that collects the data.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -45,32 +44,51 @@ struct Episode {
     physics: Vec<f64>,
 }
 
-fn random_episode(
+/// Random-policy episodes `group` (indices), run in lockstep by the rollout runner and recorded row by row:
+/// row 0 the reset (with the dummy zero action), row t the action taken at o_{t-1} and what followed.
+fn random_episodes(
     domain: Domain,
     seed: u64,
-    e: usize,
+    group: &[usize],
     dynamics: Dynamics,
-) -> Result<Episode, DataError> {
-    let (reset_seed, _, policy_seed) = episode_seeds(seed, e);
-    let mut env = Env::new(Task { domain, index: 0 }, reset_seed, dynamics)?;
-    let mut policy = StdRng::seed_from_u64(policy_seed);
+) -> Result<Vec<Episode>, DataError> {
+    // building a simulator parses the model: in parallel too
+    let mut envs = group
+        .par_iter()
+        .map(|&e| Env::new(Task { domain, index: 0 }, episode_seeds(seed, e).0, dynamics))
+        .collect::<Result<Vec<_>, _>>()?;
+    let policy_seeds = group.iter().map(|&e| episode_seeds(seed, e).2);
     let rows = EPISODE_STEPS + 1;
     let (od, ad) = (domain.obs_dim(), domain.act_dim());
-    let mut ep = Episode {
-        obs: vec![0.0; rows * od],
-        actions: vec![0.0; rows * ad], // row 0: the dummy zero action
-        physics: Vec::with_capacity(rows * domain.state_dim()),
+    let mut eps: Vec<Episode> = group
+        .iter()
+        .map(|_| Episode {
+            obs: Vec::with_capacity(rows * od),
+            actions: vec![0.0; ad], // row 0: the dummy zero action
+            physics: Vec::with_capacity(rows * domain.state_dim()),
+        })
+        .collect();
+    let mut policy = RandomPolicy::new(policy_seeds, ad);
+    let record = |eps: &mut Vec<Episode>, envs: &[Env], obs: &[f32]| {
+        for ((ep, env), o) in eps.iter_mut().zip(envs).zip(obs.chunks_exact(od)) {
+            ep.obs.extend_from_slice(o);
+            env.simulator().physics().write_state(&mut ep.physics);
+        }
     };
-    env.reset(&mut ep.obs[..od])?;
-    env.simulator().physics().write_state(&mut ep.physics);
-    for t in 1..rows {
-        let a = &mut ep.actions[t * ad..(t + 1) * ad];
-        a.iter_mut()
-            .for_each(|x| *x = policy.random_range(-1.0..=1.0));
-        env.step(a, &mut ep.obs[t * od..(t + 1) * od])?;
-        env.simulator().physics().write_state(&mut ep.physics);
-    }
-    Ok(ep)
+    let eps_cell = std::cell::RefCell::new(&mut eps);
+    crate::rollout::run(
+        &mut envs,
+        &mut policy,
+        |envs, obs| record(&mut eps_cell.borrow_mut(), envs, obs),
+        |s| {
+            let mut eps = eps_cell.borrow_mut();
+            for (ep, a) in eps.iter_mut().zip(s.actions.chunks_exact(ad)) {
+                ep.actions.extend_from_slice(a);
+            }
+            record(&mut eps, s.envs, s.obs);
+        },
+    )?;
+    Ok(eps)
 }
 
 /// Collects `episodes` episodes of 1000 steps. Episode `e` draws from seeds derived from `(seed, e)`, so the
@@ -89,12 +107,14 @@ pub fn collect(
             "the RND collector needs the network stack and arrives with the agents issue; use --agent random",
         ));
     }
+    // a random policy gains nothing from lockstep: whole episodes in parallel keep each simulator's data in
+    // its core's cache (lockstep groups of 64 measured 25-35% slower)
     let eps: Vec<Episode> = (0..episodes)
         .into_par_iter()
         .map(|e| {
-            let r = random_episode(domain, seed, e, dynamics);
+            let ep = random_episodes(domain, seed, &[e], dynamics).map(|mut v| v.remove(0));
             on_episode();
-            r
+            ep
         })
         .collect::<Result<_, _>>()?;
     let meta = DatasetMeta::new(

@@ -456,7 +456,7 @@ impl Simulator {
 }
 
 /// What a step or reset returns besides the observation.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct StepInfo {
     /// Task reward in [0, 1]; 0 on reset.
     pub reward: f64,

@@ -5,13 +5,12 @@
 
 use rand::SeedableRng;
 use rand::rngs::StdRng;
-use rayon::prelude::*;
 
 use crate::agents::{LabelInput, ZeroShot};
 use crate::data::sampler::{gather_goal_windows, plan_transitions, relabel_rows, stack_pairs};
 use crate::data::views::Views;
 use crate::data::{DataError, Dataset};
-use crate::env::{Dynamics, EPISODE_STEPS, Env, EnvError, Environment, Occluded, Occlusion, Task};
+use crate::env::{Dynamics, Env, Occluded, Occlusion, Task};
 
 /// One evaluation episode's return.
 #[derive(Clone, Debug, PartialEq)]
@@ -71,8 +70,6 @@ pub fn infer_task_z(
 /// Runs `episodes` rollouts of every task with the model's policy for z_task, all episodes in lockstep;
 /// returns every episode's return.
 pub fn evaluate(model: &dyn ZeroShot, spec: &EvalSpec) -> Result<Vec<EpisodeReturn>, DataError> {
-    let od = spec.dataset.meta.obs_dim;
-    let ad = spec.dataset.meta.act_dim;
     let zs: Vec<Vec<f32>> = spec
         .tasks
         .iter()
@@ -95,35 +92,18 @@ pub fn evaluate(model: &dyn ZeroShot, spec: &EvalSpec) -> Result<Vec<EpisodeRetu
             ));
         }
     }
-    let n = envs.len();
-    let mut obs = vec![0.0f32; n * od];
     let z: Vec<f32> = envs
         .iter()
         .flat_map(|(ti, _, _)| zs[*ti].iter().copied())
         .collect();
-    envs.par_iter_mut()
-        .zip(obs.par_chunks_mut(od))
-        .try_for_each(|((_, _, env), o)| env.reset(o))?;
     let mut policy = model.policy(z);
-    policy.reset();
-    let mut returns = vec![0.0f64; n];
-    for _ in 0..EPISODE_STEPS {
-        let actions = policy.act(&obs); // [n · act]
-        assert_eq!(actions.len(), n * ad, "the policy returned actions of the wrong size");
-        envs.par_iter_mut()
-            .zip(obs.par_chunks_mut(od))
-            .zip(actions.par_chunks(ad))
-            .zip(returns.par_iter_mut())
-            .try_for_each(|((((_, _, env), o), a), ret)| -> Result<(), EnvError> {
-                let info = env.step(a, o)?;
-                *ret += info.reward;
-                Ok(())
-            })?;
-    }
-    Ok(envs
+    let (labels, mut episodes): (Vec<(usize, usize)>, Vec<Occluded<Env>>) =
+        envs.into_iter().map(|(t, e, env)| ((t, e), env)).unzip();
+    let returns = crate::rollout::run(&mut episodes, policy.as_mut(), |_, _| {}, |_| {})?;
+    Ok(labels
         .iter()
         .zip(returns)
-        .map(|((ti, e, _), ret)| EpisodeReturn {
+        .map(|((ti, e), ret)| EpisodeReturn {
             task: spec.tasks[*ti],
             episode: *e,
             ret,
