@@ -296,6 +296,23 @@ pub fn report(reps: usize) -> Result<ReportBench, crate::report::ReportError> {
     })
 }
 
+/// The sizes `fbm bench fb` times: (name, widths, batch). "paper" is algorithms §7; "small" a size these CPUs
+/// train at in hours.
+pub const FB_SIZES: [(&str, crate::agents::fb::nets::Archi, usize); 2] = [
+    ("paper", crate::agents::fb::nets::Archi::PAPER, 512),
+    (
+        "small",
+        crate::agents::fb::nets::Archi {
+            z_dim: 50,
+            preprocessor_dim: 256,
+            forward_hidden: 256,
+            backward_hidden: 256,
+            actor_hidden: 256,
+        },
+        256,
+    ),
+];
+
 /// The FB update step, timed on the backend `B` at one size (walker dimensions).
 pub struct FbStepBench {
     pub archi: crate::agents::fb::nets::Archi,

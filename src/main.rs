@@ -435,28 +435,18 @@ fn print_scores(title: &str, rows: &[(String, String, Vec<f64>)]) {
 }
 
 fn train(a: TrainArgs) -> Result<()> {
-    use fbm::train::{self, config::TrainConfig};
-    let (mut cfg, config_path, run_dir, resume) = match &a.resume {
-        Some(dir) => {
-            let ckpt = train::checkpoint::resolve(dir)?;
-            let (_, cfg) = train::checkpoint::read_state(&ckpt)?;
-            let path = ckpt.join("config.toml");
-            let cfg = TrainConfig::parse(&cfg.to_toml(), &path, &a.set)?;
-            (cfg, path, dir.clone(), Some(ckpt))
-        }
-        None => {
-            let path = a
-                .config
-                .clone()
-                .expect("clap requires --config without --resume");
-            let cfg = TrainConfig::load(&path, &a.set)?;
-            let dir = a
-                .out
-                .clone()
-                .unwrap_or_else(|| train::default_run_dir(&cfg));
-            (cfg, path, dir, None)
-        }
-    };
+    use fbm::train;
+    let train::RunStart {
+        mut cfg,
+        config_path,
+        run_dir,
+        resume,
+    } = train::RunStart::new(
+        a.config.as_deref(),
+        a.out.clone(),
+        a.resume.as_deref(),
+        &a.set,
+    )?;
     if let Some(b) = a.backend {
         cfg.run.backend = b;
     }
@@ -758,27 +748,13 @@ fn bench_command(c: BenchCommand) -> Result<()> {
             sizes: only,
             json,
         } => {
-            use fbm::agents::fb::nets::Archi;
             use fbm::backend::Compute;
             let backends: Vec<Compute> = if backends.is_empty() {
                 Compute::ALL.into_iter().filter(|b| b.compiled()).collect()
             } else {
                 backends
             };
-            let sizes = [
-                ("paper", Archi::default(), 512usize),
-                (
-                    "small",
-                    Archi {
-                        z_dim: 50,
-                        preprocessor_dim: 256,
-                        forward_hidden: 256,
-                        backward_hidden: 256,
-                        actor_hidden: 256,
-                    },
-                    256usize,
-                ),
-            ];
+            let sizes = fbm::bench::FB_SIZES;
             let mut rows = Vec::new();
             for s in &only {
                 anyhow::ensure!(

@@ -348,6 +348,53 @@ pub fn run(plan: RunPlan) -> Result<EvalScores> {
     dispatch(kind, TrainTask(plan))?
 }
 
+/// Where a `fbm train` starts: a config (fresh run) or a run directory (resume), with `--set` overrides.
+pub struct RunStart {
+    pub cfg: TrainConfig,
+    /// The file the config came from (named in errors).
+    pub config_path: PathBuf,
+    pub run_dir: PathBuf,
+    /// The checkpoint to resume from.
+    pub resume: Option<PathBuf>,
+}
+
+impl RunStart {
+    /// `resume` is a run directory: its latest checkpoint's config (overrides may raise `run.steps`);
+    /// otherwise `config` (required) and the run directory `out` (default: [`default_run_dir`]).
+    pub fn new(
+        config: Option<&Path>,
+        out: Option<PathBuf>,
+        resume: Option<&Path>,
+        set: &[String],
+    ) -> Result<RunStart> {
+        match resume {
+            Some(dir) => {
+                let ckpt = checkpoint::resolve(dir)?;
+                let (_, cfg) = checkpoint::read_state(&ckpt)?;
+                let path = ckpt.join("config.toml");
+                let cfg = TrainConfig::parse(&cfg.to_toml(), &path, set)?;
+                Ok(RunStart {
+                    cfg,
+                    config_path: path,
+                    run_dir: dir.to_path_buf(),
+                    resume: Some(ckpt),
+                })
+            }
+            None => {
+                let path = config.context("give --config FILE or --resume RUN_DIR")?;
+                let cfg = TrainConfig::load(path, set)?;
+                let run_dir = out.unwrap_or_else(|| default_run_dir(&cfg));
+                Ok(RunStart {
+                    cfg,
+                    config_path: path.to_path_buf(),
+                    run_dir,
+                    resume: None,
+                })
+            }
+        }
+    }
+}
+
 /// The run directory name: `{domain}__{method}__{setting}__{seed}__{unix time}`.
 pub fn default_run_dir(cfg: &TrainConfig) -> PathBuf {
     let t = std::time::SystemTime::now()

@@ -26,15 +26,20 @@ pub struct Archi {
     pub actor_hidden: usize,
 }
 
+impl Archi {
+    /// The paper's widths (algorithms §7).
+    pub const PAPER: Archi = Archi {
+        z_dim: 50,
+        preprocessor_dim: 512,
+        forward_hidden: 1024,
+        backward_hidden: 512,
+        actor_hidden: 1024,
+    };
+}
+
 impl Default for Archi {
     fn default() -> Self {
-        Archi {
-            z_dim: 50,
-            preprocessor_dim: 512,
-            forward_hidden: 1024,
-            backward_hidden: 512,
-            actor_hidden: 1024,
-        }
+        Archi::PAPER
     }
 }
 
