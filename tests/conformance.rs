@@ -333,3 +333,31 @@ fn rollouts_do_not_depend_on_the_thread_count() {
     };
     assert_eq!(run(1), run(2));
 }
+
+/// The rollout runner in lockstep gives every episode exactly what it gets run alone (each episode's
+/// environment and policy stream are its own), and hands observers the actions and observations it stepped.
+#[test]
+fn lockstep_rollouts_equal_episodes_run_alone() {
+    use fbm::rollout::{RandomPolicy, run};
+    let task: Task = "walker_walk".parse().unwrap();
+    let make = |e: u64| make(task, Occlusion::Noisy { std: 0.1 }, 100 + e);
+    let mut envs: Vec<_> = (0..3).map(make).collect();
+    let mut policy = RandomPolicy::new([7, 8, 9], task.domain.act_dim());
+    let od = task.domain.obs_dim();
+    let mut last_obs = Vec::new();
+    let mut steps = 0;
+    let together = run(&mut envs, &mut policy, |_, _| {}, |s| {
+        steps = s.t;
+        last_obs = s.obs.to_vec();
+    })
+    .unwrap();
+    assert_eq!(steps, fbm::env::EPISODE_STEPS);
+    for e in 0..3 {
+        let mut alone = [make(e as u64)];
+        let mut p = RandomPolicy::new([7 + e as u64], task.domain.act_dim());
+        let mut obs = Vec::new();
+        let r = run(&mut alone, &mut p, |_, _| {}, |s| obs = s.obs.to_vec()).unwrap();
+        assert_eq!(r[0], together[e], "episode {e}: return");
+        assert_eq!(obs, last_obs[e * od..(e + 1) * od], "episode {e}: last observation");
+    }
+}

@@ -1,5 +1,8 @@
 //! Datasets: round trips with exact values, bad input, and every sampler against a naive reference.
 
+mod common;
+use common::tmpdir;
+
 use std::path::{Path, PathBuf};
 
 use fbm::data::npy::{NpyArray, NpyData};
@@ -10,12 +13,6 @@ use fbm::env::{Domain, Dynamics, Occlusion, Simulator, Task};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fbm-data-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 fn meta(domain: Domain) -> DatasetMeta {
     DatasetMeta::new(domain, "synthetic", Some(1), Dynamics::default(), "none")

@@ -12,7 +12,7 @@ use burn::tensor::backend::AutodiffBackend;
 use serde::{Deserialize, Serialize};
 
 use super::config::TrainConfig;
-use crate::agents::{Agent, AgentError, Dims, Engine, Method, ZeroShot, registry};
+use crate::agents::{Agent, AgentError, Dims, Engine, Method, ZeroShot};
 
 pub const BURN_VERSION: &str = "0.21.0";
 
@@ -138,7 +138,7 @@ pub fn load_zero_shot<B: Backend>(
     device: &B::Device,
 ) -> Result<(Box<dyn ZeroShot>, CheckpointState, TrainConfig), CheckpointError> {
     let (state, cfg) = read_state(dir)?;
-    let zs = registry::load_zero_shot::<B>(cfg.run.method, &cfg.agent, state.dims(), dir, device)?;
+    let zs = crate::agents::load_zero_shot::<B>(cfg.run.method, &cfg.agent, state.dims(), dir, device)?;
     Ok((zs, state, cfg))
 }
 
@@ -149,7 +149,7 @@ pub fn load_agent<B: AutodiffBackend>(
     device: &B::Device,
 ) -> Result<(Box<dyn Agent>, CheckpointState, TrainConfig), CheckpointError> {
     let (state, cfg) = read_state(dir)?;
-    let agent = registry::load_agent::<B>(
+    let agent = crate::agents::load_agent::<B>(
         cfg.run.method,
         &cfg.agent,
         state.dims(),

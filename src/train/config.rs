@@ -13,7 +13,7 @@ pub use crate::agents::Method;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunSection {
-    /// Agent: `fb`, `mdp` (the oracle on true states) or `fb_stack` (`agents::registry`); its own
+    /// Agent: `fb`, `mdp` (the oracle on true states) or `fb_stack` (the registry in `agents`); its own
     /// hyper-parameters are the `[agent]` section.
     pub method: Method,
     /// Seed of initialisation, sampling, noise and evaluation.
@@ -244,7 +244,7 @@ impl TrainConfig {
         let mut cfg: TrainConfig = toml::Value::Table(table)
             .try_into()
             .map_err(|e: toml::de::Error| invalid(path, e.message().to_string()))?;
-        cfg.agent = crate::agents::registry::resolve_config(cfg.run.method, &cfg.agent)
+        cfg.agent = crate::agents::resolve_config(cfg.run.method, &cfg.agent)
             .map_err(|m| invalid(path, m))?;
         cfg.validate(path)?;
         Ok(cfg)

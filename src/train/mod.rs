@@ -15,7 +15,7 @@ use burn::tensor::backend::AutodiffBackend;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 
-use crate::agents::{Agent, Batch, BatchSpec, Dims, Metrics, registry};
+use crate::agents::{Agent, Batch, BatchSpec, Dims, Metrics};
 use crate::backend::{BackendTask, dispatch};
 use crate::data::sampler::{
     TransitionBatch, WindowBatch, gather_transitions, gather_windows, plan_transitions,
@@ -275,7 +275,7 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
             (agent, state.step)
         }
         None => (
-            registry::build::<B>(cfg.run.method, &cfg.agent, dims, engine, cfg.run.seed, device)?,
+            crate::agents::build_agent::<B>(cfg.run.method, &cfg.agent, dims, engine, cfg.run.seed, device)?,
             0,
         ),
     };

@@ -39,11 +39,13 @@ fn parse(section: &toml::Table) -> Result<FbConfig, String> {
         .map_err(|e: toml::de::Error| format!("[agent]: {}", e.message()))
 }
 
-/// What the networks read: FB-stack's windows, or flat transitions.
+/// What the networks read: FB-stack's windows, or flat transitions (FB and the oracle; the registry sends
+/// only these three methods here).
 pub fn inputs(method: Method, cfg: &FbConfig) -> Inputs {
-    match method {
-        Method::FbStack => Inputs::Stack(cfg.stack),
-        Method::Fb | Method::Mdp => Inputs::Flat,
+    if method == Method::FbStack {
+        Inputs::Stack(cfg.stack)
+    } else {
+        Inputs::Flat
     }
 }
 
