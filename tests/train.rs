@@ -25,6 +25,15 @@ fn load_model(dir: &Path) -> (FbModel<B>, u64) {
     (agent.model, state.step)
 }
 
+/// A CSV's lines without their last column (the timing `steps_per_s` in train.csv).
+fn strip(p: &Path) -> Vec<String> {
+    std::fs::read_to_string(p)
+        .unwrap()
+        .lines()
+        .map(|l| l.rsplit_once(',').map_or(l, |x| x.0).to_string())
+        .collect()
+}
+
 /// A tiny config whose dataset lives in `dir`.
 fn tiny_config(dir: &Path, steps: u64, every: u64) -> String {
     format!(
@@ -180,13 +189,6 @@ fn resume_check(method: &str, backend: &str) {
         "run.steps=40",
     ]));
     // the CSVs were truncated to step 20 and continued: identical rows (bar the timing column)
-    let strip = |p: &Path| -> Vec<String> {
-        std::fs::read_to_string(p)
-            .unwrap()
-            .lines()
-            .map(|l| l.rsplit_once(',').map_or(l, |x| x.0).to_string())
-            .collect()
-    };
     assert_eq!(strip(&a.join("train.csv")), strip(&b.join("train.csv")));
     assert_eq!(
         std::fs::read_to_string(a.join("eval.csv")).unwrap(),
@@ -384,13 +386,6 @@ fn killed_run_resumes_from_its_last_checkpoint_exactly() {
         .unwrap()
         .as_nanos() as u64;
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let strip = |p: &Path| -> Vec<String> {
-        std::fs::read_to_string(p)
-            .unwrap()
-            .lines()
-            .map(|l| l.rsplit_once(',').map_or(l, |x| x.0).to_string())
-            .collect()
-    };
     let mut killed_at = Vec::new();
     for trial in 0..3 {
         let b = dir.join(format!("b{trial}"));

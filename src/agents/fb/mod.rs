@@ -321,17 +321,7 @@ impl FbBatch {
     }
 }
 
-/// Row-wise concatenation `[n, a] ++ [n, b] -> [n, a + b]`.
-pub fn concat_rows(x: &[f32], a: usize, y: &[f32], b: usize) -> Vec<f32> {
-    let n = x.len() / a;
-    assert_eq!(y.len(), n * b, "rows differ");
-    let mut out = Vec::with_capacity(n * (a + b));
-    for (u, v) in x.chunks_exact(a).zip(y.chunks_exact(b)) {
-        out.extend_from_slice(u);
-        out.extend_from_slice(v);
-    }
-    out
-}
+pub use crate::nn::fused::kernels::concat_rows;
 
 /// The last step of each window: `[n, l, dim] -> [n, dim]`.
 fn last_step(hist: &[f32], l: usize, dim: usize) -> Vec<f32> {
