@@ -326,8 +326,8 @@ impl crate::backend::BackendTask for FbStepBench {
     type Output = f64;
     /// Milliseconds per update (after two warm-up updates).
     fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> f64 {
-        use crate::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbNoise};
         use crate::agents::fb::fused::FusedFb;
+        use crate::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbNoise};
         let n = self.batch;
         let cfg = FbConfig {
             archi: self.archi,

@@ -80,7 +80,11 @@ pub fn run<E: Environment + Send>(
     let mut info = vec![StepInfo::default(); n];
     for t in 1..=EPISODE_STEPS {
         let actions = policy.act(&obs); // [n · act]
-        assert_eq!(actions.len(), n * ad, "the policy returned actions of the wrong size");
+        assert_eq!(
+            actions.len(),
+            n * ad,
+            "the policy returned actions of the wrong size"
+        );
         let step = |(((env, o), a), i): (((&mut E, &mut [f32]), &[f32]), &mut StepInfo)| {
             *i = env.step(a, o)?;
             Ok::<(), EnvError>(())
@@ -142,15 +146,24 @@ pub fn random_policy_returns(
         .into_par_iter()
         .map(|episode| {
             let (reset_seed, occlusion_seed, policy_seed) = episode_seeds(seed, episode);
-            let env = Occluded::new(Env::new(task, reset_seed, dynamics)?, occlusion, occlusion_seed);
+            let env = Occluded::new(
+                Env::new(task, reset_seed, dynamics)?,
+                occlusion,
+                occlusion_seed,
+            );
             let mut policy = RandomPolicy::new([policy_seed], task.domain.act_dim());
             let mut per_task = vec![0.0; n_tasks];
-            run(&mut [env], &mut policy, |_, _| {}, |s| {
-                let sim = s.envs[0].simulator();
-                for (i, x) in per_task.iter_mut().enumerate() {
-                    *x += sim.reward(i);
-                }
-            })?;
+            run(
+                &mut [env],
+                &mut policy,
+                |_, _| {},
+                |s| {
+                    let sim = s.envs[0].simulator();
+                    for (i, x) in per_task.iter_mut().enumerate() {
+                        *x += sim.reward(i);
+                    }
+                },
+            )?;
             on_episode();
             Ok(EpisodeReturns { episode, per_task })
         })

@@ -346,10 +346,15 @@ fn lockstep_rollouts_equal_episodes_run_alone() {
     let od = task.domain.obs_dim();
     let mut last_obs = Vec::new();
     let mut steps = 0;
-    let together = run(&mut envs, &mut policy, |_, _| {}, |s| {
-        steps = s.t;
-        last_obs = s.obs.to_vec();
-    })
+    let together = run(
+        &mut envs,
+        &mut policy,
+        |_, _| {},
+        |s| {
+            steps = s.t;
+            last_obs = s.obs.to_vec();
+        },
+    )
     .unwrap();
     assert_eq!(steps, fbm::env::EPISODE_STEPS);
     for e in 0..3 {
@@ -358,6 +363,10 @@ fn lockstep_rollouts_equal_episodes_run_alone() {
         let mut obs = Vec::new();
         let r = run(&mut alone, &mut p, |_, _| {}, |s| obs = s.obs.to_vec()).unwrap();
         assert_eq!(r[0], together[e], "episode {e}: return");
-        assert_eq!(obs, last_obs[e * od..(e + 1) * od], "episode {e}: last observation");
+        assert_eq!(
+            obs,
+            last_obs[e * od..(e + 1) * od],
+            "episode {e}: last observation"
+        );
     }
 }

@@ -13,7 +13,6 @@ use fbm::env::{Domain, Dynamics, Occlusion, Simulator, Task};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-
 fn meta(domain: Domain) -> DatasetMeta {
     DatasetMeta::new(domain, "synthetic", Some(1), Dynamics::default(), "none")
 }

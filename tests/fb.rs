@@ -5,9 +5,9 @@ use burn::backend::{Autodiff, NdArray};
 use burn::module::AutodiffModule;
 use burn::prelude::*;
 use burn::tensor::TensorData;
+use fbm::agents::fb::nets::Archi;
 use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbNoise, concat_rows};
 use fbm::nn::polyak;
-use fbm::agents::fb::nets::Archi;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 

@@ -2,8 +2,9 @@
 //! dataset, and the evaluation's sliding windows against the training windows at the same time step.
 
 use burn::backend::{Autodiff, NdArray};
-use fbm::agents::fb::{FbAgent, FbConfig, FbInputs, FbNoise};
 use fbm::agents::fb::nets::{Archi, Inputs, StackConfig};
+use fbm::agents::fb::policy::ActorWindows;
+use fbm::agents::fb::{FbAgent, FbConfig, FbInputs, FbNoise};
 use fbm::data::Dataset;
 use fbm::data::collect::{Collector, collect};
 use fbm::data::sampler::{
@@ -11,7 +12,6 @@ use fbm::data::sampler::{
 };
 use fbm::data::views::Views;
 use fbm::env::{Domain, Dynamics, Occlusion};
-use fbm::agents::fb::policy::ActorWindows;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 

@@ -4,10 +4,10 @@
 
 use burn::backend::{Autodiff, NdArray};
 use burn::module::AutodiffModule;
-use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbMetrics, FbNoise};
 use fbm::agents::fb::fused::FusedFb;
-use fbm::nn::fused::burn_io::parameters;
 use fbm::agents::fb::nets::{Archi, Inputs, StackConfig};
+use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbMetrics, FbNoise};
+use fbm::nn::fused::burn_io::parameters;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 

@@ -20,8 +20,8 @@ fn rss_kb() -> usize {
 #[test]
 fn memory_stays_flat_over_5000_updates() {
     use burn::backend::Autodiff;
-    use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise};
     use fbm::agents::fb::nets::Archi;
+    use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise};
     use rand::SeedableRng;
     let n = 32;
     let cfg = FbConfig {

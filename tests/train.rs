@@ -379,7 +379,13 @@ fn killed_run_resumes_from_its_last_checkpoint_exactly() {
     std::fs::write(&cfg, tiny_config(&dir, 400, 100)).unwrap();
     let a = dir.join("a");
     let t = std::time::Instant::now();
-    ok(&fbm(&["train", "--config", cfg.to_str().unwrap(), "--out", a.to_str().unwrap()]));
+    ok(&fbm(&[
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        a.to_str().unwrap(),
+    ]));
     let run_ms = t.elapsed().as_millis() as u64;
     let seed = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -449,7 +455,9 @@ fn killed_run_resumes_from_its_last_checkpoint_exactly() {
             "trial {trial} (seed {seed}): weights differ"
         );
     }
-    eprintln!("kill test (seed {seed}, run {run_ms} ms): (delay ms, resumed at step) {killed_at:?}");
+    eprintln!(
+        "kill test (seed {seed}, run {run_ms} ms): (delay ms, resumed at step) {killed_at:?}"
+    );
 }
 
 /// Every shipped config resolves; `extends` merges tables key by key, replaces values and arrays, and
@@ -467,7 +475,10 @@ fn configs_resolve_through_their_bases() {
     }
     assert!(n >= 13, "{n} configs");
     let noisy = TrainConfig::load(
-        Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/cheetah_noisy.toml")),
+        Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/configs/cheetah_noisy.toml"
+        )),
         &["agent.lr=3e-4".into()],
     )
     .unwrap();
@@ -484,7 +495,10 @@ fn configs_resolve_through_their_bases() {
     };
     write(
         "base.toml",
-        &tiny_config(&dir, 10, 0).replace("[agent]\nbatch_size = 32", "[agent]\nbatch_size = 32\nlr = 0.5"),
+        &tiny_config(&dir, 10, 0).replace(
+            "[agent]\nbatch_size = 32",
+            "[agent]\nbatch_size = 32\nlr = 0.5",
+        ),
     );
     let child = write(
         "child.toml",
@@ -496,12 +510,19 @@ fn configs_resolve_through_their_bases() {
     assert_eq!(c.agent["batch_size"].as_integer(), Some(32));
     assert_eq!(c.agent["archi"]["z_dim"].as_integer(), Some(4));
     assert_eq!(c.agent["archi"]["forward_hidden"].as_integer(), Some(32));
-    assert_eq!(c.eval.tasks, vec!["cheetah_walk".to_string()], "arrays replaced");
+    assert_eq!(
+        c.eval.tasks,
+        vec!["cheetah_walk".to_string()],
+        "arrays replaced"
+    );
     let a = write("a.toml", "extends = \"b.toml\"\n");
     write("b.toml", "extends = \"a.toml\"\n");
     let e = TrainConfig::load(&a, &[]).unwrap_err().to_string();
     assert!(e.contains("loops back") && e.contains("b.toml"), "{e}");
     let m = write("m.toml", "extends = \"nowhere.toml\"\n");
     let e = TrainConfig::load(&m, &[]).unwrap_err().to_string();
-    assert!(e.contains("m.toml") && e.contains("nowhere.toml") && e.contains("does not exist"), "{e}");
+    assert!(
+        e.contains("m.toml") && e.contains("nowhere.toml") && e.contains("does not exist"),
+        "{e}"
+    );
 }

@@ -3,8 +3,8 @@
 #![cfg(feature = "wgpu")]
 
 use burn::backend::{Autodiff, NdArray, Wgpu};
-use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise};
 use fbm::agents::fb::nets::Archi;
+use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 

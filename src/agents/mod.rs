@@ -121,7 +121,10 @@ pub trait ZeroShot {
 #[derive(Debug, thiserror::Error)]
 pub enum AgentError {
     #[error("{path}: {msg}")]
-    File { path: std::path::PathBuf, msg: String },
+    File {
+        path: std::path::PathBuf,
+        msg: String,
+    },
     #[error("{0}")]
     Config(String),
 }

@@ -55,7 +55,13 @@ fn random_episodes(
     // building a simulator parses the model: in parallel too
     let mut envs = group
         .par_iter()
-        .map(|&e| Env::new(Task { domain, index: 0 }, episode_seeds(seed, e).0, dynamics))
+        .map(|&e| {
+            Env::new(
+                Task { domain, index: 0 },
+                episode_seeds(seed, e).0,
+                dynamics,
+            )
+        })
         .collect::<Result<Vec<_>, _>>()?;
     let policy_seeds = group.iter().map(|&e| episode_seeds(seed, e).2);
     let rows = EPISODE_STEPS + 1;

@@ -4,7 +4,6 @@
 
 pub mod fused;
 
-
 use burn::module::{AutodiffModule, Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::optim::adaptor::OptimizerAdaptor;
@@ -168,7 +167,12 @@ pub fn polyak<B: Backend, M: Module<B>>(target: M, online: &M, tau: f64) -> M {
 }
 
 /// A row-major `[rows, cols]` tensor from CPU data.
-pub fn tensor2<B: Backend>(v: &[f32], rows: usize, cols: usize, device: &B::Device) -> Tensor<B, 2> {
+pub fn tensor2<B: Backend>(
+    v: &[f32],
+    rows: usize,
+    cols: usize,
+    device: &B::Device,
+) -> Tensor<B, 2> {
     assert_eq!(v.len(), rows * cols, "tensor data of the wrong size");
     Tensor::from_data(TensorData::new(v.to_vec(), [rows, cols]), device)
 }

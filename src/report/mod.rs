@@ -589,7 +589,11 @@ pub fn write_report(
         out,
         |tmp| -> Result<Vec<String>, ReportError> {
             let norm = o.normalise_by;
-            write_file(tmp, "tables.md", tables_md(&results, &summary, norm).as_bytes())?;
+            write_file(
+                tmp,
+                "tables.md",
+                tables_md(&results, &summary, norm).as_bytes(),
+            )?;
             write_file(tmp, "summary.csv", summary_csv(&summary).as_bytes())?;
             write_file(tmp, "summary.json", pretty(&summary).as_bytes())?;
             let selected: Vec<_> = results
@@ -602,9 +606,10 @@ pub fn write_report(
                 "probability_of_improvement": poi,
             });
             write_file(tmp, "report.json", pretty(&meta).as_bytes())?;
-            let mut files: Vec<String> = ["tables.md", "summary.csv", "summary.json", "report.json"]
-                .map(String::from)
-                .to_vec();
+            let mut files: Vec<String> =
+                ["tables.md", "summary.csv", "summary.json", "report.json"]
+                    .map(String::from)
+                    .to_vec();
             if o.figures {
                 files.extend(plots::write_figures(
                     tmp,

@@ -74,9 +74,13 @@ pub fn save(
                 format: 1,
             };
             let write = |name: &str, text: String| {
-                std::fs::write(tmp.join(name), text).map_err(|e| invalid(&tmp.join(name), e.to_string()))
+                std::fs::write(tmp.join(name), text)
+                    .map_err(|e| invalid(&tmp.join(name), e.to_string()))
             };
-            write("state.json", serde_json::to_string_pretty(&state).expect("serialises"))?;
+            write(
+                "state.json",
+                serde_json::to_string_pretty(&state).expect("serialises"),
+            )?;
             write("config.toml", cfg.to_toml())
         },
         |p, e| invalid(p, e.to_string()),
@@ -138,7 +142,8 @@ pub fn load_zero_shot<B: Backend>(
     device: &B::Device,
 ) -> Result<(Box<dyn ZeroShot>, CheckpointState, TrainConfig), CheckpointError> {
     let (state, cfg) = read_state(dir)?;
-    let zs = crate::agents::load_zero_shot::<B>(cfg.run.method, &cfg.agent, state.dims(), dir, device)?;
+    let zs =
+        crate::agents::load_zero_shot::<B>(cfg.run.method, &cfg.agent, state.dims(), dir, device)?;
     Ok((zs, state, cfg))
 }
 

@@ -161,7 +161,10 @@ fn read_with_bases(path: &Path, seen: &mut Vec<PathBuf>) -> Result<toml::Table, 
     let base_path = path.parent().unwrap_or(Path::new("")).join(base);
     let canon = base_path.canonicalize().unwrap_or(base_path.clone());
     if seen.contains(&canon) {
-        return Err(invalid(path, format!("`extends` loops back to {}", base_path.display())));
+        return Err(invalid(
+            path,
+            format!("`extends` loops back to {}", base_path.display()),
+        ));
     }
     seen.push(canon);
     if !base_path.is_file() {
@@ -258,7 +261,10 @@ impl TrainConfig {
             ));
         }
         if !(self.run.checkpoint_minutes >= 0.0) {
-            return Err(invalid(path, "run.checkpoint_minutes must be 0 (off) or positive"));
+            return Err(invalid(
+                path,
+                "run.checkpoint_minutes must be 0 (off) or positive",
+            ));
         }
         if self.eval.episodes == 0 || self.eval.labels == 0 {
             return Err(invalid(

@@ -218,7 +218,11 @@ fn run_eval(agent: &mut dyn Agent, plan: &RunPlan, step: u64) -> Result<EvalScor
             .map(|r| format!("{step},{},{},{},{setting}", r.task, r.episode, r.ret))
             .collect();
         if !lines.is_empty() {
-            append_csv(&plan.run_dir.join("eval.csv"), EVAL_HEADER, &lines.join("\n"))?;
+            append_csv(
+                &plan.run_dir.join("eval.csv"),
+                EVAL_HEADER,
+                &lines.join("\n"),
+            )?;
         }
         for &t in &tasks {
             let v: Vec<f64> = returns
@@ -275,7 +279,14 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
             (agent, state.step)
         }
         None => (
-            crate::agents::build_agent::<B>(cfg.run.method, &cfg.agent, dims, engine, cfg.run.seed, device)?,
+            crate::agents::build_agent::<B>(
+                cfg.run.method,
+                &cfg.agent,
+                dims,
+                engine,
+                cfg.run.seed,
+                device,
+            )?,
             0,
         ),
     };
@@ -328,7 +339,13 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
         if eval_now {
             last = run_eval(agent.as_mut(), &plan, done)?;
             last_score = Some(all_task(&last));
-            checkpoint::save(agent.as_mut(), &cfg, dims, done, &ckpt.join(format!("step_{done}")))?;
+            checkpoint::save(
+                agent.as_mut(),
+                &cfg,
+                dims,
+                done,
+                &ckpt.join(format!("step_{done}")),
+            )?;
         }
         let timer = cfg.run.checkpoint_minutes > 0.0 && last_checkpoint.elapsed() >= every;
         if eval_now || timer {

@@ -14,9 +14,7 @@ use super::fused::FusedFb;
 use super::nets::{BackwardMap, ForwardMap, Inputs};
 use super::policy::FbZeroShot;
 use super::{FbAgent, FbConfig, FbInputs, FbMetrics, FbModel, FbNoise};
-use crate::agents::{
-    Agent, AgentError, Batch, BatchSpec, Dims, Engine, Method, Metrics, ZeroShot,
-};
+use crate::agents::{Agent, AgentError, Batch, BatchSpec, Dims, Engine, Method, Metrics, ZeroShot};
 
 /// `[agent]` of FB, the oracle and FB-stack: [`FbConfig`] with unknown keys rejected, defaults written out.
 pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Table, String> {
@@ -209,8 +207,12 @@ fn save_files<B: AutodiffBackend>(agent: &FbAgent<B>, dir: &Path) -> Result<(), 
         .clone()
         .save_file(dir.join("b_target"), &recorder())
         .map_err(err)?;
-    Recorder::<B>::record(&recorder(), agent.fb_optim.to_record(), dir.join("fb_optim"))
-        .map_err(err)?;
+    Recorder::<B>::record(
+        &recorder(),
+        agent.fb_optim.to_record(),
+        dir.join("fb_optim"),
+    )
+    .map_err(err)?;
     Recorder::<B>::record(
         &recorder(),
         agent.actor_optim.to_record(),
@@ -271,8 +273,9 @@ pub fn load_fb_agent<B: AutodiffBackend>(
 ) -> Result<FbAgent<B>, AgentError> {
     let cfg = config(section)?;
     let model = load_model::<B>(method, &cfg, dims, dir, device)?;
-    let err =
-        |what: &str, e: burn::record::RecorderError| AgentError::file(&dir.join(what), format!("cannot load ({e})"));
+    let err = |what: &str, e: burn::record::RecorderError| {
+        AgentError::file(&dir.join(what), format!("cannot load ({e})"))
+    };
     let (a, inp) = (&cfg.archi, inputs(method, &cfg));
     let f_target = ForwardMap::<B::InnerBackend>::new(dims.obs, dims.act, a, inp, device)
         .load_file(dir.join("f_target"), &recorder(), device)

@@ -76,8 +76,14 @@ impl FNet {
         want_dsa: bool,
     ) -> Option<Vec<f32>> {
         let p = self.p;
-        let mut dh = self.h1.backward(w, g.as_deref_mut(), &c.h1, d1, n, true).unwrap();
-        let dh2 = self.h2.backward(w, g.as_deref_mut(), &c.h2, d2, n, true).unwrap();
+        let mut dh = self
+            .h1
+            .backward(w, g.as_deref_mut(), &c.h1, d1, n, true)
+            .unwrap();
+        let dh2 = self
+            .h2
+            .backward(w, g.as_deref_mut(), &c.h2, d2, n, true)
+            .unwrap();
         add_into(&mut dh, &dh2);
         let d_sa = cols(&dh, 2 * p, 0, p);
         if g.is_some() {
@@ -155,17 +161,28 @@ impl ActorNet {
         let (od, d) = (obs.len() / n, z.len() / n);
         let s = self.s.forward(w, pi, n);
         let sz = self.sz.forward(w, cat(obs, od, z, d), n);
-        let head = self.head.forward(w, cat(&s.out, self.p, &sz.out, self.p), n);
+        let head = self
+            .head
+            .forward(w, cat(&s.out, self.p, &sz.out, self.p), n);
         let mu = head.out.iter().map(|&v| fast_tanh(v)).collect();
         ActorCache { s, sz, head, mu }
     }
 
     fn backward(&self, w: &[f32], g: &mut [f32], c: &ActorCache, dmu: &[f32], n: usize) {
         let p = self.p;
-        let du: Vec<f32> = dmu.iter().zip(&c.mu).map(|(d, m)| d * (1.0 - m * m)).collect();
-        let dh = self.head.backward(w, Some(&mut *g), &c.head, du, n, true).unwrap();
-        self.s.backward(w, Some(&mut *g), &c.s, cols(&dh, 2 * p, 0, p), n, false);
-        self.sz.backward(w, Some(g), &c.sz, cols(&dh, 2 * p, p, p), n, false);
+        let du: Vec<f32> = dmu
+            .iter()
+            .zip(&c.mu)
+            .map(|(d, m)| d * (1.0 - m * m))
+            .collect();
+        let dh = self
+            .head
+            .backward(w, Some(&mut *g), &c.head, du, n, true)
+            .unwrap();
+        self.s
+            .backward(w, Some(&mut *g), &c.s, cols(&dh, 2 * p, 0, p), n, false);
+        self.sz
+            .backward(w, Some(g), &c.sz, cols(&dh, 2 * p, p, p), n, false);
     }
 }
 
@@ -215,7 +232,11 @@ impl FusedFb {
         let actor_ix = ParamIndex::of(&actor);
         let f_len = ParamIndex::of(&nets.f).len;
         let mut target = buffer(&agent.f_target, &ParamIndex::of(&nets.f), "F target");
-        target.extend(buffer(&agent.b_target, &ParamIndex::of(&nets.b), "B target"));
+        target.extend(buffer(
+            &agent.b_target,
+            &ParamIndex::of(&nets.b),
+            "B target",
+        ));
         let settings = cfg.adam();
         FusedFb {
             cfg,
@@ -228,8 +249,16 @@ impl FusedFb {
             actor: ActorNet::from_burn(&actor, &actor_ix, p),
             nets_g: vec![0.0; nets_ix.len],
             actor_g: vec![0.0; actor_ix.len],
-            nets_adam: adam_from_burn::<B, FbNets<B>>(&agent.fb_optim.to_record(), &nets_ix, settings),
-            actor_adam: adam_from_burn::<B, Actor<B>>(&agent.actor_optim.to_record(), &actor_ix, settings),
+            nets_adam: adam_from_burn::<B, FbNets<B>>(
+                &agent.fb_optim.to_record(),
+                &nets_ix,
+                settings,
+            ),
+            actor_adam: adam_from_burn::<B, Actor<B>>(
+                &agent.actor_optim.to_record(),
+                &actor_ix,
+                settings,
+            ),
             nets: parameters(&nets),
             actor_p: parameters(&actor),
             f_len,
@@ -245,16 +274,27 @@ impl FusedFb {
         // the same layout, with the receiving agent's parameter ids (which its Adam records are keyed by)
         let nets_ix = ParamIndex::of(&agent.model.nets.valid());
         let actor_ix = ParamIndex::of(&agent.model.actor.valid());
-        assert_eq!((nets_ix.len, actor_ix.len), (self.nets_ix.len, self.actor_ix.len), "another architecture");
+        assert_eq!(
+            (nets_ix.len, actor_ix.len),
+            (self.nets_ix.len, self.actor_ix.len),
+            "another architecture"
+        );
         agent.model.nets = scatter(agent.model.nets.clone(), &self.nets);
         agent.model.actor = scatter(agent.model.actor.clone(), &self.actor_p);
         agent.f_target = scatter(agent.f_target.clone(), &self.target[..self.f_len]);
         agent.b_target = scatter(agent.b_target.clone(), &self.target[self.f_len..]);
         let fb_optim = std::mem::replace(&mut agent.fb_optim, adam(&self.cfg.adam()));
-        agent.fb_optim = fb_optim.load_record(adam_to_burn::<B, FbNets<B>>(&self.nets_adam, &nets_ix, &dev));
+        agent.fb_optim = fb_optim.load_record(adam_to_burn::<B, FbNets<B>>(
+            &self.nets_adam,
+            &nets_ix,
+            &dev,
+        ));
         let actor_optim = std::mem::replace(&mut agent.actor_optim, adam(&self.cfg.adam()));
-        agent.actor_optim =
-            actor_optim.load_record(adam_to_burn::<B, Actor<B>>(&self.actor_adam, &actor_ix, &dev));
+        agent.actor_optim = actor_optim.load_record(adam_to_burn::<B, Actor<B>>(
+            &self.actor_adam,
+            &actor_ix,
+            &dev,
+        ));
     }
 
     /// One training step (§2.7), the same as `FbAgent::step`.
@@ -275,7 +315,11 @@ impl FusedFb {
         if !rows.is_empty() {
             let goals: Vec<f32> = rows
                 .iter()
-                .flat_map(|&i| x.goal[noise.perm[i] * bd..(noise.perm[i] + 1) * bd].iter().copied())
+                .flat_map(|&i| {
+                    x.goal[noise.perm[i] * bd..(noise.perm[i] + 1) * bd]
+                        .iter()
+                        .copied()
+                })
                 .collect();
             let bz = self.b.output(&self.nets, goals, rows.len());
             for (k, &i) in rows.iter().enumerate() {
@@ -285,7 +329,9 @@ impl FusedFb {
 
         // target M̄ = γ_i min_k F̄_k(s', a', z) B̄(g')ᵀ. The actor is not updated before its own loss, so its
         // forward pass at (s', z) serves both the target action and the actor loss.
-        let ac = self.actor.forward(&self.actor_p, x.next_pi.clone(), &x.next_obs, &z, n);
+        let ac = self
+            .actor
+            .forward(&self.actor_p, x.next_pi.clone(), &x.next_obs, &z, n);
         let a_next = smoothed(&ac.mu, &noise.target_noise, clip);
         let next_sa = cat(&x.next_sa_prefix, sd - ad, &a_next, ad);
         let tf = self.f.forward(&self.target, next_sa, &x.next_obs, &z, n);
@@ -293,7 +339,11 @@ impl FusedFb {
         let (mut t1, mut t2) = (vec![0.0; n * n], vec![0.0; n * n]);
         matmul(&mut t1, &tf.h1.out, &tb, n, d, n, false, true, false);
         matmul(&mut t2, &tf.h2.out, &tb, n, d, n, false, true, false);
-        let gamma: Vec<f32> = x.discount.iter().map(|&g| g * cfg.discount as f32).collect();
+        let gamma: Vec<f32> = x
+            .discount
+            .iter()
+            .map(|&g| g * cfg.discount as f32)
+            .collect();
         let target: Vec<f32> = t1
             .iter()
             .zip(&t2)
@@ -364,14 +414,24 @@ impl FusedFb {
 
         // actor: -mean min_k F_k(s', a, z)·z with the updated F; gradients reach the actor only
         let a = smoothed(&ac.mu, &noise.actor_noise, clip);
-        let fa = self
-            .f
-            .forward(&self.nets, cat(&x.next_sa_prefix, sd - ad, &a, ad), &x.next_obs, &z, n);
+        let fa = self.f.forward(
+            &self.nets,
+            cat(&x.next_sa_prefix, sd - ad, &a, ad),
+            &x.next_obs,
+            &z,
+            n,
+        );
         let (mut d1, mut d2) = (vec![0.0; n * d], vec![0.0; n * d]);
         let mut q_sum = 0.0f64;
         for i in 0..n {
             let zi = &z[i * d..(i + 1) * d];
-            let q = |f: &[f32]| -> f32 { f[i * d..(i + 1) * d].iter().zip(zi).map(|(a, b)| a * b).sum() };
+            let q = |f: &[f32]| -> f32 {
+                f[i * d..(i + 1) * d]
+                    .iter()
+                    .zip(zi)
+                    .map(|(a, b)| a * b)
+                    .sum()
+            };
             let (q1, q2) = (q(&fa.h1.out), q(&fa.h2.out));
             q_sum += q1.min(q2) as f64;
             let dst = if q1 <= q2 { &mut d1 } else { &mut d2 };
@@ -381,9 +441,13 @@ impl FusedFb {
         }
         m.actor_loss = (-q_sum / n as f64) as f32;
         m.q = -m.actor_loss;
-        let dsa = self.f.backward(&self.nets, None, &fa, d1, d2, n, true).unwrap();
+        let dsa = self
+            .f
+            .backward(&self.nets, None, &fa, d1, d2, n, true)
+            .unwrap();
         let da = cols(&dsa, sd, sd - ad, ad);
-        self.actor.backward(&self.actor_p, &mut self.actor_g, &ac, &da, n);
+        self.actor
+            .backward(&self.actor_p, &mut self.actor_g, &ac, &da, n);
         self.actor_adam.step(&mut self.actor_p, &mut self.actor_g);
 
         polyak(&mut self.target, &self.nets, cfg.tau as f32);

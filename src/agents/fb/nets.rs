@@ -6,8 +6,8 @@ use burn::prelude::*;
 use burn::tensor::activation::tanh;
 use serde::{Deserialize, Serialize};
 
-pub use crate::nn::{Mlp, normalize_sqrt_d};
 use crate::data::sampler::{Padding, WindowSpec};
+pub use crate::nn::{Mlp, normalize_sqrt_d};
 
 /// Widths of the networks; the defaults are the paper's (F (1024, 1024), B (512, 512), preprocessors
 /// (512, 512), d = 50).

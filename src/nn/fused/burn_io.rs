@@ -40,7 +40,10 @@ pub fn buffer<B: Backend, M: Module<B>>(m: &M, ix: &ParamIndex, what: &str) -> V
         "{what}: parameter count differs from the fused layout"
     );
     for ((_, _, a), (_, _, b)) in other.params.iter().zip(&ix.params) {
-        assert_eq!(a, b, "{what}: parameter shape differs from the fused layout");
+        assert_eq!(
+            a, b,
+            "{what}: parameter shape differs from the fused layout"
+        );
     }
     parameters(m)
 }
@@ -85,12 +88,20 @@ pub fn adam_from_burn<B: AutodiffBackend, M: AutodiffModule<B>>(
             1 => {
                 let s: AdamState<B::InnerBackend, 1> = r.clone().into_state();
                 let m = s.momentum;
-                (m.time, crate::nn::to_vec(m.moment_1), crate::nn::to_vec(m.moment_2))
+                (
+                    m.time,
+                    crate::nn::to_vec(m.moment_1),
+                    crate::nn::to_vec(m.moment_2),
+                )
             }
             2 => {
                 let s: AdamState<B::InnerBackend, 2> = r.clone().into_state();
                 let m = s.momentum;
-                (m.time, crate::nn::to_vec(m.moment_1), crate::nn::to_vec(m.moment_2))
+                (
+                    m.time,
+                    crate::nn::to_vec(m.moment_1),
+                    crate::nn::to_vec(m.moment_2),
+                )
             }
             _ => unreachable!("the fused layers have rank-1 and rank-2 parameters only"),
         };

@@ -99,7 +99,17 @@ impl Linear {
     ) -> Option<Vec<f32>> {
         let (i, o) = (self.i, self.o);
         if let Some(g) = g {
-            matmul(&mut g[self.w..self.w + i * o], x, dy, i, n, o, true, false, true);
+            matmul(
+                &mut g[self.w..self.w + i * o],
+                x,
+                dy,
+                i,
+                n,
+                o,
+                true,
+                false,
+                true,
+            );
             let db = &mut g[self.b..self.b + o];
             for row in dy.chunks_exact(o) {
                 db.iter_mut().zip(row).for_each(|(a, b)| *a += b);
@@ -107,7 +117,17 @@ impl Linear {
         }
         want_dx.then(|| {
             let mut dx = vec![0.0; n * i];
-            matmul(&mut dx, dy, &p[self.w..self.w + i * o], n, o, i, false, true, false);
+            matmul(
+                &mut dx,
+                dy,
+                &p[self.w..self.w + i * o],
+                n,
+                o,
+                i,
+                false,
+                true,
+                false,
+            );
             dx
         })
     }

@@ -32,7 +32,10 @@ impl Adam {
     pub fn step(&mut self, p: &mut [f32], g: &mut [f32]) {
         let s = self.settings;
         let (b1, b2, eps, lr) = (s.beta_1, s.beta_2, s.epsilon, s.lr as f32);
-        assert!(p.len() == self.m.len() && g.len() == p.len(), "Adam buffer sizes");
+        assert!(
+            p.len() == self.m.len() && g.len() == p.len(),
+            "Adam buffer sizes"
+        );
         self.t += 1;
         let t = self.t as i32;
         let bc2 = (1.0 - b2.powi(t)).sqrt();
@@ -61,7 +64,11 @@ impl Adam {
 
 /// `target ← τ online + (1 - τ) target`, element-wise.
 pub fn polyak(target: &mut [f32], online: &[f32], tau: f32) {
-    assert_eq!(target.len(), online.len(), "target and online buffers differ");
+    assert_eq!(
+        target.len(),
+        online.len(),
+        "target and online buffers differ"
+    );
     target
         .par_chunks_mut(CHUNK)
         .zip(online.par_chunks(CHUNK))

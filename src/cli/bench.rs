@@ -1,0 +1,211 @@
+//! `fbm bench`: the benchmarks of `fbm::bench`, printed as tables or JSON.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use clap::Subcommand;
+
+use fbm::env::Domain;
+
+#[derive(Subcommand, Debug)]
+pub(crate) enum BenchCommand {
+    /// The FB update step (ms/step) at the paper's sizes and at a small CPU size (widths 256, batch 256), per
+    /// backend; compare with benches/reference/fb_step.py (PyTorch) via scripts/bench_fb.sh.
+    Fb {
+        /// Backends to time (those compiled in; default: all compiled).
+        #[arg(long, value_delimiter = ',')]
+        backends: Vec<fbm::backend::Compute>,
+        /// Timed updates per size.
+        #[arg(long, default_value_t = 10)]
+        steps: usize,
+        /// Sizes to time: paper, small (default: both).
+        #[arg(long, value_delimiter = ',')]
+        sizes: Vec<String>,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Report statistics on 6 methods × 12 tasks × 5 seeds (synthetic scores): the full summary with CIs.
+    Report {
+        /// Bootstrap replicates.
+        #[arg(long, default_value_t = 50_000)]
+        reps: usize,
+        /// Also write the synthetic scores as a tidy CSV here (input for `fbm report --scores`).
+        #[arg(long)]
+        write_scores: Option<PathBuf>,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Dataset save/load time and memory (a walker-sized dataset), and window / transition sampling rates.
+    Data {
+        /// Episodes of 1000 transitions (1000 = 1M transitions).
+        #[arg(long, default_value_t = 1000)]
+        episodes: usize,
+        /// Folder for the temporary dataset file.
+        #[arg(long, default_value = "datasets")]
+        dir: PathBuf,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Control steps per second of raw physics and of the full env step, per domain.
+    Env {
+        /// Control steps timed per round and domain.
+        #[arg(long, default_value_t = 20_000)]
+        steps: usize,
+        /// Rounds (raw and env interleaved); the best of each is reported.
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
+        /// Domains to benchmark (default: all three).
+        #[arg(long, value_delimiter = ',')]
+        domains: Vec<Domain>,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
+    match c {
+        BenchCommand::Fb {
+            backends,
+            steps,
+            sizes: only,
+            json,
+        } => {
+            use fbm::backend::Compute;
+            let backends: Vec<Compute> = if backends.is_empty() {
+                Compute::ALL.into_iter().filter(|b| b.compiled()).collect()
+            } else {
+                backends
+            };
+            let sizes = fbm::bench::FB_SIZES;
+            let mut rows = Vec::new();
+            for s in &only {
+                anyhow::ensure!(
+                    sizes.iter().any(|(n, _, _)| n == s),
+                    "unknown size '{s}' for --sizes: expected paper or small"
+                );
+            }
+            for b in backends {
+                for &(name, archi, batch) in sizes
+                    .iter()
+                    .filter(|(n, _, _)| only.is_empty() || only.iter().any(|s| s == n))
+                {
+                    let ms = fbm::backend::dispatch(
+                        b.backend,
+                        fbm::bench::FbStepBench {
+                            archi,
+                            batch,
+                            steps,
+                            fused: b.engine == fbm::agents::Engine::Fused,
+                        },
+                    )?;
+                    if !json {
+                        println!(
+                            "{:<8} {:<6} batch {:>4}: {:>8.1} ms/step",
+                            b, name, batch, ms
+                        );
+                    }
+                    rows.push(serde_json::json!({"backend": b.name(), "size": name, "batch": batch, "ms_per_step": ms}));
+                }
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rows)?);
+            }
+        }
+        BenchCommand::Report {
+            reps,
+            write_scores,
+            json,
+        } => {
+            if let Some(path) = write_scores {
+                let mut s = String::from("method,domain,setting,task,seed,step,episode,return\n");
+                for r in fbm::bench::synthetic_scores(6, 5, 5, 1) {
+                    s += &format!(
+                        "{},{},{},{},{},{},{},{}\n",
+                        r.method, r.domain, r.setting, r.task, r.seed, r.step, r.episode, r.ret
+                    );
+                }
+                std::fs::write(&path, s)
+                    .with_context(|| format!("cannot write {}", path.display()))?;
+            }
+            let r = fbm::bench::report(reps)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "report: {} records, {} replicates: full summary (6 methods × 4 groups) in {:.2} s; one aggregate CI in {:.1} ms",
+                    r.records, r.reps, r.summary_s, r.one_ci_ms
+                );
+            }
+        }
+        BenchCommand::Data {
+            episodes,
+            dir,
+            json,
+        } => {
+            let r = fbm::bench::data(episodes, &dir)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&r)?);
+            } else {
+                println!(
+                    "dataset: {} transitions, {:.0} MB of arrays, {:.0} MB on disk",
+                    r.transitions,
+                    r.array_bytes as f64 / 1e6,
+                    r.file_bytes as f64 / 1e6
+                );
+                println!(
+                    "  save {:.2} s, load {:.2} s, peak RSS growth while loading {}",
+                    r.save_s,
+                    r.load_s,
+                    r.load_peak_rss_ratio
+                        .map_or("unknown".into(), |x| format!("{x:.3} × the arrays"))
+                );
+                println!(
+                    "  FB-M windows (batch 512, L = L_B = 32): {:.0} windows/s ({:.1} ms per batch)",
+                    r.windows_per_s,
+                    512e3 / r.windows_per_s
+                );
+                println!(
+                    "  transitions (batch 512): {:.0} transitions/s ({:.3} ms per batch)",
+                    r.transitions_per_s,
+                    512e3 / r.transitions_per_s
+                );
+            }
+        }
+        BenchCommand::Env {
+            steps,
+            rounds,
+            domains,
+            json,
+        } => {
+            let domains = if domains.is_empty() {
+                Domain::ALL.to_vec()
+            } else {
+                domains
+            };
+            let mut out = Vec::new();
+            for d in domains {
+                let r = fbm::bench::env_steps(d, steps, rounds.max(1))
+                    .with_context(|| format!("benchmarking {d}"))?;
+                if !json {
+                    println!(
+                        "{:<10} mj_step×n {:>8.0}/s   legacy step {:>8.0}/s   fbm env step {:>8.0}/s   overhead {:>5.1}%",
+                        r.domain,
+                        r.raw_physics_steps_per_s,
+                        r.raw_legacy_steps_per_s,
+                        r.env_steps_per_s,
+                        100.0 * r.overhead
+                    );
+                }
+                out.push(r);
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&out)?);
+            }
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,110 @@
+//! `fbm report`: the report folder (`report::write_report`) and its summary on stdout.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+
+#[derive(clap::Args, Debug)]
+pub(crate) struct ReportArgs {
+    /// Run directories (each with eval.csv and run.json).
+    runs: Vec<PathBuf>,
+    /// A tidy scores file instead: columns method,domain,setting,task,seed,step,episode,return.
+    #[arg(long, conflicts_with = "runs")]
+    scores: Option<PathBuf>,
+    /// Output folder: tables.md, summary.csv, summary.json, report.json and figures (SVG and PNG).
+    #[arg(long)]
+    out: PathBuf,
+    /// Normalise every score by this (oracle, MDP) method's per-task score.
+    #[arg(long)]
+    normalise_by: Option<String>,
+    /// Bootstrap replicates of the aggregate CIs.
+    #[arg(long, default_value_t = 50_000)]
+    reps: usize,
+    /// Bootstrap replicates per step of the learning-curve bands.
+    #[arg(long, default_value_t = 2_000)]
+    curve_reps: usize,
+    /// Bootstrap replicates of probabilities of improvement (rliable's README uses 2,000).
+    #[arg(long, default_value_t = 2_000)]
+    poi_reps: usize,
+    /// Seed of the bootstrap.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Probability of improvement of method A over method B, as `A:B` (repeatable).
+    #[arg(long)]
+    poi: Vec<String>,
+    /// Skip the figures.
+    #[arg(long)]
+    no_figures: bool,
+    /// Print the summary as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+pub(crate) fn report(a: ReportArgs) -> Result<()> {
+    use fbm::report::{self, stats::Bootstrap};
+    let records = match (&a.scores, a.runs.is_empty()) {
+        (Some(f), _) => report::read_scores_csv(f)?,
+        (None, false) => report::read_run_dirs(&a.runs)?,
+        (None, true) => anyhow::bail!("give run directories or --scores FILE.csv"),
+    };
+    let poi = a
+        .poi
+        .iter()
+        .map(|p| {
+            p.split_once(':')
+                .map(|(x, y)| (x.to_string(), y.to_string()))
+                .with_context(|| format!("--poi '{p}': expected METHOD_A:METHOD_B"))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    anyhow::ensure!(a.out.file_name().is_some(), "--out must name a folder");
+    let options = report::ReportOptions {
+        normalise_by: a.normalise_by.as_deref(),
+        boot: Bootstrap {
+            reps: a.reps.max(1),
+            ci: 0.95,
+            seed: a.seed,
+        },
+        curve_reps: a.curve_reps,
+        poi_reps: a.poi_reps,
+        poi,
+        figures: !a.no_figures,
+    };
+    let report::ReportOutput {
+        summary,
+        poi,
+        files: written,
+        stats_s,
+    } = report::write_report(&records, &a.out, &options)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "{:<16} {:<24} {:>10} {:>22} {:>6}",
+            "method", "group", "IQM", "95% CI", "runs"
+        );
+        for r in &summary {
+            println!(
+                "{:<16} {:<24} {:>10.3} {:>22} {:>6}",
+                r.method,
+                r.group,
+                r.iqm,
+                format!("[{:.3}, {:.3}]", r.ci_low, r.ci_high),
+                r.n_runs
+            );
+        }
+        for p in &poi {
+            println!(
+                "P({} > {}) = {:.3} [{:.3}, {:.3}] over {} task columns",
+                p.a, p.b, p.probability, p.ci_low, p.ci_high, p.columns
+            );
+        }
+    }
+    eprintln!(
+        "report: {} records, statistics in {:.2} s, wrote {} files to {}",
+        records.len(),
+        stats_s,
+        written.len(),
+        a.out.display()
+    );
+    Ok(())
+}
