@@ -3,7 +3,7 @@
 mod common;
 use common::tmpdir;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use fbm::data::npy::{NpyArray, NpyData};
 use fbm::data::sampler::*;
