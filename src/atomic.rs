@@ -36,6 +36,21 @@ pub fn write_file<E>(
     }
 }
 
+/// Removes what writes interrupted in `dir` left behind (their `.NAME.partial-PID` files and folders).
+pub fn remove_partials(dir: &Path) {
+    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name.starts_with('.') && name.contains(".partial-") {
+            let p = e.path();
+            let _ = if p.is_dir() {
+                std::fs::remove_dir_all(&p)
+            } else {
+                std::fs::remove_file(&p)
+            };
+        }
+    }
+}
+
 /// The folder that holds the previous contents of `dir` while [`replace_dir`] swaps in new ones.
 pub fn previous_dir(dir: &Path) -> PathBuf {
     let name = dir

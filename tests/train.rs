@@ -6,13 +6,13 @@ use std::path::{Path, PathBuf};
 
 use burn::backend::{Autodiff, NdArray};
 use common::{fbm, fbm_command, ok, tmpdir};
-use fbm::agents::fb::FbModel;
+use fbm::agents::fb::FbAgent;
 use fbm::train::checkpoint;
 
 type B = Autodiff<NdArray>;
 
-/// The FB model and step of a checkpoint.
-fn load_model(dir: &Path) -> (FbModel<B>, u64) {
+/// The FB training agent and step of a checkpoint.
+fn load_agent(dir: &Path) -> (FbAgent<B>, u64) {
     let (state, cfg) = checkpoint::read_state(dir).unwrap();
     let agent = fbm::agents::fb::agent::load_fb_agent::<B>(
         cfg.run.method,
@@ -22,7 +22,7 @@ fn load_model(dir: &Path) -> (FbModel<B>, u64) {
         &Default::default(),
     )
     .unwrap();
-    (agent.model, state.step)
+    (agent, state.step)
 }
 
 /// A CSV's lines without their last column (the timing `steps_per_s` in train.csv).
@@ -196,8 +196,9 @@ fn resume_check(method: &str, backend: &str) {
     );
     // and identical weights
     let dev = Default::default();
-    let (ma, sa) = load_model(&a.join("checkpoints/latest"));
-    let (mb, sb) = load_model(&b.join("checkpoints/latest"));
+    let (ma, sa) = load_agent(&a.join("checkpoints/latest"));
+    let (mb, sb) = load_agent(&b.join("checkpoints/latest"));
+    let (ma, mb) = (ma.model, mb.model);
     assert_eq!((sa, sb), (40, 40));
     let obs: Vec<f32> = (0..17 * 3).map(|i| (i as f32 * 0.37).sin()).collect();
     let z: Vec<f32> = (0..8 * 3).map(|i| (i as f32 * 0.11).cos()).collect();
@@ -434,20 +435,12 @@ fn killed_run_resumes_from_its_last_checkpoint_exactly() {
             "trial {trial} (seed {seed})"
         );
         let params = |d: &Path| {
-            let (state, cfg) = checkpoint::read_state(d).unwrap();
-            let agent = fbm::agents::fb::agent::load_fb_agent::<B>(
-                cfg.run.method,
-                &cfg.agent,
-                state.dims(),
-                d,
-                &Default::default(),
-            )
-            .unwrap();
             use fbm::nn::fused::burn_io::parameters;
+            let (agent, step) = load_agent(d);
             let mut v = parameters(&agent.model);
             v.extend(parameters(&agent.f_target));
             v.extend(parameters(&agent.b_target));
-            (state.step, v)
+            (step, v)
         };
         assert_eq!(
             params(&a.join("checkpoints/latest")),

@@ -44,57 +44,39 @@ struct Episode {
     physics: Vec<f64>,
 }
 
-/// Random-policy episodes `group` (indices), run in lockstep by the rollout runner and recorded row by row:
-/// row 0 the reset (with the dummy zero action), row t the action taken at o_{t-1} and what followed.
-fn random_episodes(
+/// Random-policy episode `e`, run by the rollout runner and recorded row by row: row 0 the reset (with the
+/// dummy zero action), row t the action taken at o_{t-1} and what followed.
+fn random_episode(
     domain: Domain,
     seed: u64,
-    group: &[usize],
+    e: usize,
     dynamics: Dynamics,
-) -> Result<Vec<Episode>, DataError> {
-    // building a simulator parses the model: in parallel too
-    let mut envs = group
-        .par_iter()
-        .map(|&e| {
-            Env::new(
-                Task { domain, index: 0 },
-                episode_seeds(seed, e).0,
-                dynamics,
-            )
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    let policy_seeds = group.iter().map(|&e| episode_seeds(seed, e).2);
+) -> Result<Episode, DataError> {
+    let (reset_seed, _, policy_seed) = episode_seeds(seed, e);
+    let env = Env::new(Task { domain, index: 0 }, reset_seed, dynamics)?;
     let rows = EPISODE_STEPS + 1;
     let (od, ad) = (domain.obs_dim(), domain.act_dim());
-    let mut eps: Vec<Episode> = group
-        .iter()
-        .map(|_| Episode {
-            obs: Vec::with_capacity(rows * od),
-            actions: vec![0.0; ad], // row 0: the dummy zero action
-            physics: Vec::with_capacity(rows * domain.state_dim()),
-        })
-        .collect();
-    let mut policy = RandomPolicy::new(policy_seeds, ad);
-    let record = |eps: &mut Vec<Episode>, envs: &[Env], obs: &[f32]| {
-        for ((ep, env), o) in eps.iter_mut().zip(envs).zip(obs.chunks_exact(od)) {
-            ep.obs.extend_from_slice(o);
-            env.simulator().physics().write_state(&mut ep.physics);
-        }
+    let ep = std::cell::RefCell::new(Episode {
+        obs: Vec::with_capacity(rows * od),
+        actions: vec![0.0; ad], // row 0: the dummy zero action
+        physics: Vec::with_capacity(rows * domain.state_dim()),
+    });
+    let record = |ep: &mut Episode, env: &Env, obs: &[f32]| {
+        ep.obs.extend_from_slice(obs);
+        env.simulator().physics().write_state(&mut ep.physics);
     };
-    let eps_cell = std::cell::RefCell::new(&mut eps);
+    let mut policy = RandomPolicy::new([policy_seed], ad);
     crate::rollout::run(
-        &mut envs,
+        &mut [env],
         &mut policy,
-        |envs, obs| record(&mut eps_cell.borrow_mut(), envs, obs),
+        |envs, obs| record(&mut ep.borrow_mut(), &envs[0], obs),
         |s| {
-            let mut eps = eps_cell.borrow_mut();
-            for (ep, a) in eps.iter_mut().zip(s.actions.chunks_exact(ad)) {
-                ep.actions.extend_from_slice(a);
-            }
-            record(&mut eps, s.envs, s.obs);
+            let mut ep = ep.borrow_mut();
+            ep.actions.extend_from_slice(s.actions);
+            record(&mut ep, &s.envs[0], s.obs);
         },
     )?;
-    Ok(eps)
+    Ok(ep.into_inner())
 }
 
 /// Collects `episodes` episodes of 1000 steps. Episode `e` draws from seeds derived from `(seed, e)`, so the
@@ -118,7 +100,7 @@ pub fn collect(
     let eps: Vec<Episode> = (0..episodes)
         .into_par_iter()
         .map(|e| {
-            let ep = random_episodes(domain, seed, &[e], dynamics).map(|mut v| v.remove(0));
+            let ep = random_episode(domain, seed, e, dynamics);
             on_episode();
             ep
         })

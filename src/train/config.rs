@@ -126,7 +126,7 @@ pub struct TrainConfig {
     pub env: EnvSection,
     pub data: DataSection,
     /// The method's own hyper-parameters (defaults: the paper's), checked and resolved by the method's entry
-    /// in `agents::registry` (FB, the oracle and FB-stack: `agents::fb::FbConfig`).
+    /// in the registry of `agents` (FB, the oracle and FB-stack: `agents::fb::FbConfig`).
     #[serde(default)]
     pub agent: toml::Table,
     pub eval: EvalSection,

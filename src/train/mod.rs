@@ -149,16 +149,6 @@ fn truncate_csv(path: &Path, step: u64) -> Result<()> {
     )
 }
 
-/// Removes the temporary folders of checkpoints that a killed run was writing.
-fn remove_partial_checkpoints(dir: &Path) {
-    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
-        let name = e.file_name().to_string_lossy().into_owned();
-        if name.starts_with('.') && name.contains(".partial-") {
-            let _ = std::fs::remove_dir_all(e.path());
-        }
-    }
-}
-
 /// `step,<the agent's metric names>,steps_per_s`.
 fn train_header(m: &Metrics) -> String {
     let mut h = String::from("step");
@@ -273,7 +263,7 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
     let (mut agent, start) = match &plan.resume {
         Some(dir) => {
             let (agent, state, _) = checkpoint::load_agent::<B>(dir, engine, device)?;
-            remove_partial_checkpoints(&plan.run_dir.join("checkpoints"));
+            crate::atomic::remove_partials(&plan.run_dir.join("checkpoints"));
             truncate_csv(&plan.run_dir.join("train.csv"), state.step)?;
             truncate_csv(&plan.run_dir.join("eval.csv"), state.step)?;
             (agent, state.step)

@@ -78,6 +78,7 @@ fn on_engine<B: AutodiffBackend>(agent: FbAgent<B>, engine: Engine) -> Box<dyn A
         Engine::Fused => Box::new(FusedFbAgent {
             engine: FusedFb::from_agent(&agent),
             agent,
+            in_sync: true,
         }),
     }
 }
@@ -157,10 +158,21 @@ impl<B: AutodiffBackend> Agent for FbAgent<B> {
 }
 
 /// FB on the fused CPU engine: the engine owns the state while training; the Burn agent beside it is
-/// brought up to date (losslessly) before it saves or serves evaluation.
+/// brought up to date (losslessly) before it saves or serves evaluation, once per state.
 pub struct FusedFbAgent<B: AutodiffBackend> {
     pub engine: FusedFb,
     pub agent: FbAgent<B>,
+    /// Whether `agent` holds the engine's current state (an evaluation step saves twice and evaluates).
+    in_sync: bool,
+}
+
+impl<B: AutodiffBackend> FusedFbAgent<B> {
+    fn sync(&mut self) {
+        if !self.in_sync {
+            self.engine.export_into(&mut self.agent);
+            self.in_sync = true;
+        }
+    }
 }
 
 impl<B: AutodiffBackend> Agent for FusedFbAgent<B> {
@@ -169,14 +181,15 @@ impl<B: AutodiffBackend> Agent for FusedFbAgent<B> {
     }
     fn step(&mut self, batch: &Batch, rng: &mut StdRng) -> Metrics {
         let (inputs, noise) = self.agent.prepare(batch, rng);
+        self.in_sync = false;
         self.engine.step(&inputs, &noise).named()
     }
     fn save(&mut self, dir: &Path) -> Result<(), AgentError> {
-        self.engine.export_into(&mut self.agent);
+        self.sync();
         save_files(&self.agent, dir)
     }
     fn zero_shot(&mut self) -> Box<dyn ZeroShot> {
-        self.engine.export_into(&mut self.agent);
+        self.sync();
         self.agent.zero_shot_model()
     }
 }

@@ -115,18 +115,18 @@ impl BNet {
     }
 
     fn forward(&self, w: &[f32], goal: Vec<f32>, n: usize) -> BCache {
-        // the trunk's output stays in its cache: a final ReLU's backward pass reads it
+        // the trunk's output stays in its cache: the norm's and a final ReLU's backward passes read it
         let mlp = self.mlp.forward(w, goal, n);
-        let (out, norm) = self.norm.forward(mlp.out.clone());
+        let (out, norm) = self.norm.forward(&mlp.out);
         BCache { mlp, norm, out }
     }
 
     fn output(&self, w: &[f32], goal: Vec<f32>, n: usize) -> Vec<f32> {
-        self.norm.forward(self.mlp.output(w, goal, n)).0
+        self.norm.forward(&self.mlp.output(w, goal, n)).0
     }
 
     fn backward(&self, w: &[f32], g: &mut [f32], c: &BCache, dy: &[f32], n: usize) {
-        let dx = self.norm.backward(&c.norm, dy);
+        let dx = self.norm.backward(&c.mlp.out, &c.norm, dy);
         self.mlp.backward(w, Some(g), &c.mlp, dx, n, false);
     }
 }
@@ -230,8 +230,8 @@ impl FusedFb {
         let actor = agent.model.actor.valid();
         let nets_ix = ParamIndex::of(&nets);
         let actor_ix = ParamIndex::of(&actor);
-        let f_len = ParamIndex::of(&nets.f).len;
-        let mut target = buffer(&agent.f_target, &ParamIndex::of(&nets.f), "F target");
+        let f_ix = ParamIndex::of(&nets.f);
+        let mut target = buffer(&agent.f_target, &f_ix, "F target");
         target.extend(buffer(
             &agent.b_target,
             &ParamIndex::of(&nets.b),
@@ -261,7 +261,7 @@ impl FusedFb {
             ),
             nets: parameters(&nets),
             actor_p: parameters(&actor),
-            f_len,
+            f_len: f_ix.len,
             target,
             nets_ix,
             actor_ix,

@@ -353,29 +353,32 @@ pub struct FbInputs {
 impl FbInputs {
     /// FB: `sa = [o, a]`, `next_sa_prefix = o'`, `next_pi = o'`, B reads g.
     pub fn flat(b: &FbBatch, obs_dim: usize, act_dim: usize) -> Self {
-        FbInputs {
-            obs: b.obs.clone(),
-            sa: concat_rows(&b.obs, obs_dim, &b.action, act_dim),
-            next_obs: b.next_obs.clone(),
-            next_sa_prefix: b.next_obs.clone(),
-            next_pi: b.next_obs.clone(),
-            goal: b.goal.clone(),
-            next_goal: b.next_goal.clone(),
-            discount: b.discount.clone(),
-        }
+        let parts = [&b.obs, &b.action, &b.next_obs, &b.goal, &b.next_goal];
+        Self::flat_parts(parts, b.discount.clone(), obs_dim, act_dim)
     }
 
     /// FB from sampled transitions (dataset discounts 1, as in ExORL).
     pub fn transitions(t: &TransitionBatch, obs_dim: usize, act_dim: usize) -> Self {
+        let parts = [&t.obs, &t.action, &t.next_obs, &t.goal, &t.next_goal];
+        Self::flat_parts(parts, vec![1.0; t.next_rows.len()], obs_dim, act_dim)
+    }
+
+    /// `[obs, action, next_obs, goal, next_goal]` rows as FB reads them.
+    fn flat_parts(
+        [obs, action, next_obs, goal, next_goal]: [&Vec<f32>; 5],
+        discount: Vec<f32>,
+        obs_dim: usize,
+        act_dim: usize,
+    ) -> Self {
         FbInputs {
-            obs: t.obs.clone(),
-            sa: concat_rows(&t.obs, obs_dim, &t.action, act_dim),
-            next_obs: t.next_obs.clone(),
-            next_sa_prefix: t.next_obs.clone(),
-            next_pi: t.next_obs.clone(),
-            goal: t.goal.clone(),
-            next_goal: t.next_goal.clone(),
-            discount: vec![1.0; t.next_rows.len()],
+            obs: obs.clone(),
+            sa: concat_rows(obs, obs_dim, action, act_dim),
+            next_obs: next_obs.clone(),
+            next_sa_prefix: next_obs.clone(),
+            next_pi: next_obs.clone(),
+            goal: goal.clone(),
+            next_goal: next_goal.clone(),
+            discount,
         }
     }
 

@@ -499,16 +499,15 @@ pub struct SqrtDNorm {
     pub d: usize,
 }
 
-/// The input and the clamped norms of a forward pass.
+/// The clamped norms of a forward pass (its input stays with the caller, which passes it back).
 pub struct NormCache {
-    x: Vec<f32>,
     norms: Vec<f32>,
 }
 
 impl SqrtDNorm {
-    pub fn forward(&self, x: Vec<f32>) -> (Vec<f32>, NormCache) {
+    pub fn forward(&self, x: &[f32]) -> (Vec<f32>, NormCache) {
         let d = self.d;
-        let mut y = x.clone();
+        let mut y = x.to_vec();
         let mut norms = Vec::with_capacity(x.len() / d);
         for row in y.chunks_exact_mut(d) {
             let nr = row.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
@@ -516,16 +515,17 @@ impl SqrtDNorm {
             row.iter_mut().for_each(|v| *v *= s);
             norms.push(nr);
         }
-        (y, NormCache { x, norms })
+        (y, NormCache { norms })
     }
 
-    /// `y = s x / r`: `dx = (s / r) (dy - x (x·dy) / r²)`, with the clamp's zero gradient when r ≤ 1e-12.
-    pub fn backward(&self, c: &NormCache, dy: &[f32]) -> Vec<f32> {
+    /// `y = s x / r` with `x` the forward input: `dx = (s / r) (dy - x (x·dy) / r²)`, with the clamp's zero
+    /// gradient when r ≤ 1e-12.
+    pub fn backward(&self, x: &[f32], c: &NormCache, dy: &[f32]) -> Vec<f32> {
         let d = self.d;
         let sd = (d as f32).sqrt();
         let mut dx = vec![0.0; dy.len()];
         for (i, r) in c.norms.iter().copied().enumerate() {
-            let (x, dyr) = (&c.x[i * d..(i + 1) * d], &dy[i * d..(i + 1) * d]);
+            let (x, dyr) = (&x[i * d..(i + 1) * d], &dy[i * d..(i + 1) * d]);
             let xdy: f32 = x.iter().zip(dyr).map(|(a, b)| a * b).sum();
             // r is the clamped norm: above 1e-12 exactly when the raw norm is
             for j in 0..d {
