@@ -84,7 +84,17 @@ fn stacked_inputs_match_a_direct_construction() {
             plan.extend(plan_windows(&ds, 50, &mut StdRng::seed_from_u64(l as u64)));
             let mut w = WindowBatch::default();
             gather_windows(&ds, &views, WindowSpec { l, l_b, padding }, &plan, &mut w);
-            let x = FbInputs::stacked(&w, l, l_b, od, ad);
+            let x = FbInputs::windows(
+                &w,
+                Inputs::Stack(StackConfig {
+                    l,
+                    l_b,
+                    padding,
+                    ..StackConfig::default()
+                }),
+                od,
+                ad,
+            );
             let (sd, pd, bd) = (l * (od + ad), l * (od + ad), l_b * (od + ad));
             for (i, p) in plan.iter().enumerate() {
                 let (e, t) = (p.episode, p.j as isize - 1);
@@ -148,9 +158,9 @@ fn evaluation_windows_are_the_training_windows() {
             .collect();
         let mut w = WindowBatch::default();
         gather_windows(&ds, &views, cfg.window(), &plan, &mut w);
-        let train = FbInputs::stacked(&w, cfg.l, cfg.l_b, od, ad).next_pi;
+        let train = FbInputs::windows(&w, Inputs::Stack(cfg), od, ad).next_pi;
         let pd = cfg.l * (od + ad);
-        let mut windows = ActorWindows::new(cfg, &obs(0), od, ad);
+        let mut windows = ActorWindows::new(cfg.l, cfg.padding, &obs(0), od, ad);
         assert_eq!(
             windows.input(),
             window(&ds, views.f.obs(&ds), e, 0, cfg.l, -1, padding),
@@ -206,7 +216,7 @@ fn fb_stack_updates_reduce_the_loss_on_a_fixed_batch() {
         &plan_windows(&ds, n, &mut rng),
         &mut w,
     );
-    let x = FbInputs::stacked(&w, stack.l, stack.l_b, od, ad);
+    let x = FbInputs::windows(&w, Inputs::Stack(stack), od, ad);
     assert_eq!(x.sa.len(), n * 4 * (od + ad));
     let noise = FbNoise::draw(n, 8, ad, &cfg, &mut rng);
     let first = agent.step(&x, &noise);

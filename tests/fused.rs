@@ -1,11 +1,11 @@
 //! The hand-written CPU step (`agents::fused`) against Burn's autodiff step (`FbAgent`, itself checked
 //! against direct loss computations in tests/fb.rs): the same metrics and the same weights, targets and Adam
-//! states after several steps, for FB and FB-stack, and a lossless round trip through an `FbAgent`.
+//! states after several steps, for FB, FB-stack and FB-M (every memory location), and a lossless round trip through an `FbAgent`.
 
 use burn::backend::{Autodiff, NdArray};
 use burn::module::AutodiffModule;
 use fbm::agents::fb::fused::FusedFb;
-use fbm::agents::fb::nets::{Archi, Inputs, StackConfig};
+use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryOn, StackConfig};
 use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbMetrics, FbNoise};
 use fbm::nn::fused::burn_io::parameters;
 use rand::SeedableRng;
@@ -43,18 +43,23 @@ fn batch(inputs: Inputs, n: usize, od: usize, ad: usize, rng: &mut StdRng) -> Fb
             b.discount[1] = 0.0;
             FbInputs::flat(&b, od, ad)
         }
-        Inputs::Stack(s) => {
-            let w = FbBatch::random(n, s.l * (od + ad), s.l * (od + ad), s.l_b * (od + ad), rng);
+        windowed => {
+            let (sd, pd, bd) = (
+                windowed.sa_dim(od, ad),
+                windowed.pi_dim(od, ad),
+                windowed.b_dim(od, ad),
+            );
+            let w = FbBatch::random(n, sd, pd, bd, rng);
+            let next = FbBatch::random(n, sd, 1, 1, rng).obs;
             FbInputs {
                 obs: FbBatch::random(n, od, 1, 1, rng).obs,
                 sa: w.obs,
                 next_obs: FbBatch::random(n, od, 1, 1, rng).obs,
-                next_sa_prefix: w
-                    .action
-                    .chunks_exact(s.l * (od + ad))
+                next_sa_prefix: next
+                    .chunks_exact(sd)
                     .flat_map(|r| r[..r.len() - ad].to_vec())
                     .collect(),
-                next_pi: w.next_obs,
+                next_pi: w.action,
                 goal: w.goal,
                 next_goal: w.next_goal,
                 discount: w.discount,
@@ -180,6 +185,33 @@ fn fused_step_equals_burn_fb_stack() {
         l_b: 2,
         b_relu: true,
         ..StackConfig::default()
+    }));
+}
+
+fn memory(on: MemoryOn) -> Inputs {
+    Inputs::Memory(MemoryConfig {
+        on,
+        l: 4,
+        l_b: 3,
+        gru_dim: 16,
+        ..MemoryConfig::default()
+    })
+}
+
+#[test]
+fn fused_step_equals_burn_fbm() {
+    check(memory(MemoryOn::All));
+}
+
+#[test]
+fn fused_step_equals_burn_fbm_memory_locations() {
+    check(memory(MemoryOn::FPi));
+    check(Inputs::Memory(MemoryConfig {
+        b_relu: true,
+        ..match memory(MemoryOn::B) {
+            Inputs::Memory(m) => m,
+            _ => unreachable!(),
+        }
     }));
 }
 

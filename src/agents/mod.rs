@@ -5,8 +5,8 @@
 //!   it and reports named [`Metrics`], saves its whole state into a folder it is given, and hands out its
 //!   inference side.
 //! - [`ZeroShot`]: the inference side (Meta Motivo's split): infer z from labelled samples, and a per-episode
-//!   [`Policy`] (`reset`, `act`) that holds whatever the agent needs of the past (FB-stack's sliding window
-//!   today, a recurrent hidden state tomorrow).
+//!   [`Policy`] (`reset`, `act`) that holds whatever the agent needs of the past (FB-stack's sliding window,
+//!   FB-M's recurrent state).
 //! - The method registry (the end of this file): the one place that maps a method name to its agent.
 //!   Adding an agent is a folder here plus, in this file, its `mod` line, a [`Method`] variant and the arms
 //!   that the compiler's exhaustiveness checks then ask for.
@@ -152,16 +152,19 @@ pub enum Method {
     Mdp,
     /// FB on windows of the most recent observation-action pairs (`[agent.stack]`, algorithms §3).
     FbStack,
+    /// FB-M: FB with memory models (`[agent.memory]`, algorithms §5), the paper's method.
+    Fbm,
 }
 
 impl Method {
-    pub const ALL: [Method; 3] = [Method::Fb, Method::Mdp, Method::FbStack];
+    pub const ALL: [Method; 4] = [Method::Fb, Method::Mdp, Method::FbStack, Method::Fbm];
 
     pub fn name(self) -> &'static str {
         match self {
             Method::Fb => "fb",
             Method::Mdp => "mdp",
             Method::FbStack => "fb_stack",
+            Method::Fbm => "fbm",
         }
     }
 
@@ -169,7 +172,7 @@ impl Method {
     pub fn oracle(self) -> bool {
         match self {
             Method::Mdp => true,
-            Method::Fb | Method::FbStack => false,
+            Method::Fb | Method::FbStack | Method::Fbm => false,
         }
     }
 }
@@ -197,7 +200,9 @@ impl FromStr for Method {
 /// written out, so a run directory's config says everything).
 pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Table, String> {
     match method {
-        Method::Fb | Method::Mdp | Method::FbStack => fb::agent::resolve_config(method, section),
+        Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
+            fb::agent::resolve_config(method, section)
+        }
     }
 }
 
@@ -211,7 +216,7 @@ pub fn build_agent<B: AutodiffBackend>(
     device: &B::Device,
 ) -> Result<Box<dyn Agent>, AgentError> {
     match method {
-        Method::Fb | Method::Mdp | Method::FbStack => {
+        Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
             fb::agent::build::<B>(method, section, dims, engine, seed, device)
         }
     }
@@ -227,7 +232,7 @@ pub fn load_agent<B: AutodiffBackend>(
     device: &B::Device,
 ) -> Result<Box<dyn Agent>, AgentError> {
     match method {
-        Method::Fb | Method::Mdp | Method::FbStack => {
+        Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
             fb::agent::load::<B>(method, section, dims, engine, dir, device)
         }
     }
@@ -242,7 +247,7 @@ pub fn load_zero_shot<B: Backend>(
     device: &B::Device,
 ) -> Result<Box<dyn ZeroShot>, AgentError> {
     match method {
-        Method::Fb | Method::Mdp | Method::FbStack => {
+        Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
             fb::agent::load_zero_shot::<B>(method, section, dims, dir, device)
         }
     }

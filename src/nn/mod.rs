@@ -3,6 +3,7 @@
 //! submodule is the same set of layers written by hand for the CPU. Knows tensors, never files.
 
 pub mod fused;
+pub mod memory;
 
 use burn::module::{AutodiffModule, Module, ModuleMapper, ModuleVisitor, Param, ParamId};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};

@@ -1,4 +1,4 @@
-//! FB, the oracle and FB-stack behind the agent interface: their `[agent]` section, construction, the
+//! FB, the oracle, FB-stack and FB-M behind the agent interface: their `[agent]` section, construction, the
 //! training step on a sampled batch (Burn's autodiff or the fused CPU engine), and their checkpoint files.
 
 use std::path::Path;
@@ -16,12 +16,18 @@ use super::policy::FbZeroShot;
 use super::{FbAgent, FbConfig, FbInputs, FbMetrics, FbModel, FbNoise};
 use crate::agents::{Agent, AgentError, Batch, BatchSpec, Dims, Engine, Method, Metrics, ZeroShot};
 
-/// `[agent]` of FB, the oracle and FB-stack: [`FbConfig`] with unknown keys rejected, defaults written out.
+/// `[agent]` of FB, the oracle, FB-stack and FB-M: [`FbConfig`] with unknown keys rejected, defaults written out.
 pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Table, String> {
     let cfg = parse(section)?;
     let s = cfg.stack;
     if method == Method::FbStack && (s.l == 0 || s.l_b == 0) {
         return Err("agent.stack.l and agent.stack.l_b must be at least 1".into());
+    }
+    let m = cfg.memory;
+    if method == Method::Fbm && (m.l == 0 || m.l_b == 0 || m.gru_dim == 0) {
+        return Err(
+            "agent.memory.l, agent.memory.l_b and agent.memory.gru_dim must be at least 1".into(),
+        );
     }
     if cfg.batch_size < 2 {
         return Err("agent.batch_size must be at least 2".into());
@@ -37,13 +43,13 @@ fn parse(section: &toml::Table) -> Result<FbConfig, String> {
         .map_err(|e: toml::de::Error| format!("[agent]: {}", e.message()))
 }
 
-/// What the networks read: FB-stack's windows, or flat transitions (FB and the oracle; the registry sends
-/// only these three methods here).
+/// What the networks read: FB-stack's windows, FB-M's memory, or flat transitions (FB and the oracle; the
+/// registry sends only these four methods here).
 pub fn inputs(method: Method, cfg: &FbConfig) -> Inputs {
-    if method == Method::FbStack {
-        Inputs::Stack(cfg.stack)
-    } else {
-        Inputs::Flat
+    match method {
+        Method::FbStack => Inputs::Stack(cfg.stack),
+        Method::Fbm => Inputs::Memory(cfg.memory),
+        _ => Inputs::Flat,
     }
 }
 
@@ -101,12 +107,9 @@ impl FbMetrics {
 impl<B: AutodiffBackend> FbAgent<B> {
     fn batch_spec_of(&self) -> BatchSpec {
         let batch = self.cfg.batch_size;
-        match self.model.inputs {
-            Inputs::Flat => BatchSpec::Transitions { batch },
-            Inputs::Stack(s) => BatchSpec::Windows {
-                batch,
-                window: s.window(),
-            },
+        match self.model.inputs.window() {
+            None => BatchSpec::Transitions { batch },
+            Some(window) => BatchSpec::Windows { batch, window },
         }
     }
 
@@ -115,7 +118,9 @@ impl<B: AutodiffBackend> FbAgent<B> {
         let (od, ad) = (self.obs_dim, self.act_dim);
         let inputs = match (batch, self.model.inputs) {
             (Batch::Transitions(t), Inputs::Flat) => FbInputs::transitions(t, od, ad),
-            (Batch::Windows(w), Inputs::Stack(s)) => FbInputs::stacked(w, s.l, s.l_b, od, ad),
+            (Batch::Windows(w), inputs @ (Inputs::Stack(_) | Inputs::Memory(_))) => {
+                FbInputs::windows(w, inputs, od, ad)
+            }
             _ => panic!("a batch of another kind than batch_spec asked for"),
         };
         let noise = FbNoise::draw(

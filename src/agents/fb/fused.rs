@@ -21,13 +21,14 @@ use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, buffer, parameters, scatter};
 use crate::nn::fused::kernels::{add_into, cols, concat_rows as cat, fast_tanh, matmul};
 use crate::nn::fused::layers::{Mlp, MlpCache, NormCache, ParamIndex, SqrtDNorm};
+use crate::nn::fused::memory::{Encoder, EncoderCache, InputGrad};
 use crate::nn::fused::optim::{Adam, polyak};
 
 // ------------------------------------------------------------------------------------------------ F, B, π
 
 /// F(s, a, z): the (s, a) and (s, z) preprocessors and two heads over their concatenation.
 struct FNet {
-    sa: Mlp,
+    sa: Encoder,
     sz: Mlp,
     h1: Mlp,
     h2: Mlp,
@@ -36,7 +37,7 @@ struct FNet {
 }
 
 struct FCache {
-    sa: MlpCache,
+    sa: EncoderCache,
     sz: MlpCache,
     h1: MlpCache,
     h2: MlpCache,
@@ -45,7 +46,7 @@ struct FCache {
 impl FNet {
     fn from_burn<B: Backend>(f: &ForwardMap<B>, ix: &ParamIndex, p: usize) -> Self {
         FNet {
-            sa: Mlp::from_burn(&f.sa, ix),
+            sa: Encoder::from_burn(&f.sa, ix),
             sz: Mlp::from_burn(&f.sz, ix),
             h1: Mlp::from_burn(&f.head1, ix),
             h2: Mlp::from_burn(&f.head2, ix),
@@ -57,13 +58,14 @@ impl FNet {
         let (od, d) = (obs.len() / n, z.len() / n);
         let sa = self.sa.forward(w, sa, n);
         let sz = self.sz.forward(w, cat(obs, od, z, d), n);
-        let h = cat(&sa.out, self.p, &sz.out, self.p); // [N, 2p]
+        let h = cat(sa.out(), self.p, &sz.out, self.p); // [N, 2p]
         let h1 = self.h1.forward(w, h.clone(), n);
         let h2 = self.h2.forward(w, h, n);
         FCache { sa, sz, h1, h2 }
     }
 
-    /// From `(dF1, dF2)`: parameter gradients into `g` when given; returns d(sa input) when `want_dsa`.
+    /// From `(dF1, dF2)`: parameter gradients into `g` when given; returns the gradient of F's (s, a) input
+    /// that `want` asks for.
     #[allow(clippy::too_many_arguments)]
     fn backward(
         &self,
@@ -73,7 +75,7 @@ impl FNet {
         d1: Vec<f32>,
         d2: Vec<f32>,
         n: usize,
-        want_dsa: bool,
+        want: InputGrad,
     ) -> Option<Vec<f32>> {
         let p = self.p;
         let mut dh = self
@@ -90,18 +92,18 @@ impl FNet {
             let d_sz = cols(&dh, 2 * p, p, p);
             self.sz.backward(w, g.as_deref_mut(), &c.sz, d_sz, n, false);
         }
-        self.sa.backward(w, g, &c.sa, d_sa, n, want_dsa)
+        self.sa.backward(w, g, &c.sa, d_sa, n, want)
     }
 }
 
 /// B(g): the trunk and the √d normalisation.
 struct BNet {
-    mlp: Mlp,
+    enc: Encoder,
     norm: SqrtDNorm,
 }
 
 struct BCache {
-    mlp: MlpCache,
+    enc: EncoderCache,
     norm: NormCache,
     out: Vec<f32>,
 }
@@ -109,38 +111,39 @@ struct BCache {
 impl BNet {
     fn from_burn<B: Backend>(b: &BackwardMap<B>, ix: &ParamIndex, d: usize) -> Self {
         BNet {
-            mlp: Mlp::from_burn(&b.mlp, ix),
+            enc: Encoder::from_burn(&b.enc, ix),
             norm: SqrtDNorm { d },
         }
     }
 
     fn forward(&self, w: &[f32], goal: Vec<f32>, n: usize) -> BCache {
         // the trunk's output stays in its cache: the norm's and a final ReLU's backward passes read it
-        let mlp = self.mlp.forward(w, goal, n);
-        let (out, norm) = self.norm.forward(&mlp.out);
-        BCache { mlp, norm, out }
+        let enc = self.enc.forward(w, goal, n);
+        let (out, norm) = self.norm.forward(enc.out());
+        BCache { enc, norm, out }
     }
 
     fn output(&self, w: &[f32], goal: Vec<f32>, n: usize) -> Vec<f32> {
-        self.norm.forward(&self.mlp.output(w, goal, n)).0
+        self.norm.forward(&self.enc.output(w, goal, n)).0
     }
 
     fn backward(&self, w: &[f32], g: &mut [f32], c: &BCache, dy: &[f32], n: usize) {
-        let dx = self.norm.backward(&c.mlp.out, &c.norm, dy);
-        self.mlp.backward(w, Some(g), &c.mlp, dx, n, false);
+        let dx = self.norm.backward(c.enc.out(), &c.norm, dy);
+        self.enc
+            .backward(w, Some(g), &c.enc, dx, n, InputGrad::None);
     }
 }
 
 /// π(s, z) = tanh(head([pre_s(s), pre_sz(o, z)])).
 struct ActorNet {
-    s: Mlp,
+    s: Encoder,
     sz: Mlp,
     head: Mlp,
     p: usize,
 }
 
 struct ActorCache {
-    s: MlpCache,
+    s: EncoderCache,
     sz: MlpCache,
     head: MlpCache,
     /// μ = tanh(head output)
@@ -150,7 +153,7 @@ struct ActorCache {
 impl ActorNet {
     fn from_burn<B: Backend>(a: &Actor<B>, ix: &ParamIndex, p: usize) -> Self {
         ActorNet {
-            s: Mlp::from_burn(&a.s, ix),
+            s: Encoder::from_burn(&a.s, ix),
             sz: Mlp::from_burn(&a.sz, ix),
             head: Mlp::from_burn(&a.head, ix),
             p,
@@ -163,7 +166,7 @@ impl ActorNet {
         let sz = self.sz.forward(w, cat(obs, od, z, d), n);
         let head = self
             .head
-            .forward(w, cat(&s.out, self.p, &sz.out, self.p), n);
+            .forward(w, cat(s.out(), self.p, &sz.out, self.p), n);
         let mu = head.out.iter().map(|&v| fast_tanh(v)).collect();
         ActorCache { s, sz, head, mu }
     }
@@ -179,8 +182,9 @@ impl ActorNet {
             .head
             .backward(w, Some(&mut *g), &c.head, du, n, true)
             .unwrap();
+        let d_s = cols(&dh, 2 * p, 0, p);
         self.s
-            .backward(w, Some(&mut *g), &c.s, cols(&dh, 2 * p, 0, p), n, false);
+            .backward(w, Some(&mut *g), &c.s, d_s, n, InputGrad::None);
         self.sz
             .backward(w, Some(g), &c.sz, cols(&dh, 2 * p, p, p), n, false);
     }
@@ -407,8 +411,15 @@ impl FusedFb {
         matmul(&mut db, &c, &bc.out, n, n, d, false, false, true);
 
         let (d1, d2) = (df.remove(0), df.remove(0));
-        self.f
-            .backward(&self.nets, Some(&mut self.nets_g), &fc, d1, d2, n, false);
+        self.f.backward(
+            &self.nets,
+            Some(&mut self.nets_g),
+            &fc,
+            d1,
+            d2,
+            n,
+            InputGrad::None,
+        );
         self.b.backward(&self.nets, &mut self.nets_g, &bc, &db, n);
         self.nets_adam.step(&mut self.nets, &mut self.nets_g);
 
@@ -441,11 +452,10 @@ impl FusedFb {
         }
         m.actor_loss = (-q_sum / n as f64) as f32;
         m.q = -m.actor_loss;
-        let dsa = self
+        let da = self
             .f
-            .backward(&self.nets, None, &fa, d1, d2, n, true)
-            .unwrap();
-        let da = cols(&dsa, sd, sd - ad, ad);
+            .backward(&self.nets, None, &fa, d1, d2, n, InputGrad::LastStep(ad))
+            .unwrap(); // [N, act]
         self.actor
             .backward(&self.actor_p, &mut self.actor_g, &ac, &da, n);
         self.actor_adam.step(&mut self.actor_p, &mut self.actor_g);

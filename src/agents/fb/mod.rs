@@ -23,7 +23,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::sampler::{TransitionBatch, WindowBatch, stack_pairs};
 use crate::nn::{AdamSettings, adam, materialize, polyak, tensor2, to_vec};
-use nets::{Actor, Archi, BackwardMap, ForwardMap, Inputs, StackConfig, normalize_sqrt_d};
+use nets::{
+    Actor, Archi, BackwardMap, ForwardMap, Inputs, MemoryConfig, StackConfig, normalize_sqrt_d,
+};
 
 /// FB hyper-parameters; the defaults are the paper's (algorithms §7).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -51,6 +53,8 @@ pub struct FbConfig {
     pub batch_size: usize,
     /// FB-stack's windows (used when `run.method = "fb_stack"`).
     pub stack: StackConfig,
+    /// FB-M's memory (used when `run.method = "fbm"`).
+    pub memory: MemoryConfig,
 }
 
 impl FbConfig {
@@ -81,6 +85,7 @@ impl Default for FbConfig {
             actor_noise_clip: 0.3,
             batch_size: 512,
             stack: StackConfig::default(),
+            memory: MemoryConfig::default(),
         }
     }
 }
@@ -191,10 +196,9 @@ impl<B: Backend> FbModel<B> {
 
     /// The deterministic action μ(o, z) of FB (flat inputs) for a batch. `obs [n·o]`, `z [n·d]` -> `[n·a]`.
     pub fn act(&self, obs: &[f32], obs_dim: usize, z: &[f32], device: &B::Device) -> Vec<f32> {
-        assert_eq!(
-            self.inputs,
-            Inputs::Flat,
-            "FB-stack acts on windows: use act_windows"
+        assert!(
+            self.inputs.f_steps().is_none(),
+            "FB-stack and FB-M act on windows: use act_windows"
         );
         self.act_windows(obs, obs_dim, obs, obs_dim, z, device)
     }
@@ -382,25 +386,55 @@ impl FbInputs {
         }
     }
 
-    /// FB-stack (algorithms §3, §5.4) from the §5.2 windows: F reads `(o_k, a_k)` ending at s; at s' F reads
-    /// `(o_{t-L+2}, a_{t-L+2}) … (o_t, a_t), (o_{t+1}, a')`, the actor `(o_{k+1}, a_k)` ending at
-    /// `(o_{t+1}, a_t)`; B reads `(g_k, a_k)` windows ending at s and at s'. Goals have the observation width.
-    pub fn stacked(w: &WindowBatch, l: usize, l_b: usize, obs_dim: usize, act_dim: usize) -> Self {
+    /// FB-stack and FB-M (algorithms §3, §5.4) from the §5.2 windows: F reads `(o_k, a_k)` ending at s; at s'
+    /// F reads `(o_{t-L+2}, a_{t-L+2}) … (o_t, a_t), (o_{t+1}, a')`, the actor `(o_{k+1}, a_k)` ending at
+    /// `(o_{t+1}, a_t)`; B reads `(g_k, a_k)` windows ending at s and at s'. A component without windows
+    /// (`inputs.f_steps()` or `b_steps()` is `None`; the sampler then drew windows of one) reads the last step
+    /// as FB does. Goals have the observation width.
+    pub fn windows(w: &WindowBatch, inputs: Inputs, obs_dim: usize, act_dim: usize) -> Self {
         let n = w.positions.len();
         let (od, ad) = (obs_dim, act_dim);
-        let next_full = stack_pairs(&w.next_obs_hist, &w.next_act_hist, n, l, od, ad);
-        let row = l * (od + ad);
+        let spec = inputs.window().expect("inputs that read windows");
+        let (l, l_b) = (spec.l, spec.l_b);
+        let obs = last_step(&w.obs_hist, l, od);
+        let next_obs = last_step(&w.next_obs_hist, l, od);
+        let (sa, next_sa_prefix, next_pi) = match inputs.f_steps() {
+            Some(_) => {
+                let next_full = stack_pairs(&w.next_obs_hist, &w.next_act_hist, n, l, od, ad);
+                let row = l * (od + ad);
+                (
+                    stack_pairs(&w.obs_hist, &w.act_hist, n, l, od, ad),
+                    next_full
+                        .chunks_exact(row)
+                        .flat_map(|r| r[..row - ad].iter().copied())
+                        .collect(),
+                    stack_pairs(&w.next_obs_hist, &w.act_hist, n, l, od, ad),
+                )
+            }
+            None => (
+                concat_rows(&obs, od, &last_step(&w.act_hist, l, ad), ad),
+                next_obs.clone(),
+                next_obs.clone(),
+            ),
+        };
+        let (goal, next_goal) = match inputs.b_steps() {
+            Some(_) => (
+                stack_pairs(&w.goal_hist, &w.goal_act_hist, n, l_b, od, ad),
+                stack_pairs(&w.next_goal_hist, &w.next_goal_act_hist, n, l_b, od, ad),
+            ),
+            None => (
+                last_step(&w.goal_hist, l_b, od),
+                last_step(&w.next_goal_hist, l_b, od),
+            ),
+        };
         FbInputs {
-            obs: last_step(&w.obs_hist, l, od),
-            sa: stack_pairs(&w.obs_hist, &w.act_hist, n, l, od, ad),
-            next_obs: last_step(&w.next_obs_hist, l, od),
-            next_sa_prefix: next_full
-                .chunks_exact(row)
-                .flat_map(|r| r[..row - ad].iter().copied())
-                .collect(),
-            next_pi: stack_pairs(&w.next_obs_hist, &w.act_hist, n, l, od, ad),
-            goal: stack_pairs(&w.goal_hist, &w.goal_act_hist, n, l_b, od, ad),
-            next_goal: stack_pairs(&w.next_goal_hist, &w.next_goal_act_hist, n, l_b, od, ad),
+            obs,
+            sa,
+            next_obs,
+            next_sa_prefix,
+            next_pi,
+            goal,
+            next_goal,
             discount: vec![1.0; n],
         }
     }
@@ -678,7 +712,7 @@ impl<B: AutodiffBackend> FbAgent<B> {
         assert_eq!(
             self.model.inputs,
             Inputs::Flat,
-            "FB-stack updates on windows: use step"
+            "FB-stack and FB-M update on windows: use step"
         );
         self.step(&FbInputs::flat(batch, self.obs_dim, self.act_dim), noise)
     }

@@ -7,6 +7,7 @@ use burn::tensor::activation::tanh;
 use serde::{Deserialize, Serialize};
 
 use crate::data::sampler::{Padding, WindowSpec};
+use crate::nn::memory::{Encoder, GruEncoder};
 pub use crate::nn::{Mlp, normalize_sqrt_d};
 
 /// Widths of the networks; the defaults are the paper's (F (1024, 1024), B (512, 512), preprocessors
@@ -53,11 +54,14 @@ fn preprocessor<B: Backend>(input: usize, p: usize, depth: usize, device: &B::De
 /// `[o, a]`, the actor's s preprocessor reads `o`, B reads `g`. `Stack` is FB-stack: they read windows of the
 /// `l` (F, π) or `l_b` (B) most recent pairs flattened time-major (`data::sampler::stack_pairs`): F the
 /// aligned pairs `(o_k, a_k)`, the actor the staggered pairs `(o_k, a_{k-1})`, B `(g_k, a_k)`, through depth-3
-/// encoders (B keeps its FB trunk). The (s, z) preprocessors read the last observation only.
+/// encoders (B keeps its FB trunk). `Memory` is FB-M: the same windows (of the components that have memory;
+/// the others read the current step as FB does) through a memory model (§5.3). The (s, z) preprocessors read
+/// the last observation only.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Inputs {
     Flat,
     Stack(StackConfig),
+    Memory(MemoryConfig),
 }
 
 /// FB-stack's windows (algorithms §3; config section `[agent.stack]`, read when `run.method = "fb_stack"`).
@@ -97,45 +101,192 @@ impl Default for StackConfig {
     }
 }
 
+/// FB-M's memory model (`agent.memory.model`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MemoryModel {
+    /// Enc_GRU (§5.3).
+    Gru,
+}
+
+/// Which components have memory (`agent.memory.on`, the paper's memory-location ablation).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MemoryOn {
+    /// F, B and the actor.
+    All,
+    /// F and the actor; B reads the current state as FB's does.
+    FPi,
+    /// B alone; F and the actor read the current step as FB's do.
+    B,
+}
+
+/// How the actor's memory runs during rollouts (`agent.memory.eval`, algorithms §5.7).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MemoryEval {
+    /// The recurrent state carried over the whole episode from zeros at reset (the paper).
+    Carried,
+    /// A sliding window of the last L steps re-encoded from h0 = 0 at every step, padded like training.
+    Window,
+}
+
+/// FB-M's memory (algorithms §5; config section `[agent.memory]`, read when `run.method = "fbm"`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MemoryConfig {
+    pub model: MemoryModel,
+    pub on: MemoryOn,
+    /// Steps in F's and the actor's windows (the paper: 32).
+    pub l: usize,
+    /// Steps in B's windows (the paper's L = 32; the reference README's 8 is an option).
+    pub l_b: usize,
+    /// Entries before the episode start: `zeros` (the paper) or `repeat_first`.
+    pub padding: Padding,
+    /// The reference's ReLU on recurrent B's output before the √d normalisation (off; §9 item 8).
+    pub b_relu: bool,
+    /// Hidden width H of each GRU (the paper: 512).
+    pub gru_dim: usize,
+    pub eval: MemoryEval,
+}
+
+impl Default for MemoryConfig {
+    fn default() -> Self {
+        MemoryConfig {
+            model: MemoryModel::Gru,
+            on: MemoryOn::All,
+            l: 32,
+            l_b: 32,
+            padding: Padding::Zeros,
+            b_relu: false,
+            gru_dim: 512,
+            eval: MemoryEval::Carried,
+        }
+    }
+}
+
 impl Inputs {
+    /// Steps in F's and the actor's windows, when they read windows (`None`: the current step only).
+    pub fn f_steps(self) -> Option<usize> {
+        match self {
+            Inputs::Flat => None,
+            Inputs::Stack(s) => Some(s.l),
+            Inputs::Memory(m) => (m.on != MemoryOn::B).then_some(m.l),
+        }
+    }
+    /// Steps in B's windows, when it reads windows.
+    pub fn b_steps(self) -> Option<usize> {
+        match self {
+            Inputs::Flat => None,
+            Inputs::Stack(s) => Some(s.l_b),
+            Inputs::Memory(m) => (m.on != MemoryOn::FPi).then_some(m.l_b),
+        }
+    }
+    /// The sampler's windows (`None`: transitions). A component without windows reads the last step of a
+    /// window of one.
+    pub fn window(self) -> Option<WindowSpec> {
+        let padding = match self {
+            Inputs::Flat => return None,
+            Inputs::Stack(s) => s.padding,
+            Inputs::Memory(m) => m.padding,
+        };
+        Some(WindowSpec {
+            l: self.f_steps().unwrap_or(1),
+            l_b: self.b_steps().unwrap_or(1),
+            padding,
+        })
+    }
     /// Width of F's (s, a) input.
     pub fn sa_dim(self, obs: usize, act: usize) -> usize {
-        match self {
-            Inputs::Flat => obs + act,
-            Inputs::Stack(s) => s.l * (obs + act),
-        }
+        self.f_steps().unwrap_or(1) * (obs + act)
     }
     /// Width of the actor's s-encoder input.
     pub fn pi_dim(self, obs: usize, act: usize) -> usize {
-        match self {
-            Inputs::Flat => obs,
-            Inputs::Stack(s) => s.l * (obs + act),
-        }
+        self.f_steps().map_or(obs, |l| l * (obs + act))
     }
     /// Width of B's input.
     pub fn b_dim(self, goal: usize, act: usize) -> usize {
-        match self {
-            Inputs::Flat => goal,
-            Inputs::Stack(s) => s.l_b * (goal + act),
-        }
-    }
-    /// Depth of F's (s, a) encoder and of the actor's s encoder.
-    pub fn depth(self) -> usize {
-        match self {
-            Inputs::Flat => 1,
-            Inputs::Stack(_) => 3,
-        }
+        self.b_steps().map_or(goal, |l| l * (goal + act))
     }
     /// Whether B ends in a ReLU before the √d normalisation.
     pub fn b_relu(self) -> bool {
-        matches!(self, Inputs::Stack(s) if s.b_relu)
+        match self {
+            Inputs::Flat => false,
+            Inputs::Stack(s) => s.b_relu,
+            Inputs::Memory(m) => m.b_relu && self.b_steps().is_some(),
+        }
+    }
+    /// The memory of F and the actor, when they have one.
+    fn f_memory(self) -> Option<MemoryConfig> {
+        match self {
+            Inputs::Memory(m) if self.f_steps().is_some() => Some(m),
+            _ => None,
+        }
+    }
+
+    /// F's (s, a) encoder (`pi = false`) or the actor's s encoder (`pi = true`), with output width p: FB's
+    /// preprocessor, FB-stack's depth-3 MLP over the window, or FB-M's memory over the window's steps.
+    fn s_encoder<B: Backend>(
+        self,
+        obs: usize,
+        act: usize,
+        p: usize,
+        pi: bool,
+        device: &B::Device,
+    ) -> Encoder<B> {
+        let width = if pi {
+            self.pi_dim(obs, act)
+        } else {
+            self.sa_dim(obs, act)
+        };
+        match (self, self.f_memory()) {
+            (_, Some(m)) => match m.model {
+                MemoryModel::Gru => {
+                    Encoder::Gru(GruEncoder::new(obs + act, p, m.gru_dim, p, true, device))
+                }
+            },
+            (Inputs::Stack(_), _) => Encoder::Mlp(preprocessor(width, p, 3, device)),
+            _ => Encoder::Mlp(preprocessor(width, p, 1, device)),
+        }
+    }
+
+    /// B's trunk, to d before the √d normalisation.
+    fn b_encoder<B: Backend>(
+        self,
+        goal: usize,
+        act: usize,
+        a: &Archi,
+        device: &B::Device,
+    ) -> Encoder<B> {
+        let relu = self.b_relu();
+        match self {
+            Inputs::Memory(m) if self.b_steps().is_some() => match m.model {
+                MemoryModel::Gru => Encoder::Gru(GruEncoder::new(
+                    goal + act,
+                    a.preprocessor_dim,
+                    m.gru_dim,
+                    a.z_dim,
+                    relu,
+                    device,
+                )),
+            },
+            _ => Encoder::Mlp(Mlp::new(
+                self.b_dim(goal, act),
+                a.backward_hidden,
+                2,
+                a.z_dim,
+                true,
+                relu,
+                device,
+            )),
+        }
     }
 }
 
 /// F(s, a, z) → (F1, F2): shared (s,a) and (s,z) preprocessors, two heads `Linear(2p→h) → ReLU → Linear(h→d)`.
 #[derive(Module, Debug)]
 pub struct ForwardMap<B: Backend> {
-    pub sa: Mlp<B>,
+    pub sa: Encoder<B>,
     pub sz: Mlp<B>,
     pub head1: Mlp<B>,
     pub head2: Mlp<B>,
@@ -151,7 +302,7 @@ impl<B: Backend> ForwardMap<B> {
     ) -> Self {
         let p = a.preprocessor_dim;
         ForwardMap {
-            sa: preprocessor(inputs.sa_dim(obs_dim, act_dim), p, inputs.depth(), device),
+            sa: inputs.s_encoder(obs_dim, act_dim, p, false, device),
             sz: preprocessor(obs_dim + a.z_dim, p, 1, device),
             head1: Mlp::new(2 * p, a.forward_hidden, 1, a.z_dim, false, false, device),
             head2: Mlp::new(2 * p, a.forward_hidden, 1, a.z_dim, false, false, device),
@@ -178,7 +329,7 @@ impl<B: Backend> ForwardMap<B> {
 /// reference's ReLU here, off by default), then `normalize_sqrt_d`.
 #[derive(Module, Debug)]
 pub struct BackwardMap<B: Backend> {
-    pub mlp: Mlp<B>,
+    pub enc: Encoder<B>,
 }
 
 impl<B: Backend> BackwardMap<B> {
@@ -189,31 +340,22 @@ impl<B: Backend> BackwardMap<B> {
         inputs: Inputs,
         device: &B::Device,
     ) -> Self {
-        let relu = inputs.b_relu();
         BackwardMap {
-            mlp: Mlp::new(
-                inputs.b_dim(goal_dim, act_dim),
-                a.backward_hidden,
-                2,
-                a.z_dim,
-                true,
-                relu,
-                device,
-            ),
+            enc: inputs.b_encoder(goal_dim, act_dim, a, device),
         }
     }
 
     /// # Shapes
     /// goal `[N, b_dim]` -> `[N, d]`, every row of norm √d
     pub fn forward(&self, goal: Tensor<B, 2>) -> Tensor<B, 2> {
-        normalize_sqrt_d(self.mlp.forward(goal))
+        normalize_sqrt_d(self.enc.forward(goal))
     }
 }
 
 /// π(s, z) → μ = tanh(head(concat[pre_s(o), pre_sz(o, z)])).
 #[derive(Module, Debug)]
 pub struct Actor<B: Backend> {
-    pub s: Mlp<B>,
+    pub s: Encoder<B>,
     pub sz: Mlp<B>,
     pub head: Mlp<B>,
 }
@@ -228,7 +370,7 @@ impl<B: Backend> Actor<B> {
     ) -> Self {
         let p = a.preprocessor_dim;
         Actor {
-            s: preprocessor(inputs.pi_dim(obs_dim, act_dim), p, inputs.depth(), device),
+            s: inputs.s_encoder(obs_dim, act_dim, p, true, device),
             sz: preprocessor(obs_dim + a.z_dim, p, 1, device),
             head: Mlp::new(2 * p, a.actor_hidden, 1, act_dim, false, false, device),
         }
@@ -239,7 +381,11 @@ impl<B: Backend> Actor<B> {
     /// pi `[N, pi_dim]` (the observation, or FB-stack's staggered window), obs `[N, obs]` (the last
     /// observation), z `[N, d]` -> `[N, act]` in (-1, 1)
     pub fn mean(&self, pi: Tensor<B, 2>, obs: Tensor<B, 2>, z: Tensor<B, 2>) -> Tensor<B, 2> {
-        let e_s = self.s.forward(pi); // [N, p]
+        self.mean_from(self.s.forward(pi), obs, z)
+    }
+
+    /// μ from the s encoder's output `e_s [N, p]` (the carried-state mode computes it step by step).
+    pub fn mean_from(&self, e_s: Tensor<B, 2>, obs: Tensor<B, 2>, z: Tensor<B, 2>) -> Tensor<B, 2> {
         let e_sz = self.sz.forward(Tensor::cat(vec![obs, z], 1)); // [N, p]
         tanh(self.head.forward(Tensor::cat(vec![e_s, e_sz], 1))) // [N, act]
     }

@@ -1,19 +1,23 @@
-//! FB's inference side (the [`ZeroShot`] and [`Policy`] of FB, the oracle and FB-stack): z from labelled
-//! goals through B, and μ(o, z) (FB-stack: μ of a sliding window of the most recent pairs, padded like the
-//! training windows).
+//! FB's inference side (the [`ZeroShot`] and [`Policy`] of FB, the oracle, FB-stack and FB-M): z from
+//! labelled goals (or B's windows ending there) through B, and μ(o, z) (FB-stack: μ of a sliding window of
+//! the most recent pairs, padded like the training windows; FB-M: the actor's memory stepped one
+//! `(o_t, a_{t-1})` at a time with its state carried over the episode, or the sliding window).
 
-use burn::prelude::Backend;
+use burn::prelude::{Backend, Tensor};
 
 use super::FbModel;
-use super::nets::{Inputs, StackConfig};
+use super::nets::{Inputs, MemoryEval};
 use crate::agents::{Dims, LabelInput, Policy, ZeroShot};
 use crate::data::sampler::{Padding, stack_pairs};
+use crate::nn::fused::kernels::concat_rows;
+use crate::nn::{tensor2, to_vec};
 
-/// FB-stack's actor input during rollouts (algorithms §3, §5.7 with a sliding window): per episode the last
-/// L observations and the L actions before each, padded at the start the way training padded its windows
-/// (zeros, or copies of `o_0`; actions before the first are zeros).
+/// The actor's sliding window during rollouts (algorithms §3, §5.7 with a sliding window): per episode the
+/// last L observations and the L actions before each, padded at the start the way training padded its
+/// windows (zeros, or copies of `o_0`; actions before the first are zeros).
 pub struct ActorWindows {
-    pub cfg: StackConfig,
+    pub l: usize,
+    pub padding: Padding,
     od: usize,
     ad: usize,
     /// `[n, L, obs]` and `[n, L, act]`, oldest first.
@@ -22,12 +26,12 @@ pub struct ActorWindows {
 }
 
 impl ActorWindows {
-    pub fn new(cfg: StackConfig, first_obs: &[f32], od: usize, ad: usize) -> Self {
-        let (n, l) = (first_obs.len() / od, cfg.l);
+    pub fn new(l: usize, padding: Padding, first_obs: &[f32], od: usize, ad: usize) -> Self {
+        let n = first_obs.len() / od;
         let mut obs = Vec::with_capacity(n * l * od);
         for o in first_obs.chunks_exact(od) {
             for _ in 0..l - 1 {
-                match cfg.padding {
+                match padding {
                     Padding::Zeros => obs.extend(std::iter::repeat_n(0.0, od)),
                     Padding::RepeatFirst => obs.extend_from_slice(o),
                 }
@@ -35,7 +39,8 @@ impl ActorWindows {
             obs.extend_from_slice(o);
         }
         ActorWindows {
-            cfg,
+            l,
+            padding,
             od,
             ad,
             obs,
@@ -45,13 +50,13 @@ impl ActorWindows {
 
     /// `[n, L·(obs + act)]`: the staggered pairs `(o_k, a_{k-1})` ending at the current observation.
     pub fn input(&self) -> Vec<f32> {
-        let n = self.act.len() / (self.cfg.l * self.ad);
-        stack_pairs(&self.obs, &self.act, n, self.cfg.l, self.od, self.ad)
+        let n = self.act.len() / (self.l * self.ad);
+        stack_pairs(&self.obs, &self.act, n, self.l, self.od, self.ad)
     }
 
     /// After taking `actions` and observing `obs`.
     pub fn push(&mut self, actions: &[f32], obs: &[f32]) {
-        let l = self.cfg.l;
+        let l = self.l;
         for (w, o) in self
             .obs
             .chunks_exact_mut(l * self.od)
@@ -84,12 +89,13 @@ impl<B: Backend> ZeroShot for FbZeroShot<B> {
     }
 
     fn label_input(&self) -> LabelInput {
-        match self.model.inputs {
-            Inputs::Flat => LabelInput::State,
-            Inputs::Stack(s) => LabelInput::Windows {
-                l_b: s.l_b,
-                padding: s.padding,
+        let inputs = self.model.inputs;
+        match (inputs.b_steps(), inputs.window()) {
+            (Some(l_b), Some(w)) => LabelInput::Windows {
+                l_b,
+                padding: w.padding,
             },
+            _ => LabelInput::State,
         }
     }
 
@@ -103,40 +109,81 @@ impl<B: Backend> ZeroShot for FbZeroShot<B> {
             zs: self,
             z,
             windows: None,
+            state: None,
             last_actions: Vec::new(),
         })
     }
 }
 
-/// μ(o_t, z) per episode; FB-stack keeps each episode's sliding window.
+/// μ(o_t, z) per episode; FB-stack and FB-M (sliding window) keep each episode's window, FB-M (carried)
+/// its memory's state.
 struct FbPolicy<'a, B: Backend> {
     zs: &'a FbZeroShot<B>,
     z: Vec<f32>,
     windows: Option<ActorWindows>,
+    /// The actor memory's state `[n, H]` after the last step.
+    state: Option<Tensor<B, 2>>,
     last_actions: Vec<f32>,
+}
+
+impl<B: Backend> FbPolicy<'_, B> {
+    /// One step of the actor's memory on `(o_t, a_{t-1})`, `a_{-1} = 0`, then μ.
+    fn act_carried(&mut self, obs: &[f32]) -> Vec<f32> {
+        let (m, dev) = (&self.zs.model, &self.zs.device);
+        let (od, ad) = (self.zs.dims.obs, self.zs.dims.act);
+        let n = obs.len() / od;
+        let state = match self.state.take() {
+            Some(h) => h,
+            None => {
+                self.last_actions = vec![0.0; n * ad];
+                m.actor.s.start(n, dev).expect("a recurrent encoder")
+            }
+        };
+        let x_t = concat_rows(obs, od, &self.last_actions, ad);
+        let (state, e_s) = m.actor.s.step(tensor2(&x_t, n, od + ad, dev), state);
+        self.state = Some(state);
+        let a = to_vec(m.actor.mean_from(
+            e_s,
+            tensor2(obs, n, od, dev),
+            tensor2(&self.z, n, m.z_dim, dev),
+        ));
+        self.last_actions.clone_from(&a);
+        a
+    }
+
+    /// μ of the sliding window of the last `l` staggered pairs.
+    fn act_window(&mut self, obs: &[f32], l: usize, padding: Padding) -> Vec<f32> {
+        let (m, dev) = (&self.zs.model, &self.zs.device);
+        let (od, ad) = (self.zs.dims.obs, self.zs.dims.act);
+        match &mut self.windows {
+            None => self.windows = Some(ActorWindows::new(l, padding, obs, od, ad)),
+            Some(w) => w.push(&self.last_actions, obs),
+        }
+        let w = self.windows.as_ref().expect("set above");
+        let a = m.act_windows(&w.input(), l * (od + ad), obs, od, &self.z, dev);
+        self.last_actions.clone_from(&a);
+        a
+    }
 }
 
 impl<B: Backend> Policy for FbPolicy<'_, B> {
     fn reset(&mut self) {
         self.windows = None;
+        self.state = None;
         self.last_actions.clear();
     }
 
     fn act(&mut self, obs: &[f32]) -> Vec<f32> {
         let (m, dev) = (&self.zs.model, &self.zs.device);
-        let (od, ad) = (self.zs.dims.obs, self.zs.dims.act);
-        match m.inputs {
-            Inputs::Flat => m.act(obs, od, &self.z, dev),
-            Inputs::Stack(s) => {
-                match &mut self.windows {
-                    None => self.windows = Some(ActorWindows::new(s, obs, od, ad)),
-                    Some(w) => w.push(&self.last_actions, obs),
-                }
-                let w = self.windows.as_ref().expect("set above");
-                let a = m.act_windows(&w.input(), s.l * (od + ad), obs, od, &self.z, dev);
-                self.last_actions.clone_from(&a);
-                a
+        let inputs = m.inputs;
+        let (Some(l), Some(w)) = (inputs.f_steps(), inputs.window()) else {
+            return m.act(obs, self.zs.dims.obs, &self.z, dev);
+        };
+        match inputs {
+            Inputs::Memory(mem) if mem.eval == MemoryEval::Carried && m.actor.s.recurrent() => {
+                self.act_carried(obs)
             }
+            _ => self.act_window(obs, l, w.padding),
         }
     }
 }

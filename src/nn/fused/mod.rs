@@ -6,6 +6,7 @@
 //! - [`layers`]: `Linear`, `LayerNorm`, `Tanh`, `ReLU`, the `Mlp` built from them, the √d normalisation; each
 //!   layer's parameters are offsets into one flat buffer, found by visiting the Burn module it mirrors
 //!   ([`layers::ParamIndex`]), so the architecture is never restated here.
+//! - [`memory`]: the memory models over windows (an MLP over the flattened window, Enc_GRU with its BPTT).
 //! - [`optim`]: Adam over one buffer (its own settings, the element-wise clamp), Polyak averaging.
 //! - [`burn_io`]: buffers to and from Burn modules and Burn's Adam records, losslessly.
 //!
@@ -17,4 +18,5 @@
 pub mod burn_io;
 pub mod kernels;
 pub mod layers;
+pub mod memory;
 pub mod optim;

@@ -1,0 +1,63 @@
+//! Memory models: encoders of a window of per-step vectors, `[N, L·in] -> [N, out]` (the window flattened
+//! time-major, oldest step first), with a step mode that carries a state between calls for evaluation.
+//!
+//! Kinds (algorithms §2, §3, §5): an MLP over the flattened window (FB is a window of one step, FB-stack's
+//! stacked encoder a window of L) and `Enc_GRU` (FB-M, [`gru`]). A new memory model (the transformer and S4d
+//! of the paper's ablation) is one file here and one variant of [`Encoder`]; agents use only this interface.
+
+pub mod gru;
+
+use burn::module::Module;
+use burn::prelude::*;
+
+pub use gru::{Gru, GruEncoder};
+
+use crate::nn::Mlp;
+
+/// An encoder of windows.
+#[derive(Module, Debug)]
+pub enum Encoder<B: Backend> {
+    /// An MLP over the whole flattened window (no state between steps: evaluation slides a window).
+    Mlp(Mlp<B>),
+    /// Enc_GRU: the final hidden state of a GRU over the preprocessed steps.
+    Gru(GruEncoder<B>),
+}
+
+/// What the step mode carries between calls: the GRU's hidden state `[N, H]`.
+pub type EncoderState<B> = Tensor<B, 2>;
+
+impl<B: Backend> Encoder<B> {
+    /// # Shapes
+    /// x `[N, L·in]` -> `[N, out]`
+    pub fn forward(&self, x: Tensor<B, 2>) -> Tensor<B, 2> {
+        match self {
+            Encoder::Mlp(m) => m.forward(x),
+            Encoder::Gru(g) => g.forward(x),
+        }
+    }
+
+    /// Whether the step mode exists (a state carried over the episode); otherwise evaluation slides a window.
+    pub fn recurrent(&self) -> bool {
+        matches!(self, Encoder::Gru(_))
+    }
+
+    /// The state before an episode's first step (`None` for window encoders).
+    pub fn start(&self, n: usize, device: &B::Device) -> Option<EncoderState<B>> {
+        match self {
+            Encoder::Mlp(_) => None,
+            Encoder::Gru(g) => Some(Tensor::zeros([n, g.gru.hidden_dim()], device)),
+        }
+    }
+
+    /// One step of the carried-state mode: `x_t [N, in]` and the state -> (new state, `[N, out]`).
+    pub fn step(
+        &self,
+        x_t: Tensor<B, 2>,
+        state: EncoderState<B>,
+    ) -> (EncoderState<B>, Tensor<B, 2>) {
+        match self {
+            Encoder::Mlp(_) => panic!("an MLP encoder has no step mode: slide a window"),
+            Encoder::Gru(g) => g.step(x_t, state),
+        }
+    }
+}
