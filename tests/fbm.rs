@@ -1,0 +1,546 @@
+//! FB-M (algorithms §5): the GRU against `torch.nn.GRU` (golden vectors from `scripts/make_gru_golden.py`)
+//! and against a per-gate loop written here, forward and gradients; the fused Enc_GRU's hand-written BPTT
+//! against Burn's autodiff; the FB-M losses on sampled §5.2 windows against a direct computation that builds
+//! every window here; carried-state evaluation against re-running the memory over the whole prefix.
+
+use burn::backend::{Autodiff, NdArray};
+use burn::module::{AutodiffModule, Module, ModuleVisitor, Param};
+use burn::prelude::*;
+use burn::tensor::TensorData;
+use burn::tensor::activation::{sigmoid, tanh};
+use burn::tensor::backend::AutodiffBackend;
+use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryEval};
+use fbm::agents::fb::policy::FbZeroShot;
+use fbm::agents::fb::{FbAgent, FbConfig, FbInputs, FbModel, FbNoise};
+use fbm::agents::{Dims, ZeroShot};
+use fbm::data::collect::{Collector, collect};
+use fbm::data::sampler::{Padding, WindowBatch, WindowSpec, gather_windows, plan_windows};
+use fbm::data::views::Views;
+use fbm::env::{Domain, Dynamics, Occlusion};
+use fbm::nn::fused::burn_io::parameters;
+use fbm::nn::fused::layers::ParamIndex;
+use fbm::nn::fused::memory::{self as fused, InputGrad};
+use fbm::nn::memory::{Gru, GruEncoder};
+use fbm::nn::polyak;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+type B = Autodiff<NdArray>;
+type I = NdArray;
+
+fn random(n: usize, rng: &mut StdRng) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect()
+}
+
+fn t<Bk: Backend, const D: usize>(v: &[f32], shape: [usize; D]) -> Tensor<Bk, D> {
+    Tensor::from_data(TensorData::new(v.to_vec(), shape), &Default::default())
+}
+
+fn vals<Bk: Backend, const D: usize>(x: Tensor<Bk, D>) -> Vec<f32> {
+    x.into_data().convert::<f32>().into_vec().unwrap()
+}
+
+fn assert_close(a: &[f32], b: &[f32], tol: f32, what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}: lengths");
+    for (k, (x, y)) in a.iter().zip(b).enumerate() {
+        assert!(
+            (x - y).abs() <= tol * y.abs().max(1.0),
+            "{what}[{k}]: {x} vs {y}"
+        );
+    }
+}
+
+/// `[rows, cols]` row-major, transposed.
+fn transpose(v: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    (0..cols)
+        .flat_map(|c| (0..rows).map(move |r| v[r * cols + c]))
+        .collect()
+}
+
+// ------------------------------------------------------------------------------------------------ GRU
+
+fn fixture() -> serde_json::Value {
+    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/gru_torch.json");
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn floats(v: &serde_json::Value, key: &str) -> Vec<f32> {
+    v[key]
+        .as_array()
+        .unwrap_or_else(|| panic!("{key}"))
+        .iter()
+        .map(|x| x.as_f64().unwrap() as f32)
+        .collect()
+}
+
+/// The GRU loads `torch.nn.GRU`'s weights and gives its final hidden state (from zeros and from a given h0)
+/// and its gradients, to f32 rounding.
+#[test]
+fn gru_matches_pytorch() {
+    let g = fixture();
+    let u = |k: &str| g[k].as_u64().unwrap() as usize;
+    let (n, l, i, h) = (u("n"), u("l"), u("input"), u("hidden"));
+    let dev = Default::default();
+    let gru = Gru::<B>::from_pytorch(
+        &floats(&g, "weight_ih"),
+        &floats(&g, "weight_hh"),
+        &floats(&g, "bias_ih"),
+        &floats(&g, "bias_hh"),
+        i,
+        h,
+        &dev,
+    );
+    let x = t::<B, 3>(&floats(&g, "x"), [n, l, i]).require_grad();
+    let h_last = gru.forward(x.clone(), None);
+    assert_close(&vals(h_last.clone()), &floats(&g, "h_last"), 1e-5, "h_L");
+    let from_h0 = gru.forward(x.clone().detach(), Some(t(&floats(&g, "h0"), [n, h])));
+    assert_close(
+        &vals(from_h0),
+        &floats(&g, "h_last_from_h0"),
+        1e-5,
+        "h_L from h0",
+    );
+
+    let grads = (h_last * t::<B, 2>(&floats(&g, "w_out"), [n, h]))
+        .sum()
+        .backward();
+    let grad = |p: &Param<Tensor<B, 2>>| vals(p.grad(&grads).unwrap());
+    let h3 = 3 * h;
+    // Burn keeps weights [in, 3H]: PyTorch's transposed
+    assert_close(
+        &transpose(&grad(&gru.input.weight), i, h3),
+        &floats(&g, "grad_weight_ih"),
+        1e-5,
+        "dW_ih",
+    );
+    assert_close(
+        &transpose(&grad(&gru.hidden.weight), h, h3),
+        &floats(&g, "grad_weight_hh"),
+        1e-5,
+        "dW_hh",
+    );
+    let bias_grad = |l: &burn::nn::Linear<B>| vals(l.bias.as_ref().unwrap().grad(&grads).unwrap());
+    assert_close(
+        &bias_grad(&gru.input),
+        &floats(&g, "grad_bias_ih"),
+        1e-5,
+        "db_ih",
+    );
+    assert_close(
+        &bias_grad(&gru.hidden),
+        &floats(&g, "grad_bias_hh"),
+        1e-5,
+        "db_hh",
+    );
+    assert_close(
+        &vals(x.grad(&grads).unwrap()),
+        &floats(&g, "grad_x"),
+        1e-5,
+        "dx",
+    );
+}
+
+/// The GRU (one input projection for every step, one hidden product per step, gates sliced from 3H) equals a
+/// loop written here with a separate product per gate, forward and gradients; its initialisation is
+/// PyTorch's U(±1/√H).
+#[test]
+fn gru_equals_a_per_gate_loop() {
+    let (n, l, i, h) = (4, 6, 5, 7);
+    let dev = Default::default();
+    let gru = Gru::<B>::new(i, h, &dev);
+    let k = 1.0 / (h as f32).sqrt();
+    for v in parameters(&gru.valid()) {
+        assert!(v.abs() <= k, "initial value {v} outside ±1/√H");
+    }
+    let mut rng = StdRng::seed_from_u64(3);
+    let xv = random(n * l * i, &mut rng);
+    let w_out = t::<B, 2>(&random(n * h, &mut rng), [n, h]);
+
+    let x1 = t::<B, 3>(&xv, [n, l, i]).require_grad();
+    let g1 = (gru.forward(x1.clone(), None) * w_out.clone())
+        .sum()
+        .backward();
+
+    // the loop: r, z, n from their own column blocks of the weights
+    let x2 = t::<B, 3>(&xv, [n, l, i]).require_grad();
+    let (wi, wh) = (gru.input.weight.val(), gru.hidden.weight.val());
+    let (bi, bh) = (
+        gru.input.bias.as_ref().unwrap().val(),
+        gru.hidden.bias.as_ref().unwrap().val(),
+    );
+    let block =
+        |w: &Tensor<B, 2>, rows: usize, g: usize| w.clone().slice([0..rows, g * h..(g + 1) * h]);
+    let bias = |b: &Tensor<B, 1>, g: usize| b.clone().slice([g * h..(g + 1) * h]).unsqueeze::<2>();
+    let mut state = Tensor::<B, 2>::zeros([n, h], &dev);
+    for step in 0..l {
+        let xt = x2
+            .clone()
+            .slice([0..n, step..step + 1, 0..i])
+            .reshape([n, i]);
+        let gate = |g: usize, hv: &Tensor<B, 2>| {
+            (
+                xt.clone().matmul(block(&wi, i, g)) + bias(&bi, g),
+                hv.clone().matmul(block(&wh, h, g)) + bias(&bh, g),
+            )
+        };
+        let (ir, hr) = gate(0, &state);
+        let (iz, hz) = gate(1, &state);
+        let (inn, hn) = gate(2, &state);
+        let r = sigmoid(ir + hr);
+        let z = sigmoid(iz + hz);
+        let cand = tanh(inn + r * hn);
+        state = (z.clone().neg().add_scalar(1.0)) * cand + z * state;
+    }
+    let out2 = state.clone();
+    let g2 = (state * w_out).sum().backward();
+    let out1 = gru.forward(t::<B, 3>(&xv, [n, l, i]), None);
+    assert_close(&vals(out1), &vals(out2), 1e-6, "h_L");
+    assert_close(
+        &vals(x1.grad(&g1).unwrap()),
+        &vals(x2.grad(&g2).unwrap()),
+        1e-5,
+        "dx",
+    );
+    for (name, p) in [("W_ih", &gru.input.weight), ("W_hh", &gru.hidden.weight)] {
+        assert_close(
+            &vals(p.grad(&g1).unwrap()),
+            &vals(p.grad(&g2).unwrap()),
+            1e-5,
+            name,
+        );
+    }
+}
+
+/// Every parameter gradient of a module in visit order (the fused engine's buffer layout).
+struct Grads<'a>(&'a <B as AutodiffBackend>::Gradients, Vec<f32>);
+impl ModuleVisitor<B> for Grads<'_> {
+    fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<B, D>>) {
+        let g = p
+            .grad(self.0)
+            .unwrap_or_else(|| Tensor::zeros(p.val().shape(), &Default::default()));
+        self.1.extend(vals(g));
+    }
+}
+
+/// The fused Enc_GRU (per-step preprocessor, GRU, post-layer and ReLU) equals Burn's forward pass, and its
+/// hand-written backward (BPTT over the window) equals Burn's autodiff: every parameter gradient, the input
+/// gradient, and the newest step's input gradient alone.
+#[test]
+fn fused_gru_encoder_equals_burn_autodiff() {
+    let (n, l, step, p, h, out) = (5, 7, 6, 8, 9, 4);
+    let dev = Default::default();
+    for relu_out in [true, false] {
+        let enc = GruEncoder::<B>::new(step, p, h, out, relu_out, &dev);
+        let ix = ParamIndex::of(&enc);
+        let fused = fused::GruEncoder::from_burn(&enc, &ix);
+        let w = parameters(&enc.valid());
+        let mut rng = StdRng::seed_from_u64(11);
+        let xv = random(n * l * step, &mut rng);
+        let dy = random(n * out, &mut rng);
+
+        let x = t::<B, 2>(&xv, [n, l * step]).require_grad();
+        let y = enc.forward(x.clone());
+        let grads = (y.clone() * t::<B, 2>(&dy, [n, out])).sum().backward();
+        let mut burn_g = Grads(&grads, Vec::new());
+        enc.visit(&mut burn_g);
+
+        let cache = fused.forward(&w, xv.clone(), n);
+        assert_close(&cache.out, &vals(y), 1e-5, "output");
+        let mut g = vec![0.0; ix.len];
+        let dx = fused
+            .backward(&w, Some(&mut g), &cache, dy.clone(), n, InputGrad::All)
+            .unwrap();
+        assert_close(&g, &burn_g.1, 1e-4, "parameter gradients");
+        let burn_dx = vals(x.grad(&grads).unwrap());
+        assert_close(&dx, &burn_dx, 1e-4, "input gradient");
+        // the newest step's last 2 inputs alone, without parameter gradients (one step of the recursion)
+        let last = fused
+            .backward(&w, None, &cache, dy, n, InputGrad::LastStep(2))
+            .unwrap();
+        let expect: Vec<f32> = burn_dx
+            .chunks_exact(l * step)
+            .flat_map(|r| r[l * step - 2..].to_vec())
+            .collect();
+        assert_close(&last, &expect, 1e-4, "newest step's input gradient");
+    }
+}
+
+// ------------------------------------------------------------------------------------------------ FB-M
+
+fn small_cfg(n: usize) -> FbConfig {
+    FbConfig {
+        archi: Archi {
+            z_dim: 4,
+            preprocessor_dim: 12,
+            forward_hidden: 16,
+            backward_hidden: 12,
+            actor_hidden: 16,
+        },
+        batch_size: n,
+        ..FbConfig::default()
+    }
+}
+
+fn memory(l: usize, l_b: usize) -> MemoryConfig {
+    MemoryConfig {
+        l,
+        l_b,
+        gru_dim: 10,
+        ..MemoryConfig::default()
+    }
+}
+
+/// Per row, `[o_k, a_k]` pairs for k over the window, written out here (oldest first).
+fn pairs(obs: &[f32], act: &[f32], n: usize, l: usize, od: usize, ad: usize) -> Vec<f32> {
+    let mut v = Vec::new();
+    for i in 0..n {
+        for k in 0..l {
+            v.extend_from_slice(&obs[(i * l + k) * od..(i * l + k + 1) * od]);
+            v.extend_from_slice(&act[(i * l + k) * ad..(i * l + k + 1) * ad]);
+        }
+    }
+    v
+}
+
+fn rows(x: Tensor<I, 2>) -> Vec<Vec<f64>> {
+    let [n, d] = x.dims();
+    let v = vals(x);
+    (0..n)
+        .map(|i| v[i * d..(i + 1) * d].iter().map(|&x| x as f64).collect())
+        .collect()
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// The FB-M losses of §5.4 on windows sampled from a real (noisy / flickering) dataset equal a direct
+/// computation that builds every window here from the sampler's histories: z mixed from B of the permuted
+/// goal windows; the target action from the actor on the staggered s' windows `(o_{k+1}, a_k)`; F̄ on the
+/// s' windows with the action window shifted and a' in its last slot; B̄ and B on the next-goal windows;
+/// the actor loss at the s' windows.
+#[test]
+fn fbm_losses_equal_a_direct_computation() {
+    let ds = collect(
+        Domain::Cheetah,
+        Collector::Random,
+        2,
+        5,
+        Dynamics::default(),
+        &|| {},
+    )
+    .unwrap();
+    let views = Views::new(
+        &ds,
+        Occlusion::Noisy { std: 0.2 },
+        Occlusion::Flickering { p: 0.3 },
+        3,
+    );
+    let (od, ad) = (ds.meta.obs_dim, ds.meta.act_dim);
+    let (n, l, l_b, d) = (6, 3, 2, 4);
+    let cfg = small_cfg(n);
+    let inputs = Inputs::Memory(memory(l, l_b));
+    let dev = Default::default();
+    let mut agent = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 3, &dev);
+    let perturbed = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 4, &dev)
+        .model
+        .nets
+        .valid();
+    agent.f_target = polyak(agent.f_target.clone(), &perturbed.f, 0.5);
+    agent.b_target = polyak(agent.b_target.clone(), &perturbed.b, 0.5);
+
+    let mut rng = StdRng::seed_from_u64(2);
+    let mut plan = plan_windows(&ds, n - 1, &mut rng);
+    plan.push(fbm::data::sampler::TransitionIdx { episode: 1, j: 1 }); // padded at the episode start
+    let mut w = WindowBatch::default();
+    let spec = WindowSpec {
+        l,
+        l_b,
+        padding: Padding::Zeros,
+    };
+    gather_windows(&ds, &views, spec, &plan, &mut w);
+    let x = FbInputs::windows(&w, inputs, od, ad);
+    let noise = FbNoise::draw(n, d, ad, &cfg, &mut rng);
+    assert!(noise.mix.iter().any(|&m| m) && noise.mix.iter().any(|&m| !m));
+    let (total, metrics, z_used) = agent.fb_loss(&x, &noise);
+    let total = total.into_scalar().elem::<f32>() as f64;
+
+    // ---- the same losses from the histories
+    let m = agent.model.valid();
+    let (fw, bw) = (l * (od + ad), l_b * (od + ad));
+    let goal_win = pairs(&w.goal_hist, &w.goal_act_hist, n, l_b, od, ad);
+    let next_goal_win = pairs(&w.next_goal_hist, &w.next_goal_act_hist, n, l_b, od, ad);
+    let obs_win = pairs(&w.obs_hist, &w.act_hist, n, l, od, ad);
+    let pi_win = pairs(&w.next_obs_hist, &w.act_hist, n, l, od, ad); // staggered (o_{k+1}, a_k)
+    let last = |hist: &[f32], len: usize| -> Vec<f32> {
+        (0..n)
+            .flat_map(|i| hist[(i * len + len - 1) * od..(i * len + len) * od].to_vec())
+            .collect()
+    };
+    let (o_t, o_next) = (last(&w.obs_hist, l), last(&w.next_obs_hist, l));
+    let b_goal = rows(m.nets.b.forward(t(&goal_win, [n, bw])));
+    let z: Vec<Vec<f64>> = (0..n)
+        .map(|i| match noise.mix[i] {
+            true => b_goal[noise.perm[i]].clone(),
+            false => noise.z_prior[i * d..(i + 1) * d]
+                .iter()
+                .map(|&v| v as f64)
+                .collect(),
+        })
+        .collect();
+    let zf: Vec<f32> = z.iter().flatten().map(|&v| v as f32).collect();
+    let used = rows(z_used.clone().inner());
+    for i in 0..n {
+        for k in 0..d {
+            assert!((used[i][k] - z[i][k]).abs() < 1e-5, "z row {i}");
+        }
+    }
+    let mu = rows(
+        m.actor
+            .mean(t(&pi_win, [n, fw]), t(&o_next, [n, od]), t(&zf, [n, d])),
+    );
+    let smoothed = |eps: &[f32]| -> Vec<f32> {
+        (0..n * ad)
+            .map(|j| {
+                (mu[j / ad][j % ad] + (eps[j] as f64).clamp(-0.3, 0.3))
+                    .clamp(-1.0 + 1e-6, 1.0 - 1e-6) as f32
+            })
+            .collect()
+    };
+    // the s' window of F: a_{t-L+2} … a_t, then the new action in the last slot
+    let shifted = |a_new: &[f32]| -> Vec<f32> {
+        let mut acts = Vec::new();
+        for i in 0..n {
+            acts.extend_from_slice(&w.act_hist[(i * l + 1) * ad..(i + 1) * l * ad]);
+            acts.extend_from_slice(&a_new[i * ad..(i + 1) * ad]);
+        }
+        pairs(&w.next_obs_hist, &acts, n, l, od, ad)
+    };
+    let a_next = smoothed(&noise.target_noise);
+    let (tf1, tf2) = agent.f_target.forward(
+        t(&shifted(&a_next), [n, fw]),
+        t(&o_next, [n, od]),
+        t(&zf, [n, d]),
+    );
+    let (tf1, tf2) = (rows(tf1), rows(tf2));
+    let tb = rows(agent.b_target.forward(t(&next_goal_win, [n, bw])));
+    let (f1, f2) = m
+        .nets
+        .f
+        .forward(t(&obs_win, [n, fw]), t(&o_t, [n, od]), t(&zf, [n, d]));
+    let bn = rows(m.nets.b.forward(t(&next_goal_win, [n, bw])));
+    let mut fb = 0.0;
+    for f in [rows(f1), rows(f2)] {
+        let (mut off, mut diag) = (0.0, 0.0);
+        for i in 0..n {
+            for j in 0..n {
+                let mij = dot(&f[i], &bn[j]);
+                if i == j {
+                    diag += mij;
+                } else {
+                    let target = dot(&tf1[i], &tb[j]).min(dot(&tf2[i], &tb[j]));
+                    off += (mij - 0.98 * target).powi(2);
+                }
+            }
+        }
+        fb += 0.5 * off / (n * (n - 1)) as f64 - diag / n as f64;
+    }
+    let (mut c_off, mut c_diag) = (0.0, 0.0);
+    for i in 0..n {
+        for j in 0..n {
+            let c = dot(&bn[i], &bn[j]);
+            if i == j { c_diag += c } else { c_off += c * c }
+        }
+    }
+    let ortho = c_off / (n * (n - 1)) as f64 - 2.0 * c_diag / n as f64;
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * b.abs().max(1.0);
+    assert!(
+        close(metrics.fb_loss as f64, fb),
+        "FB loss {} vs {fb}",
+        metrics.fb_loss
+    );
+    assert!(
+        close(metrics.ortho_loss as f64, ortho),
+        "ortho {} vs {ortho}",
+        metrics.ortho_loss
+    );
+    assert!(close(total, fb + ortho));
+
+    let actor_loss = agent
+        .actor_loss(&x, &noise, z_used)
+        .into_scalar()
+        .elem::<f32>() as f64;
+    let a = smoothed(&noise.actor_noise);
+    let (g1, g2) = m.nets.f.forward(
+        t(&shifted(&a), [n, fw]),
+        t(&o_next, [n, od]),
+        t(&zf, [n, d]),
+    );
+    let (g1, g2) = (rows(g1), rows(g2));
+    let direct = -(0..n)
+        .map(|i| dot(&g1[i], &z[i]).min(dot(&g2[i], &z[i])))
+        .sum::<f64>()
+        / n as f64;
+    assert!(
+        close(actor_loss, direct),
+        "actor loss {actor_loss} vs {direct}"
+    );
+}
+
+/// Carried-state evaluation (the paper's mode): the actions of the policy stepped one `(o_t, a_{t-1})` at a
+/// time equal μ of the actor's memory re-run from h0 = 0 over the whole prefix `(o_0, 0) … (o_t, a_{t-1})`,
+/// for two episodes in lockstep; after `reset`, the same actions again.
+#[test]
+fn carried_state_actions_equal_rerunning_the_prefix() {
+    let (od, ad, d, steps, episodes) = (5, 2, 4, 12, 2);
+    let dev = Default::default();
+    let archi = small_cfg(2).archi;
+    let inputs = Inputs::Memory(MemoryConfig {
+        eval: MemoryEval::Carried,
+        ..memory(4, 3)
+    });
+    let zs = FbZeroShot {
+        model: FbModel::<I>::with_inputs(od, ad, od, &archi, inputs, &dev),
+        dims: Dims {
+            obs: od,
+            act: ad,
+            goal: od,
+        },
+        device: dev,
+    };
+    let mut rng = StdRng::seed_from_u64(9);
+    let z = random(episodes * d, &mut rng);
+    let obs: Vec<Vec<f32>> = (0..steps)
+        .map(|_| random(episodes * od, &mut rng))
+        .collect();
+    let mut policy = zs.policy(z.clone());
+    let run = |policy: &mut Box<dyn fbm::agents::Policy + '_>| -> Vec<Vec<f32>> {
+        obs.iter().map(|o| policy.act(o)).collect()
+    };
+    let actions = run(&mut policy);
+    for e in 0..episodes {
+        let mut window = Vec::new();
+        for step in 0..steps {
+            window.extend_from_slice(&obs[step][e * od..(e + 1) * od]);
+            match step {
+                0 => window.extend(std::iter::repeat_n(0.0, ad)),
+                _ => window.extend_from_slice(&actions[step - 1][e * ad..(e + 1) * ad]),
+            }
+            let m = &zs.model;
+            let e_s = m.actor.s.forward(t(&window, [1, (step + 1) * (od + ad)]));
+            let mu = vals(m.actor.mean_from(
+                e_s,
+                t(&obs[step][e * od..(e + 1) * od], [1, od]),
+                t(&z[e * d..(e + 1) * d], [1, d]),
+            ));
+            assert_close(
+                &actions[step][e * ad..(e + 1) * ad],
+                &mu,
+                1e-5,
+                &format!("episode {e} step {step}"),
+            );
+        }
+    }
+    policy.reset();
+    assert_eq!(run(&mut policy), actions, "reset starts from h0 = 0 again");
+}
