@@ -296,10 +296,10 @@ pub fn report(reps: usize) -> Result<ReportBench, crate::report::ReportError> {
     })
 }
 
-/// The sizes `fbm bench fb` times: (name, widths, batch). "paper" is algorithms §7; "small" a size these CPUs
-/// train at in hours.
-pub const FB_SIZES: [(&str, crate::agents::fb::nets::Archi, usize); 2] = [
-    ("paper", crate::agents::fb::nets::Archi::PAPER, 512),
+/// The sizes `fbm bench fb` times: (name, widths, batch, FB-M's window length L = L_B and GRU width).
+/// "paper" is algorithms §7 (L = 32, GRU 512); "small" a size these CPUs train at in hours (L = 8, GRU 256).
+pub const FB_SIZES: [(&str, crate::agents::fb::nets::Archi, usize, usize, usize); 2] = [
+    ("paper", crate::agents::fb::nets::Archi::PAPER, 512, 32, 512),
     (
         "small",
         crate::agents::fb::nets::Archi {
@@ -310,24 +310,70 @@ pub const FB_SIZES: [(&str, crate::agents::fb::nets::Archi, usize); 2] = [
             actor_hidden: 256,
         },
         256,
+        8,
+        256,
     ),
 ];
 
-/// The FB update step, timed on the backend `B` at one size (walker dimensions).
+/// The methods `fbm bench fb` times: FB (flat inputs) and FB-M (GRU memory on F, B and π).
+pub const FB_METHODS: [&str; 2] = ["fb", "fbm"];
+
+/// One row of `fbm bench fb`.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct FbStepTime {
+    /// Milliseconds per update (after two warm-up updates).
+    pub ms_per_step: f64,
+    /// Of which (fused engine only) the GRU forward passes and their backward passes through time.
+    pub gru_forward_ms: Option<f64>,
+    pub gru_backward_ms: Option<f64>,
+}
+
+/// The FB or FB-M update step, timed on the backend `B` at one size (walker dimensions).
 pub struct FbStepBench {
     pub archi: crate::agents::fb::nets::Archi,
     pub batch: usize,
     pub steps: usize,
+    /// Flat (FB) or FB-M's memory.
+    pub inputs: crate::agents::fb::nets::Inputs,
     /// Time the hand-written CPU step instead of Burn's.
     pub fused: bool,
 }
 
+/// Network inputs of the widths `inputs` reads, uniform in [-1, 1) (windows for FB-M).
+pub fn random_fb_inputs(
+    inputs: crate::agents::fb::nets::Inputs,
+    n: usize,
+    od: usize,
+    ad: usize,
+    rng: &mut StdRng,
+) -> crate::agents::fb::FbInputs {
+    use crate::agents::fb::{FbBatch, FbInputs};
+    let (sd, pd, bd) = (
+        inputs.sa_dim(od, ad),
+        inputs.pi_dim(od, ad),
+        inputs.b_dim(od, ad),
+    );
+    let w = FbBatch::random(n, sd, pd, bd, rng);
+    let last = FbBatch::random(n, od, od, 1, rng);
+    let prefix = FbBatch::random(n, sd - ad, 1, 1, rng).obs;
+    FbInputs {
+        obs: last.obs,
+        sa: w.obs,
+        next_obs: last.action,
+        next_sa_prefix: prefix,
+        next_pi: w.action,
+        goal: w.goal,
+        next_goal: w.next_goal,
+        discount: w.discount,
+    }
+}
+
 impl crate::backend::BackendTask for FbStepBench {
-    type Output = f64;
-    /// Milliseconds per update (after two warm-up updates).
-    fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> f64 {
+    type Output = FbStepTime;
+    fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> FbStepTime {
         use crate::agents::fb::fused::FusedFb;
-        use crate::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbNoise};
+        use crate::agents::fb::{FbAgent, FbConfig, FbNoise};
+        use crate::nn::fused::memory::profile;
         let n = self.batch;
         let cfg = FbConfig {
             archi: self.archi,
@@ -335,9 +381,8 @@ impl crate::backend::BackendTask for FbStepBench {
             ..FbConfig::default()
         };
         let (od, ad) = (24, 6);
-        let mut agent = FbAgent::<B>::new(cfg, od, ad, od, 0, &device);
-        let batch = FbBatch::random(n, od, ad, od, &mut StdRng::seed_from_u64(0));
-        let inputs = FbInputs::flat(&batch, od, ad);
+        let mut agent = FbAgent::<B>::with_inputs(cfg, self.inputs, od, ad, od, 0, &device);
+        let inputs = random_fb_inputs(self.inputs, n, od, ad, &mut StdRng::seed_from_u64(0));
         let mut fused = self.fused.then(|| FusedFb::from_agent(&agent));
         let mut rng = StdRng::seed_from_u64(1);
         let mut step = |rng: &mut StdRng| {
@@ -350,10 +395,19 @@ impl crate::backend::BackendTask for FbStepBench {
         for _ in 0..2 {
             step(&mut rng);
         }
+        profile::take();
         let t = Instant::now();
         for _ in 0..self.steps {
             std::hint::black_box(step(&mut rng));
         }
-        1e3 * t.elapsed().as_secs_f64() / self.steps as f64
+        let per_step = |s: f64| 1e3 * s / self.steps as f64;
+        let ms_per_step = per_step(t.elapsed().as_secs_f64());
+        let (fwd, bwd) = profile::take();
+        let gru = self.fused && self.inputs.f_steps().is_some();
+        FbStepTime {
+            ms_per_step,
+            gru_forward_ms: gru.then(|| per_step(fwd)),
+            gru_backward_ms: gru.then(|| per_step(bwd)),
+        }
     }
 }

@@ -158,7 +158,7 @@ fn evaluation_windows_are_the_training_windows() {
             .collect();
         let mut w = WindowBatch::default();
         gather_windows(&ds, &views, cfg.window(), &plan, &mut w);
-        let train = FbInputs::windows(&w, Inputs::Stack(cfg), od, ad).next_pi;
+        let train = FbInputs::windows(&w, Inputs::Stack(cfg), od, ad, od).next_pi;
         let pd = cfg.l * (od + ad);
         let mut windows = ActorWindows::new(cfg.l, cfg.padding, &obs(0), od, ad);
         assert_eq!(
@@ -216,7 +216,7 @@ fn fb_stack_updates_reduce_the_loss_on_a_fixed_batch() {
         &plan_windows(&ds, n, &mut rng),
         &mut w,
     );
-    let x = FbInputs::windows(&w, Inputs::Stack(stack), od, ad);
+    let x = FbInputs::windows(&w, Inputs::Stack(stack), od, ad, od);
     assert_eq!(x.sa.len(), n * 4 * (od + ad));
     let noise = FbNoise::draw(n, 8, ad, &cfg, &mut rng);
     let first = agent.step(&x, &noise);

@@ -359,7 +359,7 @@ fn fbm_losses_equal_a_direct_computation() {
         padding: Padding::Zeros,
     };
     gather_windows(&ds, &views, spec, &plan, &mut w);
-    let x = FbInputs::windows(&w, inputs, od, ad);
+    let x = FbInputs::windows(&w, inputs, od, ad, od);
     let noise = FbNoise::draw(n, d, ad, &cfg, &mut rng);
     assert!(noise.mix.iter().any(|&m| m) && noise.mix.iter().any(|&m| !m));
     let (total, metrics, z_used) = agent.fb_loss(&x, &noise);
@@ -543,4 +543,230 @@ fn carried_state_actions_equal_rerunning_the_prefix() {
     }
     policy.reset();
     assert_eq!(run(&mut policy), actions, "reset starts from h0 = 0 again");
+}
+
+// ------------------------------------------------------------------------------------------------ a POMDP
+
+/// The cue task: each episode draws a cue `c = ±1`, which the F/π view `[c·1{t = 0}]` shows at the first
+/// step only. The state is `(a_{t-1}, c)` and the reward `1{a_{t-1}·c > 0.5}`: every action should point the
+/// cue's way. B reads the true state (one-hot bins); a memory-free policy sees `[0]` from the second step on,
+/// whatever the cue, so it points the right way in about half the episodes at best; the actor's memory sees
+/// the cue and its own past actions.
+mod cue {
+    use rand::Rng;
+    use rand::rngs::StdRng;
+
+    pub const T: usize = 6;
+    /// Steps at which the F/π view shows the cue.
+    pub const VISIBLE: usize = 1;
+    /// Bins of the previous action in B's view.
+    pub const BINS: usize = 8;
+
+    pub struct Episode {
+        /// `T + 1` F/π views and true states `(a_{t-1}, c)`, `T` actions.
+        pub f: Vec<[f32; 1]>,
+        pub g: Vec<[f32; 2]>,
+        pub a: Vec<f32>,
+    }
+
+    pub fn view(c: f32, t: usize, oracle: bool) -> [f32; 1] {
+        [if t < VISIBLE || oracle { c } else { 0.0 }]
+    }
+
+    pub fn reward(g: [f32; 2]) -> f32 {
+        f32::from(g[0] * g[1] > 0.5)
+    }
+
+    /// B's view of the true state: the one-hot of (bin of a_{t-1}, c), `2·BINS` wide.
+    pub fn b_view(g: [f32; 2]) -> Vec<f32> {
+        let bin = (((g[0] + 1.0) / 2.0 * BINS as f32) as usize).min(BINS - 1);
+        let mut v = vec![0.0; 2 * BINS];
+        v[bin + if g[1] > 0.0 { BINS } else { 0 }] = 1.0;
+        v
+    }
+
+    /// An episode of uniformly random actions.
+    pub fn random_episode(rng: &mut StdRng, oracle: bool) -> Episode {
+        let c = if rng.random::<bool>() { 1.0 } else { -1.0 };
+        let mut e = Episode {
+            f: vec![view(c, 0, oracle)],
+            g: vec![[0.0, c]],
+            a: Vec::new(),
+        };
+        for t in 0..T {
+            let a = rng.random_range(-1.0f32..1.0);
+            e.a.push(a);
+            e.f.push(view(c, t + 1, oracle));
+            e.g.push([a, c]);
+        }
+        e
+    }
+}
+
+/// `len` rows ending at index `last` of a per-step sequence (oldest first), zeros before the start.
+fn seq_window<const W: usize>(rows: &[[f32; W]], last: isize, len: usize) -> Vec<f32> {
+    (0..len as isize)
+        .flat_map(|i| {
+            let k = last - len as isize + 1 + i;
+            if k < 0 { [0.0; W] } else { rows[k as usize] }
+        })
+        .collect()
+}
+
+/// Trains FB (flat inputs) or FB-M (GRU memory on F and π over the whole episode) on the cue task's random
+/// data with the fused engine, then returns the fraction of rewarded steps after the first over 200 episodes
+/// (half of each cue), acting for z inferred from 4,000 labelled states.
+fn cue_success(inputs: Inputs, steps: usize) -> f64 {
+    use fbm::agents::fb::FbBatch;
+    use fbm::agents::fb::fused::FusedFb;
+    let (n, od, ad, gd) = (128, 1, 1, 2 * cue::BINS);
+    let mut rng = StdRng::seed_from_u64(0);
+    let oracle = std::env::var("CUE_ORACLE").is_ok();
+    let data: Vec<cue::Episode> = (0..2000)
+        .map(|_| cue::random_episode(&mut rng, oracle))
+        .collect();
+    let cfg = FbConfig {
+        archi: Archi {
+            z_dim: 16,
+            preprocessor_dim: 64,
+            forward_hidden: 64,
+            backward_hidden: 64,
+            actor_hidden: 64,
+        },
+        batch_size: n,
+        lr: 5e-4,
+        discount: 0.9,
+        ..FbConfig::default()
+    };
+    let dev = Default::default();
+    let mut agent = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, gd, 1, &dev);
+    let mut engine = FusedFb::from_agent(&agent);
+    let l = cue::T;
+    for _ in 0..steps {
+        let rows: Vec<(usize, usize)> = (0..n)
+            .map(|_| {
+                (
+                    rng.random_range(0..data.len()),
+                    rng.random_range(0..cue::T - 1),
+                )
+            })
+            .collect();
+        let x = match inputs {
+            Inputs::Flat => {
+                let mut b = FbBatch::default();
+                for &(e, t) in &rows {
+                    let ep = &data[e];
+                    b.obs.extend(ep.f[t]);
+                    b.action.push(ep.a[t]);
+                    b.next_obs.extend(ep.f[t + 1]);
+                    b.goal.extend(cue::b_view(ep.g[t]));
+                    b.next_goal.extend(cue::b_view(ep.g[t + 1]));
+                    b.discount.push(1.0);
+                }
+                FbInputs::flat(&b, od, ad)
+            }
+            _ => {
+                let mut w = WindowBatch::default();
+                for &(e, t) in &rows {
+                    let ep = &data[e];
+                    let acts: Vec<[f32; 1]> = ep.a.iter().map(|&a| [a]).collect();
+                    let t = t as isize;
+                    w.obs_hist.extend(seq_window(&ep.f, t, l));
+                    w.next_obs_hist.extend(seq_window(&ep.f, t + 1, l));
+                    w.act_hist.extend(seq_window(&acts, t, l));
+                    w.next_act_hist.extend(seq_window(&acts, t + 1, l));
+                    // B reads the true state itself (memory on F and π only): windows of one
+                    w.goal_hist.extend(cue::b_view(ep.g[t as usize]));
+                    w.goal_act_hist.extend(seq_window(&acts, t, 1));
+                    w.next_goal_hist.extend(cue::b_view(ep.g[t as usize + 1]));
+                    w.next_goal_act_hist.extend(seq_window(&acts, t + 1, 1));
+                    w.positions.push(t as usize + 1);
+                }
+                FbInputs::windows(&w, inputs, od, ad, gd)
+            }
+        };
+        let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
+        let m = engine.step(&x, &noise);
+        if std::env::var("CUE_LOG").is_ok() && rng.random_range(0..500) == 0 {
+            eprintln!("{m:?}");
+        }
+    }
+    engine.export_into(&mut agent);
+
+    let zs = FbZeroShot {
+        model: agent.model.valid(),
+        dims: Dims {
+            obs: od,
+            act: ad,
+            goal: gd,
+        },
+        device: dev,
+    };
+    let labels: Vec<[f32; 2]> = (0..4000)
+        .map(|_| data[rng.random_range(0..data.len())].g[rng.random_range(0..=cue::T)])
+        .collect();
+    let rewards: Vec<f32> = labels.iter().map(|&g| cue::reward(g)).collect();
+    let label_views: Vec<f32> = labels.iter().flat_map(|&g| cue::b_view(g)).collect();
+    let z = zs.infer_z(&label_views, &rewards);
+    let episodes = 200;
+    let cues: Vec<f32> = (0..episodes)
+        .map(|i| if i % 2 == 0 { 1.0 } else { -1.0 })
+        .collect();
+    let mut policy = zs.policy(z.repeat(episodes));
+    let mut rewarded = 0.0;
+    for t in 0..cue::T {
+        let obs: Vec<f32> = cues.iter().flat_map(|&c| cue::view(c, t, oracle)).collect();
+        let a = policy.act(&obs);
+        if std::env::var("CUE_LOG").is_ok() {
+            eprintln!("t {t} actions {:?}", &a[..4]);
+        }
+        if t > 0 {
+            rewarded += (0..episodes)
+                .map(|i| cue::reward([a[i], cues[i]]) as f64)
+                .sum::<f64>();
+        }
+    }
+    rewarded / (episodes * (cue::T - 1)) as f64
+}
+
+/// Memory helps where it must: on the cue task, FB-M (a GRU over the episode) should point the cue's way far
+/// more often than FB at the same data, updates and seeds. Budget: 3,000 updates of batch 128 each
+/// (`CUE_STEPS` to change it; `CUE_ORACLE=1` shows both views the cue at every step, `CUE_ONLY=fb|fbm` runs
+/// one, `CUE_LOG=1` prints metrics and actions).
+///
+/// Not yet passing, so ignored: measured here, FB 0.50 and FB-M 0.50 after 3,000 updates (FB-M's actor
+/// saturates to one constant action), FB-M 0.50 after 10,000 (T = 5), and 0.70 when the cue stays visible
+/// for the first half of the episode (it acts right while it sees the cue, not after). With the cue visible
+/// at every step (`CUE_ORACLE=1`) FB and FB-M both reach 1.00, so the task, data, task inference and the
+/// memory's mechanics (checked exactly above) are sound: what is missing is FB-M learning to carry the cue.
+#[test]
+#[ignore = "FB-M does not yet learn to carry the cue (issue 10): see the measurements above"]
+fn fbm_solves_a_memory_task_that_fb_cannot() {
+    let steps: usize = std::env::var("CUE_STEPS").map_or(3000, |s| s.parse().unwrap());
+    let only = std::env::var("CUE_ONLY").unwrap_or_default();
+    let fb = if only == "fbm" {
+        0.0
+    } else {
+        cue_success(Inputs::Flat, steps)
+    };
+    let fbm = if only == "fb" {
+        1.0
+    } else {
+        cue_success(
+            Inputs::Memory(MemoryConfig {
+                on: fbm::agents::fb::nets::MemoryOn::FPi,
+                l: cue::T,
+                l_b: 1,
+                gru_dim: 32,
+                ..MemoryConfig::default()
+            }),
+            steps,
+        )
+    };
+    eprintln!("cue task after {steps} updates: FB success {fb:.3}, FB-M success {fbm:.3}");
+    assert!(
+        fb < 0.65,
+        "FB cannot know the cue after the first step: {fb}"
+    );
+    assert!(fbm > 0.9, "FB-M should remember the cue: {fbm}");
 }

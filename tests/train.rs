@@ -151,13 +151,23 @@ fn fused_backend_resume_continues_exactly() {
     resume_check("fb_stack", "fused");
 }
 
+/// FB-M (GRU memory on F, B and π; carried-state evaluation), on Burn and on the fused engine.
+#[test]
+fn fbm_resume_continues_exactly() {
+    resume_check("fbm", "ndarray");
+    resume_check("fbm", "fused");
+}
+
 fn resume_check(method: &str, backend: &str) {
     let dir = tmpdir(&format!("resume-{method}-{backend}"));
     let cfg = dir.join("c.toml");
-    let text = tiny_config(&dir, 40, 20).replace(
+    let mut text = tiny_config(&dir, 40, 20).replace(
         "method = \"fb\"",
         &format!("method = \"{method}\"\nbackend = \"{backend}\""),
     );
+    if method == "fbm" {
+        text += "\n[agent.memory]\nl = 4\nl_b = 4\ngru_dim = 16\n";
+    }
     std::fs::write(&cfg, text).unwrap();
     let a = dir.join("a");
     ok(&fbm(&[
@@ -202,7 +212,7 @@ fn resume_check(method: &str, backend: &str) {
     assert_eq!((sa, sb), (40, 40));
     let obs: Vec<f32> = (0..17 * 3).map(|i| (i as f32 * 0.37).sin()).collect();
     let z: Vec<f32> = (0..8 * 3).map(|i| (i as f32 * 0.11).cos()).collect();
-    // FB-stack: windows of 4 (obs 17 + act 6) pairs
+    // FB-stack and FB-M: windows of 4 (obs 17 + act 6) pairs
     let (pd, gd) = if method == "fb" {
         (17, 17)
     } else {
@@ -215,7 +225,7 @@ fn resume_check(method: &str, backend: &str) {
     );
     let goals: Vec<f32> = (0..gd * 4).map(|i| (i as f32 * 0.05).cos()).collect();
     assert_eq!(ma.backward(&goals, gd, &dev), mb.backward(&goals, gd, &dev));
-    // fbm eval runs the checkpoint (FB-stack: sliding windows)
+    // fbm eval runs the checkpoint (FB-stack: sliding windows; FB-M: the carried state)
     let o = fbm(&[
         "eval",
         "--checkpoint",
@@ -459,14 +469,17 @@ fn killed_run_resumes_from_its_last_checkpoint_exactly() {
 fn configs_resolve_through_their_bases() {
     use fbm::train::config::TrainConfig;
     let mut n = 0;
-    for e in std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/configs")).unwrap() {
-        let p = e.unwrap().path();
-        if p.extension().is_some_and(|x| x == "toml") {
-            TrainConfig::load(&p, &[]).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-            n += 1;
+    for folder in ["/configs", "/configs/fbm"] {
+        let folder = format!("{}{folder}", env!("CARGO_MANIFEST_DIR"));
+        for e in std::fs::read_dir(folder).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "toml") {
+                TrainConfig::load(&p, &[]).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+                n += 1;
+            }
         }
     }
-    assert!(n >= 13, "{n} configs");
+    assert!(n >= 25, "{n} configs");
     let noisy = TrainConfig::load(
         Path::new(concat!(
             env!("CARGO_MANIFEST_DIR"),

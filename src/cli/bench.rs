@@ -9,9 +9,13 @@ use fbm::env::Domain;
 
 #[derive(Subcommand, Debug)]
 pub(crate) enum BenchCommand {
-    /// The FB update step (ms/step) at the paper's sizes and at a small CPU size (widths 256, batch 256), per
-    /// backend; compare with benches/reference/fb_step.py (PyTorch) via scripts/bench_fb.sh.
+    /// The FB and FB-M update steps (ms/step) at the paper's sizes and at a small CPU size (widths 256, batch
+    /// 256; FB-M with L = L_B = 8), per backend; compare with benches/reference/{fb,fbm}_step.py (PyTorch)
+    /// via scripts/bench_fb.sh.
     Fb {
+        /// Methods to time: fb, fbm (default: fb).
+        #[arg(long, value_delimiter = ',')]
+        methods: Vec<String>,
         /// Backends to time (those compiled in; default: all compiled).
         #[arg(long, value_delimiter = ',')]
         backends: Vec<fbm::backend::Compute>,
@@ -69,11 +73,24 @@ pub(crate) enum BenchCommand {
 pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
     match c {
         BenchCommand::Fb {
+            methods,
             backends,
             steps,
             sizes: only,
             json,
         } => {
+            use fbm::agents::fb::nets::{Inputs, MemoryConfig};
+            let methods = if methods.is_empty() {
+                vec!["fb".to_string()]
+            } else {
+                methods
+            };
+            for m in &methods {
+                anyhow::ensure!(
+                    fbm::bench::FB_METHODS.contains(&m.as_str()),
+                    "unknown method '{m}' for --methods: expected fb or fbm"
+                );
+            }
             use fbm::backend::Compute;
             let backends: Vec<Compute> = if backends.is_empty() {
                 Compute::ALL.into_iter().filter(|b| b.compiled()).collect()
@@ -84,31 +101,55 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
             let mut rows = Vec::new();
             for s in &only {
                 anyhow::ensure!(
-                    sizes.iter().any(|(n, _, _)| n == s),
+                    sizes.iter().any(|(n, ..)| n == s),
                     "unknown size '{s}' for --sizes: expected paper or small"
                 );
             }
             for b in backends {
-                for &(name, archi, batch) in sizes
-                    .iter()
-                    .filter(|(n, _, _)| only.is_empty() || only.iter().any(|s| s == n))
-                {
-                    let ms = fbm::backend::dispatch(
-                        b.backend,
-                        fbm::bench::FbStepBench {
-                            archi,
-                            batch,
-                            steps,
-                            fused: b.engine == fbm::agents::Engine::Fused,
-                        },
-                    )?;
-                    if !json {
-                        println!(
-                            "{:<8} {:<6} batch {:>4}: {:>8.1} ms/step",
-                            b, name, batch, ms
-                        );
+                for method in &methods {
+                    for &(name, archi, batch, l, gru_dim) in sizes
+                        .iter()
+                        .filter(|(n, ..)| only.is_empty() || only.iter().any(|s| s == n))
+                    {
+                        let inputs = match method.as_str() {
+                            "fbm" => Inputs::Memory(MemoryConfig {
+                                l,
+                                l_b: l,
+                                gru_dim,
+                                ..MemoryConfig::default()
+                            }),
+                            _ => Inputs::Flat,
+                        };
+                        let t = fbm::backend::dispatch(
+                            b.backend,
+                            fbm::bench::FbStepBench {
+                                archi,
+                                batch,
+                                steps,
+                                inputs,
+                                fused: b.engine == fbm::agents::Engine::Fused,
+                            },
+                        )?;
+                        if !json {
+                            let split = match (t.gru_forward_ms, t.gru_backward_ms) {
+                                (Some(f), Some(g)) => format!(
+                                    "   GRU forward {f:.1} ms, GRU BPTT {g:.1} ms, the rest {:.1} ms",
+                                    t.ms_per_step - f - g
+                                ),
+                                _ => String::new(),
+                            };
+                            println!(
+                                "{:<8} {:<4} {:<6} batch {:>4}: {:>8.1} ms/step{split}",
+                                b, method, name, batch, t.ms_per_step
+                            );
+                        }
+                        let window = (method == "fbm").then_some(l);
+                        rows.push(serde_json::json!({
+                            "method": method, "backend": b.name(), "size": name, "batch": batch,
+                            "l": window, "ms_per_step": t.ms_per_step,
+                            "gru_forward_ms": t.gru_forward_ms, "gru_backward_ms": t.gru_backward_ms,
+                        }));
                     }
-                    rows.push(serde_json::json!({"backend": b.name(), "size": name, "batch": batch, "ms_per_step": ms}));
                 }
             }
             if json {

@@ -119,7 +119,7 @@ impl<B: AutodiffBackend> FbAgent<B> {
         let inputs = match (batch, self.model.inputs) {
             (Batch::Transitions(t), Inputs::Flat) => FbInputs::transitions(t, od, ad),
             (Batch::Windows(w), inputs @ (Inputs::Stack(_) | Inputs::Memory(_))) => {
-                FbInputs::windows(w, inputs, od, ad)
+                FbInputs::windows(w, inputs, od, ad, self.goal_dim)
             }
             _ => panic!("a batch of another kind than batch_spec asked for"),
         };

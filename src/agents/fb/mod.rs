@@ -390,10 +390,16 @@ impl FbInputs {
     /// F reads `(o_{t-L+2}, a_{t-L+2}) … (o_t, a_t), (o_{t+1}, a')`, the actor `(o_{k+1}, a_k)` ending at
     /// `(o_{t+1}, a_t)`; B reads `(g_k, a_k)` windows ending at s and at s'. A component without windows
     /// (`inputs.f_steps()` or `b_steps()` is `None`; the sampler then drew windows of one) reads the last step
-    /// as FB does. Goals have the observation width.
-    pub fn windows(w: &WindowBatch, inputs: Inputs, obs_dim: usize, act_dim: usize) -> Self {
+    /// as FB does. Goals are `goal_dim` wide (the observation width for datasets' views).
+    pub fn windows(
+        w: &WindowBatch,
+        inputs: Inputs,
+        obs_dim: usize,
+        act_dim: usize,
+        goal_dim: usize,
+    ) -> Self {
         let n = w.positions.len();
-        let (od, ad) = (obs_dim, act_dim);
+        let (od, ad, gd) = (obs_dim, act_dim, goal_dim);
         let spec = inputs.window().expect("inputs that read windows");
         let (l, l_b) = (spec.l, spec.l_b);
         let obs = last_step(&w.obs_hist, l, od);
@@ -419,12 +425,12 @@ impl FbInputs {
         };
         let (goal, next_goal) = match inputs.b_steps() {
             Some(_) => (
-                stack_pairs(&w.goal_hist, &w.goal_act_hist, n, l_b, od, ad),
-                stack_pairs(&w.next_goal_hist, &w.next_goal_act_hist, n, l_b, od, ad),
+                stack_pairs(&w.goal_hist, &w.goal_act_hist, n, l_b, gd, ad),
+                stack_pairs(&w.next_goal_hist, &w.next_goal_act_hist, n, l_b, gd, ad),
             ),
             None => (
-                last_step(&w.goal_hist, l_b, od),
-                last_step(&w.next_goal_hist, l_b, od),
+                last_step(&w.goal_hist, l_b, gd),
+                last_step(&w.next_goal_hist, l_b, gd),
             ),
         };
         FbInputs {

@@ -5,7 +5,7 @@
 use burn::prelude::*;
 use rayon::prelude::*;
 
-use super::kernels::{ROWS, cols, fast_tanh, matmul};
+use super::kernels::{ROWS, cols, fast_tanh, matmul, transposed};
 use super::layers::{Linear, Mlp, MlpCache, ParamIndex, relu_backward, relu_forward};
 use crate::nn::memory as burn_memory;
 
@@ -18,6 +18,30 @@ pub enum InputGrad {
     /// `[n, s]`: the window's last `s` columns alone, inside its newest step (the actor loss's action, which
     /// enters there only; the GRU's recursion then stops after one step).
     LastStep(usize),
+}
+
+/// Time spent in the GRU's forward and backward passes (all threads' wall time, as seconds), read by
+/// `fbm bench fb` to say where an FB-M step goes.
+pub mod profile {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    use std::time::Instant;
+
+    static FORWARD_NS: AtomicU64 = AtomicU64::new(0);
+    static BACKWARD_NS: AtomicU64 = AtomicU64::new(0);
+
+    pub(super) fn forward(since: Instant) {
+        FORWARD_NS.fetch_add(since.elapsed().as_nanos() as u64, Ordering::Relaxed);
+    }
+    pub(super) fn backward(since: Instant) {
+        BACKWARD_NS.fetch_add(since.elapsed().as_nanos() as u64, Ordering::Relaxed);
+    }
+    /// (forward, backward) seconds since the last call.
+    pub fn take() -> (f64, f64) {
+        (
+            FORWARD_NS.swap(0, Ordering::Relaxed) as f64 * 1e-9,
+            BACKWARD_NS.swap(0, Ordering::Relaxed) as f64 * 1e-9,
+        )
+    }
 }
 
 #[inline]
@@ -53,6 +77,166 @@ pub struct GruCache {
     l: usize,
 }
 
+/// `$name` = `$generic` compiled for AVX-512, or AVX2 + FMA, where the CPU has them (the build targets
+/// baseline x86-64; measured 2.5× faster on AVX-512 for the gate loops), else as built.
+macro_rules! multiversion {
+    ($name:ident => $generic:ident ($($arg:ident: $ty:ty),*)) => {
+        #[allow(clippy::too_many_arguments)]
+        fn $name($($arg: $ty),*) {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[allow(clippy::too_many_arguments)]
+                #[target_feature(enable = "avx512f")]
+                unsafe fn avx512($($arg: $ty),*) { $generic($($arg),*) }
+                #[allow(clippy::too_many_arguments)]
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2($($arg: $ty),*) { $generic($($arg),*) }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has the features `avx512` is compiled for
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: as above
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $generic($($arg),*)
+        }
+    };
+}
+
+multiversion!(gate_forward => gate_forward_rows(
+    hd: usize, gi: &[f32], gh: &[f32], h: &mut [f32], r: &mut [f32], z: &mut [f32], cand: &mut [f32],
+    ghn: &mut [f32]
+));
+multiversion!(gate_backward => gate_backward_rows(
+    hd: usize, dh: &mut [f32], dgi: &mut [f32], dgh: &mut [f32], h_prev: &[f32], r: &[f32], z: &[f32],
+    cand: &[f32], ghn: &[f32]
+));
+
+/// [`gate_forward_row`] over every row of a chunk.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn gate_forward_rows(
+    hd: usize,
+    gi: &[f32],
+    gh: &[f32],
+    h: &mut [f32],
+    r: &mut [f32],
+    z: &mut [f32],
+    cand: &mut [f32],
+    ghn: &mut [f32],
+) {
+    for row in 0..h.len() / hd {
+        let (a, b) = (row * hd..(row + 1) * hd, row * 3 * hd..(row + 1) * 3 * hd);
+        gate_forward_row(
+            &gi[b.clone()],
+            &gh[b],
+            &mut h[a.clone()],
+            &mut r[a.clone()],
+            &mut z[a.clone()],
+            &mut cand[a.clone()],
+            &mut ghn[a],
+        );
+    }
+}
+
+/// [`gate_backward_row`] over every row of a chunk.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn gate_backward_rows(
+    hd: usize,
+    dh: &mut [f32],
+    dgi: &mut [f32],
+    dgh: &mut [f32],
+    h_prev: &[f32],
+    r: &[f32],
+    z: &[f32],
+    cand: &[f32],
+    ghn: &[f32],
+) {
+    for row in 0..dh.len() / hd {
+        let (a, b) = (row * hd..(row + 1) * hd, row * 3 * hd..(row + 1) * 3 * hd);
+        gate_backward_row(
+            &mut dh[a.clone()],
+            &mut dgi[b.clone()],
+            &mut dgh[b],
+            &h_prev[a.clone()],
+            &r[a.clone()],
+            &z[a.clone()],
+            &cand[a.clone()],
+            &ghn[a],
+        );
+    }
+}
+
+/// One row of the gates, forward: from `gi = x W_ih + b_ih` and `gh = h W_hh + b_hh` (`[3H]` each, r | z | n)
+/// and `h` (`[H]`, overwritten with h'), keeping r, z, n and `gh`'s n block. Slices of exact lengths, so the
+/// loop vectorises.
+#[inline(always)]
+fn gate_forward_row(
+    gi: &[f32],
+    gh: &[f32],
+    h: &mut [f32],
+    r: &mut [f32],
+    z: &mut [f32],
+    cand: &mut [f32],
+    ghn: &mut [f32],
+) {
+    let hd = h.len();
+    let (gi_r, gi_z, gi_n) = (&gi[..hd], &gi[hd..2 * hd], &gi[2 * hd..3 * hd]);
+    let (gh_r, gh_z, gh_n) = (&gh[..hd], &gh[hd..2 * hd], &gh[2 * hd..3 * hd]);
+    let (r, z, cand, ghn) = (&mut r[..hd], &mut z[..hd], &mut cand[..hd], &mut ghn[..hd]);
+    for j in 0..hd {
+        let rv = sigmoid(gi_r[j] + gh_r[j]);
+        let zv = sigmoid(gi_z[j] + gh_z[j]);
+        let nv = fast_tanh(gi_n[j] + rv * gh_n[j]);
+        r[j] = rv;
+        z[j] = zv;
+        cand[j] = nv;
+        ghn[j] = gh_n[j];
+        h[j] = nv + zv * (h[j] - nv);
+    }
+}
+
+/// One row of the gates, backward: from `dh` (`[H]`, the gradient of h', overwritten with its direct part
+/// `dh ⊙ z` towards h), the pre-activation gradients of `gi` and `gh` (`[3H]` each).
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn gate_backward_row(
+    dh: &mut [f32],
+    dgi: &mut [f32],
+    dgh: &mut [f32],
+    h_prev: &[f32],
+    r: &[f32],
+    z: &[f32],
+    cand: &[f32],
+    ghn: &[f32],
+) {
+    let hd = dh.len();
+    let (dgi_r, rest) = dgi[..3 * hd].split_at_mut(hd);
+    let (dgi_z, dgi_n) = rest.split_at_mut(hd);
+    let (dgh_r, rest) = dgh[..3 * hd].split_at_mut(hd);
+    let (dgh_z, dgh_n) = rest.split_at_mut(hd);
+    let (h_prev, r, z, cand, ghn) = (&h_prev[..hd], &r[..hd], &z[..hd], &cand[..hd], &ghn[..hd]);
+    for j in 0..hd {
+        let d = dh[j];
+        let (rv, zv, nv) = (r[j], z[j], cand[j]);
+        let da_n = d * (1.0 - zv) * (1.0 - nv * nv);
+        let da_z = d * (h_prev[j] - nv) * zv * (1.0 - zv);
+        let da_r = da_n * ghn[j] * rv * (1.0 - rv);
+        dgi_r[j] = da_r;
+        dgi_z[j] = da_z;
+        dgi_n[j] = da_n;
+        dgh_r[j] = da_r;
+        dgh_z[j] = da_z;
+        dgh_n[j] = da_n * rv;
+        dh[j] = d * zv;
+    }
+}
+
 impl Gru {
     pub fn from_burn<B: Backend>(g: &burn_memory::Gru<B>, ix: &ParamIndex) -> Self {
         Gru {
@@ -64,6 +248,7 @@ impl Gru {
 
     /// `x` time-major `[L·n, in]` -> the cache (with the final state).
     pub fn forward(&self, p: &[f32], x: Vec<f32>, n: usize, l: usize) -> GruCache {
+        let start = std::time::Instant::now();
         let hd = self.h;
         let gi = self.input.forward(p, &x, l * n); // [L·n, 3H]
         let size = l * n * hd;
@@ -91,23 +276,11 @@ impl Gru {
                 .zip(c.c[block.clone()].par_chunks_mut(ROWS * hd))
                 .zip(c.ghn[block.clone()].par_chunks_mut(ROWS * hd))
                 .for_each(|((((((h, gi), gh), r), z), cand), ghn)| {
-                    for row in 0..h.len() / hd {
-                        let (gi, gh) = (&gi[row * 3 * hd..], &gh[row * 3 * hd..]);
-                        for j in 0..hd {
-                            let k = row * hd + j;
-                            let rv = sigmoid(gi[j] + gh[j]);
-                            let zv = sigmoid(gi[hd + j] + gh[hd + j]);
-                            let nv = fast_tanh(gi[2 * hd + j] + rv * gh[2 * hd + j]);
-                            r[k] = rv;
-                            z[k] = zv;
-                            cand[k] = nv;
-                            ghn[k] = gh[2 * hd + j];
-                            h[k] = nv + zv * (h[k] - nv);
-                        }
-                    }
+                    gate_forward(hd, gi, gh, h, r, z, cand, ghn)
                 });
         }
         c.h_last = h;
+        profile::forward(start);
         c
     }
 
@@ -125,13 +298,16 @@ impl Gru {
         want_dx: bool,
         last_only: bool,
     ) -> Option<Vec<f32>> {
+        let start = std::time::Instant::now();
         let (hd, l) = (self.h, c.l);
         let last_only = last_only && g.is_none();
         let steps = if last_only { 1 } else { l };
         // rows of step t sit at block (t - (l - steps)) of these
         let mut dgi = vec![0.0f32; steps * n * 3 * hd];
         let mut dgh = vec![0.0f32; steps * n * 3 * hd];
-        let w_hh = &p[self.hidden.w..self.hidden.w + hd * 3 * hd];
+        // W_hhᵀ once, so that the L products dgh W_hhᵀ read a row-major operand (gemm is about 1.5× slower
+        // through a transposed one)
+        let w_hh_t = transposed(&p[self.hidden.w..self.hidden.w + hd * 3 * hd], hd, 3 * hd);
         for t in (l - steps..l).rev() {
             let s = t - (l - steps);
             let block = t * n * hd..(t + 1) * n * hd;
@@ -147,43 +323,25 @@ impl Gru {
                 .zip(c.c[block.clone()].par_chunks(ROWS * hd))
                 .zip(c.ghn[block.clone()].par_chunks(ROWS * hd))
                 .for_each(|(((((((dh, dgi), dgh), hp), r), z), cand), ghn)| {
-                    for row in 0..dh.len() / hd {
-                        let (dgi, dgh) = (
-                            &mut dgi[row * 3 * hd..(row + 1) * 3 * hd],
-                            &mut dgh[row * 3 * hd..(row + 1) * 3 * hd],
-                        );
-                        for j in 0..hd {
-                            let k = row * hd + j;
-                            let d = dh[k];
-                            let (rv, zv, nv) = (r[k], z[k], cand[k]);
-                            let da_n = d * (1.0 - zv) * (1.0 - nv * nv);
-                            let da_z = d * (hp[k] - nv) * zv * (1.0 - zv);
-                            let da_r = da_n * ghn[k] * rv * (1.0 - rv);
-                            dgi[j] = da_r;
-                            dgi[hd + j] = da_z;
-                            dgi[2 * hd + j] = da_n;
-                            dgh[j] = da_r;
-                            dgh[hd + j] = da_z;
-                            dgh[2 * hd + j] = da_n * rv;
-                            dh[k] = d * zv;
-                        }
-                    }
+                    gate_backward(hd, dh, dgi, dgh, hp, r, z, cand, ghn)
                 });
             if t > l - steps {
                 // dh_{t-1} = dh ⊙ z + dgh W_hhᵀ
-                matmul(&mut dh, dgh_t, w_hh, n, 3 * hd, hd, false, true, true);
+                matmul(&mut dh, dgh_t, &w_hh_t, n, 3 * hd, hd, false, false, true);
             }
         }
         let rows = steps * n;
         let x = &c.x[(l - steps) * n * self.input.i..];
-        match g {
+        let dx = match g {
             Some(g) => {
                 self.hidden
                     .backward(p, Some(&mut *g), &c.h_prev, &dgh, rows, false);
                 self.input.backward(p, Some(g), x, &dgi, rows, want_dx)
             }
             None => self.input.backward(p, None, x, &dgi, rows, want_dx),
-        }
+        };
+        profile::backward(start);
+        dx
     }
 }
 
