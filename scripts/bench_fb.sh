@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The FB update step: fbm's CPU backends and the PyTorch reference, on the same cores in the same run.
+# The FB and FB-M update steps: fbm's CPU backends and the PyTorch references, on the same cores in the same run.
 # Builds fbm with the ndarray and flex backends; makes .venv-torch (pip's torch) the first time.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -12,3 +12,8 @@ fi
 steps=${STEPS:-10}
 target/release/fbm bench fb --steps "$steps"
 .venv-torch/bin/python benches/reference/fb_step.py --steps "$steps" --threads "$(nproc)"
+# FB-M: the fused engine and Burn's ndarray, then torch.nn.GRU (small: L = 8; paper: L = 32)
+fbm_steps=${FBM_STEPS:-3}
+target/release/fbm bench fb --methods fbm --backends fused --sizes small,paper --steps "$fbm_steps"
+target/release/fbm bench fb --methods fbm --backends ndarray --sizes small --steps "$fbm_steps"
+.venv-torch/bin/python benches/reference/fbm_step.py --steps "$fbm_steps" --threads "$(nproc)"

@@ -708,6 +708,31 @@ fn cue_success(inputs: Inputs, steps: usize) -> f64 {
     let rewards: Vec<f32> = labels.iter().map(|&g| cue::reward(g)).collect();
     let label_views: Vec<f32> = labels.iter().flat_map(|&g| cue::b_view(g)).collect();
     let z = zs.infer_z(&label_views, &rewards);
+    if std::env::var("CUE_LOG").is_ok() && inputs.f_steps().is_some() {
+        // Q(s, a, z_R) at t = 3 for each cue and action: does F read the cue from its history?
+        let m = &zs.model;
+        for c in [1.0f32, -1.0] {
+            for a in [1.0f32, -1.0] {
+                let mut win = Vec::new();
+                for k in 0..l {
+                    let t = k as isize - (l as isize - 4); // the window ends at t = 3
+                    if t < 0 {
+                        win.extend([0.0, 0.0]);
+                    } else {
+                        let o = cue::view(c, t as usize, oracle)[0];
+                        win.extend([o, if t == 3 { a } else { c }]);
+                    }
+                }
+                let (f1, f2) = m.nets.f.forward(
+                    t::<I, 2>(&win, [1, l * 2]),
+                    t::<I, 2>(&[0.0], [1, 1]),
+                    t::<I, 2>(&z, [1, z.len()]),
+                );
+                let q = |f: Vec<f32>| f.iter().zip(&z).map(|(x, y)| x * y).sum::<f32>();
+                eprintln!("c {c} a {a}: Q1 {:.3} Q2 {:.3}", q(vals(f1)), q(vals(f2)));
+            }
+        }
+    }
     let episodes = 200;
     let cues: Vec<f32> = (0..episodes)
         .map(|i| if i % 2 == 0 { 1.0 } else { -1.0 })
@@ -735,10 +760,13 @@ fn cue_success(inputs: Inputs, steps: usize) -> f64 {
 /// one, `CUE_LOG=1` prints metrics and actions).
 ///
 /// Not yet passing, so ignored: measured here, FB 0.50 and FB-M 0.50 after 3,000 updates (FB-M's actor
-/// saturates to one constant action), FB-M 0.50 after 10,000 (T = 5), and 0.70 when the cue stays visible
-/// for the first half of the episode (it acts right while it sees the cue, not after). With the cue visible
-/// at every step (`CUE_ORACLE=1`) FB and FB-M both reach 1.00, so the task, data, task inference and the
-/// memory's mechanics (checked exactly above) are sound: what is missing is FB-M learning to carry the cue.
+/// saturates to one constant action), FB-M 0.50 after 10,000 (T = 5), and with the cue visible for the first
+/// three steps 0.70 after 3,000 (right while it sees the cue, not after) and 0.50 after 10,000. With the cue
+/// visible at every step (`CUE_ORACLE=1`) FB and FB-M both reach 1.00, so the task, data and task inference
+/// are sound. FB-M's F does read the cue from its history: `CUE_LOG=1` prints Q(s, a, z_R) at t = 3, e.g.
+/// after 3,000 updates 23.6 for a = +1 against 14.3 for a = -1 when c = +1, and 31.0 against 38.5 when
+/// c = -1. It is the actor that saturates at one action (tanh at ±1, where its gradient vanishes) before F
+/// has learned the cue, and never recovers.
 #[test]
 #[ignore = "FB-M does not yet learn to carry the cue (issue 10): see the measurements above"]
 fn fbm_solves_a_memory_task_that_fb_cannot() {
