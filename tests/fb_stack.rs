@@ -94,6 +94,7 @@ fn stacked_inputs_match_a_direct_construction() {
                 }),
                 od,
                 ad,
+                od,
             );
             let (sd, pd, bd) = (l * (od + ad), l * (od + ad), l_b * (od + ad));
             for (i, p) in plan.iter().enumerate() {

@@ -60,22 +60,6 @@ pub fn matmul(
     }
 }
 
-/// The transpose of a row-major `[rows, cols]` matrix (copied in 32 × 32 blocks).
-pub fn transposed(x: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    const T: usize = 32;
-    let mut y = vec![0.0f32; rows * cols];
-    for r0 in (0..rows).step_by(T) {
-        for c0 in (0..cols).step_by(T) {
-            for r in r0..(r0 + T).min(rows) {
-                for c in c0..(c0 + T).min(cols) {
-                    y[c * rows + r] = x[r * cols + c];
-                }
-            }
-        }
-    }
-    y
-}
-
 /// tanh as a rational function of odd degree 13 over even degree 6 (the classic minimax form used by Eigen
 /// and XNNPACK), clamped where tanh rounds to ±1 in f32; `tests/fused.rs` bounds its error against f64 tanh.
 /// libm's `tanhf` was 15% of the step (about 3.4M calls per step at the paper's sizes); this vectorises.

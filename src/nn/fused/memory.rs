@@ -5,7 +5,7 @@
 use burn::prelude::*;
 use rayon::prelude::*;
 
-use super::kernels::{ROWS, cols, fast_tanh, matmul, transposed};
+use super::kernels::{ROWS, cols, fast_tanh, matmul};
 use super::layers::{Linear, Mlp, MlpCache, ParamIndex, relu_backward, relu_forward};
 use crate::nn::memory as burn_memory;
 
@@ -78,7 +78,7 @@ pub struct GruCache {
 }
 
 /// `$name` = `$generic` compiled for AVX-512, or AVX2 + FMA, where the CPU has them (the build targets
-/// baseline x86-64; measured 2.5× faster on AVX-512 for the gate loops), else as built.
+/// baseline x86-64; the gate loop measured 7.5 ns per element as built, 3.0 on AVX-512), else as built.
 macro_rules! multiversion {
     ($name:ident => $generic:ident ($($arg:ident: $ty:ty),*)) => {
         #[allow(clippy::too_many_arguments)]
@@ -305,9 +305,7 @@ impl Gru {
         // rows of step t sit at block (t - (l - steps)) of these
         let mut dgi = vec![0.0f32; steps * n * 3 * hd];
         let mut dgh = vec![0.0f32; steps * n * 3 * hd];
-        // W_hhᵀ once, so that the L products dgh W_hhᵀ read a row-major operand (gemm is about 1.5× slower
-        // through a transposed one)
-        let w_hh_t = transposed(&p[self.hidden.w..self.hidden.w + hd * 3 * hd], hd, 3 * hd);
+        let w_hh = &p[self.hidden.w..self.hidden.w + hd * 3 * hd];
         for t in (l - steps..l).rev() {
             let s = t - (l - steps);
             let block = t * n * hd..(t + 1) * n * hd;
@@ -327,7 +325,7 @@ impl Gru {
                 });
             if t > l - steps {
                 // dh_{t-1} = dh ⊙ z + dgh W_hhᵀ
-                matmul(&mut dh, dgh_t, &w_hh_t, n, 3 * hd, hd, false, false, true);
+                matmul(&mut dh, dgh_t, w_hh, n, 3 * hd, hd, false, true, true);
             }
         }
         let rows = steps * n;
