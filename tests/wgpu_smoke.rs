@@ -1,4 +1,4 @@
-//! The wgpu backend runs the FB update and agrees with ndarray on the same batch and weights. On a machine without a GPU
+//! The wgpu backend runs the FB and FB-M updates and agrees with ndarray on the same batch and weights. On a machine without a GPU
 //! it runs on Mesa's software Vulkan driver (lavapipe / llvmpipe), which `.ci/run` installs.
 #![cfg(feature = "wgpu")]
 
@@ -60,5 +60,65 @@ fn fb_update_on_wgpu_matches_ndarray() {
     }
     let b2 = gpu.update(&batch, &noise);
     assert!(b2.fb_loss.is_finite() && b2.actor_loss.is_finite());
+    let _ = std::fs::remove_file(tmp.with_extension("mpk"));
+}
+
+/// FB-M (GRU memory on F, B and π, L = L_B = 3) on wgpu agrees with ndarray: one update from the same weights.
+#[test]
+fn fbm_update_on_wgpu_matches_ndarray() {
+    use fbm::agents::fb::nets::{Inputs, MemoryConfig};
+    let (n, od, ad) = (8, 5, 2);
+    let cfg = FbConfig {
+        archi: Archi {
+            z_dim: 4,
+            preprocessor_dim: 16,
+            forward_hidden: 16,
+            backward_hidden: 16,
+            actor_hidden: 16,
+        },
+        batch_size: n,
+        ..FbConfig::default()
+    };
+    let inputs = Inputs::Memory(MemoryConfig {
+        l: 3,
+        l_b: 3,
+        gru_dim: 8,
+        ..MemoryConfig::default()
+    });
+    let x = fbm::bench::random_fb_inputs(inputs, n, od, ad, &mut StdRng::seed_from_u64(0));
+    let noise = FbNoise::draw(n, 4, ad, &cfg, &mut StdRng::seed_from_u64(1));
+    let cpu_dev = Default::default();
+    let mut cpu = FbAgent::<Autodiff<NdArray>>::with_inputs(cfg, inputs, od, ad, od, 0, &cpu_dev);
+    let gpu_dev = Default::default();
+    let record = burn::module::Module::into_record(cpu.model.clone());
+    let tmp = std::env::temp_dir().join(format!("fbm-wgpu-fbm-{}", std::process::id()));
+    let rec = burn::record::NamedMpkFileRecorder::<burn::record::FullPrecisionSettings>::new();
+    burn::record::Recorder::<Autodiff<NdArray>>::record(&rec, record, tmp.clone()).unwrap();
+    let loaded =
+        burn::record::Recorder::<Autodiff<Wgpu>>::load(&rec, tmp.clone(), &gpu_dev).unwrap();
+    let model = burn::module::Module::load_record(
+        fbm::agents::fb::FbModel::<Autodiff<Wgpu>>::with_inputs(
+            od, ad, od, &cfg.archi, inputs, &gpu_dev,
+        ),
+        loaded,
+    );
+    let valid = burn::module::AutodiffModule::valid(&model.nets);
+    let mut gpu =
+        FbAgent::<Autodiff<Wgpu>>::assemble(cfg, model, valid.f, valid.b, od, ad, od, &gpu_dev);
+    let valid = burn::module::AutodiffModule::valid(&cpu.model.nets);
+    cpu.f_target = valid.f;
+    cpu.b_target = valid.b;
+    let a = cpu.step(&x, &noise);
+    let b = gpu.step(&x, &noise);
+    eprintln!("FB-M ndarray {a:?}\nFB-M wgpu    {b:?}");
+    let close = |x: f32, y: f32| (x - y).abs() <= 1e-3 * x.abs().max(1.0);
+    for (name, x, y) in [
+        ("fb_loss", a.fb_loss, b.fb_loss),
+        ("fb_offdiag", a.fb_offdiag, b.fb_offdiag),
+        ("ortho_loss", a.ortho_loss, b.ortho_loss),
+        ("actor_loss", a.actor_loss, b.actor_loss),
+    ] {
+        assert!(close(x, y), "FB-M {name}: ndarray {x} vs wgpu {y}");
+    }
     let _ = std::fs::remove_file(tmp.with_extension("mpk"));
 }
