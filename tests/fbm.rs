@@ -634,7 +634,7 @@ fn cue_success(inputs: Inputs, steps: usize) -> f64 {
             actor_hidden: 64,
         },
         batch_size: n,
-        lr: 5e-4,
+        lr: std::env::var("CUE_LR").map_or(5e-4, |s| s.parse().unwrap()),
         discount: 0.9,
         ..FbConfig::default()
     };
@@ -756,8 +756,8 @@ fn cue_success(inputs: Inputs, steps: usize) -> f64 {
 
 /// Memory helps where it must: on the cue task, FB-M (a GRU over the episode) should point the cue's way far
 /// more often than FB at the same data, updates and seeds. Budget: 3,000 updates of batch 128 each
-/// (`CUE_STEPS` to change it; `CUE_ORACLE=1` shows both views the cue at every step, `CUE_ONLY=fb|fbm` runs
-/// one, `CUE_LOG=1` prints metrics and actions).
+/// (`CUE_STEPS` and `CUE_LR` (5e-4) to change them; `CUE_ORACLE=1` shows both views the cue at every step,
+/// `CUE_ONLY=fb|fbm` runs one, `CUE_LOG=1` prints metrics, Q values and actions).
 ///
 /// Not yet passing, so ignored: measured here, FB 0.50 and FB-M 0.50 after 3,000 updates (FB-M's actor
 /// saturates to one constant action), FB-M 0.50 after 10,000 (T = 5), and with the cue visible for the first
@@ -766,7 +766,8 @@ fn cue_success(inputs: Inputs, steps: usize) -> f64 {
 /// are sound. FB-M's F does read the cue from its history: `CUE_LOG=1` prints Q(s, a, z_R) at t = 3, e.g.
 /// after 3,000 updates 23.6 for a = +1 against 14.3 for a = -1 when c = +1, and 31.0 against 38.5 when
 /// c = -1. It is the actor that saturates at one action (tanh at ±1, where its gradient vanishes) before F
-/// has learned the cue, and never recovers.
+/// has learned the cue, and never recovers. The same at the paper's lr (`CUE_LR=1e-4`, 8,000 updates: Q
+/// 41.2 against 36.6 at c = +1 and 39.8 against 48.2 at c = -1, every action about -0.99).
 #[test]
 #[ignore = "FB-M does not yet learn to carry the cue (issue 10): see the measurements above"]
 fn fbm_solves_a_memory_task_that_fb_cannot() {
