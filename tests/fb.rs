@@ -11,21 +11,14 @@ use fbm::nn::polyak;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
+mod common;
+use common::{direct_losses, dot, rows};
+
 type B = Autodiff<NdArray>;
 type I = NdArray;
 
 fn t2(v: &[f32], r: usize, c: usize) -> Tensor<I, 2> {
     Tensor::from_data(TensorData::new(v.to_vec(), [r, c]), &Default::default())
-}
-fn rows(t: Tensor<I, 2>) -> Vec<Vec<f64>> {
-    let [r, c] = t.dims();
-    let v = t.into_data().convert::<f32>().into_vec::<f32>().unwrap();
-    (0..r)
-        .map(|i| v[i * c..(i + 1) * c].iter().map(|&x| x as f64).collect())
-        .collect()
-}
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
 fn small_cfg(n: usize) -> FbConfig {
@@ -119,36 +112,10 @@ fn losses_equal_a_direct_computation() {
     for row in &bn {
         assert!((dot(row, row) - 4.0).abs() < 1e-4, "B rows have norm √d");
     }
-    let mut fb = 0.0;
-    let (mut diag_sum, mut off_sum) = (0.0, 0.0);
-    for f in [rows(f1), rows(f2)] {
-        let (mut off, mut diag) = (0.0, 0.0);
-        for i in 0..n {
-            let gamma = 0.98 * batch.discount[i] as f64;
-            for j in 0..n {
-                let mij = dot(&f[i], &bn[j]);
-                let target = dot(&tf1[i], &tb[j]).min(dot(&tf2[i], &tb[j]));
-                if i == j {
-                    diag += mij;
-                } else {
-                    off += (mij - gamma * target).powi(2);
-                }
-            }
-        }
-        let off = 0.5 * off / (n * (n - 1)) as f64;
-        let diag = diag / n as f64;
-        fb += off - diag;
-        off_sum += off;
-        diag_sum += diag;
-    }
-    let (mut c_off, mut c_diag) = (0.0, 0.0);
-    for i in 0..n {
-        for j in 0..n {
-            let c = dot(&bn[i], &bn[j]);
-            if i == j { c_diag += c } else { c_off += c * c }
-        }
-    }
-    let ortho = c_off / (n * (n - 1)) as f64 - 2.0 * c_diag / n as f64;
+    let gamma: Vec<f64> = batch.discount.iter().map(|&g| 0.98 * g as f64).collect();
+    let (f1, f2) = (rows(f1), rows(f2));
+    let direct = direct_losses([&f1, &f2], &bn, (&tf1, &tf2), &tb, &gamma);
+    let (fb, diag_sum, off_sum, ortho) = (direct.fb, direct.diag, direct.offdiag, direct.ortho);
     let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * b.abs().max(1.0);
     assert!(
         close(metrics.fb_loss as f64, fb),

@@ -25,6 +25,9 @@ use fbm::nn::polyak;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
+mod common;
+use common::{direct_losses, dot, rows};
+
 type B = Autodiff<NdArray>;
 type I = NdArray;
 
@@ -302,18 +305,6 @@ fn pairs(obs: &[f32], act: &[f32], n: usize, l: usize, od: usize, ad: usize) -> 
     v
 }
 
-fn rows(x: Tensor<I, 2>) -> Vec<Vec<f64>> {
-    let [n, d] = x.dims();
-    let v = vals(x);
-    (0..n)
-        .map(|i| v[i * d..(i + 1) * d].iter().map(|&x| x as f64).collect())
-        .collect()
-}
-
-fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
-}
-
 /// The FB-M losses of §5.4 on windows sampled from a real (noisy / flickering) dataset equal a direct
 /// computation that builds every window here from the sampler's histories: z mixed from B of the permuted
 /// goal windows; the target action from the actor on the staggered s' windows `(o_{k+1}, a_k)`; F̄ on the
@@ -429,30 +420,9 @@ fn fbm_losses_equal_a_direct_computation() {
         .f
         .forward(t(&obs_win, [n, fw]), t(&o_t, [n, od]), t(&zf, [n, d]));
     let bn = rows(m.nets.b.forward(t(&next_goal_win, [n, bw])));
-    let mut fb = 0.0;
-    for f in [rows(f1), rows(f2)] {
-        let (mut off, mut diag) = (0.0, 0.0);
-        for i in 0..n {
-            for j in 0..n {
-                let mij = dot(&f[i], &bn[j]);
-                if i == j {
-                    diag += mij;
-                } else {
-                    let target = dot(&tf1[i], &tb[j]).min(dot(&tf2[i], &tb[j]));
-                    off += (mij - 0.98 * target).powi(2);
-                }
-            }
-        }
-        fb += 0.5 * off / (n * (n - 1)) as f64 - diag / n as f64;
-    }
-    let (mut c_off, mut c_diag) = (0.0, 0.0);
-    for i in 0..n {
-        for j in 0..n {
-            let c = dot(&bn[i], &bn[j]);
-            if i == j { c_diag += c } else { c_off += c * c }
-        }
-    }
-    let ortho = c_off / (n * (n - 1)) as f64 - 2.0 * c_diag / n as f64;
+    let (f1, f2) = (rows(f1), rows(f2));
+    let direct = direct_losses([&f1, &f2], &bn, (&tf1, &tf2), &tb, &vec![0.98; n]);
+    let (fb, ortho) = (direct.fb, direct.ortho);
     let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * b.abs().max(1.0);
     assert!(
         close(metrics.fb_loss as f64, fb),

@@ -43,28 +43,7 @@ fn batch(inputs: Inputs, n: usize, od: usize, ad: usize, rng: &mut StdRng) -> Fb
             b.discount[1] = 0.0;
             FbInputs::flat(&b, od, ad)
         }
-        windowed => {
-            let (sd, pd, bd) = (
-                windowed.sa_dim(od, ad),
-                windowed.pi_dim(od, ad),
-                windowed.b_dim(od, ad),
-            );
-            let w = FbBatch::random(n, sd, pd, bd, rng);
-            let next = FbBatch::random(n, sd, 1, 1, rng).obs;
-            FbInputs {
-                obs: FbBatch::random(n, od, 1, 1, rng).obs,
-                sa: w.obs,
-                next_obs: FbBatch::random(n, od, 1, 1, rng).obs,
-                next_sa_prefix: next
-                    .chunks_exact(sd)
-                    .flat_map(|r| r[..r.len() - ad].to_vec())
-                    .collect(),
-                next_pi: w.action,
-                goal: w.goal,
-                next_goal: w.next_goal,
-                discount: w.discount,
-            }
-        }
+        windowed => fbm::bench::random_fb_inputs(windowed, n, od, ad, rng),
     }
 }
 

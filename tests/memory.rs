@@ -2,19 +2,10 @@
 //! detached tensors, so no autodiff graph outlives its step. Its own test binary, so that no other test's
 //! allocations share the process.
 
-use burn::backend::NdArray;
+mod common;
+use common::rss_kb;
 
-fn rss_kb() -> usize {
-    let s = std::fs::read_to_string("/proc/self/status").unwrap();
-    s.lines()
-        .find(|l| l.starts_with("VmRSS:"))
-        .unwrap()
-        .split_whitespace()
-        .nth(1)
-        .unwrap()
-        .parse()
-        .unwrap()
-}
+use burn::backend::NdArray;
 
 /// 5,000 updates: resident memory grows by less than 5% after warm-up (no autodiff graph kept alive).
 #[test]

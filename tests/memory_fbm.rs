@@ -2,23 +2,14 @@
 //! any agent): every forward pass not followed by `backward()` runs on `.valid()` or detached tensors. Its own
 //! test binary, so that no other test's allocations share the process.
 
+mod common;
+use common::rss_kb;
+
 use burn::backend::{Autodiff, NdArray};
 use fbm::agents::fb::fused::FusedFb;
 use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig};
 use fbm::agents::fb::{FbAgent, FbConfig, FbNoise};
 use rand::SeedableRng;
-
-fn rss_kb() -> usize {
-    let s = std::fs::read_to_string("/proc/self/status").unwrap();
-    s.lines()
-        .find(|l| l.starts_with("VmRSS:"))
-        .unwrap()
-        .split_whitespace()
-        .nth(1)
-        .unwrap()
-        .parse()
-        .unwrap()
-}
 
 /// 2,000 FB-M updates (GRU memory on F, B and π, L = L_B = 8): resident memory grows by less than 5% after
 /// 500 updates of warm-up, on Burn's autodiff and on the fused engine.

@@ -50,3 +50,85 @@ pub fn small_fb(n: usize, d: usize, w: usize) -> FbConfig {
         ..FbConfig::default()
     }
 }
+
+/// A `[r, c]` tensor's rows, in f64.
+pub fn rows<B: burn::prelude::Backend>(t: burn::prelude::Tensor<B, 2>) -> Vec<Vec<f64>> {
+    let [r, c] = t.dims();
+    let v = t.into_data().convert::<f32>().into_vec::<f32>().unwrap();
+    (0..r)
+        .map(|i| v[i * c..(i + 1) * c].iter().map(|&x| x as f64).collect())
+        .collect()
+}
+
+pub fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// The FB losses of algorithms §2.3–§2.4 written out with loops.
+pub struct DirectLosses {
+    /// `Σ_k [½ mean_{i≠j} (M_k - γ_i M̄)² - mean_i M_k[i, i]]`, and its two parts summed over the heads.
+    pub fb: f64,
+    pub diag: f64,
+    pub offdiag: f64,
+    /// `mean_{i≠j} C² - 2 mean_i C[i, i]` with `C = B' B'ᵀ`.
+    pub ortho: f64,
+}
+
+/// [`DirectLosses`] from the rows of the online heads `f` at (s, a), the online B at the next goals `bn`,
+/// the target heads `tf1`, `tf2` at (s', a'), the target B `tb`, and each row's discount `gamma`.
+pub fn direct_losses(
+    f: [&[Vec<f64>]; 2],
+    bn: &[Vec<f64>],
+    (tf1, tf2): (&[Vec<f64>], &[Vec<f64>]),
+    tb: &[Vec<f64>],
+    gamma: &[f64],
+) -> DirectLosses {
+    let n = bn.len();
+    let pairs = (n * (n - 1)) as f64;
+    let mut out = DirectLosses {
+        fb: 0.0,
+        diag: 0.0,
+        offdiag: 0.0,
+        ortho: 0.0,
+    };
+    for f in f {
+        let (mut off, mut diag) = (0.0, 0.0);
+        for i in 0..n {
+            for j in 0..n {
+                let mij = dot(&f[i], &bn[j]);
+                if i == j {
+                    diag += mij;
+                } else {
+                    let target = dot(&tf1[i], &tb[j]).min(dot(&tf2[i], &tb[j]));
+                    off += (mij - gamma[i] * target).powi(2);
+                }
+            }
+        }
+        let (off, diag) = (0.5 * off / pairs, diag / n as f64);
+        out.fb += off - diag;
+        out.offdiag += off;
+        out.diag += diag;
+    }
+    let (mut c_off, mut c_diag) = (0.0, 0.0);
+    for i in 0..n {
+        for j in 0..n {
+            let c = dot(&bn[i], &bn[j]);
+            if i == j { c_diag += c } else { c_off += c * c }
+        }
+    }
+    out.ortho = c_off / pairs - 2.0 * c_diag / n as f64;
+    out
+}
+
+/// This process's resident memory (kB).
+pub fn rss_kb() -> usize {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap();
+    s.lines()
+        .find(|l| l.starts_with("VmRSS:"))
+        .unwrap()
+        .split_whitespace()
+        .nth(1)
+        .unwrap()
+        .parse()
+        .unwrap()
+}
