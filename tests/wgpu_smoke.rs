@@ -1,54 +1,53 @@
-//! The wgpu backend runs the FB and FB-M updates and agrees with ndarray on the same batch and weights. On a machine without a GPU
-//! it runs on Mesa's software Vulkan driver (lavapipe / llvmpipe), which `.ci/run` installs.
+//! The wgpu backend runs the FB and FB-M updates and agrees with ndarray on the same batch and weights. On a
+//! machine without a GPU it runs on Mesa's software Vulkan driver (lavapipe / llvmpipe), which `.ci/run`
+//! installs.
 #![cfg(feature = "wgpu")]
 
+mod common;
+use common::small_fb;
+
 use burn::backend::{Autodiff, NdArray, Wgpu};
-use fbm::agents::fb::nets::Archi;
-use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise};
+use fbm::agents::fb::nets::{Inputs, MemoryConfig};
+use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbMetrics, FbNoise};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 
-#[test]
-fn fb_update_on_wgpu_matches_ndarray() {
-    let n = 16;
-    let cfg = FbConfig {
-        archi: Archi {
-            z_dim: 8,
-            preprocessor_dim: 32,
-            forward_hidden: 32,
-            backward_hidden: 32,
-            actor_hidden: 32,
-        },
-        batch_size: n,
-        ..FbConfig::default()
-    };
-    let batch = FbBatch::random(n, 17, 6, 17, &mut StdRng::seed_from_u64(0));
-    let noise = FbNoise::draw(n, 8, 6, &cfg, &mut StdRng::seed_from_u64(1));
-
-    // same initial weights on both backends: build on ndarray, copy the record over
+/// An agent on ndarray and the same weights on wgpu (copied through a record file), both with their targets
+/// equal to their online networks.
+fn agents(
+    name: &str,
+    cfg: FbConfig,
+    inputs: Inputs,
+    od: usize,
+    ad: usize,
+) -> (FbAgent<Autodiff<NdArray>>, FbAgent<Autodiff<Wgpu>>) {
     let cpu_dev = Default::default();
-    let mut cpu = FbAgent::<Autodiff<NdArray>>::new(cfg, 17, 6, 17, 0, &cpu_dev);
+    let mut cpu = FbAgent::<Autodiff<NdArray>>::with_inputs(cfg, inputs, od, ad, od, 0, &cpu_dev);
     let gpu_dev = Default::default();
     let record = burn::module::Module::into_record(cpu.model.clone());
-    let tmp = std::env::temp_dir().join(format!("fbm-wgpu-{}", std::process::id()));
+    let tmp = std::env::temp_dir().join(format!("fbm-wgpu-{name}-{}", std::process::id()));
     let rec = burn::record::NamedMpkFileRecorder::<burn::record::FullPrecisionSettings>::new();
     burn::record::Recorder::<Autodiff<NdArray>>::record(&rec, record, tmp.clone()).unwrap();
     let loaded =
         burn::record::Recorder::<Autodiff<Wgpu>>::load(&rec, tmp.clone(), &gpu_dev).unwrap();
+    let _ = std::fs::remove_file(tmp.with_extension("mpk"));
     let model = burn::module::Module::load_record(
-        fbm::agents::fb::FbModel::<Autodiff<Wgpu>>::new(17, 6, 17, &cfg.archi, &gpu_dev),
+        fbm::agents::fb::FbModel::<Autodiff<Wgpu>>::with_inputs(
+            od, ad, od, &cfg.archi, inputs, &gpu_dev,
+        ),
         loaded,
     );
     let valid = burn::module::AutodiffModule::valid(&model.nets);
-    let mut gpu =
-        FbAgent::<Autodiff<Wgpu>>::assemble(cfg, model, valid.f, valid.b, 17, 6, 17, &gpu_dev);
+    let gpu =
+        FbAgent::<Autodiff<Wgpu>>::assemble(cfg, model, valid.f, valid.b, od, ad, od, &gpu_dev);
     let valid = burn::module::AutodiffModule::valid(&cpu.model.nets);
     cpu.f_target = valid.f;
     cpu.b_target = valid.b;
+    (cpu, gpu)
+}
 
-    let a = cpu.update(&batch, &noise);
-    let b = gpu.update(&batch, &noise);
-    eprintln!("ndarray {a:?}\nwgpu    {b:?}");
+fn assert_close(a: &FbMetrics, b: &FbMetrics, what: &str) {
+    eprintln!("{what} ndarray {a:?}\n{what} wgpu    {b:?}");
     let close = |x: f32, y: f32| (x - y).abs() <= 1e-3 * x.abs().max(1.0);
     for (name, x, y) in [
         ("fb_loss", a.fb_loss, b.fb_loss),
@@ -56,29 +55,31 @@ fn fb_update_on_wgpu_matches_ndarray() {
         ("ortho_loss", a.ortho_loss, b.ortho_loss),
         ("actor_loss", a.actor_loss, b.actor_loss),
     ] {
-        assert!(close(x, y), "{name}: ndarray {x} vs wgpu {y}");
+        assert!(close(x, y), "{what} {name}: ndarray {x} vs wgpu {y}");
     }
+}
+
+#[test]
+fn fb_update_on_wgpu_matches_ndarray() {
+    let n = 16;
+    let cfg = small_fb(n, 8, 32);
+    let batch = FbBatch::random(n, 17, 6, 17, &mut StdRng::seed_from_u64(0));
+    let noise = FbNoise::draw(n, 8, 6, &cfg, &mut StdRng::seed_from_u64(1));
+    let (mut cpu, mut gpu) = agents("fb", cfg, Inputs::Flat, 17, 6);
+    assert_close(
+        &cpu.update(&batch, &noise),
+        &gpu.update(&batch, &noise),
+        "FB",
+    );
     let b2 = gpu.update(&batch, &noise);
     assert!(b2.fb_loss.is_finite() && b2.actor_loss.is_finite());
-    let _ = std::fs::remove_file(tmp.with_extension("mpk"));
 }
 
 /// FB-M (GRU memory on F, B and π, L = L_B = 3) on wgpu agrees with ndarray: one update from the same weights.
 #[test]
 fn fbm_update_on_wgpu_matches_ndarray() {
-    use fbm::agents::fb::nets::{Inputs, MemoryConfig};
     let (n, od, ad) = (8, 5, 2);
-    let cfg = FbConfig {
-        archi: Archi {
-            z_dim: 4,
-            preprocessor_dim: 16,
-            forward_hidden: 16,
-            backward_hidden: 16,
-            actor_hidden: 16,
-        },
-        batch_size: n,
-        ..FbConfig::default()
-    };
+    let cfg = small_fb(n, 4, 16);
     let inputs = Inputs::Memory(MemoryConfig {
         l: 3,
         l_b: 3,
@@ -87,38 +88,6 @@ fn fbm_update_on_wgpu_matches_ndarray() {
     });
     let x = fbm::bench::random_fb_inputs(inputs, n, od, ad, &mut StdRng::seed_from_u64(0));
     let noise = FbNoise::draw(n, 4, ad, &cfg, &mut StdRng::seed_from_u64(1));
-    let cpu_dev = Default::default();
-    let mut cpu = FbAgent::<Autodiff<NdArray>>::with_inputs(cfg, inputs, od, ad, od, 0, &cpu_dev);
-    let gpu_dev = Default::default();
-    let record = burn::module::Module::into_record(cpu.model.clone());
-    let tmp = std::env::temp_dir().join(format!("fbm-wgpu-fbm-{}", std::process::id()));
-    let rec = burn::record::NamedMpkFileRecorder::<burn::record::FullPrecisionSettings>::new();
-    burn::record::Recorder::<Autodiff<NdArray>>::record(&rec, record, tmp.clone()).unwrap();
-    let loaded =
-        burn::record::Recorder::<Autodiff<Wgpu>>::load(&rec, tmp.clone(), &gpu_dev).unwrap();
-    let model = burn::module::Module::load_record(
-        fbm::agents::fb::FbModel::<Autodiff<Wgpu>>::with_inputs(
-            od, ad, od, &cfg.archi, inputs, &gpu_dev,
-        ),
-        loaded,
-    );
-    let valid = burn::module::AutodiffModule::valid(&model.nets);
-    let mut gpu =
-        FbAgent::<Autodiff<Wgpu>>::assemble(cfg, model, valid.f, valid.b, od, ad, od, &gpu_dev);
-    let valid = burn::module::AutodiffModule::valid(&cpu.model.nets);
-    cpu.f_target = valid.f;
-    cpu.b_target = valid.b;
-    let a = cpu.step(&x, &noise);
-    let b = gpu.step(&x, &noise);
-    eprintln!("FB-M ndarray {a:?}\nFB-M wgpu    {b:?}");
-    let close = |x: f32, y: f32| (x - y).abs() <= 1e-3 * x.abs().max(1.0);
-    for (name, x, y) in [
-        ("fb_loss", a.fb_loss, b.fb_loss),
-        ("fb_offdiag", a.fb_offdiag, b.fb_offdiag),
-        ("ortho_loss", a.ortho_loss, b.ortho_loss),
-        ("actor_loss", a.actor_loss, b.actor_loss),
-    ] {
-        assert!(close(x, y), "FB-M {name}: ndarray {x} vs wgpu {y}");
-    }
-    let _ = std::fs::remove_file(tmp.with_extension("mpk"));
+    let (mut cpu, mut gpu) = agents("fbm", cfg, inputs, od, ad);
+    assert_close(&cpu.step(&x, &noise), &gpu.step(&x, &noise), "FB-M");
 }
