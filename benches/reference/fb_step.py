@@ -65,6 +65,31 @@ def smooth(mu, noise):
     return x + (x.clamp(-1 + 1e-6, 1 - 1e-6) - x).detach()
 
 
+def fb_loss(f1, f2, bn, target, off):
+    """The measure loss of both heads and the orthonormality loss (algorithms §2.3, §2.4)."""
+    n = bn.shape[0]
+    loss = 0
+    for fk in (f1, f2):
+        m = fk @ bn.T
+        loss = loss + 0.5 * ((m - target).pow(2) * off).sum() / (n * (n - 1)) - m.diag().mean()
+    c = bn @ bn.T
+    return loss + (c.pow(2) * off).sum() / (n * (n - 1)) - 2 * c.diag().mean()
+
+
+def clamped_step(opt, params):
+    """Element-wise gradient clamp ±1, then the optimiser step."""
+    for prm in params:
+        prm.grad.clamp_(-1, 1)
+    opt.step()
+
+
+def polyak(pairs, tau=0.01):
+    with torch.no_grad():
+        for tgt, src in pairs:
+            for pt, ps in zip(tgt.parameters(), src.parameters()):
+                pt.mul_(1 - tau).add_(tau * ps)
+
+
 def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False):
     f, b, actor = Forward(od, ad, d, p, fh), Backward(od, d, bh), Actor(od, ad, d, p, ah)
     f_t, b_t = copy.deepcopy(f), copy.deepcopy(b)
@@ -87,17 +112,10 @@ def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False):
             target = 0.98 * torch.min(tf1 @ tb.T, tf2 @ tb.T)
         f1, f2 = f(obs, act, z)
         bn = b(ngoal)
-        loss = 0
-        for fk in (f1, f2):
-            m = fk @ bn.T
-            loss = loss + 0.5 * ((m - target).pow(2) * off).sum() / (n * (n - 1)) - m.diag().mean()
-        c = bn @ bn.T
-        loss = loss + (c.pow(2) * off).sum() / (n * (n - 1)) - 2 * c.diag().mean()
+        loss = fb_loss(f1, f2, bn, target, off)
         opt_fb.zero_grad(set_to_none=True)
         loss.backward()
-        for prm in list(f.parameters()) + list(b.parameters()):
-            prm.grad.clamp_(-1, 1)
-        opt_fb.step()
+        clamped_step(opt_fb, list(f.parameters()) + list(b.parameters()))
         a = smooth(mu, 0.2 * torch.randn(n, ad)) if lean else actor(nobs, z, 0.2 * torch.randn(n, ad))
         if lean:
             f.requires_grad_(False)
@@ -106,13 +124,8 @@ def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False):
         opt_a.zero_grad(set_to_none=True)
         actor_loss.backward()
         f.requires_grad_(True)
-        for prm in actor.parameters():
-            prm.grad.clamp_(-1, 1)
-        opt_a.step()
-        with torch.no_grad():
-            for tgt, src in ((f_t, f), (b_t, b)):
-                for pt, ps in zip(tgt.parameters(), src.parameters()):
-                    pt.mul_(0.99).add_(0.01 * ps)
+        clamped_step(opt_a, actor.parameters())
+        polyak(((f_t, f), (b_t, b)))
 
     for _ in range(2):
         step()

@@ -21,9 +21,7 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
-
-def preprocessor(i, p):
-    return nn.Sequential(nn.Linear(i, p), nn.LayerNorm(p), nn.Tanh(), nn.Linear(p, p), nn.ReLU())
+from fb_step import clamped_step, fb_loss, polyak, preprocessor, smooth
 
 
 class EncGru(nn.Module):
@@ -67,8 +65,7 @@ class Actor(nn.Module):
 
     def forward(self, ow, aw, z, noise):  # staggered (o_{k+1}, a_k)
         mu = torch.tanh(self.head(torch.cat([self.enc(torch.cat([ow, aw], 2)), self.sz(torch.cat([ow[:, -1], z], 1))], 1)))
-        x = mu + noise.clamp(-0.3, 0.3)
-        return x + (x.clamp(-1 + 1e-6, 1 - 1e-6) - x).detach()
+        return smooth(mu, noise)
 
 
 def bench(od, ad, d, p, fh, ah, hd, n, l, steps):
@@ -94,17 +91,10 @@ def bench(od, ad, d, p, fh, ah, hd, n, l, steps):
             target = 0.98 * torch.min(tf1 @ tb.T, tf2 @ tb.T)
         f1, f2 = f(obs_w, act_w, z)
         bn = b(ngoal_w, ngoal_a)
-        loss = 0
-        for fk in (f1, f2):
-            m = fk @ bn.T
-            loss = loss + 0.5 * ((m - target).pow(2) * off).sum() / (n * (n - 1)) - m.diag().mean()
-        c = bn @ bn.T
-        loss = loss + (c.pow(2) * off).sum() / (n * (n - 1)) - 2 * c.diag().mean()
+        loss = fb_loss(f1, f2, bn, target, off)
         opt_fb.zero_grad(set_to_none=True)
         loss.backward()
-        for prm in list(f.parameters()) + list(b.parameters()):
-            prm.grad.clamp_(-1, 1)
-        opt_fb.step()
+        clamped_step(opt_fb, list(f.parameters()) + list(b.parameters()))
         a = actor(nobs_w, act_w, z, 0.2 * torch.randn(n, ad))
         acts = torch.cat([act_w[:, 1:], a[:, None]], 1)
         f.requires_grad_(False)  # the actor loss steps the actor only
@@ -113,13 +103,8 @@ def bench(od, ad, d, p, fh, ah, hd, n, l, steps):
         opt_a.zero_grad(set_to_none=True)
         actor_loss.backward()
         f.requires_grad_(True)
-        for prm in actor.parameters():
-            prm.grad.clamp_(-1, 1)
-        opt_a.step()
-        with torch.no_grad():
-            for tgt, src in ((f_t, f), (b_t, b)):
-                for pt, ps in zip(tgt.parameters(), src.parameters()):
-                    pt.mul_(0.99).add_(0.01 * ps)
+        clamped_step(opt_a, actor.parameters())
+        polyak(((f_t, f), (b_t, b)))
 
     for _ in range(2):
         step()
