@@ -110,6 +110,8 @@ pub struct DataBench {
     pub file_bytes: u64,
     pub save_s: f64,
     pub load_s: f64,
+    /// Of `load_s`, the time spent verifying the column checksums.
+    pub verify_s: f64,
     /// Peak resident-memory growth while loading, over the arrays' bytes.
     pub load_peak_rss_ratio: Option<f64>,
     /// FB-M windows (L = L_B = 32, batch 512) sampled per second, F and B views noisy.
@@ -167,7 +169,7 @@ pub fn data(episodes: usize, dir: &std::path::Path) -> Result<DataBench, DataErr
     let _ = std::fs::write("/proc/self/clear_refs", "5");
     let before = rss();
     let t = Instant::now();
-    let ds = store::load(&path)?;
+    let (ds, stats) = store::load_with_stats(&path)?;
     let load_s = t.elapsed().as_secs_f64();
     let after = rss();
     let _ = std::fs::remove_file(&path);
@@ -213,6 +215,7 @@ pub fn data(episodes: usize, dir: &std::path::Path) -> Result<DataBench, DataErr
         file_bytes,
         save_s,
         load_s,
+        verify_s: stats.verify_s,
         load_peak_rss_ratio,
         windows_per_s,
         transitions_per_s,

@@ -5,7 +5,7 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use burn::backend::{Autodiff, NdArray};
-use common::{fbm, fbm_command, ok, tmpdir};
+use common::{copy_dir, fbm, fbm_command, ok, strip, tiny_config, tmpdir, train, train_output};
 use fbm::agents::fb::FbAgent;
 use fbm::train::checkpoint;
 
@@ -23,54 +23,6 @@ fn load_agent(dir: &Path) -> (FbAgent<B>, u64) {
     )
     .unwrap();
     (agent, state.step)
-}
-
-/// A CSV's lines without their last column (the timing `steps_per_s` in train.csv).
-fn strip(p: &Path) -> Vec<String> {
-    std::fs::read_to_string(p)
-        .unwrap()
-        .lines()
-        .map(|l| l.rsplit_once(',').map_or(l, |x| x.0).to_string())
-        .collect()
-}
-
-/// A tiny config whose dataset lives in `dir`.
-fn tiny_config(dir: &Path, steps: u64, every: u64) -> String {
-    format!(
-        r#"
-[run]
-method = "fb"
-seed = 3
-steps = {steps}
-log_every = 5
-
-[env]
-domain = "cheetah"
-occlusion_f = "flickering:0.2"
-occlusion_b = "noisy:0.1"
-
-[[data.datasets]]
-path = "{}"
-collect = {{ agent = "random", episodes = 2, seed = 1 }}
-
-[agent]
-batch_size = 32
-
-[agent.archi]
-z_dim = 8
-preprocessor_dim = 32
-forward_hidden = 32
-backward_hidden = 32
-actor_hidden = 32
-
-[eval]
-every = {every}
-episodes = 1
-labels = 200
-tasks = ["cheetah_run"]
-"#,
-        dir.join("data.parquet").display()
-    )
 }
 
 #[test]
@@ -170,24 +122,10 @@ fn resume_check(method: &str, backend: &str) {
     }
     std::fs::write(&cfg, text).unwrap();
     let a = dir.join("a");
-    ok(&fbm(&[
-        "train",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        a.to_str().unwrap(),
-    ]));
+    train(&cfg, &a, &[]);
     // b: stops at 30 (checkpoints at 20 and 30); then, as after a crash past step 20, latest is step 20
     let b = dir.join("b");
-    ok(&fbm(&[
-        "train",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        b.to_str().unwrap(),
-        "--set",
-        "run.steps=30",
-    ]));
+    train(&cfg, &b, &["run.steps=30"]);
     let latest = b.join("checkpoints/latest");
     std::fs::remove_dir_all(&latest).unwrap();
     copy_dir(&b.join("checkpoints/step_20"), &latest);
@@ -237,14 +175,6 @@ fn resume_check(method: &str, backend: &str) {
         "--json",
     ]);
     ok(&o);
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
-    }
 }
 
 #[test]
@@ -329,13 +259,7 @@ fn bad_input_is_one_clear_error_and_leaves_no_run_directory() {
             &other.display().to_string(),
         ),
     );
-    let o = fbm(&[
-        "train",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        run.to_str().unwrap(),
-    ]);
+    let o = train_output(&cfg, &run, &[]);
     assert_eq!(o.status.code(), Some(1));
     assert!(
         String::from_utf8_lossy(&o.stderr)
@@ -359,22 +283,27 @@ fn bad_input_is_one_clear_error_and_leaves_no_run_directory() {
         run.to_str().unwrap(),
     ]));
     let state = run.join("checkpoints/latest/state.json");
-    let text = std::fs::read_to_string(&state).unwrap();
-    std::fs::write(&state, text.replace("\"0.21.0\"", "\"0.19.1\"")).unwrap();
+    // an intact checkpoint of another Burn version or of an unknown agent (its state re-sealed)
+    let original: checkpoint::CheckpointState =
+        serde_json::from_str(&std::fs::read_to_string(&state).unwrap()).unwrap();
+    let write_state = |s: checkpoint::CheckpointState| {
+        std::fs::write(&state, serde_json::to_string(&s.sealed()).unwrap()).unwrap()
+    };
+    write_state(checkpoint::CheckpointState {
+        burn: "0.19.1".into(),
+        ..original.clone()
+    });
     let o = fbm(&["eval", "--checkpoint", run.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("written by Burn 0.19.1"));
-    std::fs::write(&state, text.replace("\"fb\"", "\"hilp\"")).unwrap();
+    write_state(checkpoint::CheckpointState {
+        method: "hilp".into(),
+        ..original
+    });
     let o = fbm(&["eval", "--checkpoint", run.to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("a checkpoint of agent 'hilp'"));
     // an existing run directory is not overwritten
-    let o = fbm(&[
-        "train",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        run.to_str().unwrap(),
-    ]);
+    let o = train_output(&cfg, &run, &[]);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("already exists"));
 }

@@ -198,9 +198,11 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                     r.file_bytes as f64 / 1e6
                 );
                 println!(
-                    "  save {:.2} s, load {:.2} s, peak RSS growth while loading {}",
+                    "  save {:.2} s, load {:.2} s (of which checksum verification {:.3} s, {:.1}%), peak RSS growth while loading {}",
                     r.save_s,
                     r.load_s,
+                    r.verify_s,
+                    100.0 * r.verify_s / r.load_s,
                     r.load_peak_rss_ratio
                         .map_or("unknown".into(), |x| format!("{x:.3} × the arrays"))
                 );

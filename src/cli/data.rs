@@ -55,6 +55,15 @@ pub(crate) enum DatasetCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Check a dataset in full: every column chunk against its checksums, the schema, the episode index and
+    /// every value's finiteness. Exit 1 when anything is wrong.
+    Verify {
+        /// Dataset file.
+        path: PathBuf,
+        /// For a file written before fbm stored checksums: add them, rewriting the file atomically.
+        #[arg(long)]
+        repair_checksums: bool,
+    },
 }
 
 pub(crate) fn collect(a: CollectArgs) -> Result<()> {
@@ -130,9 +139,50 @@ pub(crate) fn dataset_command(c: DatasetCommand) -> Result<()> {
                 );
                 println!("  mujoco        {}", m.mujoco_version);
                 println!(
+                    "  checksums     {}",
+                    if i.checksums {
+                        "every column chunk (verified at each load)"
+                    } else {
+                        "none (written before fbm stored them; add with `fbm dataset verify --repair-checksums`)"
+                    }
+                );
+                println!(
                     "  size          {:.1} MB on disk, {:.1} MB in memory",
                     i.file_bytes as f64 / 1e6,
                     i.array_bytes as f64 / 1e6
+                );
+            }
+        }
+        DatasetCommand::Verify {
+            path,
+            repair_checksums,
+        } => {
+            let t = std::time::Instant::now();
+            let (ds, stats) = fbm::data::store::load_with_stats(&path)?;
+            let what = format!(
+                "{} episodes, {} transitions, {} columns",
+                ds.episodes(),
+                ds.transitions(),
+                1 + ds.meta.obs_dim + ds.meta.act_dim + ds.meta.physics_dim
+            );
+            if stats.checksums {
+                println!(
+                    "{}: ok ({what}; every column chunk matches its checksum; {:.2} s)",
+                    path.display(),
+                    t.elapsed().as_secs_f64()
+                );
+            } else if repair_checksums {
+                drop(ds);
+                fbm::data::store::add_checksums(&path)?;
+                println!(
+                    "{}: checksums added ({what}); they vouch for the data as it is now, not for any damage done before",
+                    path.display()
+                );
+            } else {
+                println!(
+                    "{}: well-formed ({what}), but it has no checksums (written before fbm stored them), so damage cannot be detected: add them with `fbm dataset verify {} --repair-checksums`",
+                    path.display(),
+                    path.display()
                 );
             }
         }

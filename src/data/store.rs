@@ -2,8 +2,14 @@
 //!
 //! Columns: `episode` (INT32, 0-based and contiguous), `obs_0 … obs_{D-1}` (FLOAT), `act_0 … act_{A-1}` (FLOAT),
 //! `phys_0 … phys_{P-1}` (DOUBLE), all required. The file's key-value metadata holds `fbm.format` (the format
-//! version) and `fbm.meta` (the [`DatasetMeta`] as JSON). Loading reads column chunks into exact-size
-//! contiguous arrays, so memory use is the raw bytes of the arrays plus one column chunk.
+//! version), `fbm.meta` (the [`DatasetMeta`] as JSON) and `fbm.checksums` (a CRC32 of every column chunk's
+//! values and of `fbm.meta`). Loading reads column chunks into exact-size contiguous arrays, so memory use is
+//! the raw bytes of the arrays plus one column chunk.
+//!
+//! Integrity: Parquet's own page CRCs are optional and the `parquet` crate does not write them, so the store
+//! keeps its own checksums in the footer and every load verifies each column chunk as it is decoded. A file
+//! written before checksums existed still loads, with a notice; `fbm dataset verify --repair-checksums`
+//! ([`add_checksums`]) adds them.
 
 use std::fs::File;
 use std::path::Path;
@@ -17,6 +23,7 @@ use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::file::reader::{FileReader, SerializedFileReader};
 use parquet::file::writer::SerializedFileWriter;
 use parquet::schema::parser::parse_message_type;
+use serde::{Deserialize, Serialize};
 
 use super::{DataError, Dataset, DatasetMeta, write_atomically};
 
@@ -24,19 +31,58 @@ use super::{DataError, Dataset, DatasetMeta, write_atomically};
 pub const FORMAT_VERSION: &str = "1";
 const META_KEY: &str = "fbm.meta";
 const FORMAT_KEY: &str = "fbm.format";
+const CHECKSUM_KEY: &str = "fbm.checksums";
+/// What [`Checksums`] hash: CRC32 (IEEE) of each column chunk's values as little-endian bytes.
+const CHECKSUM_ALGORITHM: &str = "crc32-le-values";
 /// Rows per row group when writing.
 const ROW_GROUP_ROWS: usize = 100_100;
 
+/// The footer's `fbm.checksums` (JSON): one CRC32 per column chunk, over the values, and one of `fbm.meta`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct Checksums {
+    algorithm: String,
+    /// CRC32 of the `fbm.meta` JSON text.
+    meta: u32,
+    /// `[row group][column]`, columns in schema order.
+    columns: Vec<Vec<u32>>,
+}
+
+/// The column value types, whose in-memory bytes are their little-endian encoding (no padding).
+trait Plain: Copy {}
+impl Plain for i32 {}
+impl Plain for f32 {}
+impl Plain for f64 {}
+
+#[cfg(not(target_endian = "little"))]
+compile_error!("the dataset checksums hash values as little-endian bytes");
+
+fn crc_of<T: Plain>(values: &[T]) -> u32 {
+    // SAFETY: i32, f32 and f64 are plain old data without padding; the slice covers exactly their bytes.
+    let bytes = unsafe {
+        std::slice::from_raw_parts(values.as_ptr().cast::<u8>(), std::mem::size_of_val(values))
+    };
+    crc32fast::hash(bytes)
+}
+
+fn column_names(meta: &DatasetMeta) -> Vec<String> {
+    let mut names = vec!["episode".to_string()];
+    names.extend((0..meta.obs_dim).map(|i| format!("obs_{i}")));
+    names.extend((0..meta.act_dim).map(|i| format!("act_{i}")));
+    names.extend((0..meta.physics_dim).map(|i| format!("phys_{i}")));
+    names
+}
+
 fn schema(meta: &DatasetMeta) -> String {
-    let mut s = String::from("message fbm_dataset {\n  required int32 episode;\n");
-    for i in 0..meta.obs_dim {
-        s += &format!("  required float obs_{i};\n");
-    }
-    for i in 0..meta.act_dim {
-        s += &format!("  required float act_{i};\n");
-    }
-    for i in 0..meta.physics_dim {
-        s += &format!("  required double phys_{i};\n");
+    let mut s = String::from("message fbm_dataset {\n");
+    for (c, name) in column_names(meta).iter().enumerate() {
+        let t = if c == 0 {
+            "int32"
+        } else if c <= meta.obs_dim + meta.act_dim {
+            "float"
+        } else {
+            "double"
+        };
+        s += &format!("  required {t} {name};\n");
     }
     s + "}\n"
 }
@@ -56,7 +102,7 @@ pub fn save(ds: &Dataset, path: &Path) -> Result<(), DataError> {
             .set_statistics_enabled(EnabledStatistics::None)
             .set_key_value_metadata(Some(vec![
                 KeyValue::new(FORMAT_KEY.to_string(), FORMAT_VERSION.to_string()),
-                KeyValue::new(META_KEY.to_string(), meta_json),
+                KeyValue::new(META_KEY.to_string(), meta_json.clone()),
             ]))
             .build(),
     );
@@ -71,13 +117,20 @@ pub fn save(ds: &Dataset, path: &Path) -> Result<(), DataError> {
         let rows = ds.rows();
         let mut buf32 = Vec::new();
         let mut buf64 = Vec::new();
+        let mut sums = Checksums {
+            algorithm: CHECKSUM_ALGORITHM.into(),
+            meta: crc32fast::hash(meta_json.as_bytes()),
+            columns: Vec::new(),
+        };
         for start in (0..rows).step_by(ROW_GROUP_ROWS) {
             let end = (start + ROW_GROUP_ROWS).min(rows);
             let mut rg = w.next_row_group().map_err(pq)?;
+            let mut group_sums = Vec::new();
             let mut c = 0usize;
             while let Some(mut col) = rg.next_column().map_err(pq)? {
                 let (obs, act) = (meta.obs_dim, meta.act_dim);
                 if c == 0 {
+                    group_sums.push(crc_of(&episode_of_row[start..end]));
                     col.typed::<Int32Type>()
                         .write_batch(&episode_of_row[start..end], None, None)
                         .map_err(pq)?;
@@ -89,6 +142,7 @@ pub fn save(ds: &Dataset, path: &Path) -> Result<(), DataError> {
                     };
                     buf32.clear();
                     buf32.extend((start..end).map(|r| arr[r * dim + k]));
+                    group_sums.push(crc_of(&buf32));
                     col.typed::<FloatType>()
                         .write_batch(&buf32, None, None)
                         .map_err(pq)?;
@@ -96,6 +150,7 @@ pub fn save(ds: &Dataset, path: &Path) -> Result<(), DataError> {
                     let (dim, k) = (meta.physics_dim, c - 1 - obs - act);
                     buf64.clear();
                     buf64.extend((start..end).map(|r| ds.physics[r * dim + k]));
+                    group_sums.push(crc_of(&buf64));
                     col.typed::<DoubleType>()
                         .write_batch(&buf64, None, None)
                         .map_err(pq)?;
@@ -104,7 +159,12 @@ pub fn save(ds: &Dataset, path: &Path) -> Result<(), DataError> {
                 c += 1;
             }
             rg.close().map_err(pq)?;
+            sums.columns.push(group_sums);
         }
+        w.append_key_value_metadata(KeyValue::new(
+            CHECKSUM_KEY.to_string(),
+            serde_json::to_string(&sums).expect("checksums serialise"),
+        ));
         w.close().map_err(pq)?;
         Ok(())
     })
@@ -121,11 +181,13 @@ pub struct DatasetInfo {
     pub file_bytes: u64,
     /// Bytes of the arrays once loaded.
     pub array_bytes: usize,
+    /// Whether the file carries fbm's column checksums (files written before them do not).
+    pub checksums: bool,
 }
 
 pub fn info(path: &Path) -> Result<DatasetInfo, DataError> {
     let reader = open(path)?;
-    let meta = parse_meta(&reader, path)?;
+    let (meta, mut verifier) = read_footer(&reader, path)?;
     let md = reader.metadata();
     let rows = md.file_metadata().num_rows() as usize;
     let corrupt =
@@ -137,8 +199,10 @@ pub fn info(path: &Path) -> Result<DatasetInfo, DataError> {
             .map_err(corrupt)?
             .get_column_reader(0)
             .map_err(corrupt)?;
+        let before = ids.len();
         read_column::<Int32Type>(col, md.row_group(g).num_rows() as usize, &mut ids)
             .map_err(corrupt)?;
+        verifier.check(g, 0, &ids[before..])?;
     }
     let episodes = ids.last().map_or(0, |&e| e as usize + 1);
     let file_bytes = std::fs::metadata(path)
@@ -149,10 +213,11 @@ pub fn info(path: &Path) -> Result<DatasetInfo, DataError> {
         path: path.display().to_string(),
         meta,
         episodes,
-        transitions: rows - episodes,
+        transitions: rows.saturating_sub(episodes),
         rows,
         file_bytes,
         array_bytes,
+        checksums: verifier.sums.is_some(),
     })
 }
 
@@ -169,9 +234,60 @@ fn open(path: &Path) -> Result<SerializedFileReader<File>, DataError> {
     })
 }
 
-fn parse_meta(reader: &SerializedFileReader<File>, path: &Path) -> Result<DatasetMeta, DataError> {
-    let kv = reader
-        .metadata()
+/// Checks the column chunks of one file against its footer's checksums as they are decoded.
+struct Verifier<'a> {
+    path: &'a Path,
+    /// `None` for a file written before checksums existed.
+    sums: Option<Checksums>,
+    names: Vec<String>,
+    /// Time spent hashing, for `fbm bench data`.
+    seconds: f64,
+}
+
+impl Verifier<'_> {
+    fn check<T: Plain>(
+        &mut self,
+        group: usize,
+        column: usize,
+        values: &[T],
+    ) -> Result<(), DataError> {
+        let Some(sums) = &self.sums else {
+            return Ok(());
+        };
+        let t = std::time::Instant::now();
+        let crc = crc_of(values);
+        self.seconds += t.elapsed().as_secs_f64();
+        if crc != sums.columns[group][column] {
+            return Err(DataError::invalid(
+                self.path,
+                format!(
+                    "column `{}` (row group {} of {}) does not match its checksum: the file is damaged; \
+                     restore it from a copy or re-create it with `fbm collect` or `fbm dataset import-exorl`",
+                    self.names[column],
+                    group + 1,
+                    sums.columns.len()
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Reads and checks the footer: format, metadata, schema (names and types) and the checksums' shape.
+fn read_footer<'a>(
+    reader: &SerializedFileReader<File>,
+    path: &'a Path,
+) -> Result<(DatasetMeta, Verifier<'a>), DataError> {
+    let damaged = |what: &str| {
+        DataError::invalid(
+            path,
+            format!(
+                "{what}: the file is damaged; restore it from a copy or re-create it with `fbm collect` or `fbm dataset import-exorl`"
+            ),
+        )
+    };
+    let md = reader.metadata();
+    let kv = md
         .file_metadata()
         .key_value_metadata()
         .cloned()
@@ -190,39 +306,122 @@ fn parse_meta(reader: &SerializedFileReader<File>, path: &Path) -> Result<Datase
         ));
     }
     let json = get(META_KEY).ok_or_else(|| DataError::invalid(path, "no fbm.meta metadata"))?;
-    serde_json::from_str(&json)
-        .map_err(|e| DataError::invalid(path, format!("bad fbm.meta metadata: {e}")))
-}
-
-/// Loads a dataset written by [`save`], checking schema, episode index, dimensions and finiteness.
-pub fn load(path: &Path) -> Result<Dataset, DataError> {
-    let reader = open(path)?;
-    let meta = parse_meta(&reader, path)?;
-    let md = reader.metadata();
-    let rows = md.file_metadata().num_rows() as usize;
+    let sums = match get(CHECKSUM_KEY) {
+        None => None,
+        Some(text) => {
+            let sums: Checksums = serde_json::from_str(&text)
+                .map_err(|e| damaged(&format!("its fbm.checksums metadata is unreadable ({e})")))?;
+            if sums.algorithm != CHECKSUM_ALGORITHM {
+                return Err(DataError::invalid(
+                    path,
+                    format!(
+                        "checksums of kind `{}`, but this fbm knows `{CHECKSUM_ALGORITHM}`",
+                        sums.algorithm
+                    ),
+                ));
+            }
+            if sums.meta != crc32fast::hash(json.as_bytes()) {
+                return Err(damaged("its fbm.meta metadata does not match its checksum"));
+            }
+            Some(sums)
+        }
+    };
+    let meta: DatasetMeta = serde_json::from_str(&json)
+        .map_err(|e| DataError::invalid(path, format!("bad fbm.meta metadata: {e}")))?;
+    let names = column_names(&meta);
     let cols = md.file_metadata().schema_descr().columns();
-    let want = 1 + meta.obs_dim + meta.act_dim + meta.physics_dim;
-    if cols.len() != want {
+    if cols.len() != names.len() {
         return Err(DataError::invalid(
             path,
-            format!("{} columns, but its metadata implies {want}", cols.len()),
+            format!(
+                "{} columns, but its metadata implies {}",
+                cols.len(),
+                names.len()
+            ),
         ));
     }
     for (c, col) in cols.iter().enumerate() {
         let t = col.physical_type();
-        let ok = if c == 0 {
-            t == PhysicalType::INT32
+        let want = if c == 0 {
+            PhysicalType::INT32
         } else if c <= meta.obs_dim + meta.act_dim {
-            t == PhysicalType::FLOAT
+            PhysicalType::FLOAT
         } else {
-            t == PhysicalType::DOUBLE
+            PhysicalType::DOUBLE
         };
-        if !ok {
+        if t != want {
             return Err(DataError::invalid(
                 path,
                 format!("column {} has type {t:?}", col.name()),
             ));
         }
+        if col.name() != names[c] {
+            return Err(damaged(&format!(
+                "column {c} is named `{}` instead of `{}`",
+                col.name(),
+                names[c]
+            )));
+        }
+    }
+    if let Some(sums) = &sums
+        && (sums.columns.len() != md.num_row_groups()
+            || sums.columns.iter().any(|g| g.len() != names.len()))
+    {
+        return Err(damaged(
+            "its checksums do not cover its row groups and columns",
+        ));
+    }
+    let verifier = Verifier {
+        path,
+        sums,
+        names,
+        seconds: 0.0,
+    };
+    Ok((meta, verifier))
+}
+
+/// How a load went: whether the file was verified, and the time spent hashing.
+#[derive(Clone, Copy, Debug)]
+pub struct LoadStats {
+    pub checksums: bool,
+    pub verify_s: f64,
+}
+
+/// Loads a dataset written by [`save`], verifying its checksums and checking schema, episode index,
+/// dimensions and finiteness. A file without checksums (written before they existed) loads with a notice.
+pub fn load(path: &Path) -> Result<Dataset, DataError> {
+    let (ds, stats) = load_with_stats(path)?;
+    if !stats.checksums {
+        eprintln!(
+            "note: {} has no checksums (written before fbm stored them), so damage to it cannot be detected; add them with `fbm dataset verify {} --repair-checksums`",
+            path.display(),
+            path.display()
+        );
+    }
+    Ok(ds)
+}
+
+/// [`load`] without the notice, with what the verification found and cost.
+pub fn load_with_stats(path: &Path) -> Result<(Dataset, LoadStats), DataError> {
+    let reader = open(path)?;
+    let (meta, mut verifier) = read_footer(&reader, path)?;
+    let md = reader.metadata();
+    let rows = md.file_metadata().num_rows() as usize;
+    let want = 1 + meta.obs_dim + meta.act_dim + meta.physics_dim;
+    let array_bytes = rows
+        .checked_mul(4 * meta.obs_dim + 4 * meta.act_dim + 8 * meta.physics_dim)
+        .filter(|&b| {
+            let file = std::fs::metadata(path).map_or(0, |m| m.len()) as usize;
+            // snappy expands at most ~21x; anything past that is a damaged row count
+            b <= file.saturating_mul(32).max(1 << 20)
+        });
+    if array_bytes.is_none() {
+        return Err(DataError::invalid(
+            path,
+            format!(
+                "its footer claims {rows} rows, more than the file can hold: the file is damaged"
+            ),
+        ));
     }
     let mut ds = Dataset::new(meta.clone());
     ds.obs = vec![0.0; rows * meta.obs_dim];
@@ -254,10 +453,12 @@ pub fn load(path: &Path) -> Result<Dataset, DataError> {
                 let before = episode_ids.len();
                 read_column::<Int32Type>(col, n, &mut episode_ids).map_err(corrupt)?;
                 check_count(path, episode_ids.len() - before, n)?;
+                verifier.check(g, c, &episode_ids[before..])?;
             } else if c <= meta.obs_dim + meta.act_dim {
                 b32.clear();
                 read_column::<FloatType>(col, n, &mut b32).map_err(corrupt)?;
                 check_count(path, b32.len(), n)?;
+                verifier.check(g, c, &b32)?;
                 let (arr, dim, k) = if c <= meta.obs_dim {
                     (&mut ds.obs, meta.obs_dim, c - 1)
                 } else {
@@ -270,6 +471,7 @@ pub fn load(path: &Path) -> Result<Dataset, DataError> {
                 b64.clear();
                 read_column::<DoubleType>(col, n, &mut b64).map_err(corrupt)?;
                 check_count(path, b64.len(), n)?;
+                verifier.check(g, c, &b64)?;
                 let (dim, k) = (meta.physics_dim, c - 1 - meta.obs_dim - meta.act_dim);
                 for (i, v) in b64.iter().enumerate() {
                     ds.physics[(offset + i) * dim + k] = *v;
@@ -310,7 +512,39 @@ pub fn load(path: &Path) -> Result<Dataset, DataError> {
         ));
     }
     ds.validate(path)?;
-    Ok(ds)
+    let stats = LoadStats {
+        checksums: verifier.sums.is_some(),
+        verify_s: verifier.seconds,
+    };
+    Ok((ds, stats))
+}
+
+/// What [`add_checksums`] did.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Repair {
+    /// The file had checksums already, and they verified.
+    AlreadyVerified,
+    /// The file had none; it was rewritten (atomically) with them, and the rewrite reads back identical.
+    Added,
+}
+
+/// Adds checksums to a file written before they existed, in place: the file is loaded (every other check
+/// applies), rewritten atomically by [`save`] and read back. Checksums cannot vouch for damage done before
+/// they were added.
+pub fn add_checksums(path: &Path) -> Result<Repair, DataError> {
+    let (ds, stats) = load_with_stats(path)?;
+    if stats.checksums {
+        return Ok(Repair::AlreadyVerified);
+    }
+    save(&ds, path)?;
+    let (back, stats) = load_with_stats(path)?;
+    if !stats.checksums || back != ds {
+        return Err(DataError::invalid(
+            path,
+            "the rewritten file does not read back as it was written",
+        ));
+    }
+    Ok(Repair::Added)
 }
 
 fn check_count(path: &Path, got: usize, want: usize) -> Result<(), DataError> {

@@ -1,7 +1,7 @@
 //! Helpers shared by the integration tests: temporary folders, the `fbm` binary, small FB configs.
 #![allow(dead_code)]
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use fbm::agents::fb::FbConfig;
@@ -34,6 +34,26 @@ pub fn ok(o: &Output) {
         String::from_utf8_lossy(&o.stdout),
         String::from_utf8_lossy(&o.stderr)
     );
+}
+
+/// `fbm train --config CFG --out OUT` with `--set` overrides.
+pub fn train_output(cfg: &Path, out: &Path, set: &[&str]) -> Output {
+    let mut args = vec![
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    for s in set {
+        args.extend(["--set", s]);
+    }
+    fbm(&args)
+}
+
+/// [`train_output`], asserting that it succeeded.
+pub fn train(cfg: &Path, out: &Path, set: &[&str]) {
+    ok(&train_output(cfg, out, set));
 }
 
 /// FB with every width `w`, latent dimension `d` and batch `n` (the paper's other hyper-parameters).
@@ -131,4 +151,65 @@ pub fn rss_kb() -> usize {
         .unwrap()
         .parse()
         .unwrap()
+}
+
+/// A CSV's lines without their last column (the timing `steps_per_s` in train.csv).
+pub fn strip(p: &Path) -> Vec<String> {
+    std::fs::read_to_string(p)
+        .unwrap()
+        .lines()
+        .map(|l| l.rsplit_once(',').map_or(l, |x| x.0).to_string())
+        .collect()
+}
+
+/// A tiny config whose dataset lives in `dir`.
+pub fn tiny_config(dir: &Path, steps: u64, every: u64) -> String {
+    format!(
+        r#"
+[run]
+method = "fb"
+seed = 3
+steps = {steps}
+log_every = 5
+
+[env]
+domain = "cheetah"
+occlusion_f = "flickering:0.2"
+occlusion_b = "noisy:0.1"
+
+[[data.datasets]]
+path = "{}"
+collect = {{ agent = "random", episodes = 2, seed = 1 }}
+
+[agent]
+batch_size = 32
+
+[agent.archi]
+z_dim = 8
+preprocessor_dim = 32
+forward_hidden = 32
+backward_hidden = 32
+actor_hidden = 32
+
+[eval]
+every = {every}
+episodes = 1
+labels = 200
+tasks = ["cheetah_run"]
+"#,
+        dir.join("data.parquet").display()
+    )
+}
+
+/// Copies a folder and everything under it.
+pub fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &to.join(e.file_name()));
+        } else {
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    }
 }
