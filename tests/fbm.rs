@@ -544,7 +544,10 @@ mod cue {
     }
 
     pub fn reward(g: [f32; 2]) -> f32 {
-        f32::from(g[0] * g[1] > 0.5)
+        if std::env::var("CUE_STEP_REWARD").is_ok() {
+            return f32::from(g[0] * g[1] > 0.5);
+        }
+        (1.0 + g[0] * g[1]) / 2.0
     }
 
     /// B's view of the true state: the one-hot of (bin of a_{t-1}, c), `2·BINS` wide.
@@ -584,9 +587,10 @@ fn seq_window<const W: usize>(rows: &[[f32; W]], last: isize, len: usize) -> Vec
 }
 
 /// Trains FB (flat inputs) or FB-M (GRU memory on F and π over the whole episode) on the cue task's random
-/// data with the fused engine, then returns the fraction of rewarded steps after the first over 200 episodes
+/// data with the fused engine, then returns the mean reward of the steps after the first over 200 episodes and the
+/// fraction of those steps whose action points the cue's way (a·c > 0)
 /// (half of each cue), acting for z inferred from 4,000 labelled states.
-fn cue_success(inputs: Inputs, steps: usize) -> f64 {
+fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
     use fbm::agents::fb::FbBatch;
     use fbm::agents::fb::fused::FusedFb;
     let (n, od, ad, gd) = (128, 1, 1, 2 * cue::BINS);
@@ -601,10 +605,10 @@ fn cue_success(inputs: Inputs, steps: usize) -> f64 {
             preprocessor_dim: 64,
             forward_hidden: 64,
             backward_hidden: 64,
-            actor_hidden: 64,
+            actor_hidden: std::env::var("CUE_ACTOR_HIDDEN").map_or(512, |s| s.parse().unwrap()),
         },
         batch_size: n,
-        lr: std::env::var("CUE_LR").map_or(5e-4, |s| s.parse().unwrap()),
+        lr: std::env::var("CUE_LR").map_or(1e-4, |s| s.parse().unwrap()),
         discount: 0.9,
         ..FbConfig::default()
     };
@@ -612,7 +616,7 @@ fn cue_success(inputs: Inputs, steps: usize) -> f64 {
     let mut agent = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, gd, 1, &dev);
     let mut engine = FusedFb::from_agent(&agent);
     let l = cue::T;
-    for _ in 0..steps {
+    for step in 0..steps {
         let rows: Vec<(usize, usize)> = (0..n)
             .map(|_| {
                 (
@@ -656,12 +660,19 @@ fn cue_success(inputs: Inputs, steps: usize) -> f64 {
             }
         };
         let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
-        let m = engine.step(&x, &noise);
-        if std::env::var("CUE_LOG").is_ok() && rng.random_range(0..500) == 0 {
+        let m = if std::env::var("CUE_BURN").is_ok() {
+            agent.step(&x, &noise)
+        } else {
+            engine.step(&x, &noise)
+        };
+        // (logging must not draw from the training stream: the result would depend on CUE_LOG)
+        if std::env::var("CUE_LOG").is_ok() && step % 500 == 0 {
             eprintln!("{m:?}");
         }
     }
-    engine.export_into(&mut agent);
+    if std::env::var("CUE_BURN").is_err() {
+        engine.export_into(&mut agent);
+    }
 
     let zs = FbZeroShot {
         model: agent.model.valid(),
@@ -701,6 +712,35 @@ fn cue_success(inputs: Inputs, steps: usize) -> f64 {
                 let q = |f: Vec<f32>| f.iter().zip(&z).map(|(x, y)| x * y).sum::<f32>();
                 eprintln!("c {c} a {a}: Q1 {:.3} Q2 {:.3}", q(vals(f1)), q(vals(f2)));
             }
+            // the actor's memory at t = 3: staggered pairs (o_{k+1}, a_k), (o_0, 0) first
+            let mut win = Vec::new();
+            for k in 0..l {
+                let t = k as isize - (l as isize - 4);
+                if t < 0 {
+                    win.extend([0.0, 0.0]);
+                } else {
+                    win.extend([
+                        cue::view(c, t as usize, oracle)[0],
+                        if t == 0 { 0.0 } else { c },
+                    ]);
+                }
+            }
+            let e_s = vals(m.actor.s.forward(t::<I, 2>(&win, [1, l * 2])));
+            let mu = vals(m.actor.mean(
+                t::<I, 2>(&win, [1, l * 2]),
+                t::<I, 2>(&[0.0], [1, 1]),
+                t::<I, 2>(&z, [1, z.len()]),
+            ));
+            let e_f = vals(m.nets.f.sa.forward(t::<I, 2>(&win, [1, l * 2])));
+            let alive = |v: &[f32]| v.iter().filter(|&&x| x > 0.0).count();
+            eprintln!(
+                "c {c}: actor memory units alive {}/{} (F's {}/{}), e_s {:?} mu {mu:?}",
+                alive(&e_s),
+                e_s.len(),
+                alive(&e_f),
+                e_f.len(),
+                &e_s[..12]
+            );
         }
     }
     let episodes = 200;
@@ -708,7 +748,7 @@ fn cue_success(inputs: Inputs, steps: usize) -> f64 {
         .map(|i| if i % 2 == 0 { 1.0 } else { -1.0 })
         .collect();
     let mut policy = zs.policy(z.repeat(episodes));
-    let mut rewarded = 0.0;
+    let (mut rewarded, mut pointing) = (0.0, 0.0);
     for t in 0..cue::T {
         let obs: Vec<f32> = cues.iter().flat_map(|&c| cue::view(c, t, oracle)).collect();
         let a = policy.act(&obs);
@@ -719,37 +759,51 @@ fn cue_success(inputs: Inputs, steps: usize) -> f64 {
             rewarded += (0..episodes)
                 .map(|i| cue::reward([a[i], cues[i]]) as f64)
                 .sum::<f64>();
+            pointing += (0..episodes).filter(|&i| a[i] * cues[i] > 0.0).count() as f64;
         }
     }
-    rewarded / (episodes * (cue::T - 1)) as f64
+    let steps = (episodes * (cue::T - 1)) as f64;
+    (rewarded / steps, pointing / steps)
 }
 
-/// Memory helps where it must: on the cue task, FB-M (a GRU over the episode) should point the cue's way far
-/// more often than FB at the same data, updates and seeds. Budget: 3,000 updates of batch 128 each
-/// (`CUE_STEPS` and `CUE_LR` (5e-4) to change them; `CUE_ORACLE=1` shows both views the cue at every step,
-/// `CUE_ONLY=fb|fbm` runs one, `CUE_LOG=1` prints metrics, Q values and actions).
+/// Memory helps where it must: on the cue task, FB-M (a GRU on F and π over the episode) should point the cue's
+/// way at every step of every episode, which memory-free FB cannot do (its action after the first step is one
+/// constant whatever the cue: it points the right way in half the steps and earns exactly 0.5). Same data,
+/// updates (15,000 of batch 128; `CUE_STEPS`), lr 1e-4 (`CUE_LR`), seed 0, actor head 512 wide
+/// (`CUE_ACTOR_HIDDEN`). About 9 minutes on 2 cores.
 ///
-/// Not yet passing, so ignored: measured here, FB 0.50 and FB-M 0.50 after 3,000 updates (FB-M's actor
-/// saturates to one constant action), FB-M 0.50 after 10,000 (T = 5), and with the cue visible for the first
-/// three steps 0.70 after 3,000 (right while it sees the cue, not after) and 0.50 after 10,000. With the cue
-/// visible at every step (`CUE_ORACLE=1`) FB and FB-M both reach 1.00, so the task, data and task inference
-/// are sound. FB-M's F does read the cue from its history: `CUE_LOG=1` prints Q(s, a, z_R) at t = 3, e.g.
-/// after 3,000 updates 23.6 for a = +1 against 14.3 for a = -1 when c = +1, and 31.0 against 38.5 when
-/// c = -1. It is the actor that saturates at one action (tanh at ±1, where its gradient vanishes) before F
-/// has learned the cue, and never recovers. The same at the paper's lr (`CUE_LR=1e-4`, 8,000 updates: Q
-/// 41.2 against 36.6 at c = +1 and 39.8 against 48.2 at c = -1, every action about -0.99).
+/// Not yet passing, so ignored. Measured here with the fused engine:
+/// - FB: mean reward 0.500, pointing the cue's way 0.500.
+/// - FB-M on this stream: 0.491, pointing 0.000. Its action depends on the cue, but it has the wrong sign for
+///   the inferred task at every step.
+/// - FB-M on another stream (an earlier version whose logging drew from the training stream): 0.582, pointing
+///   1.000, with actions +0.08…+0.15 at c = +1 and −0.18…−0.21 at c = −1.
+///
+/// So the actor's memory carries the cue, but which way it points for z_R is not reliable, and the actions stay
+/// small.
+///
+/// Also measured:
+/// - Head 64, lr 5e-4: 0.500 after 3,000 and after 10,000 updates. The actor's memory units die: ReLU units
+///   alive fall from 36/64 at init to 17/64 after 1,000 updates.
+/// - Head 64, lr 1e-4: 0.503 after 6,000.
+/// - Burn's engine (`CUE_BURN=1`): 0.500 after 3,000, like the fused one.
+/// - The step reward 1{a·c > 0.5} (`CUE_STEP_REWARD=1`): the actor saturated at ±1 on the reward's plateau.
+/// - Cue visible at every step (`CUE_ORACLE=1`): FB reaches 0.963 after 3,000, so the task, data and task
+///   inference are sound.
+///
+/// `CUE_LOG=1` prints Q(s, a, z_R) at t = 3 for each cue and action, the live memory units and the actions.
 #[test]
-#[ignore = "FB-M does not yet learn to carry the cue (issue 10): see the measurements above"]
-fn fbm_solves_a_memory_task_that_fb_cannot() {
-    let steps: usize = std::env::var("CUE_STEPS").map_or(3000, |s| s.parse().unwrap());
+#[ignore = "FB-M does not yet point the cue's way reliably (issue 10): see the measurements above"]
+fn fbm_remembers_a_cue_that_fb_cannot() {
+    let steps: usize = std::env::var("CUE_STEPS").map_or(15_000, |s| s.parse().unwrap());
     let only = std::env::var("CUE_ONLY").unwrap_or_default();
-    let fb = if only == "fbm" {
-        0.0
+    let (fb, fb_pointing) = if only == "fbm" {
+        (0.5, 0.5)
     } else {
         cue_success(Inputs::Flat, steps)
     };
-    let fbm = if only == "fb" {
-        1.0
+    let (fbm, fbm_pointing) = if only == "fb" {
+        (1.0, 1.0)
     } else {
         cue_success(
             Inputs::Memory(MemoryConfig {
@@ -757,15 +811,30 @@ fn fbm_solves_a_memory_task_that_fb_cannot() {
                 l: cue::T,
                 l_b: 1,
                 gru_dim: 32,
+                eval: if std::env::var("CUE_WINDOW").is_ok() {
+                    fbm::agents::fb::nets::MemoryEval::Window
+                } else {
+                    fbm::agents::fb::nets::MemoryEval::Carried
+                },
                 ..MemoryConfig::default()
             }),
             steps,
         )
     };
-    eprintln!("cue task after {steps} updates: FB success {fb:.3}, FB-M success {fbm:.3}");
-    assert!(
-        fb < 0.65,
-        "FB cannot know the cue after the first step: {fb}"
+    eprintln!(
+        "cue task after {steps} updates: FB mean reward {fb:.3} (points the cue's way {fb_pointing:.3}), \
+         FB-M {fbm:.3} ({fbm_pointing:.3})"
     );
-    assert!(fbm > 0.9, "FB-M should remember the cue: {fbm}");
+    assert!(
+        fb_pointing <= 0.51 && (fb - 0.5).abs() < 0.01,
+        "FB cannot know the cue after the first step: {fb} {fb_pointing}"
+    );
+    assert!(
+        fbm_pointing > 0.9,
+        "FB-M should remember the cue: {fbm_pointing}"
+    );
+    assert!(
+        fbm > fb + 0.05,
+        "FB-M should earn more than FB: {fbm} against {fb}"
+    );
 }
