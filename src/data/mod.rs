@@ -22,10 +22,12 @@ use crate::env::{Domain, Dynamics};
 pub enum DataError {
     #[error("{path}: {msg}")]
     Invalid { path: PathBuf, msg: String },
-    #[error("{path}: {source}")]
+    /// (`error` rather than `source`: the message already holds the I/O error, so it is not also a source
+    /// that `{:#}` would print a second time)
+    #[error("{path}: {error}")]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error(transparent)]
     Env(#[from] crate::env::EnvError),
@@ -38,10 +40,10 @@ impl DataError {
             msg: msg.into(),
         }
     }
-    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+    pub fn io(path: impl Into<PathBuf>, error: std::io::Error) -> Self {
         DataError::Io {
             path: path.into(),
-            source,
+            error,
         }
     }
 }

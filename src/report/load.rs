@@ -40,10 +40,7 @@ fn read_csv_opt(
     columns: &[&str],
     optional: &[&str],
 ) -> Result<Vec<(usize, Vec<String>, Vec<Option<String>>)>, ReportError> {
-    let text = std::fs::read_to_string(path).map_err(|e| ReportError::Io {
-        path: path.to_path_buf(),
-        source: e,
-    })?;
+    let text = std::fs::read_to_string(path).map_err(|e| super::io_err(path, e))?;
     let mut lines = text
         .lines()
         .enumerate()
@@ -170,10 +167,7 @@ pub fn read_run_dirs(dirs: &[impl AsRef<Path>]) -> Result<Vec<Record>, ReportErr
             ));
         }
         let manifest = d.join("run.json");
-        let text = std::fs::read_to_string(&manifest).map_err(|e| ReportError::Io {
-            path: manifest.clone(),
-            source: e,
-        })?;
+        let text = std::fs::read_to_string(&manifest).map_err(|e| super::io_err(&manifest, e))?;
         let m: RunManifest =
             serde_json::from_str(&text).map_err(|e| input(&manifest, e.line(), e.to_string()))?;
         // an optional `setting` column (changed-dynamics runs evaluate several settings) overrides run.json's

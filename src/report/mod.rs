@@ -28,10 +28,12 @@ pub enum ReportError {
     },
     #[error("{0}")]
     Protocol(String),
-    #[error("{path}: {source}")]
+    /// (`error` rather than `source`: the message already holds the I/O error, so it is not also a source
+    /// that `{:#}` would print a second time)
+    #[error("{path}: {error}")]
     Io {
         path: PathBuf,
-        source: std::io::Error,
+        error: std::io::Error,
     },
     #[error("{0}")]
     Plot(String),
@@ -528,10 +530,10 @@ pub fn write_file(dir: &Path, name: &str, bytes: &[u8]) -> Result<(), ReportErro
     )
 }
 
-fn io_err(path: &Path, source: std::io::Error) -> ReportError {
+pub(crate) fn io_err(path: &Path, error: std::io::Error) -> ReportError {
     ReportError::Io {
         path: path.to_path_buf(),
-        source,
+        error,
     }
 }
 
