@@ -313,7 +313,7 @@ fn damaged_checkpoints_are_refused_and_resume_falls_back() {
                 );
                 tally.refused += 1;
                 // a resume falls back to the newest intact checkpoint (step_20)
-                let chosen = checkpoint::resolve_intact(&trial_dir).unwrap();
+                let (chosen, _, _) = checkpoint::resolve_intact(&trial_dir).unwrap();
                 assert_eq!(
                     chosen,
                     trial_dir.join("checkpoints/step_20"),

@@ -172,8 +172,7 @@ pub(crate) fn dataset_command(c: DatasetCommand) -> Result<()> {
                     t.elapsed().as_secs_f64()
                 );
             } else if repair_checksums {
-                drop(ds);
-                fbm::data::store::add_checksums(&path)?;
+                fbm::data::store::rewrite_with_checksums(&ds, &path)?;
                 println!(
                     "{}: checksums added ({what}); they vouch for the data as it is now, not for any damage done before",
                     path.display()

@@ -64,6 +64,21 @@ fn crc_of<T: Plain>(values: &[T]) -> u32 {
     crc32fast::hash(bytes)
 }
 
+/// The error for a file whose bytes are not what was written: `what` went wrong, and how to recover.
+fn damaged(path: &Path, what: &str) -> DataError {
+    DataError::invalid(
+        path,
+        format!(
+            "{what}: the file is damaged; restore it from a copy or re-create it with `fbm collect` or `fbm dataset import-exorl`"
+        ),
+    )
+}
+
+/// Bytes of one row's observation, action and physics values once loaded.
+fn row_bytes(meta: &DatasetMeta) -> usize {
+    4 * meta.obs_dim + 4 * meta.act_dim + 8 * meta.physics_dim
+}
+
 fn column_names(meta: &DatasetMeta) -> Vec<String> {
     let mut names = vec!["episode".to_string()];
     names.extend((0..meta.obs_dim).map(|i| format!("obs_{i}")));
@@ -208,7 +223,7 @@ pub fn info(path: &Path) -> Result<DatasetInfo, DataError> {
     let file_bytes = std::fs::metadata(path)
         .map_err(|e| DataError::io(path, e))?
         .len();
-    let array_bytes = rows * (4 * meta.obs_dim + 4 * meta.act_dim + 8 * meta.physics_dim);
+    let array_bytes = rows * row_bytes(&meta);
     Ok(DatasetInfo {
         path: path.display().to_string(),
         meta,
@@ -258,11 +273,10 @@ impl Verifier<'_> {
         let crc = crc_of(values);
         self.seconds += t.elapsed().as_secs_f64();
         if crc != sums.columns[group][column] {
-            return Err(DataError::invalid(
+            return Err(damaged(
                 self.path,
-                format!(
-                    "column `{}` (row group {} of {}) does not match its checksum: the file is damaged; \
-                     restore it from a copy or re-create it with `fbm collect` or `fbm dataset import-exorl`",
+                &format!(
+                    "column `{}` (row group {} of {}) does not match its checksum",
                     self.names[column],
                     group + 1,
                     sums.columns.len()
@@ -278,14 +292,6 @@ fn read_footer<'a>(
     reader: &SerializedFileReader<File>,
     path: &'a Path,
 ) -> Result<(DatasetMeta, Verifier<'a>), DataError> {
-    let damaged = |what: &str| {
-        DataError::invalid(
-            path,
-            format!(
-                "{what}: the file is damaged; restore it from a copy or re-create it with `fbm collect` or `fbm dataset import-exorl`"
-            ),
-        )
-    };
     let md = reader.metadata();
     let kv = md
         .file_metadata()
@@ -309,8 +315,12 @@ fn read_footer<'a>(
     let sums = match get(CHECKSUM_KEY) {
         None => None,
         Some(text) => {
-            let sums: Checksums = serde_json::from_str(&text)
-                .map_err(|e| damaged(&format!("its fbm.checksums metadata is unreadable ({e})")))?;
+            let sums: Checksums = serde_json::from_str(&text).map_err(|e| {
+                damaged(
+                    path,
+                    &format!("its fbm.checksums metadata is unreadable ({e})"),
+                )
+            })?;
             if sums.algorithm != CHECKSUM_ALGORITHM {
                 return Err(DataError::invalid(
                     path,
@@ -321,7 +331,10 @@ fn read_footer<'a>(
                 ));
             }
             if sums.meta != crc32fast::hash(json.as_bytes()) {
-                return Err(damaged("its fbm.meta metadata does not match its checksum"));
+                return Err(damaged(
+                    path,
+                    "its fbm.meta metadata does not match its checksum",
+                ));
             }
             Some(sums)
         }
@@ -356,11 +369,14 @@ fn read_footer<'a>(
             ));
         }
         if col.name() != names[c] {
-            return Err(damaged(&format!(
-                "column {c} is named `{}` instead of `{}`",
-                col.name(),
-                names[c]
-            )));
+            return Err(damaged(
+                path,
+                &format!(
+                    "column {c} is named `{}` instead of `{}`",
+                    col.name(),
+                    names[c]
+                ),
+            ));
         }
     }
     if let Some(sums) = &sums
@@ -368,7 +384,22 @@ fn read_footer<'a>(
             || sums.columns.iter().any(|g| g.len() != names.len()))
     {
         return Err(damaged(
+            path,
             "its checksums do not cover its row groups and columns",
+        ));
+    }
+    // a row count the file cannot hold (Snappy expands at most ~21×) is damage, refused before any allocation
+    let rows = md.file_metadata().num_rows() as usize;
+    let file_bytes = std::fs::metadata(path)
+        .map_err(|e| DataError::io(path, e))?
+        .len() as usize;
+    if rows
+        .checked_mul(row_bytes(&meta))
+        .is_none_or(|b| b > file_bytes.saturating_mul(32).max(1 << 20))
+    {
+        return Err(damaged(
+            path,
+            &format!("its footer claims {rows} rows, more than the file can hold"),
         ));
     }
     let verifier = Verifier {
@@ -408,21 +439,6 @@ pub fn load_with_stats(path: &Path) -> Result<(Dataset, LoadStats), DataError> {
     let md = reader.metadata();
     let rows = md.file_metadata().num_rows() as usize;
     let want = 1 + meta.obs_dim + meta.act_dim + meta.physics_dim;
-    let array_bytes = rows
-        .checked_mul(4 * meta.obs_dim + 4 * meta.act_dim + 8 * meta.physics_dim)
-        .filter(|&b| {
-            let file = std::fs::metadata(path).map_or(0, |m| m.len()) as usize;
-            // snappy expands at most ~21x; anything past that is a damaged row count
-            b <= file.saturating_mul(32).max(1 << 20)
-        });
-    if array_bytes.is_none() {
-        return Err(DataError::invalid(
-            path,
-            format!(
-                "its footer claims {rows} rows, more than the file can hold: the file is damaged"
-            ),
-        ));
-    }
     let mut ds = Dataset::new(meta.clone());
     ds.obs = vec![0.0; rows * meta.obs_dim];
     ds.actions = vec![0.0; rows * meta.act_dim];
@@ -529,22 +545,28 @@ pub enum Repair {
 }
 
 /// Adds checksums to a file written before they existed, in place: the file is loaded (every other check
-/// applies), rewritten atomically by [`save`] and read back. Checksums cannot vouch for damage done before
-/// they were added.
+/// applies) and handed to [`rewrite_with_checksums`].
 pub fn add_checksums(path: &Path) -> Result<Repair, DataError> {
     let (ds, stats) = load_with_stats(path)?;
     if stats.checksums {
         return Ok(Repair::AlreadyVerified);
     }
-    save(&ds, path)?;
+    rewrite_with_checksums(&ds, path)?;
+    Ok(Repair::Added)
+}
+
+/// Rewrites `path`, already loaded as `ds`, atomically by [`save`] (so with checksums) and reads it back.
+/// Checksums cannot vouch for damage done before they were added.
+pub fn rewrite_with_checksums(ds: &Dataset, path: &Path) -> Result<(), DataError> {
+    save(ds, path)?;
     let (back, stats) = load_with_stats(path)?;
-    if !stats.checksums || back != ds {
+    if !stats.checksums || back != *ds {
         return Err(DataError::invalid(
             path,
             "the rewritten file does not read back as it was written",
         ));
     }
-    Ok(Repair::Added)
+    Ok(())
 }
 
 fn check_count(path: &Path, got: usize, want: usize) -> Result<(), DataError> {

@@ -252,37 +252,40 @@ pub fn resolve(dir: &Path) -> Result<PathBuf, CheckpointError> {
     ))
 }
 
-/// The checkpoint to resume a run from: [`resolve`]'s, when it verifies; when it is damaged and `dir` is a
-/// run directory, the intact checkpoint of the run with the highest step (`latest`, `step_N`, and their
-/// `.previous` copies), with a warning that names both.
-pub fn resolve_intact(dir: &Path) -> Result<PathBuf, CheckpointError> {
+/// The checkpoint to resume a run from, with its state and config ([`read_state`]): [`resolve`]'s, when it
+/// verifies; when it is damaged and `dir` is a run directory, the intact checkpoint of the run with the highest
+/// step (`latest`, `step_N`, and their `.previous` copies), with a warning that names both.
+pub fn resolve_intact(
+    dir: &Path,
+) -> Result<(PathBuf, CheckpointState, TrainConfig), CheckpointError> {
     let first = resolve(dir)?;
-    let reason = match verify(&first) {
-        Ok(_) => return Ok(first),
+    let reason = match read_state(&first) {
+        Ok((state, cfg)) => return Ok((first, state, cfg)),
         Err(CheckpointError::Damaged { msg, .. }) => msg,
         Err(e) => return Err(e),
     };
     let folder = dir.join("checkpoints");
-    let mut best: Option<(u64, PathBuf)> = None;
+    let mut best: Option<(PathBuf, CheckpointState, TrainConfig)> = None;
     for e in std::fs::read_dir(&folder).into_iter().flatten().flatten() {
         let c = e.path();
         if c == first || !c.join("state.json").is_file() {
             continue;
         }
-        if let Ok(state) = verify(&c)
-            && best.as_ref().is_none_or(|(s, _)| state.step > *s)
+        if let Ok((state, cfg)) = read_state(&c)
+            && best.as_ref().is_none_or(|(_, s, _)| state.step > s.step)
         {
-            best = Some((state.step, c));
+            best = Some((c, state, cfg));
         }
     }
     match best {
-        Some((step, c)) => {
+        Some((c, state, cfg)) => {
             eprintln!(
-                "warning: {} is damaged ({reason}); resuming from {} (step {step}), the newest intact checkpoint of the run",
+                "warning: {} is damaged ({reason}); resuming from {} (step {}), the newest intact checkpoint of the run",
                 first.display(),
-                c.display()
+                c.display(),
+                state.step
             );
-            Ok(c)
+            Ok((c, state, cfg))
         }
         None => Err(damaged(
             &first,

@@ -376,8 +376,7 @@ impl RunStart {
     ) -> Result<RunStart> {
         match resume {
             Some(dir) => {
-                let ckpt = checkpoint::resolve_intact(dir)?;
-                let (_, cfg) = checkpoint::read_state(&ckpt)?;
+                let (ckpt, _, cfg) = checkpoint::resolve_intact(dir)?;
                 let path = ckpt.join("config.toml");
                 let cfg = TrainConfig::parse(&cfg.to_toml(), &path, set)?;
                 Ok(RunStart {
