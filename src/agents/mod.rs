@@ -15,6 +15,7 @@
 //! only into the folder that [`Agent::save`] is given.
 
 pub mod fb;
+pub mod hilp;
 
 use std::fmt;
 use std::path::Path;
@@ -25,7 +26,9 @@ use burn::tensor::backend::AutodiffBackend;
 use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
-use crate::data::sampler::{Padding, TransitionBatch, WindowBatch, WindowSpec};
+use crate::data::sampler::{
+    HilpBatch, HilpGoalSpec, Padding, TransitionBatch, WindowBatch, WindowSpec,
+};
 
 pub use crate::rollout::Policy;
 
@@ -66,6 +69,8 @@ pub enum BatchSpec {
     Transitions { batch: usize },
     /// `batch` windows of algorithms §5.2 with F/π length `window.l` and B length `window.l_b`.
     Windows { batch: usize, window: WindowSpec },
+    /// `batch` transitions, each with a HILP goal g⁺ drawn as `goals` says (`data::sampler::plan_hilp_goals`).
+    Hilp { batch: usize, goals: HilpGoalSpec },
 }
 
 /// A sampled batch, as [`BatchSpec`] asked.
@@ -73,6 +78,7 @@ pub enum BatchSpec {
 pub enum Batch {
     Transitions(TransitionBatch),
     Windows(WindowBatch),
+    Hilp(HilpBatch),
 }
 
 /// Which training engine steps an agent: Burn's autodiff (on the chosen backend) or the hand-written CPU
@@ -95,6 +101,72 @@ pub trait Agent {
     fn save(&mut self, dir: &Path) -> Result<(), AgentError>;
     /// The inference side, on the current weights.
     fn zero_shot(&mut self) -> Box<dyn ZeroShot>;
+}
+
+/// A Burn agent whose training step also runs on the fused CPU engine: the pair that [`FusedBeside`]
+/// drives. The engine owns the state while training; the Burn agent is brought up to date from it
+/// (losslessly) before it saves or serves evaluation.
+pub trait FusedPair: Agent {
+    type Engine;
+    /// The engine holding exactly this agent's state.
+    fn to_engine(&self) -> Self::Engine;
+    /// One step on the engine, with the batch and the step's random draws prepared as [`Agent::step`] does.
+    fn step_on(&self, engine: &mut Self::Engine, batch: &Batch, rng: &mut StdRng) -> Metrics;
+    /// Writes the engine's state into this agent.
+    fn take_from(&mut self, engine: &Self::Engine);
+}
+
+/// An agent trained on the fused CPU engine, with its Burn twin for checkpoints and evaluation.
+pub struct FusedBeside<A: FusedPair> {
+    pub engine: A::Engine,
+    pub agent: A,
+    /// Whether `agent` holds the engine's current state (an evaluation step saves twice and evaluates).
+    in_sync: bool,
+}
+
+impl<A: FusedPair> FusedBeside<A> {
+    pub fn new(agent: A) -> Self {
+        FusedBeside {
+            engine: agent.to_engine(),
+            agent,
+            in_sync: true,
+        }
+    }
+    fn sync(&mut self) {
+        if !self.in_sync {
+            self.agent.take_from(&self.engine);
+            self.in_sync = true;
+        }
+    }
+}
+
+impl<A: FusedPair> Agent for FusedBeside<A> {
+    fn batch_spec(&self) -> BatchSpec {
+        self.agent.batch_spec()
+    }
+    fn step(&mut self, batch: &Batch, rng: &mut StdRng) -> Metrics {
+        self.in_sync = false;
+        self.agent.step_on(&mut self.engine, batch, rng)
+    }
+    fn save(&mut self, dir: &Path) -> Result<(), AgentError> {
+        self.sync();
+        self.agent.save(dir)
+    }
+    fn zero_shot(&mut self) -> Box<dyn ZeroShot> {
+        self.sync();
+        self.agent.zero_shot()
+    }
+}
+
+/// A Burn agent, or it beside its fused engine.
+pub fn on_engine<A: FusedPair + 'static>(agent: A, engine: Engine) -> Box<dyn Agent>
+where
+    A::Engine: 'static,
+{
+    match engine {
+        Engine::Burn => Box::new(agent),
+        Engine::Fused => Box::new(FusedBeside::new(agent)),
+    }
 }
 
 /// What the task-inference network reads at a labelled state.
@@ -154,10 +226,18 @@ pub enum Method {
     FbStack,
     /// FB-M: FB with memory models (`[agent.memory]`, algorithms §5), the paper's method.
     Fbm,
+    /// HILP: Hilbert representations with successor features (algorithms §4).
+    Hilp,
 }
 
 impl Method {
-    pub const ALL: [Method; 4] = [Method::Fb, Method::Mdp, Method::FbStack, Method::Fbm];
+    pub const ALL: [Method; 5] = [
+        Method::Fb,
+        Method::Mdp,
+        Method::FbStack,
+        Method::Fbm,
+        Method::Hilp,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -165,6 +245,7 @@ impl Method {
             Method::Mdp => "mdp",
             Method::FbStack => "fb_stack",
             Method::Fbm => "fbm",
+            Method::Hilp => "hilp",
         }
     }
 
@@ -172,7 +253,7 @@ impl Method {
     pub fn oracle(self) -> bool {
         match self {
             Method::Mdp => true,
-            Method::Fb | Method::FbStack | Method::Fbm => false,
+            Method::Fb | Method::FbStack | Method::Fbm | Method::Hilp => false,
         }
     }
 }
@@ -203,6 +284,7 @@ pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Tab
         Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
             fb::agent::resolve_config(method, section)
         }
+        Method::Hilp => hilp::agent::resolve_config(section),
     }
 }
 
@@ -219,6 +301,7 @@ pub fn build_agent<B: AutodiffBackend>(
         Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
             fb::agent::build::<B>(method, section, dims, engine, seed, device)
         }
+        Method::Hilp => hilp::agent::build::<B>(section, dims, engine, seed, device),
     }
 }
 
@@ -235,6 +318,7 @@ pub fn load_agent<B: AutodiffBackend>(
         Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
             fb::agent::load::<B>(method, section, dims, engine, dir, device)
         }
+        Method::Hilp => hilp::agent::load::<B>(section, dims, engine, dir, device),
     }
 }
 
@@ -250,5 +334,6 @@ pub fn load_zero_shot<B: Backend>(
         Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
             fb::agent::load_zero_shot::<B>(method, section, dims, dir, device)
         }
+        Method::Hilp => hilp::agent::load_zero_shot::<B>(section, dims, dir, device),
     }
 }

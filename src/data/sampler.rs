@@ -266,8 +266,9 @@ pub fn stack_pairs(
     out
 }
 
-/// HILP goal mixing (algorithms §4.2).
+/// HILP goal mixing (algorithms §4.2; config section `[agent.goals]` of HILP).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct HilpGoalSpec {
     /// Discount of the geometric future offset (`p = 1 - future`).
     pub future: f64,
@@ -305,9 +306,19 @@ pub fn plan_hilp_goals(
     spec: HilpGoalSpec,
     rng: &mut StdRng,
 ) -> Vec<HilpGoalDraw> {
+    let at = plan_transitions(ds, n, 0, rng);
+    draw_hilp_goals(ds, at, spec, rng)
+}
+
+/// The goal draws of §4.2 for given transitions.
+pub fn draw_hilp_goals(
+    ds: &Dataset,
+    at: Vec<TransitionIdx>,
+    spec: HilpGoalSpec,
+    rng: &mut StdRng,
+) -> Vec<HilpGoalDraw> {
     let geom = Geometric::new(1.0 - spec.future).expect("0 ≤ future < 1");
-    plan_transitions(ds, n, 0, rng)
-        .into_iter()
+    at.into_iter()
         .map(|at| {
             let offset = geom.sample(rng) as usize + 1;
             let u_cur = rng.random::<f64>();
@@ -338,6 +349,35 @@ pub fn hilp_goal_row(ds: &Dataset, spec: HilpGoalSpec, d: &HilpGoalDraw) -> usiz
         row = d.random_row;
     }
     row
+}
+
+/// HILP's batch (algorithms §4.2): transitions, and per row the B view of its goal g⁺.
+#[derive(Clone, Debug, Default)]
+pub struct HilpBatch {
+    pub transitions: TransitionBatch,
+    /// `[N, obs]` B view of g⁺.
+    pub future_goal: Vec<f32>,
+    /// Dataset row of each g⁺.
+    pub future_rows: Vec<usize>,
+}
+
+pub fn gather_hilp(
+    ds: &Dataset,
+    views: &Views,
+    spec: HilpGoalSpec,
+    draws: &[HilpGoalDraw],
+    out: &mut HilpBatch,
+) {
+    let at: Vec<TransitionIdx> = draws.iter().map(|d| d.at).collect();
+    gather_transitions(ds, views, &at, &mut out.transitions);
+    let (od, b) = (ds.meta.obs_dim, views.b.obs(ds));
+    out.future_goal.clear();
+    out.future_rows.clear();
+    for d in draws {
+        let row = hilp_goal_row(ds, spec, d);
+        push_row(&mut out.future_goal, b, row, od);
+        out.future_rows.push(row);
+    }
 }
 
 /// Rewards of `task` at dataset rows, relabelled from their physics states (spec §7) under `dynamics`, in

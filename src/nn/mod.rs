@@ -1,8 +1,10 @@
 //! Building blocks shared by the agents, in Burn: MLP trunks, the √d normalisation, parameter
 //! materialisation, Polyak averaging, Adam with explicit settings, and tensor conversions. The `fused`
-//! submodule is the same set of layers written by hand for the CPU. Knows tensors, never files.
+//! submodule is the same set of layers written by hand for the CPU; `linalg` small float64 solves (HILP's
+//! pseudo-inverse and least squares). Knows tensors, never files.
 
 pub mod fused;
+pub mod linalg;
 pub mod memory;
 
 use burn::module::{AutodiffModule, Module, ModuleMapper, ModuleVisitor, Param, ParamId};

@@ -18,8 +18,8 @@ use rand::rngs::StdRng;
 use crate::agents::{Agent, Batch, BatchSpec, Dims, Metrics};
 use crate::backend::{BackendTask, dispatch};
 use crate::data::sampler::{
-    TransitionBatch, WindowBatch, gather_transitions, gather_windows, plan_transitions,
-    plan_windows,
+    HilpBatch, TransitionBatch, WindowBatch, gather_hilp, gather_transitions, gather_windows,
+    plan_hilp_goals, plan_transitions, plan_windows,
 };
 use crate::data::views::Views;
 use crate::data::{Dataset, collect, store};
@@ -247,6 +247,15 @@ fn sample(spec: BatchSpec, plan: &RunPlan, rng: &mut StdRng, spare: &mut Option<
             let p = plan_windows(ds, batch, rng);
             gather_windows(ds, &plan.views, window, &p, &mut out);
             Batch::Windows(out)
+        }
+        BatchSpec::Hilp { batch, goals } => {
+            let mut out = match spare.take() {
+                Some(Batch::Hilp(h)) => h,
+                _ => HilpBatch::default(),
+            };
+            let p = plan_hilp_goals(ds, batch, goals, rng);
+            gather_hilp(ds, &plan.views, goals, &p, &mut out);
+            Batch::Hilp(out)
         }
     }
 }

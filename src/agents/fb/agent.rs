@@ -14,7 +14,10 @@ use super::fused::FusedFb;
 use super::nets::{BackwardMap, ForwardMap, Inputs};
 use super::policy::FbZeroShot;
 use super::{FbAgent, FbConfig, FbInputs, FbMetrics, FbModel, FbNoise};
-use crate::agents::{Agent, AgentError, Batch, BatchSpec, Dims, Engine, Method, Metrics, ZeroShot};
+use crate::agents::{
+    Agent, AgentError, Batch, BatchSpec, Dims, Engine, FusedPair, Method, Metrics, ZeroShot,
+    on_engine,
+};
 
 /// `[agent]` of FB, the oracle, FB-stack and FB-M: [`FbConfig`] with unknown keys rejected, defaults written out.
 pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Table, String> {
@@ -76,17 +79,6 @@ pub fn build<B: AutodiffBackend>(
         device,
     );
     Ok(on_engine(agent, engine))
-}
-
-fn on_engine<B: AutodiffBackend>(agent: FbAgent<B>, engine: Engine) -> Box<dyn Agent> {
-    match engine {
-        Engine::Burn => Box::new(agent),
-        Engine::Fused => Box::new(FusedFbAgent {
-            engine: FusedFb::from_agent(&agent),
-            agent,
-            in_sync: true,
-        }),
-    }
 }
 
 impl FbMetrics {
@@ -162,40 +154,18 @@ impl<B: AutodiffBackend> Agent for FbAgent<B> {
     }
 }
 
-/// FB on the fused CPU engine: the engine owns the state while training; the Burn agent beside it is
-/// brought up to date (losslessly) before it saves or serves evaluation, once per state.
-pub struct FusedFbAgent<B: AutodiffBackend> {
-    pub engine: FusedFb,
-    pub agent: FbAgent<B>,
-    /// Whether `agent` holds the engine's current state (an evaluation step saves twice and evaluates).
-    in_sync: bool,
-}
-
-impl<B: AutodiffBackend> FusedFbAgent<B> {
-    fn sync(&mut self) {
-        if !self.in_sync {
-            self.engine.export_into(&mut self.agent);
-            self.in_sync = true;
-        }
+/// FB on the fused CPU engine (`FusedBeside`).
+impl<B: AutodiffBackend> FusedPair for FbAgent<B> {
+    type Engine = FusedFb;
+    fn to_engine(&self) -> FusedFb {
+        FusedFb::from_agent(self)
     }
-}
-
-impl<B: AutodiffBackend> Agent for FusedFbAgent<B> {
-    fn batch_spec(&self) -> BatchSpec {
-        self.agent.batch_spec_of()
+    fn step_on(&self, engine: &mut FusedFb, batch: &Batch, rng: &mut StdRng) -> Metrics {
+        let (inputs, noise) = self.prepare(batch, rng);
+        engine.step(&inputs, &noise).named()
     }
-    fn step(&mut self, batch: &Batch, rng: &mut StdRng) -> Metrics {
-        let (inputs, noise) = self.agent.prepare(batch, rng);
-        self.in_sync = false;
-        self.engine.step(&inputs, &noise).named()
-    }
-    fn save(&mut self, dir: &Path) -> Result<(), AgentError> {
-        self.sync();
-        save_files(&self.agent, dir)
-    }
-    fn zero_shot(&mut self) -> Box<dyn ZeroShot> {
-        self.sync();
-        self.agent.zero_shot_model()
+    fn take_from(&mut self, engine: &FusedFb) {
+        engine.export_into(self);
     }
 }
 

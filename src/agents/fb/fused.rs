@@ -27,7 +27,7 @@ use crate::nn::fused::optim::{Adam, polyak};
 // ------------------------------------------------------------------------------------------------ F, B, π
 
 /// F(s, a, z): the (s, a) and (s, z) preprocessors and two heads over their concatenation.
-struct FNet {
+pub(crate) struct FNet {
     sa: Encoder,
     sz: Mlp,
     h1: Mlp,
@@ -36,15 +36,15 @@ struct FNet {
     p: usize,
 }
 
-struct FCache {
+pub(crate) struct FCache {
     sa: EncoderCache,
     sz: MlpCache,
-    h1: MlpCache,
-    h2: MlpCache,
+    pub h1: MlpCache,
+    pub h2: MlpCache,
 }
 
 impl FNet {
-    fn from_burn<B: Backend>(f: &ForwardMap<B>, ix: &ParamIndex, p: usize) -> Self {
+    pub(crate) fn from_burn<B: Backend>(f: &ForwardMap<B>, ix: &ParamIndex, p: usize) -> Self {
         FNet {
             sa: Encoder::from_burn(&f.sa, ix),
             sz: Mlp::from_burn(&f.sz, ix),
@@ -54,7 +54,7 @@ impl FNet {
         }
     }
 
-    fn forward(&self, w: &[f32], sa: Vec<f32>, obs: &[f32], z: &[f32], n: usize) -> FCache {
+    pub(crate) fn forward(&self, w: &[f32], sa: Vec<f32>, obs: &[f32], z: &[f32], n: usize) -> FCache {
         let (od, d) = (obs.len() / n, z.len() / n);
         let sa = self.sa.forward(w, sa, n);
         let sz = self.sz.forward(w, cat(obs, od, z, d), n);
@@ -67,7 +67,7 @@ impl FNet {
     /// From `(dF1, dF2)`: parameter gradients into `g` when given; returns the gradient of F's (s, a) input
     /// that `want` asks for.
     #[allow(clippy::too_many_arguments)]
-    fn backward(
+    pub(crate) fn backward(
         &self,
         w: &[f32],
         mut g: Option<&mut [f32]>,
@@ -96,62 +96,92 @@ impl FNet {
     }
 }
 
-/// B(g): the trunk and the √d normalisation.
-struct BNet {
+/// B(g): the trunk and the √d normalisation. HILP's φ is the same trunk, normalised or not.
+pub(crate) struct BNet {
     enc: Encoder,
-    norm: SqrtDNorm,
+    norm: Option<SqrtDNorm>,
 }
 
-struct BCache {
+pub(crate) struct BCache {
     enc: EncoderCache,
-    norm: NormCache,
-    out: Vec<f32>,
+    norm: Option<NormCache>,
+    /// [N, d]
+    pub out: Vec<f32>,
 }
 
 impl BNet {
     fn from_burn<B: Backend>(b: &BackwardMap<B>, ix: &ParamIndex, d: usize) -> Self {
+        Self::trunk(&b.enc, ix, Some(d))
+    }
+
+    /// A trunk, normalised to √d when `norm` gives d.
+    pub(crate) fn trunk<B: Backend>(
+        enc: &crate::nn::memory::Encoder<B>,
+        ix: &ParamIndex,
+        norm: Option<usize>,
+    ) -> Self {
         BNet {
-            enc: Encoder::from_burn(&b.enc, ix),
-            norm: SqrtDNorm { d },
+            enc: Encoder::from_burn(enc, ix),
+            norm: norm.map(|d| SqrtDNorm { d }),
         }
     }
 
-    fn forward(&self, w: &[f32], goal: Vec<f32>, n: usize) -> BCache {
+    pub(crate) fn forward(&self, w: &[f32], goal: Vec<f32>, n: usize) -> BCache {
         // the trunk's output stays in its cache: the norm's and a final ReLU's backward passes read it
         let enc = self.enc.forward(w, goal, n);
-        let (out, norm) = self.norm.forward(enc.out());
-        BCache { enc, norm, out }
+        match &self.norm {
+            Some(norm) => {
+                let (out, c) = norm.forward(enc.out());
+                BCache {
+                    enc,
+                    norm: Some(c),
+                    out,
+                }
+            }
+            None => BCache {
+                out: enc.out().to_vec(),
+                enc,
+                norm: None,
+            },
+        }
     }
 
-    fn output(&self, w: &[f32], goal: Vec<f32>, n: usize) -> Vec<f32> {
-        self.norm.forward(&self.enc.output(w, goal, n)).0
+    pub(crate) fn output(&self, w: &[f32], goal: Vec<f32>, n: usize) -> Vec<f32> {
+        let out = self.enc.output(w, goal, n);
+        match &self.norm {
+            Some(norm) => norm.forward(&out).0,
+            None => out,
+        }
     }
 
-    fn backward(&self, w: &[f32], g: &mut [f32], c: &BCache, dy: &[f32], n: usize) {
-        let dx = self.norm.backward(c.enc.out(), &c.norm, dy);
+    pub(crate) fn backward(&self, w: &[f32], g: &mut [f32], c: &BCache, dy: &[f32], n: usize) {
+        let dx = match (&self.norm, &c.norm) {
+            (Some(norm), Some(nc)) => norm.backward(c.enc.out(), nc, dy),
+            _ => dy.to_vec(),
+        };
         self.enc
             .backward(w, Some(g), &c.enc, dx, n, InputGrad::None);
     }
 }
 
 /// π(s, z) = tanh(head([pre_s(s), pre_sz(o, z)])).
-struct ActorNet {
+pub(crate) struct ActorNet {
     s: Encoder,
     sz: Mlp,
     head: Mlp,
     p: usize,
 }
 
-struct ActorCache {
+pub(crate) struct ActorCache {
     s: EncoderCache,
     sz: MlpCache,
     head: MlpCache,
     /// μ = tanh(head output)
-    mu: Vec<f32>,
+    pub mu: Vec<f32>,
 }
 
 impl ActorNet {
-    fn from_burn<B: Backend>(a: &Actor<B>, ix: &ParamIndex, p: usize) -> Self {
+    pub(crate) fn from_burn<B: Backend>(a: &Actor<B>, ix: &ParamIndex, p: usize) -> Self {
         ActorNet {
             s: Encoder::from_burn(&a.s, ix),
             sz: Mlp::from_burn(&a.sz, ix),
@@ -160,7 +190,7 @@ impl ActorNet {
         }
     }
 
-    fn forward(&self, w: &[f32], pi: Vec<f32>, obs: &[f32], z: &[f32], n: usize) -> ActorCache {
+    pub(crate) fn forward(&self, w: &[f32], pi: Vec<f32>, obs: &[f32], z: &[f32], n: usize) -> ActorCache {
         let (od, d) = (obs.len() / n, z.len() / n);
         let s = self.s.forward(w, pi, n);
         let sz = self.sz.forward(w, cat(obs, od, z, d), n);
@@ -171,7 +201,7 @@ impl ActorNet {
         ActorCache { s, sz, head, mu }
     }
 
-    fn backward(&self, w: &[f32], g: &mut [f32], c: &ActorCache, dmu: &[f32], n: usize) {
+    pub(crate) fn backward(&self, w: &[f32], g: &mut [f32], c: &ActorCache, dmu: &[f32], n: usize) {
         let p = self.p;
         let du: Vec<f32> = dmu
             .iter()
@@ -191,7 +221,7 @@ impl ActorNet {
 }
 
 /// `clamp(μ + clamp(noise, ±c), ±(1 - 1e-6))` (§1.3; the gradient passes straight through the outer clamp).
-fn smoothed(mu: &[f32], noise: &[f32], clip: f32) -> Vec<f32> {
+pub(crate) fn smoothed(mu: &[f32], noise: &[f32], clip: f32) -> Vec<f32> {
     mu.iter()
         .zip(noise)
         .map(|(m, e)| (m + e.clamp(-clip, clip)).clamp(-1.0 + 1e-6, 1.0 - 1e-6))
@@ -424,12 +454,64 @@ impl FusedFb {
         self.nets_adam.step(&mut self.nets, &mut self.nets_g);
 
         // actor: -mean min_k F_k(s', a, z)·z with the updated F; gradients reach the actor only
-        let a = smoothed(&ac.mu, &noise.actor_noise, clip);
+        let parts = ActorStep {
+            f: &self.f,
+            f_weights: &self.nets,
+            actor: &self.actor,
+            sa_dim: sd,
+            act_dim: ad,
+            clip,
+        };
+        m.actor_loss = parts.update(
+            &mut self.actor_p,
+            &mut self.actor_g,
+            &mut self.actor_adam,
+            &ac,
+            x,
+            &z,
+            &noise.actor_noise,
+        );
+        m.q = -m.actor_loss;
+
+        polyak(&mut self.target, &self.nets, cfg.tau as f32);
+        m
+    }
+}
+
+/// The actor's update (§2.6) through an F (FB's F or HILP's ψ): `-mean_i min_k F_k(s'_i, a_i, z_i)·z_i` with
+/// the smoothed action of the actor's forward pass `ac` at (s', z); the loss back-propagates through F to
+/// the action only (F's weight gradients would be discarded), then through the actor, and Adam steps it.
+pub(crate) struct ActorStep<'a> {
+    pub f: &'a FNet,
+    pub f_weights: &'a [f32],
+    pub actor: &'a ActorNet,
+    pub sa_dim: usize,
+    pub act_dim: usize,
+    pub clip: f32,
+}
+
+impl ActorStep<'_> {
+    /// Returns the actor loss.
+    #[allow(clippy::too_many_arguments)]
+    pub fn update(
+        &self,
+        actor_p: &mut [f32],
+        actor_g: &mut [f32],
+        adam: &mut Adam,
+        ac: &ActorCache,
+        x: &FbInputs,
+        z: &[f32],
+        noise: &[f32],
+    ) -> f32 {
+        let (sd, ad) = (self.sa_dim, self.act_dim);
+        let n = x.discount.len();
+        let d = z.len() / n;
+        let a = smoothed(&ac.mu, noise, self.clip);
         let fa = self.f.forward(
-            &self.nets,
+            self.f_weights,
             cat(&x.next_sa_prefix, sd - ad, &a, ad),
             &x.next_obs,
-            &z,
+            z,
             n,
         );
         let (mut d1, mut d2) = (vec![0.0; n * d], vec![0.0; n * d]);
@@ -450,17 +532,12 @@ impl FusedFb {
                 *o = -zv / n as f32;
             }
         }
-        m.actor_loss = (-q_sum / n as f64) as f32;
-        m.q = -m.actor_loss;
         let da = self
             .f
-            .backward(&self.nets, None, &fa, d1, d2, n, InputGrad::LastStep(ad))
+            .backward(self.f_weights, None, &fa, d1, d2, n, InputGrad::LastStep(ad))
             .unwrap(); // [N, act]
-        self.actor
-            .backward(&self.actor_p, &mut self.actor_g, &ac, &da, n);
-        self.actor_adam.step(&mut self.actor_p, &mut self.actor_g);
-
-        polyak(&mut self.target, &self.nets, cfg.tau as f32);
-        m
+        self.actor.backward(actor_p, actor_g, ac, &da, n);
+        adam.step(actor_p, actor_g);
+        (-q_sum / n as f64) as f32
     }
 }

@@ -474,17 +474,27 @@ pub struct FbNoise {
 
 impl FbNoise {
     pub fn draw(n: usize, d: usize, act_dim: usize, cfg: &FbConfig, rng: &mut StdRng) -> Self {
+        Self::sample(n, d, act_dim, cfg.z_mix_ratio, cfg.actor_noise_std, rng)
+    }
+
+    /// The draws for a z-mixing ratio and a policy noise σ (FB's and HILP's steps draw the same way).
+    pub fn sample(
+        n: usize,
+        d: usize,
+        act_dim: usize,
+        z_mix_ratio: f64,
+        actor_noise_std: f64,
+        rng: &mut StdRng,
+    ) -> Self {
         let z_prior = sample_z_prior(n, d, rng);
-        let mix = (0..n)
-            .map(|_| rng.random::<f64>() < cfg.z_mix_ratio)
-            .collect();
+        let mix = (0..n).map(|_| rng.random::<f64>() < z_mix_ratio).collect();
         let mut perm: Vec<usize> = (0..n).collect();
         for i in (1..n).rev() {
             perm.swap(i, rng.random_range(0..=i));
         }
         let mut noise = |k: usize| -> Vec<f32> {
             (0..k)
-                .map(|_| (cfg.actor_noise_std * rng.sample::<f64, _>(StandardNormal)) as f32)
+                .map(|_| (actor_noise_std * rng.sample::<f64, _>(StandardNormal)) as f32)
                 .collect()
         };
         let target_noise = noise(n * act_dim);
@@ -689,27 +699,12 @@ impl<B: AutodiffBackend> FbAgent<B> {
         (fb + ortho.mul_scalar(self.cfg.ortho_coef), metrics, z)
     }
 
-    /// The actor loss (§2.6): `-mean_i min_k F_k(s'_i, a_i, z_i) · z_i` with `a_i` the smoothed action on the
-    /// next observation (bfms-with-memory trains the actor on s').
+    /// The actor loss (§2.6) through this agent's F.
     pub fn actor_loss(&self, batch: &FbInputs, noise: &FbNoise, z: Tensor<B, 2>) -> Tensor<B, 1> {
-        let (n, dev) = (batch.discount.len(), &self.device);
-        let (od, ad, inputs) = (self.obs_dim, self.act_dim, self.model.inputs);
-        let (sd, pd) = (inputs.sa_dim(od, ad), inputs.pi_dim(od, ad));
-        let next_obs = tensor2::<B>(&batch.next_obs, n, od, dev); // [N, obs]
-        let next_pi = tensor2::<B>(&batch.next_pi, n, pd, dev); // [N, pi_dim]
-        let prefix = tensor2::<B>(&batch.next_sa_prefix, n, sd - ad, dev); // [N, sa_dim - act]
-        let z = z.detach();
-        let a = self.model.actor.noisy(
-            next_pi,
-            next_obs.clone(),
-            z.clone(),
-            tensor2(&noise.actor_noise, n, ad, dev),
-            self.cfg.actor_noise_clip,
-        ); // [N, act]
-        let sa = Tensor::cat(vec![prefix, a], 1); // [N, sa_dim]
-        let (f1, f2) = self.model.nets.f.forward(sa, next_obs, z.clone()); // [N, d] each
-        let q = (f1 * z.clone()).sum_dim(1).min_pair((f2 * z).sum_dim(1)); // [N, 1]
-        q.mean().neg()
+        let dims = (self.obs_dim, self.act_dim);
+        let (f, actor) = (&self.model.nets.f, &self.model.actor);
+        let clip = self.cfg.actor_noise_clip;
+        actor_loss(f, actor, self.model.inputs, dims, batch, noise, z, clip)
     }
 
     /// One training step (§2.7): FB loss and step on F ∪ B; the actor loss with the updated F and a step on the
@@ -744,4 +739,37 @@ impl<B: AutodiffBackend> FbAgent<B> {
         self.b_target = polyak(self.b_target.clone(), &valid.b, self.cfg.tau);
         metrics
     }
+}
+
+/// The actor loss (§2.6): `-mean_i min_k F_k(s'_i, a_i, z_i) · z_i` with `a_i` the smoothed action on the
+/// next observation (bfms-with-memory trains the actor on s'). HILP's actor loss is the same with ψ as F
+/// (§4.6). `(obs_dim, act_dim)` are the data's widths.
+#[allow(clippy::too_many_arguments)]
+pub fn actor_loss<B: Backend>(
+    f: &ForwardMap<B>,
+    actor: &Actor<B>,
+    inputs: Inputs,
+    (od, ad): (usize, usize),
+    batch: &FbInputs,
+    noise: &FbNoise,
+    z: Tensor<B, 2>,
+    clip: f64,
+) -> Tensor<B, 1> {
+    let (n, dev) = (batch.discount.len(), &z.device());
+    let (sd, pd) = (inputs.sa_dim(od, ad), inputs.pi_dim(od, ad));
+    let next_obs = tensor2::<B>(&batch.next_obs, n, od, dev); // [N, obs]
+    let next_pi = tensor2::<B>(&batch.next_pi, n, pd, dev); // [N, pi_dim]
+    let prefix = tensor2::<B>(&batch.next_sa_prefix, n, sd - ad, dev); // [N, sa_dim - act]
+    let z = z.detach();
+    let a = actor.noisy(
+        next_pi,
+        next_obs.clone(),
+        z.clone(),
+        tensor2(&noise.actor_noise, n, ad, dev),
+        clip,
+    ); // [N, act]
+    let sa = Tensor::cat(vec![prefix, a], 1); // [N, sa_dim]
+    let (f1, f2) = f.forward(sa, next_obs, z.clone()); // [N, d] each
+    let q = (f1 * z.clone()).sum_dim(1).min_pair((f2 * z).sum_dim(1)); // [N, 1]
+    q.mean().neg()
 }

@@ -6,7 +6,7 @@
 use burn::prelude::{Backend, Tensor};
 
 use super::FbModel;
-use super::nets::{Inputs, MemoryEval};
+use super::nets::{Actor, Inputs, MemoryEval};
 use crate::agents::{Dims, LabelInput, Policy, ZeroShot};
 use crate::data::sampler::{Padding, stack_pairs};
 use crate::nn::fused::kernels::concat_rows;
@@ -105,20 +105,26 @@ impl<B: Backend> ZeroShot for FbZeroShot<B> {
     }
 
     fn policy(&self, z: Vec<f32>) -> Box<dyn Policy + '_> {
-        Box::new(FbPolicy {
-            zs: self,
+        let m = &self.model;
+        Box::new(ActorPolicy::new(
+            &m.actor,
+            m.inputs,
+            m.z_dim,
+            self.dims,
+            &self.device,
             z,
-            windows: None,
-            state: None,
-            last_actions: Vec::new(),
-        })
+        ))
     }
 }
 
-/// μ(o_t, z) per episode; FB-stack and FB-M (sliding window) keep each episode's window, FB-M (carried)
-/// its memory's state.
-struct FbPolicy<'a, B: Backend> {
-    zs: &'a FbZeroShot<B>,
+/// μ(o_t, z) of an actor per episode (FB's, or HILP's, which is the same network); FB-stack and FB-M
+/// (sliding window) keep each episode's window, FB-M (carried) its memory's state.
+pub struct ActorPolicy<'a, B: Backend> {
+    actor: &'a Actor<B>,
+    inputs: Inputs,
+    z_dim: usize,
+    dims: Dims,
+    device: &'a B::Device,
     z: Vec<f32>,
     windows: Option<ActorWindows>,
     /// The actor memory's state `[n, H]` after the last step.
@@ -126,26 +132,59 @@ struct FbPolicy<'a, B: Backend> {
     last_actions: Vec<f32>,
 }
 
-impl<B: Backend> FbPolicy<'_, B> {
+impl<'a, B: Backend> ActorPolicy<'a, B> {
+    /// A policy for `z.len() / z_dim` episodes in lockstep.
+    pub fn new(
+        actor: &'a Actor<B>,
+        inputs: Inputs,
+        z_dim: usize,
+        dims: Dims,
+        device: &'a B::Device,
+        z: Vec<f32>,
+    ) -> Self {
+        ActorPolicy {
+            actor,
+            inputs,
+            z_dim,
+            dims,
+            device,
+            z,
+            windows: None,
+            state: None,
+            last_actions: Vec::new(),
+        }
+    }
+
+    /// μ(pi, o, z) for a batch of episodes.
+    fn mean(&self, pi: &[f32], pi_dim: usize, obs: &[f32]) -> Vec<f32> {
+        let (od, dev) = (self.dims.obs, self.device);
+        let n = obs.len() / od;
+        to_vec(self.actor.mean(
+            tensor2::<B>(pi, n, pi_dim, dev),
+            tensor2::<B>(obs, n, od, dev),
+            tensor2::<B>(&self.z, n, self.z_dim, dev),
+        ))
+    }
+
     /// One step of the actor's memory on `(o_t, a_{t-1})`, `a_{-1} = 0`, then μ.
     fn act_carried(&mut self, obs: &[f32]) -> Vec<f32> {
-        let (m, dev) = (&self.zs.model, &self.zs.device);
-        let (od, ad) = (self.zs.dims.obs, self.zs.dims.act);
+        let (actor, dev) = (self.actor, self.device);
+        let (od, ad) = (self.dims.obs, self.dims.act);
         let n = obs.len() / od;
         let state = match self.state.take() {
             Some(h) => h,
             None => {
                 self.last_actions = vec![0.0; n * ad];
-                m.actor.s.start(n, dev).expect("a recurrent encoder")
+                actor.s.start(n, dev).expect("a recurrent encoder")
             }
         };
         let x_t = concat_rows(obs, od, &self.last_actions, ad);
-        let (state, e_s) = m.actor.s.step(tensor2(&x_t, n, od + ad, dev), state);
+        let (state, e_s) = actor.s.step(tensor2(&x_t, n, od + ad, dev), state);
         self.state = Some(state);
-        let a = to_vec(m.actor.mean_from(
+        let a = to_vec(actor.mean_from(
             e_s,
             tensor2(obs, n, od, dev),
-            tensor2(&self.z, n, m.z_dim, dev),
+            tensor2(&self.z, n, self.z_dim, dev),
         ));
         self.last_actions.clone_from(&a);
         a
@@ -153,20 +192,19 @@ impl<B: Backend> FbPolicy<'_, B> {
 
     /// μ of the sliding window of the last `l` staggered pairs.
     fn act_window(&mut self, obs: &[f32], l: usize, padding: Padding) -> Vec<f32> {
-        let (m, dev) = (&self.zs.model, &self.zs.device);
-        let (od, ad) = (self.zs.dims.obs, self.zs.dims.act);
+        let (od, ad) = (self.dims.obs, self.dims.act);
         match &mut self.windows {
             None => self.windows = Some(ActorWindows::new(l, padding, obs, od, ad)),
             Some(w) => w.push(&self.last_actions, obs),
         }
         let w = self.windows.as_ref().expect("set above");
-        let a = m.act_windows(&w.input(), l * (od + ad), obs, od, &self.z, dev);
+        let a = self.mean(&w.input(), l * (od + ad), obs);
         self.last_actions.clone_from(&a);
         a
     }
 }
 
-impl<B: Backend> Policy for FbPolicy<'_, B> {
+impl<B: Backend> Policy for ActorPolicy<'_, B> {
     fn reset(&mut self) {
         self.windows = None;
         self.state = None;
@@ -174,13 +212,12 @@ impl<B: Backend> Policy for FbPolicy<'_, B> {
     }
 
     fn act(&mut self, obs: &[f32]) -> Vec<f32> {
-        let (m, dev) = (&self.zs.model, &self.zs.device);
-        let inputs = m.inputs;
+        let inputs = self.inputs;
         let (Some(l), Some(w)) = (inputs.f_steps(), inputs.window()) else {
-            return m.act(obs, self.zs.dims.obs, &self.z, dev);
+            return self.mean(obs, self.dims.obs, obs);
         };
         match inputs {
-            Inputs::Memory(mem) if mem.eval == MemoryEval::Carried && m.actor.s.recurrent() => {
+            Inputs::Memory(mem) if mem.eval == MemoryEval::Carried && self.actor.s.recurrent() => {
                 self.act_carried(obs)
             }
             _ => self.act_window(obs, l, w.padding),

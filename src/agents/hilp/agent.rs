@@ -1,0 +1,356 @@
+//! HILP behind the agent interface: its `[agent]` section, construction, the step on a sampled batch
+//! (Burn's autodiff or the fused CPU engine), its checkpoint files, and its inference side (z by least
+//! squares on φ, FB's actor policy).
+
+use std::path::Path;
+
+use burn::module::{AutodiffModule, Module};
+use burn::optim::Optimizer;
+use burn::prelude::Backend;
+use burn::record::{FullPrecisionSettings, NamedMpkFileRecorder, Recorder};
+use burn::tensor::backend::AutodiffBackend;
+use rand::rngs::StdRng;
+use serde::{Deserialize, Serialize};
+
+use super::fused::FusedHilp;
+use super::{HilpAgent, HilpConfig, HilpInputs, HilpMetrics, HilpNets, Phi, PhiNets, centred, infer_z};
+use crate::agents::fb::FbNoise;
+use crate::agents::fb::nets::{Actor, ForwardMap, Inputs};
+use crate::agents::fb::policy::ActorPolicy;
+use crate::agents::{
+    Agent, AgentError, Batch, BatchSpec, Dims, Engine, FusedPair, LabelInput, Metrics, Policy,
+    ZeroShot, on_engine,
+};
+use crate::nn::{tensor2, to_vec};
+
+/// `[agent]` of HILP: [`HilpConfig`] with unknown keys rejected, defaults written out.
+pub fn resolve_config(section: &toml::Table) -> Result<toml::Table, String> {
+    let cfg = parse(section)?;
+    if cfg.batch_size < 2 {
+        return Err("agent.batch_size must be at least 2".into());
+    }
+    let g = cfg.goals;
+    let probability = |p: f64| (0.0..=1.0).contains(&p);
+    if !(probability(g.p_cur) && probability(g.p_rand) && g.p_cur + g.p_rand <= 1.0) {
+        return Err(
+            "agent.goals.p_cur and agent.goals.p_rand must be probabilities with p_cur + p_rand ≤ 1"
+                .into(),
+        );
+    }
+    if !(0.0..1.0).contains(&g.future) {
+        return Err("agent.goals.future must be in [0, 1)".into());
+    }
+    if !(0.0..=1.0).contains(&cfg.expectile) {
+        return Err("agent.expectile must be in [0, 1]".into());
+    }
+    let text = toml::to_string(&cfg).map_err(|e| format!("[agent]: {e}"))?;
+    toml::from_str(&text).map_err(|e| format!("[agent]: {e}"))
+}
+
+fn parse(section: &toml::Table) -> Result<HilpConfig, String> {
+    toml::Value::Table(section.clone())
+        .try_into()
+        .map_err(|e: toml::de::Error| format!("[agent]: {}", e.message()))
+}
+
+fn config(section: &toml::Table) -> Result<HilpConfig, AgentError> {
+    parse(section).map_err(AgentError::Config)
+}
+
+pub fn build<B: AutodiffBackend>(
+    section: &toml::Table,
+    dims: Dims,
+    engine: Engine,
+    seed: u64,
+    device: &B::Device,
+) -> Result<Box<dyn Agent>, AgentError> {
+    let cfg = config(section)?;
+    let agent = HilpAgent::<B>::new(cfg, dims.obs, dims.act, dims.goal, seed, device);
+    Ok(on_engine(agent, engine))
+}
+
+impl HilpMetrics {
+    /// The named metrics of the interface.
+    pub fn named(&self) -> Metrics {
+        Metrics(vec![
+            ("hilp/phi_loss", self.phi_loss),
+            ("hilp/phi_v", self.phi_v),
+            ("hilp/phi_adv", self.phi_adv),
+            ("sf/loss", self.sf_loss),
+            ("actor/loss", self.actor_loss),
+            ("actor/q", self.q),
+        ])
+    }
+}
+
+impl<B: AutodiffBackend> HilpAgent<B> {
+    /// The network inputs of a sampled batch and the step's random draws (drawn after the batch).
+    pub fn prepare(&self, batch: &Batch, rng: &mut StdRng) -> (HilpInputs, FbNoise) {
+        let Batch::Hilp(b) = batch else {
+            panic!("a batch of another kind than batch_spec asked for");
+        };
+        let c = &self.cfg;
+        let noise = FbNoise::sample(
+            c.batch_size,
+            c.archi.z_dim,
+            self.act_dim,
+            c.z_mix_ratio,
+            c.actor_noise_std,
+            rng,
+        );
+        (HilpInputs::new(b, self.obs_dim, self.act_dim), noise)
+    }
+
+    fn dims(&self) -> Dims {
+        Dims {
+            obs: self.obs_dim,
+            act: self.act_dim,
+            goal: self.goal_dim,
+        }
+    }
+}
+
+impl<B: AutodiffBackend> Agent for HilpAgent<B> {
+    fn batch_spec(&self) -> BatchSpec {
+        BatchSpec::Hilp {
+            batch: self.cfg.batch_size,
+            goals: self.cfg.goals,
+        }
+    }
+    fn step(&mut self, batch: &Batch, rng: &mut StdRng) -> Metrics {
+        let (inputs, noise) = self.prepare(batch, rng);
+        HilpAgent::step(self, &inputs, &noise).named()
+    }
+    fn save(&mut self, dir: &Path) -> Result<(), AgentError> {
+        save_files(self, dir)
+    }
+    fn zero_shot(&mut self) -> Box<dyn ZeroShot> {
+        Box::new(HilpZeroShot {
+            phi: self.phi.phi1.valid(),
+            actor: self.actor.valid(),
+            running_mean: self.running_mean.clone(),
+            z_dim: self.cfg.archi.z_dim,
+            dims: self.dims(),
+            device: self.device.clone(),
+        })
+    }
+}
+
+/// HILP on the fused CPU engine (`FusedBeside`).
+impl<B: AutodiffBackend> FusedPair for HilpAgent<B> {
+    type Engine = FusedHilp;
+    fn to_engine(&self) -> FusedHilp {
+        FusedHilp::from_agent(self)
+    }
+    fn step_on(&self, engine: &mut FusedHilp, batch: &Batch, rng: &mut StdRng) -> Metrics {
+        let (inputs, noise) = self.prepare(batch, rng);
+        engine.step(&inputs, &noise).named()
+    }
+    fn take_from(&mut self, engine: &FusedHilp) {
+        engine.export_into(self);
+    }
+}
+
+// ------------------------------------------------------------------------------------------------ inference
+
+/// HILP's inference side: φ_1 and φ̄ for task inference, the actor for acting.
+pub struct HilpZeroShot<B: Backend> {
+    pub phi: Phi<B>,
+    pub actor: Actor<B>,
+    pub running_mean: Vec<f32>,
+    pub z_dim: usize,
+    pub dims: Dims,
+    pub device: B::Device,
+}
+
+impl<B: Backend> HilpZeroShot<B> {
+    /// The centred features φ_1(g) − φ̄ of goal rows, in chunks. `[K·g] -> [K·d]`.
+    pub fn features(&self, goals: &[f32]) -> Vec<f32> {
+        let g = self.dims.goal;
+        let mut out = Vec::with_capacity(goals.len() / g * self.z_dim);
+        for chunk in goals.chunks(4096 * g) {
+            let phi = self
+                .phi
+                .forward(tensor2(chunk, chunk.len() / g, g, &self.device));
+            out.extend(centred(&to_vec(phi), &self.running_mean));
+        }
+        out
+    }
+}
+
+impl<B: Backend> ZeroShot for HilpZeroShot<B> {
+    fn z_dim(&self) -> usize {
+        self.z_dim
+    }
+    fn label_input(&self) -> LabelInput {
+        LabelInput::State
+    }
+    fn infer_z(&self, labels: &[f32], rewards: &[f32]) -> Vec<f32> {
+        infer_z(&self.features(labels), rewards, self.z_dim)
+    }
+    fn policy(&self, z: Vec<f32>) -> Box<dyn Policy + '_> {
+        Box::new(ActorPolicy::new(
+            &self.actor,
+            Inputs::Flat,
+            self.z_dim,
+            self.dims,
+            &self.device,
+            z,
+        ))
+    }
+}
+
+// ------------------------------------------------------------------------------------------ checkpoint files
+
+fn recorder() -> NamedMpkFileRecorder<FullPrecisionSettings> {
+    NamedMpkFileRecorder::new()
+}
+
+/// `hilp.json`: the state that is not a Burn module.
+#[derive(Serialize, Deserialize)]
+struct HilpState {
+    running_mean: Vec<f32>,
+}
+
+/// `phi.mpk`, `phi_target.mpk`, `sf.mpk`, `sf_target.mpk`, `actor.mpk`, `phi_optim.mpk`, `sf_optim.mpk`,
+/// `actor_optim.mpk` and `hilp.json` (the running mean φ̄).
+fn save_files<B: AutodiffBackend>(agent: &HilpAgent<B>, dir: &Path) -> Result<(), AgentError> {
+    let err = |e: burn::record::RecorderError| {
+        AgentError::file(dir, format!("cannot write weights: {e}"))
+    };
+    let rec = recorder();
+    agent.phi.clone().save_file(dir.join("phi"), &rec).map_err(err)?;
+    agent
+        .phi_target
+        .clone()
+        .save_file(dir.join("phi_target"), &rec)
+        .map_err(err)?;
+    agent.sf.clone().save_file(dir.join("sf"), &rec).map_err(err)?;
+    agent
+        .sf_target
+        .clone()
+        .save_file(dir.join("sf_target"), &rec)
+        .map_err(err)?;
+    agent.actor.clone().save_file(dir.join("actor"), &rec).map_err(err)?;
+    Recorder::<B>::record(&rec, agent.phi_optim.to_record(), dir.join("phi_optim")).map_err(err)?;
+    Recorder::<B>::record(&rec, agent.sf_optim.to_record(), dir.join("sf_optim")).map_err(err)?;
+    Recorder::<B>::record(&rec, agent.actor_optim.to_record(), dir.join("actor_optim"))
+        .map_err(err)?;
+    let state = HilpState {
+        running_mean: agent.running_mean.clone(),
+    };
+    let json = serde_json::to_string(&state).expect("plain numbers");
+    std::fs::write(dir.join("hilp.json"), json)
+        .map_err(|e| AgentError::file(&dir.join("hilp.json"), format!("cannot write ({e})")))
+}
+
+fn load_module<B: Backend, M: Module<B>>(
+    fresh: M,
+    dir: &Path,
+    name: &str,
+    device: &B::Device,
+) -> Result<M, AgentError> {
+    fresh
+        .load_file(dir.join(name), &recorder(), device)
+        .map_err(|e| {
+            AgentError::file(
+                &dir.join(format!("{name}.mpk")),
+                format!(
+                    "cannot load the weights ({e}): the checkpoint is corrupt or of another architecture"
+                ),
+            )
+        })
+}
+
+fn load_state(dir: &Path, d: usize) -> Result<Vec<f32>, AgentError> {
+    let path = dir.join("hilp.json");
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| AgentError::file(&path, format!("cannot read ({e})")))?;
+    let state: HilpState = serde_json::from_str(&text)
+        .map_err(|e| AgentError::file(&path, format!("is not HILP's state ({e})")))?;
+    if state.running_mean.len() != d {
+        return Err(AgentError::file(
+            &path,
+            format!(
+                "holds a running mean of {} values for d = {d}: the checkpoint is of another architecture",
+                state.running_mean.len()
+            ),
+        ));
+    }
+    Ok(state.running_mean)
+}
+
+pub fn load_zero_shot<B: Backend>(
+    section: &toml::Table,
+    dims: Dims,
+    dir: &Path,
+    device: &B::Device,
+) -> Result<Box<dyn ZeroShot>, AgentError> {
+    let cfg = config(section)?;
+    let nets = HilpNets::<B>::new(&cfg, dims.obs, dims.act, dims.goal, device);
+    let phi = load_module(nets.phi, dir, "phi", device)?;
+    Ok(Box::new(HilpZeroShot {
+        phi: phi.phi1,
+        actor: load_module(nets.actor, dir, "actor", device)?,
+        running_mean: load_state(dir, cfg.archi.z_dim)?,
+        z_dim: cfg.archi.z_dim,
+        dims,
+        device: device.clone(),
+    }))
+}
+
+/// The Burn training agent of a checkpoint (weights, targets, the three Adam states, φ̄).
+pub fn load_hilp_agent<B: AutodiffBackend>(
+    section: &toml::Table,
+    dims: Dims,
+    dir: &Path,
+    device: &B::Device,
+) -> Result<HilpAgent<B>, AgentError> {
+    let cfg = config(section)?;
+    let fresh = HilpNets::<B>::new(&cfg, dims.obs, dims.act, dims.goal, device);
+    let nets = HilpNets {
+        phi: load_module(fresh.phi, dir, "phi", device)?,
+        sf: load_module(fresh.sf, dir, "sf", device)?,
+        actor: load_module(fresh.actor, dir, "actor", device)?,
+    };
+    let targets = HilpNets::<B::InnerBackend>::new(&cfg, dims.obs, dims.act, dims.goal, device);
+    let phi_target: PhiNets<B::InnerBackend> =
+        load_module(targets.phi, dir, "phi_target", device)?;
+    let sf_target: ForwardMap<B::InnerBackend> = load_module(targets.sf, dir, "sf_target", device)?;
+    let mean = load_state(dir, cfg.archi.z_dim)?;
+    let mut agent = HilpAgent::assemble(
+        cfg,
+        nets,
+        phi_target,
+        sf_target,
+        mean,
+        (dims.obs, dims.act, dims.goal),
+        device,
+    );
+    let err = |what: &str, e: burn::record::RecorderError| {
+        AgentError::file(&dir.join(what), format!("cannot load ({e})"))
+    };
+    let phi = Recorder::<B>::load(&recorder(), dir.join("phi_optim"), device)
+        .map_err(|e| err("phi_optim.mpk", e))?;
+    let sf = Recorder::<B>::load(&recorder(), dir.join("sf_optim"), device)
+        .map_err(|e| err("sf_optim.mpk", e))?;
+    let actor = Recorder::<B>::load(&recorder(), dir.join("actor_optim"), device)
+        .map_err(|e| err("actor_optim.mpk", e))?;
+    agent.phi_optim = agent.phi_optim.load_record(phi);
+    agent.sf_optim = agent.sf_optim.load_record(sf);
+    agent.actor_optim = agent.actor_optim.load_record(actor);
+    Ok(agent)
+}
+
+pub fn load<B: AutodiffBackend>(
+    section: &toml::Table,
+    dims: Dims,
+    engine: Engine,
+    dir: &Path,
+    device: &B::Device,
+) -> Result<Box<dyn Agent>, AgentError> {
+    Ok(on_engine(
+        load_hilp_agent::<B>(section, dims, dir, device)?,
+        engine,
+    ))
+}
