@@ -17,3 +17,6 @@ fbm_steps=${FBM_STEPS:-3}
 target/release/fbm bench fb --methods fbm --backends fused --sizes small,paper --steps "$fbm_steps"
 target/release/fbm bench fb --methods fbm --backends ndarray --sizes small --steps "$fbm_steps"
 .venv-torch/bin/python benches/reference/fbm_step.py --steps "$fbm_steps" --threads "$(nproc)"
+# HILP: the fused engine and Burn's ndarray, then the PyTorch step
+target/release/fbm bench fb --methods hilp --backends fused,ndarray --steps "$steps"
+.venv-torch/bin/python benches/reference/hilp_step.py --steps "$steps" --threads "$(nproc)"

@@ -318,8 +318,9 @@ pub const FB_SIZES: [(&str, crate::agents::fb::nets::Archi, usize, usize, usize)
     ),
 ];
 
-/// The methods `fbm bench fb` times: FB (flat inputs) and FB-M (GRU memory on F, B and π).
-pub const FB_METHODS: [&str; 2] = ["fb", "fbm"];
+/// The methods `fbm bench fb` times: FB (flat inputs), FB-M (GRU memory on F, B and π) and HILP (φ as wide
+/// as B, ψ as F).
+pub const FB_METHODS: [&str; 3] = ["fb", "fbm", "hilp"];
 
 /// One row of `fbm bench fb`.
 #[derive(Clone, Debug, serde::Serialize)]
@@ -411,6 +412,57 @@ impl crate::backend::BackendTask for FbStepBench {
             ms_per_step,
             gru_forward_ms: gru.then(|| per_step(fwd)),
             gru_backward_ms: gru.then(|| per_step(bwd)),
+        }
+    }
+}
+
+/// The HILP update step (algorithms §4.8), timed like [`FbStepBench`]: φ's hidden width is B's, ψ and the
+/// actor are FB's F and actor (walker dimensions).
+pub struct HilpStepBench {
+    pub archi: crate::agents::fb::nets::Archi,
+    pub batch: usize,
+    pub steps: usize,
+    /// Time the hand-written CPU step instead of Burn's.
+    pub fused: bool,
+}
+
+impl crate::backend::BackendTask for HilpStepBench {
+    type Output = FbStepTime;
+    fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> FbStepTime {
+        use crate::agents::fb::FbNoise;
+        use crate::agents::hilp::fused::FusedHilp;
+        use crate::agents::hilp::{HilpAgent, HilpConfig, HilpInputs};
+        let n = self.batch;
+        let cfg = HilpConfig {
+            archi: self.archi,
+            phi_hidden: self.archi.backward_hidden,
+            batch_size: n,
+            ..HilpConfig::default()
+        };
+        let (od, ad) = (24, 6);
+        let mut agent = HilpAgent::<B>::new(cfg, od, ad, od, 0, &device);
+        let inputs = HilpInputs::random(n, od, ad, &mut StdRng::seed_from_u64(0));
+        let mut fused = self.fused.then(|| FusedHilp::from_agent(&agent));
+        let mut rng = StdRng::seed_from_u64(1);
+        let d = cfg.archi.z_dim;
+        let mut step = |rng: &mut StdRng| {
+            let noise = FbNoise::sample(n, d, ad, cfg.z_mix_ratio, cfg.actor_noise_std, rng);
+            match &mut fused {
+                Some(f) => f.step(&inputs, &noise),
+                None => agent.step(&inputs, &noise),
+            }
+        };
+        for _ in 0..2 {
+            step(&mut rng);
+        }
+        let t = Instant::now();
+        for _ in 0..self.steps {
+            std::hint::black_box(step(&mut rng));
+        }
+        FbStepTime {
+            ms_per_step: 1e3 * t.elapsed().as_secs_f64() / self.steps as f64,
+            gru_forward_ms: None,
+            gru_backward_ms: None,
         }
     }
 }

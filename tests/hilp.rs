@@ -11,7 +11,7 @@ use common::*;
 use fbm::agents::Dims;
 use fbm::agents::ZeroShot;
 use fbm::agents::fb::FbNoise;
-use fbm::agents::fb::nets::Archi;
+use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryOn};
 use fbm::agents::hilp::agent::{HilpZeroShot, load_hilp_agent};
 use fbm::agents::hilp::fused::FusedHilp;
 use fbm::agents::hilp::{HilpAgent, HilpConfig, HilpInputs, HilpMetrics};
@@ -319,35 +319,54 @@ fn close_params(a: &HilpAgent<B>, b: &HilpAgent<B>, steps: usize, ctx: &str) {
 
 /// φ's learning rate is small here: the rounding-driven steps of its last biases (see [`groups`]) shift the
 /// cumulant, which would otherwise make the two engines' ψ losses drift apart by rounding alone.
+/// Random inputs of the widths `inputs` reads (HILP-M: random windows), every fourth goal reached.
+fn random_inputs(inputs: Inputs, n: usize, od: usize, ad: usize, rng: &mut StdRng) -> HilpInputs {
+    if inputs == Inputs::Flat {
+        return HilpInputs::random(n, od, ad, rng);
+    }
+    let fb = fbm::bench::random_fb_inputs(inputs, n, od, ad, rng);
+    let w = inputs.b_dim(od, ad);
+    let mut future_goal: Vec<f32> = (0..n * w).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+    for i in (0..n).step_by(4) {
+        future_goal[i * w..(i + 1) * w].copy_from_slice(&fb.goal[i * w..(i + 1) * w]);
+    }
+    let reached = fbm::agents::hilp::reached(&fb.goal, &future_goal, w);
+    HilpInputs { fb, future_goal, reached }
+}
+
 fn fused_check(cfg: HilpConfig) {
+    fused_check_on(cfg, Inputs::Flat);
+}
+
+fn fused_check_on(cfg: HilpConfig, inputs: Inputs) {
     let cfg = HilpConfig { phi_lr: 1e-5, ..cfg };
     let (n, od, ad, d) = (cfg.batch_size, 9, 4, cfg.archi.z_dim);
     let dev = Default::default();
-    let ctx = format!("phi_norm {} q_loss {}", cfg.phi_norm, cfg.q_loss);
-    let mut burn = HilpAgent::<B>::new(cfg, od, ad, od, 5, &dev);
+    let ctx = format!("phi_norm {} q_loss {} {inputs:?}", cfg.phi_norm, cfg.q_loss);
+    let mut burn = HilpAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 5, &dev);
     let mut fused = FusedHilp::from_agent(&burn);
     let mut rng = StdRng::seed_from_u64(7);
     let steps = 3;
     for s in 0..steps {
-        let x = HilpInputs::random(n, od, ad, &mut rng);
+        let x = random_inputs(inputs, n, od, ad, &mut rng);
         let noise = FbNoise::sample(n, d, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
         close_metrics(&burn.step(&x, &noise), &fused.step(&x, &noise), &format!("{ctx} step {s}"));
     }
-    let mut out = HilpAgent::<B>::new(cfg, od, ad, od, 99, &dev);
+    let mut out = HilpAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 99, &dev);
     fused.export_into(&mut out);
     close_params(&burn, &out, steps, &format!("{ctx} after {steps}"));
     // from an agent with Adam states: one more step of each, then one more Burn step of both (the moments)
     let mut fused = FusedHilp::from_agent(&burn);
-    let x = HilpInputs::random(n, od, ad, &mut rng);
+    let x = random_inputs(inputs, n, od, ad, &mut rng);
     let noise = FbNoise::sample(n, d, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
     close_metrics(&burn.step(&x, &noise), &fused.step(&x, &noise), &format!("{ctx} resumed"));
     fused.export_into(&mut out);
-    let x = HilpInputs::random(n, od, ad, &mut rng);
+    let x = random_inputs(inputs, n, od, ad, &mut rng);
     let noise = FbNoise::sample(n, d, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
     close_metrics(&burn.step(&x, &noise), &out.step(&x, &noise), &format!("{ctx} exported Adam"));
     close_params(&burn, &out, steps + 2, &format!("{ctx} exported"));
     // a round trip through a HilpAgent loses nothing
-    let mut again = HilpAgent::<B>::new(cfg, od, ad, od, 123, &dev);
+    let mut again = HilpAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 123, &dev);
     FusedHilp::from_agent(&out).export_into(&mut again);
     assert_eq!(all_params(&out), all_params(&again));
 }
@@ -359,6 +378,53 @@ fn fused_step_equals_burn_hilp() {
     fused_check(small(24));
     fused_check(HilpConfig { phi_norm: true, ..small(24) });
     fused_check(HilpConfig { q_loss: true, ..small(24) });
+}
+
+fn memory(on: MemoryOn) -> Inputs {
+    Inputs::Memory(MemoryConfig { on, l: 4, l_b: 3, gru_dim: 16, ..MemoryConfig::default() })
+}
+
+/// HILP-M: the same with GRU memory on φ, ψ and π, and at each memory location.
+#[test]
+fn fused_step_equals_burn_hilp_m() {
+    for on in [MemoryOn::All, MemoryOn::FPi, MemoryOn::B] {
+        fused_check_on(small(16), memory(on));
+    }
+}
+
+/// HILP-M's goal windows: B's window of `(g_k, a_k)` ending at the drawn goal (its index clamped to T − 1),
+/// zero-padded before the episode start, exactly as a window written out by hand here.
+#[test]
+fn hilp_m_goal_windows_end_at_the_goal() {
+    use fbm::data::sampler::{HilpWindowBatch, WindowSpec, gather_hilp_windows, hilp_goal_row, plan_hilp_windows};
+    use fbm::data::views::Views;
+    use fbm::env::Occlusion;
+    let ds = chain_dataset(5, 8, 20);
+    let views = Views::new(&ds, Occlusion::None, Occlusion::None, 0);
+    let spec = fbm::data::sampler::HilpGoalSpec::default();
+    let window = WindowSpec { l: 3, l_b: 4, padding: Default::default() };
+    let mut rng = StdRng::seed_from_u64(3);
+    let draws = plan_hilp_windows(&ds, 300, spec, &mut rng);
+    let mut out = HilpWindowBatch::default();
+    gather_hilp_windows(&ds, &views, window, spec, &draws, &mut out);
+    let (od, ad, lb) = (ds.meta.obs_dim, ds.meta.act_dim, window.l_b);
+    for (i, d) in draws.iter().enumerate() {
+        let row = hilp_goal_row(&ds, spec, d);
+        let e = ds.episode_starts.partition_point(|&s| s <= row) - 1;
+        let start = ds.episode_starts[e];
+        let j = (row - start).min(ds.episode_len(e) - 1);
+        for k in 0..lb {
+            let t = j as isize - (lb - 1 - k) as isize;
+            let (obs, act): (Vec<f32>, Vec<f32>) = if t < 0 {
+                (vec![0.0; od], vec![0.0; ad])
+            } else {
+                let r = start + t as usize;
+                (ds.obs_row(r).to_vec(), ds.action_row(r + 1).to_vec())
+            };
+            assert_eq!(&out.future_goal_hist[(i * lb + k) * od..][..od], &obs[..], "draw {i} step {k}");
+            assert_eq!(&out.future_goal_act_hist[(i * lb + k) * ad..][..ad], &act[..], "draw {i} step {k}");
+        }
+    }
 }
 
 /// Spearman's rank correlation (average ranks for ties).
@@ -389,6 +455,32 @@ fn spearman(a: &[f64], b: &[f64]) -> f64 {
     cov / (va * vb).sqrt()
 }
 
+/// A random walk on a chain of `states` states (one-hot observations, actions ±1, reflecting ends):
+/// `episodes` episodes of `steps` transitions from uniform starts.
+fn chain_dataset(states: usize, episodes: usize, steps: usize) -> fbm::data::Dataset {
+    use fbm::data::{Dataset, DatasetMeta};
+    use fbm::env::{Domain, Dynamics};
+    let mut meta = DatasetMeta::new(Domain::Walker, "chain", Some(0), Dynamics::default(), "none");
+    (meta.obs_dim, meta.act_dim, meta.physics_dim) = (states, 1, 1);
+    let mut ds = Dataset::new(meta);
+    let mut rng = StdRng::seed_from_u64(0);
+    for _ in 0..episodes {
+        let mut s = rng.random_range(0..states);
+        let (mut obs, mut act, mut phys) = (Vec::new(), vec![0.0f32], Vec::new());
+        for t in 0..=steps {
+            obs.extend((0..states).map(|k| (k == s) as u8 as f32));
+            phys.push(s as f64);
+            if t < steps {
+                let a: f32 = if rng.random::<bool>() { 1.0 } else { -1.0 };
+                act.push(a);
+                s = (s as i64 + a as i64).clamp(0, states as i64 - 1) as usize;
+            }
+        }
+        ds.push_episode(&obs, &act, &phys);
+    }
+    ds
+}
+
 /// On a chain of 12 states (one-hot observations) explored by a random walk, the temporal distance between
 /// states i and j is |i − j| steps. HILP's φ, trained by the fused engine on batches from the library's
 /// HILP goal sampler, orders all state pairs by it: Spearman's ρ between ‖φ(i) − φ(j)‖ and |i − j| above
@@ -397,27 +489,10 @@ fn spearman(a: &[f64], b: &[f64]) -> f64 {
 fn hilp_phi_orders_chain_states_by_temporal_distance() {
     use fbm::data::sampler::{HilpBatch, gather_hilp, plan_hilp_goals};
     use fbm::data::views::Views;
-    use fbm::data::{Dataset, DatasetMeta};
-    use fbm::env::{Domain, Dynamics, Occlusion};
-    let states = 12;
-    let mut meta = DatasetMeta::new(Domain::Walker, "chain", Some(0), Dynamics::default(), "none");
-    (meta.obs_dim, meta.act_dim, meta.physics_dim) = (states, 1, 1);
-    let mut ds = Dataset::new(meta);
+    use fbm::env::Occlusion;
     let mut rng = StdRng::seed_from_u64(0);
-    for _ in 0..60 {
-        let mut s = rng.random_range(0..states);
-        let (mut obs, mut act, mut phys) = (Vec::new(), vec![0.0f32], Vec::new());
-        for t in 0..=100 {
-            obs.extend((0..states).map(|k| (k == s) as u8 as f32));
-            phys.push(s as f64);
-            if t < 100 {
-                let a: f32 = if rng.random::<bool>() { 1.0 } else { -1.0 };
-                act.push(a);
-                s = (s as i64 + a as i64).clamp(0, states as i64 - 1) as usize;
-            }
-        }
-        ds.push_episode(&obs, &act, &phys);
-    }
+    let states = 12;
+    let ds = chain_dataset(states, 60, 100);
     let views = Views::new(&ds, Occlusion::None, Occlusion::None, 0);
     let cfg = HilpConfig {
         archi: Archi {
@@ -478,6 +553,7 @@ fn hilp_task_inference_recovers_linear_rewards() {
         actor: agent.actor.valid(),
         running_mean: (0..d).map(|i| 0.05 * i as f32 - 0.1).collect(),
         z_dim: d,
+        inputs: Inputs::Flat,
         dims: Dims { obs: od, act: ad, goal: od },
         device: dev,
     };
@@ -507,14 +583,17 @@ fn hilp_task_inference_recovers_linear_rewards() {
 /// interrupted at N, on Burn and on the fused engine; `fbm eval` runs the checkpoint.
 #[test]
 fn hilp_resume_continues_exactly() {
-    for backend in ["ndarray", "fused"] {
-        let dir = tmpdir(&format!("hilp-resume-{backend}"));
+    for (method, backend) in [("hilp", "ndarray"), ("hilp", "fused"), ("hilp_m", "ndarray"), ("hilp_m", "fused")] {
+        let dir = tmpdir(&format!("{method}-resume-{backend}"));
         let cfg = dir.join("c.toml");
         let text = tiny_config(&dir, 40, 20).replace(
             "method = \"fb\"",
-            &format!("method = \"hilp\"\nbackend = \"{backend}\""),
+            &format!("method = \"{method}\"\nbackend = \"{backend}\""),
         );
-        let text = text.replace("[agent]\nbatch_size = 32", "[agent]\nbatch_size = 32\nphi_hidden = 32");
+        let mut text = text.replace("[agent]\nbatch_size = 32", "[agent]\nbatch_size = 32\nphi_hidden = 32");
+        if method == "hilp_m" {
+            text += "\n[agent.memory]\nl = 4\nl_b = 4\ngru_dim = 16\n";
+        }
         std::fs::write(&cfg, text).unwrap();
         let a = dir.join("a");
         train(&cfg, &a, &[]);
@@ -537,9 +616,10 @@ fn hilp_resume_continues_exactly() {
             let c: toml::Table = toml::from_str(&text).unwrap();
             let section = c["agent"].as_table().unwrap().clone();
             let dims = Dims { obs: 17, act: 6, goal: 17 };
-            load_hilp_agent::<B>(&section, dims, &ck, &Default::default()).unwrap()
+            let m: fbm::agents::Method = method.parse().unwrap();
+            load_hilp_agent::<B>(m, &section, dims, &ck, &Default::default()).unwrap()
         };
-        assert_eq!(all_params(&load(&a)), all_params(&load(&b)), "{backend}");
+        assert_eq!(all_params(&load(&a)), all_params(&load(&b)), "{method} {backend}");
         ok(&fbm(&[
             "eval", "--checkpoint", a.to_str().unwrap(), "--episodes", "1", "--labels", "100", "--json",
         ]));

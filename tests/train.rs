@@ -398,7 +398,7 @@ fn killed_run_resumes_from_its_last_checkpoint_exactly() {
 fn configs_resolve_through_their_bases() {
     use fbm::train::config::TrainConfig;
     let mut n = 0;
-    for folder in ["/configs", "/configs/fbm", "/configs/hilp"] {
+    for folder in ["/configs", "/configs/fbm", "/configs/hilp", "/configs/hilp_m"] {
         let folder = format!("{}{folder}", env!("CARGO_MANIFEST_DIR"));
         for e in std::fs::read_dir(folder).unwrap() {
             let p = e.unwrap().path();
@@ -408,7 +408,7 @@ fn configs_resolve_through_their_bases() {
             }
         }
     }
-    assert!(n >= 39, "{n} configs");
+    assert!(n >= 49, "{n} configs");
     let noisy = TrainConfig::load(
         Path::new(concat!(
             env!("CARGO_MANIFEST_DIR"),

@@ -27,7 +27,7 @@ use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
 use crate::data::sampler::{
-    HilpBatch, HilpGoalSpec, Padding, TransitionBatch, WindowBatch, WindowSpec,
+    HilpBatch, HilpGoalSpec, HilpWindowBatch, Padding, TransitionBatch, WindowBatch, WindowSpec,
 };
 
 pub use crate::rollout::Policy;
@@ -71,6 +71,13 @@ pub enum BatchSpec {
     Windows { batch: usize, window: WindowSpec },
     /// `batch` transitions, each with a HILP goal g⁺ drawn as `goals` says (`data::sampler::plan_hilp_goals`).
     Hilp { batch: usize, goals: HilpGoalSpec },
+    /// `batch` windows as `Windows`, each with B's window ending at a HILP goal g⁺
+    /// (`data::sampler::plan_hilp_windows`).
+    HilpWindows {
+        batch: usize,
+        goals: HilpGoalSpec,
+        window: WindowSpec,
+    },
 }
 
 /// A sampled batch, as [`BatchSpec`] asked.
@@ -79,6 +86,7 @@ pub enum Batch {
     Transitions(TransitionBatch),
     Windows(WindowBatch),
     Hilp(HilpBatch),
+    HilpWindows(HilpWindowBatch),
 }
 
 /// Which training engine steps an agent: Burn's autodiff (on the chosen backend) or the hand-written CPU
@@ -228,15 +236,18 @@ pub enum Method {
     Fbm,
     /// HILP: Hilbert representations with successor features (algorithms §4).
     Hilp,
+    /// HILP-M: HILP with FB-M's memory models on φ, ψ and π (`[agent.memory]`; beyond the reference, §5.10).
+    HilpM,
 }
 
 impl Method {
-    pub const ALL: [Method; 5] = [
+    pub const ALL: [Method; 6] = [
         Method::Fb,
         Method::Mdp,
         Method::FbStack,
         Method::Fbm,
         Method::Hilp,
+        Method::HilpM,
     ];
 
     pub fn name(self) -> &'static str {
@@ -246,6 +257,7 @@ impl Method {
             Method::FbStack => "fb_stack",
             Method::Fbm => "fbm",
             Method::Hilp => "hilp",
+            Method::HilpM => "hilp_m",
         }
     }
 
@@ -253,7 +265,7 @@ impl Method {
     pub fn oracle(self) -> bool {
         match self {
             Method::Mdp => true,
-            Method::Fb | Method::FbStack | Method::Fbm | Method::Hilp => false,
+            Method::Fb | Method::FbStack | Method::Fbm | Method::Hilp | Method::HilpM => false,
         }
     }
 }
@@ -284,7 +296,7 @@ pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Tab
         Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
             fb::agent::resolve_config(method, section)
         }
-        Method::Hilp => hilp::agent::resolve_config(section),
+        Method::Hilp | Method::HilpM => hilp::agent::resolve_config(method, section),
     }
 }
 
@@ -301,7 +313,9 @@ pub fn build_agent<B: AutodiffBackend>(
         Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
             fb::agent::build::<B>(method, section, dims, engine, seed, device)
         }
-        Method::Hilp => hilp::agent::build::<B>(section, dims, engine, seed, device),
+        Method::Hilp | Method::HilpM => {
+            hilp::agent::build::<B>(method, section, dims, engine, seed, device)
+        }
     }
 }
 
@@ -318,7 +332,9 @@ pub fn load_agent<B: AutodiffBackend>(
         Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
             fb::agent::load::<B>(method, section, dims, engine, dir, device)
         }
-        Method::Hilp => hilp::agent::load::<B>(section, dims, engine, dir, device),
+        Method::Hilp | Method::HilpM => {
+            hilp::agent::load::<B>(method, section, dims, engine, dir, device)
+        }
     }
 }
 
@@ -334,6 +350,8 @@ pub fn load_zero_shot<B: Backend>(
         Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
             fb::agent::load_zero_shot::<B>(method, section, dims, dir, device)
         }
-        Method::Hilp => hilp::agent::load_zero_shot::<B>(section, dims, dir, device),
+        Method::Hilp | Method::HilpM => {
+            hilp::agent::load_zero_shot::<B>(method, section, dims, dir, device)
+        }
     }
 }

@@ -9,11 +9,11 @@ use fbm::env::Domain;
 
 #[derive(Subcommand, Debug)]
 pub(crate) enum BenchCommand {
-    /// The FB and FB-M update steps (ms/step) at the paper's sizes and at a small CPU size (widths 256, batch
-    /// 256; FB-M with L = L_B = 8), per backend; compare with benches/reference/{fb,fbm}_step.py (PyTorch)
-    /// via scripts/bench_fb.sh.
+    /// The FB, FB-M and HILP update steps (ms/step) at the paper's sizes and at a small CPU size (widths 256,
+    /// batch 256; FB-M with L = L_B = 8), per backend; compare with benches/reference/{fb,fbm,hilp}_step.py
+    /// (PyTorch) via scripts/bench_fb.sh.
     Fb {
-        /// Methods to time: fb, fbm (default: fb).
+        /// Methods to time: fb, fbm, hilp (default: fb).
         #[arg(long, value_delimiter = ',')]
         methods: Vec<String>,
         /// Backends to time (those compiled in; default: all compiled).
@@ -88,7 +88,7 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
             for m in &methods {
                 anyhow::ensure!(
                     fbm::bench::FB_METHODS.contains(&m.as_str()),
-                    "unknown method '{m}' for --methods: expected fb or fbm"
+                    "unknown method '{m}' for --methods: expected fb, fbm or hilp"
                 );
             }
             use fbm::backend::Compute;
@@ -120,16 +120,29 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                             }),
                             _ => Inputs::Flat,
                         };
-                        let t = fbm::backend::dispatch(
-                            b.backend,
-                            fbm::bench::FbStepBench {
-                                archi,
-                                batch,
-                                steps,
-                                inputs,
-                                fused: b.engine == fbm::agents::Engine::Fused,
-                            },
-                        )?;
+                        let fused = b.engine == fbm::agents::Engine::Fused;
+                        let t = if method == "hilp" {
+                            fbm::backend::dispatch(
+                                b.backend,
+                                fbm::bench::HilpStepBench {
+                                    archi,
+                                    batch,
+                                    steps,
+                                    fused,
+                                },
+                            )?
+                        } else {
+                            fbm::backend::dispatch(
+                                b.backend,
+                                fbm::bench::FbStepBench {
+                                    archi,
+                                    batch,
+                                    steps,
+                                    inputs,
+                                    fused,
+                                },
+                            )?
+                        };
                         if !json {
                             let split = match (t.gru_forward_ms, t.gru_backward_ms) {
                                 (Some(f), Some(g)) => format!(

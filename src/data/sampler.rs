@@ -380,6 +380,56 @@ pub fn gather_hilp(
     }
 }
 
+/// HILP-M's batch: the §5.2 windows, and per row B's window of `(g_k, a_k)` pairs ending at its goal g⁺
+/// (the goal's index clamped to `T - 1`, so that its action exists, as for every B window).
+#[derive(Clone, Debug, Default)]
+pub struct HilpWindowBatch {
+    pub windows: WindowBatch,
+    /// `[N, L_B, obs]` B view and `[N, L_B, act]` actions of the window ending at g⁺.
+    pub future_goal_hist: Vec<f32>,
+    pub future_goal_act_hist: Vec<f32>,
+}
+
+/// HILP goals for windows: the window plan (`j ∈ [1, T - 1]`), then the goal draws of §4.2.
+pub fn plan_hilp_windows(
+    ds: &Dataset,
+    n: usize,
+    spec: HilpGoalSpec,
+    rng: &mut StdRng,
+) -> Vec<HilpGoalDraw> {
+    let at = plan_windows(ds, n, rng);
+    draw_hilp_goals(ds, at, spec, rng)
+}
+
+/// The episode holding dataset row `row`.
+fn episode_of(ds: &Dataset, row: usize) -> usize {
+    ds.episode_starts.partition_point(|&s| s <= row) - 1
+}
+
+pub fn gather_hilp_windows(
+    ds: &Dataset,
+    views: &Views,
+    window: WindowSpec,
+    spec: HilpGoalSpec,
+    draws: &[HilpGoalDraw],
+    out: &mut HilpWindowBatch,
+) {
+    let at: Vec<TransitionIdx> = draws.iter().map(|d| d.at).collect();
+    gather_windows(ds, views, window, &at, &mut out.windows);
+    let goals: Vec<TransitionIdx> = draws
+        .iter()
+        .map(|d| {
+            let row = hilp_goal_row(ds, spec, d);
+            let episode = episode_of(ds, row);
+            let j = (row - ds.episode_starts[episode]).min(ds.episode_len(episode) - 1);
+            TransitionIdx { episode, j }
+        })
+        .collect();
+    let (g, a) = gather_goal_windows(ds, views, window.l_b, window.padding, &goals);
+    out.future_goal_hist = g;
+    out.future_goal_act_hist = a;
+}
+
 /// Rewards of `task` at dataset rows, relabelled from their physics states (spec §7) under `dynamics`, in
 /// parallel (one simulator per chunk). Float64 rewards stored as float32, as ExORL does.
 pub fn relabel_rows(

@@ -18,8 +18,9 @@ use rand::rngs::StdRng;
 use crate::agents::{Agent, Batch, BatchSpec, Dims, Metrics};
 use crate::backend::{BackendTask, dispatch};
 use crate::data::sampler::{
-    HilpBatch, TransitionBatch, WindowBatch, gather_hilp, gather_transitions, gather_windows,
-    plan_hilp_goals, plan_transitions, plan_windows,
+    HilpBatch, HilpWindowBatch, TransitionBatch, WindowBatch, gather_hilp, gather_hilp_windows,
+    gather_transitions, gather_windows, plan_hilp_goals, plan_hilp_windows, plan_transitions,
+    plan_windows,
 };
 use crate::data::views::Views;
 use crate::data::{Dataset, collect, store};
@@ -256,6 +257,19 @@ fn sample(spec: BatchSpec, plan: &RunPlan, rng: &mut StdRng, spare: &mut Option<
             let p = plan_hilp_goals(ds, batch, goals, rng);
             gather_hilp(ds, &plan.views, goals, &p, &mut out);
             Batch::Hilp(out)
+        }
+        BatchSpec::HilpWindows {
+            batch,
+            goals,
+            window,
+        } => {
+            let mut out = match spare.take() {
+                Some(Batch::HilpWindows(h)) => h,
+                _ => HilpWindowBatch::default(),
+            };
+            let p = plan_hilp_windows(ds, batch, goals, rng);
+            gather_hilp_windows(ds, &plan.views, window, goals, &p, &mut out);
+            Batch::HilpWindows(out)
         }
     }
 }

@@ -328,7 +328,7 @@ impl FbBatch {
 pub use crate::nn::fused::kernels::concat_rows;
 
 /// The last step of each window: `[n, l, dim] -> [n, dim]`.
-fn last_step(hist: &[f32], l: usize, dim: usize) -> Vec<f32> {
+pub(crate) fn last_step(hist: &[f32], l: usize, dim: usize) -> Vec<f32> {
     hist.chunks_exact(l * dim)
         .flat_map(|w| w[(l - 1) * dim..].iter().copied())
         .collect()

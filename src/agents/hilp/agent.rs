@@ -1,6 +1,6 @@
-//! HILP behind the agent interface: its `[agent]` section, construction, the step on a sampled batch
-//! (Burn's autodiff or the fused CPU engine), its checkpoint files, and its inference side (z by least
-//! squares on φ, FB's actor policy).
+//! HILP and HILP-M behind the agent interface: their `[agent]` section, construction, the step on a sampled
+//! batch (Burn's autodiff or the fused CPU engine), their checkpoint files, and their inference side (z by
+//! least squares on φ, FB's actor policy: flat, or the memory's state carried over the episode).
 
 use std::path::Path;
 
@@ -18,14 +18,20 @@ use crate::agents::fb::FbNoise;
 use crate::agents::fb::nets::{Actor, ForwardMap, Inputs};
 use crate::agents::fb::policy::ActorPolicy;
 use crate::agents::{
-    Agent, AgentError, Batch, BatchSpec, Dims, Engine, FusedPair, LabelInput, Metrics, Policy,
-    ZeroShot, on_engine,
+    Agent, AgentError, Batch, BatchSpec, Dims, Engine, FusedPair, LabelInput, Method, Metrics,
+    Policy, ZeroShot, on_engine,
 };
 use crate::nn::{tensor2, to_vec};
 
-/// `[agent]` of HILP: [`HilpConfig`] with unknown keys rejected, defaults written out.
-pub fn resolve_config(section: &toml::Table) -> Result<toml::Table, String> {
+/// `[agent]` of HILP and HILP-M: [`HilpConfig`] with unknown keys rejected, defaults written out.
+pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Table, String> {
     let cfg = parse(section)?;
+    let m = cfg.memory;
+    if method == Method::HilpM && (m.l == 0 || m.l_b == 0 || m.gru_dim == 0) {
+        return Err(
+            "agent.memory.l, agent.memory.l_b and agent.memory.gru_dim must be at least 1".into(),
+        );
+    }
     if cfg.batch_size < 2 {
         return Err("agent.batch_size must be at least 2".into());
     }
@@ -57,7 +63,16 @@ fn config(section: &toml::Table) -> Result<HilpConfig, AgentError> {
     parse(section).map_err(AgentError::Config)
 }
 
+/// What the networks read: HILP-M's memory, or flat transitions (the registry sends only these two methods).
+pub fn inputs(method: Method, cfg: &HilpConfig) -> Inputs {
+    match method {
+        Method::HilpM => Inputs::Memory(cfg.memory),
+        _ => Inputs::Flat,
+    }
+}
+
 pub fn build<B: AutodiffBackend>(
+    method: Method,
     section: &toml::Table,
     dims: Dims,
     engine: Engine,
@@ -65,7 +80,15 @@ pub fn build<B: AutodiffBackend>(
     device: &B::Device,
 ) -> Result<Box<dyn Agent>, AgentError> {
     let cfg = config(section)?;
-    let agent = HilpAgent::<B>::new(cfg, dims.obs, dims.act, dims.goal, seed, device);
+    let agent = HilpAgent::<B>::with_inputs(
+        cfg,
+        inputs(method, &cfg),
+        dims.obs,
+        dims.act,
+        dims.goal,
+        seed,
+        device,
+    );
     Ok(on_engine(agent, engine))
 }
 
@@ -86,8 +109,13 @@ impl HilpMetrics {
 impl<B: AutodiffBackend> HilpAgent<B> {
     /// The network inputs of a sampled batch and the step's random draws (drawn after the batch).
     pub fn prepare(&self, batch: &Batch, rng: &mut StdRng) -> (HilpInputs, FbNoise) {
-        let Batch::Hilp(b) = batch else {
-            panic!("a batch of another kind than batch_spec asked for");
+        let (od, ad, gd) = (self.obs_dim, self.act_dim, self.goal_dim);
+        let inputs = match (batch, self.inputs) {
+            (Batch::Hilp(b), Inputs::Flat) => HilpInputs::new(b, od, ad),
+            (Batch::HilpWindows(w), inputs @ Inputs::Memory(_)) => {
+                HilpInputs::windows(w, inputs, od, ad, gd)
+            }
+            _ => panic!("a batch of another kind than batch_spec asked for"),
         };
         let c = &self.cfg;
         let noise = FbNoise::sample(
@@ -98,7 +126,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
             c.actor_noise_std,
             rng,
         );
-        (HilpInputs::new(b, self.obs_dim, self.act_dim), noise)
+        (inputs, noise)
     }
 
     fn dims(&self) -> Dims {
@@ -112,9 +140,14 @@ impl<B: AutodiffBackend> HilpAgent<B> {
 
 impl<B: AutodiffBackend> Agent for HilpAgent<B> {
     fn batch_spec(&self) -> BatchSpec {
-        BatchSpec::Hilp {
-            batch: self.cfg.batch_size,
-            goals: self.cfg.goals,
+        let (batch, goals) = (self.cfg.batch_size, self.cfg.goals);
+        match self.inputs.window() {
+            None => BatchSpec::Hilp { batch, goals },
+            Some(window) => BatchSpec::HilpWindows {
+                batch,
+                goals,
+                window,
+            },
         }
     }
     fn step(&mut self, batch: &Batch, rng: &mut StdRng) -> Metrics {
@@ -130,6 +163,7 @@ impl<B: AutodiffBackend> Agent for HilpAgent<B> {
             actor: self.actor.valid(),
             running_mean: self.running_mean.clone(),
             z_dim: self.cfg.archi.z_dim,
+            inputs: self.inputs,
             dims: self.dims(),
             device: self.device.clone(),
         })
@@ -159,14 +193,17 @@ pub struct HilpZeroShot<B: Backend> {
     pub actor: Actor<B>,
     pub running_mean: Vec<f32>,
     pub z_dim: usize,
+    /// Flat (HILP) or HILP-M's memory.
+    pub inputs: Inputs,
     pub dims: Dims,
     pub device: B::Device,
 }
 
 impl<B: Backend> HilpZeroShot<B> {
-    /// The centred features φ_1(g) − φ̄ of goal rows, in chunks. `[K·g] -> [K·d]`.
+    /// The centred features φ_1(g) − φ̄ of goals (HILP-M: B's windows ending there), in chunks.
+    /// `[K·g] -> [K·d]`.
     pub fn features(&self, goals: &[f32]) -> Vec<f32> {
-        let g = self.dims.goal;
+        let g = self.inputs.b_dim(self.dims.goal, self.dims.act);
         let mut out = Vec::with_capacity(goals.len() / g * self.z_dim);
         for chunk in goals.chunks(4096 * g) {
             let phi = self
@@ -183,7 +220,13 @@ impl<B: Backend> ZeroShot for HilpZeroShot<B> {
         self.z_dim
     }
     fn label_input(&self) -> LabelInput {
-        LabelInput::State
+        match (self.inputs.b_steps(), self.inputs.window()) {
+            (Some(l_b), Some(w)) => LabelInput::Windows {
+                l_b,
+                padding: w.padding,
+            },
+            _ => LabelInput::State,
+        }
     }
     fn infer_z(&self, labels: &[f32], rewards: &[f32]) -> Vec<f32> {
         infer_z(&self.features(labels), rewards, self.z_dim)
@@ -191,7 +234,7 @@ impl<B: Backend> ZeroShot for HilpZeroShot<B> {
     fn policy(&self, z: Vec<f32>) -> Box<dyn Policy + '_> {
         Box::new(ActorPolicy::new(
             &self.actor,
-            Inputs::Flat,
+            self.inputs,
             self.z_dim,
             self.dims,
             &self.device,
@@ -281,19 +324,22 @@ fn load_state(dir: &Path, d: usize) -> Result<Vec<f32>, AgentError> {
 }
 
 pub fn load_zero_shot<B: Backend>(
+    method: Method,
     section: &toml::Table,
     dims: Dims,
     dir: &Path,
     device: &B::Device,
 ) -> Result<Box<dyn ZeroShot>, AgentError> {
     let cfg = config(section)?;
-    let nets = HilpNets::<B>::new(&cfg, dims.obs, dims.act, dims.goal, device);
+    let inputs = inputs(method, &cfg);
+    let nets = HilpNets::<B>::new(&cfg, inputs, (dims.obs, dims.act, dims.goal), device);
     let phi = load_module(nets.phi, dir, "phi", device)?;
     Ok(Box::new(HilpZeroShot {
         phi: phi.phi1,
         actor: load_module(nets.actor, dir, "actor", device)?,
         running_mean: load_state(dir, cfg.archi.z_dim)?,
         z_dim: cfg.archi.z_dim,
+        inputs,
         dims,
         device: device.clone(),
     }))
@@ -301,25 +347,29 @@ pub fn load_zero_shot<B: Backend>(
 
 /// The Burn training agent of a checkpoint (weights, targets, the three Adam states, φ̄).
 pub fn load_hilp_agent<B: AutodiffBackend>(
+    method: Method,
     section: &toml::Table,
     dims: Dims,
     dir: &Path,
     device: &B::Device,
 ) -> Result<HilpAgent<B>, AgentError> {
     let cfg = config(section)?;
-    let fresh = HilpNets::<B>::new(&cfg, dims.obs, dims.act, dims.goal, device);
+    let inputs = inputs(method, &cfg);
+    let widths = (dims.obs, dims.act, dims.goal);
+    let fresh = HilpNets::<B>::new(&cfg, inputs, widths, device);
     let nets = HilpNets {
         phi: load_module(fresh.phi, dir, "phi", device)?,
         sf: load_module(fresh.sf, dir, "sf", device)?,
         actor: load_module(fresh.actor, dir, "actor", device)?,
     };
-    let targets = HilpNets::<B::InnerBackend>::new(&cfg, dims.obs, dims.act, dims.goal, device);
+    let targets = HilpNets::<B::InnerBackend>::new(&cfg, inputs, widths, device);
     let phi_target: PhiNets<B::InnerBackend> =
         load_module(targets.phi, dir, "phi_target", device)?;
     let sf_target: ForwardMap<B::InnerBackend> = load_module(targets.sf, dir, "sf_target", device)?;
     let mean = load_state(dir, cfg.archi.z_dim)?;
     let mut agent = HilpAgent::assemble(
         cfg,
+        inputs,
         nets,
         phi_target,
         sf_target,
@@ -343,6 +393,7 @@ pub fn load_hilp_agent<B: AutodiffBackend>(
 }
 
 pub fn load<B: AutodiffBackend>(
+    method: Method,
     section: &toml::Table,
     dims: Dims,
     engine: Engine,
@@ -350,7 +401,7 @@ pub fn load<B: AutodiffBackend>(
     device: &B::Device,
 ) -> Result<Box<dyn Agent>, AgentError> {
     Ok(on_engine(
-        load_hilp_agent::<B>(section, dims, dir, device)?,
+        load_hilp_agent::<B>(method, section, dims, dir, device)?,
         engine,
     ))
 }

@@ -16,7 +16,7 @@ use super::{
 };
 use crate::agents::fb::FbNoise;
 use crate::agents::fb::fused::{ActorNet, ActorStep, BNet, FNet, smoothed};
-use crate::agents::fb::nets::{Actor, ForwardMap};
+use crate::agents::fb::nets::{Actor, ForwardMap, Inputs};
 use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, buffer, parameters, scatter};
 use crate::nn::fused::kernels::concat_rows as cat;
@@ -45,6 +45,7 @@ fn stack(parts: &[&[f32]]) -> Vec<f32> {
 /// and the running mean φ̄.
 pub struct FusedHilp {
     pub cfg: HilpConfig,
+    inputs: Inputs,
     obs_dim: usize,
     act_dim: usize,
     phi1: BNet,
@@ -82,6 +83,7 @@ impl FusedHilp {
         let norm = cfg.phi_norm.then_some(d);
         FusedHilp {
             cfg,
+            inputs: agent.inputs,
             obs_dim: agent.obs_dim,
             act_dim: agent.act_dim,
             phi1: BNet::trunk(&phi.phi1.enc, &phi_ix, norm),
@@ -157,6 +159,7 @@ impl FusedHilp {
         let b = &x.fb;
         let (n, d) = (x.reached.len(), cfg.archi.z_dim);
         let (od, ad) = (self.obs_dim, self.act_dim);
+        let sd = self.inputs.sa_dim(od, ad);
         assert_eq!(n, cfg.batch_size, "batch of the wrong size");
         let nd = n * d;
         let mut m = HilpMetrics::default();
@@ -225,7 +228,7 @@ impl FusedHilp {
         let clip = cfg.actor_noise_clip as f32;
         let ac = self.actor.forward(&self.actor_p, b.next_pi.clone(), &b.next_obs, &z, n);
         let a_next = smoothed(&ac.mu, &noise.target_noise, clip);
-        let next_sa = cat(&b.next_sa_prefix, od, &a_next, ad);
+        let next_sa = cat(&b.next_sa_prefix, sd - ad, &a_next, ad);
         let tf = self.sf_net.forward(&self.sf_target, next_sa, &b.next_obs, &z, n);
         let dot = |f: &[f32], i: usize| -> f32 {
             f[i * d..(i + 1) * d]
@@ -280,7 +283,7 @@ impl FusedHilp {
             f: &self.sf_net,
             f_weights: &self.sf,
             actor: &self.actor,
-            sa_dim: od + ad,
+            sa_dim: sd,
             act_dim: ad,
             clip,
         };

@@ -14,15 +14,14 @@ use burn::optim::adaptor::OptimizerAdaptor;
 use burn::optim::{Adam, GradientsParams, Optimizer};
 use burn::prelude::*;
 use burn::tensor::backend::AutodiffBackend;
+use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
-use super::fb::nets::{Actor, Archi, ForwardMap, Inputs};
-use rand::rngs::StdRng;
-
-use super::fb::{FbBatch, FbInputs, FbNoise, actor_loss};
-use crate::data::sampler::{HilpBatch, HilpGoalSpec};
+use super::fb::nets::{Actor, Archi, ForwardMap, Inputs, MemoryConfig};
+use super::fb::{FbBatch, FbInputs, FbNoise, actor_loss, last_step};
+use crate::data::sampler::{HilpBatch, HilpGoalSpec, HilpWindowBatch, stack_pairs};
 use crate::nn::linalg::{gram, least_squares, pinv_symmetric};
-use crate::nn::memory::Encoder;
+use crate::nn::memory::{Encoder, GruEncoder};
 use crate::nn::{AdamSettings, Mlp, adam, materialize, normalize_sqrt_d, polyak, tensor2, to_vec};
 
 /// HILP's hyper-parameters; the defaults are algorithms §4 and §7 (bfms-with-memory's HILP, with the
@@ -67,6 +66,9 @@ pub struct HilpConfig {
     pub q_loss: bool,
     /// bfms-with-memory's φ normalised to radius √d (off: original HILP; algorithms §9 item 14).
     pub phi_norm: bool,
+    /// HILP-M's memory (used when `run.method = "hilp_m"`): FB-M's `[agent.memory]`, with φ in B's place
+    /// (`on = "b"`: φ alone; `"f_pi"`: ψ and the actor).
+    pub memory: MemoryConfig,
 }
 
 impl HilpConfig {
@@ -111,13 +113,14 @@ impl Default for HilpConfig {
             goals: HilpGoalSpec::default(),
             q_loss: false,
             phi_norm: false,
+            memory: MemoryConfig::default(),
         }
     }
 }
 
 // ------------------------------------------------------------------------------------------------ networks
 
-/// φ(g): an MLP trunk to d, optionally normalised to √d.
+/// φ(g): an MLP trunk to d (HILP-M: B's GRU encoder over `(g_k, a_k)` windows), optionally normalised to √d.
 #[derive(Module, Debug)]
 pub struct Phi<B: Backend> {
     pub enc: Encoder<B>,
@@ -126,10 +129,27 @@ pub struct Phi<B: Backend> {
 }
 
 impl<B: Backend> Phi<B> {
-    pub fn new(goal_dim: usize, cfg: &HilpConfig, device: &B::Device) -> Self {
+    pub fn new(
+        goal_dim: usize,
+        act_dim: usize,
+        cfg: &HilpConfig,
+        inputs: Inputs,
+        device: &B::Device,
+    ) -> Self {
         let (h, d) = (cfg.phi_hidden, cfg.archi.z_dim);
+        let enc = match inputs {
+            Inputs::Memory(m) if inputs.b_steps().is_some() => Encoder::Gru(GruEncoder::new(
+                goal_dim + act_dim,
+                cfg.archi.preprocessor_dim,
+                m.gru_dim,
+                d,
+                false,
+                device,
+            )),
+            _ => Encoder::Mlp(Mlp::new(goal_dim, h, 2, d, true, false, device)),
+        };
         Phi {
-            enc: Encoder::Mlp(Mlp::new(goal_dim, h, 2, d, true, false, device)),
+            enc,
             norm: cfg.phi_norm,
         }
     }
@@ -166,11 +186,11 @@ pub fn value<B: Backend>(phi_s: Tensor<B, 2>, phi_g: Tensor<B, 2>) -> Tensor<B, 
 // ------------------------------------------------------------------------------------------------ batches
 
 /// What the networks read for one batch, row-major: ψ and the actor read `fb` as FB's F and actor do, with
-/// `fb.goal` and `fb.next_goal` φ's view of s and s'.
+/// `fb.goal` and `fb.next_goal` φ's view of s and s' (HILP-M: B's windows ending there).
 #[derive(Clone, Debug, Default)]
 pub struct HilpInputs {
     pub fb: FbInputs,
-    /// `[N, g]` φ's view of the goal g⁺.
+    /// `[N, b_dim]` φ's view of the goal g⁺.
     pub future_goal: Vec<f32>,
     /// `[N]` 1 where the goal is reached (`‖s − g⁺‖ < 1e-6`), else 0.
     pub reached: Vec<f32>,
@@ -183,6 +203,40 @@ impl HilpInputs {
         HilpInputs {
             fb,
             future_goal: b.future_goal.clone(),
+            reached,
+        }
+    }
+
+    /// HILP-M from windows: ψ and the actor read FB-M's windows (`FbInputs::windows`), φ B's windows ending
+    /// at s, s' and g⁺ (or their last step when φ has no memory). The goal is reached when the last
+    /// observations of the windows at s and at g⁺ are the same.
+    pub fn windows(
+        b: &HilpWindowBatch,
+        inputs: Inputs,
+        obs_dim: usize,
+        act_dim: usize,
+        goal_dim: usize,
+    ) -> Self {
+        let w = &b.windows;
+        let n = w.positions.len();
+        let l_b = inputs.window().expect("inputs that read windows").l_b;
+        let fb = FbInputs::windows(w, inputs, obs_dim, act_dim, goal_dim);
+        let future_last = last_step(&b.future_goal_hist, l_b, goal_dim);
+        let reached = reached(&last_step(&w.goal_hist, l_b, goal_dim), &future_last, goal_dim);
+        let future_goal = match inputs.b_steps() {
+            Some(_) => stack_pairs(
+                &b.future_goal_hist,
+                &b.future_goal_act_hist,
+                n,
+                l_b,
+                goal_dim,
+                act_dim,
+            ),
+            None => future_last,
+        };
+        HilpInputs {
+            fb,
+            future_goal,
             reached,
         }
     }
@@ -309,6 +363,8 @@ type Inner<B> = <B as AutodiffBackend>::InnerBackend;
 /// The training agent.
 pub struct HilpAgent<B: AutodiffBackend> {
     pub cfg: HilpConfig,
+    /// Flat (HILP) or HILP-M's memory.
+    pub inputs: Inputs,
     pub phi: PhiNets<B>,
     pub phi_target: PhiNets<Inner<B>>,
     pub sf: ForwardMap<B>,
@@ -335,19 +391,18 @@ pub struct HilpNets<B: Backend> {
 impl<B: Backend> HilpNets<B> {
     pub fn new(
         cfg: &HilpConfig,
-        obs_dim: usize,
-        act_dim: usize,
-        goal_dim: usize,
+        inputs: Inputs,
+        (obs_dim, act_dim, goal_dim): (usize, usize, usize),
         device: &B::Device,
     ) -> Self {
         let a = &cfg.archi;
         let nets = HilpNets {
             phi: PhiNets {
-                phi1: Phi::new(goal_dim, cfg, device),
-                phi2: Phi::new(goal_dim, cfg, device),
+                phi1: Phi::new(goal_dim, act_dim, cfg, inputs, device),
+                phi2: Phi::new(goal_dim, act_dim, cfg, inputs, device),
             },
-            sf: ForwardMap::new(obs_dim, act_dim, a, Inputs::Flat, device),
-            actor: Actor::new(obs_dim, act_dim, a, Inputs::Flat, device),
+            sf: ForwardMap::new(obs_dim, act_dim, a, inputs, device),
+            actor: Actor::new(obs_dim, act_dim, a, inputs, device),
         };
         materialize(&nets.phi);
         materialize(&nets.sf);
@@ -357,6 +412,7 @@ impl<B: Backend> HilpNets<B> {
 }
 
 impl<B: AutodiffBackend> HilpAgent<B> {
+    /// HILP's agent on flat inputs.
     pub fn new(
         cfg: HilpConfig,
         obs_dim: usize,
@@ -365,12 +421,26 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         seed: u64,
         device: &B::Device,
     ) -> Self {
+        Self::with_inputs(cfg, Inputs::Flat, obs_dim, act_dim, goal_dim, seed, device)
+    }
+
+    /// HILP (flat inputs) or HILP-M (`Inputs::Memory`).
+    pub fn with_inputs(
+        cfg: HilpConfig,
+        inputs: Inputs,
+        obs_dim: usize,
+        act_dim: usize,
+        goal_dim: usize,
+        seed: u64,
+        device: &B::Device,
+    ) -> Self {
         B::seed(device, seed);
-        let nets = HilpNets::<B>::new(&cfg, obs_dim, act_dim, goal_dim, device);
+        let nets = HilpNets::<B>::new(&cfg, inputs, (obs_dim, act_dim, goal_dim), device);
         let (phi_target, sf_target) = (nets.phi.valid(), nets.sf.valid());
         let mean = vec![0.0; cfg.archi.z_dim];
         Self::assemble(
             cfg,
+            inputs,
             nets,
             phi_target,
             sf_target,
@@ -381,8 +451,10 @@ impl<B: AutodiffBackend> HilpAgent<B> {
     }
 
     /// An agent from its parts (a checkpoint's modules), with fresh optimisers.
+    #[allow(clippy::too_many_arguments)]
     pub fn assemble(
         cfg: HilpConfig,
+        inputs: Inputs,
         nets: HilpNets<B>,
         phi_target: PhiNets<Inner<B>>,
         sf_target: ForwardMap<Inner<B>>,
@@ -392,6 +464,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
     ) -> Self {
         HilpAgent {
             cfg,
+            inputs,
             phi: nets.phi,
             phi_target,
             sf: nets.sf,
@@ -411,7 +484,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
     /// The Hilbert value loss (§4.3) on the autodiff graph, with its metrics and φ_1(s) (for the running
     /// mean). Targets come from the target φs without a graph.
     pub fn phi_loss(&self, x: &HilpInputs) -> (Tensor<B, 1>, HilpMetrics, Vec<f32>) {
-        let (n, gd, dev) = (x.reached.len(), self.goal_dim, &self.device);
+        let (n, gd, dev) = (x.reached.len(), self.phi_width(), &self.device);
         let gamma = self.cfg.phi_discount;
         let s = tensor2::<Inner<B>>(&x.fb.goal, n, gd, dev); // [N, g]
         let next_s = tensor2::<Inner<B>>(&x.fb.next_goal, n, gd, dev); // [N, g]
@@ -461,14 +534,20 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         (loss, metrics, to_vec(phi1_s.detach()))
     }
 
-    /// The centred features φ_1(g) − φ̄ of rows `goals [N·g]` with the current online φ_1 (no graph).
+    /// Width of φ's input: a goal, or B's window of `(g_k, a_k)` pairs.
+    pub fn phi_width(&self) -> usize {
+        self.inputs.b_dim(self.goal_dim, self.act_dim)
+    }
+
+    /// The centred features φ_1(g) − φ̄ of rows `goals [N·phi_width]` with the current online φ_1 (no graph).
     pub fn features(&self, goals: &[f32]) -> Vec<f32> {
-        let n = goals.len() / self.goal_dim;
+        let w = self.phi_width();
+        let n = goals.len() / w;
         let phi = self
             .phi
             .phi1
             .valid()
-            .forward(tensor2(goals, n, self.goal_dim, &self.device));
+            .forward(tensor2(goals, n, w, &self.device));
         centred(&to_vec(phi), &self.running_mean)
     }
 
@@ -483,16 +562,17 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         let b = &x.fb;
         let (n, d, dev) = (b.discount.len(), self.cfg.archi.z_dim, &self.device);
         let (od, ad) = (self.obs_dim, self.act_dim);
+        let (sd, pd) = (self.inputs.sa_dim(od, ad), self.inputs.pi_dim(od, ad));
         let z_inner = tensor2::<Inner<B>>(z, n, d, dev); // [N, d]
         let next_obs = tensor2::<Inner<B>>(&b.next_obs, n, od, dev); // [N, obs]
         let a_next = self.actor.valid().noisy(
-            tensor2(&b.next_pi, n, od, dev),
+            tensor2(&b.next_pi, n, pd, dev),
             next_obs.clone(),
             z_inner.clone(),
             tensor2(&noise.target_noise, n, ad, dev),
             self.cfg.actor_noise_clip,
         ); // [N, act]
-        let next_sa = Tensor::cat(vec![tensor2(&b.next_sa_prefix, n, od, dev), a_next], 1);
+        let next_sa = Tensor::cat(vec![tensor2(&b.next_sa_prefix, n, sd - ad, dev), a_next], 1);
         let (t1, t2) = self.sf_target.forward(next_sa, next_obs, z_inner.clone()); // [N, d] each
         // the head with the smaller ψ̄_k·z, row by row
         let q1 = (t1.clone() * z_inner.clone()).sum_dim(1);
@@ -508,7 +588,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
             + psi_next * tensor2::<Inner<B>>(&gamma, n, 1, dev); // [N, d]
         let target = Tensor::<B, 2>::from_inner(target);
 
-        let sa = tensor2::<B>(&b.sa, n, od + ad, dev);
+        let sa = tensor2::<B>(&b.sa, n, sd, dev);
         let obs = tensor2::<B>(&b.obs, n, od, dev);
         let z = Tensor::<B, 2>::from_inner(z_inner);
         let (psi1, psi2) = self.sf.forward(sa, obs, z.clone()); // [N, d] each
@@ -554,7 +634,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         let loss = actor_loss(
             &self.sf,
             &self.actor,
-            Inputs::Flat,
+            self.inputs,
             dims,
             &x.fb,
             noise,
