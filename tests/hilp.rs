@@ -47,7 +47,10 @@ fn matmul(a: &[f64], b: &[f64], n: usize) -> Vec<f64> {
 }
 
 fn max_diff(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
 }
 
 /// A⁺ of a full-rank symmetric matrix is its inverse; of a rank-deficient one it satisfies the four
@@ -165,8 +168,16 @@ fn direct_check(cfg: HilpConfig) {
     // φ loss
     let (pt, po) = (&agent.phi_target, agent.phi.valid());
     let emb = |phi: &fbm::agents::hilp::Phi<NdArray>, v: &[f32]| rows_of(phi.forward(t(v, od)));
-    let (t1s, t1n, t1g) = (emb(&pt.phi1, &b.goal), emb(&pt.phi1, &b.next_goal), emb(&pt.phi1, &x.future_goal));
-    let (t2s, t2n, t2g) = (emb(&pt.phi2, &b.goal), emb(&pt.phi2, &b.next_goal), emb(&pt.phi2, &x.future_goal));
+    let (t1s, t1n, t1g) = (
+        emb(&pt.phi1, &b.goal),
+        emb(&pt.phi1, &b.next_goal),
+        emb(&pt.phi1, &x.future_goal),
+    );
+    let (t2s, t2n, t2g) = (
+        emb(&pt.phi2, &b.goal),
+        emb(&pt.phi2, &b.next_goal),
+        emb(&pt.phi2, &x.future_goal),
+    );
     let (o1s, o1g) = (emb(&po.phi1, &b.goal), emb(&po.phi1, &x.future_goal));
     let (o2s, o2g) = (emb(&po.phi2, &b.goal), emb(&po.phi2, &x.future_goal));
     let gh = cfg.phi_discount;
@@ -177,9 +188,14 @@ fn direct_check(cfg: HilpConfig) {
         let (n1, n2) = (v(&t1n[i], &t1g[i]), v(&t2n[i], &t2g[i]));
         let q = r + gh * m * n1.min(n2);
         let adv = q - 0.5 * (v(&t1s[i], &t1g[i]) + v(&t2s[i], &t2g[i]));
-        let w = if adv >= 0.0 { cfg.expectile } else { 1.0 - cfg.expectile };
+        let w = if adv >= 0.0 {
+            cfg.expectile
+        } else {
+            1.0 - cfg.expectile
+        };
         let (v1, v2) = (v(&o1s[i], &o1g[i]), v(&o2s[i], &o2g[i]));
-        phi_loss += w * ((r + gh * m * n1 - v1).powi(2) + (r + gh * m * n2 - v2).powi(2)) / n as f64;
+        phi_loss +=
+            w * ((r + gh * m * n1 - v1).powi(2) + (r + gh * m * n2 - v2).powi(2)) / n as f64;
         v1_sum += v1;
     }
 
@@ -195,12 +211,19 @@ fn direct_check(cfg: HilpConfig) {
         .map(|r| r.iter().zip(&mean).map(|(a, m)| a - m).collect())
         .collect();
     let sigma: Vec<Vec<f64>> = (0..d)
-        .map(|i| (0..d).map(|j| feats.iter().map(|f| f[i] * f[j]).sum::<f64>() / n as f64).collect())
+        .map(|i| {
+            (0..d)
+                .map(|j| feats.iter().map(|f| f[i] * f[j]).sum::<f64>() / n as f64)
+                .collect()
+        })
         .collect();
     let z: Vec<Vec<f64>> = (0..n)
         .map(|i| {
             if !noise.mix[i] {
-                return noise.z_prior[i * d..(i + 1) * d].iter().map(|&v| v as f64).collect();
+                return noise.z_prior[i * d..(i + 1) * d]
+                    .iter()
+                    .map(|&v| v as f64)
+                    .collect();
             }
             let y = solve_right(&feats[noise.perm[i]], &sigma);
             let norm = y.iter().map(|v| v * v).sum::<f64>().sqrt();
@@ -222,21 +245,31 @@ fn direct_check(cfg: HilpConfig) {
     let mu = rows_of(actor0.mean(t(&b.next_pi, od), t(&b.next_obs, od), t(&z32, d)));
     let a_next = smoothed(mu.clone(), &noise.target_noise);
     let sa_next = fbm::agents::fb::concat_rows(&b.next_obs, od, &a_next, ad);
-    let (tf1, tf2) = agent.sf_target.forward(t(&sa_next, od + ad), t(&b.next_obs, od), t(&z32, d));
+    let (tf1, tf2) = agent
+        .sf_target
+        .forward(t(&sa_next, od + ad), t(&b.next_obs, od), t(&z32, d));
     let (tf1, tf2) = (rows_of(tf1), rows_of(tf2));
     let sf0 = agent.sf.valid();
     let (p1, p2) = sf0.forward(t(&b.sa, od + ad), t(&b.obs, od), t(&z32, d));
     let (p1, p2) = (rows_of(p1), rows_of(p2));
     let mut sf_loss = 0.0;
     for i in 0..n {
-        let chosen = if dot(&tf1[i], &z[i]) <= dot(&tf2[i], &z[i]) { &tf1[i] } else { &tf2[i] };
+        let chosen = if dot(&tf1[i], &z[i]) <= dot(&tf2[i], &z[i]) {
+            &tf1[i]
+        } else {
+            &tf2[i]
+        };
         let gamma = cfg.discount * b.discount[i] as f64;
         let target: Vec<f64> = (0..d).map(|j| feats[i][j] + gamma * chosen[j]).collect();
         for p in [&p1[i], &p2[i]] {
             sf_loss += if cfg.q_loss {
                 (dot(p, &z[i]) - dot(&target, &z[i])).powi(2) / n as f64
             } else {
-                p.iter().zip(&target).map(|(a, b)| (a - b).powi(2)).sum::<f64>() / (n * d) as f64
+                p.iter()
+                    .zip(&target)
+                    .map(|(a, b)| (a - b).powi(2))
+                    .sum::<f64>()
+                    / (n * d) as f64
             };
         }
     }
@@ -257,9 +290,15 @@ fn direct_check(cfg: HilpConfig) {
     // actor loss: the updated ψ at (s', smoothed μ(s', z)) with the actor before its step
     let a = smoothed(mu, &noise.actor_noise);
     let sa = fbm::agents::fb::concat_rows(&b.next_obs, od, &a, ad);
-    let (f1, f2) = agent.sf.valid().forward(t(&sa, od + ad), t(&b.next_obs, od), t(&z32, d));
+    let (f1, f2) = agent
+        .sf
+        .valid()
+        .forward(t(&sa, od + ad), t(&b.next_obs, od), t(&z32, d));
     let (f1, f2) = (rows_of(f1), rows_of(f2));
-    let actor: f64 = -(0..n).map(|i| dot(&f1[i], &z[i]).min(dot(&f2[i], &z[i]))).sum::<f64>() / n as f64;
+    let actor: f64 = -(0..n)
+        .map(|i| dot(&f1[i], &z[i]).min(dot(&f2[i], &z[i])))
+        .sum::<f64>()
+        / n as f64;
     close("actor_loss", m.actor_loss, actor);
 }
 
@@ -309,11 +348,25 @@ fn groups(a: &HilpAgent<B>) -> Vec<(&'static str, Vec<f32>, f32, usize)> {
 fn close_params(a: &HilpAgent<B>, b: &HilpAgent<B>, steps: usize, ctx: &str) {
     for ((name, x, lr, free), (_, y, _, _)) in groups(a).into_iter().zip(groups(b)) {
         assert_eq!(x.len(), y.len());
-        let loose = (0..x.len()).filter(|&i| (x[i] - y[i]).abs() > 0.01 * lr).count();
-        let worst = (0..x.len()).map(|i| (x[i] - y[i]).abs()).fold(0.0f32, f32::max);
-        eprintln!("{ctx} {name}: {} values, {loose} differ by more than 1% of lr, worst {worst:e}", x.len());
-        assert!(loose <= free + x.len() / 1000, "{ctx} {name}: {loose} of {} values differ", x.len());
-        assert!(worst <= 2.0 * lr * steps as f32, "{ctx} {name}: worst difference {worst}");
+        let loose = (0..x.len())
+            .filter(|&i| (x[i] - y[i]).abs() > 0.01 * lr)
+            .count();
+        let worst = (0..x.len())
+            .map(|i| (x[i] - y[i]).abs())
+            .fold(0.0f32, f32::max);
+        eprintln!(
+            "{ctx} {name}: {} values, {loose} differ by more than 1% of lr, worst {worst:e}",
+            x.len()
+        );
+        assert!(
+            loose <= free + x.len() / 1000,
+            "{ctx} {name}: {loose} of {} values differ",
+            x.len()
+        );
+        assert!(
+            worst <= 2.0 * lr * steps as f32,
+            "{ctx} {name}: worst difference {worst}"
+        );
     }
 }
 
@@ -331,7 +384,11 @@ fn random_inputs(inputs: Inputs, n: usize, od: usize, ad: usize, rng: &mut StdRn
         future_goal[i * w..(i + 1) * w].copy_from_slice(&fb.goal[i * w..(i + 1) * w]);
     }
     let reached = fbm::agents::hilp::reached(&fb.goal, &future_goal, w);
-    HilpInputs { fb, future_goal, reached }
+    HilpInputs {
+        fb,
+        future_goal,
+        reached,
+    }
 }
 
 fn fused_check(cfg: HilpConfig) {
@@ -339,7 +396,10 @@ fn fused_check(cfg: HilpConfig) {
 }
 
 fn fused_check_on(cfg: HilpConfig, inputs: Inputs) {
-    let cfg = HilpConfig { phi_lr: 1e-5, ..cfg };
+    let cfg = HilpConfig {
+        phi_lr: 1e-5,
+        ..cfg
+    };
     let (n, od, ad, d) = (cfg.batch_size, 9, 4, cfg.archi.z_dim);
     let dev = Default::default();
     let ctx = format!("phi_norm {} q_loss {} {inputs:?}", cfg.phi_norm, cfg.q_loss);
@@ -350,7 +410,11 @@ fn fused_check_on(cfg: HilpConfig, inputs: Inputs) {
     for s in 0..steps {
         let x = random_inputs(inputs, n, od, ad, &mut rng);
         let noise = FbNoise::sample(n, d, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
-        close_metrics(&burn.step(&x, &noise), &fused.step(&x, &noise), &format!("{ctx} step {s}"));
+        close_metrics(
+            &burn.step(&x, &noise),
+            &fused.step(&x, &noise),
+            &format!("{ctx} step {s}"),
+        );
     }
     let mut out = HilpAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 99, &dev);
     fused.export_into(&mut out);
@@ -359,11 +423,19 @@ fn fused_check_on(cfg: HilpConfig, inputs: Inputs) {
     let mut fused = FusedHilp::from_agent(&burn);
     let x = random_inputs(inputs, n, od, ad, &mut rng);
     let noise = FbNoise::sample(n, d, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
-    close_metrics(&burn.step(&x, &noise), &fused.step(&x, &noise), &format!("{ctx} resumed"));
+    close_metrics(
+        &burn.step(&x, &noise),
+        &fused.step(&x, &noise),
+        &format!("{ctx} resumed"),
+    );
     fused.export_into(&mut out);
     let x = random_inputs(inputs, n, od, ad, &mut rng);
     let noise = FbNoise::sample(n, d, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
-    close_metrics(&burn.step(&x, &noise), &out.step(&x, &noise), &format!("{ctx} exported Adam"));
+    close_metrics(
+        &burn.step(&x, &noise),
+        &out.step(&x, &noise),
+        &format!("{ctx} exported Adam"),
+    );
     close_params(&burn, &out, steps + 2, &format!("{ctx} exported"));
     // a round trip through a HilpAgent loses nothing
     let mut again = HilpAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 123, &dev);
@@ -376,12 +448,24 @@ fn fused_check_on(cfg: HilpConfig, inputs: Inputs) {
 #[test]
 fn fused_step_equals_burn_hilp() {
     fused_check(small(24));
-    fused_check(HilpConfig { phi_norm: true, ..small(24) });
-    fused_check(HilpConfig { q_loss: true, ..small(24) });
+    fused_check(HilpConfig {
+        phi_norm: true,
+        ..small(24)
+    });
+    fused_check(HilpConfig {
+        q_loss: true,
+        ..small(24)
+    });
 }
 
 fn memory(on: MemoryOn) -> Inputs {
-    Inputs::Memory(MemoryConfig { on, l: 4, l_b: 3, gru_dim: 16, ..MemoryConfig::default() })
+    Inputs::Memory(MemoryConfig {
+        on,
+        l: 4,
+        l_b: 3,
+        gru_dim: 16,
+        ..MemoryConfig::default()
+    })
 }
 
 /// HILP-M: the same with GRU memory on φ, ψ and π, and at each memory location.
@@ -396,13 +480,19 @@ fn fused_step_equals_burn_hilp_m() {
 /// zero-padded before the episode start, exactly as a window written out by hand here.
 #[test]
 fn hilp_m_goal_windows_end_at_the_goal() {
-    use fbm::data::sampler::{HilpWindowBatch, WindowSpec, gather_hilp_windows, hilp_goal_row, plan_hilp_windows};
+    use fbm::data::sampler::{
+        HilpWindowBatch, WindowSpec, gather_hilp_windows, hilp_goal_row, plan_hilp_windows,
+    };
     use fbm::data::views::Views;
     use fbm::env::Occlusion;
     let ds = chain_dataset(5, 8, 20);
     let views = Views::new(&ds, Occlusion::None, Occlusion::None, 0);
     let spec = fbm::data::sampler::HilpGoalSpec::default();
-    let window = WindowSpec { l: 3, l_b: 4, padding: Default::default() };
+    let window = WindowSpec {
+        l: 3,
+        l_b: 4,
+        padding: Default::default(),
+    };
     let mut rng = StdRng::seed_from_u64(3);
     let draws = plan_hilp_windows(&ds, 300, spec, &mut rng);
     let mut out = HilpWindowBatch::default();
@@ -421,8 +511,16 @@ fn hilp_m_goal_windows_end_at_the_goal() {
                 let r = start + t as usize;
                 (ds.obs_row(r).to_vec(), ds.action_row(r + 1).to_vec())
             };
-            assert_eq!(&out.future_goal_hist[(i * lb + k) * od..][..od], &obs[..], "draw {i} step {k}");
-            assert_eq!(&out.future_goal_act_hist[(i * lb + k) * ad..][..ad], &act[..], "draw {i} step {k}");
+            assert_eq!(
+                &out.future_goal_hist[(i * lb + k) * od..][..od],
+                &obs[..],
+                "draw {i} step {k}"
+            );
+            assert_eq!(
+                &out.future_goal_act_hist[(i * lb + k) * ad..][..ad],
+                &act[..],
+                "draw {i} step {k}"
+            );
         }
     }
 }
@@ -460,7 +558,13 @@ fn spearman(a: &[f64], b: &[f64]) -> f64 {
 fn chain_dataset(states: usize, episodes: usize, steps: usize) -> fbm::data::Dataset {
     use fbm::data::{Dataset, DatasetMeta};
     use fbm::env::{Domain, Dynamics};
-    let mut meta = DatasetMeta::new(Domain::Walker, "chain", Some(0), Dynamics::default(), "none");
+    let mut meta = DatasetMeta::new(
+        Domain::Walker,
+        "chain",
+        Some(0),
+        Dynamics::default(),
+        "none",
+    );
     (meta.obs_dim, meta.act_dim, meta.physics_dim) = (states, 1, 1);
     let mut ds = Dataset::new(meta);
     let mut rng = StdRng::seed_from_u64(0);
@@ -509,8 +613,16 @@ fn hilp_phi_orders_chain_states_by_temporal_distance() {
     let dev = Default::default();
     let agent = HilpAgent::<B>::new(cfg, states, 1, states, 1, &dev);
     let rho_of = |agent: &HilpAgent<B>| {
-        let eye: Vec<f32> = (0..states * states).map(|k| (k / states == k % states) as u8 as f32).collect();
-        let phi = rows_of(agent.phi.phi1.valid().forward(tensor2::<NdArray>(&eye, states, states, &dev)));
+        let eye: Vec<f32> = (0..states * states)
+            .map(|k| (k / states == k % states) as u8 as f32)
+            .collect();
+        let phi = rows_of(
+            agent
+                .phi
+                .phi1
+                .valid()
+                .forward(tensor2::<NdArray>(&eye, states, states, &dev)),
+        );
         let (mut learned, mut truth) = (Vec::new(), Vec::new());
         for i in 0..states {
             for j in 0..states {
@@ -536,7 +648,9 @@ fn hilp_phi_orders_chain_states_by_temporal_distance() {
     let mut trained = HilpAgent::<B>::new(cfg, states, 1, states, 2, &dev);
     fused.export_into(&mut trained);
     let rho = rho_of(&trained);
-    eprintln!("chain of {states}: Spearman ρ(‖φ(i) − φ(j)‖, |i − j|) = {rho:.4} after {steps} updates (untrained {untrained:.4})");
+    eprintln!(
+        "chain of {states}: Spearman ρ(‖φ(i) − φ(j)‖, |i − j|) = {rho:.4} after {steps} updates (untrained {untrained:.4})"
+    );
     assert!(rho > 0.9, "ρ = {rho}");
 }
 
@@ -554,11 +668,17 @@ fn hilp_task_inference_recovers_linear_rewards() {
         running_mean: (0..d).map(|i| 0.05 * i as f32 - 0.1).collect(),
         z_dim: d,
         inputs: Inputs::Flat,
-        dims: Dims { obs: od, act: ad, goal: od },
+        dims: Dims {
+            obs: od,
+            act: ad,
+            goal: od,
+        },
         device: dev,
     };
     let mut rng = StdRng::seed_from_u64(9);
-    let goals: Vec<f32> = (0..k * od).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+    let goals: Vec<f32> = (0..k * od)
+        .map(|_| rng.random_range(-1.0f32..1.0))
+        .collect();
     let feats = zs.features(&goals);
     let w: Vec<f64> = (0..d).map(|_| rng.random_range(-1.0..1.0)).collect();
     let wn = w.iter().map(|x| x * x).sum::<f64>().sqrt();
@@ -583,14 +703,22 @@ fn hilp_task_inference_recovers_linear_rewards() {
 /// interrupted at N, on Burn and on the fused engine; `fbm eval` runs the checkpoint.
 #[test]
 fn hilp_resume_continues_exactly() {
-    for (method, backend) in [("hilp", "ndarray"), ("hilp", "fused"), ("hilp_m", "ndarray"), ("hilp_m", "fused")] {
+    for (method, backend) in [
+        ("hilp", "ndarray"),
+        ("hilp", "fused"),
+        ("hilp_m", "ndarray"),
+        ("hilp_m", "fused"),
+    ] {
         let dir = tmpdir(&format!("{method}-resume-{backend}"));
         let cfg = dir.join("c.toml");
         let text = tiny_config(&dir, 40, 20).replace(
             "method = \"fb\"",
             &format!("method = \"{method}\"\nbackend = \"{backend}\""),
         );
-        let mut text = text.replace("[agent]\nbatch_size = 32", "[agent]\nbatch_size = 32\nphi_hidden = 32");
+        let mut text = text.replace(
+            "[agent]\nbatch_size = 32",
+            "[agent]\nbatch_size = 32\nphi_hidden = 32",
+        );
         if method == "hilp_m" {
             text += "\n[agent.memory]\nl = 4\nl_b = 4\ngru_dim = 16\n";
         }
@@ -602,27 +730,51 @@ fn hilp_resume_continues_exactly() {
         let latest = b.join("checkpoints/latest");
         std::fs::remove_dir_all(&latest).unwrap();
         copy_dir(&b.join("checkpoints/step_20"), &latest);
-        ok(&fbm(&["train", "--resume", b.to_str().unwrap(), "--set", "run.steps=40"]));
+        ok(&fbm(&[
+            "train",
+            "--resume",
+            b.to_str().unwrap(),
+            "--set",
+            "run.steps=40",
+        ]));
         assert_eq!(strip(&a.join("train.csv")), strip(&b.join("train.csv")));
         assert_eq!(
             std::fs::read_to_string(a.join("eval.csv")).unwrap(),
             std::fs::read_to_string(b.join("eval.csv")).unwrap()
         );
         let header = std::fs::read_to_string(a.join("train.csv")).unwrap();
-        assert!(header.starts_with("step,hilp/phi_loss,"), "{}", &header[..80.min(header.len())]);
+        assert!(
+            header.starts_with("step,hilp/phi_loss,"),
+            "{}",
+            &header[..80.min(header.len())]
+        );
         let load = |run: &std::path::Path| {
             let ck = run.join("checkpoints/latest");
             let text = std::fs::read_to_string(ck.join("config.toml")).unwrap();
             let c: toml::Table = toml::from_str(&text).unwrap();
             let section = c["agent"].as_table().unwrap().clone();
-            let dims = Dims { obs: 17, act: 6, goal: 17 };
+            let dims = Dims {
+                obs: 17,
+                act: 6,
+                goal: 17,
+            };
             let m: fbm::agents::Method = method.parse().unwrap();
             load_hilp_agent::<B>(m, &section, dims, &ck, &Default::default()).unwrap()
         };
-        assert_eq!(all_params(&load(&a)), all_params(&load(&b)), "{method} {backend}");
+        assert_eq!(
+            all_params(&load(&a)),
+            all_params(&load(&b)),
+            "{method} {backend}"
+        );
         ok(&fbm(&[
-            "eval", "--checkpoint", a.to_str().unwrap(), "--episodes", "1", "--labels", "100", "--json",
+            "eval",
+            "--checkpoint",
+            a.to_str().unwrap(),
+            "--episodes",
+            "1",
+            "--labels",
+            "100",
+            "--json",
         ]));
     }
 }
-

@@ -297,11 +297,11 @@ fn bad_input_is_one_clear_error_and_leaves_no_run_directory() {
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("written by Burn 0.19.1"));
     write_state(checkpoint::CheckpointState {
-        method: "hilp".into(),
+        method: "td3".into(),
         ..original
     });
     let o = fbm(&["eval", "--checkpoint", run.to_str().unwrap()]);
-    assert!(String::from_utf8_lossy(&o.stderr).contains("a checkpoint of agent 'hilp'"));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("a checkpoint of agent 'td3'"));
     // an existing run directory is not overwritten
     let o = train_output(&cfg, &run, &[]);
     assert_eq!(o.status.code(), Some(1));
@@ -398,7 +398,12 @@ fn killed_run_resumes_from_its_last_checkpoint_exactly() {
 fn configs_resolve_through_their_bases() {
     use fbm::train::config::TrainConfig;
     let mut n = 0;
-    for folder in ["/configs", "/configs/fbm", "/configs/hilp", "/configs/hilp_m"] {
+    for folder in [
+        "/configs",
+        "/configs/fbm",
+        "/configs/hilp",
+        "/configs/hilp_m",
+    ] {
         let folder = format!("{}{folder}", env!("CARGO_MANIFEST_DIR"));
         for e in std::fs::read_dir(folder).unwrap() {
             let p = e.unwrap().path();

@@ -1,4 +1,4 @@
-//! The wgpu backend runs the FB and FB-M updates and agrees with ndarray on the same batch and weights. On a
+//! The wgpu backend runs the FB, FB-M, HILP and HILP-M updates and agrees with ndarray on the same batch and weights. On a
 //! machine without a GPU it runs on Mesa's software Vulkan driver (lavapipe / llvmpipe), which `.ci/run`
 //! installs.
 #![cfg(feature = "wgpu")]
@@ -90,4 +90,76 @@ fn fbm_update_on_wgpu_matches_ndarray() {
     let noise = FbNoise::draw(n, 4, ad, &cfg, &mut StdRng::seed_from_u64(1));
     let (mut cpu, mut gpu) = agents("fbm", cfg, inputs, od, ad);
     assert_close(&cpu.step(&x, &noise), &gpu.step(&x, &noise), "FB-M");
+}
+
+/// HILP and HILP-M (GRU memory on φ, ψ and π) on wgpu agree with ndarray: one update from the same weights
+/// (copied parameter by parameter, targets included).
+#[test]
+fn hilp_update_on_wgpu_matches_ndarray() {
+    use burn::module::AutodiffModule;
+    use fbm::agents::hilp::{HilpAgent, HilpConfig, HilpInputs};
+    use fbm::nn::fused::burn_io::{parameters, scatter};
+    let (n, od, ad) = (8, 5, 2);
+    let flat = Inputs::Flat;
+    let memory = Inputs::Memory(MemoryConfig {
+        l: 3,
+        l_b: 3,
+        gru_dim: 8,
+        ..MemoryConfig::default()
+    });
+    for inputs in [flat, memory] {
+        let fb = small_fb(n, 4, 16);
+        let cfg = HilpConfig {
+            archi: fb.archi,
+            phi_hidden: 16,
+            batch_size: n,
+            ..HilpConfig::default()
+        };
+        let mut rng = StdRng::seed_from_u64(0);
+        let x = if inputs == flat {
+            HilpInputs::random(n, od, ad, &mut rng)
+        } else {
+            let fb = fbm::bench::random_fb_inputs(inputs, n, od, ad, &mut rng);
+            let (future_goal, reached) = (fb.goal.iter().rev().copied().collect(), vec![0.0; n]);
+            HilpInputs {
+                fb,
+                future_goal,
+                reached,
+            }
+        };
+        let noise = FbNoise::sample(n, 4, ad, 0.5, 0.2, &mut StdRng::seed_from_u64(1));
+        let mut cpu = HilpAgent::<Autodiff<NdArray>>::with_inputs(
+            cfg,
+            inputs,
+            od,
+            ad,
+            od,
+            0,
+            &Default::default(),
+        );
+        let mut gpu = HilpAgent::<Autodiff<Wgpu>>::with_inputs(
+            cfg,
+            inputs,
+            od,
+            ad,
+            od,
+            1,
+            &Default::default(),
+        );
+        gpu.phi = scatter(gpu.phi, &parameters(&cpu.phi.valid()));
+        gpu.phi_target = scatter(gpu.phi_target, &parameters(&cpu.phi_target));
+        gpu.sf = scatter(gpu.sf, &parameters(&cpu.sf.valid()));
+        gpu.sf_target = scatter(gpu.sf_target, &parameters(&cpu.sf_target));
+        gpu.actor = scatter(gpu.actor, &parameters(&cpu.actor.valid()));
+        let (a, b) = (cpu.step(&x, &noise), gpu.step(&x, &noise));
+        eprintln!("HILP {inputs:?}\n ndarray {a:?}\n wgpu    {b:?}");
+        let close = |x: f32, y: f32| (x - y).abs() <= 1e-3 * x.abs().max(1.0);
+        for (name, x, y) in [
+            ("phi_loss", a.phi_loss, b.phi_loss),
+            ("sf_loss", a.sf_loss, b.sf_loss),
+            ("actor_loss", a.actor_loss, b.actor_loss),
+        ] {
+            assert!(close(x, y), "HILP {name}: ndarray {x} vs wgpu {y}");
+        }
+    }
 }

@@ -127,6 +127,11 @@ def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False):
         clamped_step(opt_a, actor.parameters())
         polyak(((f_t, f), (b_t, b)))
 
+    return timed(step, steps)
+
+
+def timed(step, steps):
+    """Milliseconds per call of `step` over `steps` calls, after two warm-up calls."""
     for _ in range(2):
         step()
     t = time.perf_counter()
@@ -135,8 +140,9 @@ def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False):
     return 1e3 * (time.perf_counter() - t) / steps
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(bench=bench, doc=__doc__):
+    """Times `bench` at the paper's size and the small size, as written and lean; prints JSON."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()

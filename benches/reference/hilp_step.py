@@ -13,17 +13,14 @@ gradients), the two savings fbm's fused step makes.
 
 Usage: benches/reference/hilp_step.py [--steps 10] [--threads 2]   (needs `pip install torch`)
 """
-import argparse
 import copy
-import json
 import math
-import time
 
 import torch
 from torch import nn
 import torch.nn.functional as F
 
-from fb_step import Actor, Forward, clamped_step, polyak, smooth
+from fb_step import Actor, Forward, clamped_step, main, polyak, smooth, timed
 
 
 def phi_net(gd, d, h):
@@ -100,30 +97,8 @@ def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False):
         clamped_step(opt_a, actor.parameters())
         polyak(((sf_t, sf),))
 
-    for _ in range(2):
-        step()
-    t = time.perf_counter()
-    for _ in range(steps):
-        step()
-    return 1e3 * (time.perf_counter() - t) / steps
-
-
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--steps", type=int, default=10)
-    ap.add_argument("--threads", type=int, default=2)
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
-    paper_size = (24, 6, 50, 512, 1024, 512, 1024, 512)
-    small_size = (24, 6, 50, 256, 256, 256, 256, 256)
-    out = {"torch": torch.__version__, "threads": args.threads}
-    out["paper_ms"] = bench(*paper_size, args.steps)
-    out["small_ms"] = bench(*small_size, args.steps)
-    out["paper_lean_ms"] = bench(*paper_size, args.steps, lean=True)
-    out["small_lean_ms"] = bench(*small_size, args.steps, lean=True)
-    print(json.dumps(out))
+    return timed(step, steps)
 
 
 if __name__ == "__main__":
-    main()
+    main(bench, __doc__)

@@ -15,6 +15,7 @@
 //! only into the folder that [`Agent::save`] is given.
 
 pub mod fb;
+pub mod files;
 pub mod hilp;
 
 use std::fmt;

@@ -3,10 +3,8 @@
 
 use std::path::Path;
 
-use burn::module::{AutodiffModule, Module};
-use burn::optim::Optimizer;
+use burn::module::AutodiffModule;
 use burn::prelude::Backend;
-use burn::record::{FullPrecisionSettings, NamedMpkFileRecorder, Recorder};
 use burn::tensor::backend::AutodiffBackend;
 use rand::rngs::StdRng;
 
@@ -14,6 +12,7 @@ use super::fused::FusedFb;
 use super::nets::{BackwardMap, ForwardMap, Inputs};
 use super::policy::FbZeroShot;
 use super::{FbAgent, FbConfig, FbInputs, FbMetrics, FbModel, FbNoise};
+use crate::agents::files::{load_module, load_optim, save_module, save_optim};
 use crate::agents::{
     Agent, AgentError, Batch, BatchSpec, Dims, Engine, FusedPair, Method, Metrics, ZeroShot,
     on_engine,
@@ -171,43 +170,13 @@ impl<B: AutodiffBackend> FusedPair for FbAgent<B> {
 
 // ------------------------------------------------------------------------------------------ checkpoint files
 
-fn recorder() -> NamedMpkFileRecorder<FullPrecisionSettings> {
-    NamedMpkFileRecorder::new()
-}
-
 /// `model.mpk` (F, B, actor), `f_target.mpk`, `b_target.mpk`, `fb_optim.mpk`, `actor_optim.mpk`.
 fn save_files<B: AutodiffBackend>(agent: &FbAgent<B>, dir: &Path) -> Result<(), AgentError> {
-    let err = |e: burn::record::RecorderError| {
-        AgentError::file(dir, format!("cannot write weights: {e}"))
-    };
-    agent
-        .model
-        .clone()
-        .save_file(dir.join("model"), &recorder())
-        .map_err(err)?;
-    agent
-        .f_target
-        .clone()
-        .save_file(dir.join("f_target"), &recorder())
-        .map_err(err)?;
-    agent
-        .b_target
-        .clone()
-        .save_file(dir.join("b_target"), &recorder())
-        .map_err(err)?;
-    Recorder::<B>::record(
-        &recorder(),
-        agent.fb_optim.to_record(),
-        dir.join("fb_optim"),
-    )
-    .map_err(err)?;
-    Recorder::<B>::record(
-        &recorder(),
-        agent.actor_optim.to_record(),
-        dir.join("actor_optim"),
-    )
-    .map_err(err)?;
-    Ok(())
+    save_module(&agent.model, dir, "model")?;
+    save_module(&agent.f_target, dir, "f_target")?;
+    save_module(&agent.b_target, dir, "b_target")?;
+    save_optim(&agent.fb_optim, dir, "fb_optim")?;
+    save_optim(&agent.actor_optim, dir, "actor_optim")
 }
 
 fn load_model<B: Backend>(
@@ -217,23 +186,15 @@ fn load_model<B: Backend>(
     dir: &Path,
     device: &B::Device,
 ) -> Result<FbModel<B>, AgentError> {
-    FbModel::<B>::with_inputs(
+    let fresh = FbModel::<B>::with_inputs(
         dims.obs,
         dims.act,
         dims.goal,
         &cfg.archi,
         inputs(method, cfg),
         device,
-    )
-    .load_file(dir.join("model"), &recorder(), device)
-    .map_err(|e| {
-        AgentError::file(
-            &dir.join("model.mpk"),
-            format!(
-                "cannot load the weights ({e}): the checkpoint is corrupt or of another architecture"
-            ),
-        )
-    })
+    );
+    load_module(fresh, dir, "model", device)
 }
 
 pub fn load_zero_shot<B: Backend>(
@@ -261,25 +222,16 @@ pub fn load_fb_agent<B: AutodiffBackend>(
 ) -> Result<FbAgent<B>, AgentError> {
     let cfg = config(section)?;
     let model = load_model::<B>(method, &cfg, dims, dir, device)?;
-    let err = |what: &str, e: burn::record::RecorderError| {
-        AgentError::file(&dir.join(what), format!("cannot load ({e})"))
-    };
     let (a, inp) = (&cfg.archi, inputs(method, &cfg));
-    let f_target = ForwardMap::<B::InnerBackend>::new(dims.obs, dims.act, a, inp, device)
-        .load_file(dir.join("f_target"), &recorder(), device)
-        .map_err(|e| err("f_target.mpk", e))?;
-    let b_target = BackwardMap::<B::InnerBackend>::new(dims.goal, dims.act, a, inp, device)
-        .load_file(dir.join("b_target"), &recorder(), device)
-        .map_err(|e| err("b_target.mpk", e))?;
+    let f_target = ForwardMap::<B::InnerBackend>::new(dims.obs, dims.act, a, inp, device);
+    let f_target = load_module(f_target, dir, "f_target", device)?;
+    let b_target = BackwardMap::<B::InnerBackend>::new(dims.goal, dims.act, a, inp, device);
+    let b_target = load_module(b_target, dir, "b_target", device)?;
     let mut agent = FbAgent::assemble(
         cfg, model, f_target, b_target, dims.obs, dims.act, dims.goal, device,
     );
-    let fb = Recorder::<B>::load(&recorder(), dir.join("fb_optim"), device)
-        .map_err(|e| err("fb_optim.mpk", e))?;
-    let actor = Recorder::<B>::load(&recorder(), dir.join("actor_optim"), device)
-        .map_err(|e| err("actor_optim.mpk", e))?;
-    agent.fb_optim = agent.fb_optim.load_record(fb);
-    agent.actor_optim = agent.actor_optim.load_record(actor);
+    agent.fb_optim = load_optim(agent.fb_optim, dir, "fb_optim", device)?;
+    agent.actor_optim = load_optim(agent.actor_optim, dir, "actor_optim", device)?;
     Ok(agent)
 }
 

@@ -54,7 +54,14 @@ impl FNet {
         }
     }
 
-    pub(crate) fn forward(&self, w: &[f32], sa: Vec<f32>, obs: &[f32], z: &[f32], n: usize) -> FCache {
+    pub(crate) fn forward(
+        &self,
+        w: &[f32],
+        sa: Vec<f32>,
+        obs: &[f32],
+        z: &[f32],
+        n: usize,
+    ) -> FCache {
         let (od, d) = (obs.len() / n, z.len() / n);
         let sa = self.sa.forward(w, sa, n);
         let sz = self.sz.forward(w, cat(obs, od, z, d), n);
@@ -190,7 +197,14 @@ impl ActorNet {
         }
     }
 
-    pub(crate) fn forward(&self, w: &[f32], pi: Vec<f32>, obs: &[f32], z: &[f32], n: usize) -> ActorCache {
+    pub(crate) fn forward(
+        &self,
+        w: &[f32],
+        pi: Vec<f32>,
+        obs: &[f32],
+        z: &[f32],
+        n: usize,
+    ) -> ActorCache {
         let (od, d) = (obs.len() / n, z.len() / n);
         let s = self.s.forward(w, pi, n);
         let sz = self.sz.forward(w, cat(obs, od, z, d), n);
@@ -534,7 +548,15 @@ impl ActorStep<'_> {
         }
         let da = self
             .f
-            .backward(self.f_weights, None, &fa, d1, d2, n, InputGrad::LastStep(ad))
+            .backward(
+                self.f_weights,
+                None,
+                &fa,
+                d1,
+                d2,
+                n,
+                InputGrad::LastStep(ad),
+            )
             .unwrap(); // [N, act]
         self.actor.backward(actor_p, actor_g, ac, &da, n);
         adam.step(actor_p, actor_g);

@@ -4,19 +4,20 @@
 
 use std::path::Path;
 
-use burn::module::{AutodiffModule, Module};
-use burn::optim::Optimizer;
+use burn::module::AutodiffModule;
 use burn::prelude::Backend;
-use burn::record::{FullPrecisionSettings, NamedMpkFileRecorder, Recorder};
 use burn::tensor::backend::AutodiffBackend;
 use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
 use super::fused::FusedHilp;
-use super::{HilpAgent, HilpConfig, HilpInputs, HilpMetrics, HilpNets, Phi, PhiNets, centred, infer_z};
+use super::{
+    HilpAgent, HilpConfig, HilpInputs, HilpMetrics, HilpNets, Phi, PhiNets, centred, infer_z,
+};
 use crate::agents::fb::FbNoise;
 use crate::agents::fb::nets::{Actor, ForwardMap, Inputs};
 use crate::agents::fb::policy::ActorPolicy;
+use crate::agents::files::{load_module, load_optim, save_module, save_optim};
 use crate::agents::{
     Agent, AgentError, Batch, BatchSpec, Dims, Engine, FusedPair, LabelInput, Method, Metrics,
     Policy, ZeroShot, on_engine,
@@ -245,10 +246,6 @@ impl<B: Backend> ZeroShot for HilpZeroShot<B> {
 
 // ------------------------------------------------------------------------------------------ checkpoint files
 
-fn recorder() -> NamedMpkFileRecorder<FullPrecisionSettings> {
-    NamedMpkFileRecorder::new()
-}
-
 /// `hilp.json`: the state that is not a Burn module.
 #[derive(Serialize, Deserialize)]
 struct HilpState {
@@ -258,51 +255,20 @@ struct HilpState {
 /// `phi.mpk`, `phi_target.mpk`, `sf.mpk`, `sf_target.mpk`, `actor.mpk`, `phi_optim.mpk`, `sf_optim.mpk`,
 /// `actor_optim.mpk` and `hilp.json` (the running mean φ̄).
 fn save_files<B: AutodiffBackend>(agent: &HilpAgent<B>, dir: &Path) -> Result<(), AgentError> {
-    let err = |e: burn::record::RecorderError| {
-        AgentError::file(dir, format!("cannot write weights: {e}"))
-    };
-    let rec = recorder();
-    agent.phi.clone().save_file(dir.join("phi"), &rec).map_err(err)?;
-    agent
-        .phi_target
-        .clone()
-        .save_file(dir.join("phi_target"), &rec)
-        .map_err(err)?;
-    agent.sf.clone().save_file(dir.join("sf"), &rec).map_err(err)?;
-    agent
-        .sf_target
-        .clone()
-        .save_file(dir.join("sf_target"), &rec)
-        .map_err(err)?;
-    agent.actor.clone().save_file(dir.join("actor"), &rec).map_err(err)?;
-    Recorder::<B>::record(&rec, agent.phi_optim.to_record(), dir.join("phi_optim")).map_err(err)?;
-    Recorder::<B>::record(&rec, agent.sf_optim.to_record(), dir.join("sf_optim")).map_err(err)?;
-    Recorder::<B>::record(&rec, agent.actor_optim.to_record(), dir.join("actor_optim"))
-        .map_err(err)?;
+    save_module(&agent.phi, dir, "phi")?;
+    save_module(&agent.phi_target, dir, "phi_target")?;
+    save_module(&agent.sf, dir, "sf")?;
+    save_module(&agent.sf_target, dir, "sf_target")?;
+    save_module(&agent.actor, dir, "actor")?;
+    save_optim(&agent.phi_optim, dir, "phi_optim")?;
+    save_optim(&agent.sf_optim, dir, "sf_optim")?;
+    save_optim(&agent.actor_optim, dir, "actor_optim")?;
     let state = HilpState {
         running_mean: agent.running_mean.clone(),
     };
     let json = serde_json::to_string(&state).expect("plain numbers");
     std::fs::write(dir.join("hilp.json"), json)
         .map_err(|e| AgentError::file(&dir.join("hilp.json"), format!("cannot write ({e})")))
-}
-
-fn load_module<B: Backend, M: Module<B>>(
-    fresh: M,
-    dir: &Path,
-    name: &str,
-    device: &B::Device,
-) -> Result<M, AgentError> {
-    fresh
-        .load_file(dir.join(name), &recorder(), device)
-        .map_err(|e| {
-            AgentError::file(
-                &dir.join(format!("{name}.mpk")),
-                format!(
-                    "cannot load the weights ({e}): the checkpoint is corrupt or of another architecture"
-                ),
-            )
-        })
 }
 
 fn load_state(dir: &Path, d: usize) -> Result<Vec<f32>, AgentError> {
@@ -363,8 +329,7 @@ pub fn load_hilp_agent<B: AutodiffBackend>(
         actor: load_module(fresh.actor, dir, "actor", device)?,
     };
     let targets = HilpNets::<B::InnerBackend>::new(&cfg, inputs, widths, device);
-    let phi_target: PhiNets<B::InnerBackend> =
-        load_module(targets.phi, dir, "phi_target", device)?;
+    let phi_target: PhiNets<B::InnerBackend> = load_module(targets.phi, dir, "phi_target", device)?;
     let sf_target: ForwardMap<B::InnerBackend> = load_module(targets.sf, dir, "sf_target", device)?;
     let mean = load_state(dir, cfg.archi.z_dim)?;
     let mut agent = HilpAgent::assemble(
@@ -377,18 +342,9 @@ pub fn load_hilp_agent<B: AutodiffBackend>(
         (dims.obs, dims.act, dims.goal),
         device,
     );
-    let err = |what: &str, e: burn::record::RecorderError| {
-        AgentError::file(&dir.join(what), format!("cannot load ({e})"))
-    };
-    let phi = Recorder::<B>::load(&recorder(), dir.join("phi_optim"), device)
-        .map_err(|e| err("phi_optim.mpk", e))?;
-    let sf = Recorder::<B>::load(&recorder(), dir.join("sf_optim"), device)
-        .map_err(|e| err("sf_optim.mpk", e))?;
-    let actor = Recorder::<B>::load(&recorder(), dir.join("actor_optim"), device)
-        .map_err(|e| err("actor_optim.mpk", e))?;
-    agent.phi_optim = agent.phi_optim.load_record(phi);
-    agent.sf_optim = agent.sf_optim.load_record(sf);
-    agent.actor_optim = agent.actor_optim.load_record(actor);
+    agent.phi_optim = load_optim(agent.phi_optim, dir, "phi_optim", device)?;
+    agent.sf_optim = load_optim(agent.sf_optim, dir, "sf_optim", device)?;
+    agent.actor_optim = load_optim(agent.actor_optim, dir, "actor_optim", device)?;
     Ok(agent)
 }
 

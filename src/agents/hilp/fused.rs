@@ -143,8 +143,11 @@ impl FusedHilp {
         agent.phi_optim =
             phi_optim.load_record(adam_to_burn::<B, PhiNets<B>>(&self.phi_adam, &phi_ix, &dev));
         let sf_optim = std::mem::replace(&mut agent.sf_optim, adam(&cfg.adam()));
-        agent.sf_optim =
-            sf_optim.load_record(adam_to_burn::<B, ForwardMap<B>>(&self.sf_adam, &sf_ix, &dev));
+        agent.sf_optim = sf_optim.load_record(adam_to_burn::<B, ForwardMap<B>>(
+            &self.sf_adam,
+            &sf_ix,
+            &dev,
+        ));
         let actor_optim = std::mem::replace(&mut agent.actor_optim, adam(&cfg.adam()));
         agent.actor_optim = actor_optim.load_record(adam_to_burn::<B, Actor<B>>(
             &self.actor_adam,
@@ -194,7 +197,10 @@ impl FusedHilp {
         // the online φs over [s; g⁺]: Σ_k mean_i w_i (q_k,i − V_k(s_i, g⁺_i))²
         let s_goal = stack(&[&b.goal, &x.future_goal]);
         let mut phi1_s = Vec::new();
-        for (k, (net, q)) in [(&self.phi1, &q1), (&self.phi2, &q2)].into_iter().enumerate() {
+        for (k, (net, q)) in [(&self.phi1, &q1), (&self.phi2, &q2)]
+            .into_iter()
+            .enumerate()
+        {
             let c = net.forward(&self.phi, s_goal.clone(), 2 * n);
             let mut dy = vec![0.0f32; 2 * nd];
             let (mut loss, mut v_sum) = (0.0f64, 0.0f64);
@@ -226,10 +232,14 @@ impl FusedHilp {
         // ψ: target φ(s') + γ ψ̄*(s', a', z), ψ̄* the head with the smaller ψ̄_k·z. The actor is not updated
         // before its own loss, so its forward pass at (s', z) serves the target action and the actor loss.
         let clip = cfg.actor_noise_clip as f32;
-        let ac = self.actor.forward(&self.actor_p, b.next_pi.clone(), &b.next_obs, &z, n);
+        let ac = self
+            .actor
+            .forward(&self.actor_p, b.next_pi.clone(), &b.next_obs, &z, n);
         let a_next = smoothed(&ac.mu, &noise.target_noise, clip);
         let next_sa = cat(&b.next_sa_prefix, sd - ad, &a_next, ad);
-        let tf = self.sf_net.forward(&self.sf_target, next_sa, &b.next_obs, &z, n);
+        let tf = self
+            .sf_net
+            .forward(&self.sf_target, next_sa, &b.next_obs, &z, n);
         let dot = |f: &[f32], i: usize| -> f32 {
             f[i * d..(i + 1) * d]
                 .iter()
@@ -270,8 +280,15 @@ impl FusedHilp {
             }
         }
         m.sf_loss = sf_loss as f32;
-        self.sf_net
-            .backward(&self.sf, Some(&mut self.sf_g), &fc, d1, d2, n, InputGrad::None);
+        self.sf_net.backward(
+            &self.sf,
+            Some(&mut self.sf_g),
+            &fc,
+            d1,
+            d2,
+            n,
+            InputGrad::None,
+        );
         self.sf_adam.step(&mut self.sf, &mut self.sf_g);
 
         // φ: targets towards the online φs before the step (the reference updates them inside the loss)

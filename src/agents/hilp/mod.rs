@@ -222,7 +222,11 @@ impl HilpInputs {
         let l_b = inputs.window().expect("inputs that read windows").l_b;
         let fb = FbInputs::windows(w, inputs, obs_dim, act_dim, goal_dim);
         let future_last = last_step(&b.future_goal_hist, l_b, goal_dim);
-        let reached = reached(&last_step(&w.goal_hist, l_b, goal_dim), &future_last, goal_dim);
+        let reached = reached(
+            &last_step(&w.goal_hist, l_b, goal_dim),
+            &future_last,
+            goal_dim,
+        );
         let future_goal = match inputs.b_steps() {
             Some(_) => stack_pairs(
                 &b.future_goal_hist,
@@ -618,11 +622,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         let grads = GradientsParams::from_grads(sf_loss.backward(), &self.sf);
         self.sf = self.sf_optim.step(self.cfg.lr, self.sf.clone(), grads);
 
-        self.phi_target = polyak(
-            self.phi_target.clone(),
-            &self.phi.valid(),
-            self.cfg.phi_tau,
-        );
+        self.phi_target = polyak(self.phi_target.clone(), &self.phi.valid(), self.cfg.phi_tau);
         let grads = GradientsParams::from_grads(phi_loss.backward(), &self.phi);
         self.phi = self
             .phi_optim
@@ -644,7 +644,9 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         metrics.actor_loss = loss.clone().into_scalar().elem::<f32>();
         metrics.q = -metrics.actor_loss;
         let grads = GradientsParams::from_grads(loss.backward(), &self.actor);
-        self.actor = self.actor_optim.step(self.cfg.lr, self.actor.clone(), grads);
+        self.actor = self
+            .actor_optim
+            .step(self.cfg.lr, self.actor.clone(), grads);
 
         self.sf_target = polyak(self.sf_target.clone(), &self.sf.valid(), self.cfg.tau);
         metrics
