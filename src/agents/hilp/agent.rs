@@ -33,6 +33,12 @@ pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Tab
             "agent.memory.l, agent.memory.l_b and agent.memory.gru_dim must be at least 1".into(),
         );
     }
+    if m.b_relu {
+        return Err(
+            "agent.memory.b_relu is FB-M's ReLU before B's normalisation; HILP-M's φ has none: remove it"
+                .into(),
+        );
+    }
     if cfg.batch_size < 2 {
         return Err("agent.batch_size must be at least 2".into());
     }

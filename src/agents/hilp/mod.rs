@@ -29,7 +29,8 @@ use crate::nn::{AdamSettings, Mlp, adam, materialize, normalize_sqrt_d, polyak, 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct HilpConfig {
-    /// Widths of ψ (FB's F) and the actor; `z_dim` is d, φ's output width.
+    /// Widths of ψ (FB's F) and the actor; `z_dim` is d, φ's output width (`backward_hidden` is unused:
+    /// φ's width is `phi_hidden`).
     pub archi: Archi,
     /// Hidden width of φ: `Linear(g→h) → LN → Tanh → Linear(h→h) → ReLU → Linear(h→d)`.
     pub phi_hidden: usize,
