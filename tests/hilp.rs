@@ -778,3 +778,24 @@ fn hilp_resume_continues_exactly() {
         ]));
     }
 }
+
+/// Bad `[agent]` input for HILP and HILP-M is one sentence naming the key, and exit 1.
+#[test]
+fn hilp_bad_agent_keys_are_one_clear_error() {
+    let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/hilp_m/walker_flickering.toml");
+    for (set, says) in [
+        ("agent.phi_width=3", "phi_width"),
+        ("agent.memory.b_relu=true", "agent.memory.b_relu"),
+        ("agent.goals.p_rand=0.9", "agent.goals.p_cur and agent.goals.p_rand"),
+        ("agent.memory.l=0", "agent.memory.l"),
+    ] {
+        let o = fbm(&["config", "--config", cfg, "--set", set]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{set}: {err}");
+        assert!(err.contains(says), "{set}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{set}: {err}");
+    }
+    let o = fbm(&["config", "--config", cfg]);
+    ok(&o);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("method = \"hilp_m\""));
+}
