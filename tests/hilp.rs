@@ -16,7 +16,7 @@ use fbm::agents::hilp::agent::{HilpZeroShot, load_hilp_agent};
 use fbm::agents::hilp::fused::FusedHilp;
 use fbm::agents::hilp::{HilpAgent, HilpConfig, HilpInputs, HilpMetrics};
 use fbm::nn::fused::burn_io::parameters;
-use fbm::nn::linalg::{least_squares, pinv_symmetric};
+use fbm::nn::linalg::{least_squares, pinv_symmetric, symmetric_eigen};
 use fbm::nn::tensor2;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -53,7 +53,8 @@ fn max_diff(a: &[f64], b: &[f64]) -> f64 {
         .fold(0.0, f64::max)
 }
 
-/// A⁺ of a full-rank symmetric matrix is its inverse; of a rank-deficient one it satisfies the four
+/// The eigen-decomposition of a full-rank symmetric matrix satisfies A v = λ v with orthonormal vectors, and A⁺
+/// is its inverse; of a rank-deficient one it satisfies the four
 /// Moore–Penrose conditions; least squares recovers the weights of an exactly linear target.
 #[test]
 fn pseudo_inverse_and_least_squares_match_closed_forms() {
@@ -67,6 +68,18 @@ fn pseudo_inverse_and_least_squares_match_closed_forms() {
             a[i * d + j] = (0..d).map(|k| x[k * d + i] * x[k * d + j]).sum::<f64>();
         }
         a[i * d + i] += 1.0;
+    }
+    // eigen-decomposition: A v_k = λ_k v_k, VᵀV = I
+    let (values, vectors) = symmetric_eigen(&a, d);
+    for k in 0..d {
+        for i in 0..d {
+            let av: f64 = (0..d).map(|j| a[i * d + j] * vectors[j * d + k]).sum();
+            assert!((av - values[k] * vectors[i * d + k]).abs() < 1e-10, "A v = λ v");
+        }
+        for l in 0..d {
+            let dot: f64 = (0..d).map(|i| vectors[i * d + k] * vectors[i * d + l]).sum();
+            assert!((dot - (k == l) as u8 as f64).abs() < 1e-12, "VᵀV = I");
+        }
     }
     let inv = pinv_symmetric(&a, d);
     let eye: Vec<f64> = (0..d * d).map(|k| (k / d == k % d) as u8 as f64).collect();
