@@ -749,25 +749,7 @@ fn hilp_resume_continues_exactly() {
             text += "\n[agent.memory]\nl = 4\nl_b = 4\ngru_dim = 16\n";
         }
         std::fs::write(&cfg, text).unwrap();
-        let a = dir.join("a");
-        train(&cfg, &a, &[]);
-        let b = dir.join("b");
-        train(&cfg, &b, &["run.steps=30"]);
-        let latest = b.join("checkpoints/latest");
-        std::fs::remove_dir_all(&latest).unwrap();
-        copy_dir(&b.join("checkpoints/step_20"), &latest);
-        ok(&fbm(&[
-            "train",
-            "--resume",
-            b.to_str().unwrap(),
-            "--set",
-            "run.steps=40",
-        ]));
-        assert_eq!(strip(&a.join("train.csv")), strip(&b.join("train.csv")));
-        assert_eq!(
-            std::fs::read_to_string(a.join("eval.csv")).unwrap(),
-            std::fs::read_to_string(b.join("eval.csv")).unwrap()
-        );
+        let (a, b) = interrupted_and_whole_runs(&cfg, &dir);
         let header = std::fs::read_to_string(a.join("train.csv")).unwrap();
         assert!(
             header.starts_with("step,hilp/phi_loss,"),

@@ -5,7 +5,9 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use burn::backend::{Autodiff, NdArray};
-use common::{copy_dir, fbm, fbm_command, ok, strip, tiny_config, tmpdir, train, train_output};
+use common::{
+    fbm, fbm_command, interrupted_and_whole_runs, ok, strip, tiny_config, tmpdir, train_output,
+};
 use fbm::agents::fb::FbAgent;
 use fbm::train::checkpoint;
 
@@ -121,27 +123,7 @@ fn resume_check(method: &str, backend: &str) {
         text += "\n[agent.memory]\nl = 4\nl_b = 4\ngru_dim = 16\n";
     }
     std::fs::write(&cfg, text).unwrap();
-    let a = dir.join("a");
-    train(&cfg, &a, &[]);
-    // b: stops at 30 (checkpoints at 20 and 30); then, as after a crash past step 20, latest is step 20
-    let b = dir.join("b");
-    train(&cfg, &b, &["run.steps=30"]);
-    let latest = b.join("checkpoints/latest");
-    std::fs::remove_dir_all(&latest).unwrap();
-    copy_dir(&b.join("checkpoints/step_20"), &latest);
-    ok(&fbm(&[
-        "train",
-        "--resume",
-        b.to_str().unwrap(),
-        "--set",
-        "run.steps=40",
-    ]));
-    // the CSVs were truncated to step 20 and continued: identical rows (bar the timing column)
-    assert_eq!(strip(&a.join("train.csv")), strip(&b.join("train.csv")));
-    assert_eq!(
-        std::fs::read_to_string(a.join("eval.csv")).unwrap(),
-        std::fs::read_to_string(b.join("eval.csv")).unwrap()
-    );
+    let (a, b) = interrupted_and_whole_runs(&cfg, &dir);
     // and identical weights
     let dev = Default::default();
     let (ma, sa) = load_agent(&a.join("checkpoints/latest"));

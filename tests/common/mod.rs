@@ -213,3 +213,29 @@ pub fn copy_dir(from: &Path, to: &Path) {
         }
     }
 }
+
+/// Trains the 40-step config `cfg` uninterrupted into `dir/a`, and into `dir/b` for 30 steps; then, as after
+/// a crash past step 20, replaces b's latest checkpoint with step_20 and resumes b to step 40. Asserts that the
+/// CSVs were truncated to step 20 and continued: identical rows (bar the timing column). Returns (a, b).
+pub fn interrupted_and_whole_runs(cfg: &Path, dir: &Path) -> (PathBuf, PathBuf) {
+    let a = dir.join("a");
+    train(cfg, &a, &[]);
+    let b = dir.join("b");
+    train(cfg, &b, &["run.steps=30"]);
+    let latest = b.join("checkpoints/latest");
+    std::fs::remove_dir_all(&latest).unwrap();
+    copy_dir(&b.join("checkpoints/step_20"), &latest);
+    ok(&fbm(&[
+        "train",
+        "--resume",
+        b.to_str().unwrap(),
+        "--set",
+        "run.steps=40",
+    ]));
+    assert_eq!(strip(&a.join("train.csv")), strip(&b.join("train.csv")));
+    assert_eq!(
+        std::fs::read_to_string(a.join("eval.csv")).unwrap(),
+        std::fs::read_to_string(b.join("eval.csv")).unwrap()
+    );
+    (a, b)
+}

@@ -208,6 +208,17 @@ impl Inputs {
     pub fn b_dim(self, goal: usize, act: usize) -> usize {
         self.b_steps().map_or(goal, |l| l * (goal + act))
     }
+    /// What task inference reads at a labelled state: B's (or φ's) windows ending there when it has
+    /// windows, else the state.
+    pub fn label_input(self) -> crate::agents::LabelInput {
+        match (self.b_steps(), self.window()) {
+            (Some(l_b), Some(w)) => crate::agents::LabelInput::Windows {
+                l_b,
+                padding: w.padding,
+            },
+            _ => crate::agents::LabelInput::State,
+        }
+    }
     /// Whether B ends in a ReLU before the √d normalisation.
     pub fn b_relu(self) -> bool {
         match self {

@@ -89,14 +89,7 @@ impl<B: Backend> ZeroShot for FbZeroShot<B> {
     }
 
     fn label_input(&self) -> LabelInput {
-        let inputs = self.model.inputs;
-        match (inputs.b_steps(), inputs.window()) {
-            (Some(l_b), Some(w)) => LabelInput::Windows {
-                l_b,
-                padding: w.padding,
-            },
-            _ => LabelInput::State,
-        }
+        self.model.inputs.label_input()
     }
 
     fn infer_z(&self, labels: &[f32], rewards: &[f32]) -> Vec<f32> {

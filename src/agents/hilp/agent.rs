@@ -227,13 +227,7 @@ impl<B: Backend> ZeroShot for HilpZeroShot<B> {
         self.z_dim
     }
     fn label_input(&self) -> LabelInput {
-        match (self.inputs.b_steps(), self.inputs.window()) {
-            (Some(l_b), Some(w)) => LabelInput::Windows {
-                l_b,
-                padding: w.padding,
-            },
-            _ => LabelInput::State,
-        }
+        self.inputs.label_input()
     }
     fn infer_z(&self, labels: &[f32], rewards: &[f32]) -> Vec<f32> {
         infer_z(&self.features(labels), rewards, self.z_dim)

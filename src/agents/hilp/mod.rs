@@ -300,10 +300,7 @@ pub fn mix_z(features: &[f32], noise: &FbNoise, d: usize) -> Vec<f32> {
         let row: Vec<f64> = (0..d)
             .map(|j| (0..d).map(|k| f[k] as f64 * pinv[k * d + j]).sum())
             .collect();
-        let norm = row.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
-        for (o, v) in z[i * d..(i + 1) * d].iter_mut().zip(&row) {
-            *o = (v * (d as f64).sqrt() / norm) as f32;
-        }
+        z[i * d..(i + 1) * d].copy_from_slice(&to_sqrt_d(&row));
     }
     z
 }
@@ -332,11 +329,14 @@ pub fn centred(phi: &[f32], mean: &[f32]) -> Vec<f32> {
 
 /// Task inference (§4.7): the least-squares z of `Φ z ≈ r` over K labelled features `[K·d]`, normalised to √d.
 pub fn infer_z(features: &[f32], rewards: &[f32], d: usize) -> Vec<f32> {
-    let w = least_squares(features, rewards, d);
+    to_sqrt_d(&least_squares(features, rewards, d))
+}
+
+/// `normalize_sqrt_d` of one float64 row, as float32: `√d · w / max(‖w‖, 1e-12)`.
+fn to_sqrt_d(w: &[f64]) -> Vec<f32> {
     let norm = w.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
-    w.iter()
-        .map(|v| (v * (d as f64).sqrt() / norm) as f32)
-        .collect()
+    let sqrt_d = (w.len() as f64).sqrt();
+    w.iter().map(|v| (v * sqrt_d / norm) as f32).collect()
 }
 
 /// The weights of the value loss: τ_e where adv ≥ 0, else 1 − τ_e.
