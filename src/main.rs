@@ -9,6 +9,7 @@ use cli::bench::{BenchCommand, bench_command};
 use cli::data::{CollectArgs, DatasetCommand, collect, dataset_command};
 use cli::env::{EnvCommand, RolloutArgs, env_command, rollout};
 use cli::report::{ReportArgs, report};
+use cli::sweep::{SweepCommand, sweep_command};
 use cli::train::{ConfigArgs, EvalArgs, TrainArgs, config, evaluate, train};
 
 /// Zero-shot RL under partial observability: behaviour foundation models on the ExORL DeepMind-Control tasks.
@@ -40,6 +41,9 @@ enum Command {
     Dataset(DatasetCommand),
     /// Reports from evaluation scores: IQM with stratified bootstrap CIs, the paper's tables, figures.
     Report(ReportArgs),
+    /// Sweeps: a paper experiment grid (sweeps/*.toml) as cells, run here (`--jobs N`) or as a Slurm job array.
+    #[command(subcommand)]
+    Sweep(SweepCommand),
     /// Throughput benchmarks of the hot paths (single thread).
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -70,6 +74,7 @@ fn main() {
         Command::Collect(a) => collect(a),
         Command::Dataset(c) => dataset_command(c),
         Command::Report(a) => report(a),
+        Command::Sweep(c) => sweep_command(c),
         Command::Bench(c) => bench_command(c),
     };
     if let Err(e) = result {

@@ -6,7 +6,7 @@ use anyhow::{Context, Result};
 
 #[derive(clap::Args, Debug)]
 pub(crate) struct ReportArgs {
-    /// Run directories (each with eval.csv and run.json).
+    /// Run directories (each with eval.csv and run.json), or sweep directories (their cells' runs).
     runs: Vec<PathBuf>,
     /// A tidy scores file instead: columns method,domain,setting,task,seed,step,episode,return.
     #[arg(long, conflicts_with = "runs")]
@@ -40,11 +40,40 @@ pub(crate) struct ReportArgs {
     json: bool,
 }
 
+/// Sweep directories (with a plan.json) replaced by the runs of their cells that have evaluations.
+fn expand_sweeps(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    for p in inputs {
+        if !fbm::train::sweep::is_sweep_dir(p) {
+            out.push(p.clone());
+            continue;
+        }
+        let (runs, missing) = fbm::train::sweep::run_dirs(p)?;
+        eprintln!(
+            "sweep {}: {} cells with evaluations{}",
+            p.display(),
+            runs.len(),
+            if missing.is_empty() {
+                String::new()
+            } else {
+                format!(", {} without any yet (left out)", missing.len())
+            }
+        );
+        anyhow::ensure!(
+            !runs.is_empty(),
+            "{}: no cell of this sweep has evaluated yet (`fbm sweep status` shows them)",
+            p.display()
+        );
+        out.extend(runs);
+    }
+    Ok(out)
+}
+
 pub(crate) fn report(a: ReportArgs) -> Result<()> {
     use fbm::report::{self, stats::Bootstrap};
     let records = match (&a.scores, a.runs.is_empty()) {
         (Some(f), _) => report::read_scores_csv(f)?,
-        (None, false) => report::read_run_dirs(&a.runs)?,
+        (None, false) => report::read_run_dirs(&expand_sweeps(&a.runs)?)?,
         (None, true) => anyhow::bail!("give run directories or --scores FILE.csv"),
     };
     let poi = a

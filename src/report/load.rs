@@ -127,24 +127,29 @@ pub fn read_scores_csv(path: &Path) -> Result<Vec<Record>, ReportError> {
     let cols = [
         "method", "domain", "setting", "task", "seed", "step", "episode", "return",
     ];
-    read_csv(path, &cols)?
+    let rows = read_csv(path, &cols)?
         .into_iter()
         .map(|(line, f)| {
-            Ok(Record {
-                method: f[0].clone(),
-                domain: f[1].clone(),
-                setting: f[2].clone(),
-                task: f[3].clone(),
-                seed: int(path, line, "seed", &f[4])?,
-                step: int(path, line, "step", &f[5])?,
-                episode: int(path, line, "episode", &f[6])?,
-                ret: number(path, line, &f[7])?,
-            })
+            Ok((
+                line,
+                Record {
+                    method: f[0].clone(),
+                    domain: f[1].clone(),
+                    setting: f[2].clone(),
+                    task: f[3].clone(),
+                    seed: int(path, line, "seed", &f[4])?,
+                    step: int(path, line, "step", &f[5])?,
+                    episode: int(path, line, "episode", &f[6])?,
+                    ret: number(path, line, &f[7])?,
+                },
+            ))
         })
-        .collect()
+        .collect::<Result<Vec<_>, ReportError>>()?;
+    refuse_repeated_episodes(path, &rows)?;
+    Ok(rows.into_iter().map(|(_, r)| r).collect())
 }
 
-#[derive(serde::Deserialize)]
+#[derive(serde::Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 struct RunManifest {
     method: String,
@@ -153,9 +158,40 @@ struct RunManifest {
     seed: u64,
 }
 
-/// Reads `eval.csv` and `run.json` of every run directory.
+/// Refuses a second record of the same episode (method, domain, setting, task, seed, step, episode): a report
+/// counts every evaluation episode once.
+fn refuse_repeated_episodes(path: &Path, records: &[(usize, Record)]) -> Result<(), ReportError> {
+    let mut seen: std::collections::HashMap<(&str, &str, &str, &str, u64, u64, u64), usize> =
+        std::collections::HashMap::new();
+    for (line, r) in records {
+        let key = (
+            r.method.as_str(),
+            r.domain.as_str(),
+            r.setting.as_str(),
+            r.task.as_str(),
+            r.seed,
+            r.step,
+            r.episode,
+        );
+        if let Some(first) = seen.insert(key, *line) {
+            return Err(input(
+                path,
+                *line,
+                format!(
+                    "episode {} of {} at step {} (seed {}) is recorded twice (first on line {first}): a report counts each episode once; remove the repeated rows",
+                    r.episode, r.task, r.step, r.seed
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Reads `eval.csv` and `run.json` of every run directory. Two directories that are the same run (method,
+/// domain, setting and seed), and an episode recorded twice, are refused: a report counts each seed once.
 pub fn read_run_dirs(dirs: &[impl AsRef<Path>]) -> Result<Vec<Record>, ReportError> {
     let mut out = Vec::new();
+    let mut runs: Vec<(RunManifest, std::path::PathBuf)> = Vec::new();
     for d in dirs {
         let d = d.as_ref();
         let eval = d.join("eval.csv");
@@ -170,21 +206,42 @@ pub fn read_run_dirs(dirs: &[impl AsRef<Path>]) -> Result<Vec<Record>, ReportErr
         let text = std::fs::read_to_string(&manifest).map_err(|e| super::io_err(&manifest, e))?;
         let m: RunManifest =
             serde_json::from_str(&text).map_err(|e| input(&manifest, e.line(), e.to_string()))?;
+        if let Some((_, other)) = runs.iter().find(|(r, _)| *r == m) {
+            return Err(input(
+                &manifest,
+                0,
+                format!(
+                    "the same run as {} ({} on {} {}, seed {}): a report counts each seed of a method once; give only one of them (or tell them apart with run.setting or different seeds)",
+                    other.display(),
+                    m.method,
+                    m.domain,
+                    m.setting,
+                    m.seed
+                ),
+            ));
+        }
+        let mut rows = Vec::new();
         // an optional `setting` column (changed-dynamics runs evaluate several settings) overrides run.json's
         for (line, f, opt) in
             read_csv_opt(&eval, &["step", "task", "episode", "return"], &["setting"])?
         {
-            out.push(Record {
-                method: m.method.clone(),
-                domain: m.domain.clone(),
-                setting: opt[0].clone().unwrap_or_else(|| m.setting.clone()),
-                task: f[1].clone(),
-                seed: m.seed,
-                step: int(&eval, line, "step", &f[0])?,
-                episode: int(&eval, line, "episode", &f[2])?,
-                ret: number(&eval, line, &f[3])?,
-            });
+            rows.push((
+                line,
+                Record {
+                    method: m.method.clone(),
+                    domain: m.domain.clone(),
+                    setting: opt[0].clone().unwrap_or_else(|| m.setting.clone()),
+                    task: f[1].clone(),
+                    seed: m.seed,
+                    step: int(&eval, line, "step", &f[0])?,
+                    episode: int(&eval, line, "episode", &f[2])?,
+                    ret: number(&eval, line, &f[3])?,
+                },
+            ));
         }
+        refuse_repeated_episodes(&eval, &rows)?;
+        out.extend(rows.into_iter().map(|(_, r)| r));
+        runs.push((m, d.to_path_buf()));
     }
     Ok(out)
 }

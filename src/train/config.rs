@@ -200,14 +200,22 @@ pub fn apply_override(root: &mut toml::Table, assignment: &str) -> Result<(), St
         .ok()
         .and_then(|t| t.get("v").cloned())
         .unwrap_or_else(|| toml::Value::String(value.to_string()));
+    set_dotted(root, key, value).map_err(|m| format!("--set '{assignment}': {m}"))
+}
+
+/// Sets the dotted key `a.b.c` of a TOML table to `value`, creating the sections on the way.
+pub fn set_dotted(root: &mut toml::Table, key: &str, value: toml::Value) -> Result<(), String> {
     let parts: Vec<&str> = key.trim().split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(format!("'{key}' is not a section.key name"));
+    }
     let mut table = root;
     for p in &parts[..parts.len() - 1] {
         table = table
             .entry(p.to_string())
             .or_insert_with(|| toml::Value::Table(toml::Table::new()))
             .as_table_mut()
-            .ok_or_else(|| format!("--set '{assignment}': '{p}' is not a section"))?;
+            .ok_or_else(|| format!("'{p}' is not a section"))?;
     }
     table.insert(parts[parts.len() - 1].to_string(), value);
     Ok(())
@@ -216,7 +224,20 @@ pub fn apply_override(root: &mut toml::Table, assignment: &str) -> Result<(), St
 impl TrainConfig {
     /// Reads, overrides and validates a config file.
     pub fn load(path: &Path, overrides: &[String]) -> Result<TrainConfig, ConfigError> {
-        let table = read_with_bases(path, &mut Vec::new())?;
+        Self::load_with(path, &[], overrides)
+    }
+
+    /// As [`TrainConfig::load`], with typed `(section.key, value)` overrides applied before the `--set` ones
+    /// (a sweep cell's axis values).
+    pub fn load_with(
+        path: &Path,
+        values: &[(String, toml::Value)],
+        overrides: &[String],
+    ) -> Result<TrainConfig, ConfigError> {
+        let mut table = read_with_bases(path, &mut Vec::new())?;
+        for (k, v) in values {
+            set_dotted(&mut table, k, v.clone()).map_err(|m| invalid(path, m))?;
+        }
         Self::from_table(table, path, overrides)
     }
 

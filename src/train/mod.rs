@@ -4,6 +4,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod eval;
+pub mod sweep;
 
 use std::fs::OpenOptions;
 use std::io::Write;
@@ -50,6 +51,12 @@ pub fn prepare_datasets(
 ) -> Result<Dataset> {
     let mut union: Option<Dataset> = None;
     for spec in &cfg.data.datasets {
+        // sweep cells running at once may share a missing dataset: one collects it, the others wait for it
+        let _collecting = if !spec.path.exists() && spec.collect.is_some() {
+            Some(collection_lock(&spec.path)?)
+        } else {
+            None
+        };
         if !spec.path.exists() {
             let Some(c) = &spec.collect else {
                 bail!(
@@ -89,6 +96,35 @@ pub fn prepare_datasets(
         }
     }
     Ok(union.expect("validated: at least one dataset"))
+}
+
+/// An exclusive lock on `.NAME.lock` beside a dataset about to be collected, held until dropped; waits (with a
+/// notice) while another fbm process holds it.
+fn collection_lock(path: &Path) -> Result<std::fs::File> {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let lock_path = path.with_file_name(format!(".{name}.lock"));
+    if let Some(d) = lock_path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(d).with_context(|| format!("cannot create {}", d.display()))?;
+    }
+    let f = OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&lock_path)
+        .with_context(|| format!("cannot open {}", lock_path.display()))?;
+    if let Err(std::fs::TryLockError::WouldBlock) = f.try_lock() {
+        eprintln!(
+            "waiting for another fbm process collecting {} (it holds {})",
+            path.display(),
+            lock_path.display()
+        );
+        f.lock()
+            .with_context(|| format!("cannot lock {}", lock_path.display()))?;
+    }
+    Ok(f)
 }
 
 /// A per-step random stream derived from (seed, step), so that a resumed run draws what an uninterrupted one
