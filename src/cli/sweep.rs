@@ -274,7 +274,7 @@ fn run(a: RunArgs) -> Result<()> {
         plan.name,
         results.len() - failed.len() - invalid - busy,
         failed.len(),
-        a.at.sweep.display()
+        dir.display()
     );
     if !failed.is_empty() {
         bail!(

@@ -172,6 +172,24 @@ fn clean_label(s: &str) -> String {
         .collect()
 }
 
+/// `sweeps/../configs/x.toml` as `configs/x.toml` (without touching the file system).
+fn lexical(p: &Path) -> PathBuf {
+    use std::path::Component;
+    let mut out = PathBuf::new();
+    for c in p.components() {
+        match c {
+            Component::CurDir => {}
+            Component::ParentDir
+                if matches!(out.components().next_back(), Some(Component::Normal(_))) =>
+            {
+                out.pop();
+            }
+            c => out.push(c),
+        }
+    }
+    out
+}
+
 /// `{ "a.b" = v, c = { d = w } }` as `[("a.b", v), ("c.d", w)]`.
 fn flatten(prefix: &str, t: &toml::Table, out: &mut Vec<(String, toml::Value)>) {
     for (k, v) in t {
@@ -431,7 +449,7 @@ impl Sweep {
                     ),
                 )
             })?;
-            let config = base.join(self.fill(&config, &labels)?);
+            let config = lexical(&base.join(self.fill(&config, &labels)?));
             let mut set = self.set.clone();
             for v in &picked {
                 set.extend(v.set.iter().cloned());
