@@ -301,3 +301,58 @@ fn bad_input_names_file_and_line() {
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("seed 1 has no evaluation of task run"));
 }
+
+/// Two run directories of the same run (a sweep re-run, or one run on two backends) are refused, naming both;
+/// so is an episode recorded twice, in a run's eval.csv or in a scores file.
+#[test]
+fn duplicate_runs_and_repeated_episodes_are_refused() {
+    let dir = tmpdir("dups");
+    let run = |name: &str, seed: u64, eval: &str| {
+        let d = dir.join(name);
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(
+            d.join("run.json"),
+            format!(r#"{{"method": "fb", "domain": "walker", "setting": "noisy", "seed": {seed}}}"#),
+        )
+        .unwrap();
+        std::fs::write(d.join("eval.csv"), eval).unwrap();
+        d
+    };
+    let eval = "step,task,episode,return,setting\n0,walker_run,0,10,noisy\n0,walker_run,1,12,noisy\n";
+    let a = run("ndarray", 0, eval);
+    let b = run("fused", 0, eval);
+    let c = run("seed1", 1, eval);
+    let e = report::read_run_dirs(&[&a, &c, &b]).unwrap_err().to_string();
+    assert!(
+        e.contains(&b.join("run.json").display().to_string())
+            && e.contains(&format!("the same run as {}", a.display()))
+            && e.contains("seed 0"),
+        "{e}"
+    );
+    assert_eq!(report::read_run_dirs(&[&a, &c]).unwrap().len(), 4);
+    let out = fbm_cmd(&[
+        "report",
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+        "--out",
+        dir.join("r").to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(!dir.join("r").exists());
+
+    let twice = run("twice", 2, &format!("{eval}0,walker_run,1,12,noisy\n"));
+    let e = report::read_run_dirs(&[&twice]).unwrap_err().to_string();
+    assert!(
+        e.contains("eval.csv:4:") && e.contains("recorded twice (first on line 3)"),
+        "{e}"
+    );
+    let scores = dir.join("scores.csv");
+    std::fs::write(
+        &scores,
+        "method,domain,setting,task,seed,step,episode,return\nfb,walker,noisy,run,0,0,0,1\nfb,walker,noisy,run,0,0,0,2\n",
+    )
+    .unwrap();
+    let e = report::read_scores_csv(&scores).unwrap_err().to_string();
+    assert!(e.contains("scores.csv:3:") && e.contains("recorded twice"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

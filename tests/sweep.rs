@@ -1,0 +1,397 @@
+//! Sweeps: the paper's grids plan exactly the paper's cells; the sweep-file forms (keys, zipped keys,
+//! variants, templates, exclusions) and their errors; a local sweep killed midway and run again finishes
+//! every cell once, with the same files as an uninterrupted sweep; failed and unbuildable cells never block
+//! the others; the Slurm array script. (The real Slurm cluster test is scripts/test_slurm.sh.)
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use common::{fbm, fbm_command, ok, strip, tiny_config, tmpdir};
+use fbm::train::sweep::cell::{self, CellState};
+use fbm::train::sweep::slurm::{SlurmOptions, ranges, script};
+use fbm::train::sweep::{Plan, Sweep};
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+fn plan_of(file: &str) -> Plan {
+    // configs name datasets relative to the repository root, where the sweeps are planned
+    std::env::set_current_dir(env!("CARGO_MANIFEST_DIR")).unwrap();
+    let sweep = Sweep::load(&repo(file)).unwrap();
+    let plan = sweep.plan(&[]).unwrap();
+    assert!(plan.duplicates().is_none(), "{file}: two cells are one run");
+    plan
+}
+
+fn count_by<F: Fn(&fbm::train::sweep::PlanCell) -> String>(
+    plan: &Plan,
+    f: F,
+) -> BTreeMap<String, usize> {
+    let mut m = BTreeMap::new();
+    for c in &plan.cells {
+        *m.entry(f(c)).or_insert(0) += 1;
+    }
+    m
+}
+
+#[test]
+fn table3_plans_the_papers_cells() {
+    let plan = plan_of("sweeps/table3.toml");
+    // FB, HILP, FB-stack, FB-M × 3 domains × 2 occlusions × 5 seeds, and the oracle once per domain and seed
+    assert_eq!(plan.cells.len(), 4 * 3 * 2 * 5 + 3 * 5);
+    assert!(plan.cells.iter().all(|c| c.invalid.is_none()));
+    let by_method = count_by(&plan, |c| c.method.clone());
+    let expect: BTreeMap<String, usize> = [("fb", 30), ("hilp", 30), ("fb_stack", 30), ("fbm", 30), ("mdp", 15)]
+        .into_iter()
+        .map(|(m, n)| (m.to_string(), n))
+        .collect();
+    assert_eq!(by_method, expect);
+    for method in ["fb", "hilp", "fb_stack", "fbm"] {
+        for domain in ["walker", "cheetah", "quadruped"] {
+            for setting in ["noisy", "flickering"] {
+                let mut seeds: Vec<u64> = plan
+                    .cells
+                    .iter()
+                    .filter(|c| c.method == method && c.domain == domain && c.setting == setting)
+                    .map(|c| c.seed)
+                    .collect();
+                seeds.sort();
+                assert_eq!(seeds, [0, 1, 2, 3, 4], "{method} {domain} {setting}");
+            }
+        }
+    }
+    assert!(
+        plan.cells
+            .iter()
+            .filter(|c| c.method == "mdp")
+            .all(|c| c.setting == "none")
+    );
+    // the paper's protocol in every cell: 1M updates, an evaluation every 20k steps, 10 rollouts
+    for c in &plan.cells {
+        let cfg = fbm::train::config::TrainConfig::parse(
+            c.config.as_ref().unwrap(),
+            Path::new("cell"),
+            &[],
+        )
+        .unwrap();
+        assert_eq!((cfg.run.steps, cfg.eval.every, cfg.eval.episodes), (1_000_000, 20_000, 10));
+    }
+    // HILP's per-domain settings come from its configs
+    let hilp_walker = plan
+        .cells
+        .iter()
+        .find(|c| c.method == "hilp" && c.domain == "walker")
+        .unwrap();
+    assert!(hilp_walker.config.as_ref().unwrap().contains("phi_discount = 0.96"));
+}
+
+#[test]
+fn the_other_paper_sweeps_plan_their_cells() {
+    let t4 = plan_of("sweeps/table4.toml");
+    assert_eq!(t4.cells.len(), 5 * 3 * 5);
+    assert!(t4.cells.iter().all(|c| c.invalid.is_none()));
+    for c in &t4.cells {
+        let cfg = c.config.as_ref().unwrap();
+        assert!(cfg.contains("mass = 0.5") && cfg.contains("mass = 1.5") && cfg.contains("mass = 2.0"));
+    }
+
+    let loc = plan_of("sweeps/memory_location.toml");
+    assert_eq!(loc.cells.len(), 2 * 2 * 3 * 5);
+    let settings = count_by(&loc, |c| format!("{}/{}", c.method, c.setting));
+    for m in ["fb", "fbm"] {
+        for s in ["noisy_b", "noisy_f", "noisy", "flickering_b", "flickering_f", "flickering"] {
+            assert_eq!(settings[&format!("{m}/{s}")], 5, "{m} {s}");
+        }
+    }
+    for c in loc.cells.iter().filter(|c| c.method == "fbm") {
+        let location = &c.labels.iter().find(|(a, _)| a == "location").unwrap().1;
+        assert!(c.config.as_ref().unwrap().contains(&format!("on = \"{location}\"")));
+    }
+
+    let strength = plan_of("sweeps/pomdp_strength.toml");
+    assert_eq!(strength.cells.len(), 6 * 5);
+    assert_eq!(count_by(&strength, |c| c.setting.clone()).len(), 6);
+
+    let context = plan_of("sweeps/context_length.toml");
+    assert_eq!(context.cells.len(), 2 * 10 * 5);
+    assert!(context.cells.iter().all(|c| c.invalid.is_none() && c.method == "fbm"));
+    assert_eq!(count_by(&context, |c| c.setting.clone()).len(), 20);
+
+    // the transformer and S4d models are not built yet: their cells plan as not runnable, naming the model
+    let model = plan_of("sweeps/memory_model.toml");
+    assert_eq!(model.cells.len(), 3 * 3 * 5);
+    for c in &model.cells {
+        let m = &c.labels.iter().find(|(a, _)| a == "model").unwrap().1;
+        match &c.invalid {
+            None => assert!(c.config.as_ref().unwrap().contains(&format!("model = \"{m}\""))),
+            Some(why) => assert!(m != "gru" && why.contains(m.as_str()), "{why}"),
+        }
+    }
+    assert_eq!(
+        model.cells.iter().filter(|c| c.invalid.is_none()).count() % 15,
+        0
+    );
+}
+
+fn parse(text: &str) -> Result<Sweep, String> {
+    Sweep::parse(text, Path::new("sweeps/x.toml")).map_err(|e| e.to_string())
+}
+
+#[test]
+fn sweep_file_forms_and_their_errors() {
+    let s = parse(
+        r#"
+config = "../configs/{domain}_{occlusion}.toml"
+set = { "run.steps" = 10 }
+[[axis]]
+name = "method"
+variant = [
+  { label = "fb" },
+  { label = "hilp", config = "../configs/hilp/{domain}_{occlusion}.toml", set = { agent = { phi_discount = 0.9 } } },
+]
+[[axis]]
+name = "domain"
+values = ["walker", "cheetah"]
+[[axis]]
+name = "occlusion"
+keys = ["env.occlusion_f", "env.occlusion_b"]
+values = [["noisy:0.2", "noisy:0.2"], ["flickering:0.2", "none"]]
+labels = ["noisy", "flickering"]
+[[axis]]
+key = "run.seed"
+values = [0, 7]
+[[exclude]]
+method = "hilp"
+domain = ["cheetah"]
+"#,
+    )
+    .unwrap();
+    let cells = s.cells().unwrap();
+    // 2 × 2 × 2 × 2 = 16, less hilp × cheetah (4)
+    assert_eq!(cells.len(), 12);
+    assert_eq!(cells[0].name, "method=fb__domain=walker__occlusion=noisy__seed=0");
+    assert_eq!(cells[1].name, "method=fb__domain=walker__occlusion=noisy__seed=7");
+    assert_eq!(cells[0].config, Path::new("configs/walker_noisy.toml"));
+    let hilp = cells
+        .iter()
+        .find(|c| c.name == "method=hilp__domain=walker__occlusion=flickering__seed=7")
+        .unwrap();
+    assert_eq!(hilp.config, Path::new("configs/hilp/walker_flickering.toml"));
+    let set: Vec<String> = hilp.set.iter().map(|(k, v)| format!("{k}={v}")).collect();
+    assert_eq!(
+        set,
+        [
+            "run.steps=10",
+            "agent.phi_discount=0.9",
+            "env.occlusion_f=\"flickering:0.2\"",
+            "env.occlusion_b=\"none\"",
+            "run.seed=7"
+        ]
+    );
+    assert!(!cells.iter().any(|c| c.name.contains("hilp") && c.name.contains("cheetah")));
+
+    let errors = [
+        (
+            "[[axis]]\nkey = \"run.seed\"\nvalues = [0]\n[[exclude]]\nmethod = \"fb\"",
+            "exclude #1: no axis is named 'method'",
+        ),
+        (
+            "[[axis]]\nkey = \"run.seed\"\nvalues = [0, 0]",
+            "two values are labelled '0'",
+        ),
+        (
+            "config = \"{nope}.toml\"\n[[axis]]\nkey = \"run.seed\"\nvalues = [0]",
+            "no axis is named 'nope'",
+        ),
+        (
+            "[[axis]]\nname = \"o\"\nkeys = [\"a.b\", \"a.c\"]\nvalues = [[1]]",
+            "each value of a zipped axis is a list of 2",
+        ),
+        (
+            "[[axis]]\nkey = \"run.seed\"\nvalues = [0]\n[[axis]]\nkey = \"other.seed\"\nvalues = [1]",
+            "two axes are named 'seed'",
+        ),
+        ("configs = \"x\"", "unknown field `configs`"),
+        ("[[axis]]\nkey = \"run.seed\"\nvalues = []", "it has no values"),
+        (
+            "[[axis]]\nkey = \"run.seed\"\nvalues = [0]",
+            "cell seed=0 has no config file",
+        ),
+    ];
+    for (text, want) in errors {
+        let e = parse(text).and_then(|s| s.cells().map_err(|e| e.to_string()));
+        let e = e.expect_err(text);
+        assert!(
+            e.starts_with("sweeps/x.toml: ") && e.contains(want),
+            "{text}\n→ {e}"
+        );
+    }
+}
+
+#[test]
+fn slurm_script_runs_one_cell_per_array_task() {
+    assert_eq!(ranges(&[0, 1, 2, 3, 5, 7, 8, 9]), "0-3,5,7-9");
+    assert_eq!(ranges(&[4]), "4");
+    let plan = plan_of("sweeps/smoke.toml");
+    let opts = SlurmOptions {
+        partition: Some("gpu".into()),
+        time: Some("1-00:00:00".into()),
+        cpus: 4,
+        gpus: Some(1),
+        mem: Some("16G".into()),
+        max_running: Some(2),
+    };
+    let s = script(Path::new("/opt/fbm"), Path::new("/data/sw"), &plan, &[0, 1, 2, 3], &opts);
+    for line in [
+        "#SBATCH --array=0-3%2",
+        "#SBATCH --requeue",
+        "#SBATCH --output=/data/sw/slurm/%A_%a.out",
+        "#SBATCH --cpus-per-task=4",
+        "#SBATCH --partition=gpu",
+        "#SBATCH --gpus=1",
+        "#SBATCH --mem=16G",
+        "#SBATCH --time=1-00:00:00",
+        "exec '/opt/fbm' sweep cell --dir '/data/sw' --index \"$SLURM_ARRAY_TASK_ID\"",
+    ] {
+        assert!(s.lines().any(|l| l == line), "missing {line}:\n{s}");
+    }
+}
+
+fn status_of(dir: &Path) -> Vec<cell::CellStatus> {
+    let plan = Plan::read(dir).unwrap();
+    plan.cells.iter().map(|c| cell::status(dir, c)).collect()
+}
+
+fn latest_step(run: &Path) -> u64 {
+    std::fs::read_to_string(run.join("checkpoints/latest/state.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v["step"].as_u64())
+        .unwrap_or(0)
+}
+
+#[test]
+fn a_local_sweep_killed_midway_and_run_again_finishes_every_cell_once() {
+    let tmp = tmpdir("sweep-local");
+    let whole = tmp.join("whole");
+    let cut = tmp.join("cut");
+    let smoke = repo("sweeps/smoke.toml");
+    let smoke = smoke.to_str().unwrap();
+    ok(&fbm(&["sweep", "run", smoke, "--jobs", "2", "--out", whole.to_str().unwrap()]));
+
+    // the same sweep, its runner killed (SIGKILL) once a HILP cell is past its first checkpoint
+    let mut runner = fbm_command(&["sweep", "run", smoke, "--jobs", "2", "--out", cut.to_str().unwrap()])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let hilp = cut.join("cells/method=hilp__seed=0/run");
+    let t0 = Instant::now();
+    while latest_step(&hilp) < 200 {
+        assert!(t0.elapsed() < Duration::from_secs(120), "no HILP checkpoint");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    runner.kill().unwrap();
+    runner.wait().unwrap();
+    // its trainings died with it: no cell is held, and the HILP cell is short of its steps
+    std::thread::sleep(Duration::from_millis(300));
+    let states = status_of(&cut);
+    assert!(states.iter().all(|s| s.state != CellState::Running), "{states:?}");
+    let h = states.iter().find(|s| s.cell == "method=hilp__seed=0").unwrap();
+    assert_eq!(h.state, CellState::Interrupted);
+    assert!(h.step >= 200 && h.step < 600, "{h:?}");
+
+    ok(&fbm(&["sweep", "run", smoke, "--jobs", "2", "--out", cut.to_str().unwrap()]));
+    let states = status_of(&cut);
+    assert!(states.iter().all(|s| s.state == CellState::Done && s.step == 600), "{states:?}");
+    let log = std::fs::read_to_string(cut.join("cells/method=hilp__seed=0/train.log")).unwrap();
+    assert!(log.contains("resuming from step"), "{log}");
+    // every cell once: the same evaluations and training rows as the uninterrupted sweep
+    for s in &states {
+        let a = whole.join("cells").join(&s.cell).join("run");
+        let b = cut.join("cells").join(&s.cell).join("run");
+        assert_eq!(
+            std::fs::read_to_string(a.join("eval.csv")).unwrap(),
+            std::fs::read_to_string(b.join("eval.csv")).unwrap(),
+            "{}",
+            s.cell
+        );
+        assert_eq!(strip(&a.join("train.csv")), strip(&b.join("train.csv")), "{}", s.cell);
+    }
+
+    // a third run does nothing; a changed config for cells that ran is refused
+    let o = fbm(&["sweep", "run", smoke, "--out", cut.to_str().unwrap()]);
+    ok(&o);
+    assert_eq!(String::from_utf8_lossy(&o.stderr).matches("already done").count(), 4);
+    let o = fbm(&["sweep", "run", smoke, "--out", cut.to_str().unwrap(), "--set", "run.steps=800"]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("already ran with another config"), "{e}");
+
+    // the report over the sweep directory: both methods, two seeds each
+    let rep = tmp.join("report");
+    let o = fbm(&["sweep", "report", cut.to_str().unwrap(), "--out", rep.to_str().unwrap(), "--", "--no-figures", "--reps", "500"]);
+    ok(&o);
+    let table = String::from_utf8_lossy(&o.stdout);
+    for m in ["fb", "hilp"] {
+        let row = table
+            .lines()
+            .find(|l| l.starts_with(m) && l.contains("walker/noisy"))
+            .unwrap_or_else(|| panic!("{table}"));
+        assert!(row.trim_end().ends_with(" 2"), "{row}");
+    }
+    assert!(rep.join("tables.md").is_file());
+    let _ = std::fs::remove_dir_all(&tmp);
+}
+
+#[test]
+fn failed_and_unbuildable_cells_do_not_block_the_others() {
+    let tmp = tmpdir("sweep-failed");
+    std::fs::write(tmp.join("tiny.toml"), tiny_config(&tmp, 20, 10)).unwrap();
+    std::fs::write(
+        tmp.join("sweep.toml"),
+        r#"
+config = "tiny.toml"
+[[axis]]
+name = "case"
+variant = [
+  { label = "ok" },
+  { label = "missing_data", set = { "run.seed" = 4, "data.datasets" = [{ path = "/nonexistent/data.parquet" }] } },
+  { label = "not_built", set = { "run.method" = "fbm", agent = { memory = { model = "s4d" } } } },
+]
+"#,
+    )
+    .unwrap();
+    let sweep = tmp.join("sweep.toml");
+    let dir = tmp.join("out");
+    let o = fbm(&["sweep", "plan", sweep.to_str().unwrap(), "--out", dir.to_str().unwrap()]);
+    ok(&o);
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert!(text.contains("case=not_built") && text.contains("not runnable in this fbm"), "{text}");
+
+    let o = fbm(&["sweep", "run", sweep.to_str().unwrap(), "--out", dir.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(1));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("case=missing_data: FAILED") && e.contains("1 of the sweep's cells did not finish"), "{e}");
+
+    let states = status_of(&dir);
+    assert_eq!(states[0].state, CellState::Done);
+    match &states[1].state {
+        CellState::Failed(why) => assert!(why.contains("/nonexistent/data.parquet is missing"), "{why}"),
+        s => panic!("{s:?}"),
+    }
+    match &states[2].state {
+        CellState::Invalid(why) => assert!(why.contains("s4d"), "{why}"),
+        s => panic!("{s:?}"),
+    }
+    // the status table quotes the error; JSON carries it too
+    let o = fbm(&["sweep", "status", dir.to_str().unwrap()]);
+    ok(&o);
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(table.contains("failed") && table.contains("is missing"), "{table}");
+    assert!(table.contains("3 cells: 1 done, 1 failed, 1 invalid"), "{table}");
+    let _ = std::fs::remove_dir_all(&tmp);
+}
