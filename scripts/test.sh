@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The test command of README.md (and of .ci/run): set up MuJoCo when missing, run every test in release mode,
 # then the wgpu smoke test on whatever Vulkan driver the machine has (Mesa's lavapipe on a CPU-only machine;
-# .ci/run installs it). Extra arguments go to the first `cargo test` and skip the wgpu step.
+# .ci/run installs it), then the sweeps on a one-node Slurm cluster (scripts/test_slurm.sh, as root). Extra
+# arguments go to the first `cargo test` and skip the wgpu and Slurm steps.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 scripts/setup.sh
@@ -11,5 +12,11 @@ if [ $# -eq 0 ]; then
     cargo test --release --locked --features wgpu --test wgpu_smoke
   else
     echo "test.sh: no Vulkan driver found, skipping the wgpu smoke test (apt-get install mesa-vulkan-drivers libvulkan1)" >&2
+  fi
+  # the sweeps on a one-node Slurm cluster, whose daemons run as root
+  if [ "$(id -u)" = 0 ]; then
+    scripts/test_slurm.sh
+  else
+    echo "test.sh: not root, skipping the Slurm sweep test (scripts/test_slurm.sh starts slurmctld, slurmd and munged as root)" >&2
   fi
 fi
