@@ -312,17 +312,22 @@ fn duplicate_runs_and_repeated_episodes_are_refused() {
         std::fs::create_dir_all(&d).unwrap();
         std::fs::write(
             d.join("run.json"),
-            format!(r#"{{"method": "fb", "domain": "walker", "setting": "noisy", "seed": {seed}}}"#),
+            format!(
+                r#"{{"method": "fb", "domain": "walker", "setting": "noisy", "seed": {seed}}}"#
+            ),
         )
         .unwrap();
         std::fs::write(d.join("eval.csv"), eval).unwrap();
         d
     };
-    let eval = "step,task,episode,return,setting\n0,walker_run,0,10,noisy\n0,walker_run,1,12,noisy\n";
+    let eval =
+        "step,task,episode,return,setting\n0,walker_run,0,10,noisy\n0,walker_run,1,12,noisy\n";
     let a = run("ndarray", 0, eval);
     let b = run("fused", 0, eval);
     let c = run("seed1", 1, eval);
-    let e = report::read_run_dirs(&[&a, &c, &b]).unwrap_err().to_string();
+    let e = report::read_run_dirs(&[&a, &c, &b])
+        .unwrap_err()
+        .to_string();
     assert!(
         e.contains(&b.join("run.json").display().to_string())
             && e.contains(&format!("the same run as {}", a.display()))
@@ -353,6 +358,9 @@ fn duplicate_runs_and_repeated_episodes_are_refused() {
     )
     .unwrap();
     let e = report::read_scores_csv(&scores).unwrap_err().to_string();
-    assert!(e.contains("scores.csv:3:") && e.contains("recorded twice"), "{e}");
+    assert!(
+        e.contains("scores.csv:3:") && e.contains("recorded twice"),
+        "{e}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

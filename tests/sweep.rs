@@ -45,10 +45,16 @@ fn table3_plans_the_papers_cells() {
     assert_eq!(plan.cells.len(), 4 * 3 * 2 * 5 + 3 * 5);
     assert!(plan.cells.iter().all(|c| c.invalid.is_none()));
     let by_method = count_by(&plan, |c| c.method.clone());
-    let expect: BTreeMap<String, usize> = [("fb", 30), ("hilp", 30), ("fb_stack", 30), ("fbm", 30), ("mdp", 15)]
-        .into_iter()
-        .map(|(m, n)| (m.to_string(), n))
-        .collect();
+    let expect: BTreeMap<String, usize> = [
+        ("fb", 30),
+        ("hilp", 30),
+        ("fb_stack", 30),
+        ("fbm", 30),
+        ("mdp", 15),
+    ]
+    .into_iter()
+    .map(|(m, n)| (m.to_string(), n))
+    .collect();
     assert_eq!(by_method, expect);
     for method in ["fb", "hilp", "fb_stack", "fbm"] {
         for domain in ["walker", "cheetah", "quadruped"] {
@@ -78,7 +84,10 @@ fn table3_plans_the_papers_cells() {
             &[],
         )
         .unwrap();
-        assert_eq!((cfg.run.steps, cfg.eval.every, cfg.eval.episodes), (1_000_000, 20_000, 10));
+        assert_eq!(
+            (cfg.run.steps, cfg.eval.every, cfg.eval.episodes),
+            (1_000_000, 20_000, 10)
+        );
     }
     // HILP's per-domain settings come from its configs
     let hilp_walker = plan
@@ -86,7 +95,13 @@ fn table3_plans_the_papers_cells() {
         .iter()
         .find(|c| c.method == "hilp" && c.domain == "walker")
         .unwrap();
-    assert!(hilp_walker.config.as_ref().unwrap().contains("phi_discount = 0.96"));
+    assert!(
+        hilp_walker
+            .config
+            .as_ref()
+            .unwrap()
+            .contains("phi_discount = 0.96")
+    );
 }
 
 #[test]
@@ -96,20 +111,34 @@ fn the_other_paper_sweeps_plan_their_cells() {
     assert!(t4.cells.iter().all(|c| c.invalid.is_none()));
     for c in &t4.cells {
         let cfg = c.config.as_ref().unwrap();
-        assert!(cfg.contains("mass = 0.5") && cfg.contains("mass = 1.5") && cfg.contains("mass = 2.0"));
+        assert!(
+            cfg.contains("mass = 0.5") && cfg.contains("mass = 1.5") && cfg.contains("mass = 2.0")
+        );
     }
 
     let loc = plan_of("sweeps/memory_location.toml");
     assert_eq!(loc.cells.len(), 2 * 2 * 3 * 5);
     let settings = count_by(&loc, |c| format!("{}/{}", c.method, c.setting));
     for m in ["fb", "fbm"] {
-        for s in ["noisy_b", "noisy_f", "noisy", "flickering_b", "flickering_f", "flickering"] {
+        for s in [
+            "noisy_b",
+            "noisy_f",
+            "noisy",
+            "flickering_b",
+            "flickering_f",
+            "flickering",
+        ] {
             assert_eq!(settings[&format!("{m}/{s}")], 5, "{m} {s}");
         }
     }
     for c in loc.cells.iter().filter(|c| c.method == "fbm") {
         let location = &c.labels.iter().find(|(a, _)| a == "location").unwrap().1;
-        assert!(c.config.as_ref().unwrap().contains(&format!("on = \"{location}\"")));
+        assert!(
+            c.config
+                .as_ref()
+                .unwrap()
+                .contains(&format!("on = \"{location}\""))
+        );
     }
 
     let strength = plan_of("sweeps/pomdp_strength.toml");
@@ -118,7 +147,12 @@ fn the_other_paper_sweeps_plan_their_cells() {
 
     let context = plan_of("sweeps/context_length.toml");
     assert_eq!(context.cells.len(), 2 * 10 * 5);
-    assert!(context.cells.iter().all(|c| c.invalid.is_none() && c.method == "fbm"));
+    assert!(
+        context
+            .cells
+            .iter()
+            .all(|c| c.invalid.is_none() && c.method == "fbm")
+    );
     assert_eq!(count_by(&context, |c| c.setting.clone()).len(), 20);
 
     // the transformer and S4d models are not built yet: their cells plan as not runnable, naming the model
@@ -127,7 +161,12 @@ fn the_other_paper_sweeps_plan_their_cells() {
     for c in &model.cells {
         let m = &c.labels.iter().find(|(a, _)| a == "model").unwrap().1;
         match &c.invalid {
-            None => assert!(c.config.as_ref().unwrap().contains(&format!("model = \"{m}\""))),
+            None => assert!(
+                c.config
+                    .as_ref()
+                    .unwrap()
+                    .contains(&format!("model = \"{m}\""))
+            ),
             Some(why) => assert!(m != "gru" && why.contains(m.as_str()), "{why}"),
         }
     }
@@ -173,14 +212,23 @@ domain = ["cheetah"]
     let cells = s.cells().unwrap();
     // 2 × 2 × 2 × 2 = 16, less hilp × cheetah (4)
     assert_eq!(cells.len(), 12);
-    assert_eq!(cells[0].name, "method=fb__domain=walker__occlusion=noisy__seed=0");
-    assert_eq!(cells[1].name, "method=fb__domain=walker__occlusion=noisy__seed=7");
+    assert_eq!(
+        cells[0].name,
+        "method=fb__domain=walker__occlusion=noisy__seed=0"
+    );
+    assert_eq!(
+        cells[1].name,
+        "method=fb__domain=walker__occlusion=noisy__seed=7"
+    );
     assert_eq!(cells[0].config, Path::new("configs/walker_noisy.toml"));
     let hilp = cells
         .iter()
         .find(|c| c.name == "method=hilp__domain=walker__occlusion=flickering__seed=7")
         .unwrap();
-    assert_eq!(hilp.config, Path::new("configs/hilp/walker_flickering.toml"));
+    assert_eq!(
+        hilp.config,
+        Path::new("configs/hilp/walker_flickering.toml")
+    );
     let set: Vec<String> = hilp.set.iter().map(|(k, v)| format!("{k}={v}")).collect();
     assert_eq!(
         set,
@@ -192,7 +240,11 @@ domain = ["cheetah"]
             "run.seed=7"
         ]
     );
-    assert!(!cells.iter().any(|c| c.name.contains("hilp") && c.name.contains("cheetah")));
+    assert!(
+        !cells
+            .iter()
+            .any(|c| c.name.contains("hilp") && c.name.contains("cheetah"))
+    );
 
     let errors = [
         (
@@ -216,7 +268,10 @@ domain = ["cheetah"]
             "two axes are named 'seed'",
         ),
         ("configs = \"x\"", "unknown field `configs`"),
-        ("[[axis]]\nkey = \"run.seed\"\nvalues = []", "it has no values"),
+        (
+            "[[axis]]\nkey = \"run.seed\"\nvalues = []",
+            "it has no values",
+        ),
         (
             "[[axis]]\nkey = \"run.seed\"\nvalues = [0]",
             "cell seed=0 has no config file",
@@ -245,7 +300,13 @@ fn slurm_script_runs_one_cell_per_array_task() {
         mem: Some("16G".into()),
         max_running: Some(2),
     };
-    let s = script(Path::new("/opt/fbm"), Path::new("/data/sw"), &plan, &[0, 1, 2, 3], &opts);
+    let s = script(
+        Path::new("/opt/fbm"),
+        Path::new("/data/sw"),
+        &plan,
+        &[0, 1, 2, 3],
+        &opts,
+    );
     for line in [
         "#SBATCH --array=0-3%2",
         "#SBATCH --requeue",
@@ -281,17 +342,36 @@ fn a_local_sweep_killed_midway_and_run_again_finishes_every_cell_once() {
     let cut = tmp.join("cut");
     let smoke = repo("sweeps/smoke.toml");
     let smoke = smoke.to_str().unwrap();
-    ok(&fbm(&["sweep", "run", smoke, "--jobs", "2", "--out", whole.to_str().unwrap()]));
+    ok(&fbm(&[
+        "sweep",
+        "run",
+        smoke,
+        "--jobs",
+        "2",
+        "--out",
+        whole.to_str().unwrap(),
+    ]));
 
     // the same sweep, its runner killed (SIGKILL) once a HILP cell is past its first checkpoint
-    let mut runner = fbm_command(&["sweep", "run", smoke, "--jobs", "2", "--out", cut.to_str().unwrap()])
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut runner = fbm_command(&[
+        "sweep",
+        "run",
+        smoke,
+        "--jobs",
+        "2",
+        "--out",
+        cut.to_str().unwrap(),
+    ])
+    .stderr(std::process::Stdio::null())
+    .spawn()
+    .unwrap();
     let hilp = cut.join("cells/method=hilp__seed=0/run");
     let t0 = Instant::now();
     while latest_step(&hilp) < 200 {
-        assert!(t0.elapsed() < Duration::from_secs(120), "no HILP checkpoint");
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "no HILP checkpoint"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
     runner.kill().unwrap();
@@ -299,14 +379,33 @@ fn a_local_sweep_killed_midway_and_run_again_finishes_every_cell_once() {
     // its trainings died with it: no cell is held, and the HILP cell is short of its steps
     std::thread::sleep(Duration::from_millis(300));
     let states = status_of(&cut);
-    assert!(states.iter().all(|s| s.state != CellState::Running), "{states:?}");
-    let h = states.iter().find(|s| s.cell == "method=hilp__seed=0").unwrap();
+    assert!(
+        states.iter().all(|s| s.state != CellState::Running),
+        "{states:?}"
+    );
+    let h = states
+        .iter()
+        .find(|s| s.cell == "method=hilp__seed=0")
+        .unwrap();
     assert_eq!(h.state, CellState::Interrupted);
     assert!(h.step >= 200 && h.step < 600, "{h:?}");
 
-    ok(&fbm(&["sweep", "run", smoke, "--jobs", "2", "--out", cut.to_str().unwrap()]));
+    ok(&fbm(&[
+        "sweep",
+        "run",
+        smoke,
+        "--jobs",
+        "2",
+        "--out",
+        cut.to_str().unwrap(),
+    ]));
     let states = status_of(&cut);
-    assert!(states.iter().all(|s| s.state == CellState::Done && s.step == 600), "{states:?}");
+    assert!(
+        states
+            .iter()
+            .all(|s| s.state == CellState::Done && s.step == 600),
+        "{states:?}"
+    );
     let log = std::fs::read_to_string(cut.join("cells/method=hilp__seed=0/train.log")).unwrap();
     assert!(log.contains("resuming from step"), "{log}");
     // every cell once: the same evaluations and training rows as the uninterrupted sweep
@@ -319,21 +418,49 @@ fn a_local_sweep_killed_midway_and_run_again_finishes_every_cell_once() {
             "{}",
             s.cell
         );
-        assert_eq!(strip(&a.join("train.csv")), strip(&b.join("train.csv")), "{}", s.cell);
+        assert_eq!(
+            strip(&a.join("train.csv")),
+            strip(&b.join("train.csv")),
+            "{}",
+            s.cell
+        );
     }
 
     // a third run does nothing; a changed config for cells that ran is refused
     let o = fbm(&["sweep", "run", smoke, "--out", cut.to_str().unwrap()]);
     ok(&o);
-    assert_eq!(String::from_utf8_lossy(&o.stderr).matches("already done").count(), 4);
-    let o = fbm(&["sweep", "run", smoke, "--out", cut.to_str().unwrap(), "--set", "run.steps=800"]);
+    assert_eq!(
+        String::from_utf8_lossy(&o.stderr)
+            .matches("already done")
+            .count(),
+        4
+    );
+    let o = fbm(&[
+        "sweep",
+        "run",
+        smoke,
+        "--out",
+        cut.to_str().unwrap(),
+        "--set",
+        "run.steps=800",
+    ]);
     assert_eq!(o.status.code(), Some(1));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("already ran with another config"), "{e}");
 
     // the report over the sweep directory: both methods, two seeds each
     let rep = tmp.join("report");
-    let o = fbm(&["sweep", "report", cut.to_str().unwrap(), "--out", rep.to_str().unwrap(), "--", "--no-figures", "--reps", "500"]);
+    let o = fbm(&[
+        "sweep",
+        "report",
+        cut.to_str().unwrap(),
+        "--report",
+        rep.to_str().unwrap(),
+        "--",
+        "--no-figures",
+        "--reps",
+        "500",
+    ]);
     ok(&o);
     let table = String::from_utf8_lossy(&o.stdout);
     for m in ["fb", "hilp"] {
@@ -367,20 +494,42 @@ variant = [
     .unwrap();
     let sweep = tmp.join("sweep.toml");
     let dir = tmp.join("out");
-    let o = fbm(&["sweep", "plan", sweep.to_str().unwrap(), "--out", dir.to_str().unwrap()]);
+    let o = fbm(&[
+        "sweep",
+        "plan",
+        sweep.to_str().unwrap(),
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
     ok(&o);
     let text = String::from_utf8_lossy(&o.stdout);
-    assert!(text.contains("case=not_built") && text.contains("not runnable in this fbm"), "{text}");
+    assert!(
+        text.contains("case=not_built") && text.contains("not runnable in this fbm"),
+        "{text}"
+    );
 
-    let o = fbm(&["sweep", "run", sweep.to_str().unwrap(), "--out", dir.to_str().unwrap()]);
+    let o = fbm(&[
+        "sweep",
+        "run",
+        sweep.to_str().unwrap(),
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
     assert_eq!(o.status.code(), Some(1));
     let e = String::from_utf8_lossy(&o.stderr);
-    assert!(e.contains("case=missing_data: FAILED") && e.contains("1 of the sweep's cells did not finish"), "{e}");
+    assert!(
+        e.contains("case=missing_data: FAILED")
+            && e.contains("1 of the sweep's cells did not finish"),
+        "{e}"
+    );
 
     let states = status_of(&dir);
     assert_eq!(states[0].state, CellState::Done);
     match &states[1].state {
-        CellState::Failed(why) => assert!(why.contains("/nonexistent/data.parquet is missing"), "{why}"),
+        CellState::Failed(why) => assert!(
+            why.contains("/nonexistent/data.parquet is missing"),
+            "{why}"
+        ),
         s => panic!("{s:?}"),
     }
     match &states[2].state {
@@ -391,7 +540,13 @@ variant = [
     let o = fbm(&["sweep", "status", dir.to_str().unwrap()]);
     ok(&o);
     let table = String::from_utf8_lossy(&o.stdout);
-    assert!(table.contains("failed") && table.contains("is missing"), "{table}");
-    assert!(table.contains("3 cells: 1 done, 1 failed, 1 invalid"), "{table}");
+    assert!(
+        table.contains("failed") && table.contains("is missing"),
+        "{table}"
+    );
+    assert!(
+        table.contains("3 cells: 1 done, 1 failed, 1 invalid"),
+        "{table}"
+    );
     let _ = std::fs::remove_dir_all(&tmp);
 }

@@ -43,7 +43,10 @@ pub(crate) struct Where {
 impl Where {
     fn load(&self) -> Result<(Sweep, PathBuf)> {
         let sweep = Sweep::load(&self.sweep)?;
-        let dir = self.out.clone().unwrap_or_else(|| Plan::default_dir(&sweep));
+        let dir = self
+            .out
+            .clone()
+            .unwrap_or_else(|| Plan::default_dir(&sweep));
         Ok((sweep, dir))
     }
 }
@@ -111,10 +114,10 @@ pub(crate) struct SweepReportArgs {
     sweep: PathBuf,
     /// The sweep directory (default: runs/sweeps/<the file's name>).
     #[arg(long)]
-    dir: Option<PathBuf>,
+    out: Option<PathBuf>,
     /// The report folder (default: <sweep directory>/report).
     #[arg(long)]
-    out: Option<PathBuf>,
+    report: Option<PathBuf>,
     /// Any further `fbm report` option, e.g. `--normalise-by mdp` or `--poi fbm:fb`.
     #[arg(last = true)]
     rest: Vec<String>,
@@ -215,7 +218,11 @@ fn planned(at: &Where) -> Result<(Plan, PathBuf)> {
     let (sweep, dir) = at.load()?;
     let plan = sweep.plan(&at.set)?;
     if plan.cells.iter().all(|c| c.invalid.is_some()) {
-        let why = plan.cells.first().and_then(|c| c.invalid.clone()).unwrap_or_default();
+        let why = plan
+            .cells
+            .first()
+            .and_then(|c| c.invalid.clone())
+            .unwrap_or_default();
         bail!(
             "{}: no cell of the sweep can run in this fbm (the first: {why})",
             sweep.path.display()
@@ -242,7 +249,10 @@ fn run(a: RunArgs) -> Result<()> {
                 resumed_from,
                 seconds,
             }) if *resumed_from > 0 => {
-                format!("{}: done in {seconds:.1} s (resumed from step {resumed_from})", c.name)
+                format!(
+                    "{}: done in {seconds:.1} s (resumed from step {resumed_from})",
+                    c.name
+                )
             }
             Ok(Outcome::Done { seconds, .. }) => format!("{}: done in {seconds:.1} s", c.name),
             Ok(Outcome::AlreadyDone) => format!("{}: already done", c.name),
@@ -405,14 +415,15 @@ fn status(a: StatusArgs) -> Result<()> {
 
 fn report(a: SweepReportArgs) -> Result<()> {
     use clap::Parser;
-    let dir = sweep_dir(&a.sweep, a.dir.as_ref())?;
-    let out = a.out.unwrap_or_else(|| dir.join("report"));
+    let dir = sweep_dir(&a.sweep, a.out.as_ref())?;
+    let out = a.report.unwrap_or_else(|| dir.join("report"));
     #[derive(Parser)]
     struct Wrap {
         #[command(flatten)]
         args: super::report::ReportArgs,
     }
-    let mut argv: Vec<std::ffi::OsString> = vec!["fbm-report".into(), dir.into(), "--out".into(), out.into()];
+    let mut argv: Vec<std::ffi::OsString> =
+        vec!["fbm-report".into(), dir.into(), "--out".into(), out.into()];
     argv.extend(a.rest.into_iter().map(Into::into));
     let w = Wrap::try_parse_from(argv)?;
     super::report::report(w.args)
@@ -420,15 +431,14 @@ fn report(a: SweepReportArgs) -> Result<()> {
 
 fn run_one(a: CellArgs) -> Result<()> {
     let plan = Plan::read(&a.dir)?;
-    let c = match (a.index, &a.cell) {
-        (Some(i), _) => cell::cell_by_index(&plan, i, &a.dir)?,
-        (None, Some(n)) => plan
-            .cells
-            .iter()
-            .find(|c| &c.name == n)
-            .with_context(|| format!("{}: no cell named {n}", a.dir.join("plan.json").display()))?,
-        (None, None) => bail!("give --index I or --cell NAME"),
-    };
+    let c =
+        match (a.index, &a.cell) {
+            (Some(i), _) => cell::cell_by_index(&plan, i, &a.dir)?,
+            (None, Some(n)) => plan.cells.iter().find(|c| &c.name == n).with_context(|| {
+                format!("{}: no cell named {n}", a.dir.join("plan.json").display())
+            })?,
+            (None, None) => bail!("give --index I or --cell NAME"),
+        };
     let threads = std::env::var("SLURM_CPUS_PER_TASK")
         .ok()
         .and_then(|s| s.parse().ok());

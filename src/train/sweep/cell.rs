@@ -264,7 +264,9 @@ pub fn run_cell(
     )
     .map_err(|e| io(&log_path, e))?;
     let err = log.try_clone().map_err(|e| io(&log_path, e))?;
-    cmd.stdout(log).stderr(err).stdin(std::process::Stdio::null());
+    cmd.stdout(log)
+        .stderr(err)
+        .stdin(std::process::Stdio::null());
     #[cfg(target_os = "linux")]
     {
         use std::os::unix::process::CommandExt;
@@ -288,8 +290,12 @@ pub fn run_cell(
     }
     match status.code() {
         Some(code) => {
-            let error = error_line(&log_path, offset)
-                .unwrap_or_else(|| format!("fbm train exited with status {code}; see {}", log_path.display()));
+            let error = error_line(&log_path, offset).unwrap_or_else(|| {
+                format!(
+                    "fbm train exited with status {code}; see {}",
+                    log_path.display()
+                )
+            });
             let f = Failure {
                 exit_code: code,
                 error: error.clone(),
@@ -297,7 +303,11 @@ pub fn run_cell(
             };
             let json = serde_json::to_string_pretty(&f).expect("a failure serialises");
             let path = cdir.join("failed.json");
-            crate::atomic::write_file(&path, |t| std::fs::write(t, &json).map_err(|e| io(t, e)), io)?;
+            crate::atomic::write_file(
+                &path,
+                |t| std::fs::write(t, &json).map_err(|e| io(t, e)),
+                io,
+            )?;
             Ok(Outcome::Failed(error))
         }
         None => {
@@ -359,4 +369,3 @@ pub fn cell_by_index<'p>(
         )
     })
 }
-

@@ -298,7 +298,9 @@ impl Sweep {
             (None, None) => return Err(which("give it a `name`")),
         };
         if name.is_empty() || name.contains(['=', '/', '{', '}']) || name.contains("__") {
-            return Err(which("its name may not be empty or hold '=', '/', '{', '}' or '__'"));
+            return Err(which(
+                "its name may not be empty or hold '=', '/', '{', '}' or '__'",
+            ));
         }
         let variants: Vec<Variant> = if let Some(vs) = a.variant {
             if a.values.is_some() || a.labels.is_some() {
@@ -416,9 +418,7 @@ impl Sweep {
                 .collect();
             let excluded = self.exclude.iter().any(|rule| {
                 rule.iter().all(|(axis, allowed)| {
-                    labels
-                        .iter()
-                        .any(|(a, l)| a == axis && allowed.contains(l))
+                    labels.iter().any(|(a, l)| a == axis && allowed.contains(l))
                 })
             });
             if excluded {
