@@ -14,7 +14,8 @@
 //! - [`report`]: IQM, stratified bootstrap CIs, the paper's tables and figures from evaluation scores.
 //!   Knows numbers, nothing of Burn.
 //! - [`rollout`]: running policies in environments, episodes in parallel.
-//! - [`train`]: `fbm train` / `fbm eval`: configs, the training loop, evaluation, checkpoints, run files.
+//! - [`train`]: `fbm train` / `fbm eval`: configs, the training loop, evaluation, checkpoints, run files;
+//!   `train::sweep`, experiment grids as cells run by `fbm train` processes, here or as Slurm job arrays.
 //! - [`bench`]: throughput benchmarks behind `fbm bench`.
 
 pub mod agents;

@@ -335,6 +335,21 @@ fn latest_step(run: &Path) -> u64 {
         .unwrap_or(0)
 }
 
+/// `fbm sweep run SWEEP --jobs 2 --out OUT` and further arguments.
+fn sweep_run(sweep: &str, out: &Path, more: &[&str]) -> std::process::Command {
+    let mut args = vec![
+        "sweep",
+        "run",
+        sweep,
+        "--jobs",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend(more);
+    fbm_command(&args)
+}
+
 #[test]
 fn a_local_sweep_killed_midway_and_run_again_finishes_every_cell_once() {
     let tmp = tmpdir("sweep-local");
@@ -342,29 +357,13 @@ fn a_local_sweep_killed_midway_and_run_again_finishes_every_cell_once() {
     let cut = tmp.join("cut");
     let smoke = repo("sweeps/smoke.toml");
     let smoke = smoke.to_str().unwrap();
-    ok(&fbm(&[
-        "sweep",
-        "run",
-        smoke,
-        "--jobs",
-        "2",
-        "--out",
-        whole.to_str().unwrap(),
-    ]));
+    ok(&sweep_run(smoke, &whole, &[]).output().unwrap());
 
     // the same sweep, its runner killed (SIGKILL) once a HILP cell is past its first checkpoint
-    let mut runner = fbm_command(&[
-        "sweep",
-        "run",
-        smoke,
-        "--jobs",
-        "2",
-        "--out",
-        cut.to_str().unwrap(),
-    ])
-    .stderr(std::process::Stdio::null())
-    .spawn()
-    .unwrap();
+    let mut runner = sweep_run(smoke, &cut, &[])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
     let hilp = cut.join("cells/method=hilp__seed=0/run");
     let t0 = Instant::now();
     while latest_step(&hilp) < 200 {
@@ -390,15 +389,7 @@ fn a_local_sweep_killed_midway_and_run_again_finishes_every_cell_once() {
     assert_eq!(h.state, CellState::Interrupted);
     assert!(h.step >= 200 && h.step < 600, "{h:?}");
 
-    ok(&fbm(&[
-        "sweep",
-        "run",
-        smoke,
-        "--jobs",
-        "2",
-        "--out",
-        cut.to_str().unwrap(),
-    ]));
+    ok(&sweep_run(smoke, &cut, &[]).output().unwrap());
     let states = status_of(&cut);
     assert!(
         states
@@ -427,7 +418,7 @@ fn a_local_sweep_killed_midway_and_run_again_finishes_every_cell_once() {
     }
 
     // a third run does nothing; a changed config for cells that ran is refused
-    let o = fbm(&["sweep", "run", smoke, "--out", cut.to_str().unwrap()]);
+    let o = sweep_run(smoke, &cut, &[]).output().unwrap();
     ok(&o);
     assert_eq!(
         String::from_utf8_lossy(&o.stderr)
@@ -435,15 +426,9 @@ fn a_local_sweep_killed_midway_and_run_again_finishes_every_cell_once() {
             .count(),
         4
     );
-    let o = fbm(&[
-        "sweep",
-        "run",
-        smoke,
-        "--out",
-        cut.to_str().unwrap(),
-        "--set",
-        "run.steps=800",
-    ]);
+    let o = sweep_run(smoke, &cut, &["--set", "run.steps=800"])
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(1));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("already ran with another config"), "{e}");
@@ -536,7 +521,7 @@ variant = [
         CellState::Invalid(why) => assert!(why.contains("s4d"), "{why}"),
         s => panic!("{s:?}"),
     }
-    // the status table quotes the error; JSON carries it too
+    // the status table quotes the error
     let o = fbm(&["sweep", "status", dir.to_str().unwrap()]);
     ok(&o);
     let table = String::from_utf8_lossy(&o.stdout);

@@ -159,6 +159,11 @@ fn print_plan(plan: &Plan, dir: &Path) {
         println!("{}", plan.description.trim());
     }
     println!(
+        "each cell: {}/cells/<cell>/config.toml (resolved), run directory {}/cells/<cell>/run",
+        dir.display(),
+        dir.display()
+    );
+    println!(
         "{:>4}  {:<58} {:<9} {:<10} {:<18} {:>4} {:>8}  {}",
         "#", "cell", "method", "domain", "setting", "seed", "steps", "config"
     );
