@@ -1,7 +1,8 @@
 //! FB-M (algorithms §5): the GRU against `torch.nn.GRU` (golden vectors from `scripts/make_gru_golden.py`)
 //! and against a per-gate loop written here, forward and gradients; the fused Enc_GRU's hand-written BPTT
 //! against Burn's autodiff; the FB-M losses on sampled §5.2 windows against a direct computation that builds
-//! every window here; carried-state evaluation against re-running the memory over the whole prefix.
+//! every window here; carried-state evaluation against re-running the memory over the whole prefix (GRU and
+//! S4d).
 
 use burn::backend::{Autodiff, NdArray};
 use burn::module::{AutodiffModule, Module, ModuleVisitor, Param};
@@ -9,7 +10,7 @@ use burn::prelude::*;
 use burn::tensor::TensorData;
 use burn::tensor::activation::{sigmoid, tanh};
 use burn::tensor::backend::AutodiffBackend;
-use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryEval};
+use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryEval, MemoryModel};
 use fbm::agents::fb::policy::FbZeroShot;
 use fbm::agents::fb::{FbAgent, FbConfig, FbInputs, FbModel, FbNoise};
 use fbm::agents::{Dims, ZeroShot};
@@ -462,11 +463,18 @@ fn fbm_losses_equal_a_direct_computation() {
 /// for two episodes in lockstep; after `reset`, the same actions again.
 #[test]
 fn carried_state_actions_equal_rerunning_the_prefix() {
+    carried_state_equals_rerunning(MemoryModel::Gru);
+    carried_state_equals_rerunning(MemoryModel::S4d);
+}
+
+fn carried_state_equals_rerunning(model: MemoryModel) {
     let (od, ad, d, steps, episodes) = (5, 2, 4, 12, 2);
     let dev = Default::default();
     let archi = small_cfg(2).archi;
     let inputs = Inputs::Memory(MemoryConfig {
         eval: MemoryEval::Carried,
+        model,
+        s4d_modes: 4,
         ..memory(4, 3)
     });
     let zs = FbZeroShot {
@@ -507,7 +515,7 @@ fn carried_state_actions_equal_rerunning_the_prefix() {
                 &actions[step][e * ad..(e + 1) * ad],
                 &mu,
                 1e-5,
-                &format!("episode {e} step {step}"),
+                &format!("{model:?}: episode {e} step {step}"),
             );
         }
     }

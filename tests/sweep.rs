@@ -155,7 +155,7 @@ fn the_other_paper_sweeps_plan_their_cells() {
     );
     assert_eq!(count_by(&context, |c| c.setting.clone()).len(), 20);
 
-    // the transformer and S4d models are not built yet: their cells plan as not runnable, naming the model
+    // the transformer is not built yet: its cells plan as not runnable, naming the model
     let model = plan_of("sweeps/memory_model.toml");
     assert_eq!(model.cells.len(), 3 * 3 * 5);
     for c in &model.cells {
@@ -170,10 +170,7 @@ fn the_other_paper_sweeps_plan_their_cells() {
             Some(why) => assert!(m != "gru" && why.contains(m.as_str()), "{why}"),
         }
     }
-    assert_eq!(
-        model.cells.iter().filter(|c| c.invalid.is_none()).count() % 15,
-        0
-    );
+    assert!(model.cells.iter().filter(|c| c.invalid.is_none()).count() >= 30);
 }
 
 fn parse(text: &str) -> Result<Sweep, String> {
@@ -472,7 +469,7 @@ name = "case"
 variant = [
   { label = "ok" },
   { label = "missing_data", set = { "run.seed" = 4, "data.datasets" = [{ path = "/nonexistent/data.parquet" }] } },
-  { label = "not_built", set = { "run.method" = "fbm", agent = { memory = { model = "s4d" } } } },
+  { label = "not_built", set = { "run.method" = "fbm", agent = { memory = { model = "transformer" } } } },
 ]
 "#,
     )
@@ -518,7 +515,7 @@ variant = [
         s => panic!("{s:?}"),
     }
     match &states[2].state {
-        CellState::Invalid(why) => assert!(why.contains("s4d"), "{why}"),
+        CellState::Invalid(why) => assert!(why.contains("transformer"), "{why}"),
         s => panic!("{s:?}"),
     }
     // the status table quotes the error

@@ -301,6 +301,17 @@ pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Tab
     }
 }
 
+/// Whether `engine` can train the method as configured (the fused engine lacks some memory models): checked
+/// with the config, before a run directory is made.
+pub fn check_engine(method: Method, section: &toml::Table, engine: Engine) -> Result<(), String> {
+    match method {
+        Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
+            fb::agent::check_engine(method, section, engine)
+        }
+        Method::Hilp | Method::HilpM => Ok(()),
+    }
+}
+
 /// A freshly initialised training agent (seeded by `seed`).
 pub fn build_agent<B: AutodiffBackend>(
     method: Method,

@@ -25,6 +25,9 @@ pub(crate) enum BenchCommand {
         /// Sizes to time: paper, small (default: both).
         #[arg(long, value_delimiter = ',')]
         sizes: Vec<String>,
+        /// FB-M's memory models to time: gru, s4d (default: gru; the fused engine has the GRU only).
+        #[arg(long, value_delimiter = ',')]
+        memory: Vec<fbm::agents::fb::nets::MemoryModel>,
         /// Print JSON on stdout.
         #[arg(long)]
         json: bool,
@@ -77,9 +80,15 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
             backends,
             steps,
             sizes: only,
+            memory,
             json,
         } => {
-            use fbm::agents::fb::nets::{Inputs, MemoryConfig};
+            use fbm::agents::fb::nets::{Inputs, MemoryConfig, MemoryModel};
+            let memory = if memory.is_empty() {
+                vec![MemoryModel::Gru]
+            } else {
+                memory
+            };
             let methods = if methods.is_empty() {
                 vec!["fb".to_string()]
             } else {
@@ -105,22 +114,40 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                     "unknown size '{s}' for --sizes: expected paper or small"
                 );
             }
+            // (method, memory model) pairs: the models apply to FB-M only
+            let mut runs: Vec<(&str, MemoryModel)> = Vec::new();
+            for m in &methods {
+                match m.as_str() {
+                    "fbm" => runs.extend(memory.iter().map(|&k| ("fbm", k))),
+                    other => runs.push((other, MemoryModel::Gru)),
+                }
+            }
             for b in backends {
-                for method in &methods {
+                for &(method, model) in &runs {
                     for &(name, archi, batch, l, gru_dim) in sizes
                         .iter()
                         .filter(|(n, ..)| only.is_empty() || only.iter().any(|s| s == n))
                     {
-                        let inputs = match method.as_str() {
+                        let fused = b.engine == fbm::agents::Engine::Fused;
+                        if fused && method == "fbm" && model != MemoryModel::Gru {
+                            if !json {
+                                println!(
+                                    "{b:<8} fbm/{:<4} {name:<6}: the fused engine has no {model:?} memory",
+                                    format!("{model:?}").to_lowercase()
+                                );
+                            }
+                            continue;
+                        }
+                        let inputs = match method {
                             "fbm" => Inputs::Memory(MemoryConfig {
                                 l,
                                 l_b: l,
                                 gru_dim,
+                                model,
                                 ..MemoryConfig::default()
                             }),
                             _ => Inputs::Flat,
                         };
-                        let fused = b.engine == fbm::agents::Engine::Fused;
                         let t = if method == "hilp" {
                             fbm::backend::dispatch(
                                 b.backend,
@@ -151,14 +178,19 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                                 ),
                                 _ => String::new(),
                             };
+                            let label = match method {
+                                "fbm" => format!("fbm/{}", format!("{model:?}").to_lowercase()),
+                                m => m.to_string(),
+                            };
                             println!(
-                                "{:<8} {:<4} {:<6} batch {:>4}: {:>8.1} ms/step{split}",
-                                b, method, name, batch, t.ms_per_step
+                                "{:<8} {:<8} {:<6} batch {:>4}: {:>8.1} ms/step{split}",
+                                b, label, name, batch, t.ms_per_step
                             );
                         }
                         let window = (method == "fbm").then_some(l);
+                        let memory = (method == "fbm").then(|| format!("{model:?}").to_lowercase());
                         rows.push(serde_json::json!({
-                            "method": method, "backend": b.name(), "size": name, "batch": batch,
+                            "method": method, "memory": memory, "backend": b.name(), "size": name, "batch": batch,
                             "l": window, "ms_per_step": t.ms_per_step,
                             "gru_forward_ms": t.gru_forward_ms, "gru_backward_ms": t.gru_backward_ms,
                         }));

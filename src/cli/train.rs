@@ -149,6 +149,7 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
     )?;
     if let Some(b) = a.backend {
         cfg.run.backend = b;
+        cfg.validate(&config_path)?;
     }
     anyhow::ensure!(
         cfg.run.backend.compiled(),

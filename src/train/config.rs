@@ -294,6 +294,8 @@ impl TrainConfig {
             ));
         }
         self.tasks().map_err(|m| invalid(path, m))?;
+        crate::agents::check_engine(self.run.method, &self.agent, self.run.backend.engine)
+            .map_err(|m| invalid(path, m))?;
         Ok(())
     }
 

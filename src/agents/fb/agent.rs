@@ -26,9 +26,10 @@ pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Tab
         return Err("agent.stack.l and agent.stack.l_b must be at least 1".into());
     }
     let m = cfg.memory;
-    if method == Method::Fbm && (m.l == 0 || m.l_b == 0 || m.gru_dim == 0) {
+    if method == Method::Fbm && (m.l == 0 || m.l_b == 0 || m.gru_dim == 0 || m.s4d_modes == 0) {
         return Err(
-            "agent.memory.l, agent.memory.l_b and agent.memory.gru_dim must be at least 1".into(),
+            "agent.memory.l, agent.memory.l_b, agent.memory.gru_dim and agent.memory.s4d_modes must be at least 1"
+                .into(),
         );
     }
     if cfg.batch_size < 2 {
@@ -55,6 +56,25 @@ pub fn inputs(method: Method, cfg: &FbConfig) -> Inputs {
     }
 }
 
+/// The fused engine has the GRU memory only (the S4d model trains on Burn's backends).
+fn engine_supports(method: Method, cfg: &FbConfig, engine: Engine) -> Result<(), String> {
+    if engine == Engine::Fused
+        && method == Method::Fbm
+        && cfg.memory.model != crate::agents::fb::nets::MemoryModel::Gru
+    {
+        return Err(format!(
+            "the fused engine has no {:?} memory (agent.memory.model): train it with run.backend = \"ndarray\" or \"wgpu\" (--backend)",
+            cfg.memory.model
+        ));
+    }
+    Ok(())
+}
+
+/// [`engine_supports`] of an `[agent]` section (the registry's `check_engine`).
+pub fn check_engine(method: Method, section: &toml::Table, engine: Engine) -> Result<(), String> {
+    engine_supports(method, &parse(section)?, engine)
+}
+
 fn config(section: &toml::Table) -> Result<FbConfig, AgentError> {
     parse(section).map_err(AgentError::Config)
 }
@@ -68,6 +88,7 @@ pub fn build<B: AutodiffBackend>(
     device: &B::Device,
 ) -> Result<Box<dyn Agent>, AgentError> {
     let cfg = config(section)?;
+    engine_supports(method, &cfg, engine).map_err(AgentError::Config)?;
     let agent = FbAgent::<B>::with_inputs(
         cfg,
         inputs(method, &cfg),
@@ -243,6 +264,7 @@ pub fn load<B: AutodiffBackend>(
     dir: &Path,
     device: &B::Device,
 ) -> Result<Box<dyn Agent>, AgentError> {
+    engine_supports(method, &config(section)?, engine).map_err(AgentError::Config)?;
     Ok(on_engine(
         load_fb_agent::<B>(method, section, dims, dir, device)?,
         engine,

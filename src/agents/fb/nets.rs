@@ -7,7 +7,7 @@ use burn::tensor::activation::tanh;
 use serde::{Deserialize, Serialize};
 
 use crate::data::sampler::{Padding, WindowSpec};
-use crate::nn::memory::{Encoder, GruEncoder};
+use crate::nn::memory::{Encoder, GruEncoder, S4dEncoder};
 pub use crate::nn::{Mlp, normalize_sqrt_d};
 
 /// Widths of the networks; the defaults are the paper's (F (1024, 1024), B (512, 512), preprocessors
@@ -107,6 +107,19 @@ impl Default for StackConfig {
 pub enum MemoryModel {
     /// Enc_GRU (§5.3).
     Gru,
+    /// One diagonal S4 layer (§5.9): H = the preprocessor width, `s4d_modes` complex modes per channel.
+    S4d,
+}
+
+impl std::str::FromStr for MemoryModel {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "gru" => Ok(MemoryModel::Gru),
+            "s4d" => Ok(MemoryModel::S4d),
+            _ => Err(format!("unknown memory model '{s}': this fbm has gru, s4d")),
+        }
+    }
 }
 
 /// Which components have memory (`agent.memory.on`, the paper's memory-location ablation).
@@ -147,6 +160,8 @@ pub struct MemoryConfig {
     pub b_relu: bool,
     /// Hidden width H of each GRU (the paper: 512).
     pub gru_dim: usize,
+    /// Complex modes per channel of S4d (the paper's state size 32 = 16 modes).
+    pub s4d_modes: usize,
     pub eval: MemoryEval,
 }
 
@@ -160,6 +175,7 @@ impl Default for MemoryConfig {
             padding: Padding::Zeros,
             b_relu: false,
             gru_dim: 512,
+            s4d_modes: 16,
             eval: MemoryEval::Carried,
         }
     }
@@ -255,6 +271,9 @@ impl Inputs {
                 MemoryModel::Gru => {
                     Encoder::Gru(GruEncoder::new(obs + act, p, m.gru_dim, p, true, device))
                 }
+                MemoryModel::S4d => {
+                    Encoder::S4d(S4dEncoder::new(obs + act, p, m.s4d_modes, p, true, device))
+                }
             },
             (Inputs::Stack(_), _) => Encoder::Mlp(preprocessor(width, p, 3, device)),
             _ => Encoder::Mlp(preprocessor(width, p, 1, device)),
@@ -276,6 +295,14 @@ impl Inputs {
                     goal + act,
                     a.preprocessor_dim,
                     m.gru_dim,
+                    a.z_dim,
+                    relu,
+                    device,
+                )),
+                MemoryModel::S4d => Encoder::S4d(S4dEncoder::new(
+                    goal + act,
+                    a.preprocessor_dim,
+                    m.s4d_modes,
                     a.z_dim,
                     relu,
                     device,

@@ -33,6 +33,12 @@ pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Tab
             "agent.memory.l, agent.memory.l_b and agent.memory.gru_dim must be at least 1".into(),
         );
     }
+    if method == Method::HilpM && m.model != crate::agents::fb::nets::MemoryModel::Gru {
+        return Err(format!(
+            "agent.memory.model = {:?}: HILP-M has the GRU memory only",
+            m.model
+        ));
+    }
     if m.b_relu {
         return Err(
             "agent.memory.b_relu is FB-M's ReLU before B's normalisation; HILP-M's φ has none: remove it"

@@ -2,15 +2,18 @@
 //! time-major, oldest step first), with a step mode that carries a state between calls for evaluation.
 //!
 //! Kinds (algorithms §2, §3, §5): an MLP over the flattened window (FB is a window of one step, FB-stack's
-//! stacked encoder a window of L) and `Enc_GRU` (FB-M, [`gru`]). A new memory model (the transformer and S4d
-//! of the paper's ablation) is one file here and one variant of [`Encoder`]; agents use only this interface.
+//! stacked encoder a window of L), `Enc_GRU` (FB-M, [`gru`]) and S4d ([`s4d`], the memory-model ablation).
+//! A new memory model (the transformer) is one file here and one variant of [`Encoder`]; agents use only
+//! this interface.
 
 pub mod gru;
+pub mod s4d;
 
 use burn::module::Module;
 use burn::prelude::*;
 
 pub use gru::{Gru, GruEncoder};
+pub use s4d::{S4d, S4dEncoder};
 
 use crate::nn::Mlp;
 
@@ -21,9 +24,12 @@ pub enum Encoder<B: Backend> {
     Mlp(Mlp<B>),
     /// Enc_GRU: the final hidden state of a GRU over the preprocessed steps.
     Gru(GruEncoder<B>),
+    /// S4d (§5.9): one diagonal S4 layer over the preprocessed steps, its last position.
+    S4d(S4dEncoder<B>),
 }
 
-/// What the step mode carries between calls: the GRU's hidden state `[N, H]`.
+/// What the step mode carries between calls: the GRU's hidden state `[N, H]`, or S4d's complex state
+/// `[N, 2·H·M]` (real parts, then imaginary).
 pub type EncoderState<B> = Tensor<B, 2>;
 
 impl<B: Backend> Encoder<B> {
@@ -33,12 +39,13 @@ impl<B: Backend> Encoder<B> {
         match self {
             Encoder::Mlp(m) => m.forward(x),
             Encoder::Gru(g) => g.forward(x),
+            Encoder::S4d(s) => s.forward(x),
         }
     }
 
     /// Whether the step mode exists (a state carried over the episode); otherwise evaluation slides a window.
     pub fn recurrent(&self) -> bool {
-        matches!(self, Encoder::Gru(_))
+        matches!(self, Encoder::Gru(_) | Encoder::S4d(_))
     }
 
     /// The state before an episode's first step (`None` for window encoders).
@@ -46,6 +53,7 @@ impl<B: Backend> Encoder<B> {
         match self {
             Encoder::Mlp(_) => None,
             Encoder::Gru(g) => Some(Tensor::zeros([n, g.gru.hidden_dim()], device)),
+            Encoder::S4d(s) => Some(Tensor::zeros([n, s.state_dim()], device)),
         }
     }
 
@@ -58,6 +66,7 @@ impl<B: Backend> Encoder<B> {
         match self {
             Encoder::Mlp(_) => panic!("an MLP encoder has no step mode: slide a window"),
             Encoder::Gru(g) => g.step(x_t, state),
+            Encoder::S4d(s) => s.step(x_t, state),
         }
     }
 }

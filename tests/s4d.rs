@@ -1,0 +1,275 @@
+//! The S4d memory (algorithms §5.9) against a direct computation written here: the layer's convolution mode
+//! (training) and its step mode (evaluation) against the explicit complex recurrence, in float64, on a
+//! 64-step sequence; the encoder's carried state against re-encoding every prefix; gradients into every
+//! parameter (Δ, A, C, D and the linears); FB-M with S4d memory trained and evaluated end to end on ndarray,
+//! and refused with one sentence on the fused engine.
+
+use burn::backend::{Autodiff, NdArray};
+use burn::module::Param;
+use burn::prelude::*;
+use burn::tensor::TensorData;
+use fbm::nn::memory::{S4d, S4dEncoder};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+mod common;
+use common::{fbm, ok, tiny_config, tmpdir};
+
+type I = NdArray;
+type B = Autodiff<NdArray>;
+
+fn vals<Bk: Backend, const D: usize>(x: Tensor<Bk, D>) -> Vec<f32> {
+    x.into_data().convert::<f32>().to_vec().unwrap()
+}
+
+fn t<Bk: Backend, const D: usize>(v: &[f32], shape: [usize; D]) -> Tensor<Bk, D> {
+    Tensor::from_data(TensorData::new(v.to_vec(), shape), &Default::default())
+}
+
+/// A complex number, for the recurrence written out here.
+#[derive(Clone, Copy, Debug)]
+struct C(f64, f64);
+impl C {
+    fn mul(self, o: C) -> C {
+        C(self.0 * o.0 - self.1 * o.1, self.0 * o.1 + self.1 * o.0)
+    }
+    fn add(self, o: C) -> C {
+        C(self.0 + o.0, self.1 + o.1)
+    }
+    fn div(self, o: C) -> C {
+        let n = o.0 * o.0 + o.1 * o.1;
+        C(
+            (self.0 * o.0 + self.1 * o.1) / n,
+            (self.1 * o.0 - self.0 * o.1) / n,
+        )
+    }
+    fn exp(self) -> C {
+        let m = self.0.exp();
+        C(m * self.1.cos(), m * self.1.sin())
+    }
+}
+
+/// The layer's outputs at every step of `u` (`[n][l][h]`), by the recurrence s ← Ā s + B̄ u, y = 2·Re(C s) + D u.
+fn recurrence(layer: &S4d<I>, u: &[Vec<Vec<f64>>]) -> Vec<Vec<Vec<f64>>> {
+    let f = |p: &Param<Tensor<I, 2>>| -> Vec<f64> {
+        vals(p.val()).into_iter().map(f64::from).collect()
+    };
+    let (h, m) = (layer.channels(), layer.modes());
+    let log_dt: Vec<f64> = vals(layer.log_dt.val())
+        .into_iter()
+        .map(f64::from)
+        .collect();
+    let d: Vec<f64> = vals(layer.d.val()).into_iter().map(f64::from).collect();
+    let (lar, aim, cre, cim) = (
+        f(&layer.log_a_real),
+        f(&layer.a_imag),
+        f(&layer.c_real),
+        f(&layer.c_imag),
+    );
+    u.iter()
+        .map(|seq| {
+            let mut s = vec![C(0.0, 0.0); h * m];
+            seq.iter()
+                .map(|u_t| {
+                    (0..h)
+                        .map(|c| {
+                            let dt = log_dt[c].exp();
+                            let mut y = d[c] * u_t[c];
+                            for k in 0..m {
+                                let a = C(-lar[c * m + k].exp(), aim[c * m + k]);
+                                let abar = C(a.0 * dt, a.1 * dt).exp();
+                                let bbar = C(abar.0 - 1.0, abar.1).div(a);
+                                let i = c * m + k;
+                                s[i] = abar.mul(s[i]).add(C(bbar.0 * u_t[c], bbar.1 * u_t[c]));
+                                y += 2.0 * C(cre[i], cim[i]).mul(s[i]).0;
+                            }
+                            y
+                        })
+                        .collect()
+                })
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn s4d_convolution_and_step_modes_equal_the_explicit_recurrence() {
+    let (n, l, h, m) = (2, 64, 3, 16);
+    let dev = Default::default();
+    I::seed(&dev, 5);
+    let layer = S4d::<I>::new(h, m, &dev);
+    // the diag-lin initialisation
+    let aim = vals(layer.a_imag.val());
+    assert!((aim[5] - 5.0 * std::f32::consts::PI).abs() < 1e-5);
+    assert!(
+        vals(layer.log_a_real.val())
+            .iter()
+            .all(|&x| (x - 0.5f32.ln()).abs() < 1e-6)
+    );
+    assert!(
+        vals(layer.log_dt.val())
+            .iter()
+            .all(|&x| (1e-3f32.ln()..=1e-1f32.ln()).contains(&x))
+    );
+    let mut rng = StdRng::seed_from_u64(3);
+    let u: Vec<Vec<Vec<f64>>> = (0..n)
+        .map(|_| {
+            (0..l)
+                .map(|_| (0..h).map(|_| rng.random_range(-1.0..1.0)).collect())
+                .collect()
+        })
+        .collect();
+    let want = recurrence(&layer, &u);
+    let flat = |len: usize| -> Vec<f32> {
+        u.iter()
+            .flat_map(|seq| seq[..len].iter().flatten().map(|&x| x as f32))
+            .collect()
+    };
+    let mut worst_conv = 0.0f64;
+    let mut worst_step = 0.0f64;
+    let mut state = Tensor::<I, 2>::zeros([n, 2 * h * m], &dev);
+    for step in 0..l {
+        // convolution mode over the prefix of step + 1 steps: its last position
+        let conv = vals(layer.forward_last(t(&flat(step + 1), [n, step + 1, h])));
+        let u_t: Vec<f32> = (0..n)
+            .flat_map(|i| u[i][step].iter().map(|&x| x as f32))
+            .collect();
+        let (next, y) = layer.step(t(&u_t, [n, h]), state);
+        state = next;
+        let y = vals(y);
+        for i in 0..n {
+            for c in 0..h {
+                let w = want[i][step][c];
+                worst_conv = worst_conv.max((f64::from(conv[i * h + c]) - w).abs());
+                worst_step = worst_step.max((f64::from(y[i * h + c]) - w).abs());
+            }
+        }
+    }
+    eprintln!(
+        "S4d over 64 steps: convolution mode {worst_conv:.2e}, step mode {worst_step:.2e} from the recurrence"
+    );
+    assert!(worst_conv < 1e-5, "convolution mode off by {worst_conv}");
+    assert!(worst_step < 1e-5, "step mode off by {worst_step}");
+}
+
+#[test]
+fn s4d_encoder_carried_state_equals_reencoding_the_prefix() {
+    let (n, step_dim, p, m, out, l) = (3, 5, 8, 4, 6, 20);
+    let dev = Default::default();
+    I::seed(&dev, 1);
+    let enc = S4dEncoder::<I>::new(step_dim, p, m, out, true, &dev);
+    let mut rng = StdRng::seed_from_u64(2);
+    let x: Vec<f32> = (0..n * l * step_dim)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let mut state = Tensor::<I, 2>::zeros([n, enc.state_dim()], &dev);
+    let mut worst = 0.0f32;
+    for step in 0..l {
+        let x_t: Vec<f32> = (0..n)
+            .flat_map(|i| x[(i * l + step) * step_dim..(i * l + step + 1) * step_dim].to_vec())
+            .collect();
+        let (next, y) = enc.step(t(&x_t, [n, step_dim]), state);
+        state = next;
+        let prefix: Vec<f32> = (0..n)
+            .flat_map(|i| x[i * l * step_dim..(i * l + step + 1) * step_dim].to_vec())
+            .collect();
+        let whole = vals(enc.forward(t(&prefix, [n, (step + 1) * step_dim])));
+        for (a, b) in vals(y).iter().zip(&whole) {
+            worst = worst.max((a - b).abs());
+        }
+    }
+    eprintln!("S4d encoder: carried state {worst:.2e} from re-encoding the prefix");
+    assert!(worst < 1e-5, "carried state off by {worst}");
+}
+
+#[test]
+fn s4d_gradients_reach_every_parameter() {
+    let (n, step_dim, p, m, out, l) = (4, 3, 6, 4, 5, 10);
+    let dev = Default::default();
+    B::seed(&dev, 4);
+    let enc = S4dEncoder::<B>::new(step_dim, p, m, out, false, &dev);
+    let mut rng = StdRng::seed_from_u64(8);
+    let x: Vec<f32> = (0..n * l * step_dim)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let y = enc.forward(t(&x, [n, l * step_dim]));
+    let target: Vec<f32> = (0..n * out).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let loss = (y - t::<B, 2>(&target, [n, out])).powi_scalar(2).sum();
+    let grads = loss.backward();
+    let norm = |g: Option<Tensor<I, 1>>, what: &str| {
+        let g = vals(g.unwrap_or_else(|| panic!("no gradient for {what}")));
+        assert!(g.iter().all(|x| x.is_finite()), "{what}");
+        let s: f32 = g.iter().map(|x| x * x).sum();
+        assert!(s > 0.0, "zero gradient for {what}");
+    };
+    let s4 = &enc.s4;
+    norm(s4.log_dt.val().grad(&grads), "log Δ");
+    norm(s4.d.val().grad(&grads), "D");
+    for (p, what) in [
+        (&s4.log_a_real, "Re A"),
+        (&s4.a_imag, "Im A"),
+        (&s4.c_real, "Re C"),
+        (&s4.c_imag, "Im C"),
+        (&enc.mix.weight, "the GLU's linear"),
+        (&enc.post.weight, "the post-layer"),
+    ] {
+        norm(p.val().grad(&grads).map(|g| g.flatten(0, 1)), what);
+    }
+}
+
+#[test]
+fn fbm_with_s4d_memory_trains_and_evaluates_on_ndarray_and_is_refused_by_fused() {
+    let dir = tmpdir("s4d-train");
+    let cfg = dir.join("tiny.toml");
+    std::fs::write(&cfg, tiny_config(&dir, 20, 10)).unwrap();
+    let set = [
+        "run.method=fbm",
+        "agent.memory.model=\"s4d\"",
+        "agent.memory.l=4",
+        "agent.memory.l_b=3",
+        "agent.memory.s4d_modes=4",
+    ];
+    let mut args = vec!["train", "--config", cfg.to_str().unwrap()];
+    for s in &set {
+        args.extend(["--set", s]);
+    }
+    let run = dir.join("run");
+    let mut a = args.clone();
+    a.extend(["--backend", "ndarray", "--out", run.to_str().unwrap()]);
+    ok(&fbm(&a));
+    let eval = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+    assert_eq!(
+        eval.lines().count(),
+        1 + 3,
+        "evaluations at steps 0, 10 and 20:\n{eval}"
+    );
+    let trained = std::fs::read_to_string(run.join("train.csv")).unwrap();
+    assert!(trained.lines().skip(1).all(|l| {
+        l.split(',')
+            .all(|x| x.parse::<f64>().is_ok_and(f64::is_finite))
+    }));
+    // evaluation of the checkpoint with the carried state
+    let o = fbm(&[
+        "eval",
+        "--checkpoint",
+        run.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--labels",
+        "100",
+    ]);
+    ok(&o);
+
+    let mut a = args;
+    let fused = dir.join("fused");
+    a.extend(["--backend", "fused", "--out", fused.to_str().unwrap()]);
+    let o = fbm(&a);
+    assert_eq!(o.status.code(), Some(1));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("the fused engine has no S4d memory") && e.lines().count() == 1,
+        "{e}"
+    );
+    assert!(!fused.exists(), "nothing written for a refused run");
+    let _ = std::fs::remove_dir_all(&dir);
+}
