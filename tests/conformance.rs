@@ -6,10 +6,11 @@ use fbm::env::{
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-const OCCLUSIONS: [Occlusion; 3] = [
+const OCCLUSIONS: [Occlusion; 4] = [
     Occlusion::None,
     Occlusion::Noisy { std: 0.2 },
     Occlusion::Flickering { p: 0.2 },
+    Occlusion::Sensors { p: 0.2 },
 ];
 
 fn make(task: Task, occlusion: Occlusion, seed: u64) -> Occluded<Env> {
@@ -241,6 +242,50 @@ fn occlusions_have_the_stated_statistics() {
     let p = zeroed as f64 / n as f64;
     // 4000 Bernoulli(0.2) draws: standard error 0.0063
     assert!((p - 0.2).abs() < 0.025, "flicker rate {p}");
+    // sensors: each entry zero with probability p on its own, the others exact
+    let mut env = make(task, Occlusion::Sensors { p: 0.2 }, 3);
+    env.reset(&mut obs).unwrap();
+    let (mut dropped, mut entries, mut whole_rows) = (0usize, 0usize, 0usize);
+    let mut per_dim = [0usize; 24];
+    for t in 0..n {
+        let a = vec![((t % 3) as f32 - 1.0).clamp(-1.0, 1.0); 6];
+        let info = env.step(&a, &mut obs).unwrap();
+        let truth = env.simulator().observation();
+        let mut zeros = 0;
+        for (i, (o, x)) in obs.iter().zip(&truth).enumerate() {
+            if *o == 0.0 && *x != 0.0 {
+                dropped += 1;
+                zeros += 1;
+                per_dim[i] += 1;
+            } else {
+                assert_eq!(o, x, "an entry is either dropped or exact");
+            }
+            entries += usize::from(*x != 0.0);
+        }
+        whole_rows += usize::from(zeros == obs.len());
+        if info.last {
+            env.reset(&mut obs).unwrap();
+        }
+    }
+    let p = dropped as f64 / entries as f64;
+    // 96,000 Bernoulli(0.2) draws: standard error 0.0013
+    assert!((p - 0.2).abs() < 0.006, "sensor drop rate {p}");
+    // independent per entry: every dimension drops at about p, whole rows almost never (0.2^24)
+    for (i, &k) in per_dim.iter().enumerate() {
+        let q = k as f64 / n as f64;
+        assert!((q - 0.2).abs() < 0.04, "dimension {i} drops at {q}");
+    }
+    assert_eq!(whole_rows, 0);
+    for (s, want) in [
+        ("sensors", Occlusion::Sensors { p: 0.2 }),
+        ("sensors:0.05", Occlusion::Sensors { p: 0.05 }),
+    ] {
+        let o: Occlusion = s.parse().unwrap();
+        assert_eq!(o, want);
+        assert_eq!(o.to_string().parse::<Occlusion>().unwrap(), o);
+    }
+    let e = "sensors:1.5".parse::<Occlusion>().unwrap_err();
+    assert!(e.contains("must be in [0, 1]"), "{e}");
 }
 
 #[test]

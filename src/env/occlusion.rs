@@ -1,8 +1,9 @@
 //! Partial observability: wrappers that corrupt what the agent sees, composable with any task.
 //!
 //! `noisy` adds i.i.d. Gaussian noise (σ is the standard deviation) to every observation entry; `flickering`
-//! replaces the whole observation by zeros with probability p. Both draw from their own seeded stream, so the
-//! physics and the reset stream are untouched by the occlusion.
+//! replaces the whole observation by zeros with probability p; `sensors` (the reference code's other
+//! observation model, algorithms §6) zeroes each entry independently with probability p. Each draws from its
+//! own seeded stream, so the physics and the reset stream are untouched by the occlusion.
 
 use std::fmt;
 use std::str::FromStr;
@@ -18,9 +19,11 @@ use super::{EnvError, Environment, Simulator, StepInfo};
 pub const DEFAULT_NOISE_STD: f64 = 0.2;
 /// Default drop probability of the paper's flickering setting.
 pub const DEFAULT_FLICKER_PROB: f64 = 0.2;
+/// Default per-entry drop probability of the reference's sensors setting.
+pub const DEFAULT_SENSOR_PROB: f64 = 0.2;
 
 /// How observations are corrupted.
-/// Written as a string in configs and JSON: `none`, `noisy:0.2`, `flickering:0.2`.
+/// Written as a string in configs and JSON: `none`, `noisy:0.2`, `flickering:0.2`, `sensors:0.2`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, Default)]
 #[serde(try_from = "String", into = "String")]
 pub enum Occlusion {
@@ -31,6 +34,8 @@ pub enum Occlusion {
     Noisy { std: f64 },
     /// `0` with probability `p`, else `o`.
     Flickering { p: f64 },
+    /// Each entry `0` with probability `p` (independently), else its value.
+    Sensors { p: f64 },
 }
 
 impl Occlusion {
@@ -49,6 +54,13 @@ impl Occlusion {
                     obs.fill(0.0);
                 }
             }
+            Occlusion::Sensors { p } => {
+                for x in obs.iter_mut() {
+                    if rng.random::<f64>() < p {
+                        *x = 0.0;
+                    }
+                }
+            }
         }
     }
     pub fn name(&self) -> &'static str {
@@ -56,6 +68,7 @@ impl Occlusion {
             Occlusion::None => "none",
             Occlusion::Noisy { .. } => "noisy",
             Occlusion::Flickering { .. } => "flickering",
+            Occlusion::Sensors { .. } => "sensors",
         }
     }
 }
@@ -66,6 +79,7 @@ impl fmt::Display for Occlusion {
             Occlusion::None => f.write_str("none"),
             Occlusion::Noisy { std } => write!(f, "noisy:{std}"),
             Occlusion::Flickering { p } => write!(f, "flickering:{p}"),
+            Occlusion::Sensors { p } => write!(f, "sensors:{p}"),
         }
     }
 }
@@ -85,7 +99,7 @@ impl From<Occlusion> for String {
 
 impl FromStr for Occlusion {
     type Err = String;
-    /// `none`, `noisy`, `noisy:0.1`, `flickering`, `flickering:0.5`.
+    /// `none`, `noisy`, `noisy:0.1`, `flickering`, `flickering:0.5`, `sensors`, `sensors:0.1`.
     fn from_str(s: &str) -> Result<Self, String> {
         let (kind, arg) = match s.split_once(':') {
             Some((k, a)) => (k, Some(a)),
@@ -105,9 +119,12 @@ impl FromStr for Occlusion {
             "flickering" => Occlusion::Flickering {
                 p: num(DEFAULT_FLICKER_PROB)?,
             },
+            "sensors" => Occlusion::Sensors {
+                p: num(DEFAULT_SENSOR_PROB)?,
+            },
             _ => {
                 return Err(format!(
-                    "unknown occlusion '{s}': expected none, noisy[:std] or flickering[:p]"
+                    "unknown occlusion '{s}': expected none, noisy[:std], flickering[:p] or sensors[:p]"
                 ));
             }
         };
@@ -118,6 +135,9 @@ impl FromStr for Occlusion {
             Occlusion::Flickering { p } if !(0.0..=1.0).contains(&p) => {
                 Err(format!("flicker probability must be in [0, 1], got {p}"))
             }
+            Occlusion::Sensors { p } if !(0.0..=1.0).contains(&p) => Err(format!(
+                "sensor drop probability must be in [0, 1], got {p}"
+            )),
             _ => Ok(o),
         }
     }
