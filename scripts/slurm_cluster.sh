@@ -19,6 +19,8 @@ start() {
   install
   [ "$(id -u)" = 0 ] || { echo "slurm_cluster.sh: the test cluster runs its daemons as root" >&2; exit 1; }
   stop 2> /dev/null || true
+  # a fresh cluster every time: no jobs recovered from an earlier run's state
+  rm -rf "$dir/state" "$dir/spool"
   mkdir -p "$dir/state" "$dir/spool" "$dir/log" "$dir/munge"
   local host cpus mem
   host="$(hostname -s)"
@@ -26,7 +28,7 @@ start() {
   mem="$(awk '/MemTotal/ {print int($2 / 1024 * 0.9)}' /proc/meminfo)"
   cat > "$conf" <<CONF
 ClusterName=fbmtest
-SlurmctldHost=$host
+SlurmctldHost=$host(127.0.0.1)
 SlurmUser=root
 SlurmdUser=root
 AuthType=auth/munge
@@ -51,7 +53,7 @@ SlurmctldPort=6817
 SlurmdPort=6818
 KillWait=5
 MinJobAge=600
-NodeName=$host CPUs=$cpus RealMemory=$mem State=UNKNOWN
+NodeName=$host NodeAddr=127.0.0.1 CPUs=$cpus RealMemory=$mem State=UNKNOWN
 PartitionName=fbm Nodes=$host Default=YES MaxTime=INFINITE State=UP OverSubscribe=NO
 CONF
   # munge: its key from the package (or a fresh one), the daemon as root with its socket in our folder
@@ -60,7 +62,7 @@ CONF
   munged --force --socket=/run/munge/munge.socket.2 --pid-file="$dir/munge/munged.pid" \
     --log-file="$dir/log/munged.log" --seed-file="$dir/munge/munged.seed" --key-file=/etc/munge/munge.key
   export SLURM_CONF="$conf"
-  slurmctld -f "$conf"
+  slurmctld -c -f "$conf"
   slurmd -f "$conf"
   for _ in $(seq 1 60); do
     if sinfo -h -o '%T' 2> /dev/null | grep -qE '^(idle|mixed)'; then
