@@ -414,7 +414,7 @@ fn a_local_sweep_killed_midway_and_run_again_finishes_every_cell_once() {
         );
     }
 
-    // a third run does nothing; a changed config for cells that ran is refused
+    // a third run does nothing; a changed config for cells that ran is refused, unless only its steps grew
     let o = sweep_run(smoke, &cut, &[]).output().unwrap();
     ok(&o);
     assert_eq!(
@@ -423,12 +423,38 @@ fn a_local_sweep_killed_midway_and_run_again_finishes_every_cell_once() {
             .count(),
         4
     );
-    let o = sweep_run(smoke, &cut, &["--set", "run.steps=800"])
+    let o = sweep_run(smoke, &cut, &["--set", "agent.batch_size=32"])
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(1));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("already ran with another config"), "{e}");
+    let longer = tmp.join("longer");
+    common::copy_dir(&cut, &longer);
+    let o = sweep_run(smoke, &longer, &["--set", "run.steps=800"])
+        .output()
+        .unwrap();
+    ok(&o);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(e.matches("(resumed from step 600)").count(), 4, "{e}");
+    let states = status_of(&longer);
+    assert!(
+        states
+            .iter()
+            .all(|s| s.state == CellState::Done && s.step == 800 && s.steps == 800),
+        "{states:?}"
+    );
+    let eval =
+        std::fs::read_to_string(longer.join("cells/method=fb__seed=0/run/eval.csv")).unwrap();
+    let steps: std::collections::BTreeSet<&str> = eval
+        .lines()
+        .skip(1)
+        .filter_map(|l| l.split(',').next())
+        .collect();
+    assert_eq!(
+        steps.into_iter().collect::<Vec<_>>(),
+        ["0", "200", "400", "600", "800"]
+    );
 
     // the report over the sweep directory: both methods, two seeds each
     let rep = tmp.join("report");

@@ -225,7 +225,12 @@ pub fn run_cell(
     cmd.current_dir(&plan.cwd);
     match resumed_from {
         Some(_) => {
-            cmd.arg("train").arg("--resume").arg(&run);
+            // the plan's last step (a sweep re-planned with more steps continues its cells)
+            cmd.arg("train")
+                .arg("--resume")
+                .arg(&run)
+                .arg("--set")
+                .arg(format!("run.steps={}", cell.steps));
         }
         None => {
             // killed before its first checkpoint: nothing to keep

@@ -592,8 +592,8 @@ impl Plan {
     }
 
     /// Writes `plan.json` and every valid cell's `config.toml` into the sweep directory `dir` (a plan already
-    /// there is replaced). A cell whose run exists with a different config is an error: another `--out`, or
-    /// remove that cell's folder.
+    /// there is replaced). A cell whose run exists with a different config is an error (another `--out`, or
+    /// remove that cell's folder), unless only `run.steps` grew: the cell then continues to the new last step.
     pub fn write(&self, dir: &Path) -> Result<(), SweepError> {
         if let Some((a, b)) = self.duplicates() {
             return Err(invalid(
@@ -611,6 +611,7 @@ impl Plan {
             if let Ok(old) = std::fs::read_to_string(&path)
                 && &old != config
                 && cdir.join("run").exists()
+                && !only_more_steps(&old, config)
             {
                 return Err(invalid(
                     &path,
@@ -656,6 +657,24 @@ impl Plan {
     /// The default sweep directory: `runs/sweeps/<name>`.
     pub fn default_dir(sweep: &Sweep) -> PathBuf {
         PathBuf::from("runs").join("sweeps").join(&sweep.name)
+    }
+}
+
+/// Whether the config `new` is `old` trained for longer (only `run.steps` differs, and it grew): a cell that
+/// ran may then continue to the new last step.
+fn only_more_steps(old: &str, new: &str) -> bool {
+    let steps = |t: &mut toml::Table| -> Option<i64> {
+        t.get_mut("run")?
+            .as_table_mut()?
+            .remove("steps")?
+            .as_integer()
+    };
+    match (old.parse::<toml::Table>(), new.parse::<toml::Table>()) {
+        (Ok(mut a), Ok(mut b)) => match (steps(&mut a), steps(&mut b)) {
+            (Some(x), Some(y)) => y >= x && a == b,
+            _ => false,
+        },
+        _ => false,
     }
 }
 
