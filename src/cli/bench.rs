@@ -133,7 +133,7 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                             if !json {
                                 println!(
                                     "{b:<8} fbm/{:<4} {name:<6}: the fused engine has no {model:?} memory",
-                                    format!("{model:?}").to_lowercase()
+                                    model.name()
                                 );
                             }
                             continue;
@@ -179,7 +179,7 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                                 _ => String::new(),
                             };
                             let label = match method {
-                                "fbm" => format!("fbm/{}", format!("{model:?}").to_lowercase()),
+                                "fbm" => format!("fbm/{}", model.name()),
                                 m => m.to_string(),
                             };
                             println!(
@@ -188,7 +188,7 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                             );
                         }
                         let window = (method == "fbm").then_some(l);
-                        let memory = (method == "fbm").then(|| format!("{model:?}").to_lowercase());
+                        let memory = (method == "fbm").then(|| model.name());
                         rows.push(serde_json::json!({
                             "method": method, "memory": memory, "backend": b.name(), "size": name, "batch": batch,
                             "l": window, "ms_per_step": t.ms_per_step,

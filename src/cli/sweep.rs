@@ -194,18 +194,7 @@ fn print_plan(plan: &Plan, dir: &Path) {
 fn plan(a: PlanArgs) -> Result<()> {
     let (sweep, dir) = a.at.load()?;
     let plan = sweep.plan(&a.at.set)?;
-    if let Some((x, y)) = plan.duplicates() {
-        bail!(
-            "{}: cells {} and {} are the same run ({} on {} {}, seed {})",
-            sweep.path.display(),
-            x.name,
-            y.name,
-            x.method,
-            x.domain,
-            x.setting,
-            x.seed
-        );
-    }
+    plan.refuse_duplicates()?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&plan)?);
     } else {
@@ -250,21 +239,7 @@ fn run(a: RunArgs) -> Result<()> {
     let bar = super::progress(plan.cells.len() as u64, "cells");
     let results = cell::run_all(&exe, &dir, &plan, a.jobs, &|c, r| {
         let line = match r {
-            Ok(Outcome::Done {
-                resumed_from,
-                seconds,
-            }) if *resumed_from > 0 => {
-                format!(
-                    "{}: done in {seconds:.1} s (resumed from step {resumed_from})",
-                    c.name
-                )
-            }
-            Ok(Outcome::Done { seconds, .. }) => format!("{}: done in {seconds:.1} s", c.name),
-            Ok(Outcome::AlreadyDone) => format!("{}: already done", c.name),
-            Ok(Outcome::Busy) => format!("{}: running in another process, left to it", c.name),
-            Ok(Outcome::Invalid(why)) => format!("{}: not runnable in this fbm: {why}", c.name),
-            Ok(Outcome::Failed(e)) => format!("{}: FAILED: {e}", c.name),
-            Ok(Outcome::Killed(e)) => format!("{}: interrupted: {e}", c.name),
+            Ok(o) => format!("{}: {}", c.name, o.describe()),
             Err(e) => format!("{}: FAILED: {e}", c.name),
         };
         bar.suspend(|| eprintln!("{line}"));
@@ -447,24 +422,11 @@ fn run_one(a: CellArgs) -> Result<()> {
     let threads = std::env::var("SLURM_CPUS_PER_TASK")
         .ok()
         .and_then(|s| s.parse().ok());
-    match cell::run_cell(&exe()?, &a.dir, &plan, c, threads)? {
-        Outcome::Done {
-            resumed_from,
-            seconds,
-        } => eprintln!(
-            "cell {}: done in {seconds:.1} s{}",
-            c.name,
-            if resumed_from > 0 {
-                format!(" (resumed from step {resumed_from})")
-            } else {
-                String::new()
-            }
-        ),
-        Outcome::AlreadyDone => eprintln!("cell {}: already done", c.name),
-        Outcome::Busy => bail!("cell {}: another process is running it", c.name),
-        Outcome::Invalid(why) => bail!("cell {} cannot run in this fbm: {why}", c.name),
-        Outcome::Failed(e) => bail!("cell {} failed: {e}", c.name),
-        Outcome::Killed(e) => bail!("cell {} was interrupted: {e}", c.name),
+    let outcome = cell::run_cell(&exe()?, &a.dir, &plan, c, threads)?;
+    let line = format!("cell {}: {}", c.name, outcome.describe());
+    match outcome {
+        Outcome::Done { .. } | Outcome::AlreadyDone => eprintln!("{line}"),
+        _ => bail!("{line}"),
     }
     Ok(())
 }

@@ -34,6 +34,12 @@ pub fn mean(v: &[f64]) -> f64 {
     v.iter().sum::<f64>() / v.len() as f64
 }
 
+/// The all-task score of one evaluation: the mean over tasks of each task's IQM over its episodes.
+pub fn all_task_score<'a>(per_task: impl IntoIterator<Item = &'a [f64]>) -> f64 {
+    let iqms: Vec<f64> = per_task.into_iter().map(iqm).collect();
+    mean(&iqms)
+}
+
 /// Population standard deviation (numpy's default `ddof = 0`).
 pub fn std(v: &[f64]) -> f64 {
     let m = mean(v);

@@ -343,11 +343,7 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
     let mut last = Vec::new();
     let mut last_score = None;
     let all_task = |s: &EvalScores| -> f64 {
-        let per: Vec<f64> = s
-            .iter()
-            .map(|(_, _, v)| crate::report::stats::iqm(v))
-            .collect();
-        per.iter().sum::<f64>() / per.len() as f64
+        crate::report::stats::all_task_score(s.iter().map(|(_, _, v)| v.as_slice()))
     };
     if start == 0 && cfg.eval.every > 0 {
         last = run_eval(agent.as_mut(), &plan, 0)?;

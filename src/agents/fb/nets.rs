@@ -111,14 +111,25 @@ pub enum MemoryModel {
     S4d,
 }
 
+impl MemoryModel {
+    pub const ALL: [MemoryModel; 2] = [MemoryModel::Gru, MemoryModel::S4d];
+
+    /// The config's name (`agent.memory.model`).
+    pub fn name(self) -> &'static str {
+        match self {
+            MemoryModel::Gru => "gru",
+            MemoryModel::S4d => "s4d",
+        }
+    }
+}
+
 impl std::str::FromStr for MemoryModel {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "gru" => Ok(MemoryModel::Gru),
-            "s4d" => Ok(MemoryModel::S4d),
-            _ => Err(format!("unknown memory model '{s}': this fbm has gru, s4d")),
-        }
+        MemoryModel::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| format!("unknown memory model '{s}': this fbm has gru, s4d"))
     }
 }
 

@@ -145,20 +145,11 @@ impl<B: Backend> GruEncoder<B> {
         if self.relu_out { relu(y) } else { y }
     }
 
-    /// The per-step preprocessor over every step, `[N, L·in] -> [N, L, p]`.
-    fn preprocess(&self, x: Tensor<B, 2>) -> Tensor<B, 3> {
-        let [n, w] = x.dims();
-        let l = w / self.step_dim;
-        assert_eq!(l * self.step_dim, w, "a window of whole steps");
-        let e = self.pre.forward(x.reshape([n * l, self.step_dim])); // [N·L, p]
-        let p = e.dims()[1];
-        e.reshape([n, l, p])
-    }
-
     /// # Shapes
     /// x `[N, L·in]` (oldest step first) -> `[N, out]`
     pub fn forward(&self, x: Tensor<B, 2>) -> Tensor<B, 2> {
-        self.post(self.gru.forward(self.preprocess(x), None))
+        let steps = super::preprocess_steps(&self.pre, x, self.step_dim); // [N, L, p]
+        self.post(self.gru.forward(steps, None))
     }
 
     /// One step of the carried-state mode: the hidden state after `x_t` and the encoding there.

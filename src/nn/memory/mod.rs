@@ -17,6 +17,22 @@ pub use s4d::{S4d, S4dEncoder};
 
 use crate::nn::Mlp;
 
+/// A memory encoder's per-step preprocessor over every step of flattened windows.
+/// # Shapes
+/// x `[N, L·step_dim]` -> `[N, L, p]`
+pub(crate) fn preprocess_steps<B: Backend>(
+    pre: &Mlp<B>,
+    x: Tensor<B, 2>,
+    step_dim: usize,
+) -> Tensor<B, 3> {
+    let [n, w] = x.dims();
+    let l = w / step_dim;
+    assert_eq!(l * step_dim, w, "a window of whole steps");
+    let e = pre.forward(x.reshape([n * l, step_dim])); // [N·L, p]
+    let p = e.dims()[1];
+    e.reshape([n, l, p])
+}
+
 /// An encoder of windows.
 #[derive(Module, Debug)]
 pub enum Encoder<B: Backend> {

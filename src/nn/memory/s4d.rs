@@ -228,12 +228,8 @@ impl<B: Backend> S4dEncoder<B> {
     /// # Shapes
     /// x `[N, L·in]` (oldest step first) -> `[N, out]`
     pub fn forward(&self, x: Tensor<B, 2>) -> Tensor<B, 2> {
-        let [n, w] = x.dims();
-        let l = w / self.step_dim;
-        assert_eq!(l * self.step_dim, w, "a window of whole steps");
-        let e = self.pre.forward(x.reshape([n * l, self.step_dim])); // [N·L, H]
-        let h = e.dims()[1];
-        self.head(self.s4.forward_last(e.reshape([n, l, h])))
+        let steps = super::preprocess_steps(&self.pre, x, self.step_dim); // [N, L, H]
+        self.head(self.s4.forward_last(steps))
     }
 
     /// One step of the carried-state mode.

@@ -80,10 +80,8 @@ fn locked(path: &Path) -> bool {
 fn checkpoint_step(run: &Path) -> Option<u64> {
     let ckpt = crate::train::checkpoint::resolve(run).ok()?;
     let text = std::fs::read_to_string(ckpt.join("state.json")).ok()?;
-    serde_json::from_str::<serde_json::Value>(&text)
-        .ok()?
-        .get("step")?
-        .as_u64()
+    let state: crate::train::checkpoint::CheckpointState = serde_json::from_str(&text).ok()?;
+    Some(state.step)
 }
 
 /// The last evaluation of a run: its step and all-task score (of the first setting evaluated).
@@ -101,11 +99,8 @@ fn last_eval(run: &Path) -> Option<(u64, f64)> {
             None => tasks.push((&r.task, vec![r.ret])),
         }
     }
-    let per: Vec<f64> = tasks
-        .iter()
-        .map(|(_, v)| crate::report::stats::iqm(v))
-        .collect();
-    Some((step, per.iter().sum::<f64>() / per.len() as f64))
+    let score = crate::report::stats::all_task_score(tasks.iter().map(|(_, v)| v.as_slice()));
+    Some((step, score))
 }
 
 pub fn failure(cell_dir: &Path) -> Option<Failure> {
@@ -155,6 +150,26 @@ pub enum Outcome {
     Failed(String),
     /// `fbm train` was killed by a signal (scancel, a kill): resumable.
     Killed(String),
+}
+
+impl Outcome {
+    /// The outcome in words, as the sweep commands print it after the cell's name.
+    pub fn describe(&self) -> String {
+        match self {
+            Outcome::Done {
+                resumed_from,
+                seconds,
+            } if *resumed_from > 0 => {
+                format!("done in {seconds:.1} s (resumed from step {resumed_from})")
+            }
+            Outcome::Done { seconds, .. } => format!("done in {seconds:.1} s"),
+            Outcome::AlreadyDone => "already done".into(),
+            Outcome::Busy => "running in another process, left to it".into(),
+            Outcome::Invalid(why) => format!("not runnable in this fbm: {why}"),
+            Outcome::Failed(e) => format!("FAILED: {e}"),
+            Outcome::Killed(e) => format!("interrupted: {e}"),
+        }
+    }
 }
 
 /// The last `error:` line `fbm train` wrote to the log after `offset`.

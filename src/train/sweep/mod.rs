@@ -587,6 +587,20 @@ impl Plan {
         None
     }
 
+    /// [`Plan::duplicates`] as the error that names both cells.
+    pub fn refuse_duplicates(&self) -> Result<(), SweepError> {
+        match self.duplicates() {
+            Some((a, b)) => Err(invalid(
+                &self.sweep,
+                format!(
+                    "cells {} and {} are the same run ({} on {} {}, seed {}): a report would count that seed twice; give them different seeds or `run.setting` labels",
+                    a.name, b.name, a.method, a.domain, a.setting, a.seed
+                ),
+            )),
+            None => Ok(()),
+        }
+    }
+
     pub fn cell_dir(dir: &Path, cell: &str) -> PathBuf {
         dir.join("cells").join(cell)
     }
@@ -595,15 +609,7 @@ impl Plan {
     /// there is replaced). A cell whose run exists with a different config is an error (another `--out`, or
     /// remove that cell's folder), unless only `run.steps` grew: the cell then continues to the new last step.
     pub fn write(&self, dir: &Path) -> Result<(), SweepError> {
-        if let Some((a, b)) = self.duplicates() {
-            return Err(invalid(
-                &self.sweep,
-                format!(
-                    "cells {} and {} are the same run ({} on {} {}, seed {}): a report would count that seed twice; give them different seeds or `run.setting` labels",
-                    a.name, b.name, a.method, a.domain, a.setting, a.seed
-                ),
-            ));
-        }
+        self.refuse_duplicates()?;
         for c in &self.cells {
             let Some(config) = &c.config else { continue };
             let cdir = Self::cell_dir(dir, &c.name);
