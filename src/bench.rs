@@ -369,6 +369,8 @@ pub fn random_fb_inputs(
         goal: w.goal,
         next_goal: w.next_goal,
         discount: w.discount,
+        // windows' newest time indices spread over an episode (read by the transformer only)
+        t: (0..n).map(|i| (i * 37) % 999).collect(),
     }
 }
 

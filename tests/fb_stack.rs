@@ -159,7 +159,8 @@ fn evaluation_windows_are_the_training_windows() {
             .collect();
         let mut w = WindowBatch::default();
         gather_windows(&ds, &views, cfg.window(), &plan, &mut w);
-        let train = FbInputs::windows(&w, Inputs::Stack(cfg), od, ad, od).next_pi;
+        let inputs = FbInputs::windows(&w, Inputs::Stack(cfg), od, ad, od);
+        let (train, train_t) = (inputs.next_pi.clone(), inputs.next_t());
         let pd = cfg.l * (od + ad);
         let mut windows = ActorWindows::new(cfg.l, cfg.padding, &obs(0), od, ad);
         assert_eq!(
@@ -173,6 +174,12 @@ fn evaluation_windows_are_the_training_windows() {
             assert_eq!(
                 windows.input(),
                 train[(tau - 1) * pd..tau * pd],
+                "{padding:?} τ = {tau}"
+            );
+            // and the same newest time index (the transformer's positions)
+            assert_eq!(
+                (windows.t, train_t[tau - 1]),
+                (tau, tau),
                 "{padding:?} τ = {tau}"
             );
         }

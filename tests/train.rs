@@ -2,6 +2,7 @@
 
 mod common;
 
+use burn::module::AutodiffModule;
 use std::path::{Path, PathBuf};
 
 use burn::backend::{Autodiff, NdArray};
@@ -112,15 +113,25 @@ fn fbm_resume_continues_exactly() {
     resume_check("fbm", "fused");
 }
 
+/// The transformer's dropout masks and power-iteration vectors resume too.
+#[test]
+fn fbm_transformer_resume_continues_exactly() {
+    resume_check("fbm:transformer", "ndarray");
+}
+
 fn resume_check(method: &str, backend: &str) {
-    let dir = tmpdir(&format!("resume-{method}-{backend}"));
+    let (method, model) = method.split_once(':').unwrap_or((method, "gru"));
+    let dir = tmpdir(&format!("resume-{method}-{model}-{backend}"));
     let cfg = dir.join("c.toml");
     let mut text = tiny_config(&dir, 40, 20).replace(
         "method = \"fb\"",
         &format!("method = \"{method}\"\nbackend = \"{backend}\""),
     );
     if method == "fbm" {
-        text += "\n[agent.memory]\nl = 4\nl_b = 4\ngru_dim = 16\n";
+        text += &format!("\n[agent.memory]\nl = 4\nl_b = 4\ngru_dim = 16\nmodel = \"{model}\"\n");
+        if model == "transformer" {
+            text += "\n[agent.memory.transformer]\ndim = 8\nheads = 2\nff = 16\n";
+        }
     }
     std::fs::write(&cfg, text).unwrap();
     let (a, b) = interrupted_and_whole_runs(&cfg, &dir);
@@ -128,7 +139,8 @@ fn resume_check(method: &str, backend: &str) {
     let dev = Default::default();
     let (ma, sa) = load_agent(&a.join("checkpoints/latest"));
     let (mb, sb) = load_agent(&b.join("checkpoints/latest"));
-    let (ma, mb) = (ma.model, mb.model);
+    // the inference models (on the autodiff backend the transformer's dropout would be active)
+    let (ma, mb) = (ma.model.valid(), mb.model.valid());
     assert_eq!((sa, sb), (40, 40));
     let obs: Vec<f32> = (0..17 * 3).map(|i| (i as f32 * 0.37).sin()).collect();
     let z: Vec<f32> = (0..8 * 3).map(|i| (i as f32 * 0.11).cos()).collect();
@@ -139,12 +151,17 @@ fn resume_check(method: &str, backend: &str) {
         (4 * 23, 4 * 23)
     };
     let pi: Vec<f32> = (0..pd * 3).map(|i| (i as f32 * 0.21).sin()).collect();
+    let t3 = [0, 7, 500];
     assert_eq!(
-        ma.act_windows(&pi, pd, &obs, 17, &z, &dev),
-        mb.act_windows(&pi, pd, &obs, 17, &z, &dev)
+        ma.act_windows(&pi, pd, &obs, 17, &z, Some(&t3), &dev),
+        mb.act_windows(&pi, pd, &obs, 17, &z, Some(&t3), &dev)
     );
     let goals: Vec<f32> = (0..gd * 4).map(|i| (i as f32 * 0.05).cos()).collect();
-    assert_eq!(ma.backward(&goals, gd, &dev), mb.backward(&goals, gd, &dev));
+    let times = [0, 5, 100, 998];
+    assert_eq!(
+        ma.backward_at(&goals, gd, Some(&times), &dev),
+        mb.backward_at(&goals, gd, Some(&times), &dev)
+    );
     // fbm eval runs the checkpoint (FB-stack: sliding windows; FB-M: the carried state)
     let o = fbm(&[
         "eval",

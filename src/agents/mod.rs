@@ -192,9 +192,10 @@ pub enum LabelInput {
 pub trait ZeroShot {
     fn z_dim(&self) -> usize;
     fn label_input(&self) -> LabelInput;
-    /// z for a task from K labelled samples: `labels [K · width]` as [`ZeroShot::label_input`] says, their
-    /// rewards `[K]` -> `[d]`.
-    fn infer_z(&self, labels: &[f32], rewards: &[f32]) -> Vec<f32>;
+    /// z for a task from K labelled samples: `labels [K · width]` as [`ZeroShot::label_input`] says, the
+    /// labelled states' time indices in their episodes `[K]` (the newest step of windows), their rewards
+    /// `[K]` -> `[d]`.
+    fn infer_z(&self, labels: &[f32], t_last: &[usize], rewards: &[f32]) -> Vec<f32>;
     /// A policy for `z.len() / d` episodes stepped in lockstep, episode i acting for `z[i·d..(i+1)·d]`.
     fn policy(&self, z: Vec<f32>) -> Box<dyn Policy + '_>;
 }

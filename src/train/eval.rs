@@ -64,7 +64,8 @@ pub fn infer_task_z(
             stack_pairs(&g, &a, plan.len(), l_b, od, ad) // [K, L_B·(obs + act)]
         }
     };
-    Ok(model.infer_z(&labels, &rewards))
+    let t_last: Vec<usize> = plan.iter().map(|p| p.j).collect();
+    Ok(model.infer_z(&labels, &t_last, &rewards))
 }
 
 /// Runs `episodes` rollouts of every task with the model's policy for z_task, all episodes in lockstep;

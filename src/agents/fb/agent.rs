@@ -32,6 +32,9 @@ pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Tab
                 .into(),
         );
     }
+    if method == Method::Fbm && m.model == crate::agents::fb::nets::MemoryModel::Transformer {
+        m.transformer.check()?;
+    }
     if cfg.batch_size < 2 {
         return Err("agent.batch_size must be at least 2".into());
     }
@@ -56,7 +59,7 @@ pub fn inputs(method: Method, cfg: &FbConfig) -> Inputs {
     }
 }
 
-/// The fused engine has the GRU memory only (the S4d model trains on Burn's backends).
+/// The fused engine has the GRU memory only (the S4d and transformer models train on Burn's backends).
 fn engine_supports(method: Method, cfg: &FbConfig, engine: Engine) -> Result<(), String> {
     if engine == Engine::Fused
         && method == Method::Fbm
@@ -135,13 +138,16 @@ impl<B: AutodiffBackend> FbAgent<B> {
             }
             _ => panic!("a batch of another kind than batch_spec asked for"),
         };
-        let noise = FbNoise::draw(
+        let mut noise = FbNoise::draw(
             self.cfg.batch_size,
             self.cfg.archi.z_dim,
             ad,
             &self.cfg,
             rng,
         );
+        if self.model.has_dropout() {
+            noise.dropout_seed = Some(rand::Rng::random(rng));
+        }
         (inputs, noise)
     }
 

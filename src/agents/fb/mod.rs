@@ -154,6 +154,25 @@ impl<B: Backend> FbModel<B> {
         model
     }
 
+    /// The once-per-update power iteration of every memory's σ-reparameterised weights (F's, B's and the
+    /// actor's; the identity without a transformer).
+    pub fn power_step(mut self) -> Self {
+        self.nets.f = self.nets.f.power_step();
+        self.nets.b = self.nets.b.power_step();
+        self.actor = self.actor.power_step();
+        self
+    }
+
+    /// Whether any network applies dropout in training (the transformer memory).
+    pub fn has_dropout(&self) -> bool {
+        match self.inputs {
+            Inputs::Memory(m) => {
+                m.model == nets::MemoryModel::Transformer && m.transformer.dropout > 0.0
+            }
+            _ => false,
+        }
+    }
+
     /// `normalize_sqrt_d` of z rows. `[n·d] -> [n·d]`.
     pub fn project_z(&self, z: &[f32], device: &B::Device) -> Vec<f32> {
         let n = z.len() / self.z_dim;
@@ -162,11 +181,22 @@ impl<B: Backend> FbModel<B> {
 
     /// B of goals (B's inputs: goal rows, or FB-stack's goal windows of width `goal_dim`). `goals [n·g] -> [n·d]`.
     pub fn backward(&self, goals: &[f32], goal_dim: usize, device: &B::Device) -> Vec<f32> {
+        self.backward_at(goals, goal_dim, None, device)
+    }
+
+    /// B of goal windows with their newest time indices `t_last [n]` (the transformer's positions).
+    pub fn backward_at(
+        &self,
+        goals: &[f32],
+        goal_dim: usize,
+        t_last: Option<&[usize]>,
+        device: &B::Device,
+    ) -> Vec<f32> {
         let n = goals.len() / goal_dim;
         to_vec(
             self.nets
                 .b
-                .forward(tensor2::<B>(goals, n, goal_dim, device)),
+                .forward_at(tensor2::<B>(goals, n, goal_dim, device), t_last),
         )
     }
 
@@ -179,11 +209,28 @@ impl<B: Backend> FbModel<B> {
         rewards: &[f32],
         device: &B::Device,
     ) -> Vec<f32> {
+        self.infer_z_at(goals, goal_dim, None, rewards, device)
+    }
+
+    /// [`FbModel::infer_z`] of goal windows whose newest steps have time indices `t_last [K]`.
+    pub fn infer_z_at(
+        &self,
+        goals: &[f32],
+        goal_dim: usize,
+        t_last: Option<&[usize]>,
+        rewards: &[f32],
+        device: &B::Device,
+    ) -> Vec<f32> {
         let k = rewards.len();
         assert_eq!(goals.len(), k * goal_dim);
         let mut acc = vec![0.0f64; self.z_dim];
-        for (g, r) in goals.chunks(4096 * goal_dim).zip(rewards.chunks(4096)) {
-            let b = self.backward(g, goal_dim, device); // [chunk·d]
+        for (i, (g, r)) in goals
+            .chunks(4096 * goal_dim)
+            .zip(rewards.chunks(4096))
+            .enumerate()
+        {
+            let t = t_last.map(|t| &t[i * 4096..i * 4096 + r.len()]);
+            let b = self.backward_at(g, goal_dim, t, device); // [chunk·d]
             for (row, &w) in b.chunks_exact(self.z_dim).zip(r) {
                 for (a, x) in acc.iter_mut().zip(row) {
                     *a += w as f64 * *x as f64;
@@ -200,11 +247,13 @@ impl<B: Backend> FbModel<B> {
             self.inputs.f_steps().is_none(),
             "FB-stack and FB-M act on windows: use act_windows"
         );
-        self.act_windows(obs, obs_dim, obs, obs_dim, z, device)
+        self.act_windows(obs, obs_dim, obs, obs_dim, z, None, device)
     }
 
     /// μ(π input, o_last, z) for a batch: `pi [n·pi_dim]` (FB-stack's staggered windows), `obs [n·o]` the
-    /// last observations, `z [n·d]` -> `[n·a]`.
+    /// last observations, `z [n·d]`, the windows' newest time indices `t_last [n]` (the transformer's
+    /// positions) -> `[n·a]`.
+    #[allow(clippy::too_many_arguments)]
     pub fn act_windows(
         &self,
         pi: &[f32],
@@ -212,13 +261,15 @@ impl<B: Backend> FbModel<B> {
         obs: &[f32],
         obs_dim: usize,
         z: &[f32],
+        t_last: Option<&[usize]>,
         device: &B::Device,
     ) -> Vec<f32> {
         let n = obs.len() / obs_dim;
-        to_vec(self.actor.mean(
+        to_vec(self.actor.mean_at(
             tensor2::<B>(pi, n, pi_dim, device),
             tensor2::<B>(obs, n, obs_dim, device),
             tensor2::<B>(z, n, self.z_dim, device),
+            t_last,
         ))
     }
 
@@ -352,9 +403,22 @@ pub struct FbInputs {
     pub next_goal: Vec<f32>,
     /// `[N]` dataset discount.
     pub discount: Vec<f32>,
+    /// `[N]` the time index t of s in its episode, the newest step of the windows at s (s' windows end at
+    /// t + 1): the transformer's positions. Empty for flat inputs.
+    pub t: Vec<usize>,
+}
+
+/// The newest time indices of windows, when the inputs carry them.
+fn at(t: &[usize]) -> Option<&[usize]> {
+    (!t.is_empty()).then_some(t)
 }
 
 impl FbInputs {
+    /// The s' windows' newest time indices `t + 1` (empty for flat inputs).
+    pub fn next_t(&self) -> Vec<usize> {
+        self.t.iter().map(|t| t + 1).collect()
+    }
+
     /// FB: `sa = [o, a]`, `next_sa_prefix = o'`, `next_pi = o'`, B reads g.
     pub fn flat(b: &FbBatch, obs_dim: usize, act_dim: usize) -> Self {
         let parts = [&b.obs, &b.action, &b.next_obs, &b.goal, &b.next_goal];
@@ -383,6 +447,7 @@ impl FbInputs {
             goal: goal.clone(),
             next_goal: next_goal.clone(),
             discount,
+            t: Vec::new(),
         }
     }
 
@@ -442,6 +507,7 @@ impl FbInputs {
             goal,
             next_goal,
             discount: vec![1.0; n],
+            t: w.positions.iter().map(|j| j - 1).collect(),
         }
     }
 }
@@ -470,6 +536,9 @@ pub struct FbNoise {
     /// `[N·act]` σ ε for the target action and for the actor-loss action.
     pub target_noise: Vec<f32>,
     pub actor_noise: Vec<f32>,
+    /// The seed of Burn's generator for this update's dropout masks (the transformer memory; drawn after the
+    /// other draws only when the model has dropout, so that other models' streams are unchanged).
+    pub dropout_seed: Option<u64>,
 }
 
 impl FbNoise {
@@ -505,6 +574,7 @@ impl FbNoise {
             perm,
             target_noise,
             actor_noise,
+            dropout_seed: None,
         }
     }
 }
@@ -619,7 +689,11 @@ impl<B: AutodiffBackend> FbAgent<B> {
             dev,
         );
         let goal = tensor2::<Inner<B>>(&batch.goal, n, gd, dev).select(0, perm); // [N, b_dim]
-        let b_mix = self.model.nets.b.valid().forward(goal); // [N, d]
+        let t_perm: Vec<usize> = at(&batch.t)
+            .map(|t| noise.perm.iter().map(|&i| t[i]).collect())
+            .unwrap_or_default();
+        let next_t = batch.next_t();
+        let b_mix = self.model.nets.b.valid().forward_at(goal, at(&t_perm)); // [N, d]
         let mask = Tensor::<Inner<B>, 2, Bool>::from_data(
             TensorData::new(
                 noise
@@ -635,18 +709,22 @@ impl<B: AutodiffBackend> FbAgent<B> {
 
         // target: M̄ = min_k F̄_k(s', a', z) B̄(g')ᵀ with a' ~ π(s', z) smoothed, all without a graph
         let actor = self.model.actor.valid();
-        let a_next = actor.noisy(
+        let a_next = actor.noisy_at(
             next_pi,
             next_obs.clone(),
             z_inner.clone(),
             tensor2(&noise.target_noise, n, ad, dev),
             self.cfg.actor_noise_clip,
+            at(&next_t),
         ); // [N, act]
         let next_sa = Tensor::cat(vec![prefix, a_next], 1); // [N, sa_dim]
-        let (tf1, tf2) = self.f_target.forward(next_sa, next_obs, z_inner.clone()); // [N, d] each
-        let tb = self
-            .b_target
-            .forward(tensor2::<Inner<B>>(&batch.next_goal, n, gd, dev)); // [N, d]
+        let (tf1, tf2) = self
+            .f_target
+            .forward_at(next_sa, next_obs, z_inner.clone(), at(&next_t)); // [N, d] each
+        let tb = self.b_target.forward_at(
+            tensor2::<Inner<B>>(&batch.next_goal, n, gd, dev),
+            at(&next_t),
+        ); // [N, d]
         let m_bar = tf1
             .matmul(tb.clone().transpose())
             .min_pair(tf2.matmul(tb.transpose())); // [N, N]
@@ -660,8 +738,12 @@ impl<B: AutodiffBackend> FbAgent<B> {
 
         // online
         let z = Tensor::<B, 2>::from_inner(z_inner);
-        let (f1, f2) = self.model.nets.f.forward(sa, obs, z.clone()); // [N, d] each
-        let b_next = self.model.nets.b.forward(next_goal); // [N, d]
+        let (f1, f2) = self
+            .model
+            .nets
+            .f
+            .forward_at(sa, obs, z.clone(), at(&batch.t)); // [N, d] each
+        let b_next = self.model.nets.b.forward_at(next_goal, at(&next_t)); // [N, d]
         let pairs = (n * (n - 1)) as f64;
         let mut fb = Tensor::<B, 1>::zeros([1], dev);
         let (mut diag_sum, mut off_sum) = (0.0f32, 0.0f32);
@@ -721,6 +803,12 @@ impl<B: AutodiffBackend> FbAgent<B> {
     /// [`FbAgent::update`] on prepared network inputs (FB or FB-stack).
     pub fn step(&mut self, batch: &FbInputs, noise: &FbNoise) -> FbMetrics {
         let lr = self.cfg.lr;
+        self.model = self.model.clone().power_step();
+        if let Some(seed) = noise.dropout_seed {
+            // the transformer's dropout draws from Burn's generator: seeded per update, so that a resumed run
+            // draws the same masks
+            B::seed(&self.device, seed);
+        }
         let (loss, mut metrics, z) = self.fb_loss(batch, noise);
         let grads = GradientsParams::from_grads(loss.backward(), &self.model.nets);
         let nets = self.model.nets.clone();
@@ -761,15 +849,17 @@ pub fn actor_loss<B: Backend>(
     let next_pi = tensor2::<B>(&batch.next_pi, n, pd, dev); // [N, pi_dim]
     let prefix = tensor2::<B>(&batch.next_sa_prefix, n, sd - ad, dev); // [N, sa_dim - act]
     let z = z.detach();
-    let a = actor.noisy(
+    let next_t = batch.next_t();
+    let a = actor.noisy_at(
         next_pi,
         next_obs.clone(),
         z.clone(),
         tensor2(&noise.actor_noise, n, ad, dev),
         clip,
+        at(&next_t),
     ); // [N, act]
     let sa = Tensor::cat(vec![prefix, a], 1); // [N, sa_dim]
-    let (f1, f2) = f.forward(sa, next_obs, z.clone()); // [N, d] each
+    let (f1, f2) = f.forward_at(sa, next_obs, z.clone(), at(&next_t)); // [N, d] each
     let q = (f1 * z.clone()).sum_dim(1).min_pair((f2 * z).sum_dim(1)); // [N, 1]
     q.mean().neg()
 }

@@ -7,7 +7,7 @@ use burn::tensor::activation::tanh;
 use serde::{Deserialize, Serialize};
 
 use crate::data::sampler::{Padding, WindowSpec};
-use crate::nn::memory::{Encoder, GruEncoder, S4dEncoder};
+use crate::nn::memory::{Encoder, GruEncoder, S4dEncoder, TransformerConfig, TransformerEncoder};
 pub use crate::nn::{Mlp, normalize_sqrt_d};
 
 /// Widths of the networks; the defaults are the paper's (F (1024, 1024), B (512, 512), preprocessors
@@ -109,16 +109,20 @@ pub enum MemoryModel {
     Gru,
     /// One diagonal S4 layer (§5.9): H = the preprocessor width, `s4d_modes` complex modes per channel.
     S4d,
+    /// One NormFormer transformer layer (§5.8) over the steps and their positions (`[agent.memory.transformer]`).
+    Transformer,
 }
 
 impl MemoryModel {
-    pub const ALL: [MemoryModel; 2] = [MemoryModel::Gru, MemoryModel::S4d];
+    pub const ALL: [MemoryModel; 3] =
+        [MemoryModel::Gru, MemoryModel::S4d, MemoryModel::Transformer];
 
     /// The config's name (`agent.memory.model`).
     pub fn name(self) -> &'static str {
         match self {
             MemoryModel::Gru => "gru",
             MemoryModel::S4d => "s4d",
+            MemoryModel::Transformer => "transformer",
         }
     }
 }
@@ -129,7 +133,9 @@ impl std::str::FromStr for MemoryModel {
         MemoryModel::ALL
             .into_iter()
             .find(|m| m.name() == s)
-            .ok_or_else(|| format!("unknown memory model '{s}': this fbm has gru, s4d"))
+            .ok_or_else(|| {
+                format!("unknown memory model '{s}': this fbm has gru, s4d, transformer")
+            })
     }
 }
 
@@ -173,6 +179,9 @@ pub struct MemoryConfig {
     pub gru_dim: usize,
     /// Complex modes per channel of S4d (the paper's state size 32 = 16 modes).
     pub s4d_modes: usize,
+    /// The transformer's sizes and positions (`[agent.memory.transformer]`).
+    pub transformer: TransformerConfig,
+    /// The actor's memory in rollouts (`carried` needs a step mode: the transformer always slides a window).
     pub eval: MemoryEval,
 }
 
@@ -187,6 +196,7 @@ impl Default for MemoryConfig {
             b_relu: false,
             gru_dim: 512,
             s4d_modes: 16,
+            transformer: TransformerConfig::default(),
             eval: MemoryEval::Carried,
         }
     }
@@ -285,6 +295,14 @@ impl Inputs {
                 MemoryModel::S4d => {
                     Encoder::S4d(S4dEncoder::new(obs + act, p, m.s4d_modes, p, true, device))
                 }
+                MemoryModel::Transformer => Encoder::Transformer(TransformerEncoder::new(
+                    obs + act,
+                    p,
+                    &m.transformer,
+                    p,
+                    true,
+                    device,
+                )),
             },
             (Inputs::Stack(_), _) => Encoder::Mlp(preprocessor(width, p, 3, device)),
             _ => Encoder::Mlp(preprocessor(width, p, 1, device)),
@@ -314,6 +332,14 @@ impl Inputs {
                     goal + act,
                     a.preprocessor_dim,
                     m.s4d_modes,
+                    a.z_dim,
+                    relu,
+                    device,
+                )),
+                MemoryModel::Transformer => Encoder::Transformer(TransformerEncoder::new(
+                    goal + act,
+                    a.preprocessor_dim,
+                    &m.transformer,
                     a.z_dim,
                     relu,
                     device,
@@ -367,7 +393,25 @@ impl<B: Backend> ForwardMap<B> {
         obs: Tensor<B, 2>,
         z: Tensor<B, 2>,
     ) -> (Tensor<B, 2>, Tensor<B, 2>) {
-        let e_sa = self.sa.forward(sa); // [N, p]
+        self.forward_at(sa, obs, z, None)
+    }
+
+    /// The memory's once-per-update power iteration (σ-reparameterised transformer weights).
+    pub fn power_step(mut self) -> Self {
+        self.sa = self.sa.power_step();
+        self
+    }
+
+    /// [`ForwardMap::forward`] with the (s, a) windows' newest time indices `t_last [N]` (the transformer's
+    /// positions).
+    pub fn forward_at(
+        &self,
+        sa: Tensor<B, 2>,
+        obs: Tensor<B, 2>,
+        z: Tensor<B, 2>,
+        t_last: Option<&[usize]>,
+    ) -> (Tensor<B, 2>, Tensor<B, 2>) {
+        let e_sa = self.sa.forward_at(sa, t_last); // [N, p]
         let e_sz = self.sz.forward(Tensor::cat(vec![obs, z], 1)); // [N, p]
         let h = Tensor::cat(vec![e_sa, e_sz], 1); // [N, 2p]
         (self.head1.forward(h.clone()), self.head2.forward(h))
@@ -397,7 +441,17 @@ impl<B: Backend> BackwardMap<B> {
     /// # Shapes
     /// goal `[N, b_dim]` -> `[N, d]`, every row of norm √d
     pub fn forward(&self, goal: Tensor<B, 2>) -> Tensor<B, 2> {
-        normalize_sqrt_d(self.enc.forward(goal))
+        self.forward_at(goal, None)
+    }
+
+    pub fn power_step(mut self) -> Self {
+        self.enc = self.enc.power_step();
+        self
+    }
+
+    /// With the goal windows' newest time indices `t_last [N]`.
+    pub fn forward_at(&self, goal: Tensor<B, 2>, t_last: Option<&[usize]>) -> Tensor<B, 2> {
+        normalize_sqrt_d(self.enc.forward_at(goal, t_last))
     }
 }
 
@@ -430,7 +484,23 @@ impl<B: Backend> Actor<B> {
     /// pi `[N, pi_dim]` (the observation, or FB-stack's staggered window), obs `[N, obs]` (the last
     /// observation), z `[N, d]` -> `[N, act]` in (-1, 1)
     pub fn mean(&self, pi: Tensor<B, 2>, obs: Tensor<B, 2>, z: Tensor<B, 2>) -> Tensor<B, 2> {
-        self.mean_from(self.s.forward(pi), obs, z)
+        self.mean_at(pi, obs, z, None)
+    }
+
+    pub fn power_step(mut self) -> Self {
+        self.s = self.s.power_step();
+        self
+    }
+
+    /// μ with the actor windows' newest time indices `t_last [N]`.
+    pub fn mean_at(
+        &self,
+        pi: Tensor<B, 2>,
+        obs: Tensor<B, 2>,
+        z: Tensor<B, 2>,
+        t_last: Option<&[usize]>,
+    ) -> Tensor<B, 2> {
+        self.mean_from(self.s.forward_at(pi, t_last), obs, z)
     }
 
     /// μ from the s encoder's output `e_s [N, p]` (the carried-state mode computes it step by step).
@@ -449,7 +519,20 @@ impl<B: Backend> Actor<B> {
         noise: Tensor<B, 2>,
         clip: f64,
     ) -> Tensor<B, 2> {
-        let x = self.mean(pi, obs, z) + noise.clamp(-clip, clip); // [N, act]
+        self.noisy_at(pi, obs, z, noise, clip, None)
+    }
+
+    /// The smoothed action with the actor windows' newest time indices `t_last [N]`.
+    pub fn noisy_at(
+        &self,
+        pi: Tensor<B, 2>,
+        obs: Tensor<B, 2>,
+        z: Tensor<B, 2>,
+        noise: Tensor<B, 2>,
+        clip: f64,
+        t_last: Option<&[usize]>,
+    ) -> Tensor<B, 2> {
+        let x = self.mean_at(pi, obs, z, t_last) + noise.clamp(-clip, clip); // [N, act]
         let clamped = x.clone().clamp(-1.0 + 1e-6, 1.0 - 1e-6);
         x.clone() + (clamped - x).detach()
     }

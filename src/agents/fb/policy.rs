@@ -23,6 +23,8 @@ pub struct ActorWindows {
     /// `[n, L, obs]` and `[n, L, act]`, oldest first.
     obs: Vec<f32>,
     act: Vec<f32>,
+    /// The time index of the newest observation (the env step since reset).
+    pub t: usize,
 }
 
 impl ActorWindows {
@@ -45,6 +47,7 @@ impl ActorWindows {
             ad,
             obs,
             act: vec![0.0; n * l * ad],
+            t: 0,
         }
     }
 
@@ -57,6 +60,7 @@ impl ActorWindows {
     /// After taking `actions` and observing `obs`.
     pub fn push(&mut self, actions: &[f32], obs: &[f32]) {
         let l = self.l;
+        self.t += 1;
         for (w, o) in self
             .obs
             .chunks_exact_mut(l * self.od)
@@ -92,9 +96,11 @@ impl<B: Backend> ZeroShot for FbZeroShot<B> {
         self.model.inputs.label_input()
     }
 
-    fn infer_z(&self, labels: &[f32], rewards: &[f32]) -> Vec<f32> {
+    fn infer_z(&self, labels: &[f32], t_last: &[usize], rewards: &[f32]) -> Vec<f32> {
         let width = self.model.inputs.b_dim(self.dims.goal, self.dims.act);
-        self.model.infer_z(labels, width, rewards, &self.device)
+        let t = self.model.nets.b.enc.reads_positions().then_some(t_last);
+        self.model
+            .infer_z_at(labels, width, t, rewards, &self.device)
     }
 
     fn policy(&self, z: Vec<f32>) -> Box<dyn Policy + '_> {
@@ -148,14 +154,18 @@ impl<'a, B: Backend> ActorPolicy<'a, B> {
         }
     }
 
-    /// μ(pi, o, z) for a batch of episodes.
-    fn mean(&self, pi: &[f32], pi_dim: usize, obs: &[f32]) -> Vec<f32> {
+    /// μ(pi, o, z) for a batch of episodes, whose windows' newest steps are at time `t` (the episodes run
+    /// in lockstep).
+    fn mean(&self, pi: &[f32], pi_dim: usize, obs: &[f32], t: usize) -> Vec<f32> {
         let (od, dev) = (self.dims.obs, self.device);
         let n = obs.len() / od;
-        to_vec(self.actor.mean(
+        let t_last = vec![t; n];
+        let positions = self.actor.s.reads_positions().then_some(t_last.as_slice());
+        to_vec(self.actor.mean_at(
             tensor2::<B>(pi, n, pi_dim, dev),
             tensor2::<B>(obs, n, od, dev),
             tensor2::<B>(&self.z, n, self.z_dim, dev),
+            positions,
         ))
     }
 
@@ -191,7 +201,7 @@ impl<'a, B: Backend> ActorPolicy<'a, B> {
             Some(w) => w.push(&self.last_actions, obs),
         }
         let w = self.windows.as_ref().expect("set above");
-        let a = self.mean(&w.input(), l * (od + ad), obs);
+        let a = self.mean(&w.input(), l * (od + ad), obs, w.t);
         self.last_actions.clone_from(&a);
         a
     }
@@ -207,7 +217,7 @@ impl<B: Backend> Policy for ActorPolicy<'_, B> {
     fn act(&mut self, obs: &[f32]) -> Vec<f32> {
         let inputs = self.inputs;
         let (Some(l), Some(w)) = (inputs.f_steps(), inputs.window()) else {
-            return self.mean(obs, self.dims.obs, obs);
+            return self.mean(obs, self.dims.obs, obs, 0);
         };
         match inputs {
             Inputs::Memory(mem) if mem.eval == MemoryEval::Carried && self.actor.s.recurrent() => {

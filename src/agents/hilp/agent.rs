@@ -235,7 +235,7 @@ impl<B: Backend> ZeroShot for HilpZeroShot<B> {
     fn label_input(&self) -> LabelInput {
         self.inputs.label_input()
     }
-    fn infer_z(&self, labels: &[f32], rewards: &[f32]) -> Vec<f32> {
+    fn infer_z(&self, labels: &[f32], _t_last: &[usize], rewards: &[f32]) -> Vec<f32> {
         infer_z(&self.features(labels), rewards, self.z_dim)
     }
     fn policy(&self, z: Vec<f32>) -> Box<dyn Policy + '_> {

@@ -473,9 +473,9 @@ impl Encoder {
         match e {
             burn_memory::Encoder::Mlp(m) => Encoder::Mlp(Mlp::from_burn(m, ix)),
             burn_memory::Encoder::Gru(g) => Encoder::Gru(GruEncoder::from_burn(g, ix)),
-            burn_memory::Encoder::S4d(_) => {
-                unreachable!("the fused engine has no S4d memory: refused when the agent is built")
-            }
+            burn_memory::Encoder::S4d(_) | burn_memory::Encoder::Transformer(_) => unreachable!(
+                "the fused engine has no S4d or transformer memory: refused when the agent is built"
+            ),
         }
     }
 

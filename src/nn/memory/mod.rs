@@ -2,18 +2,23 @@
 //! time-major, oldest step first), with a step mode that carries a state between calls for evaluation.
 //!
 //! Kinds (algorithms §2, §3, §5): an MLP over the flattened window (FB is a window of one step, FB-stack's
-//! stacked encoder a window of L), `Enc_GRU` (FB-M, [`gru`]) and S4d ([`s4d`], the memory-model ablation).
-//! A new memory model (the transformer) is one file here and one variant of [`Encoder`]; agents use only
-//! this interface.
+//! stacked encoder a window of L), `Enc_GRU` (FB-M, [`gru`]), and for the memory-model ablation S4d ([`s4d`])
+//! and the transformer ([`transformer`]). A new memory model is one file here and one variant of
+//! [`Encoder`]; agents use only this interface.
+//!
+//! Windows carry their newest step's time index (`t_last`, its index in the episode) for the encoders that
+//! read positions (the transformer); the others ignore it.
 
 pub mod gru;
 pub mod s4d;
+pub mod transformer;
 
 use burn::module::Module;
 use burn::prelude::*;
 
 pub use gru::{Gru, GruEncoder};
 pub use s4d::{S4d, S4dEncoder};
+pub use transformer::{Positions, TransformerConfig, TransformerEncoder};
 
 use crate::nn::Mlp;
 
@@ -42,6 +47,9 @@ pub enum Encoder<B: Backend> {
     Gru(GruEncoder<B>),
     /// S4d (§5.9): one diagonal S4 layer over the preprocessed steps, its last position.
     S4d(S4dEncoder<B>),
+    /// The transformer (§5.8): one NormFormer layer over the preprocessed steps and their positions, its
+    /// last position (no step mode: evaluation slides a window).
+    Transformer(TransformerEncoder<B>),
 }
 
 /// What the step mode carries between calls: the GRU's hidden state `[N, H]`, or S4d's complex state
@@ -49,13 +57,27 @@ pub enum Encoder<B: Backend> {
 pub type EncoderState<B> = Tensor<B, 2>;
 
 impl<B: Backend> Encoder<B> {
+    /// An encoder that reads no positions (every kind but the transformer).
     /// # Shapes
     /// x `[N, L·in]` -> `[N, out]`
     pub fn forward(&self, x: Tensor<B, 2>) -> Tensor<B, 2> {
+        self.forward_at(x, None)
+    }
+
+    /// With each window's newest time index `t_last [N]` (required by the transformer).
+    /// # Shapes
+    /// x `[N, L·in]` -> `[N, out]`
+    pub fn forward_at(&self, x: Tensor<B, 2>, t_last: Option<&[usize]>) -> Tensor<B, 2> {
         match self {
             Encoder::Mlp(m) => m.forward(x),
             Encoder::Gru(g) => g.forward(x),
             Encoder::S4d(s) => s.forward(x),
+            Encoder::Transformer(t) => t.forward(
+                x,
+                t_last.expect(
+                    "the transformer memory reads each window's time index: call forward_at",
+                ),
+            ),
         }
     }
 
@@ -64,10 +86,24 @@ impl<B: Backend> Encoder<B> {
         matches!(self, Encoder::Gru(_) | Encoder::S4d(_))
     }
 
+    /// Whether [`Encoder::forward_at`] needs `t_last`.
+    pub fn reads_positions(&self) -> bool {
+        matches!(self, Encoder::Transformer(_))
+    }
+
+    /// The once-per-training-update refresh of σ-reparameterised weights (the transformer's power
+    /// iteration); the identity for the other kinds.
+    pub fn power_step(self) -> Self {
+        match self {
+            Encoder::Transformer(t) => Encoder::Transformer(t.power_step()),
+            other => other,
+        }
+    }
+
     /// The state before an episode's first step (`None` for window encoders).
     pub fn start(&self, n: usize, device: &B::Device) -> Option<EncoderState<B>> {
         match self {
-            Encoder::Mlp(_) => None,
+            Encoder::Mlp(_) | Encoder::Transformer(_) => None,
             Encoder::Gru(g) => Some(Tensor::zeros([n, g.gru.hidden_dim()], device)),
             Encoder::S4d(s) => Some(Tensor::zeros([n, s.state_dim()], device)),
         }
@@ -80,7 +116,9 @@ impl<B: Backend> Encoder<B> {
         state: EncoderState<B>,
     ) -> (EncoderState<B>, Tensor<B, 2>) {
         match self {
-            Encoder::Mlp(_) => panic!("an MLP encoder has no step mode: slide a window"),
+            Encoder::Mlp(_) | Encoder::Transformer(_) => {
+                panic!("a window encoder has no step mode: slide a window")
+            }
             Encoder::Gru(g) => g.step(x_t, state),
             Encoder::S4d(s) => s.step(x_t, state),
         }

@@ -1,0 +1,590 @@
+//! The transformer memory (algorithms §5.8) against a direct computation written here in float64: the
+//! preprocessor, the embedding plus sinusoidal positions, the σ-reparameterised qkv / output / feed-forward
+//! linears, 2-head causal attention with per-head scales, the NormFormer LayerNorms, the final LayerNorm and
+//! the post-layer, at every position of a small window with random parameters; the last-position pooling and
+//! the causal mask; the power iteration (one step by its formula, many steps to the largest singular value);
+//! gradients into every parameter (γ of each σ-reparameterised linear included) and none into u, v; the
+//! evaluation's sliding window with its positions against the hand-built window; FB-M with the transformer
+//! trained and evaluated on ndarray, refused with one sentence on the fused engine and for sizes that build
+//! no layer (exact resume: `tests/train.rs`).
+
+use burn::backend::{Autodiff, NdArray};
+use burn::module::{Module, ModuleMapper, Param};
+use burn::nn::{LayerNorm, Linear};
+use burn::prelude::*;
+use burn::tensor::TensorData;
+use fbm::agents::fb::FbModel;
+use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryEval, MemoryModel};
+use fbm::agents::fb::policy::FbZeroShot;
+use fbm::agents::{Dims, ZeroShot};
+use fbm::nn::memory::transformer::{SigmaLinear, sinusoidal, window_positions};
+use fbm::nn::memory::{Positions, TransformerConfig, TransformerEncoder};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+mod common;
+use common::{fbm, ok, tiny_config, tmpdir};
+
+type I = NdArray;
+type B = Autodiff<NdArray>;
+
+fn vals<Bk: Backend, const D: usize>(x: Tensor<Bk, D>) -> Vec<f32> {
+    x.into_data().convert::<f32>().to_vec().unwrap()
+}
+
+fn t<Bk: Backend, const D: usize>(v: &[f32], shape: [usize; D]) -> Tensor<Bk, D> {
+    Tensor::from_data(TensorData::new(v.to_vec(), shape), &Default::default())
+}
+
+fn f64s<Bk: Backend, const D: usize>(x: Tensor<Bk, D>) -> Vec<f64> {
+    vals(x).into_iter().map(f64::from).collect()
+}
+
+/// Every float parameter replaced by U(-1, 1) draws (LayerNorm scales and biases, γ, head scales, u and v
+/// included), so that no parameter can hide behind its initial value of 0 or 1.
+struct Randomize(StdRng);
+impl<Bk: Backend> ModuleMapper<Bk> for Randomize {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<Bk, D>>) -> Param<Tensor<Bk, D>> {
+        let (id, value, mapper) = param.consume();
+        let shape = value.shape();
+        let v: Vec<f32> = (0..shape.num_elements())
+            .map(|_| self.0.random_range(-1.0f32..1.0))
+            .collect();
+        let fresh = Tensor::from_data(TensorData::new(v, shape), &value.device());
+        Param::from_mapped_value(id, fresh.set_require_grad(value.is_require_grad()), mapper)
+    }
+}
+
+// ------------------------------------------------------------------------------ the direct computation
+
+/// A linear's `[in, out]` weight and bias, in float64.
+struct Lin {
+    w: Vec<f64>,
+    b: Vec<f64>,
+    i: usize,
+    o: usize,
+}
+
+impl Lin {
+    fn of(l: &Linear<I>) -> Lin {
+        let [i, o] = l.weight.dims();
+        Lin {
+            w: f64s(l.weight.val()),
+            b: l.bias.as_ref().map_or(vec![0.0; o], |b| f64s(b.val())),
+            i,
+            o,
+        }
+    }
+
+    /// `γ / σ̂ · W` with σ̂ = unit(v)ᵀ W unit(u) computed here.
+    fn sigma(s: &SigmaLinear<I>) -> Lin {
+        let [i, o] = s.weight.dims();
+        let w = f64s(s.weight.val());
+        let unit = |x: Vec<f64>| {
+            let n = x.iter().map(|a| a * a).sum::<f64>().sqrt();
+            x.into_iter().map(|a| a / n).collect::<Vec<_>>()
+        };
+        let (u, v) = (unit(f64s(s.u.val())), unit(f64s(s.v.val())));
+        let mut sigma = 0.0;
+        for a in 0..i {
+            for b in 0..o {
+                sigma += v[a] * w[a * o + b] * u[b];
+            }
+        }
+        let gamma = f64s(s.gamma.val())[0];
+        Lin {
+            w: w.iter().map(|x| x * gamma / sigma).collect(),
+            b: s.bias.as_ref().map_or(vec![0.0; o], |b| f64s(b.val())),
+            i,
+            o,
+        }
+    }
+
+    fn apply(&self, x: &[f64]) -> Vec<f64> {
+        assert_eq!(x.len(), self.i);
+        (0..self.o)
+            .map(|b| {
+                self.b[b]
+                    + (0..self.i)
+                        .map(|a| x[a] * self.w[a * self.o + b])
+                        .sum::<f64>()
+            })
+            .collect()
+    }
+}
+
+fn layer_norm(ln: &LayerNorm<I>, x: &[f64]) -> Vec<f64> {
+    let g = f64s(ln.gamma.val());
+    let b = ln.beta.as_ref().map(|b| f64s(b.val())).unwrap();
+    let n = x.len() as f64;
+    let mean = x.iter().sum::<f64>() / n;
+    let var = x.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / n;
+    x.iter()
+        .enumerate()
+        .map(|(k, a)| (a - mean) / (var + 1e-5).sqrt() * g[k] + b[k])
+        .collect()
+}
+
+fn add(a: &[f64], b: &[f64]) -> Vec<f64> {
+    a.iter().zip(b).map(|(x, y)| x + y).collect()
+}
+
+/// The encoder's output at every position of one window `x [L][in]` whose newest step is at time `t`.
+fn direct(
+    enc: &TransformerEncoder<I>,
+    x: &[Vec<f64>],
+    t_last: usize,
+    heads: usize,
+) -> Vec<Vec<f64>> {
+    let (layers, ln, relu_out) = enc.pre.parts();
+    assert!(relu_out && layers.len() == 2);
+    let (pre0, pre1, pre_ln) = (Lin::of(&layers[0]), Lin::of(&layers[1]), ln.unwrap());
+    let embed = Lin::of(&enc.embed);
+    let l = x.len();
+    let d = embed.o;
+    let layer = &enc.layer;
+    let (qkv, out) = (Lin::sigma(&layer.qkv), Lin::sigma(&layer.out));
+    let (ff1, ff2) = (Lin::sigma(&layer.ff1), Lin::sigma(&layer.ff2));
+    let scale = f64s(layer.head_scale.val());
+    let post = Lin::of(&enc.post);
+    // positions t − (L − 1) + i and their sinusoids, written out
+    let xs: Vec<Vec<f64>> = (0..l)
+        .map(|i| {
+            let h: Vec<f64> = layer_norm(pre_ln, &pre0.apply(&x[i]))
+                .into_iter()
+                .map(f64::tanh)
+                .collect();
+            let e: Vec<f64> = pre1.apply(&h).into_iter().map(|a| a.max(0.0)).collect();
+            let pos = t_last as f64 - (l - 1) as f64 + i as f64;
+            let pe: Vec<f64> = (0..d)
+                .map(|c| {
+                    let angle = pos / 10000f64.powf((c - c % 2) as f64 / d as f64);
+                    if c % 2 == 0 { angle.sin() } else { angle.cos() }
+                })
+                .collect();
+            add(&embed.apply(&e), &pe)
+        })
+        .collect();
+    let h1: Vec<Vec<f64>> = xs
+        .iter()
+        .map(|x| qkv.apply(&layer_norm(&layer.ln1, x)))
+        .collect();
+    let dh = d / heads;
+    (0..l)
+        .map(|i| {
+            let mut att = vec![0.0; d];
+            for h in 0..heads {
+                let q = &h1[i][h * dh..(h + 1) * dh];
+                // causal: keys 0..=i
+                let scores: Vec<f64> = (0..=i)
+                    .map(|j| {
+                        let k = &h1[j][d + h * dh..d + (h + 1) * dh];
+                        q.iter().zip(k).map(|(a, b)| a * b).sum::<f64>() / (dh as f64).sqrt()
+                    })
+                    .collect();
+                let m = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let z: f64 = scores.iter().map(|s| (s - m).exp()).sum();
+                for (j, s) in scores.iter().enumerate() {
+                    let w = (s - m).exp() / z;
+                    for c in 0..dh {
+                        att[h * dh + c] += scale[h] * w * h1[j][2 * d + h * dh + c];
+                    }
+                }
+            }
+            let x = add(&xs[i], &layer_norm(&layer.ln2, &out.apply(&att)));
+            let f: Vec<f64> = ff1
+                .apply(&layer_norm(&layer.ln3, &x))
+                .into_iter()
+                .map(|a| if a > 0.0 { a } else { 0.01 * a })
+                .collect();
+            let y = add(&x, &ff2.apply(&layer_norm(&layer.ln4, &f)));
+            post.apply(&layer_norm(&enc.ln_out, &y))
+                .into_iter()
+                .map(|a| if enc.relu_out { a.max(0.0) } else { a })
+                .collect()
+        })
+        .collect()
+}
+
+fn small_encoder<Bk: Backend>(
+    step_dim: usize,
+    out: usize,
+    dropout: f64,
+    seed: u64,
+) -> TransformerEncoder<Bk> {
+    let dev = Default::default();
+    Bk::seed(&dev, seed);
+    let cfg = TransformerConfig {
+        dim: 8,
+        heads: 2,
+        ff: 12,
+        dropout,
+        positions: Positions::Absolute,
+    };
+    TransformerEncoder::new(step_dim, 6, &cfg, out, false, &dev)
+}
+
+#[test]
+fn transformer_equals_a_direct_computation_at_every_position() {
+    let (n, step_dim, out, l) = (3, 4, 5, 7);
+    let enc =
+        small_encoder::<I>(step_dim, out, 0.0, 1).map(&mut Randomize(StdRng::seed_from_u64(2)));
+    let mut rng = StdRng::seed_from_u64(3);
+    let x: Vec<f32> = (0..n * l * step_dim)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    // windows ending early in an episode (negative positions of padded steps) and late
+    let t_last = [2usize, 40, 999];
+    let all = vals(enc.forward_all(t(&x, [n, l * step_dim]), &t_last)); // [n, l, out]
+    let last = vals(enc.forward(t(&x, [n, l * step_dim]), &t_last)); // [n, out]
+    let mut worst = 0.0f64;
+    for r in 0..n {
+        let window: Vec<Vec<f64>> = (0..l)
+            .map(|i| {
+                x[(r * l + i) * step_dim..][..step_dim]
+                    .iter()
+                    .map(|&a| f64::from(a))
+                    .collect()
+            })
+            .collect();
+        let want = direct(&enc, &window, t_last[r], 2);
+        for i in 0..l {
+            for c in 0..out {
+                let got = f64::from(all[(r * l + i) * out + c]);
+                worst = worst.max((got - want[i][c]).abs() / want[i][c].abs().max(1.0));
+            }
+        }
+        for c in 0..out {
+            let pooled = f64::from(last[r * out + c]);
+            worst = worst.max((pooled - want[l - 1][c]).abs() / want[l - 1][c].abs().max(1.0));
+        }
+    }
+    eprintln!("transformer: {worst:.2e} from the float64 computation");
+    assert!(worst < 1e-4, "off by {worst}");
+
+    // the causal mask: a change at step k moves no output before k, and moves the last output
+    let k = 3;
+    let mut x2 = x.clone();
+    for v in &mut x2[k * step_dim..(k + 1) * step_dim] {
+        *v = -3.0 * v.signum() - *v;
+    }
+    let all2 = vals(enc.forward_all(t(&x2, [n, l * step_dim]), &t_last));
+    let row0 = |a: &[f32], i: usize| a[i * out..(i + 1) * out].to_vec();
+    for i in 0..k {
+        assert_eq!(row0(&all, i), row0(&all2, i), "position {i} saw step {k}");
+    }
+    assert_ne!(
+        row0(&all, l - 1),
+        row0(&all2, l - 1),
+        "the last position sees step {k}"
+    );
+    // positions matter: the same window at another time gives another encoding
+    let moved = vals(enc.forward(t(&x, [n, l * step_dim]), &[3, 40, 999]));
+    assert_ne!(moved[..out], last[..out]);
+    assert_eq!(moved[out..], last[out..]);
+}
+
+#[test]
+fn sinusoidal_positions_and_window_positions() {
+    let pos = [0.0f32, 1.0, -3.0, 500.0];
+    let pe = vals(sinusoidal::<I>(&pos, 6, &Default::default()));
+    for (r, &p) in pos.iter().enumerate() {
+        for c in 0..6 {
+            let angle = f64::from(p) / 10000f64.powf((2 * (c / 2)) as f64 / 6.0);
+            let want = if c % 2 == 0 { angle.sin() } else { angle.cos() };
+            assert!(
+                (f64::from(pe[r * 6 + c]) - want).abs() < 1e-5,
+                "pe[{p}][{c}]"
+            );
+        }
+    }
+    assert_eq!(
+        window_positions(&[5, 0], 3, Positions::Absolute),
+        vec![3.0, 4.0, 5.0, -2.0, -1.0, 0.0]
+    );
+    assert_eq!(
+        window_positions(&[5], 3, Positions::Shifted),
+        vec![6.0, 7.0, 8.0],
+        "the reference's t + 1 + i"
+    );
+}
+
+#[test]
+fn power_iteration_step_and_convergence() {
+    let dev = Default::default();
+    I::seed(&dev, 5);
+    let (i, o) = (5, 4);
+    let s = SigmaLinear::<I>::new(i, o, true, &dev);
+    let w = f64s(s.weight.val()); // [in, out]
+    let unit = |x: Vec<f64>| {
+        let n = x.iter().map(|a| a * a).sum::<f64>().sqrt();
+        x.into_iter().map(|a| a / n).collect::<Vec<_>>()
+    };
+    let u0 = unit(f64s(s.u.val()));
+    // v ← unit(Wᵀ u) = unit(weight · u), u ← unit(W v) = unit(weightᵀ · v)
+    let v1 = unit(
+        (0..i)
+            .map(|a| (0..o).map(|b| w[a * o + b] * u0[b]).sum())
+            .collect(),
+    );
+    let u1 = unit(
+        (0..o)
+            .map(|b| (0..i).map(|a| w[a * o + b] * v1[a]).sum())
+            .collect(),
+    );
+    let s = s.power_step();
+    for (got, want, what) in [(f64s(s.v.val()), &v1, "v"), (f64s(s.u.val()), &u1, "u")] {
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-5, "{what}: {g} vs {w}");
+        }
+    }
+    // many steps: σ̂ tends to the largest singular value, found here by power iteration on WᵀW in float64
+    let mut s = s;
+    for _ in 0..200 {
+        s = s.power_step();
+    }
+    let mut v = vec![1.0; i];
+    for _ in 0..2000 {
+        let wv: Vec<f64> = (0..o)
+            .map(|b| (0..i).map(|a| w[a * o + b] * v[a]).sum())
+            .collect();
+        v = unit(
+            (0..i)
+                .map(|a| (0..o).map(|b| w[a * o + b] * wv[b]).sum())
+                .collect(),
+        );
+    }
+    let wv: Vec<f64> = (0..o)
+        .map(|b| (0..i).map(|a| w[a * o + b] * v[a]).sum())
+        .collect();
+    let sigma_max = wv.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let sigma = f64s(s.sigma())[0];
+    eprintln!("σ̂ after 201 power steps {sigma:.6}, largest singular value {sigma_max:.6}");
+    assert!((sigma - sigma_max).abs() < 1e-4 * sigma_max);
+    // the effective weight has spectral norm γ = 1
+    let eff = f64s(s.effective_weight());
+    let ew: Vec<f64> = (0..o)
+        .map(|b| (0..i).map(|a| eff[a * o + b] * v[a]).sum())
+        .collect();
+    assert!((ew.iter().map(|x| x * x).sum::<f64>().sqrt() - 1.0).abs() < 1e-4);
+}
+
+#[test]
+fn transformer_gradients_reach_every_parameter_and_not_u_v() {
+    let (n, step_dim, out, l) = (4, 3, 5, 6);
+    let enc = small_encoder::<B>(step_dim, out, 0.05, 4);
+    let mut rng = StdRng::seed_from_u64(8);
+    let x: Vec<f32> = (0..n * l * step_dim)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let y = enc.forward(t(&x, [n, l * step_dim]), &[0, 3, 10, 900]);
+    let target: Vec<f32> = (0..n * out).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let loss = (y - t::<B, 2>(&target, [n, out])).powi_scalar(2).sum();
+    let grads = loss.backward();
+    let check = |g: Option<Tensor<I, 1>>, what: &str| {
+        let g = vals(g.unwrap_or_else(|| panic!("no gradient for {what}")));
+        assert!(g.iter().all(|x| x.is_finite()), "{what}");
+        assert!(
+            g.iter().map(|x| x * x).sum::<f32>() > 0.0,
+            "zero gradient for {what}"
+        );
+    };
+    let layer = &enc.layer;
+    for (s, name) in [
+        (&layer.qkv, "qkv"),
+        (&layer.out, "out"),
+        (&layer.ff1, "ff1"),
+        (&layer.ff2, "ff2"),
+    ] {
+        check(
+            s.weight.val().grad(&grads).map(|g| g.flatten(0, 1)),
+            &format!("{name} W"),
+        );
+        check(s.gamma.val().grad(&grads), &format!("{name} γ"));
+        if let Some(b) = &s.bias {
+            check(b.val().grad(&grads), &format!("{name} bias"));
+        }
+        assert!(s.u.val().grad(&grads).is_none(), "{name} u has no gradient");
+        assert!(s.v.val().grad(&grads).is_none(), "{name} v has no gradient");
+    }
+    check(layer.head_scale.val().grad(&grads), "head scales");
+    for (ln, name) in [
+        (&layer.ln1, "LN1"),
+        (&layer.ln2, "LN2"),
+        (&layer.ln3, "LN3"),
+        (&layer.ln4, "LN4"),
+        (&enc.ln_out, "final LN"),
+    ] {
+        check(ln.gamma.val().grad(&grads), &format!("{name} scale"));
+    }
+    check(
+        enc.embed.weight.val().grad(&grads).map(|g| g.flatten(0, 1)),
+        "embedding",
+    );
+    check(
+        enc.post.weight.val().grad(&grads).map(|g| g.flatten(0, 1)),
+        "post-layer",
+    );
+    let (layers, ..) = enc.pre.parts();
+    check(
+        layers[0].weight.val().grad(&grads).map(|g| g.flatten(0, 1)),
+        "preprocessor",
+    );
+}
+
+/// The policy's sliding window at evaluation: at env step τ the actor reads the window of the last L
+/// staggered pairs, zero-padded like training, at positions τ − L + 1 … τ; reset starts again at τ = 0.
+#[test]
+fn evaluation_slides_a_window_at_the_env_step_positions() {
+    let (od, ad, d, steps, episodes, l) = (5, 2, 4, 9, 2, 4);
+    let dev = Default::default();
+    I::seed(&dev, 6);
+    let archi = Archi {
+        z_dim: d,
+        preprocessor_dim: 8,
+        forward_hidden: 8,
+        backward_hidden: 8,
+        actor_hidden: 8,
+    };
+    let inputs = Inputs::Memory(MemoryConfig {
+        model: MemoryModel::Transformer,
+        eval: MemoryEval::Carried, // no step mode: the transformer slides a window anyway
+        l,
+        l_b: 3,
+        transformer: TransformerConfig {
+            dim: 8,
+            heads: 2,
+            ff: 8,
+            ..TransformerConfig::default()
+        },
+        ..MemoryConfig::default()
+    });
+    let zs = FbZeroShot {
+        model: FbModel::<I>::with_inputs(od, ad, od, &archi, inputs, &dev),
+        dims: Dims {
+            obs: od,
+            act: ad,
+            goal: od,
+        },
+        device: dev,
+    };
+    let mut rng = StdRng::seed_from_u64(9);
+    let z: Vec<f32> = (0..episodes * d)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let obs: Vec<Vec<f32>> = (0..steps)
+        .map(|_| {
+            (0..episodes * od)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect()
+        })
+        .collect();
+    let mut policy = zs.policy(z.clone());
+    let actions: Vec<Vec<f32>> = obs.iter().map(|o| policy.act(o)).collect();
+    for e in 0..episodes {
+        for tau in 0..steps {
+            // (o_k, a_{k-1}) for k = τ − L + 1 … τ, zeros before the start and a_{-1} = 0
+            let mut window = Vec::new();
+            for k in tau as isize - l as isize + 1..=tau as isize {
+                if k < 0 {
+                    window.extend(std::iter::repeat_n(0.0, od + ad));
+                    continue;
+                }
+                let k = k as usize;
+                window.extend_from_slice(&obs[k][e * od..(e + 1) * od]);
+                match k {
+                    0 => window.extend(std::iter::repeat_n(0.0, ad)),
+                    _ => window.extend_from_slice(&actions[k - 1][e * ad..(e + 1) * ad]),
+                }
+            }
+            let m = &zs.model;
+            let mu = vals(m.actor.mean_at(
+                t(&window, [1, l * (od + ad)]),
+                t(&obs[tau][e * od..(e + 1) * od], [1, od]),
+                t(&z[e * d..(e + 1) * d], [1, d]),
+                Some(&[tau]),
+            ));
+            let got = &actions[tau][e * ad..(e + 1) * ad];
+            for (a, b) in got.iter().zip(&mu) {
+                assert!(
+                    (a - b).abs() < 1e-6,
+                    "episode {e} τ {tau}: {got:?} vs {mu:?}"
+                );
+            }
+        }
+    }
+    policy.reset();
+    let again: Vec<Vec<f32>> = obs.iter().map(|o| policy.act(o)).collect();
+    assert_eq!(again, actions, "reset starts from τ = 0 again");
+}
+
+#[test]
+fn fbm_with_transformer_memory_trains_evaluates_and_is_refused_by_fused() {
+    let dir = tmpdir("transformer-train");
+    let cfg = dir.join("tiny.toml");
+    std::fs::write(&cfg, tiny_config(&dir, 20, 10)).unwrap();
+    let set = [
+        "run.method=fbm",
+        "agent.memory.model=\"transformer\"",
+        "agent.memory.l=4",
+        "agent.memory.l_b=3",
+        "agent.memory.transformer.dim=8",
+        "agent.memory.transformer.heads=2",
+        "agent.memory.transformer.ff=16",
+    ];
+    let mut args = vec!["train", "--config", cfg.to_str().unwrap()];
+    for s in &set {
+        args.extend(["--set", s]);
+    }
+    let run = dir.join("run");
+    let mut a = args.clone();
+    a.extend(["--backend", "ndarray", "--out", run.to_str().unwrap()]);
+    ok(&fbm(&a));
+    let eval = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+    assert_eq!(
+        eval.lines().count(),
+        1 + 3,
+        "evaluations at steps 0, 10 and 20:\n{eval}"
+    );
+    let trained = std::fs::read_to_string(run.join("train.csv")).unwrap();
+    assert!(trained.lines().skip(1).all(|l| {
+        l.split(',')
+            .all(|x| x.parse::<f64>().is_ok_and(f64::is_finite))
+    }));
+    ok(&fbm(&[
+        "eval",
+        "--checkpoint",
+        run.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--labels",
+        "100",
+    ]));
+
+    let fused = dir.join("fused");
+    let mut a = args.clone();
+    a.extend(["--backend", "fused", "--out", fused.to_str().unwrap()]);
+    let o = fbm(&a);
+    assert_eq!(o.status.code(), Some(1));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("the fused engine has no Transformer memory") && e.lines().count() == 1,
+        "{e}"
+    );
+    assert!(!fused.exists(), "nothing written for a refused run");
+
+    // sizes that cannot build a layer: one sentence, nothing written
+    let bad = dir.join("bad");
+    let mut a = args;
+    a.extend(["--backend", "ndarray", "--out", bad.to_str().unwrap()]);
+    a.extend(["--set", "agent.memory.transformer.heads=3"]);
+    let o = fbm(&a);
+    assert_eq!(o.status.code(), Some(1));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("must be a positive multiple of heads") && e.lines().count() == 1,
+        "{e}"
+    );
+    assert!(!bad.exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
