@@ -696,7 +696,7 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
         .collect();
     let rewards: Vec<f32> = labels.iter().map(|&g| cue::reward(g)).collect();
     let label_views: Vec<f32> = labels.iter().flat_map(|&g| cue::b_view(g)).collect();
-    let z = zs.infer_z(&label_views, &rewards);
+    let z = zs.infer_z(&label_views, &vec![0; rewards.len()], &rewards);
     if std::env::var("CUE_LOG").is_ok() && inputs.f_steps().is_some() {
         // Q(s, a, z_R) at t = 3 for each cue and action: does F read the cue from its history?
         let m = &zs.model;

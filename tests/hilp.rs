@@ -716,7 +716,7 @@ fn hilp_task_inference_recovers_linear_rewards() {
                 (r + noise * rng.random_range(-1.0..1.0)) as f32
             })
             .collect();
-        let z = zs.infer_z(&goals, &rewards);
+        let z = zs.infer_z(&goals, &vec![0; rewards.len()], &rewards);
         let zn = z.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
         assert!((zn - (d as f64).sqrt()).abs() < 1e-4, "‖z‖ = {zn}");
         let cos = z.iter().zip(&w).map(|(a, b)| *a as f64 * b).sum::<f64>() / (zn * wn);

@@ -155,22 +155,19 @@ fn the_other_paper_sweeps_plan_their_cells() {
     );
     assert_eq!(count_by(&context, |c| c.setting.clone()).len(), 20);
 
-    // the transformer is not built yet: its cells plan as not runnable, naming the model
+    // every memory model is built: all 45 cells run, each with its model
     let model = plan_of("sweeps/memory_model.toml");
     assert_eq!(model.cells.len(), 3 * 3 * 5);
     for c in &model.cells {
         let m = &c.labels.iter().find(|(a, _)| a == "model").unwrap().1;
-        match &c.invalid {
-            None => assert!(
-                c.config
-                    .as_ref()
-                    .unwrap()
-                    .contains(&format!("model = \"{m}\""))
-            ),
-            Some(why) => assert!(m != "gru" && why.contains(m.as_str()), "{why}"),
-        }
+        assert!(c.invalid.is_none(), "{:?}", c.invalid);
+        assert!(
+            c.config
+                .as_ref()
+                .unwrap()
+                .contains(&format!("model = \"{m}\""))
+        );
     }
-    assert!(model.cells.iter().filter(|c| c.invalid.is_none()).count() >= 30);
 }
 
 fn parse(text: &str) -> Result<Sweep, String> {
@@ -495,7 +492,7 @@ name = "case"
 variant = [
   { label = "ok" },
   { label = "missing_data", set = { "run.seed" = 4, "data.datasets" = [{ path = "/nonexistent/data.parquet" }] } },
-  { label = "not_built", set = { "run.method" = "fbm", agent = { memory = { model = "transformer" } } } },
+  { label = "not_built", set = { "run.method" = "fbm", agent = { memory = { model = "lstm" } } } },
 ]
 "#,
     )
@@ -541,7 +538,7 @@ variant = [
         s => panic!("{s:?}"),
     }
     match &states[2].state {
-        CellState::Invalid(why) => assert!(why.contains("transformer"), "{why}"),
+        CellState::Invalid(why) => assert!(why.contains("lstm"), "{why}"),
         s => panic!("{s:?}"),
     }
     // the status table quotes the error

@@ -25,7 +25,7 @@ pub(crate) enum BenchCommand {
         /// Sizes to time: paper, small (default: both).
         #[arg(long, value_delimiter = ',')]
         sizes: Vec<String>,
-        /// FB-M's memory models to time: gru, s4d (default: gru; the fused engine has the GRU only).
+        /// FB-M's memory models to time: gru, s4d, transformer (default: gru; the fused engine has the GRU only).
         #[arg(long, value_delimiter = ',')]
         memory: Vec<fbm::agents::fb::nets::MemoryModel>,
         /// Print JSON on stdout.
@@ -132,7 +132,7 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                         if fused && method == "fbm" && model != MemoryModel::Gru {
                             if !json {
                                 println!(
-                                    "{b:<8} fbm/{:<4} {name:<6}: the fused engine has no {model:?} memory",
+                                    "{b:<8} fbm/{:<11} {name:<6}: the fused engine has no {model:?} memory",
                                     model.name()
                                 );
                             }
@@ -183,7 +183,7 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                                 m => m.to_string(),
                             };
                             println!(
-                                "{:<8} {:<8} {:<6} batch {:>4}: {:>8.1} ms/step{split}",
+                                "{:<8} {:<15} {:<6} batch {:>4}: {:>8.1} ms/step{split}",
                                 b, label, name, batch, t.ms_per_step
                             );
                         }
