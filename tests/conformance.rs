@@ -6,11 +6,12 @@ use fbm::env::{
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-const OCCLUSIONS: [Occlusion; 4] = [
+const OCCLUSIONS: [Occlusion; 5] = [
     Occlusion::None,
     Occlusion::Noisy { std: 0.2 },
     Occlusion::Flickering { p: 0.2 },
     Occlusion::Sensors { p: 0.2 },
+    Occlusion::Velocities,
 ];
 
 fn make(task: Task, occlusion: Occlusion, seed: u64) -> Occluded<Env> {
@@ -286,6 +287,52 @@ fn occlusions_have_the_stated_statistics() {
     }
     let e = "sensors:1.5".parse::<Occlusion>().unwrap_err();
     assert!(e.contains("must be in [0, 1]"), "{e}");
+}
+
+/// `occluded` (algorithms §6): the velocity entries are zero at every step and the others exact; walker keeps
+/// its 14 orientations and the height, cheetah its 8 positions, quadruped its 44 egocentric entries, the
+/// torso's upright and the 24 force/torque entries.
+#[test]
+fn occluded_removes_exactly_the_velocities() {
+    for (domain, kept) in [
+        (Domain::Walker, 15),
+        (Domain::Cheetah, 8),
+        (Domain::Quadruped, 44 + 1 + 24),
+    ] {
+        let task = domain.tasks().next().unwrap();
+        let vel: Vec<bool> = (0..domain.obs_dim())
+            .map(|i| domain.velocities().iter().any(|r| r.contains(&i)))
+            .collect();
+        assert_eq!(vel.iter().filter(|v| !**v).count(), kept, "{domain}");
+        let mut env = make(task, Occlusion::Velocities, 5);
+        let mut obs = vec![0.0f32; env.obs_dim()];
+        env.reset(&mut obs).unwrap();
+        let mut moving = vec![false; obs.len()];
+        for t in 0..50 {
+            let a = vec![((t % 3) as f32 - 1.0) * 0.8; env.act_dim()];
+            env.step(&a, &mut obs).unwrap();
+            let truth = env.simulator().observation();
+            for (i, (o, x)) in obs.iter().zip(&truth).enumerate() {
+                if vel[i] {
+                    assert_eq!(*o, 0.0, "{domain}: velocity entry {i} kept");
+                    moving[i] |= *x != 0.0;
+                } else {
+                    assert_eq!(o, x, "{domain}: entry {i} changed");
+                }
+            }
+        }
+        // the removed entries are live velocities, not entries that are zero anyway
+        assert!(
+            vel.iter().zip(&moving).all(|(v, m)| !v || *m),
+            "{domain}: a removed entry never moved"
+        );
+    }
+    let o: Occlusion = "occluded".parse().unwrap();
+    assert_eq!(o, Occlusion::Velocities);
+    assert_eq!(o.to_string(), "occluded");
+    assert_eq!(o.name(), "occluded");
+    let e = "occluded:0.2".parse::<Occlusion>().unwrap_err();
+    assert!(e.contains("takes no parameter"), "{e}");
 }
 
 #[test]

@@ -671,4 +671,11 @@ fn views_are_seeded_independent_and_thread_count_free() {
             .count();
     assert!((40..=80).contains(&zeroed), "{zeroed} of 303 rows zeroed");
     assert_eq!(fl.b.obs(&ds), &ds.obs[..]);
+    // occluded at load: walker's velocity columns 15..24 zero in every row, the rest exact
+    let occ = Views::new(&ds, Occlusion::Velocities, Occlusion::None, 1);
+    for (row, truth) in occ.f.obs(&ds).chunks(24).zip(ds.obs.chunks(24)) {
+        assert_eq!(row[..15], truth[..15]);
+        assert!(row[15..].iter().all(|&x| x == 0.0));
+    }
+    assert_eq!(occ.b.obs(&ds), &ds.obs[..]);
 }

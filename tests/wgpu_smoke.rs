@@ -7,8 +7,9 @@ mod common;
 use common::small_fb;
 
 use burn::backend::{Autodiff, NdArray, Wgpu};
-use fbm::agents::fb::nets::{Inputs, MemoryConfig};
+use fbm::agents::fb::nets::{Inputs, MemoryConfig, MemoryModel};
 use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbMetrics, FbNoise};
+use fbm::nn::memory::TransformerConfig;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 
@@ -75,21 +76,34 @@ fn fb_update_on_wgpu_matches_ndarray() {
     assert!(b2.fb_loss.is_finite() && b2.actor_loss.is_finite());
 }
 
-/// FB-M (GRU memory on F, B and π, L = L_B = 3) on wgpu agrees with ndarray: one update from the same weights.
+/// FB-M (memory on F, B and π, L = L_B = 3) on wgpu agrees with ndarray for each memory model: one update
+/// from the same weights (the transformer without dropout, whose masks come from each backend's generator).
 #[test]
 fn fbm_update_on_wgpu_matches_ndarray() {
     let (n, od, ad) = (8, 5, 2);
     let cfg = small_fb(n, 4, 16);
-    let inputs = Inputs::Memory(MemoryConfig {
-        l: 3,
-        l_b: 3,
-        gru_dim: 8,
-        ..MemoryConfig::default()
-    });
-    let x = fbm::bench::random_fb_inputs(inputs, n, od, ad, &mut StdRng::seed_from_u64(0));
-    let noise = FbNoise::draw(n, 4, ad, &cfg, &mut StdRng::seed_from_u64(1));
-    let (mut cpu, mut gpu) = agents("fbm", cfg, inputs, od, ad);
-    assert_close(&cpu.step(&x, &noise), &gpu.step(&x, &noise), "FB-M");
+    for model in MemoryModel::ALL {
+        let inputs = Inputs::Memory(MemoryConfig {
+            l: 3,
+            l_b: 3,
+            gru_dim: 8,
+            s4d_modes: 4,
+            model,
+            transformer: TransformerConfig {
+                dim: 8,
+                heads: 2,
+                ff: 16,
+                dropout: 0.0,
+                ..TransformerConfig::default()
+            },
+            ..MemoryConfig::default()
+        });
+        let x = fbm::bench::random_fb_inputs(inputs, n, od, ad, &mut StdRng::seed_from_u64(0));
+        let noise = FbNoise::draw(n, 4, ad, &cfg, &mut StdRng::seed_from_u64(1));
+        let (mut cpu, mut gpu) = agents(&format!("fbm-{}", model.name()), cfg, inputs, od, ad);
+        let what = format!("FB-M {}", model.name());
+        assert_close(&cpu.step(&x, &noise), &gpu.step(&x, &noise), &what);
+    }
 }
 
 /// HILP and HILP-M (GRU memory on φ, ψ and π) on wgpu agree with ndarray: one update from the same weights

@@ -35,11 +35,12 @@ impl View {
             chunks.push((e, head));
             rest = tail;
         }
+        let domain = ds.meta.domain;
         chunks.into_par_iter().for_each(|(e, rows)| {
             let mut rng =
                 StdRng::seed_from_u64(seed ^ (e as u64 + 1).wrapping_mul(0xD6E8_FEB8_6659_FD93));
             for row in rows.chunks_exact_mut(od) {
-                occlusion.apply(row, &mut rng);
+                occlusion.apply(row, domain, &mut rng);
             }
         });
         View {

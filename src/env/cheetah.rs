@@ -13,6 +13,8 @@ pub const SETTLE_STEPS: usize = 200;
 
 pub const TASKS: &[&str] = &["walk", "run", "walk_backward", "run_backward"];
 pub const OBS_DIM: usize = 17;
+/// The velocity entries of the observation (`qvel`, 9), which `occluded` removes.
+pub const VELOCITIES: &[std::ops::Range<usize>] = &[8..17];
 
 pub struct Cheetah {
     /// Address of the `torso_subtreelinvel` sensor.

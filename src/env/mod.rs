@@ -88,6 +88,17 @@ impl Domain {
             Domain::Quadruped => quadruped::OBS_DIM,
         }
     }
+    /// The observation entries that are velocities, which the `occluded` observation model removes
+    /// (algorithms §6): walker's joint velocities (it keeps orientations and height), cheetah's velocities
+    /// (it keeps positions), quadruped's torso velocity and IMU (it keeps the egocentric state, the torso's
+    /// upright and force/torque).
+    pub fn velocities(self) -> &'static [std::ops::Range<usize>] {
+        match self {
+            Domain::Walker => walker::VELOCITIES,
+            Domain::Cheetah => cheetah::VELOCITIES,
+            Domain::Quadruped => quadruped::VELOCITIES,
+        }
+    }
     pub fn act_dim(self) -> usize {
         match self {
             Domain::Walker | Domain::Cheetah => 6,

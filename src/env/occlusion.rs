@@ -2,8 +2,15 @@
 //!
 //! `noisy` adds i.i.d. Gaussian noise (σ is the standard deviation) to every observation entry; `flickering`
 //! replaces the whole observation by zeros with probability p; `sensors` (the reference code's other
-//! observation model, algorithms §6) zeroes each entry independently with probability p. Each draws from its
-//! own seeded stream, so the physics and the reset stream are untouched by the occlusion.
+//! observation model, algorithms §6) zeroes each entry independently with probability p; `occluded` (the
+//! reference's fourth, §6) removes the velocities: walker keeps its orientations and height, cheetah its
+//! positions, quadruped its egocentric state, torso upright and force/torque ([`Domain::velocities`]). Each
+//! draws from its own seeded stream, so the physics and the reset stream are untouched by the occlusion.
+//!
+//! `occluded` zeroes the removed entries rather than shortening the vector, so that datasets, views and
+//! networks keep one layout per domain. For these networks that is the same model as removing them: a
+//! constant-zero input adds nothing to the first linear's output and its weights get no gradient, and
+//! every first layer is followed by a LayerNorm, so the fan-in's effect on the initial scale cancels.
 
 use std::fmt;
 use std::str::FromStr;
@@ -13,7 +20,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use super::{EnvError, Environment, Simulator, StepInfo};
+use super::{Domain, EnvError, Environment, Simulator, StepInfo};
 
 /// Default noise standard deviation of the paper's noisy setting.
 pub const DEFAULT_NOISE_STD: f64 = 0.2;
@@ -23,7 +30,7 @@ pub const DEFAULT_FLICKER_PROB: f64 = 0.2;
 pub const DEFAULT_SENSOR_PROB: f64 = 0.2;
 
 /// How observations are corrupted.
-/// Written as a string in configs and JSON: `none`, `noisy:0.2`, `flickering:0.2`, `sensors:0.2`.
+/// Written as a string in configs and JSON: `none`, `noisy:0.2`, `flickering:0.2`, `sensors:0.2`, `occluded`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, Default)]
 #[serde(try_from = "String", into = "String")]
 pub enum Occlusion {
@@ -36,13 +43,20 @@ pub enum Occlusion {
     Flickering { p: f64 },
     /// Each entry `0` with probability `p` (independently), else its value.
     Sensors { p: f64 },
+    /// The domain's velocity entries `0`, the others exact (`occluded`; no randomness).
+    Velocities,
 }
 
 impl Occlusion {
-    /// Corrupts one observation in place.
-    pub fn apply(&self, obs: &mut [f32], rng: &mut StdRng) {
+    /// Corrupts one observation of `domain` in place.
+    pub fn apply(&self, obs: &mut [f32], domain: Domain, rng: &mut StdRng) {
         match *self {
             Occlusion::None => {}
+            Occlusion::Velocities => {
+                for r in domain.velocities() {
+                    obs[r.clone()].fill(0.0);
+                }
+            }
             Occlusion::Noisy { std } => {
                 for x in obs.iter_mut() {
                     let e: f64 = rng.sample(StandardNormal);
@@ -69,6 +83,7 @@ impl Occlusion {
             Occlusion::Noisy { .. } => "noisy",
             Occlusion::Flickering { .. } => "flickering",
             Occlusion::Sensors { .. } => "sensors",
+            Occlusion::Velocities => "occluded",
         }
     }
 }
@@ -80,6 +95,7 @@ impl fmt::Display for Occlusion {
             Occlusion::Noisy { std } => write!(f, "noisy:{std}"),
             Occlusion::Flickering { p } => write!(f, "flickering:{p}"),
             Occlusion::Sensors { p } => write!(f, "sensors:{p}"),
+            Occlusion::Velocities => f.write_str("occluded"),
         }
     }
 }
@@ -122,9 +138,15 @@ impl FromStr for Occlusion {
             "sensors" => Occlusion::Sensors {
                 p: num(DEFAULT_SENSOR_PROB)?,
             },
+            "occluded" if arg.is_none() => Occlusion::Velocities,
+            "occluded" => {
+                return Err(format!(
+                    "occluded takes no parameter: write 'occluded', not '{s}'"
+                ));
+            }
             _ => {
                 return Err(format!(
-                    "unknown occlusion '{s}': expected none, noisy[:std], flickering[:p] or sensors[:p]"
+                    "unknown occlusion '{s}': expected none, noisy[:std], flickering[:p], sensors[:p] or occluded"
                 ));
             }
         };
@@ -175,12 +197,14 @@ impl<E: Environment> Environment for Occluded<E> {
     }
     fn reset(&mut self, obs: &mut [f32]) -> Result<(), EnvError> {
         self.inner.reset(obs)?;
-        self.occlusion.apply(obs, &mut self.rng);
+        let domain = self.inner.simulator().domain();
+        self.occlusion.apply(obs, domain, &mut self.rng);
         Ok(())
     }
     fn step(&mut self, action: &[f32], obs: &mut [f32]) -> Result<StepInfo, EnvError> {
         let info = self.inner.step(action, obs)?;
-        self.occlusion.apply(obs, &mut self.rng);
+        let domain = self.inner.simulator().domain();
+        self.occlusion.apply(obs, domain, &mut self.rng);
         Ok(info)
     }
     fn simulator(&self) -> &Simulator {

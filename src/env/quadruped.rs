@@ -23,6 +23,9 @@ const MAX_HEIGHT_ATTEMPTS: usize = 10_000;
 
 pub const TASKS: &[&str] = &["stand", "walk", "run", "jump"];
 pub const OBS_DIM: usize = 78;
+/// The entries `occluded` removes: the torso velocity (3) and the IMU (6); the egocentric state (44, hinge
+/// velocities included, as the reference keeps it), the torso's upright (1) and force/torque (24) stay.
+pub const VELOCITIES: &[std::ops::Range<usize>] = &[44..47, 48..54];
 
 const WALLS: [&str; 4] = ["wall_px", "wall_py", "wall_nx", "wall_ny"];
 

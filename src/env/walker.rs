@@ -18,6 +18,8 @@ pub const SPIN_SPEED: f64 = 5.0;
 
 pub const TASKS: &[&str] = &["stand", "walk", "run", "flip"];
 pub const OBS_DIM: usize = 24;
+/// The velocity entries of the observation (`qvel`, 9), which `occluded` removes.
+pub const VELOCITIES: &[std::ops::Range<usize>] = &[15..24];
 
 /// Ids resolved once at load.
 pub struct Walker {

@@ -72,7 +72,8 @@ impl Default for TransformerConfig {
 impl TransformerConfig {
     /// Why these sizes cannot build a layer, if they cannot.
     pub fn check(&self) -> Result<(), String> {
-        if self.dim == 0 || self.heads == 0 || self.ff == 0 || !self.dim.is_multiple_of(self.heads) {
+        if self.dim == 0 || self.heads == 0 || self.ff == 0 || !self.dim.is_multiple_of(self.heads)
+        {
             return Err(format!(
                 "agent.memory.transformer: dim ({}) must be a positive multiple of heads ({}), and ff ({}) at least 1",
                 self.dim, self.heads, self.ff
