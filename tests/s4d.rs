@@ -13,7 +13,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 mod common;
-use common::{fbm, ok, tiny_config, tmpdir};
+use common::burn_only_memory_end_to_end;
 
 type I = NdArray;
 type B = Autodiff<NdArray>;
@@ -219,9 +219,6 @@ fn s4d_gradients_reach_every_parameter() {
 
 #[test]
 fn fbm_with_s4d_memory_trains_and_evaluates_on_ndarray_and_is_refused_by_fused() {
-    let dir = tmpdir("s4d-train");
-    let cfg = dir.join("tiny.toml");
-    std::fs::write(&cfg, tiny_config(&dir, 20, 10)).unwrap();
     let set = [
         "run.method=fbm",
         "agent.memory.model=\"s4d\"",
@@ -229,47 +226,6 @@ fn fbm_with_s4d_memory_trains_and_evaluates_on_ndarray_and_is_refused_by_fused()
         "agent.memory.l_b=3",
         "agent.memory.s4d_modes=4",
     ];
-    let mut args = vec!["train", "--config", cfg.to_str().unwrap()];
-    for s in &set {
-        args.extend(["--set", s]);
-    }
-    let run = dir.join("run");
-    let mut a = args.clone();
-    a.extend(["--backend", "ndarray", "--out", run.to_str().unwrap()]);
-    ok(&fbm(&a));
-    let eval = std::fs::read_to_string(run.join("eval.csv")).unwrap();
-    assert_eq!(
-        eval.lines().count(),
-        1 + 3,
-        "evaluations at steps 0, 10 and 20:\n{eval}"
-    );
-    let trained = std::fs::read_to_string(run.join("train.csv")).unwrap();
-    assert!(trained.lines().skip(1).all(|l| {
-        l.split(',')
-            .all(|x| x.parse::<f64>().is_ok_and(f64::is_finite))
-    }));
-    // evaluation of the checkpoint with the carried state
-    let o = fbm(&[
-        "eval",
-        "--checkpoint",
-        run.to_str().unwrap(),
-        "--episodes",
-        "1",
-        "--labels",
-        "100",
-    ]);
-    ok(&o);
-
-    let mut a = args;
-    let fused = dir.join("fused");
-    a.extend(["--backend", "fused", "--out", fused.to_str().unwrap()]);
-    let o = fbm(&a);
-    assert_eq!(o.status.code(), Some(1));
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        e.contains("the fused engine has no S4d memory") && e.lines().count() == 1,
-        "{e}"
-    );
-    assert!(!fused.exists(), "nothing written for a refused run");
+    let (dir, _) = burn_only_memory_end_to_end("s4d-train", &set, "S4d");
     let _ = std::fs::remove_dir_all(&dir);
 }

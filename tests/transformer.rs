@@ -23,7 +23,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 mod common;
-use common::{fbm, ok, tiny_config, tmpdir};
+use common::{burn_only_memory_end_to_end, fbm};
 
 type I = NdArray;
 type B = Autodiff<NdArray>;
@@ -520,9 +520,6 @@ fn evaluation_slides_a_window_at_the_env_step_positions() {
 
 #[test]
 fn fbm_with_transformer_memory_trains_evaluates_and_is_refused_by_fused() {
-    let dir = tmpdir("transformer-train");
-    let cfg = dir.join("tiny.toml");
-    std::fs::write(&cfg, tiny_config(&dir, 20, 10)).unwrap();
     let set = [
         "run.method=fbm",
         "agent.memory.model=\"transformer\"",
@@ -532,50 +529,10 @@ fn fbm_with_transformer_memory_trains_evaluates_and_is_refused_by_fused() {
         "agent.memory.transformer.heads=2",
         "agent.memory.transformer.ff=16",
     ];
-    let mut args = vec!["train", "--config", cfg.to_str().unwrap()];
-    for s in &set {
-        args.extend(["--set", s]);
-    }
-    let run = dir.join("run");
-    let mut a = args.clone();
-    a.extend(["--backend", "ndarray", "--out", run.to_str().unwrap()]);
-    ok(&fbm(&a));
-    let eval = std::fs::read_to_string(run.join("eval.csv")).unwrap();
-    assert_eq!(
-        eval.lines().count(),
-        1 + 3,
-        "evaluations at steps 0, 10 and 20:\n{eval}"
-    );
-    let trained = std::fs::read_to_string(run.join("train.csv")).unwrap();
-    assert!(trained.lines().skip(1).all(|l| {
-        l.split(',')
-            .all(|x| x.parse::<f64>().is_ok_and(f64::is_finite))
-    }));
-    ok(&fbm(&[
-        "eval",
-        "--checkpoint",
-        run.to_str().unwrap(),
-        "--episodes",
-        "1",
-        "--labels",
-        "100",
-    ]));
-
-    let fused = dir.join("fused");
-    let mut a = args.clone();
-    a.extend(["--backend", "fused", "--out", fused.to_str().unwrap()]);
-    let o = fbm(&a);
-    assert_eq!(o.status.code(), Some(1));
-    let e = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        e.contains("the fused engine has no Transformer memory") && e.lines().count() == 1,
-        "{e}"
-    );
-    assert!(!fused.exists(), "nothing written for a refused run");
-
+    let (dir, args) = burn_only_memory_end_to_end("transformer-train", &set, "Transformer");
     // sizes that cannot build a layer: one sentence, nothing written
     let bad = dir.join("bad");
-    let mut a = args;
+    let mut a: Vec<&str> = args.iter().map(String::as_str).collect();
     a.extend(["--backend", "ndarray", "--out", bad.to_str().unwrap()]);
     a.extend(["--set", "agent.memory.transformer.heads=3"]);
     let o = fbm(&a);

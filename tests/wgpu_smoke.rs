@@ -47,6 +47,12 @@ fn agents(
     (cpu, gpu)
 }
 
+/// Waits for the device's queued work, so that no kernel is still running (or being compiled by the
+/// software driver) when a test, or the process, ends.
+fn settle() {
+    <Wgpu as burn::tensor::backend::Backend>::sync(&Default::default()).unwrap();
+}
+
 fn assert_close(a: &FbMetrics, b: &FbMetrics, what: &str) {
     eprintln!("{what} ndarray {a:?}\n{what} wgpu    {b:?}");
     let close = |x: f32, y: f32| (x - y).abs() <= 1e-3 * x.abs().max(1.0);
@@ -74,6 +80,7 @@ fn fb_update_on_wgpu_matches_ndarray() {
     );
     let b2 = gpu.update(&batch, &noise);
     assert!(b2.fb_loss.is_finite() && b2.actor_loss.is_finite());
+    settle();
 }
 
 /// FB-M (memory on F, B and π, L = L_B = 3) on wgpu agrees with ndarray for each memory model: one update
@@ -103,6 +110,7 @@ fn fbm_update_on_wgpu_matches_ndarray() {
         let (mut cpu, mut gpu) = agents(&format!("fbm-{}", model.name()), cfg, inputs, od, ad);
         let what = format!("FB-M {}", model.name());
         assert_close(&cpu.step(&x, &noise), &gpu.step(&x, &noise), &what);
+        settle();
     }
 }
 
@@ -176,4 +184,5 @@ fn hilp_update_on_wgpu_matches_ndarray() {
             assert!(close(x, y), "HILP {name}: ndarray {x} vs wgpu {y}");
         }
     }
+    settle();
 }

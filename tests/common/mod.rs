@@ -239,3 +239,71 @@ pub fn interrupted_and_whole_runs(cfg: &Path, dir: &Path) -> (PathBuf, PathBuf) 
     );
     (a, b)
 }
+
+/// FB-M with a memory model that only Burn's backends have, end to end: `fbm train` of
+/// [`tiny_config`] (20 steps, evaluations at 0, 10 and 20) with `set` on ndarray, finite training logs,
+/// `fbm eval` of the checkpoint, and `--backend fused` refused with one sentence naming `model` and nothing
+/// written. Returns the test's folder and the `train` arguments (without `--backend` and `--out`).
+pub fn burn_only_memory_end_to_end(
+    name: &str,
+    set: &[&str],
+    model: &str,
+) -> (PathBuf, Vec<String>) {
+    let dir = tmpdir(name);
+    let cfg = dir.join("tiny.toml");
+    std::fs::write(&cfg, tiny_config(&dir, 20, 10)).unwrap();
+    let mut args: Vec<String> = vec!["train".into(), "--config".into(), cfg.display().to_string()];
+    for s in set {
+        args.extend(["--set".to_string(), s.to_string()]);
+    }
+    let with = |extra: &[&str]| -> Vec<String> {
+        let mut a = args.clone();
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    };
+    let run_args = |a: &[String]| fbm(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let run = dir.join("run");
+    ok(&run_args(&with(&[
+        "--backend",
+        "ndarray",
+        "--out",
+        run.to_str().unwrap(),
+    ])));
+    let eval = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+    assert_eq!(
+        eval.lines().count(),
+        1 + 3,
+        "evaluations at steps 0, 10 and 20:\n{eval}"
+    );
+    let trained = std::fs::read_to_string(run.join("train.csv")).unwrap();
+    assert!(trained.lines().skip(1).all(|l| {
+        l.split(',')
+            .all(|x| x.parse::<f64>().is_ok_and(f64::is_finite))
+    }));
+    let checkpoint = run.to_str().unwrap();
+    ok(&fbm(&[
+        "eval",
+        "--checkpoint",
+        checkpoint,
+        "--episodes",
+        "1",
+        "--labels",
+        "100",
+    ]));
+
+    let fused = dir.join("fused");
+    let o = run_args(&with(&[
+        "--backend",
+        "fused",
+        "--out",
+        fused.to_str().unwrap(),
+    ]));
+    assert_eq!(o.status.code(), Some(1));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains(&format!("the fused engine has no {model} memory")) && e.lines().count() == 1,
+        "{e}"
+    );
+    assert!(!fused.exists(), "nothing written for a refused run");
+    (dir, args)
+}
