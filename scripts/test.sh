@@ -9,9 +9,9 @@ scripts/setup.sh
 cargo test --release --locked "$@"
 if [ $# -eq 0 ]; then
   if compgen -G "/usr/share/vulkan/icd.d/*.json" > /dev/null; then
-    # minimal autotuning: fewer candidate kernels for the software driver's LLVM to compile (three runs of the
-    # transformer's update on lavapipe beside two training jobs passed and then died at exit, once in an LLVM
-    # abort, twice by a segfault; twelve runs without the load passed; each test also waits for its queue)
+    # minimal autotuning: fewer candidate kernels for the software driver's LLVM to compile (the first three
+    # runs of the transformer's update on lavapipe, beside two training jobs, passed and then died at exit:
+    # once in an LLVM abort, twice by a segfault; sixteen later runs passed; each test also waits for its queue)
     CUBECL_AUTOTUNE_LEVEL=minimal cargo test --release --locked --features wgpu --test wgpu_smoke
   else
     echo "test.sh: no Vulkan driver found, skipping the wgpu smoke test (apt-get install mesa-vulkan-drivers libvulkan1)" >&2

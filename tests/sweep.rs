@@ -170,7 +170,7 @@ fn the_other_paper_sweeps_plan_their_cells() {
     }
     // the CPU-sized check of the three models beside FB
     let check = plan_of("sweeps/memory_model_check.toml");
-    assert_eq!(check.cells.len(), 4);
+    assert_eq!(check.cells.len(), 4 * 2);
     assert!(check.cells.iter().all(|c| c.invalid.is_none()));
 }
 
