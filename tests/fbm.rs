@@ -7,7 +7,6 @@
 use burn::backend::{Autodiff, NdArray};
 use burn::module::{AutodiffModule, Module, ModuleVisitor, Param};
 use burn::prelude::*;
-use burn::tensor::TensorData;
 use burn::tensor::activation::{sigmoid, tanh};
 use burn::tensor::backend::AutodiffBackend;
 use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryEval, MemoryModel};
@@ -27,21 +26,13 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 mod common;
-use common::{direct_losses, dot, rows};
+use common::{direct_losses, dot, rows, t, vals};
 
 type B = Autodiff<NdArray>;
 type I = NdArray;
 
 fn random(n: usize, rng: &mut StdRng) -> Vec<f32> {
     (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect()
-}
-
-fn t<Bk: Backend, const D: usize>(v: &[f32], shape: [usize; D]) -> Tensor<Bk, D> {
-    Tensor::from_data(TensorData::new(v.to_vec(), shape), &Default::default())
-}
-
-fn vals<Bk: Backend, const D: usize>(x: Tensor<Bk, D>) -> Vec<f32> {
-    x.into_data().convert::<f32>().into_vec().unwrap()
 }
 
 fn assert_close(a: &[f32], b: &[f32], tol: f32, what: &str) {

@@ -7,24 +7,15 @@
 use burn::backend::{Autodiff, NdArray};
 use burn::module::Param;
 use burn::prelude::*;
-use burn::tensor::TensorData;
 use fbm::nn::memory::{S4d, S4dEncoder};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 mod common;
-use common::burn_only_memory_end_to_end;
+use common::{burn_only_memory_end_to_end, t, vals};
 
 type I = NdArray;
 type B = Autodiff<NdArray>;
-
-fn vals<Bk: Backend, const D: usize>(x: Tensor<Bk, D>) -> Vec<f32> {
-    x.into_data().convert::<f32>().to_vec().unwrap()
-}
-
-fn t<Bk: Backend, const D: usize>(v: &[f32], shape: [usize; D]) -> Tensor<Bk, D> {
-    Tensor::from_data(TensorData::new(v.to_vec(), shape), &Default::default())
-}
 
 /// A complex number, for the recurrence written out here.
 #[derive(Clone, Copy, Debug)]

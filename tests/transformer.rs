@@ -23,18 +23,10 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 mod common;
-use common::{burn_only_memory_end_to_end, fbm};
+use common::{burn_only_memory_end_to_end, fbm, t, vals};
 
 type I = NdArray;
 type B = Autodiff<NdArray>;
-
-fn vals<Bk: Backend, const D: usize>(x: Tensor<Bk, D>) -> Vec<f32> {
-    x.into_data().convert::<f32>().to_vec().unwrap()
-}
-
-fn t<Bk: Backend, const D: usize>(v: &[f32], shape: [usize; D]) -> Tensor<Bk, D> {
-    Tensor::from_data(TensorData::new(v.to_vec(), shape), &Default::default())
-}
 
 fn f64s<Bk: Backend, const D: usize>(x: Tensor<Bk, D>) -> Vec<f64> {
     vals(x).into_iter().map(f64::from).collect()

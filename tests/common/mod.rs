@@ -307,3 +307,17 @@ pub fn burn_only_memory_end_to_end(
     assert!(!fused.exists(), "nothing written for a refused run");
     (dir, args)
 }
+
+/// A tensor from row-major CPU data on the default device.
+pub fn t<B: burn::prelude::Backend, const D: usize>(
+    v: &[f32],
+    shape: [usize; D],
+) -> burn::prelude::Tensor<B, D> {
+    let data = burn::tensor::TensorData::new(v.to_vec(), shape);
+    burn::prelude::Tensor::from_data(data, &Default::default())
+}
+
+/// A tensor's values, row-major.
+pub fn vals<B: burn::prelude::Backend, const D: usize>(x: burn::prelude::Tensor<B, D>) -> Vec<f32> {
+    x.into_data().convert::<f32>().into_vec().unwrap()
+}
