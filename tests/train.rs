@@ -402,6 +402,8 @@ fn configs_resolve_through_their_bases() {
         "/configs/fbm",
         "/configs/hilp",
         "/configs/hilp_m",
+        "/configs/fbm_s4d",
+        "/configs/fbm_transformer",
     ] {
         let folder = format!("{}{folder}", env!("CARGO_MANIFEST_DIR"));
         for e in std::fs::read_dir(folder).unwrap() {
@@ -412,7 +414,7 @@ fn configs_resolve_through_their_bases() {
             }
         }
     }
-    assert!(n >= 49, "{n} configs");
+    assert!(n >= 57, "{n} configs");
     let noisy = TrainConfig::load(
         Path::new(concat!(
             env!("CARGO_MANIFEST_DIR"),
