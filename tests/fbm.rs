@@ -20,7 +20,7 @@ use fbm::env::{Domain, Dynamics, Occlusion};
 use fbm::nn::fused::burn_io::parameters;
 use fbm::nn::fused::layers::ParamIndex;
 use fbm::nn::fused::memory::{self as fused, InputGrad};
-use fbm::nn::memory::{Gru, GruEncoder};
+use fbm::nn::memory::{Gru, GruEncoder, TransformerConfig};
 use fbm::nn::polyak;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -454,19 +454,36 @@ fn fbm_losses_equal_a_direct_computation() {
 /// for two episodes in lockstep; after `reset`, the same actions again.
 #[test]
 fn carried_state_actions_equal_rerunning_the_prefix() {
-    carried_state_equals_rerunning(MemoryModel::Gru);
-    carried_state_equals_rerunning(MemoryModel::S4d);
+    policy_equals_rerunning(MemoryModel::Gru, 1e-5);
+    policy_equals_rerunning(MemoryModel::S4d, 1e-5);
 }
 
-fn carried_state_equals_rerunning(model: MemoryModel) {
-    let (od, ad, d, steps, episodes) = (5, 2, 4, 12, 2);
+/// The transformer has no step mode: at env step τ the actor reads the sliding window of the last L
+/// staggered pairs, zero-padded like training, at positions τ − L + 1 … τ.
+#[test]
+fn transformer_slides_a_window_at_the_env_step_positions() {
+    policy_equals_rerunning(MemoryModel::Transformer, 1e-6);
+}
+
+/// The policy's actions at every step equal the actor re-run on what it should read there, built here from
+/// the observations and its own earlier actions (`a_{-1} = 0`): the whole prefix through a recurrent memory
+/// (the carried state), or the last L pairs, zero-padded, at the step's positions (window encoders); reset
+/// starts again from the first step.
+fn policy_equals_rerunning(model: MemoryModel, tol: f32) {
+    let (od, ad, d, steps, episodes, l) = (5, 2, 4, 12, 2, 4);
     let dev = Default::default();
     let archi = small_cfg(2).archi;
     let inputs = Inputs::Memory(MemoryConfig {
         eval: MemoryEval::Carried,
         model,
         s4d_modes: 4,
-        ..memory(4, 3)
+        transformer: TransformerConfig {
+            dim: 8,
+            heads: 2,
+            ff: 8,
+            ..TransformerConfig::default()
+        },
+        ..memory(l, 3)
     });
     let zs = FbZeroShot {
         model: FbModel::<I>::with_inputs(od, ad, od, &archi, inputs, &dev),
@@ -487,31 +504,40 @@ fn carried_state_equals_rerunning(model: MemoryModel) {
         obs.iter().map(|o| policy.act(o)).collect()
     };
     let actions = run(&mut policy);
+    let m = &zs.model;
+    let pair = od + ad;
     for e in 0..episodes {
-        let mut window = Vec::new();
+        let mut prefix = Vec::new();
         for step in 0..steps {
-            window.extend_from_slice(&obs[step][e * od..(e + 1) * od]);
+            prefix.extend_from_slice(&obs[step][e * od..(e + 1) * od]);
             match step {
-                0 => window.extend(std::iter::repeat_n(0.0, ad)),
-                _ => window.extend_from_slice(&actions[step - 1][e * ad..(e + 1) * ad]),
+                0 => prefix.extend(std::iter::repeat_n(0.0, ad)),
+                _ => prefix.extend_from_slice(&actions[step - 1][e * ad..(e + 1) * ad]),
             }
-            let m = &zs.model;
-            let e_s = m.actor.s.forward(t(&window, [1, (step + 1) * (od + ad)]));
-            let mu = vals(m.actor.mean_from(
-                e_s,
+            let (input, t_last) = if m.actor.s.recurrent() {
+                (prefix.clone(), None)
+            } else {
+                let kept = (step + 1).min(l);
+                let mut window = vec![0.0; (l - kept) * pair];
+                window.extend_from_slice(&prefix[(step + 1 - kept) * pair..]);
+                (window, Some([step]))
+            };
+            let mu = vals(m.actor.mean_at(
+                t(&input, [1, input.len()]),
                 t(&obs[step][e * od..(e + 1) * od], [1, od]),
                 t(&z[e * d..(e + 1) * d], [1, d]),
+                t_last.as_ref().map(|t| t.as_slice()),
             ));
             assert_close(
                 &actions[step][e * ad..(e + 1) * ad],
                 &mu,
-                1e-5,
+                tol,
                 &format!("{model:?}: episode {e} step {step}"),
             );
         }
     }
     policy.reset();
-    assert_eq!(run(&mut policy), actions, "reset starts from h0 = 0 again");
+    assert_eq!(run(&mut policy), actions, "reset starts from step 0 again");
 }
 
 // ------------------------------------------------------------------------------------------------ a POMDP

@@ -3,20 +3,16 @@
 //! linears, 2-head causal attention with per-head scales, the NormFormer LayerNorms, the final LayerNorm and
 //! the post-layer, at every position of a small window with random parameters; the last-position pooling and
 //! the causal mask; the power iteration (one step by its formula, many steps to the largest singular value);
-//! gradients into every parameter (γ of each σ-reparameterised linear included) and none into u, v; the
-//! evaluation's sliding window with its positions against the hand-built window; FB-M with the transformer
-//! trained and evaluated on ndarray, refused with one sentence on the fused engine and for sizes that build
-//! no layer (exact resume: `tests/train.rs`).
+//! gradients into every parameter (γ of each σ-reparameterised linear included) and none into u, v; FB-M
+//! with the transformer trained and evaluated on ndarray, refused with one sentence on the fused engine and
+//! for sizes that build no layer (exact resume: `tests/train.rs`; the evaluation's sliding window at the env
+//! step's positions: `tests/fbm.rs`).
 
 use burn::backend::{Autodiff, NdArray};
 use burn::module::{Module, ModuleMapper, Param};
 use burn::nn::{LayerNorm, Linear};
 use burn::prelude::*;
 use burn::tensor::TensorData;
-use fbm::agents::fb::FbModel;
-use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryEval, MemoryModel};
-use fbm::agents::fb::policy::FbZeroShot;
-use fbm::agents::{Dims, ZeroShot};
 use fbm::nn::memory::transformer::{SigmaLinear, sinusoidal, window_positions};
 use fbm::nn::memory::{Positions, TransformerConfig, TransformerEncoder};
 use rand::rngs::StdRng;
@@ -422,92 +418,6 @@ fn transformer_gradients_reach_every_parameter_and_not_u_v() {
         layers[0].weight.val().grad(&grads).map(|g| g.flatten(0, 1)),
         "preprocessor",
     );
-}
-
-/// The policy's sliding window at evaluation: at env step τ the actor reads the window of the last L
-/// staggered pairs, zero-padded like training, at positions τ − L + 1 … τ; reset starts again at τ = 0.
-#[test]
-fn evaluation_slides_a_window_at_the_env_step_positions() {
-    let (od, ad, d, steps, episodes, l) = (5, 2, 4, 9, 2, 4);
-    let dev = Default::default();
-    I::seed(&dev, 6);
-    let archi = Archi {
-        z_dim: d,
-        preprocessor_dim: 8,
-        forward_hidden: 8,
-        backward_hidden: 8,
-        actor_hidden: 8,
-    };
-    let inputs = Inputs::Memory(MemoryConfig {
-        model: MemoryModel::Transformer,
-        eval: MemoryEval::Carried, // no step mode: the transformer slides a window anyway
-        l,
-        l_b: 3,
-        transformer: TransformerConfig {
-            dim: 8,
-            heads: 2,
-            ff: 8,
-            ..TransformerConfig::default()
-        },
-        ..MemoryConfig::default()
-    });
-    let zs = FbZeroShot {
-        model: FbModel::<I>::with_inputs(od, ad, od, &archi, inputs, &dev),
-        dims: Dims {
-            obs: od,
-            act: ad,
-            goal: od,
-        },
-        device: dev,
-    };
-    let mut rng = StdRng::seed_from_u64(9);
-    let z: Vec<f32> = (0..episodes * d)
-        .map(|_| rng.random_range(-1.0..1.0))
-        .collect();
-    let obs: Vec<Vec<f32>> = (0..steps)
-        .map(|_| {
-            (0..episodes * od)
-                .map(|_| rng.random_range(-1.0..1.0))
-                .collect()
-        })
-        .collect();
-    let mut policy = zs.policy(z.clone());
-    let actions: Vec<Vec<f32>> = obs.iter().map(|o| policy.act(o)).collect();
-    for e in 0..episodes {
-        for tau in 0..steps {
-            // (o_k, a_{k-1}) for k = τ − L + 1 … τ, zeros before the start and a_{-1} = 0
-            let mut window = Vec::new();
-            for k in tau as isize - l as isize + 1..=tau as isize {
-                if k < 0 {
-                    window.extend(std::iter::repeat_n(0.0, od + ad));
-                    continue;
-                }
-                let k = k as usize;
-                window.extend_from_slice(&obs[k][e * od..(e + 1) * od]);
-                match k {
-                    0 => window.extend(std::iter::repeat_n(0.0, ad)),
-                    _ => window.extend_from_slice(&actions[k - 1][e * ad..(e + 1) * ad]),
-                }
-            }
-            let m = &zs.model;
-            let mu = vals(m.actor.mean_at(
-                t(&window, [1, l * (od + ad)]),
-                t(&obs[tau][e * od..(e + 1) * od], [1, od]),
-                t(&z[e * d..(e + 1) * d], [1, d]),
-                Some(&[tau]),
-            ));
-            let got = &actions[tau][e * ad..(e + 1) * ad];
-            for (a, b) in got.iter().zip(&mu) {
-                assert!(
-                    (a - b).abs() < 1e-6,
-                    "episode {e} τ {tau}: {got:?} vs {mu:?}"
-                );
-            }
-        }
-    }
-    policy.reset();
-    let again: Vec<Vec<f32>> = obs.iter().map(|o| policy.act(o)).collect();
-    assert_eq!(again, actions, "reset starts from τ = 0 again");
 }
 
 #[test]

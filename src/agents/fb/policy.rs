@@ -159,13 +159,12 @@ impl<'a, B: Backend> ActorPolicy<'a, B> {
     fn mean(&self, pi: &[f32], pi_dim: usize, obs: &[f32], t: usize) -> Vec<f32> {
         let (od, dev) = (self.dims.obs, self.device);
         let n = obs.len() / od;
-        let t_last = vec![t; n];
-        let positions = self.actor.s.reads_positions().then_some(t_last.as_slice());
+        let t_last = self.actor.s.reads_positions().then(|| vec![t; n]);
         to_vec(self.actor.mean_at(
             tensor2::<B>(pi, n, pi_dim, dev),
             tensor2::<B>(obs, n, od, dev),
             tensor2::<B>(&self.z, n, self.z_dim, dev),
-            positions,
+            t_last.as_deref(),
         ))
     }
 
