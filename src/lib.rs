@@ -24,6 +24,7 @@ pub mod backend;
 pub mod bench;
 pub mod data;
 pub mod env;
+pub mod explore;
 pub mod inspect;
 pub mod nn;
 pub mod report;

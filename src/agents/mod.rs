@@ -17,6 +17,7 @@
 pub mod fb;
 pub mod files;
 pub mod hilp;
+pub mod rnd;
 
 use std::fmt;
 use std::path::Path;

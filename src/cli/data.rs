@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Subcommand;
 
 use fbm::env::{Domain, Dynamics};
@@ -11,24 +11,45 @@ use super::progress;
 
 #[derive(clap::Args, Debug)]
 pub(crate) struct CollectArgs {
+    /// An RND collection's config file (`configs/collect/*.toml`); the flags below override its values.
+    #[arg(long)]
+    config: Option<PathBuf>,
     /// Domain to collect in: walker, cheetah or quadruped.
     #[arg(long)]
-    domain: Domain,
-    /// Behaviour policy: random (uniform actions) or rnd (arrives with the agents).
-    #[arg(long, default_value = "random")]
-    agent: fbm::data::collect::Collector,
-    /// Number of 1000-step episodes.
+    domain: Option<Domain>,
+    /// Behaviour policy: random (uniform actions) or rnd (URLB's RND on DDPG, trained as it collects).
     #[arg(long)]
-    episodes: usize,
+    agent: Option<fbm::data::collect::Collector>,
+    /// Number of 1000-step episodes (or give --steps).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Env steps in all, a multiple of 1000 (or give --episodes).
+    #[arg(long)]
+    steps: Option<usize>,
     /// Output dataset file (Parquet); written atomically.
     #[arg(long)]
-    out: PathBuf,
+    out: Option<PathBuf>,
     /// Changed dynamics: `mass=K,damping=K[,set_const=false]` or a bare K for both.
-    #[arg(long, default_value = "1.0")]
-    dynamics: Dynamics,
-    /// Seed of the reset and policy streams.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
+    #[arg(long)]
+    dynamics: Option<Dynamics>,
+    /// Seed of the reset, policy and (RND) update streams and of the networks' initialisation.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// RND: the engine, fused (the CPU engine) or a Burn backend (ndarray, flex, wgpu).
+    #[arg(long)]
+    backend: Option<fbm::backend::Compute>,
+    /// RND: hidden width of every network (URLB 1024).
+    #[arg(long)]
+    hidden: Option<usize>,
+    /// RND: transitions per update (URLB 1024).
+    #[arg(long)]
+    batch: Option<usize>,
+    /// RND: env steps of uniform actions before the first update (URLB 4000).
+    #[arg(long)]
+    seed_steps: Option<usize>,
+    /// RND: episodes between checkpoints (a killed collection resumes from the last one when rerun).
+    #[arg(long)]
+    checkpoint_episodes: Option<usize>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -54,6 +75,10 @@ pub(crate) enum DatasetCommand {
         /// Print JSON on stdout.
         #[arg(long)]
         json: bool,
+        /// Also the state-space coverage (loads the whole file): occupied cells of a coarse grid over key
+        /// state dimensions and their quantile ranges (`data::coverage`).
+        #[arg(long)]
+        coverage: bool,
     },
     /// Check a dataset in full: every column chunk against its checksums, the schema, the episode index and
     /// every value's finiteness. Exit 1 when anything is wrong.
@@ -67,22 +92,127 @@ pub(crate) enum DatasetCommand {
 }
 
 pub(crate) fn collect(a: CollectArgs) -> Result<()> {
-    anyhow::ensure!(a.episodes > 0, "--episodes must be at least 1");
-    let bar = progress(
-        a.episodes as u64,
-        &format!("collecting {} ({})", a.domain, a.agent.name()),
+    use fbm::data::collect::Collector;
+    let agent = a
+        .agent
+        .unwrap_or(if a.config.is_some() { Collector::Rnd } else { Collector::Random });
+    if agent == Collector::Rnd {
+        return collect_rnd(a);
+    }
+    anyhow::ensure!(
+        a.config.is_none() && a.backend.is_none() && a.hidden.is_none() && a.batch.is_none() && a.seed_steps.is_none() && a.checkpoint_episodes.is_none(),
+        "--config, --backend, --hidden, --batch, --seed-steps and --checkpoint-episodes belong to --agent rnd"
     );
-    let ds =
-        fbm::data::collect::collect(a.domain, a.agent, a.episodes, a.seed, a.dynamics, &|| {
-            bar.inc(1)
-        })?;
+    let domain = a.domain.context("--domain is required")?;
+    let out = a.out.context("--out is required")?;
+    let episodes = episodes_of(a.episodes, a.steps)?;
+    let (seed, dynamics) = (a.seed.unwrap_or(0), a.dynamics.unwrap_or_default());
+    let bar = progress(episodes as u64, &format!("collecting {domain} (random)"));
+    let ds = fbm::data::collect::collect(domain, agent, episodes, seed, dynamics, &|| bar.inc(1))?;
     bar.finish_and_clear();
-    fbm::data::store::save(&ds, &a.out)?;
+    fbm::data::store::save(&ds, &out)?;
     eprintln!(
         "wrote {} episodes, {} transitions to {}",
         ds.episodes(),
         ds.transitions(),
-        a.out.display()
+        out.display()
+    );
+    Ok(())
+}
+
+fn episodes_of(episodes: Option<usize>, steps: Option<usize>) -> Result<usize> {
+    let n = match (episodes, steps) {
+        (Some(e), None) => e,
+        (None, Some(s)) => {
+            anyhow::ensure!(s % 1000 == 0, "--steps must be a multiple of 1000 (whole episodes); got {s}");
+            s / 1000
+        }
+        (Some(_), Some(_)) => anyhow::bail!("give --episodes or --steps, not both"),
+        (None, None) => anyhow::bail!("give --episodes N or --steps N"),
+    };
+    anyhow::ensure!(n > 0, "collect at least one episode");
+    Ok(n)
+}
+
+fn collect_rnd(a: CollectArgs) -> Result<()> {
+    use fbm::explore::{RndCollectSpec, collect_rnd};
+    let mut spec = match &a.config {
+        Some(path) => RndCollectSpec::load(path)?,
+        None => RndCollectSpec {
+            domain: a.domain.context("--domain is required (or give --config)")?,
+            steps: 0,
+            out: a.out.clone().context("--out is required (or give --config)")?,
+            seed: 0,
+            dynamics: Default::default(),
+            backend: fbm::backend::Compute::FUSED,
+            checkpoint_episodes: 10,
+            rnd: Default::default(),
+        },
+    };
+    if let Some(d) = a.domain {
+        spec.domain = d;
+    }
+    if let Some(o) = a.out {
+        spec.out = o;
+    }
+    if a.episodes.is_some() || a.steps.is_some() {
+        spec.steps = episodes_of(a.episodes, a.steps)? * 1000;
+    }
+    anyhow::ensure!(spec.steps > 0, "give --steps N (a multiple of 1000) or set steps in the config");
+    if let Some(s) = a.seed {
+        spec.seed = s;
+    }
+    if let Some(d) = a.dynamics {
+        spec.dynamics = d;
+    }
+    if let Some(b) = a.backend {
+        spec.backend = b;
+    }
+    if let Some(h) = a.hidden {
+        spec.rnd.hidden = h;
+    }
+    if let Some(b) = a.batch {
+        spec.rnd.batch = b;
+    }
+    if let Some(s) = a.seed_steps {
+        spec.rnd.seed_steps = s;
+    }
+    if let Some(c) = a.checkpoint_episodes {
+        spec.checkpoint_episodes = c;
+    }
+    let bar = progress(spec.steps as u64, &format!("collecting {} (rnd, {})", spec.domain, spec.backend));
+    let mut shown_resume = false;
+    let summary = collect_rnd(&spec, &mut |p| {
+        if p.resumed_from > 0 && !shown_resume {
+            bar.println(format!("resuming {} from episode {}", spec.work_dir().display(), p.resumed_from));
+            shown_resume = true;
+        }
+        bar.set_position(p.env_steps as u64);
+        bar.set_message(format!(
+            "rnd {}: ep {} | {:.0} steps/s {:.1} upd/s | r_int {:.3} critic {:.3} | cells {}",
+            spec.domain,
+            p.episodes,
+            p.env_steps_per_s,
+            p.updates_per_s,
+            p.last.intrinsic_reward,
+            p.last.critic_loss,
+            p.occupied_cells
+        ));
+    })?;
+    bar.finish_and_clear();
+    eprintln!(
+        "wrote {} episodes, {} transitions to {} ({} updates, {} occupied coverage cells, {:.0} s{})",
+        summary.episodes,
+        summary.transitions,
+        spec.out.display(),
+        summary.updates,
+        summary.occupied_cells,
+        summary.seconds,
+        if summary.resumed_from > 0 {
+            format!(", resumed from episode {}", summary.resumed_from)
+        } else {
+            String::new()
+        }
     );
     Ok(())
 }
@@ -108,10 +238,23 @@ pub(crate) fn dataset_command(c: DatasetCommand) -> Result<()> {
                 out.display()
             );
         }
-        DatasetCommand::Info { path, json } => {
+        DatasetCommand::Info {
+            path,
+            json,
+            coverage,
+        } => {
             let i = fbm::data::store::info(&path)?;
+            let cov = if coverage {
+                Some(fbm::data::coverage::coverage(&fbm::data::store::load(&path)?))
+            } else {
+                None
+            };
             if json {
-                println!("{}", serde_json::to_string_pretty(&i)?);
+                let mut v = serde_json::to_value(&i)?;
+                if let Some(c) = &cov {
+                    v["coverage"] = serde_json::to_value(c)?;
+                }
+                println!("{}", serde_json::to_string_pretty(&v)?);
             } else {
                 let m = &i.meta;
                 println!("{}", i.path);
@@ -151,6 +294,9 @@ pub(crate) fn dataset_command(c: DatasetCommand) -> Result<()> {
                     i.file_bytes as f64 / 1e6,
                     i.array_bytes as f64 / 1e6
                 );
+                if let Some(c) = &cov {
+                    print_coverage(c);
+                }
             }
         }
         DatasetCommand::Verify {
@@ -187,4 +333,31 @@ pub(crate) fn dataset_command(c: DatasetCommand) -> Result<()> {
         }
     }
     Ok(())
+}
+
+fn print_coverage(c: &fbm::data::coverage::CoverageReport) {
+    println!(
+        "  coverage      {} of {} cells occupied ({} bins over {} key dimensions, {} states)",
+        c.occupied,
+        c.cells,
+        c.bins,
+        c.dims.len(),
+        c.states
+    );
+    println!(
+        "    {:<32} {:>8} {:>8} {:>6} {:>9} {:>9}",
+        "dimension", "q01", "q99", "bins", "q99-q01", "q95-q05"
+    );
+    for d in &c.dims {
+        println!(
+            "    {:<32} {:>8.3} {:>8.3} {:>3}/{:<2} {:>9.3} {:>9.3}",
+            d.name,
+            d.q01,
+            d.q99,
+            d.bins_occupied,
+            c.bins,
+            d.range_98(),
+            d.range_90()
+        );
+    }
 }

@@ -6,6 +6,7 @@
 //! observation and state it produced.
 
 pub mod collect;
+pub mod coverage;
 pub mod exorl;
 pub mod npy;
 pub mod sampler;

@@ -539,3 +539,73 @@ impl SqrtDNorm {
         dx
     }
 }
+
+// ------------------------------------------------------------------------------------------------ BatchNorm
+
+/// `BatchNorm1d(affine=False)` in training mode: each column normalised by the batch's mean and biased
+/// variance, `(x - mean) / sqrt(var + ε)` (RND's input normalisation; no parameters, no running statistics).
+#[derive(Clone, Copy, Debug)]
+pub struct BatchNorm {
+    pub dim: usize,
+    pub eps: f64,
+}
+
+/// The normalised values and 1/σ per column.
+pub struct BnCache {
+    xhat: Vec<f32>,
+    rstd: Vec<f32>,
+}
+
+impl BatchNorm {
+    /// `[n, dim] -> [n, dim]`; column statistics in float64.
+    pub fn forward(&self, x: &[f32], n: usize) -> (Vec<f32>, BnCache) {
+        let d = self.dim;
+        assert_eq!(x.len(), n * d, "BatchNorm input of the wrong size");
+        let mut mean = vec![0.0f64; d];
+        for row in x.chunks_exact(d) {
+            mean.iter_mut().zip(row).for_each(|(m, v)| *m += *v as f64);
+        }
+        mean.iter_mut().for_each(|m| *m /= n as f64);
+        let mut var = vec![0.0f64; d];
+        for row in x.chunks_exact(d) {
+            for ((s, v), m) in var.iter_mut().zip(row).zip(&mean) {
+                *s += (*v as f64 - m).powi(2);
+            }
+        }
+        let rstd: Vec<f64> = var
+            .iter()
+            .map(|s| 1.0 / (s / n as f64 + self.eps).sqrt())
+            .collect();
+        let mut xhat = Vec::with_capacity(x.len());
+        for row in x.chunks_exact(d) {
+            for ((v, m), r) in row.iter().zip(&mean).zip(&rstd) {
+                xhat.push(((*v as f64 - m) * r) as f32);
+            }
+        }
+        let c = BnCache {
+            xhat: xhat.clone(),
+            rstd: rstd.iter().map(|r| *r as f32).collect(),
+        };
+        (xhat, c)
+    }
+
+    /// `dx = (1/σ) (dy - mean(dy) - x̂ mean(dy x̂))` per column, from the output gradient `dy` `[n, dim]`.
+    pub fn backward(&self, c: &BnCache, dy: &[f32], n: usize) -> Vec<f32> {
+        let d = self.dim;
+        let (mut m1, mut m2) = (vec![0.0f64; d], vec![0.0f64; d]);
+        for (dr, xr) in dy.chunks_exact(d).zip(c.xhat.chunks_exact(d)) {
+            for j in 0..d {
+                m1[j] += dr[j] as f64;
+                m2[j] += (dr[j] * xr[j]) as f64;
+            }
+        }
+        let mut dx = Vec::with_capacity(dy.len());
+        for (dr, xr) in dy.chunks_exact(d).zip(c.xhat.chunks_exact(d)) {
+            for j in 0..d {
+                let g = dr[j] as f64 - m1[j] / n as f64 - xr[j] as f64 * m2[j] / n as f64;
+                dx.push((c.rstd[j] as f64 * g) as f32);
+            }
+        }
+        dx
+    }
+}
