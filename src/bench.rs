@@ -468,3 +468,114 @@ impl crate::backend::BackendTask for HilpStepBench {
         }
     }
 }
+
+/// The sizes `fbm bench rnd` times: (name, hidden width, batch); RND's output is half the hidden width
+/// (URLB: 1024 → 512).
+pub const RND_SIZES: [(&str, usize, usize); 2] = [("urlb", 1024, 1024), ("small", 256, 256)];
+
+/// One row of `fbm bench rnd`: the cost of one collection env step split into its parts.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct RndStepTime {
+    /// `Env::step` (physics, observation, reward), ms per env step.
+    pub env_ms: f64,
+    /// The actor's forward pass for one observation, ms per env step.
+    pub act_ms: f64,
+    /// One RND + DDPG update, ms (one per `update_every` env steps).
+    pub update_ms: f64,
+    pub update_every: usize,
+    /// Env steps per second after the seed steps: `1 / (env + act + update / update_every)`.
+    pub steps_per_s: f64,
+    /// Shares of an env step's time.
+    pub physics_share: f64,
+    pub update_share: f64,
+    /// Implied hours for 1M and 10M env steps at this rate.
+    pub hours_1m: f64,
+    pub hours_10m: f64,
+}
+
+/// Times RND collection's parts on the backend `B` (or the fused engine) in `domain`.
+pub struct RndStepBench {
+    pub domain: Domain,
+    pub hidden: usize,
+    pub batch: usize,
+    pub updates: usize,
+    pub fused: bool,
+}
+
+impl crate::backend::BackendTask for RndStepBench {
+    type Output = Result<RndStepTime, EnvError>;
+    fn run<B: burn::tensor::backend::AutodiffBackend>(
+        self,
+        device: B::Device,
+    ) -> Result<RndStepTime, EnvError> {
+        use crate::agents::rnd::fused::FusedRnd;
+        use crate::agents::rnd::{
+            Explorer, RndAgent, RndBatch, RndConfig, RndNoise, RunningMeanStd, rnd_ddpg_step,
+        };
+        let (od, ad) = (self.domain.obs_dim(), self.domain.act_dim());
+        let cfg = RndConfig {
+            hidden: self.hidden,
+            rnd_rep_dim: self.hidden / 2,
+            batch: self.batch,
+            ..RndConfig::default()
+        };
+        let agent = RndAgent::<B>::new(cfg.clone(), od, ad, 0, &device);
+        let mut engine: Box<dyn Explorer> = if self.fused {
+            Box::new(FusedRnd::from_agent(agent))
+        } else {
+            Box::new(agent)
+        };
+        let mut rng = StdRng::seed_from_u64(0);
+        // the env: one episode of random actions
+        let mut env = Env::new(Task { domain: self.domain, index: 0 }, 0, Dynamics::default())?;
+        let mut obs = vec![0.0f32; od];
+        env.reset(&mut obs)?;
+        let actions = random_actions(EPISODE_STEPS, ad, 1);
+        let t = Instant::now();
+        for s in 0..EPISODE_STEPS {
+            env.step(&actions[s * ad..(s + 1) * ad], &mut obs)?;
+        }
+        let env_ms = 1e3 * t.elapsed().as_secs_f64() / EPISODE_STEPS as f64;
+        let noise = vec![0.0f32; ad];
+        let acts = 200;
+        let t = Instant::now();
+        for _ in 0..acts {
+            std::hint::black_box(engine.act(&obs, &noise));
+        }
+        let act_ms = 1e3 * t.elapsed().as_secs_f64() / acts as f64;
+        let n = self.batch;
+        let draw = |k: usize, rng: &mut StdRng| -> Vec<f32> {
+            (0..k).map(|_| rng.random_range(-1.0f32..1.0)).collect()
+        };
+        let batch = RndBatch {
+            n,
+            obs: draw(n * od, &mut rng),
+            action: draw(n * ad, &mut rng),
+            next_obs: draw(n * od, &mut rng),
+        };
+        let mut rms = RunningMeanStd::default();
+        let mut update = |rng: &mut StdRng| {
+            let noise = RndNoise::draw(n, ad, &cfg, rng);
+            rnd_ddpg_step(engine.as_mut(), &mut rms, &cfg, &batch, &noise)
+        };
+        update(&mut rng);
+        let t = Instant::now();
+        for _ in 0..self.updates {
+            std::hint::black_box(update(&mut rng));
+        }
+        let update_ms = 1e3 * t.elapsed().as_secs_f64() / self.updates as f64;
+        let step_ms = env_ms + act_ms + update_ms / cfg.update_every as f64;
+        let steps_per_s = 1e3 / step_ms;
+        Ok(RndStepTime {
+            env_ms,
+            act_ms,
+            update_ms,
+            update_every: cfg.update_every,
+            steps_per_s,
+            physics_share: env_ms / step_ms,
+            update_share: update_ms / cfg.update_every as f64 / step_ms,
+            hours_1m: 1e6 / steps_per_s / 3600.0,
+            hours_10m: 1e7 / steps_per_s / 3600.0,
+        })
+    }
+}

@@ -56,6 +56,26 @@ pub(crate) enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// RND collection (`fbm collect --agent rnd`): env steps per second at URLB's sizes (hidden 1024, batch
+    /// 1024) and a small size (256, 256), split into physics, acting and updates, and the implied hours for
+    /// 1M and 10M steps.
+    Rnd {
+        /// Backends to time (default: fused and ndarray).
+        #[arg(long, value_delimiter = ',')]
+        backends: Vec<fbm::backend::Compute>,
+        /// Sizes to time: urlb, small (default: both).
+        #[arg(long, value_delimiter = ',')]
+        sizes: Vec<String>,
+        /// Timed updates per size.
+        #[arg(long, default_value_t = 5)]
+        updates: usize,
+        /// Domain whose dimensions and physics are timed.
+        #[arg(long, default_value = "walker")]
+        domain: Domain,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// Control steps per second of raw physics and of the full env step, per domain.
     Env {
         /// Control steps timed per round and domain.
@@ -261,6 +281,62 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                     r.transitions_per_s,
                     512e3 / r.transitions_per_s
                 );
+            }
+        }
+        BenchCommand::Rnd {
+            backends,
+            sizes,
+            updates,
+            domain,
+            json,
+        } => {
+            use fbm::backend::{BackendKind, Compute};
+            let backends = if backends.is_empty() {
+                vec![Compute::FUSED, Compute::burn(BackendKind::Ndarray)]
+            } else {
+                backends
+            };
+            for s in &sizes {
+                anyhow::ensure!(
+                    fbm::bench::RND_SIZES.iter().any(|(n, ..)| n == s),
+                    "unknown size '{s}' for --sizes: expected urlb or small"
+                );
+            }
+            let mut rows = Vec::new();
+            for b in backends {
+                for &(name, hidden, batch) in fbm::bench::RND_SIZES
+                    .iter()
+                    .filter(|(n, ..)| sizes.is_empty() || sizes.iter().any(|s| s == n))
+                {
+                    let t = fbm::backend::dispatch(
+                        b.backend,
+                        fbm::bench::RndStepBench {
+                            domain,
+                            hidden,
+                            batch,
+                            updates: updates.max(1),
+                            fused: b.engine == fbm::agents::Engine::Fused,
+                        },
+                    )??;
+                    if !json {
+                        println!(
+                            "{b:<8} rnd {name:<5} (hidden {hidden}, batch {batch}): {:>7.1} env steps/s | env {:.3} ms, act {:.3} ms, update {:.1} ms every {} steps | physics {:.1}%, updates {:.1}% | 1M steps {:.1} h, 10M {:.0} h",
+                            t.steps_per_s,
+                            t.env_ms,
+                            t.act_ms,
+                            t.update_ms,
+                            t.update_every,
+                            100.0 * t.physics_share,
+                            100.0 * t.update_share,
+                            t.hours_1m,
+                            t.hours_10m
+                        );
+                    }
+                    rows.push(serde_json::json!({"backend": b.name(), "size": name, "hidden": hidden, "batch": batch, "time": t}));
+                }
+            }
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rows)?);
             }
         }
         BenchCommand::Env {

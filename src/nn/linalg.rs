@@ -233,3 +233,41 @@ pub fn least_squares(x: &[f32], y: &[f32], d: usize) -> Vec<f64> {
         .map(|i| (0..d).map(|j| pinv[i * d + j] * xty[j]).sum())
         .collect()
 }
+
+/// A `rows × cols` (row-major) matrix with orthonormal rows or columns, whichever are fewer, distributed as
+/// PyTorch's `nn.init.orthogonal_` makes it: the Q factor of a Gaussian matrix (transposed first when wide)
+/// with R's diagonal made positive, here by modified Gram–Schmidt in float64 (whose R diagonal is positive
+/// already). `gaussian` supplies the standard normal draws, row-major over `[rows, cols]`.
+pub fn orthogonal(rows: usize, cols: usize, mut gaussian: impl FnMut() -> f64) -> Vec<f64> {
+    let a: Vec<f64> = (0..rows * cols).map(|_| gaussian()).collect();
+    // the tall orientation [m, k], m ≥ k, held as k columns of length m
+    let (m, k) = (rows.max(cols), rows.min(cols));
+    let mut q: Vec<Vec<f64>> = (0..k)
+        .map(|j| {
+            (0..m)
+                .map(|i| if rows >= cols { a[i * cols + j] } else { a[j * cols + i] })
+                .collect()
+        })
+        .collect();
+    for j in 0..k {
+        let (done, rest) = q.split_at_mut(j);
+        let v = &mut rest[0];
+        for qi in done.iter() {
+            let r: f64 = qi.iter().zip(v.iter()).map(|(a, b)| a * b).sum();
+            v.iter_mut().zip(qi).for_each(|(x, y)| *x -= r * y);
+        }
+        let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+        v.iter_mut().for_each(|x| *x /= norm);
+    }
+    let mut out = vec![0.0; rows * cols];
+    for (j, col) in q.iter().enumerate() {
+        for (i, x) in col.iter().enumerate() {
+            if rows >= cols {
+                out[i * cols + j] = *x;
+            } else {
+                out[j * cols + i] = *x;
+            }
+        }
+    }
+    out
+}

@@ -18,14 +18,14 @@ pub mod fused;
 use std::path::Path;
 
 use burn::module::{AutodiffModule, Module, ModuleMapper, Param};
-use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::optim::adaptor::OptimizerAdaptor;
 use burn::optim::{Adam, GradientsParams, Optimizer};
 use burn::prelude::*;
 use burn::tensor::activation::{relu, tanh};
 use burn::tensor::backend::AutodiffBackend;
 use rand::rngs::StdRng;
-use rand::Rng;
+use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
@@ -140,27 +140,32 @@ impl RndConfig {
 
 // ------------------------------------------------------------------------------------------------ networks
 
+/// An orthogonal weight for a Burn `Linear(i, o)` (`[i, o]`): PyTorch's `orthogonal_` of its `[o, i]`
+/// weight, transposed; the draws from `rng`, so the same seed initialises every backend alike.
+fn orthogonal_weight<B: Backend>(i: usize, o: usize, rng: &mut StdRng, device: &B::Device) -> Tensor<B, 2> {
+    let w = crate::nn::linalg::orthogonal(o, i, || rng.sample::<f64, _>(StandardNormal)); // [o, i]
+    let wt: Vec<f32> = (0..i * o).map(|k| w[(k % o) * i + k / o] as f32).collect(); // [i, o]
+    Tensor::from_data(burn::tensor::TensorData::new(wt, [i, o]), device)
+}
+
 /// `Linear(i, o)` with an orthogonal weight and a zero bias (URLB's `weight_init`).
-fn orthogonal_linear<B: Backend>(i: usize, o: usize, device: &B::Device) -> Linear<B> {
-    let mut l = LinearConfig::new(i, o)
-        .with_bias(false)
-        .with_initializer(Initializer::Orthogonal { gain: 1.0 })
-        .init(device);
+fn orthogonal_linear<B: Backend>(i: usize, o: usize, rng: &mut StdRng, device: &B::Device) -> Linear<B> {
+    let mut l = LinearConfig::new(i, o).init(device);
+    l.weight = Param::from_tensor(orthogonal_weight(i, o, rng, device));
     l.bias = Some(Param::from_tensor(Tensor::zeros([o], device)));
     l
 }
 
 /// Every rank-2 parameter orthogonal and every rank-1 parameter zero: URLB's `weight_init` for a module of
 /// Linears only (a LayerNorm's γ would be zeroed).
-struct OrthogonalInit;
-impl<B: Backend> ModuleMapper<B> for OrthogonalInit {
+struct OrthogonalInit<'a>(&'a mut StdRng);
+impl<B: Backend> ModuleMapper<B> for OrthogonalInit<'_> {
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
         let (id, t, mapper) = param.consume();
         let (shape, dev) = (t.shape(), t.device());
-        let value = if D >= 2 {
-            Initializer::Orthogonal { gain: 1.0 }
-                .init::<B, D, _>(shape, &dev)
-                .val()
+        let value: Tensor<B, D> = if D == 2 {
+            let [i, o] = [shape.dims::<D>()[0], shape.dims::<D>()[1]];
+            orthogonal_weight::<B>(i, o, self.0, &dev).reshape(shape)
         } else {
             Tensor::zeros(shape, &dev)
         };
@@ -178,12 +183,12 @@ pub struct RndActor<B: Backend> {
 }
 
 impl<B: Backend> RndActor<B> {
-    pub fn new(obs: usize, act: usize, hidden: usize, device: &B::Device) -> Self {
+    pub fn new(obs: usize, act: usize, hidden: usize, rng: &mut StdRng, device: &B::Device) -> Self {
         RndActor {
-            l1: orthogonal_linear(obs, hidden, device),
+            l1: orthogonal_linear(obs, hidden, rng, device),
             ln: LayerNormConfig::new(hidden).init(device),
-            l2: orthogonal_linear(hidden, hidden, device),
-            l3: orthogonal_linear(hidden, act, device),
+            l2: orthogonal_linear(hidden, hidden, rng, device),
+            l3: orthogonal_linear(hidden, act, rng, device),
         }
     }
 
@@ -208,14 +213,14 @@ pub struct RndCritic<B: Backend> {
 }
 
 impl<B: Backend> RndCritic<B> {
-    pub fn new(obs: usize, act: usize, hidden: usize, device: &B::Device) -> Self {
+    pub fn new(obs: usize, act: usize, hidden: usize, rng: &mut StdRng, device: &B::Device) -> Self {
         RndCritic {
-            trunk: orthogonal_linear(obs + act, hidden, device),
+            trunk: orthogonal_linear(obs + act, hidden, rng, device),
             ln: LayerNormConfig::new(hidden).init(device),
-            q1_hidden: orthogonal_linear(hidden, hidden, device),
-            q1_out: orthogonal_linear(hidden, 1, device),
-            q2_hidden: orthogonal_linear(hidden, hidden, device),
-            q2_out: orthogonal_linear(hidden, 1, device),
+            q1_hidden: orthogonal_linear(hidden, hidden, rng, device),
+            q1_out: orthogonal_linear(hidden, 1, rng, device),
+            q2_hidden: orthogonal_linear(hidden, hidden, rng, device),
+            q2_out: orthogonal_linear(hidden, 1, rng, device),
         }
     }
 
@@ -229,9 +234,9 @@ impl<B: Backend> RndCritic<B> {
 }
 
 /// RND's predictor or its frozen target: `obs → hidden → ReLU → hidden → ReLU → rep`, orthogonal weights.
-pub fn rnd_mlp<B: Backend>(obs: usize, cfg: &RndConfig, device: &B::Device) -> Mlp<B> {
+pub fn rnd_mlp<B: Backend>(obs: usize, cfg: &RndConfig, rng: &mut StdRng, device: &B::Device) -> Mlp<B> {
     let m = Mlp::new(obs, cfg.hidden, 2, cfg.rnd_rep_dim, false, false, device);
-    m.map(&mut OrthogonalInit)
+    m.map(&mut OrthogonalInit(rng))
 }
 
 /// `BatchNorm1d(affine=False)` in training mode (batch mean, biased batch variance, ε 1e-5), then a clamp
@@ -433,13 +438,14 @@ pub struct RndAgent<B: AutodiffBackend> {
 }
 
 impl<B: AutodiffBackend> RndAgent<B> {
-    /// A fresh agent, initialised from Burn's generator seeded with `seed`.
+    /// A fresh agent, its weights drawn on the CPU from a stream seeded with `seed` (the same on every
+    /// backend).
     pub fn new(cfg: RndConfig, obs_dim: usize, act_dim: usize, seed: u64, device: &B::Device) -> Self {
-        B::seed(device, seed);
-        let actor = RndActor::new(obs_dim, act_dim, cfg.hidden, device);
-        let critic = RndCritic::new(obs_dim, act_dim, cfg.hidden, device);
-        let predictor = rnd_mlp(obs_dim, &cfg, device);
-        let rnd_target = rnd_mlp::<Inner<B>>(obs_dim, &cfg, device);
+        let mut rng = StdRng::seed_from_u64(seed);
+        let actor = RndActor::new(obs_dim, act_dim, cfg.hidden, &mut rng, device);
+        let critic = RndCritic::new(obs_dim, act_dim, cfg.hidden, &mut rng, device);
+        let predictor = rnd_mlp(obs_dim, &cfg, &mut rng, device);
+        let rnd_target = rnd_mlp::<Inner<B>>(obs_dim, &cfg, &mut rng, device);
         materialize(&actor);
         materialize(&critic);
         materialize(&predictor);
