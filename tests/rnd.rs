@@ -457,3 +457,36 @@ fn bad_collection_settings_end_in_one_sentence() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("hiden") && err.contains("c.toml"), "{err}");
 }
+
+#[test]
+fn training_collects_a_missing_rnd_dataset_first() {
+    let dir = common::tmpdir("rnd-train");
+    let collect_cfg = dir.join("collect.toml");
+    std::fs::write(
+        &collect_cfg,
+        "domain = \"cheetah\"\nsteps = 1000\nout = \"ignored.parquet\"\n[rnd]\nhidden = 32\nrnd_rep_dim = 16\nbatch = 32\nseed_steps = 1200\n",
+    )
+    .unwrap();
+    let cfg = common::tiny_config(&dir, 10, 10).replace(
+        "collect = { agent = \"random\", episodes = 2, seed = 1 }",
+        &format!(
+            "collect = {{ agent = \"rnd\", episodes = 2, seed = 1, config = \"{}\" }}",
+            collect_cfg.display()
+        ),
+    );
+    assert!(cfg.contains("agent = \"rnd\""));
+    let path = dir.join("train.toml");
+    std::fs::write(&path, cfg).unwrap();
+    common::train(&path, &dir.join("run"), &[]);
+    let ds = fbm::data::store::load(&dir.join("data.parquet")).unwrap();
+    assert_eq!((ds.episodes(), ds.meta.collector.as_str(), ds.meta.seed), (2, "rnd", Some(1)));
+    // the entry's episodes, seed and path won over the collection config's
+    assert!(!dir.join("ignored.parquet").exists());
+    // the same data as `fbm collect` with those settings: seed 1200 steps uniform, then the agent
+    let direct = dir.join("direct.parquet");
+    common::ok(&common::fbm(&[
+        "collect", "--config", collect_cfg.to_str().unwrap(), "--steps", "2000", "--seed", "1",
+        "--out", direct.to_str().unwrap(),
+    ]));
+    assert!(fbm::data::store::load(&direct).unwrap() == ds);
+}

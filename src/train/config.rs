@@ -50,13 +50,17 @@ fn default_checkpoint_minutes() -> f64 {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CollectSpec {
-    /// Behaviour policy: `random` (or `rnd`, with the agents issue).
+    /// Behaviour policy: `random`, or `rnd` (URLB's RND on DDPG, `fbm collect --agent rnd`).
     pub agent: Collector,
     /// 1000-step episodes.
     pub episodes: usize,
     /// Collection seed.
     #[serde(default)]
     pub seed: u64,
+    /// `rnd` only: a collection config (`configs/collect/*.toml`) for the agent's sizes and engine; its
+    /// domain, steps, seed, dynamics and output are this entry's. URLB's sizes on the fused engine when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub config: Option<PathBuf>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

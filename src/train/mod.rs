@@ -68,16 +68,28 @@ pub fn prepare_datasets(
                 );
             };
             progress.collect_start(&spec.path, c.episodes);
-            let ds = collect::collect(
-                cfg.env.domain,
-                c.agent,
-                c.episodes,
-                c.seed,
-                spec.dynamics.unwrap_or_default(),
-                &|| progress.collect_tick(),
-            )?;
+            let dynamics = spec.dynamics.unwrap_or_default();
+            if c.agent == collect::Collector::Rnd {
+                collect_rnd(cfg, config_path, spec, c, dynamics, progress)?;
+            } else {
+                if c.config.is_some() {
+                    bail!(
+                        "{}: `config` in the collect entry of {} belongs to agent = \"rnd\"; remove it",
+                        config_path.display(),
+                        spec.path.display()
+                    );
+                }
+                let ds = collect::collect(
+                    cfg.env.domain,
+                    c.agent,
+                    c.episodes,
+                    c.seed,
+                    dynamics,
+                    &|| progress.collect_tick(),
+                )?;
+                store::save(&ds, &spec.path)?;
+            }
             progress.collect_end();
-            store::save(&ds, &spec.path)?;
         }
         let ds = store::load(&spec.path)?;
         if ds.meta.domain != cfg.env.domain {
@@ -96,6 +108,48 @@ pub fn prepare_datasets(
         }
     }
     Ok(union.expect("validated: at least one dataset"))
+}
+
+/// A missing dataset collected by RND (`explore`), resuming an unfinished collection of the same settings.
+fn collect_rnd(
+    cfg: &TrainConfig,
+    config_path: &Path,
+    spec: &config::DatasetSpec,
+    c: &config::CollectSpec,
+    dynamics: crate::env::Dynamics,
+    progress: &dyn Progress,
+) -> Result<()> {
+    use crate::explore::{RndCollectSpec, collect_rnd};
+    let base = match &c.config {
+        Some(p) => RndCollectSpec::load(p)
+            .with_context(|| format!("the collect entry of {} in {}", spec.path.display(), config_path.display()))?,
+        None => RndCollectSpec {
+            domain: cfg.env.domain,
+            steps: 0,
+            out: spec.path.clone(),
+            seed: 0,
+            dynamics,
+            backend: crate::backend::Compute::FUSED,
+            checkpoint_episodes: 10,
+            rnd: Default::default(),
+        },
+    };
+    let rnd = RndCollectSpec {
+        domain: cfg.env.domain,
+        steps: c.episodes * crate::env::EPISODE_STEPS,
+        out: spec.path.clone(),
+        seed: c.seed,
+        dynamics,
+        ..base
+    };
+    let mut episodes = 0;
+    collect_rnd(&rnd, &mut |p| {
+        while episodes < p.episodes {
+            progress.collect_tick();
+            episodes += 1;
+        }
+    })?;
+    Ok(())
 }
 
 /// An exclusive lock on `.NAME.lock` beside a dataset about to be collected, held until dropped; waits (with a
