@@ -6,6 +6,7 @@
 //! - [`atomic`]: atomic file and folder writes.
 //! - [`nn`]: shared network blocks in Burn, and `nn::fused`, the hand-written CPU layer library.
 //! - [`backend`]: the one place naming Burn backends (`--backend ndarray|flex|wgpu`).
+//! - [`explore`]: the RND collection run (`fbm collect --agent rnd`): URLB's loop, checkpoints, resume.
 //! - [`env`]: the ExORL DeepMind-Control tasks on MuJoCo 3.17 (physics, observations, rewards, resets,
 //!   occlusions, changed dynamics). Knows MuJoCo, nothing of tensors.
 //! - [`data`]: datasets (Parquet store, ExORL import, collection, occluded views, samplers). Knows episodes

@@ -182,13 +182,15 @@ fn collect_rnd(a: CollectArgs) -> Result<()> {
     }
     let bar = progress(spec.steps as u64, &format!("collecting {} (rnd, {})", spec.domain, spec.backend));
     let mut shown_resume = false;
+    // without a terminal (nohup, a log file) one line per checkpoint instead of the bar
+    let lines = !std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let mut last_line = usize::MAX;
     let summary = collect_rnd(&spec, &mut |p| {
         if p.resumed_from > 0 && !shown_resume {
             bar.println(format!("resuming {} from episode {}", spec.work_dir().display(), p.resumed_from));
             shown_resume = true;
         }
-        bar.set_position(p.env_steps as u64);
-        bar.set_message(format!(
+        let status = format!(
             "rnd {}: ep {} | {:.0} steps/s {:.1} upd/s | r_int {:.3} critic {:.3} | cells {}",
             spec.domain,
             p.episodes,
@@ -197,7 +199,13 @@ fn collect_rnd(a: CollectArgs) -> Result<()> {
             p.last.intrinsic_reward,
             p.last.critic_loss,
             p.occupied_cells
-        ));
+        );
+        if lines && p.episodes % spec.checkpoint_episodes == 0 && p.episodes != last_line {
+            eprintln!("{status} | {} env steps", p.env_steps);
+            last_line = p.episodes;
+        }
+        bar.set_position(p.env_steps as u64);
+        bar.set_message(status);
     })?;
     bar.finish_and_clear();
     eprintln!(
