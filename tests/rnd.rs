@@ -110,6 +110,15 @@ fn actor64(a: &fbm::agents::rnd::RndActor<I>, obs: &[Vec<f64>]) -> Vec<Vec<f64>>
     map(linear(&a.l3, &h), f64::tanh)
 }
 
+/// `clip(μ(s) + noise)` inside (-1, 1).
+fn smoothed(a: &fbm::agents::rnd::RndActor<I>, obs: &[Vec<f64>], noise: &[f32]) -> Vec<Vec<f64>> {
+    actor64(a, obs)
+        .iter()
+        .zip(split(noise, AD))
+        .map(|(m, e)| m.iter().zip(e).map(|(m, e)| (m + e).clamp(-1.0 + 1e-6, 1.0 - 1e-6)).collect())
+        .collect()
+}
+
 fn critic64(c: &fbm::agents::rnd::RndCritic<I>, obs: &[Vec<f64>], act: &[Vec<f64>]) -> (Vec<f64>, Vec<f64>) {
     let x: Vec<Vec<f64>> = obs
         .iter()
@@ -172,7 +181,7 @@ fn burn_update_matches_the_losses_written_out() {
     let mut rng = StdRng::seed_from_u64(5);
     // two updates: the second sees non-trivial Adam states and running statistics
     let mut rms = RunningMeanStd::default();
-    for step in 0..2 {
+    for _ in 0..2 {
         let b = batch(cfg.batch, &mut rng);
         let noise = RndNoise::draw(cfg.batch, AD, &cfg, &mut rng);
         let (actor0, critic0, target0, pred0) = (
@@ -202,11 +211,7 @@ fn burn_update_matches_the_losses_written_out() {
 
         // the critic: γ³ min of the target heads at (s', clip(μ(s') + ε')), from the weights before the step
         let next_obs = split(&b.next_obs, OD);
-        let next_action: Vec<Vec<f64>> = actor64(&actor0, &next_obs)
-            .iter()
-            .zip(split(&noise.next_action, AD))
-            .map(|(m, e)| m.iter().zip(e).map(|(m, e)| (m + e).clamp(-1.0 + 1e-6, 1.0 - 1e-6)).collect())
-            .collect();
+        let next_action = smoothed(&actor0, &next_obs, &noise.next_action);
         let (tq1, tq2) = critic64(&target0, &next_obs, &next_action);
         let g3 = 0.99f64.powi(3);
         let target_q: Vec<f64> = (0..b.n).map(|i| r_int[i] + g3 * tq1[i].min(tq2[i])).collect();
@@ -218,11 +223,7 @@ fn burn_update_matches_the_losses_written_out() {
         close("critic loss", m.critic_loss as f64, critic_loss, 1e-3);
         close("q1", m.q1 as f64, q1.iter().sum::<f64>() / n, 1e-4);
         // the actor: the actor before its step through the critic after its step
-        let action: Vec<Vec<f64>> = actor64(&actor0, &obs)
-            .iter()
-            .zip(split(&noise.actor_action, AD))
-            .map(|(m, e)| m.iter().zip(e).map(|(m, e)| (m + e).clamp(-1.0 + 1e-6, 1.0 - 1e-6)).collect())
-            .collect();
+        let action = smoothed(&actor0, &obs, &noise.actor_action);
         let (p1, p2) = critic64(&agent.critic.valid(), &obs, &action);
         let actor_loss = -(0..b.n).map(|i| p1[i].min(p2[i])).sum::<f64>() / n;
         close("actor loss", m.actor_loss as f64, actor_loss, 1e-4);
@@ -235,7 +236,6 @@ fn burn_update_matches_the_losses_written_out() {
         for ((a, c), b0) in t_now.iter().zip(&c_now).zip(&t_before) {
             close("target critic", *a as f64, 0.99 * *b0 as f64 + 0.01 * *c as f64, 1e-5);
         }
-        assert!(step < 2);
     }
 }
 

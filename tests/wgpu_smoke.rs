@@ -186,3 +186,39 @@ fn hilp_update_on_wgpu_matches_ndarray() {
     }
     settle();
 }
+
+#[test]
+fn rnd_update_on_wgpu_matches_ndarray() {
+    use fbm::agents::rnd::{RndAgent, RndBatch, RndConfig, RndNoise, RunningMeanStd, rnd_ddpg_step};
+    use rand::Rng;
+    let cfg = RndConfig {
+        hidden: 32,
+        rnd_rep_dim: 16,
+        batch: 16,
+        lr: 1e-3,
+        ..RndConfig::default()
+    };
+    let (od, ad) = (24, 6);
+    // the weights are drawn on the CPU from the seed: the same on both backends
+    let mut cpu = RndAgent::<Autodiff<NdArray>>::new(cfg.clone(), od, ad, 4, &Default::default());
+    let mut gpu = RndAgent::<Autodiff<Wgpu>>::new(cfg.clone(), od, ad, 4, &Default::default());
+    let (mut rms_cpu, mut rms_gpu) = (RunningMeanStd::default(), RunningMeanStd::default());
+    let mut rng = StdRng::seed_from_u64(0);
+    for step in 0..2 {
+        let mut draw = |k: usize| -> Vec<f32> { (0..k).map(|_| rng.random_range(-1.0f32..1.0)).collect() };
+        let batch = RndBatch {
+            n: cfg.batch,
+            obs: draw(cfg.batch * od),
+            action: draw(cfg.batch * ad),
+            next_obs: draw(cfg.batch * od),
+        };
+        let noise = RndNoise::draw(cfg.batch, ad, &cfg, &mut rng);
+        let a = rnd_ddpg_step(&mut cpu, &mut rms_cpu, &cfg, &batch, &noise);
+        let b = rnd_ddpg_step(&mut gpu, &mut rms_gpu, &cfg, &batch, &noise);
+        eprintln!("rnd step {step}: ndarray {a:?}\nrnd step {step}: wgpu    {b:?}");
+        for ((name, x), (_, y)) in a.named().0.iter().zip(&b.named().0) {
+            assert!((x - y).abs() <= 1e-3 * x.abs().max(1.0), "step {step} {name}: {x} against {y}");
+        }
+    }
+    settle();
+}
