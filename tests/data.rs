@@ -344,8 +344,8 @@ fn cli_dataset_commands() {
             "collect",
             "--domain",
             "walker",
-            "--episodes",
-            "1",
+            "--steps",
+            "1500",
             "--agent",
             "rnd",
             "--out",
@@ -353,7 +353,9 @@ fn cli_dataset_commands() {
         .arg(&dst)
         .output()
         .unwrap();
+    // RND collects whole episodes: refused before anything is written
     assert_eq!(r.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&r.stderr).contains("multiple of 1000"));
     assert!(!dst.exists());
     no_partial_files(&dir);
 }
