@@ -187,14 +187,17 @@ pub fn import_files(
     domain: Domain,
     on_file: &(dyn Fn() + Sync),
 ) -> Result<Dataset, DataError> {
-    let episodes: Vec<Episode> = files
+    // read in parallel, then the first failure in file order (rayon's own Result collect reports whichever
+    // failure a thread met first, so the error would depend on timing)
+    let read: Vec<Result<Episode, DataError>> = files
         .par_iter()
         .map(|p| {
             let e = read_episode(p, domain);
             on_file();
             e
         })
-        .collect::<Result<_, _>>()?;
+        .collect();
+    let episodes: Vec<Episode> = read.into_iter().collect::<Result<_, _>>()?;
     let meta = DatasetMeta::new(
         domain,
         format!("exorl:{}", src.display()),
