@@ -527,7 +527,14 @@ impl crate::backend::BackendTask for RndStepBench {
         };
         let mut rng = StdRng::seed_from_u64(0);
         // the env: one episode of random actions
-        let mut env = Env::new(Task { domain: self.domain, index: 0 }, 0, Dynamics::default())?;
+        let mut env = Env::new(
+            Task {
+                domain: self.domain,
+                index: 0,
+            },
+            0,
+            Dynamics::default(),
+        )?;
         let mut obs = vec![0.0f32; od];
         env.reset(&mut obs)?;
         let actions = random_actions(EPISODE_STEPS, ad, 1);

@@ -74,14 +74,21 @@ impl RndCollectSpec {
         let text = std::fs::read_to_string(path)
             .with_context(|| format!("{}: cannot read the collection config", path.display()))?;
         let spec: RndCollectSpec = toml::from_str(&text).map_err(|e| {
-            anyhow::anyhow!("{}: {} (fix the config; its keys are documented in explore::RndCollectSpec)", path.display(), e.message())
+            anyhow::anyhow!(
+                "{}: {} (fix the config; its keys are documented in explore::RndCollectSpec)",
+                path.display(),
+                e.message()
+            )
         })?;
         Ok(spec)
     }
 
     pub fn check(&self) -> Result<()> {
         if self.steps == 0 || self.steps % EPISODE_STEPS != 0 {
-            bail!("--steps must be a positive multiple of {EPISODE_STEPS} (whole episodes); got {}", self.steps);
+            bail!(
+                "--steps must be a positive multiple of {EPISODE_STEPS} (whole episodes); got {}",
+                self.steps
+            );
         }
         if self.checkpoint_episodes == 0 {
             bail!("checkpoint_episodes must be at least 1");
@@ -182,7 +189,8 @@ impl Replay {
 /// The stream of env step `k`.
 fn step_rng(seed: u64, k: usize) -> StdRng {
     StdRng::seed_from_u64(
-        (seed ^ 0xD1B5_4A32_D192_ED03).wrapping_add((k as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15)),
+        (seed ^ 0xD1B5_4A32_D192_ED03)
+            .wrapping_add((k as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15)),
     )
 }
 
@@ -235,8 +243,13 @@ fn open_work_dir(spec: &RndCollectSpec) -> Result<Option<CollectState>> {
     let text = serde_json::to_string_pretty(spec)?;
     if spec_path.exists() {
         let stored = std::fs::read_to_string(&spec_path).map_err(io(&spec_path))?;
-        let stored: RndCollectSpec = serde_json::from_str(&stored)
-            .with_context(|| format!("{}: unreadable; delete {} to start over", spec_path.display(), dir.display()))?;
+        let stored: RndCollectSpec = serde_json::from_str(&stored).with_context(|| {
+            format!(
+                "{}: unreadable; delete {} to start over",
+                spec_path.display(),
+                dir.display()
+            )
+        })?;
         let same = RndCollectSpec {
             checkpoint_episodes: spec.checkpoint_episodes,
             ..stored.clone()
@@ -262,7 +275,11 @@ fn open_work_dir(spec: &RndCollectSpec) -> Result<Option<CollectState>> {
     }
     let text = std::fs::read_to_string(&state_path).map_err(io(&state_path))?;
     let state: CollectState = serde_json::from_str(&text).with_context(|| {
-        format!("{}: corrupt checkpoint; delete {} to start over", state_path.display(), dir.display())
+        format!(
+            "{}: corrupt checkpoint; delete {} to start over",
+            state_path.display(),
+            dir.display()
+        )
     })?;
     Ok(Some(state))
 }
@@ -295,7 +312,13 @@ fn run<B: AutodiffBackend>(
     let dir = spec.work_dir();
     let (domain, cfg) = (spec.domain, &spec.rnd);
     let (od, ad) = (domain.obs_dim(), domain.act_dim());
-    let meta = DatasetMeta::new(domain, "rnd", Some(spec.seed), spec.dynamics, mujoco_version());
+    let meta = DatasetMeta::new(
+        domain,
+        "rnd",
+        Some(spec.seed),
+        spec.dynamics,
+        mujoco_version(),
+    );
     let mut replay = Replay {
         od,
         ad,
@@ -332,7 +355,10 @@ fn run<B: AutodiffBackend>(
                 rms: RunningMeanStd::default(),
                 parts: Vec::new(),
             };
-            (state, RndAgent::<B>::new(cfg.clone(), od, ad, spec.seed, device))
+            (
+                state,
+                RndAgent::<B>::new(cfg.clone(), od, ad, spec.seed, device),
+            )
         }
     };
     let mut agent = engine(agent, spec.backend);

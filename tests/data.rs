@@ -341,14 +341,7 @@ fn cli_dataset_commands() {
     assert!(String::from_utf8_lossy(&r.stderr).contains("missing.parquet"));
     let r = std::process::Command::new(exe)
         .args([
-            "collect",
-            "--domain",
-            "walker",
-            "--steps",
-            "1500",
-            "--agent",
-            "rnd",
-            "--out",
+            "collect", "--domain", "walker", "--steps", "1500", "--agent", "rnd", "--out",
         ])
         .arg(&dst)
         .output()

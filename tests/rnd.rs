@@ -115,11 +115,20 @@ fn smoothed(a: &fbm::agents::rnd::RndActor<I>, obs: &[Vec<f64>], noise: &[f32]) 
     actor64(a, obs)
         .iter()
         .zip(split(noise, AD))
-        .map(|(m, e)| m.iter().zip(e).map(|(m, e)| (m + e).clamp(-1.0 + 1e-6, 1.0 - 1e-6)).collect())
+        .map(|(m, e)| {
+            m.iter()
+                .zip(e)
+                .map(|(m, e)| (m + e).clamp(-1.0 + 1e-6, 1.0 - 1e-6))
+                .collect()
+        })
         .collect()
 }
 
-fn critic64(c: &fbm::agents::rnd::RndCritic<I>, obs: &[Vec<f64>], act: &[Vec<f64>]) -> (Vec<f64>, Vec<f64>) {
+fn critic64(
+    c: &fbm::agents::rnd::RndCritic<I>,
+    obs: &[Vec<f64>],
+    act: &[Vec<f64>],
+) -> (Vec<f64>, Vec<f64>) {
     let x: Vec<Vec<f64>> = obs
         .iter()
         .zip(act)
@@ -128,7 +137,10 @@ fn critic64(c: &fbm::agents::rnd::RndCritic<I>, obs: &[Vec<f64>], act: &[Vec<f64
     let h = map(layer_norm(&c.ln, linear(&c.trunk, &x)), f64::tanh);
     let q1 = linear(&c.q1_out, &map(linear(&c.q1_hidden, &h), relu));
     let q2 = linear(&c.q2_out, &map(linear(&c.q2_hidden, &h), relu));
-    (q1.iter().map(|r| r[0]).collect(), q2.iter().map(|r| r[0]).collect())
+    (
+        q1.iter().map(|r| r[0]).collect(),
+        q2.iter().map(|r| r[0]).collect(),
+    )
 }
 
 fn mlp64(m: &fbm::nn::Mlp<I>, x: &[Vec<f64>]) -> Vec<Vec<f64>> {
@@ -196,7 +208,10 @@ fn burn_update_matches_the_losses_written_out() {
         let obs = split(&b.obs, OD);
         let x = rnd_input64(&obs);
         let target_features = mlp64(&agent.rnd_target, &x);
-        let rnd_loss = row_mse(&target_features, &mlp64(&pred0, &x)).iter().sum::<f64>() / b.n as f64;
+        let rnd_loss = row_mse(&target_features, &mlp64(&pred0, &x))
+            .iter()
+            .sum::<f64>()
+            / b.n as f64;
         close("rnd loss", m.rnd_loss as f64, rnd_loss, 1e-4);
         // the intrinsic reward: the updated predictor's errors over the merged running deviation
         let err = row_mse(&target_features, &mlp64(&agent.predictor.valid(), &x));
@@ -207,14 +222,21 @@ fn burn_update_matches_the_losses_written_out() {
         let s = (rms0.var * rms0.count + var * n + delta * delta * rms0.count * n / total) / total;
         let r_int: Vec<f64> = err.iter().map(|e| e / (s.sqrt() + 1e-8)).collect();
         close("reward std", m.reward_std as f64, s.sqrt(), 1e-4);
-        close("intrinsic reward", m.intrinsic_reward as f64, r_int.iter().sum::<f64>() / n, 1e-4);
+        close(
+            "intrinsic reward",
+            m.intrinsic_reward as f64,
+            r_int.iter().sum::<f64>() / n,
+            1e-4,
+        );
 
         // the critic: γ³ min of the target heads at (s', clip(μ(s') + ε')), from the weights before the step
         let next_obs = split(&b.next_obs, OD);
         let next_action = smoothed(&actor0, &next_obs, &noise.next_action);
         let (tq1, tq2) = critic64(&target0, &next_obs, &next_action);
         let g3 = 0.99f64.powi(3);
-        let target_q: Vec<f64> = (0..b.n).map(|i| r_int[i] + g3 * tq1[i].min(tq2[i])).collect();
+        let target_q: Vec<f64> = (0..b.n)
+            .map(|i| r_int[i] + g3 * tq1[i].min(tq2[i]))
+            .collect();
         let (q1, q2) = critic64(&critic0, &obs, &split(&b.action, AD));
         let critic_loss = (0..b.n)
             .map(|i| (q1[i] - target_q[i]).powi(2) + (q2[i] - target_q[i]).powi(2))
@@ -234,7 +256,12 @@ fn burn_update_matches_the_losses_written_out() {
             parameters(&target0),
         );
         for ((a, c), b0) in t_now.iter().zip(&c_now).zip(&t_before) {
-            close("target critic", *a as f64, 0.99 * *b0 as f64 + 0.01 * *c as f64, 1e-5);
+            close(
+                "target critic",
+                *a as f64,
+                0.99 * *b0 as f64 + 0.01 * *c as f64,
+                1e-5,
+            );
         }
     }
 }
@@ -256,24 +283,54 @@ fn fused_update_matches_burn_step_by_step() {
         for ((name, x), (_, y)) in mb.named().0.iter().zip(&mf.named().0) {
             close(&format!("step {step} {name}"), *y as f64, *x as f64, 2e-4);
         }
-        let acting: Vec<f32> = (0..2 * AD).map(|_| 0.2 * rng.sample::<f32, _>(StandardNormal)).collect();
+        let acting: Vec<f32> = (0..2 * AD)
+            .map(|_| 0.2 * rng.sample::<f32, _>(StandardNormal))
+            .collect();
         let obs = &b.obs[..2 * OD];
-        for (x, y) in burn_agent.act(obs, &acting).iter().zip(fused.act(obs, &acting)) {
+        for (x, y) in burn_agent
+            .act(obs, &acting)
+            .iter()
+            .zip(fused.act(obs, &acting))
+        {
             close("action", y as f64, *x as f64, 1e-4);
         }
     }
     // the weights, targets and Adam moments, through the export that checkpoints use
     let f = fused.export();
     let pairs = [
-        ("actor", parameters(&burn_agent.actor.valid()), parameters(&f.actor.valid())),
-        ("critic", parameters(&burn_agent.critic.valid()), parameters(&f.critic.valid())),
-        ("critic target", parameters(&burn_agent.critic_target), parameters(&f.critic_target)),
-        ("predictor", parameters(&burn_agent.predictor.valid()), parameters(&f.predictor.valid())),
-        ("rnd target", parameters(&burn_agent.rnd_target), parameters(&f.rnd_target)),
+        (
+            "actor",
+            parameters(&burn_agent.actor.valid()),
+            parameters(&f.actor.valid()),
+        ),
+        (
+            "critic",
+            parameters(&burn_agent.critic.valid()),
+            parameters(&f.critic.valid()),
+        ),
+        (
+            "critic target",
+            parameters(&burn_agent.critic_target),
+            parameters(&f.critic_target),
+        ),
+        (
+            "predictor",
+            parameters(&burn_agent.predictor.valid()),
+            parameters(&f.predictor.valid()),
+        ),
+        (
+            "rnd target",
+            parameters(&burn_agent.rnd_target),
+            parameters(&f.rnd_target),
+        ),
     ];
     for (what, a, b) in pairs {
         assert_eq!(a.len(), b.len());
-        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        let worst = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
         assert!(worst < 2e-4, "{what}: largest difference {worst}");
     }
     assert_eq!(rms_burn.count, rms_fused.count);
@@ -284,8 +341,12 @@ fn fused_update_matches_burn_step_by_step() {
 fn fused_batch_norm_matches_autodiff() {
     let (n, d) = (9, 4);
     let mut rng = StdRng::seed_from_u64(1);
-    let x: Vec<f32> = (0..n * d).map(|_| 3.0 * rng.sample::<f32, _>(StandardNormal) + 1.0).collect();
-    let dy: Vec<f32> = (0..n * d).map(|_| rng.sample::<f32, _>(StandardNormal)).collect();
+    let x: Vec<f32> = (0..n * d)
+        .map(|_| 3.0 * rng.sample::<f32, _>(StandardNormal) + 1.0)
+        .collect();
+    let dy: Vec<f32> = (0..n * d)
+        .map(|_| rng.sample::<f32, _>(StandardNormal))
+        .collect();
     let bn = BatchNorm { dim: d, eps: 1e-5 };
     let (y, cache) = bn.forward(&x, n);
     let dx = bn.backward(&cache, &dy, n);
@@ -317,7 +378,11 @@ fn running_statistics_follow_chan_from_the_prior() {
     let m1 = m0 + (ma - m0) * 3.0 / n1;
     let s1 = (s0 * n0 + va * 3.0 + (ma - m0).powi(2) * n0 * 3.0 / n1) / n1;
     let mb = 11.0 / 4.0;
-    let vb = [0.5f64, 0.5, 3.0, 7.0].iter().map(|x| (x - mb).powi(2)).sum::<f64>() / 3.0;
+    let vb = [0.5f64, 0.5, 3.0, 7.0]
+        .iter()
+        .map(|x| (x - mb).powi(2))
+        .sum::<f64>()
+        / 3.0;
     let n2 = n1 + 4.0;
     let m2 = m1 + (mb - m1) * 4.0 / n2;
     let s2 = (s1 * n1 + vb * 4.0 + (mb - m1).powi(2) * n1 * 4.0 / n2) / n2;
@@ -345,21 +410,49 @@ fn initialisation_is_orthogonal_with_zero_biases() {
         for a in 0..i.min(o) {
             for b in 0..i.min(o) {
                 let want = if a == b { 1.0 } else { 0.0 };
-                assert!((gram(a, b) - want).abs() < 1e-4, "Gram[{a},{b}] = {}", gram(a, b));
+                assert!(
+                    (gram(a, b) - want).abs() < 1e-4,
+                    "Gram[{a},{b}] = {}",
+                    gram(a, b)
+                );
             }
         }
-        assert!(vals(l.bias.as_ref().unwrap().val()).iter().all(|b| *b == 0.0));
+        assert!(
+            vals(l.bias.as_ref().unwrap().val())
+                .iter()
+                .all(|b| *b == 0.0)
+        );
     }
     let (lins, _, _) = agent.rnd_target.parts();
-    assert!(vals(lins[0].bias.as_ref().unwrap().val()).iter().all(|b| *b == 0.0));
+    assert!(
+        vals(lins[0].bias.as_ref().unwrap().val())
+            .iter()
+            .all(|b| *b == 0.0)
+    );
 }
 
 // ------------------------------------------------------------------------------------------------ the run
 
 fn collect_args(out: &std::path::Path, seed: &str) -> Vec<String> {
     [
-        "collect", "--agent", "rnd", "--domain", "walker", "--steps", "6000", "--hidden", "32",
-        "--batch", "32", "--seed-steps", "1500", "--checkpoint-episodes", "1", "--seed", seed, "--out",
+        "collect",
+        "--agent",
+        "rnd",
+        "--domain",
+        "walker",
+        "--steps",
+        "6000",
+        "--hidden",
+        "32",
+        "--batch",
+        "32",
+        "--seed-steps",
+        "1500",
+        "--checkpoint-episodes",
+        "1",
+        "--seed",
+        seed,
+        "--out",
     ]
     .iter()
     .map(|s| s.to_string())
@@ -404,11 +497,24 @@ fn a_killed_collection_resumes_to_the_same_file() {
     common::ok(&o);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("resumed from episode"), "{err}");
-    assert!(!dir.join("cut.parquet.collecting").exists(), "the working folder is removed");
-    let (a, b) = (fbm::data::store::load(&whole).unwrap(), fbm::data::store::load(&cut).unwrap());
+    assert!(
+        !dir.join("cut.parquet.collecting").exists(),
+        "the working folder is removed"
+    );
+    let (a, b) = (
+        fbm::data::store::load(&whole).unwrap(),
+        fbm::data::store::load(&cut).unwrap(),
+    );
     assert_eq!(a.episodes(), 6);
-    assert!(a == b, "the resumed dataset differs from the uninterrupted one");
-    assert_eq!(std::fs::read(&whole).unwrap(), std::fs::read(&cut).unwrap(), "files differ");
+    assert!(
+        a == b,
+        "the resumed dataset differs from the uninterrupted one"
+    );
+    assert_eq!(
+        std::fs::read(&whole).unwrap(),
+        std::fs::read(&cut).unwrap(),
+        "files differ"
+    );
 
     // another seed explores differently; an existing output is never overwritten
     let o = run_fbm(&collect_args(&whole, "4"));
@@ -451,7 +557,11 @@ fn bad_collection_settings_end_in_one_sentence() {
     assert!(!out.exists());
     // a config key that does not exist
     let cfg = dir.join("c.toml");
-    std::fs::write(&cfg, "domain = \"walker\"\nsteps = 1000\nout = \"y.parquet\"\n[rnd]\nhiden = 3\n").unwrap();
+    std::fs::write(
+        &cfg,
+        "domain = \"walker\"\nsteps = 1000\nout = \"y.parquet\"\n[rnd]\nhiden = 3\n",
+    )
+    .unwrap();
     let o = common::fbm(&["collect", "--config", cfg.to_str().unwrap()]);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
@@ -479,14 +589,24 @@ fn training_collects_a_missing_rnd_dataset_first() {
     std::fs::write(&path, cfg).unwrap();
     common::train(&path, &dir.join("run"), &[]);
     let ds = fbm::data::store::load(&dir.join("data.parquet")).unwrap();
-    assert_eq!((ds.episodes(), ds.meta.collector.as_str(), ds.meta.seed), (2, "rnd", Some(1)));
+    assert_eq!(
+        (ds.episodes(), ds.meta.collector.as_str(), ds.meta.seed),
+        (2, "rnd", Some(1))
+    );
     // the entry's episodes, seed and path won over the collection config's
     assert!(!dir.join("ignored.parquet").exists());
     // the same data as `fbm collect` with those settings: seed 1200 steps uniform, then the agent
     let direct = dir.join("direct.parquet");
     common::ok(&common::fbm(&[
-        "collect", "--config", collect_cfg.to_str().unwrap(), "--steps", "2000", "--seed", "1",
-        "--out", direct.to_str().unwrap(),
+        "collect",
+        "--config",
+        collect_cfg.to_str().unwrap(),
+        "--steps",
+        "2000",
+        "--seed",
+        "1",
+        "--out",
+        direct.to_str().unwrap(),
     ]));
     assert!(fbm::data::store::load(&direct).unwrap() == ds);
 }

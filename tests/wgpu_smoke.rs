@@ -189,7 +189,9 @@ fn hilp_update_on_wgpu_matches_ndarray() {
 
 #[test]
 fn rnd_update_on_wgpu_matches_ndarray() {
-    use fbm::agents::rnd::{RndAgent, RndBatch, RndConfig, RndNoise, RunningMeanStd, rnd_ddpg_step};
+    use fbm::agents::rnd::{
+        RndAgent, RndBatch, RndConfig, RndNoise, RunningMeanStd, rnd_ddpg_step,
+    };
     use rand::Rng;
     let cfg = RndConfig {
         hidden: 32,
@@ -205,7 +207,8 @@ fn rnd_update_on_wgpu_matches_ndarray() {
     let (mut rms_cpu, mut rms_gpu) = (RunningMeanStd::default(), RunningMeanStd::default());
     let mut rng = StdRng::seed_from_u64(0);
     for step in 0..2 {
-        let mut draw = |k: usize| -> Vec<f32> { (0..k).map(|_| rng.random_range(-1.0f32..1.0)).collect() };
+        let mut draw =
+            |k: usize| -> Vec<f32> { (0..k).map(|_| rng.random_range(-1.0f32..1.0)).collect() };
         let batch = RndBatch {
             n: cfg.batch,
             obs: draw(cfg.batch * od),
@@ -217,7 +220,10 @@ fn rnd_update_on_wgpu_matches_ndarray() {
         let b = rnd_ddpg_step(&mut gpu, &mut rms_gpu, &cfg, &batch, &noise);
         eprintln!("rnd step {step}: ndarray {a:?}\nrnd step {step}: wgpu    {b:?}");
         for ((name, x), (_, y)) in a.named().0.iter().zip(&b.named().0) {
-            assert!((x - y).abs() <= 1e-3 * x.abs().max(1.0), "step {step} {name}: {x} against {y}");
+            assert!(
+                (x - y).abs() <= 1e-3 * x.abs().max(1.0),
+                "step {step} {name}: {x} against {y}"
+            );
         }
     }
     settle();

@@ -93,14 +93,21 @@ pub(crate) enum DatasetCommand {
 
 pub(crate) fn collect(a: CollectArgs) -> Result<()> {
     use fbm::data::collect::Collector;
-    let agent = a
-        .agent
-        .unwrap_or(if a.config.is_some() { Collector::Rnd } else { Collector::Random });
+    let agent = a.agent.unwrap_or(if a.config.is_some() {
+        Collector::Rnd
+    } else {
+        Collector::Random
+    });
     if agent == Collector::Rnd {
         return collect_rnd(a);
     }
     anyhow::ensure!(
-        a.config.is_none() && a.backend.is_none() && a.hidden.is_none() && a.batch.is_none() && a.seed_steps.is_none() && a.checkpoint_episodes.is_none(),
+        a.config.is_none()
+            && a.backend.is_none()
+            && a.hidden.is_none()
+            && a.batch.is_none()
+            && a.seed_steps.is_none()
+            && a.checkpoint_episodes.is_none(),
         "--config, --backend, --hidden, --batch, --seed-steps and --checkpoint-episodes belong to --agent rnd"
     );
     let domain = a.domain.context("--domain is required")?;
@@ -124,7 +131,10 @@ fn episodes_of(episodes: Option<usize>, steps: Option<usize>) -> Result<usize> {
     let n = match (episodes, steps) {
         (Some(e), None) => e,
         (None, Some(s)) => {
-            anyhow::ensure!(s % 1000 == 0, "--steps must be a multiple of 1000 (whole episodes); got {s}");
+            anyhow::ensure!(
+                s % 1000 == 0,
+                "--steps must be a multiple of 1000 (whole episodes); got {s}"
+            );
             s / 1000
         }
         (Some(_), Some(_)) => anyhow::bail!("give --episodes or --steps, not both"),
@@ -139,9 +149,14 @@ fn collect_rnd(a: CollectArgs) -> Result<()> {
     let mut spec = match &a.config {
         Some(path) => RndCollectSpec::load(path)?,
         None => RndCollectSpec {
-            domain: a.domain.context("--domain is required (or give --config)")?,
+            domain: a
+                .domain
+                .context("--domain is required (or give --config)")?,
             steps: 0,
-            out: a.out.clone().context("--out is required (or give --config)")?,
+            out: a
+                .out
+                .clone()
+                .context("--out is required (or give --config)")?,
             seed: 0,
             dynamics: Default::default(),
             backend: fbm::backend::Compute::FUSED,
@@ -158,7 +173,10 @@ fn collect_rnd(a: CollectArgs) -> Result<()> {
     if a.episodes.is_some() || a.steps.is_some() {
         spec.steps = episodes_of(a.episodes, a.steps)? * 1000;
     }
-    anyhow::ensure!(spec.steps > 0, "give --steps N (a multiple of 1000) or set steps in the config");
+    anyhow::ensure!(
+        spec.steps > 0,
+        "give --steps N (a multiple of 1000) or set steps in the config"
+    );
     if let Some(s) = a.seed {
         spec.seed = s;
     }
@@ -180,14 +198,21 @@ fn collect_rnd(a: CollectArgs) -> Result<()> {
     if let Some(c) = a.checkpoint_episodes {
         spec.checkpoint_episodes = c;
     }
-    let bar = progress(spec.steps as u64, &format!("collecting {} (rnd, {})", spec.domain, spec.backend));
+    let bar = progress(
+        spec.steps as u64,
+        &format!("collecting {} (rnd, {})", spec.domain, spec.backend),
+    );
     let mut shown_resume = false;
     // without a terminal (nohup, a log file) one line per checkpoint instead of the bar
     let lines = !std::io::IsTerminal::is_terminal(&std::io::stderr());
     let mut last_line = usize::MAX;
     let summary = collect_rnd(&spec, &mut |p| {
         if p.resumed_from > 0 && !shown_resume {
-            bar.println(format!("resuming {} from episode {}", spec.work_dir().display(), p.resumed_from));
+            bar.println(format!(
+                "resuming {} from episode {}",
+                spec.work_dir().display(),
+                p.resumed_from
+            ));
             shown_resume = true;
         }
         let status = format!(
@@ -253,7 +278,9 @@ pub(crate) fn dataset_command(c: DatasetCommand) -> Result<()> {
         } => {
             let i = fbm::data::store::info(&path)?;
             let cov = if coverage {
-                Some(fbm::data::coverage::coverage(&fbm::data::store::load(&path)?))
+                Some(fbm::data::coverage::coverage(&fbm::data::store::load(
+                    &path,
+                )?))
             } else {
                 None
             };

@@ -40,30 +40,110 @@ const fn deg(d: f64) -> f64 {
 
 const WALKER: [KeyDim; 6] = [
     // qpos: rootz, rootx, rooty, right_hip, right_knee, right_ankle, left_hip, left_knee, left_ankle
-    KeyDim { name: "rootz (m, torso height - 1.3)", read: Read::At(0), lo: -1.3, hi: 0.3 },
-    KeyDim { name: "rooty (rad, torso pitch)", read: Read::Angle(2), lo: -PI, hi: PI },
-    KeyDim { name: "right_hip (rad)", read: Read::At(3), lo: deg(-20.0), hi: deg(100.0) },
-    KeyDim { name: "right_knee (rad)", read: Read::At(4), lo: deg(-150.0), hi: 0.0 },
-    KeyDim { name: "left_hip (rad)", read: Read::At(6), lo: deg(-20.0), hi: deg(100.0) },
-    KeyDim { name: "left_knee (rad)", read: Read::At(7), lo: deg(-150.0), hi: 0.0 },
+    KeyDim {
+        name: "rootz (m, torso height - 1.3)",
+        read: Read::At(0),
+        lo: -1.3,
+        hi: 0.3,
+    },
+    KeyDim {
+        name: "rooty (rad, torso pitch)",
+        read: Read::Angle(2),
+        lo: -PI,
+        hi: PI,
+    },
+    KeyDim {
+        name: "right_hip (rad)",
+        read: Read::At(3),
+        lo: deg(-20.0),
+        hi: deg(100.0),
+    },
+    KeyDim {
+        name: "right_knee (rad)",
+        read: Read::At(4),
+        lo: deg(-150.0),
+        hi: 0.0,
+    },
+    KeyDim {
+        name: "left_hip (rad)",
+        read: Read::At(6),
+        lo: deg(-20.0),
+        hi: deg(100.0),
+    },
+    KeyDim {
+        name: "left_knee (rad)",
+        read: Read::At(7),
+        lo: deg(-150.0),
+        hi: 0.0,
+    },
 ];
 
 const CHEETAH: [KeyDim; 6] = [
     // qpos: rootx, rootz, rooty, bthigh, bshin, bfoot, fthigh, fshin, ffoot
-    KeyDim { name: "rootz (m, torso height - 0.7)", read: Read::At(1), lo: -0.7, hi: 0.7 },
-    KeyDim { name: "rooty (rad, torso pitch)", read: Read::Angle(2), lo: -PI, hi: PI },
-    KeyDim { name: "bthigh (rad)", read: Read::At(3), lo: deg(-30.0), hi: deg(60.0) },
-    KeyDim { name: "bshin (rad)", read: Read::At(4), lo: deg(-50.0), hi: deg(50.0) },
-    KeyDim { name: "fthigh (rad)", read: Read::At(6), lo: deg(-57.0), hi: deg(0.4) },
-    KeyDim { name: "fshin (rad)", read: Read::At(7), lo: deg(-70.0), hi: deg(50.0) },
+    KeyDim {
+        name: "rootz (m, torso height - 0.7)",
+        read: Read::At(1),
+        lo: -0.7,
+        hi: 0.7,
+    },
+    KeyDim {
+        name: "rooty (rad, torso pitch)",
+        read: Read::Angle(2),
+        lo: -PI,
+        hi: PI,
+    },
+    KeyDim {
+        name: "bthigh (rad)",
+        read: Read::At(3),
+        lo: deg(-30.0),
+        hi: deg(60.0),
+    },
+    KeyDim {
+        name: "bshin (rad)",
+        read: Read::At(4),
+        lo: deg(-50.0),
+        hi: deg(50.0),
+    },
+    KeyDim {
+        name: "fthigh (rad)",
+        read: Read::At(6),
+        lo: deg(-57.0),
+        hi: deg(0.4),
+    },
+    KeyDim {
+        name: "fshin (rad)",
+        read: Read::At(7),
+        lo: deg(-70.0),
+        hi: deg(50.0),
+    },
 ];
 
 const QUADRUPED: [KeyDim; 4] = [
     // qpos: the free joint x, y, z, qw, qx, qy, qz, then the hinges; qvel starts at 23
-    KeyDim { name: "torso height (m)", read: Read::At(2), lo: 0.0, hi: 1.5 },
-    KeyDim { name: "upright (cos of the tilt)", read: Read::Upright(3), lo: -1.0, hi: 1.0 },
-    KeyDim { name: "torso x velocity (m/s)", read: Read::At(23), lo: -3.0, hi: 3.0 },
-    KeyDim { name: "torso y velocity (m/s)", read: Read::At(24), lo: -3.0, hi: 3.0 },
+    KeyDim {
+        name: "torso height (m)",
+        read: Read::At(2),
+        lo: 0.0,
+        hi: 1.5,
+    },
+    KeyDim {
+        name: "upright (cos of the tilt)",
+        read: Read::Upright(3),
+        lo: -1.0,
+        hi: 1.0,
+    },
+    KeyDim {
+        name: "torso x velocity (m/s)",
+        read: Read::At(23),
+        lo: -3.0,
+        hi: 3.0,
+    },
+    KeyDim {
+        name: "torso y velocity (m/s)",
+        read: Read::At(24),
+        lo: -3.0,
+        hi: 3.0,
+    },
 ];
 
 /// The grid's dimensions for a domain.

@@ -245,7 +245,13 @@ pub fn orthogonal(rows: usize, cols: usize, mut gaussian: impl FnMut() -> f64) -
     let mut q: Vec<Vec<f64>> = (0..k)
         .map(|j| {
             (0..m)
-                .map(|i| if rows >= cols { a[i * cols + j] } else { a[j * cols + i] })
+                .map(|i| {
+                    if rows >= cols {
+                        a[i * cols + j]
+                    } else {
+                        a[j * cols + i]
+                    }
+                })
                 .collect()
         })
         .collect();

@@ -121,8 +121,13 @@ fn collect_rnd(
 ) -> Result<()> {
     use crate::explore::{RndCollectSpec, collect_rnd};
     let base = match &c.config {
-        Some(p) => RndCollectSpec::load(p)
-            .with_context(|| format!("the collect entry of {} in {}", spec.path.display(), config_path.display()))?,
+        Some(p) => RndCollectSpec::load(p).with_context(|| {
+            format!(
+                "the collect entry of {} in {}",
+                spec.path.display(),
+                config_path.display()
+            )
+        })?,
         None => RndCollectSpec {
             domain: cfg.env.domain,
             steps: 0,

@@ -89,7 +89,10 @@ fn concat(obs: &[f32], action: &[f32], od: usize, ad: usize) -> Vec<f32> {
 
 /// RND's input: BatchNorm (no affine) then the clamp to [-5, 5].
 fn rnd_input(obs: &[f32], od: usize, n: usize) -> Vec<f32> {
-    let bn = BatchNorm { dim: od, eps: BN_EPS };
+    let bn = BatchNorm {
+        dim: od,
+        eps: BN_EPS,
+    };
     let (mut x, _) = bn.forward(obs, n);
     x.iter_mut().for_each(|v| *v = v.clamp(-5.0, 5.0));
     x
@@ -154,7 +157,11 @@ impl<B: AutodiffBackend> FusedRnd<B> {
             ]),
             actor_p: parameters(&actor),
             actor_g: vec![0.0; actor_ix.len],
-            actor_adam: adam_from_burn::<B, RndActor<B>>(&twin.actor_optim.to_record(), &actor_ix, s),
+            actor_adam: adam_from_burn::<B, RndActor<B>>(
+                &twin.actor_optim.to_record(),
+                &actor_ix,
+                s,
+            ),
             critic: CriticNet::from_burn(&critic, &critic_ix),
             critic_p: parameters(&critic),
             critic_g: vec![0.0; critic_ix.len],
@@ -190,10 +197,17 @@ impl<B: AutodiffBackend> FusedRnd<B> {
         t.critic_target = scatter(t.critic_target.clone(), &self.critic_target_p);
         t.predictor = scatter(t.predictor.clone(), &self.predictor_p);
         let o = std::mem::replace(&mut t.actor_optim, adam(&s));
-        t.actor_optim = o.load_record(adam_to_burn::<B, RndActor<B>>(&self.actor_adam, &self.actor_ix, &dev));
+        t.actor_optim = o.load_record(adam_to_burn::<B, RndActor<B>>(
+            &self.actor_adam,
+            &self.actor_ix,
+            &dev,
+        ));
         let o = std::mem::replace(&mut t.critic_optim, adam(&s));
-        t.critic_optim =
-            o.load_record(adam_to_burn::<B, RndCritic<B>>(&self.critic_adam, &self.critic_ix, &dev));
+        t.critic_optim = o.load_record(adam_to_burn::<B, RndCritic<B>>(
+            &self.critic_adam,
+            &self.critic_ix,
+            &dev,
+        ));
         let o = std::mem::replace(&mut t.predictor_optim, adam(&s));
         t.predictor_optim = o.load_record(adam_to_burn::<B, crate::nn::Mlp<B>>(
             &self.predictor_adam,
@@ -228,13 +242,26 @@ impl<B: AutodiffBackend> Explorer for FusedRnd<B> {
             .zip(&target_features)
             .map(|(p, t)| scale * (p - t))
             .collect();
-        self.rnd.backward(&self.predictor_p, Some(&mut self.predictor_g), &cache, d_prediction, n, false);
-        self.predictor_adam.step(&mut self.predictor_p, &mut self.predictor_g);
+        self.rnd.backward(
+            &self.predictor_p,
+            Some(&mut self.predictor_g),
+            &cache,
+            d_prediction,
+            n,
+            false,
+        );
+        self.predictor_adam
+            .step(&mut self.predictor_p, &mut self.predictor_g);
         let prediction = self.rnd.output(&self.predictor_p, x, n);
         (rnd_loss, row_mse(&target_features, &prediction, k))
     }
 
-    fn ddpg_update(&mut self, batch: &RndBatch, reward: &[f32], noise: &RndNoise) -> (f32, f32, f32) {
+    fn ddpg_update(
+        &mut self,
+        batch: &RndBatch,
+        reward: &[f32],
+        noise: &RndNoise,
+    ) -> (f32, f32, f32) {
         let (n, od, ad) = (batch.n, self.od, self.ad);
         let discount = self.cfg.discount();
         // the critic: n-step target with the intrinsic reward, the online actor's smoothed next action
@@ -252,17 +279,32 @@ impl<B: AutodiffBackend> Explorer for FusedRnd<B> {
         let target_q: Vec<f32> = (0..n)
             .map(|i| reward[i] + discount * next.q1.out[i].min(next.q2.out[i]))
             .collect();
-        let c = self.critic.forward(&self.critic_p, concat(&batch.obs, &batch.action, od, ad), n);
+        let c = self
+            .critic
+            .forward(&self.critic_p, concat(&batch.obs, &batch.action, od, ad), n);
         let (q1, q2) = (&c.q1.out, &c.q2.out);
         let q1_mean = q1.iter().sum::<f32>() / n as f32;
         let critic_loss = (0..n)
             .map(|i| (q1[i] - target_q[i]).powi(2) + (q2[i] - target_q[i]).powi(2))
             .sum::<f32>()
             / n as f32;
-        let dq1: Vec<f32> = (0..n).map(|i| 2.0 * (q1[i] - target_q[i]) / n as f32).collect();
-        let dq2: Vec<f32> = (0..n).map(|i| 2.0 * (q2[i] - target_q[i]) / n as f32).collect();
-        self.critic.backward(&self.critic_p, Some(&mut self.critic_g), &c, dq1, dq2, n, false);
-        self.critic_adam.step(&mut self.critic_p, &mut self.critic_g);
+        let dq1: Vec<f32> = (0..n)
+            .map(|i| 2.0 * (q1[i] - target_q[i]) / n as f32)
+            .collect();
+        let dq2: Vec<f32> = (0..n)
+            .map(|i| 2.0 * (q2[i] - target_q[i]) / n as f32)
+            .collect();
+        self.critic.backward(
+            &self.critic_p,
+            Some(&mut self.critic_g),
+            &c,
+            dq1,
+            dq2,
+            n,
+            false,
+        );
+        self.critic_adam
+            .step(&mut self.critic_p, &mut self.critic_g);
 
         // the actor: through the updated critic (no critic gradients), the clamp straight through
         let ac = self.actor.forward(&self.actor_p, batch.obs.clone(), n);
@@ -272,21 +314,35 @@ impl<B: AutodiffBackend> Explorer for FusedRnd<B> {
             .zip(&noise.actor_action)
             .map(|(m, e)| (m + e).clamp(-ACTION_BOUND, ACTION_BOUND))
             .collect();
-        let c = self.critic.forward(&self.critic_p, concat(&batch.obs, &action, od, ad), n);
+        let c = self
+            .critic
+            .forward(&self.critic_p, concat(&batch.obs, &action, od, ad), n);
         let (q1, q2) = (&c.q1.out, &c.q2.out);
         let actor_loss = -(0..n).map(|i| q1[i].min(q2[i])).sum::<f32>() / n as f32;
         // d(-mean min)/dQ: -1/n to the smaller head
-        let dq1: Vec<f32> = (0..n).map(|i| if q1[i] <= q2[i] { -1.0 / n as f32 } else { 0.0 }).collect();
-        let dq2: Vec<f32> = (0..n).map(|i| if q1[i] <= q2[i] { 0.0 } else { -1.0 / n as f32 }).collect();
+        let dq1: Vec<f32> = (0..n)
+            .map(|i| if q1[i] <= q2[i] { -1.0 / n as f32 } else { 0.0 })
+            .collect();
+        let dq2: Vec<f32> = (0..n)
+            .map(|i| if q1[i] <= q2[i] { 0.0 } else { -1.0 / n as f32 })
+            .collect();
         let dx = self
             .critic
             .backward(&self.critic_p, None, &c, dq1, dq2, n, true)
             .expect("asked for the input gradient");
-        let d_mu: Vec<f32> = dx.chunks_exact(od + ad).flat_map(|r| r[od..].to_vec()).collect();
-        self.actor.backward(&self.actor_p, Some(&mut self.actor_g), &ac, d_mu, n, false);
+        let d_mu: Vec<f32> = dx
+            .chunks_exact(od + ad)
+            .flat_map(|r| r[od..].to_vec())
+            .collect();
+        self.actor
+            .backward(&self.actor_p, Some(&mut self.actor_g), &ac, d_mu, n, false);
         self.actor_adam.step(&mut self.actor_p, &mut self.actor_g);
 
-        polyak(&mut self.critic_target_p, &self.critic_p, self.cfg.critic_tau as f32);
+        polyak(
+            &mut self.critic_target_p,
+            &self.critic_p,
+            self.cfg.critic_tau as f32,
+        );
         (critic_loss, q1_mean, actor_loss)
     }
 

@@ -100,7 +100,9 @@ impl RndConfig {
             return Err(format!("rnd.{k} must be at least 1"));
         }
         if self.batch < 2 {
-            return Err("rnd.batch must be at least 2 (RND's batch normalisation needs a variance)".into());
+            return Err(
+                "rnd.batch must be at least 2 (RND's batch normalisation needs a variance)".into(),
+            );
         }
         if self.nstep >= crate::env::EPISODE_STEPS {
             return Err("rnd.nstep must be shorter than an episode (1000 steps)".into());
@@ -108,14 +110,12 @@ impl RndConfig {
         if self.buffer_transitions < crate::env::EPISODE_STEPS {
             return Err("rnd.buffer_transitions must hold at least one episode (1000)".into());
         }
-        let unit = [
-            ("gamma", self.gamma),
-            ("critic_tau", self.critic_tau),
-        ];
+        let unit = [("gamma", self.gamma), ("critic_tau", self.critic_tau)];
         if let Some((k, _)) = unit.iter().find(|(_, v)| !(*v > 0.0 && *v <= 1.0)) {
             return Err(format!("rnd.{k} must be in (0, 1]"));
         }
-        if !(self.lr > 0.0 && self.stddev >= 0.0 && self.stddev_clip >= 0.0 && self.rnd_scale > 0.0) {
+        if !(self.lr > 0.0 && self.stddev >= 0.0 && self.stddev_clip >= 0.0 && self.rnd_scale > 0.0)
+        {
             return Err("rnd.lr and rnd.rnd_scale must be positive, rnd.stddev and rnd.stddev_clip non-negative".into());
         }
         Ok(())
@@ -142,14 +142,24 @@ impl RndConfig {
 
 /// An orthogonal weight for a Burn `Linear(i, o)` (`[i, o]`): PyTorch's `orthogonal_` of its `[o, i]`
 /// weight, transposed; the draws from `rng`, so the same seed initialises every backend alike.
-fn orthogonal_weight<B: Backend>(i: usize, o: usize, rng: &mut StdRng, device: &B::Device) -> Tensor<B, 2> {
+fn orthogonal_weight<B: Backend>(
+    i: usize,
+    o: usize,
+    rng: &mut StdRng,
+    device: &B::Device,
+) -> Tensor<B, 2> {
     let w = crate::nn::linalg::orthogonal(o, i, || rng.sample::<f64, _>(StandardNormal)); // [o, i]
     let wt: Vec<f32> = (0..i * o).map(|k| w[(k % o) * i + k / o] as f32).collect(); // [i, o]
     Tensor::from_data(burn::tensor::TensorData::new(wt, [i, o]), device)
 }
 
 /// `Linear(i, o)` with an orthogonal weight and a zero bias (URLB's `weight_init`).
-fn orthogonal_linear<B: Backend>(i: usize, o: usize, rng: &mut StdRng, device: &B::Device) -> Linear<B> {
+fn orthogonal_linear<B: Backend>(
+    i: usize,
+    o: usize,
+    rng: &mut StdRng,
+    device: &B::Device,
+) -> Linear<B> {
     let mut l = LinearConfig::new(i, o).init(device);
     l.weight = Param::from_tensor(orthogonal_weight(i, o, rng, device));
     l.bias = Some(Param::from_tensor(Tensor::zeros([o], device)));
@@ -183,7 +193,13 @@ pub struct RndActor<B: Backend> {
 }
 
 impl<B: Backend> RndActor<B> {
-    pub fn new(obs: usize, act: usize, hidden: usize, rng: &mut StdRng, device: &B::Device) -> Self {
+    pub fn new(
+        obs: usize,
+        act: usize,
+        hidden: usize,
+        rng: &mut StdRng,
+        device: &B::Device,
+    ) -> Self {
         RndActor {
             l1: orthogonal_linear(obs, hidden, rng, device),
             ln: LayerNormConfig::new(hidden).init(device),
@@ -213,7 +229,13 @@ pub struct RndCritic<B: Backend> {
 }
 
 impl<B: Backend> RndCritic<B> {
-    pub fn new(obs: usize, act: usize, hidden: usize, rng: &mut StdRng, device: &B::Device) -> Self {
+    pub fn new(
+        obs: usize,
+        act: usize,
+        hidden: usize,
+        rng: &mut StdRng,
+        device: &B::Device,
+    ) -> Self {
         RndCritic {
             trunk: orthogonal_linear(obs + act, hidden, rng, device),
             ln: LayerNormConfig::new(hidden).init(device),
@@ -226,7 +248,10 @@ impl<B: Backend> RndCritic<B> {
 
     /// `([N, obs], [N, act]) -> (Q1 [N, 1], Q2 [N, 1])`.
     pub fn forward(&self, obs: Tensor<B, 2>, action: Tensor<B, 2>) -> (Tensor<B, 2>, Tensor<B, 2>) {
-        let h = tanh(self.ln.forward(self.trunk.forward(Tensor::cat(vec![obs, action], 1)))); // [N, hidden]
+        let h = tanh(
+            self.ln
+                .forward(self.trunk.forward(Tensor::cat(vec![obs, action], 1))),
+        ); // [N, hidden]
         let q1 = self.q1_out.forward(relu(self.q1_hidden.forward(h.clone())));
         let q2 = self.q2_out.forward(relu(self.q2_hidden.forward(h)));
         (q1, q2)
@@ -234,7 +259,12 @@ impl<B: Backend> RndCritic<B> {
 }
 
 /// RND's predictor or its frozen target: `obs → hidden → ReLU → hidden → ReLU → rep`, orthogonal weights.
-pub fn rnd_mlp<B: Backend>(obs: usize, cfg: &RndConfig, rng: &mut StdRng, device: &B::Device) -> Mlp<B> {
+pub fn rnd_mlp<B: Backend>(
+    obs: usize,
+    cfg: &RndConfig,
+    rng: &mut StdRng,
+    device: &B::Device,
+) -> Mlp<B> {
     let m = Mlp::new(obs, cfg.hidden, 2, cfg.rnd_rep_dim, false, false, device);
     m.map(&mut OrthogonalInit(rng))
 }
@@ -440,7 +470,13 @@ pub struct RndAgent<B: AutodiffBackend> {
 impl<B: AutodiffBackend> RndAgent<B> {
     /// A fresh agent, its weights drawn on the CPU from a stream seeded with `seed` (the same on every
     /// backend).
-    pub fn new(cfg: RndConfig, obs_dim: usize, act_dim: usize, seed: u64, device: &B::Device) -> Self {
+    pub fn new(
+        cfg: RndConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        seed: u64,
+        device: &B::Device,
+    ) -> Self {
         let mut rng = StdRng::seed_from_u64(seed);
         let actor = RndActor::new(obs_dim, act_dim, cfg.hidden, &mut rng, device);
         let critic = RndCritic::new(obs_dim, act_dim, cfg.hidden, &mut rng, device);
@@ -473,7 +509,13 @@ impl<B: AutodiffBackend> RndAgent<B> {
     }
 
     /// The agent saved in `dir` by [`Explorer::save`], of this configuration and these dimensions.
-    pub fn load(cfg: RndConfig, obs_dim: usize, act_dim: usize, dir: &Path, device: &B::Device) -> Result<Self, AgentError> {
+    pub fn load(
+        cfg: RndConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        dir: &Path,
+        device: &B::Device,
+    ) -> Result<Self, AgentError> {
         let fresh = Self::new(cfg, obs_dim, act_dim, 0, device);
         let actor = load_module(fresh.actor, dir, "actor", device)?;
         let critic = load_module(fresh.critic, dir, "critic", device)?;
@@ -529,23 +571,30 @@ impl<B: AutodiffBackend> Explorer for RndAgent<B> {
         (loss_value, to_vec(prediction_error))
     }
 
-    fn ddpg_update(&mut self, batch: &RndBatch, reward: &[f32], noise: &RndNoise) -> (f32, f32, f32) {
+    fn ddpg_update(
+        &mut self,
+        batch: &RndBatch,
+        reward: &[f32],
+        noise: &RndNoise,
+    ) -> (f32, f32, f32) {
         let (od, ad) = (self.obs_dim, self.act_dim);
         let cfg = &self.cfg;
         // the critic: n-step target with the intrinsic reward, the online actor's smoothed next action
         let next_obs = self.t(&batch.next_obs, od).inner();
         let next_mu = self.actor.valid().forward(next_obs.clone());
-        let next_action = (next_mu + self.t(&noise.next_action, ad).inner())
-            .clamp(-ACTION_BOUND, ACTION_BOUND);
+        let next_action =
+            (next_mu + self.t(&noise.next_action, ad).inner()).clamp(-ACTION_BOUND, ACTION_BOUND);
         let (q1_next_target, q2_next_target) = self.critic_target.forward(next_obs, next_action);
         let target_q = self.t(reward, 1).inner()
-            + q1_next_target.min_pair(q2_next_target).mul_scalar(cfg.discount());
+            + q1_next_target
+                .min_pair(q2_next_target)
+                .mul_scalar(cfg.discount());
         let target_q = Tensor::<B, 2>::from_inner(target_q); // [N, 1], no gradient
         let obs = self.t(&batch.obs, od);
         let (q1, q2) = self.critic.forward(obs.clone(), self.t(&batch.action, ad));
         let q1_mean = q1.clone().mean().into_scalar().elem::<f32>();
-        let critic_loss = (q1 - target_q.clone()).powi_scalar(2).mean()
-            + (q2 - target_q).powi_scalar(2).mean();
+        let critic_loss =
+            (q1 - target_q.clone()).powi_scalar(2).mean() + (q2 - target_q).powi_scalar(2).mean();
         let critic_loss_value = critic_loss.clone().into_scalar().elem::<f32>();
         let grads = GradientsParams::from_grads(critic_loss.backward(), &self.critic);
         self.critic = self.critic_optim.step(cfg.lr, self.critic.clone(), grads);
@@ -559,7 +608,11 @@ impl<B: AutodiffBackend> Explorer for RndAgent<B> {
         let grads = GradientsParams::from_grads(actor_loss.backward(), &self.actor);
         self.actor = self.actor_optim.step(cfg.lr, self.actor.clone(), grads);
 
-        self.critic_target = polyak(self.critic_target.clone(), &self.critic.valid(), cfg.critic_tau);
+        self.critic_target = polyak(
+            self.critic_target.clone(),
+            &self.critic.valid(),
+            cfg.critic_tau,
+        );
         (critic_loss_value, q1_mean, actor_loss_value)
     }
 
