@@ -499,7 +499,7 @@ pub struct RndStepBench {
     pub hidden: usize,
     pub batch: usize,
     pub updates: usize,
-    pub fused: bool,
+    pub engine: crate::agents::Engine,
 }
 
 impl crate::backend::BackendTask for RndStepBench {
@@ -508,9 +508,8 @@ impl crate::backend::BackendTask for RndStepBench {
         self,
         device: B::Device,
     ) -> Result<RndStepTime, EnvError> {
-        use crate::agents::rnd::fused::FusedRnd;
         use crate::agents::rnd::{
-            Explorer, RndAgent, RndBatch, RndConfig, RndNoise, RunningMeanStd, rnd_ddpg_step,
+            RndAgent, RndBatch, RndConfig, RndNoise, RunningMeanStd, on_engine, rnd_ddpg_step,
         };
         let (od, ad) = (self.domain.obs_dim(), self.domain.act_dim());
         let cfg = RndConfig {
@@ -520,11 +519,7 @@ impl crate::backend::BackendTask for RndStepBench {
             ..RndConfig::default()
         };
         let agent = RndAgent::<B>::new(cfg.clone(), od, ad, 0, &device);
-        let mut engine: Box<dyn Explorer> = if self.fused {
-            Box::new(FusedRnd::from_agent(agent))
-        } else {
-            Box::new(agent)
-        };
+        let mut engine = on_engine(agent, self.engine);
         let mut rng = StdRng::seed_from_u64(0);
         // the env: one episode of random actions
         let mut env = Env::new(

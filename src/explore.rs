@@ -24,13 +24,11 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use crate::agents::Engine;
-use crate::agents::rnd::fused::FusedRnd;
 use crate::agents::rnd::{
     Explorer, RndAgent, RndBatch, RndConfig, RndMetrics, RndNoise, RunningMeanStd, acting_noise,
-    rnd_ddpg_step, uniform_actions,
+    on_engine, rnd_ddpg_step, uniform_actions,
 };
-use crate::backend::{BackendTask, Compute, dispatch};
+use crate::backend::{BackendTask, Compute, MissingBackend, dispatch};
 use crate::data::coverage::Coverage;
 use crate::data::{Dataset, DatasetMeta, store};
 use crate::env::{Domain, Dynamics, EPISODE_STEPS, Env, Environment, Task, mujoco_version};
@@ -69,6 +67,21 @@ fn ten() -> usize {
 }
 
 impl RndCollectSpec {
+    /// A collection of `domain` into `out` with every other setting at its default (seed 0, nominal
+    /// dynamics, the fused engine, a checkpoint every 10 episodes, URLB's agent); `steps` is still to set.
+    pub fn new(domain: Domain, out: PathBuf) -> Self {
+        RndCollectSpec {
+            domain,
+            steps: 0,
+            out,
+            seed: 0,
+            dynamics: Dynamics::default(),
+            backend: fused(),
+            checkpoint_episodes: ten(),
+            rnd: RndConfig::default(),
+        }
+    }
+
     /// A config file (`configs/collect/*.toml`), unknown keys refused.
     pub fn load(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path)
@@ -95,11 +108,7 @@ impl RndCollectSpec {
         }
         self.rnd.check().map_err(|e| anyhow::anyhow!(e))?;
         if !self.backend.compiled() {
-            bail!(
-                "this fbm was built without the {} backend: rebuild with `cargo build --release --features {}`",
-                self.backend.backend.name(),
-                self.backend.backend.name()
-            );
+            return Err(MissingBackend(self.backend.backend).into());
         }
         Ok(())
     }
@@ -295,14 +304,6 @@ fn checkpoint_dir(dir: &Path) -> PathBuf {
     }
 }
 
-/// The agent on its engine.
-fn engine<B: AutodiffBackend>(agent: RndAgent<B>, compute: Compute) -> Box<dyn Explorer> {
-    match compute.engine {
-        Engine::Fused => Box::new(FusedRnd::from_agent(agent)),
-        Engine::Burn => Box::new(agent),
-    }
-}
-
 fn run<B: AutodiffBackend>(
     spec: &RndCollectSpec,
     progress: &mut dyn FnMut(&CollectProgress),
@@ -361,7 +362,7 @@ fn run<B: AutodiffBackend>(
             )
         }
     };
-    let mut agent = engine(agent, spec.backend);
+    let mut agent = on_engine(agent, spec.backend.engine);
     let resumed_from = state.episodes;
     let (steps_at_start, updates_at_start) = (resumed_from * EPISODE_STEPS, state.updates);
     let loop_start = Instant::now();
@@ -419,8 +420,8 @@ fn run<B: AutodiffBackend>(
                 progress(&report);
             }
         }
-        for r in 0..rows {
-            coverage.add(&physics_rows[r * domain.state_dim()..(r + 1) * domain.state_dim()]);
+        for state in physics_rows.chunks_exact(domain.state_dim()) {
+            coverage.add(state);
         }
         pending.push_episode(&obs_rows, &action_rows, &physics_rows);
         replay.push(obs_rows, action_rows);

@@ -535,14 +535,10 @@ fn bad_collection_settings_end_in_one_sentence() {
     // an unfinished collection with other settings is refused, not mixed
     std::fs::create_dir_all(dir.join("x.parquet.collecting")).unwrap();
     let mut spec = fbm::explore::RndCollectSpec {
-        domain: fbm::env::Domain::Walker,
         steps: 6000,
-        out: out.clone(),
         seed: 9,
-        dynamics: Default::default(),
-        backend: fbm::backend::Compute::FUSED,
         checkpoint_episodes: 1,
-        rnd: RndConfig::default(),
+        ..fbm::explore::RndCollectSpec::new(fbm::env::Domain::Walker, out.clone())
     };
     spec.rnd.hidden = 32;
     std::fs::write(

@@ -315,7 +315,7 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                             hidden,
                             batch,
                             updates: updates.max(1),
-                            fused: b.engine == fbm::agents::Engine::Fused,
+                            engine: b.engine,
                         },
                     )??;
                     if !json {

@@ -148,21 +148,13 @@ fn collect_rnd(a: CollectArgs) -> Result<()> {
     use fbm::explore::{RndCollectSpec, collect_rnd};
     let mut spec = match &a.config {
         Some(path) => RndCollectSpec::load(path)?,
-        None => RndCollectSpec {
-            domain: a
-                .domain
+        None => RndCollectSpec::new(
+            a.domain
                 .context("--domain is required (or give --config)")?,
-            steps: 0,
-            out: a
-                .out
+            a.out
                 .clone()
                 .context("--out is required (or give --config)")?,
-            seed: 0,
-            dynamics: Default::default(),
-            backend: fbm::backend::Compute::FUSED,
-            checkpoint_episodes: 10,
-            rnd: Default::default(),
-        },
+        ),
     };
     if let Some(d) = a.domain {
         spec.domain = d;

@@ -173,32 +173,26 @@ impl KeyDim {
     }
 }
 
-/// Occupied cells, accumulated state by state (the collectors' live figure).
+/// Occupied cells, accumulated state by state (the collectors' live figure; [`coverage`] adds the quantiles).
 #[derive(Clone, Debug)]
 pub struct Coverage {
     dims: &'static [KeyDim],
     cells: HashSet<u64>,
-    values: Vec<Vec<f32>>,
 }
 
 impl Coverage {
     pub fn new(domain: Domain) -> Self {
-        let dims = key_dims(domain);
         Coverage {
-            dims,
+            dims: key_dims(domain),
             cells: HashSet::new(),
-            values: vec![Vec::new(); dims.len()],
         }
     }
 
     /// One physics state `qpos | qvel | act`.
     pub fn add(&mut self, state: &[f64]) {
-        let mut cell = 0u64;
-        for (k, d) in self.dims.iter().enumerate() {
-            let v = d.value(state);
-            cell = cell * BINS as u64 + d.bin(v) as u64;
-            self.values[k].push(v as f32);
-        }
+        let cell = self.dims.iter().fold(0u64, |cell, d| {
+            cell * BINS as u64 + d.bin(d.value(state)) as u64
+        });
         self.cells.insert(cell);
     }
 
@@ -212,46 +206,29 @@ impl Coverage {
     pub fn occupied(&self) -> usize {
         self.cells.len()
     }
+}
 
-    /// The figures so far.
-    pub fn report(&self) -> CoverageReport {
-        let dims = self
-            .dims
-            .iter()
-            .zip(&self.values)
-            .map(|(d, v)| {
-                let mut v = v.clone();
-                v.sort_by(|a, b| a.total_cmp(b));
-                let q = |p: f64| -> f64 {
-                    if v.is_empty() {
-                        return f64::NAN;
-                    }
-                    v[((p * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)] as f64
-                };
-                DimCoverage {
-                    name: d.name,
-                    lo: d.lo,
-                    hi: d.hi,
-                    bins_occupied: {
-                        let mut b: Vec<usize> = v.iter().map(|x| d.bin(*x as f64)).collect();
-                        b.dedup();
-                        b.len()
-                    },
-                    q01: q(0.01),
-                    q05: q(0.05),
-                    q50: q(0.5),
-                    q95: q(0.95),
-                    q99: q(0.99),
-                }
-            })
-            .collect();
-        CoverageReport {
-            states: self.values.first().map_or(0, Vec::len),
-            bins: BINS,
-            cells: BINS.pow(self.dims.len() as u32),
-            occupied: self.occupied(),
-            dims,
+/// One key dimension's quantiles and occupied bins over `states` (sorted in place).
+fn dim_coverage(d: &KeyDim, mut v: Vec<f32>) -> DimCoverage {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let q = |p: f64| -> f64 {
+        if v.is_empty() {
+            return f64::NAN;
         }
+        v[((p * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)] as f64
+    };
+    let mut bins: Vec<usize> = v.iter().map(|x| d.bin(*x as f64)).collect();
+    bins.dedup();
+    DimCoverage {
+        name: d.name,
+        lo: d.lo,
+        hi: d.hi,
+        bins_occupied: bins.len(),
+        q01: q(0.01),
+        q05: q(0.05),
+        q50: q(0.5),
+        q95: q(0.95),
+        q99: q(0.99),
     }
 }
 
@@ -297,5 +274,21 @@ pub struct CoverageReport {
 pub fn coverage(ds: &Dataset) -> CoverageReport {
     let mut c = Coverage::new(ds.meta.domain);
     c.add_dataset(ds);
-    c.report()
+    let dims = c
+        .dims
+        .iter()
+        .map(|d| {
+            let values = (0..ds.rows())
+                .map(|r| d.value(ds.physics_row(r)) as f32)
+                .collect();
+            dim_coverage(d, values)
+        })
+        .collect();
+    CoverageReport {
+        states: ds.rows(),
+        bins: BINS,
+        cells: BINS.pow(c.dims.len() as u32),
+        occupied: c.occupied(),
+        dims,
+    }
 }

@@ -128,16 +128,7 @@ fn collect_rnd(
                 config_path.display()
             )
         })?,
-        None => RndCollectSpec {
-            domain: cfg.env.domain,
-            steps: 0,
-            out: spec.path.clone(),
-            seed: 0,
-            dynamics,
-            backend: crate::backend::Compute::FUSED,
-            checkpoint_episodes: 10,
-            rnd: Default::default(),
-        },
+        None => RndCollectSpec::new(cfg.env.domain, spec.path.clone()),
     };
     let rnd = RndCollectSpec {
         domain: cfg.env.domain,

@@ -9,11 +9,12 @@ use burn::optim::Optimizer;
 use burn::tensor::backend::AutodiffBackend;
 
 use super::{
-    ACTION_BOUND, BN_EPS, Explorer, RndActor, RndAgent, RndBatch, RndConfig, RndCritic, RndNoise,
+    BN_EPS, Explorer, RndActor, RndAgent, RndBatch, RndConfig, RndCritic, RndNoise, smoothed_action,
 };
 use crate::agents::AgentError;
 use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, parameters, scatter};
+use crate::nn::fused::kernels::{add_into, cols, concat_rows};
 use crate::nn::fused::layers::{BatchNorm, Layer, LayerNorm, Linear, Mlp, MlpCache, ParamIndex};
 use crate::nn::fused::optim::{Adam, polyak};
 
@@ -72,19 +73,9 @@ impl CriticNet {
     ) -> Option<Vec<f32>> {
         let mut dh = self.q1.backward(p, g.as_deref_mut(), &c.q1, dq1, n, true)?;
         let dh2 = self.q2.backward(p, g.as_deref_mut(), &c.q2, dq2, n, true)?;
-        dh.iter_mut().zip(&dh2).for_each(|(a, b)| *a += b);
+        add_into(&mut dh, &dh2);
         self.trunk.backward(p, g, &c.trunk, dh, n, want_dx)
     }
-}
-
-/// Rows `[s | a]`.
-fn concat(obs: &[f32], action: &[f32], od: usize, ad: usize) -> Vec<f32> {
-    let mut x = Vec::with_capacity(obs.len() + action.len());
-    for (o, a) in obs.chunks_exact(od).zip(action.chunks_exact(ad)) {
-        x.extend_from_slice(o);
-        x.extend_from_slice(a);
-    }
-    x
 }
 
 /// RND's input: BatchNorm (no affine) then the clamp to [-5, 5].
@@ -221,11 +212,7 @@ impl<B: AutodiffBackend> FusedRnd<B> {
 impl<B: AutodiffBackend> Explorer for FusedRnd<B> {
     fn act(&mut self, obs: &[f32], noise: &[f32]) -> Vec<f32> {
         let n = obs.len() / self.od;
-        let mu = self.actor.output(&self.actor_p, obs.to_vec(), n);
-        mu.iter()
-            .zip(noise)
-            .map(|(m, e)| (m + e).clamp(-ACTION_BOUND, ACTION_BOUND))
-            .collect()
+        smoothed_action(&self.actor.output(&self.actor_p, obs.to_vec(), n), noise)
     }
 
     fn rnd_update(&mut self, obs: &[f32], n: usize) -> (f32, Vec<f32>) {
@@ -266,22 +253,20 @@ impl<B: AutodiffBackend> Explorer for FusedRnd<B> {
         let discount = self.cfg.discount();
         // the critic: n-step target with the intrinsic reward, the online actor's smoothed next action
         let next_mu = self.actor.output(&self.actor_p, batch.next_obs.clone(), n);
-        let next_action: Vec<f32> = next_mu
-            .iter()
-            .zip(&noise.next_action)
-            .map(|(m, e)| (m + e).clamp(-ACTION_BOUND, ACTION_BOUND))
-            .collect();
+        let next_action = smoothed_action(&next_mu, &noise.next_action);
         let next = self.critic.forward(
             &self.critic_target_p,
-            concat(&batch.next_obs, &next_action, od, ad),
+            concat_rows(&batch.next_obs, od, &next_action, ad),
             n,
         );
         let target_q: Vec<f32> = (0..n)
             .map(|i| reward[i] + discount * next.q1.out[i].min(next.q2.out[i]))
             .collect();
-        let c = self
-            .critic
-            .forward(&self.critic_p, concat(&batch.obs, &batch.action, od, ad), n);
+        let c = self.critic.forward(
+            &self.critic_p,
+            concat_rows(&batch.obs, od, &batch.action, ad),
+            n,
+        );
         let (q1, q2) = (&c.q1.out, &c.q2.out);
         let q1_mean = q1.iter().sum::<f32>() / n as f32;
         let critic_loss = (0..n)
@@ -308,15 +293,10 @@ impl<B: AutodiffBackend> Explorer for FusedRnd<B> {
 
         // the actor: through the updated critic (no critic gradients), the clamp straight through
         let ac = self.actor.forward(&self.actor_p, batch.obs.clone(), n);
-        let action: Vec<f32> = ac
-            .out
-            .iter()
-            .zip(&noise.actor_action)
-            .map(|(m, e)| (m + e).clamp(-ACTION_BOUND, ACTION_BOUND))
-            .collect();
+        let action = smoothed_action(&ac.out, &noise.actor_action);
         let c = self
             .critic
-            .forward(&self.critic_p, concat(&batch.obs, &action, od, ad), n);
+            .forward(&self.critic_p, concat_rows(&batch.obs, od, &action, ad), n);
         let (q1, q2) = (&c.q1.out, &c.q2.out);
         let actor_loss = -(0..n).map(|i| q1[i].min(q2[i])).sum::<f32>() / n as f32;
         // d(-mean min)/dQ: -1/n to the smaller head
@@ -330,10 +310,7 @@ impl<B: AutodiffBackend> Explorer for FusedRnd<B> {
             .critic
             .backward(&self.critic_p, None, &c, dq1, dq2, n, true)
             .expect("asked for the input gradient");
-        let d_mu: Vec<f32> = dx
-            .chunks_exact(od + ad)
-            .flat_map(|r| r[od..].to_vec())
-            .collect();
+        let d_mu = cols(&dx, od + ad, od, ad);
         self.actor
             .backward(&self.actor_p, Some(&mut self.actor_g), &ac, d_mu, n, false);
         self.actor_adam.step(&mut self.actor_p, &mut self.actor_g);

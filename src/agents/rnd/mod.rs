@@ -310,21 +310,28 @@ pub struct RndNoise {
 
 impl RndNoise {
     pub fn draw(n: usize, act: usize, cfg: &RndConfig, rng: &mut StdRng) -> Self {
-        let mut noise = || -> Vec<f32> {
-            (0..n * act)
-                .map(|_| {
-                    let e = cfg.stddev * rng.sample::<f32, _>(StandardNormal);
-                    e.clamp(-cfg.stddev_clip, cfg.stddev_clip)
-                })
-                .collect()
-        };
-        let next_action = noise();
-        let actor_action = noise();
+        let next_action = sigma_noise(n * act, cfg.stddev, cfg.stddev_clip, rng);
+        let actor_action = sigma_noise(n * act, cfg.stddev, cfg.stddev_clip, rng);
         RndNoise {
             next_action,
             actor_action,
         }
     }
+}
+
+/// `k` draws of `clamp(σε, -clip, clip)`, ε standard normal.
+fn sigma_noise(k: usize, stddev: f32, clip: f32, rng: &mut StdRng) -> Vec<f32> {
+    (0..k)
+        .map(|_| (stddev * rng.sample::<f32, _>(StandardNormal)).clamp(-clip, clip))
+        .collect()
+}
+
+/// `clamp(μ + noise)` inside (-1, 1), element-wise: every sampled action, on both engines.
+pub fn smoothed_action(mu: &[f32], noise: &[f32]) -> Vec<f32> {
+    mu.iter()
+        .zip(noise)
+        .map(|(m, e)| (m + e).clamp(-ACTION_BOUND, ACTION_BOUND))
+        .collect()
 }
 
 /// The running mean and variance of the prediction errors (URLB's `RMS`: M = 0, S = 1, n = 1e-4 at the start;
@@ -437,14 +444,23 @@ pub fn rnd_ddpg_step(
 
 /// The acting noise σε `[n·act]` (unclipped).
 pub fn acting_noise(n: usize, act: usize, cfg: &RndConfig, rng: &mut StdRng) -> Vec<f32> {
-    (0..n * act)
-        .map(|_| cfg.stddev * rng.sample::<f32, _>(StandardNormal))
-        .collect()
+    sigma_noise(n * act, cfg.stddev, f32::INFINITY, rng)
 }
 
 /// Uniform actions in [-1, 1] (the seed steps).
 pub fn uniform_actions(n: usize, act: usize, rng: &mut StdRng) -> Vec<f32> {
     (0..n * act).map(|_| rng.random_range(-1.0..=1.0)).collect()
+}
+
+/// The agent on an engine: itself (Burn) or the fused CPU engine built from it.
+pub fn on_engine<B: AutodiffBackend>(
+    agent: RndAgent<B>,
+    engine: crate::agents::Engine,
+) -> Box<dyn Explorer> {
+    match engine {
+        crate::agents::Engine::Fused => Box::new(fused::FusedRnd::from_agent(agent)),
+        crate::agents::Engine::Burn => Box::new(agent),
+    }
 }
 
 // ------------------------------------------------------------------------------------------------ Burn
@@ -547,10 +563,7 @@ impl<B: AutodiffBackend> Explorer for RndAgent<B> {
             self.obs_dim,
             &self.device,
         )));
-        mu.iter()
-            .zip(noise)
-            .map(|(m, e)| (m + e).clamp(-ACTION_BOUND, ACTION_BOUND))
-            .collect()
+        smoothed_action(&mu, noise)
     }
 
     fn rnd_update(&mut self, obs: &[f32], n: usize) -> (f32, Vec<f32>) {
