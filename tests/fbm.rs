@@ -19,7 +19,7 @@ use fbm::data::views::Views;
 use fbm::env::{Domain, Dynamics, Occlusion};
 use fbm::nn::fused::burn_io::parameters;
 use fbm::nn::fused::layers::ParamIndex;
-use fbm::nn::fused::memory::{self as fused, InputGrad};
+use fbm::nn::fused::memory::{self as fused, InputGrad, Keep};
 use fbm::nn::memory::{Gru, GruEncoder, TransformerConfig};
 use fbm::nn::polyak;
 use rand::rngs::StdRng;
@@ -222,7 +222,26 @@ impl ModuleVisitor<B> for Grads<'_> {
 /// gradient, and the newest step's input gradient alone.
 #[test]
 fn fused_gru_encoder_equals_burn_autodiff() {
-    let (n, l, step, p, h, out) = (5, 7, 6, 8, 9, 4);
+    // one part of the batch on one thread, and three parts on a pool of three threads (`fused::Parts`)
+    encoder_equals_burn_autodiff(5, 1);
+    encoder_equals_burn_autodiff(40, 3);
+}
+
+fn encoder_equals_burn_autodiff(n: usize, threads: usize) {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap();
+    assert_eq!(
+        pool.install(|| fused::Parts::of(n)),
+        fused::Parts::split(n, threads),
+        "the parts the test means"
+    );
+    pool.install(|| encoder_on_this_pool(n));
+}
+
+fn encoder_on_this_pool(n: usize) {
+    let (l, step, p, h, out) = (7, 6, 8, 9, 4);
     let dev = Default::default();
     for relu_out in [true, false] {
         let enc = GruEncoder::<B>::new(step, p, h, out, relu_out, &dev);
@@ -250,13 +269,33 @@ fn fused_gru_encoder_equals_burn_autodiff() {
         assert_close(&dx, &burn_dx, 1e-4, "input gradient");
         // the newest step's last 2 inputs alone, without parameter gradients (one step of the recursion)
         let last = fused
-            .backward(&w, None, &cache, dy, n, InputGrad::LastStep(2))
+            .backward(&w, None, &cache, dy.clone(), n, InputGrad::LastStep(2))
             .unwrap();
         let expect: Vec<f32> = burn_dx
             .chunks_exact(l * step)
             .flat_map(|r| r[l * step - 2..].to_vec())
             .collect();
         assert_close(&last, &expect, 1e-4, "newest step's input gradient");
+        // a forward pass that kept the newest step alone gives the same output and the same gradient, and
+        // one that kept nothing the same output
+        let newest = fused.forward_keeping(&w, xv.clone(), n, Keep::NewestStep);
+        assert_close(
+            &newest.out,
+            &cache.out,
+            1e-6,
+            "output, keeping the newest step",
+        );
+        let last_kept = fused
+            .backward(&w, None, &newest, dy.clone(), n, InputGrad::LastStep(2))
+            .unwrap();
+        assert_close(
+            &last_kept,
+            &last,
+            1e-6,
+            "newest step's input gradient, keeping the newest step",
+        );
+        let nothing = fused.forward_keeping(&w, xv.clone(), n, Keep::Nothing);
+        assert_close(&nothing.out, &cache.out, 1e-6, "output, keeping nothing");
     }
 }
 

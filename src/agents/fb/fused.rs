@@ -21,7 +21,7 @@ use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, buffer, parameters, scatter};
 use crate::nn::fused::kernels::{add_into, cols, concat_rows as cat, fast_tanh, matmul};
 use crate::nn::fused::layers::{Mlp, MlpCache, NormCache, ParamIndex, SqrtDNorm};
-use crate::nn::fused::memory::{Encoder, EncoderCache, InputGrad};
+use crate::nn::fused::memory::{Encoder, EncoderCache, InputGrad, Keep};
 use crate::nn::fused::optim::{Adam, polyak};
 
 // ------------------------------------------------------------------------------------------------ F, B, π
@@ -61,9 +61,10 @@ impl FNet {
         obs: &[f32],
         z: &[f32],
         n: usize,
+        keep: Keep,
     ) -> FCache {
         let (od, d) = (obs.len() / n, z.len() / n);
-        let sa = self.sa.forward(w, sa, n);
+        let sa = self.sa.forward_keeping(w, sa, n, keep);
         let sz = self.sz.forward(w, cat(obs, od, z, d), n);
         let h = cat(sa.out(), self.p, &sz.out, self.p); // [N, 2p]
         let h1 = self.h1.forward(w, h.clone(), n);
@@ -382,7 +383,10 @@ impl FusedFb {
             .forward(&self.actor_p, x.next_pi.clone(), &x.next_obs, &z, n);
         let a_next = smoothed(&ac.mu, &noise.target_noise, clip);
         let next_sa = cat(&x.next_sa_prefix, sd - ad, &a_next, ad);
-        let tf = self.f.forward(&self.target, next_sa, &x.next_obs, &z, n);
+        // the target's values alone: its memory keeps no caches
+        let tf = self
+            .f
+            .forward(&self.target, next_sa, &x.next_obs, &z, n, Keep::Nothing);
         let tb = self.b.output(&self.target, x.next_goal.clone(), n);
         let (mut t1, mut t2) = (vec![0.0; n * n], vec![0.0; n * n]);
         matmul(&mut t1, &tf.h1.out, &tb, n, d, n, false, true, false);
@@ -400,7 +404,9 @@ impl FusedFb {
             .collect();
 
         // online F(s, a, z), B(g')
-        let fc = self.f.forward(&self.nets, x.sa.clone(), &x.obs, &z, n);
+        let fc = self
+            .f
+            .forward(&self.nets, x.sa.clone(), &x.obs, &z, n, Keep::All);
         let bc = self.b.forward(&self.nets, x.next_goal.clone(), n);
         let pairs = (n * (n - 1)) as f32;
         let mut db = vec![0.0f32; n * d];
@@ -527,6 +533,7 @@ impl ActorStep<'_> {
             &x.next_obs,
             z,
             n,
+            Keep::NewestStep,
         );
         let (mut d1, mut d2) = (vec![0.0; n * d], vec![0.0; n * d]);
         let mut q_sum = 0.0f64;

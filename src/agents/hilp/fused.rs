@@ -21,7 +21,7 @@ use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, buffer, parameters, scatter};
 use crate::nn::fused::kernels::concat_rows as cat;
 use crate::nn::fused::layers::ParamIndex;
-use crate::nn::fused::memory::InputGrad;
+use crate::nn::fused::memory::{InputGrad, Keep};
 use crate::nn::fused::optim::{Adam, polyak};
 
 /// `V = −√max(‖a − b‖², 1e-6)` of two rows and `∂V/∂a` (`∂V/∂b` is its negative; zero below the clamp).
@@ -239,7 +239,7 @@ impl FusedHilp {
         let next_sa = cat(&b.next_sa_prefix, sd - ad, &a_next, ad);
         let tf = self
             .sf_net
-            .forward(&self.sf_target, next_sa, &b.next_obs, &z, n);
+            .forward(&self.sf_target, next_sa, &b.next_obs, &z, n, Keep::Nothing);
         let dot = |f: &[f32], i: usize| -> f32 {
             f[i * d..(i + 1) * d]
                 .iter()
@@ -259,7 +259,9 @@ impl FusedHilp {
                 target[i * d + j] = features[i * d + j] + g * head[i * d + j];
             }
         }
-        let fc = self.sf_net.forward(&self.sf, b.sa.clone(), &b.obs, &z, n);
+        let fc = self
+            .sf_net
+            .forward(&self.sf, b.sa.clone(), &b.obs, &z, n, Keep::All);
         let (mut d1, mut d2) = (vec![0.0f32; nd], vec![0.0f32; nd]);
         let mut sf_loss = 0.0f64;
         for (psi, dpsi) in [(&fc.h1.out, &mut d1), (&fc.h2.out, &mut d2)] {

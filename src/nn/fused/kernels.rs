@@ -19,6 +19,39 @@ pub fn matmul(
     tb: bool,
     acc: bool,
 ) {
+    matmul_with(c, a, b, m, k, n, ta, tb, acc, Parallelism::Rayon(0))
+}
+
+/// [`matmul`] on the calling thread alone: for callers that already run one task per thread (the GRU's
+/// recursion over a part of the batch).
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_serial(
+    c: &mut [f32],
+    a: &[f32],
+    b: &[f32],
+    m: usize,
+    k: usize,
+    n: usize,
+    ta: bool,
+    tb: bool,
+    acc: bool,
+) {
+    matmul_with(c, a, b, m, k, n, ta, tb, acc, Parallelism::None)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn matmul_with(
+    c: &mut [f32],
+    a: &[f32],
+    b: &[f32],
+    m: usize,
+    k: usize,
+    n: usize,
+    ta: bool,
+    tb: bool,
+    acc: bool,
+    parallelism: Parallelism,
+) {
     assert!(
         c.len() == m * n && a.len() == m * k && b.len() == k * n,
         "matmul shapes"
@@ -55,7 +88,7 @@ pub fn matmul(
             false,
             false,
             false,
-            Parallelism::Rayon(0),
+            parallelism,
         );
     }
 }

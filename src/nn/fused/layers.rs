@@ -10,7 +10,7 @@ use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::prelude::*;
 use rayon::prelude::*;
 
-use super::kernels::{ROWS, fast_tanh, matmul};
+use super::kernels::{ROWS, fast_tanh, matmul, matmul_serial};
 
 /// Every float parameter of a Burn module in visit order: its offset in the flat buffer and its shape.
 #[derive(Clone, Debug, Default)]
@@ -83,6 +83,17 @@ impl Linear {
         let w = &p[self.w..self.w + self.i * self.o];
         matmul(&mut y, x, w, n, self.i, self.o, false, false, true);
         y
+    }
+
+    /// [`Linear::forward`] on the calling thread alone, into `y` (`[n, o]`, overwritten): a buffer reused
+    /// across calls.
+    pub fn forward_serial_into(&self, p: &[f32], x: &[f32], n: usize, y: &mut [f32]) {
+        let bias = &p[self.b..self.b + self.o];
+        for row in y.chunks_exact_mut(self.o) {
+            row.copy_from_slice(bias);
+        }
+        let w = &p[self.w..self.w + self.i * self.o];
+        matmul_serial(y, x, w, n, self.i, self.o, false, false, true);
     }
 
     /// From `dy` `[n, o]` and the forward input `x`: `dW += xᵀ dy`, `db += Σ dy` into `g` when given;

@@ -5,7 +5,9 @@
 use burn::prelude::*;
 use rayon::prelude::*;
 
-use super::kernels::{ROWS, cols, fast_tanh, matmul};
+use std::ops::Range;
+
+use super::kernels::{cols, fast_tanh, matmul_serial};
 use super::layers::{Linear, Mlp, MlpCache, ParamIndex, relu_backward, relu_forward};
 use crate::nn::memory as burn_memory;
 
@@ -18,6 +20,18 @@ pub enum InputGrad {
     /// `[n, s]`: the window's last `s` columns alone, inside its newest step (the actor loss's action, which
     /// enters there only; the GRU's recursion then stops after one step).
     LastStep(usize),
+}
+
+/// What an encoder's forward pass keeps for its backward pass.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Keep {
+    /// Everything: parameter gradients and any input gradient.
+    All,
+    /// The newest step's alone: enough for [`InputGrad::LastStep`] without parameter gradients (the actor
+    /// loss through F), where the GRU's recursion stops after one step. The older steps run without caches.
+    NewestStep,
+    /// Nothing: the output alone (target networks, z from B).
+    Nothing,
 }
 
 /// Time spent in the GRU's forward and backward passes (all threads' wall time, as seconds), read by
@@ -60,11 +74,95 @@ pub struct Gru {
     pub h: usize,
 }
 
-/// Per step, time-major `[L·n, ·]`: what BPTT reads.
+/// The batch's rows split into contiguous parts, one per thread of the pool. A batch row's recurrence
+/// does not read the others', so the GRU runs each part from the first step to the last on one thread
+/// (single-threaded products of `[rows, ·]`), with no synchronisation between steps; the weight gradients
+/// are then one parallel product over all rows.
+///
+/// Arrays over a window's steps are *part-major*: part k's rows step by step, `[k][t][i ∈ k]`. A part's
+/// block of `steps` steps and width w is the contiguous range `steps·start·w .. steps·end·w`. Row order
+/// never changes a result but for the order of the weight gradients' sums.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Parts(Vec<Range<usize>>);
+
+impl Parts {
+    /// One part per thread of the pool, of at least 16 rows each.
+    pub fn of(n: usize) -> Self {
+        Self::split(n, rayon::current_num_threads().min(n.div_ceil(16)))
+    }
+
+    /// `n` rows in `parts` (at least one) parts of nearly equal size.
+    pub fn split(n: usize, parts: usize) -> Self {
+        let parts = parts.max(1);
+        Parts(
+            (0..parts)
+                .map(|k| k * n / parts..(k + 1) * n / parts)
+                .collect(),
+        )
+    }
+
+    fn n(&self) -> usize {
+        self.0.last().map_or(0, |r| r.end)
+    }
+
+    /// Each part's block length in a part-major array of `steps` steps and width `w`.
+    fn block_lens(&self, steps: usize, w: usize) -> Vec<usize> {
+        self.0.iter().map(|r| steps * r.len() * w).collect()
+    }
+
+    /// The row (in rows of the array) of batch row i's step t in a part-major array of `steps` steps.
+    fn row(&self, i: usize, t: usize, steps: usize) -> usize {
+        let r = self
+            .0
+            .iter()
+            .find(|r| r.contains(&i))
+            .expect("a row of the batch");
+        steps * r.start + t * r.len() + (i - r.start)
+    }
+
+    /// `[n, steps·w]` (row i's steps together) to part-major `[steps·n, w]`, or back when `back`.
+    pub fn reorder(&self, x: &[f32], steps: usize, w: usize, back: bool) -> Vec<f32> {
+        let n = self.n();
+        assert_eq!(x.len(), n * steps * w, "a window of whole steps");
+        let mut y = vec![0.0; x.len()];
+        for i in 0..n {
+            for t in 0..steps {
+                let (a, b) = ((i * steps + t) * w, self.row(i, t, steps) * w);
+                let (src, dst) = if back { (b, a) } else { (a, b) };
+                y[dst..dst + w].copy_from_slice(&x[src..src + w]);
+            }
+        }
+        y
+    }
+}
+
+/// `buf` cut into consecutive pieces of the given lengths.
+fn split_lens<'a>(mut buf: &'a mut [f32], lens: &[usize]) -> Vec<&'a mut [f32]> {
+    let mut out = Vec::with_capacity(lens.len());
+    for &len in lens {
+        let (head, tail) = buf.split_at_mut(len);
+        out.push(head);
+        buf = tail;
+    }
+    out
+}
+
+/// [`split_lens`], shared.
+fn split_lens_ref<'a>(mut buf: &'a [f32], lens: &[usize]) -> Vec<&'a [f32]> {
+    let mut out = Vec::with_capacity(lens.len());
+    for &len in lens {
+        let (head, tail) = buf.split_at(len);
+        out.push(head);
+        buf = tail;
+    }
+    out
+}
+
+/// Per kept step (steps `first..L`), part-major over [`Parts::of`]`(n)`: what BPTT reads.
 pub struct GruCache {
-    /// The input, time-major `[L·n, in]`.
+    /// The input of the kept steps, `[(L - first)·n, in]`.
     x: Vec<f32>,
-    /// `h_{t-1}`, `[L·n, H]` (zeros at t = 0).
+    /// `h_{t-1}`, `[(L - first)·n, H]` (zeros at t = 0).
     h_prev: Vec<f32>,
     r: Vec<f32>,
     z: Vec<f32>,
@@ -72,9 +170,35 @@ pub struct GruCache {
     c: Vec<f32>,
     /// `W_hn h_{t-1} + b_hn`.
     ghn: Vec<f32>,
-    /// The final hidden state `[n, H]`.
+    /// The final hidden state `[n, H]`, batch order.
     pub h_last: Vec<f32>,
     l: usize,
+    /// The first step kept: 0 (all of them), L - 1 (the newest) or L (none).
+    first: usize,
+    parts: Parts,
+}
+
+/// One part's share of a forward pass: its rows' input over every step and its blocks of the cache.
+struct ForwardPart<'a> {
+    x: &'a [f32],
+    h_prev: &'a mut [f32],
+    r: &'a mut [f32],
+    z: &'a mut [f32],
+    c: &'a mut [f32],
+    ghn: &'a mut [f32],
+    h: &'a mut [f32],
+}
+
+/// One part's share of BPTT: its cache blocks, its rows of dh, and its blocks of the gate gradients.
+struct BackwardPart<'a> {
+    h_prev: &'a [f32],
+    r: &'a [f32],
+    z: &'a [f32],
+    c: &'a [f32],
+    ghn: &'a [f32],
+    dh: &'a mut [f32],
+    dgi: &'a mut [f32],
+    dgh: &'a mut [f32],
 }
 
 /// `$name` = `$generic` compiled for AVX-512, or AVX2 + FMA, where the CPU has them (the build targets
@@ -246,47 +370,127 @@ impl Gru {
         }
     }
 
-    /// `x` time-major `[L·n, in]` -> the cache (with the final state).
+    /// `x` part-major `[L·n, in]` (over [`Parts::of`]`(n)`) -> the cache (with the final state).
     pub fn forward(&self, p: &[f32], x: Vec<f32>, n: usize, l: usize) -> GruCache {
+        self.forward_from(p, x, n, l, 0)
+    }
+
+    /// The final state `[n, H]` alone.
+    pub fn output(&self, p: &[f32], x: Vec<f32>, n: usize, l: usize) -> Vec<f32> {
+        self.forward_from(p, x, n, l, l).h_last
+    }
+
+    /// The forward pass keeping steps `first..l` for BPTT, one task per part of the batch, each running its
+    /// rows' recurrence over every step.
+    pub fn forward_from(
+        &self,
+        p: &[f32],
+        x: Vec<f32>,
+        n: usize,
+        l: usize,
+        first: usize,
+    ) -> GruCache {
         let start = std::time::Instant::now();
-        let hd = self.h;
-        let gi = self.input.forward(p, &x, l * n); // [L·n, 3H]
-        let size = l * n * hd;
-        let mut c = GruCache {
-            x,
-            h_prev: vec![0.0; size],
-            r: vec![0.0; size],
-            z: vec![0.0; size],
-            c: vec![0.0; size],
-            ghn: vec![0.0; size],
-            h_last: vec![0.0; n * hd],
-            l,
-        };
-        let mut h = vec![0.0f32; n * hd];
-        for t in 0..l {
-            let block = t * n * hd..(t + 1) * n * hd;
-            c.h_prev[block.clone()].copy_from_slice(&h);
-            let gh = self.hidden.forward(p, &h, n); // [n, 3H]
-            let gi_t = &gi[t * n * 3 * hd..(t + 1) * n * 3 * hd];
-            h.par_chunks_mut(ROWS * hd)
-                .zip(gi_t.par_chunks(ROWS * 3 * hd))
-                .zip(gh.par_chunks(ROWS * 3 * hd))
-                .zip(c.r[block.clone()].par_chunks_mut(ROWS * hd))
-                .zip(c.z[block.clone()].par_chunks_mut(ROWS * hd))
-                .zip(c.c[block.clone()].par_chunks_mut(ROWS * hd))
-                .zip(c.ghn[block.clone()].par_chunks_mut(ROWS * hd))
-                .for_each(|((((((h, gi), gh), r), z), cand), ghn)| {
-                    gate_forward(hd, gi, gh, h, r, z, cand, ghn)
-                });
+        let (hd, i) = (self.h, self.input.i);
+        assert!(
+            first <= l && x.len() == l * n * i,
+            "a window of whole steps"
+        );
+        let parts = Parts::of(n);
+        let kept = l - first;
+        let (mut h_prev, mut r, mut z, mut c, mut ghn) = (
+            vec![0.0; kept * n * hd],
+            vec![0.0; kept * n * hd],
+            vec![0.0; kept * n * hd],
+            vec![0.0; kept * n * hd],
+            vec![0.0; kept * n * hd],
+        );
+        let mut h_last = vec![0.0f32; n * hd];
+        {
+            let cache = parts.block_lens(kept, hd);
+            let work: Vec<ForwardPart> = split_lens_ref(&x, &parts.block_lens(l, i))
+                .into_iter()
+                .zip(split_lens(&mut h_prev, &cache))
+                .zip(split_lens(&mut r, &cache))
+                .zip(split_lens(&mut z, &cache))
+                .zip(split_lens(&mut c, &cache))
+                .zip(split_lens(&mut ghn, &cache))
+                .zip(split_lens(&mut h_last, &parts.block_lens(1, hd)))
+                .map(|((((((x, h_prev), r), z), c), ghn), h)| ForwardPart {
+                    x,
+                    h_prev,
+                    r,
+                    z,
+                    c,
+                    ghn,
+                    h,
+                })
+                .collect();
+            work.into_par_iter()
+                .for_each(|part| self.forward_part(p, part, l, first));
         }
-        c.h_last = h;
+        let x = match first {
+            0 => x,
+            f if f == l => Vec::new(),
+            _ => {
+                // each part's newest l - f steps
+                let mut kept_x = Vec::with_capacity(kept * n * i);
+                for r in &parts.0 {
+                    let end = l * r.end * i;
+                    kept_x.extend_from_slice(&x[end - kept * r.len() * i..end]);
+                }
+                kept_x
+            }
+        };
         profile::forward(start);
-        c
+        GruCache {
+            x,
+            h_prev,
+            r,
+            z,
+            c,
+            ghn,
+            h_last,
+            l,
+            first,
+            parts,
+        }
+    }
+
+    /// One part's recurrence, h0 = 0 (`part.h` is zeros): per step, `x_t W_ih + b_ih` and `h W_hh + b_hh`
+    /// on this thread, then the gates, cached from step `first` on.
+    fn forward_part(&self, p: &[f32], part: ForwardPart, l: usize, first: usize) {
+        let (hd, i) = (self.h, self.input.i);
+        let m = part.h.len() / hd;
+        let (mut gi, mut gh) = (vec![0.0f32; m * 3 * hd], vec![0.0f32; m * 3 * hd]);
+        // the gates of the steps that are not kept land here
+        let mut scratch = vec![0.0f32; if first > 0 { 4 * m * hd } else { 0 }];
+        for t in 0..l {
+            self.input
+                .forward_serial_into(p, &part.x[t * m * i..(t + 1) * m * i], m, &mut gi);
+            self.hidden.forward_serial_into(p, part.h, m, &mut gh);
+            let (r, z, c, ghn) = if t >= first {
+                let block = (t - first) * m * hd..(t - first + 1) * m * hd;
+                part.h_prev[block.clone()].copy_from_slice(part.h);
+                (
+                    &mut part.r[block.clone()],
+                    &mut part.z[block.clone()],
+                    &mut part.c[block.clone()],
+                    &mut part.ghn[block],
+                )
+            } else {
+                let (r, rest) = scratch.split_at_mut(m * hd);
+                let (z, rest) = rest.split_at_mut(m * hd);
+                let (c, ghn) = rest.split_at_mut(m * hd);
+                (r, z, c, ghn)
+            };
+            gate_forward(hd, &gi, &gh, part.h, r, z, c, ghn);
+        }
     }
 
     /// BPTT from `dh` (the gradient of the final state `[n, H]`): parameter gradients into `g` when given;
-    /// returns the input gradient, time-major `[L·n, in]`, when `want_dx` (with `g` absent and
-    /// `last_only`, only the newest step's `[n, in]`: the recursion stops there).
+    /// returns the input gradient, part-major `[L·n, in]`, when `want_dx` (with `g` absent and `last_only`,
+    /// only the newest step's `[n, in]`, batch order: the recursion stops there).
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
@@ -302,34 +506,61 @@ impl Gru {
         let (hd, l) = (self.h, c.l);
         let last_only = last_only && g.is_none();
         let steps = if last_only { 1 } else { l };
-        // rows of step t sit at block (t - (l - steps)) of these
+        let kept = l - c.first;
+        assert!(
+            steps <= kept,
+            "BPTT over {steps} steps from a cache that kept {kept}"
+        );
+        // part-major over `steps` steps
         let mut dgi = vec![0.0f32; steps * n * 3 * hd];
         let mut dgh = vec![0.0f32; steps * n * 3 * hd];
-        let w_hh = &p[self.hidden.w..self.hidden.w + hd * 3 * hd];
-        for t in (l - steps..l).rev() {
-            let s = t - (l - steps);
-            let block = t * n * hd..(t + 1) * n * hd;
-            let dgi_t = &mut dgi[s * n * 3 * hd..(s + 1) * n * 3 * hd];
-            let dgh_t = &mut dgh[s * n * 3 * hd..(s + 1) * n * 3 * hd];
-            // dh becomes dh ⊙ z (the direct path to h_{t-1}); the gate gradients fill dgi_t, dgh_t
-            dh.par_chunks_mut(ROWS * hd)
-                .zip(dgi_t.par_chunks_mut(ROWS * 3 * hd))
-                .zip(dgh_t.par_chunks_mut(ROWS * 3 * hd))
-                .zip(c.h_prev[block.clone()].par_chunks(ROWS * hd))
-                .zip(c.r[block.clone()].par_chunks(ROWS * hd))
-                .zip(c.z[block.clone()].par_chunks(ROWS * hd))
-                .zip(c.c[block.clone()].par_chunks(ROWS * hd))
-                .zip(c.ghn[block.clone()].par_chunks(ROWS * hd))
-                .for_each(|(((((((dh, dgi), dgh), hp), r), z), cand), ghn)| {
-                    gate_backward(hd, dh, dgi, dgh, hp, r, z, cand, ghn)
-                });
-            if t > l - steps {
-                // dh_{t-1} = dh ⊙ z + dgh W_hhᵀ
-                matmul(&mut dh, dgh_t, w_hh, n, 3 * hd, hd, false, true, true);
-            }
+        {
+            let cache = c.parts.block_lens(kept, hd);
+            let gates = c.parts.block_lens(steps, 3 * hd);
+            let work: Vec<BackwardPart> = split_lens_ref(&c.h_prev, &cache)
+                .into_iter()
+                .zip(split_lens_ref(&c.r, &cache))
+                .zip(split_lens_ref(&c.z, &cache))
+                .zip(split_lens_ref(&c.c, &cache))
+                .zip(split_lens_ref(&c.ghn, &cache))
+                .zip(split_lens(&mut dh, &c.parts.block_lens(1, hd)))
+                .zip(split_lens(&mut dgi, &gates))
+                .zip(split_lens(&mut dgh, &gates))
+                .map(
+                    |(((((((h_prev, r), z), cc), ghn), dh), dgi), dgh)| BackwardPart {
+                        h_prev,
+                        r,
+                        z,
+                        c: cc,
+                        ghn,
+                        dh,
+                        dgi,
+                        dgh,
+                    },
+                )
+                .collect();
+            work.into_par_iter()
+                .for_each(|part| self.backward_part(p, part, kept, steps));
         }
         let rows = steps * n;
-        let x = &c.x[(l - steps) * n * self.input.i..];
+        // the kept input's newest `steps` steps, part by part (all of it when `steps == kept`)
+        let x_steps: Vec<f32>;
+        let x = if steps == kept {
+            &c.x[..]
+        } else {
+            x_steps = c
+                .parts
+                .0
+                .iter()
+                .flat_map(|r| {
+                    let end = kept * r.end * self.input.i;
+                    c.x[end - steps * r.len() * self.input.i..end]
+                        .iter()
+                        .copied()
+                })
+                .collect();
+            &x_steps[..]
+        };
         let dx = match g {
             Some(g) => {
                 self.hidden
@@ -340,6 +571,35 @@ impl Gru {
         };
         profile::backward(start);
         dx
+    }
+
+    /// One part's BPTT over its newest `steps` of the `kept` cached steps: the gate gradients into
+    /// `part.dgi`, `part.dgh`, and `dh_{t-1} = dh ⊙ z + dgh W_hhᵀ` on this thread.
+    fn backward_part(&self, p: &[f32], part: BackwardPart, kept: usize, steps: usize) {
+        let hd = self.h;
+        let m = part.dh.len() / hd;
+        let w_hh = &p[self.hidden.w..self.hidden.w + hd * 3 * hd];
+        for s in (0..steps).rev() {
+            let t = kept - steps + s; // the step's index in the cache
+            let block = t * m * hd..(t + 1) * m * hd;
+            let dgi = &mut part.dgi[s * m * 3 * hd..(s + 1) * m * 3 * hd];
+            let dgh = &mut part.dgh[s * m * 3 * hd..(s + 1) * m * 3 * hd];
+            // dh becomes dh ⊙ z (the direct path to h_{t-1}); the gate gradients fill dgi, dgh
+            gate_backward(
+                hd,
+                part.dh,
+                dgi,
+                dgh,
+                &part.h_prev[block.clone()],
+                &part.r[block.clone()],
+                &part.z[block.clone()],
+                &part.c[block.clone()],
+                &part.ghn[block],
+            );
+            if s > 0 {
+                matmul_serial(part.dh, dgh, w_hh, m, 3 * hd, hd, false, true, true);
+            }
+        }
     }
 }
 
@@ -356,22 +616,11 @@ pub struct GruEncoder {
 }
 
 pub struct GruEncoderCache {
-    pre: MlpCache,
+    /// The preprocessor's cache over the kept steps' rows, if any: all L·n (part-major, as the GRU's), or
+    /// the newest step's n (batch order).
+    pre: Option<MlpCache>,
     gru: GruCache,
     pub out: Vec<f32>,
-}
-
-/// `[n, l, w]` (row i's steps together) to time-major `[l, n, w]`, or back when `back`.
-fn transpose_steps(x: &[f32], n: usize, l: usize, w: usize, back: bool) -> Vec<f32> {
-    let mut y = vec![0.0; x.len()];
-    for i in 0..n {
-        for t in 0..l {
-            let (a, b) = ((i * l + t) * w, (t * n + i) * w);
-            let (src, dst) = if back { (b, a) } else { (a, b) };
-            y[dst..dst + w].copy_from_slice(&x[src..src + w]);
-        }
-    }
-    y
 }
 
 impl GruEncoder {
@@ -386,12 +635,41 @@ impl GruEncoder {
     }
 
     pub fn forward(&self, p: &[f32], x: Vec<f32>, n: usize) -> GruEncoderCache {
+        self.forward_keeping(p, x, n, Keep::All)
+    }
+
+    /// `x [n, L·step]` (row i's steps together) -> the output, keeping what `keep` asks for. The window is
+    /// put in the GRU's part-major row order first (it is narrow), so the preprocessor's rows are already
+    /// the GRU's.
+    pub fn forward_keeping(&self, p: &[f32], x: Vec<f32>, n: usize, keep: Keep) -> GruEncoderCache {
         let l = x.len() / (n * self.step);
         assert_eq!(l * n * self.step, x.len(), "a window of whole steps");
-        let pre = self.pre.forward(p, x, n * l); // [n·L, p], row i's steps together
-        let width = pre.out.len() / (n * l);
-        let x_tm = transpose_steps(&pre.out, n, l, width, false);
-        let gru = self.gru.forward(p, x_tm, n, l);
+        let parts = Parts::of(n);
+        let x_parts = parts.reorder(&x, l, self.step, false);
+        let (pre, gru) = match keep {
+            Keep::All => {
+                let pre = self.pre.forward(p, x_parts, n * l);
+                let gru = self.gru.forward(p, pre.out.clone(), n, l);
+                (Some(pre), gru)
+            }
+            Keep::NewestStep => {
+                // the preprocessor over every step without caches, then again over the newest step (one
+                // L-th more work) with its cache, whose output replaces the newest rows
+                let newest = cols(&x, l * self.step, (l - 1) * self.step, self.step);
+                let newest = self.pre.forward(p, newest, n);
+                let mut gru_in = self.pre.output(p, x_parts, n * l);
+                let w = self.gru.input.i;
+                for i in 0..n {
+                    let at = parts.row(i, l - 1, l) * w;
+                    gru_in[at..at + w].copy_from_slice(&newest.out[i * w..(i + 1) * w]);
+                }
+                (Some(newest), self.gru.forward_from(p, gru_in, n, l, l - 1))
+            }
+            Keep::Nothing => {
+                let gru_in = self.pre.output(p, x_parts, n * l);
+                (None, self.gru.forward_from(p, gru_in, n, l, l))
+            }
+        };
         let mut out = self.post.forward(p, &gru.h_last, n);
         if self.relu_out {
             relu_forward(&mut out);
@@ -418,29 +696,39 @@ impl GruEncoder {
             .unwrap();
         let last_only = matches!(want, InputGrad::LastStep(_));
         let want_x = g.is_some() || want != InputGrad::None;
-        let dx = self
+        // part-major `[L·n, p]`, or the newest step's `[n, p]` (batch order)
+        let mut d_pre = self
             .gru
             .backward(p, g.as_deref_mut(), &c.gru, dh, n, want_x, last_only)?;
-        let width = self.gru.input.i;
-        // the preprocessor's output gradient, rows in its own order (row i's steps together)
-        let d_pre = if dx.len() == n * width {
-            // the newest step alone: the other steps' rows get zero gradient
-            let mut d = vec![0.0; n * l * width];
+        let pre = c
+            .pre
+            .as_ref()
+            .expect("a backward pass through a forward pass that kept nothing");
+        let w = self.gru.input.i;
+        let rows = pre.out.len() / w;
+        if d_pre.len() / w < rows {
+            // the newest step alone through a preprocessor cache of every step: the older rows get zeros
+            let mut d = vec![0.0; rows * w];
             for i in 0..n {
-                let at = (i * l + l - 1) * width;
-                d[at..at + width].copy_from_slice(&dx[i * width..(i + 1) * width]);
+                let at = c.gru.parts.row(i, l - 1, l) * w;
+                d[at..at + w].copy_from_slice(&d_pre[i * w..(i + 1) * w]);
             }
-            d
-        } else {
-            transpose_steps(&dx, n, l, width, true)
-        };
+            d_pre = d;
+        }
         let want_dx = want != InputGrad::None;
-        let dx = self.pre.backward(p, g, &c.pre, d_pre, n * l, want_dx)?; // [n·L, step]
+        let dx = self.pre.backward(p, g, pre, d_pre, rows, want_dx)?; // [rows, step], the cache's order
+        let step = self.step;
         Some(match want {
+            InputGrad::LastStep(s) if rows == n => cols(&dx, step, step - s, s),
             InputGrad::LastStep(s) => {
-                cols(&dx, l * self.step, (l - 1) * self.step + self.step - s, s)
+                let mut newest = Vec::with_capacity(n * s);
+                for i in 0..n {
+                    let at = c.gru.parts.row(i, l - 1, l) * step;
+                    newest.extend_from_slice(&dx[at + step - s..at + step]);
+                }
+                newest
             }
-            _ => dx,
+            _ => c.gru.parts.reorder(&dx, l, step, true),
         })
     }
 }
@@ -481,16 +769,21 @@ impl Encoder {
 
     /// `x [n, L·in] -> [n, out]` with what the backward pass needs.
     pub fn forward(&self, p: &[f32], x: Vec<f32>, n: usize) -> EncoderCache {
+        self.forward_keeping(p, x, n, Keep::All)
+    }
+
+    /// [`Encoder::forward`] keeping what `keep` asks for (an MLP keeps everything: its window is one input).
+    pub fn forward_keeping(&self, p: &[f32], x: Vec<f32>, n: usize, keep: Keep) -> EncoderCache {
         match self {
             Encoder::Mlp(m) => EncoderCache::Mlp(m.forward(p, x, n)),
-            Encoder::Gru(e) => EncoderCache::Gru(e.forward(p, x, n)),
+            Encoder::Gru(e) => EncoderCache::Gru(e.forward_keeping(p, x, n, keep)),
         }
     }
 
     pub fn output(&self, p: &[f32], x: Vec<f32>, n: usize) -> Vec<f32> {
         match self {
             Encoder::Mlp(m) => m.output(p, x, n),
-            Encoder::Gru(e) => e.forward(p, x, n).out,
+            Encoder::Gru(e) => e.forward_keeping(p, x, n, Keep::Nothing).out,
         }
     }
 
