@@ -108,39 +108,61 @@ impl Linear {
         n: usize,
         want_dx: bool,
     ) -> Option<Vec<f32>> {
-        let (i, o) = (self.i, self.o);
         if let Some(g) = g {
-            matmul(
-                &mut g[self.w..self.w + i * o],
-                x,
-                dy,
-                i,
-                n,
-                o,
-                true,
-                false,
-                true,
-            );
-            let db = &mut g[self.b..self.b + o];
-            for row in dy.chunks_exact(o) {
-                db.iter_mut().zip(row).for_each(|(a, b)| *a += b);
-            }
+            self.weight_grads(g, x, dy, n);
         }
         want_dx.then(|| {
-            let mut dx = vec![0.0; n * i];
-            matmul(
-                &mut dx,
-                dy,
-                &p[self.w..self.w + i * o],
-                n,
-                o,
-                i,
-                false,
-                true,
-                false,
-            );
+            let mut dx = vec![0.0; n * self.i];
+            self.input_grad_into(p, dy, n, &mut dx);
             dx
         })
+    }
+
+    /// `dW += xᵀ dy`, `db += Σ dy` into `g`.
+    pub fn weight_grads(&self, g: &mut [f32], x: &[f32], dy: &[f32], n: usize) {
+        let (i, o) = (self.i, self.o);
+        matmul(
+            &mut g[self.w..self.w + i * o],
+            x,
+            dy,
+            i,
+            n,
+            o,
+            true,
+            false,
+            true,
+        );
+        // Σ over rows, in fixed blocks of rows summed in order (the same sums on any number of threads)
+        let partial: Vec<Vec<f32>> = dy
+            .par_chunks(ROWS * 8 * o)
+            .map(|rows| {
+                let mut s = vec![0.0f32; o];
+                for row in rows.chunks_exact(o) {
+                    s.iter_mut().zip(row).for_each(|(a, b)| *a += b);
+                }
+                s
+            })
+            .collect();
+        let db = &mut g[self.b..self.b + o];
+        for s in partial {
+            db.iter_mut().zip(&s).for_each(|(a, b)| *a += b);
+        }
+    }
+
+    /// `dx = dy Wᵀ` into `dx` (`[n, i]`, overwritten).
+    pub fn input_grad_into(&self, p: &[f32], dy: &[f32], n: usize, dx: &mut [f32]) {
+        let (i, o) = (self.i, self.o);
+        matmul(
+            dx,
+            dy,
+            &p[self.w..self.w + i * o],
+            n,
+            o,
+            i,
+            false,
+            true,
+            false,
+        );
     }
 }
 

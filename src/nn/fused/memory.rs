@@ -158,11 +158,10 @@ fn split_lens_ref<'a>(mut buf: &'a [f32], lens: &[usize]) -> Vec<&'a [f32]> {
     out
 }
 
-/// Per kept step (steps `first..L`), part-major over [`Parts::of`]`(n)`: what BPTT reads.
-pub struct GruCache {
-    /// The input of the kept steps, `[(L - first)·n, in]`.
-    x: Vec<f32>,
-    /// `h_{t-1}`, `[(L - first)·n, H]` (zeros at t = 0).
+/// One part's cache over its kept steps (steps `first..L`), `[(L - first)·m, ·]` for its m rows: what BPTT
+/// reads. Each part's task allocates (and zeroes) its own.
+struct PartCache {
+    /// `h_{t-1}` (zeros at t = 0).
     h_prev: Vec<f32>,
     r: Vec<f32>,
     z: Vec<f32>,
@@ -170,35 +169,18 @@ pub struct GruCache {
     c: Vec<f32>,
     /// `W_hn h_{t-1} + b_hn`.
     ghn: Vec<f32>,
+}
+
+/// What BPTT reads, per part of the batch ([`Parts::of`]`(n)`). The input is not kept: the backward pass
+/// is given it again (the encoder's preprocessor cache holds it).
+pub struct GruCache {
+    parts_cache: Vec<PartCache>,
     /// The final hidden state `[n, H]`, batch order.
     pub h_last: Vec<f32>,
     l: usize,
     /// The first step kept: 0 (all of them), L - 1 (the newest) or L (none).
     first: usize,
     parts: Parts,
-}
-
-/// One part's share of a forward pass: its rows' input over every step and its blocks of the cache.
-struct ForwardPart<'a> {
-    x: &'a [f32],
-    h_prev: &'a mut [f32],
-    r: &'a mut [f32],
-    z: &'a mut [f32],
-    c: &'a mut [f32],
-    ghn: &'a mut [f32],
-    h: &'a mut [f32],
-}
-
-/// One part's share of BPTT: its cache blocks, its rows of dh, and its blocks of the gate gradients.
-struct BackwardPart<'a> {
-    h_prev: &'a [f32],
-    r: &'a [f32],
-    z: &'a [f32],
-    c: &'a [f32],
-    ghn: &'a [f32],
-    dh: &'a mut [f32],
-    dgi: &'a mut [f32],
-    dgh: &'a mut [f32],
 }
 
 /// `$name` = `$generic` compiled for AVX-512, or AVX2 + FMA, where the CPU has them (the build targets
@@ -371,25 +353,18 @@ impl Gru {
     }
 
     /// `x` part-major `[L·n, in]` (over [`Parts::of`]`(n)`) -> the cache (with the final state).
-    pub fn forward(&self, p: &[f32], x: Vec<f32>, n: usize, l: usize) -> GruCache {
+    pub fn forward(&self, p: &[f32], x: &[f32], n: usize, l: usize) -> GruCache {
         self.forward_from(p, x, n, l, 0)
     }
 
     /// The final state `[n, H]` alone.
-    pub fn output(&self, p: &[f32], x: Vec<f32>, n: usize, l: usize) -> Vec<f32> {
+    pub fn output(&self, p: &[f32], x: &[f32], n: usize, l: usize) -> Vec<f32> {
         self.forward_from(p, x, n, l, l).h_last
     }
 
     /// The forward pass keeping steps `first..l` for BPTT, one task per part of the batch, each running its
     /// rows' recurrence over every step.
-    pub fn forward_from(
-        &self,
-        p: &[f32],
-        x: Vec<f32>,
-        n: usize,
-        l: usize,
-        first: usize,
-    ) -> GruCache {
+    pub fn forward_from(&self, p: &[f32], x: &[f32], n: usize, l: usize, first: usize) -> GruCache {
         let start = std::time::Instant::now();
         let (hd, i) = (self.h, self.input.i);
         assert!(
@@ -397,59 +372,15 @@ impl Gru {
             "a window of whole steps"
         );
         let parts = Parts::of(n);
-        let kept = l - first;
-        let (mut h_prev, mut r, mut z, mut c, mut ghn) = (
-            vec![0.0; kept * n * hd],
-            vec![0.0; kept * n * hd],
-            vec![0.0; kept * n * hd],
-            vec![0.0; kept * n * hd],
-            vec![0.0; kept * n * hd],
-        );
         let mut h_last = vec![0.0f32; n * hd];
-        {
-            let cache = parts.block_lens(kept, hd);
-            let work: Vec<ForwardPart> = split_lens_ref(&x, &parts.block_lens(l, i))
-                .into_iter()
-                .zip(split_lens(&mut h_prev, &cache))
-                .zip(split_lens(&mut r, &cache))
-                .zip(split_lens(&mut z, &cache))
-                .zip(split_lens(&mut c, &cache))
-                .zip(split_lens(&mut ghn, &cache))
-                .zip(split_lens(&mut h_last, &parts.block_lens(1, hd)))
-                .map(|((((((x, h_prev), r), z), c), ghn), h)| ForwardPart {
-                    x,
-                    h_prev,
-                    r,
-                    z,
-                    c,
-                    ghn,
-                    h,
-                })
-                .collect();
-            work.into_par_iter()
-                .for_each(|part| self.forward_part(p, part, l, first));
-        }
-        let x = match first {
-            0 => x,
-            f if f == l => Vec::new(),
-            _ => {
-                // each part's newest l - f steps
-                let mut kept_x = Vec::with_capacity(kept * n * i);
-                for r in &parts.0 {
-                    let end = l * r.end * i;
-                    kept_x.extend_from_slice(&x[end - kept * r.len() * i..end]);
-                }
-                kept_x
-            }
-        };
+        let parts_cache: Vec<PartCache> = split_lens_ref(x, &parts.block_lens(l, i))
+            .into_par_iter()
+            .zip(split_lens(&mut h_last, &parts.block_lens(1, hd)))
+            .map(|(x, h)| self.forward_part(p, x, h, l, first))
+            .collect();
         profile::forward(start);
         GruCache {
-            x,
-            h_prev,
-            r,
-            z,
-            c,
-            ghn,
+            parts_cache,
             h_last,
             l,
             first,
@@ -457,53 +388,71 @@ impl Gru {
         }
     }
 
-    /// One part's recurrence, h0 = 0 (`part.h` is zeros): per step, `x_t W_ih + b_ih` and `h W_hh + b_hh`
-    /// on this thread, then the gates, cached from step `first` on.
-    fn forward_part(&self, p: &[f32], part: ForwardPart, l: usize, first: usize) {
+    /// One part's recurrence from `h` = h0 = 0, left holding the final state: per step, `x_t W_ih + b_ih`
+    /// and `h W_hh + b_hh` on this thread, then the gates, cached from step `first` on.
+    fn forward_part(
+        &self,
+        p: &[f32],
+        x: &[f32],
+        h: &mut [f32],
+        l: usize,
+        first: usize,
+    ) -> PartCache {
         let (hd, i) = (self.h, self.input.i);
-        let m = part.h.len() / hd;
+        let m = h.len() / hd;
+        let kept = (l - first) * m * hd;
+        let mut c = PartCache {
+            h_prev: vec![0.0; kept],
+            r: vec![0.0; kept],
+            z: vec![0.0; kept],
+            c: vec![0.0; kept],
+            ghn: vec![0.0; kept],
+        };
         let (mut gi, mut gh) = (vec![0.0f32; m * 3 * hd], vec![0.0f32; m * 3 * hd]);
         // the gates of the steps that are not kept land here
         let mut scratch = vec![0.0f32; if first > 0 { 4 * m * hd } else { 0 }];
         for t in 0..l {
             self.input
-                .forward_serial_into(p, &part.x[t * m * i..(t + 1) * m * i], m, &mut gi);
-            self.hidden.forward_serial_into(p, part.h, m, &mut gh);
-            let (r, z, c, ghn) = if t >= first {
+                .forward_serial_into(p, &x[t * m * i..(t + 1) * m * i], m, &mut gi);
+            self.hidden.forward_serial_into(p, h, m, &mut gh);
+            let (r, z, cand, ghn) = if t >= first {
                 let block = (t - first) * m * hd..(t - first + 1) * m * hd;
-                part.h_prev[block.clone()].copy_from_slice(part.h);
+                c.h_prev[block.clone()].copy_from_slice(h);
                 (
-                    &mut part.r[block.clone()],
-                    &mut part.z[block.clone()],
-                    &mut part.c[block.clone()],
-                    &mut part.ghn[block],
+                    &mut c.r[block.clone()],
+                    &mut c.z[block.clone()],
+                    &mut c.c[block.clone()],
+                    &mut c.ghn[block],
                 )
             } else {
                 let (r, rest) = scratch.split_at_mut(m * hd);
                 let (z, rest) = rest.split_at_mut(m * hd);
-                let (c, ghn) = rest.split_at_mut(m * hd);
-                (r, z, c, ghn)
+                let (cand, ghn) = rest.split_at_mut(m * hd);
+                (r, z, cand, ghn)
             };
-            gate_forward(hd, &gi, &gh, part.h, r, z, c, ghn);
+            gate_forward(hd, &gi, &gh, h, r, z, cand, ghn);
         }
+        c
     }
 
-    /// BPTT from `dh` (the gradient of the final state `[n, H]`): parameter gradients into `g` when given;
-    /// returns the input gradient, part-major `[L·n, in]`, when `want_dx` (with `g` absent and `last_only`,
-    /// only the newest step's `[n, in]`, batch order: the recursion stops there).
+    /// BPTT from `dh` (the gradient of the final state `[n, H]`), given the forward pass's input `x` again:
+    /// parameter gradients into `g` when given; returns the input gradient, part-major `[L·n, in]`, when
+    /// `want_dx` (with `g` absent and `last_only`, only the newest step's `[n, in]`, batch order: the
+    /// recursion stops there; `x` is then not read).
     #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
         p: &[f32],
         g: Option<&mut [f32]>,
         c: &GruCache,
-        mut dh: Vec<f32>,
+        x: &[f32],
+        dh: Vec<f32>,
         n: usize,
         want_dx: bool,
         last_only: bool,
     ) -> Option<Vec<f32>> {
         let start = std::time::Instant::now();
-        let (hd, l) = (self.h, c.l);
+        let (hd, l, i) = (self.h, c.l, self.input.i);
         let last_only = last_only && g.is_none();
         let steps = if last_only { 1 } else { l };
         let kept = l - c.first;
@@ -511,95 +460,78 @@ impl Gru {
             steps <= kept,
             "BPTT over {steps} steps from a cache that kept {kept}"
         );
-        // part-major over `steps` steps
-        let mut dgi = vec![0.0f32; steps * n * 3 * hd];
-        let mut dgh = vec![0.0f32; steps * n * 3 * hd];
-        {
-            let cache = c.parts.block_lens(kept, hd);
-            let gates = c.parts.block_lens(steps, 3 * hd);
-            let work: Vec<BackwardPart> = split_lens_ref(&c.h_prev, &cache)
-                .into_iter()
-                .zip(split_lens_ref(&c.r, &cache))
-                .zip(split_lens_ref(&c.z, &cache))
-                .zip(split_lens_ref(&c.c, &cache))
-                .zip(split_lens_ref(&c.ghn, &cache))
-                .zip(split_lens(&mut dh, &c.parts.block_lens(1, hd)))
-                .zip(split_lens(&mut dgi, &gates))
-                .zip(split_lens(&mut dgh, &gates))
-                .map(
-                    |(((((((h_prev, r), z), cc), ghn), dh), dgi), dgh)| BackwardPart {
-                        h_prev,
-                        r,
-                        z,
-                        c: cc,
-                        ghn,
-                        dh,
-                        dgi,
-                        dgh,
-                    },
-                )
-                .collect();
-            work.into_par_iter()
-                .for_each(|part| self.backward_part(p, part, kept, steps));
-        }
-        let rows = steps * n;
-        // the kept input's newest `steps` steps, part by part (all of it when `steps == kept`)
-        let x_steps: Vec<f32>;
-        let x = if steps == kept {
-            &c.x[..]
-        } else {
-            x_steps = c
-                .parts
-                .0
-                .iter()
-                .flat_map(|r| {
-                    let end = kept * r.end * self.input.i;
-                    c.x[end - steps * r.len() * self.input.i..end]
-                        .iter()
-                        .copied()
-                })
-                .collect();
-            &x_steps[..]
-        };
-        let dx = match g {
-            Some(g) => {
+        let mut dh = dh;
+        // per part, `[steps·m, 3H]` each
+        let gates: Vec<(Vec<f32>, Vec<f32>)> = c
+            .parts_cache
+            .par_iter()
+            .zip(split_lens(&mut dh, &c.parts.block_lens(1, hd)))
+            .map(|(pc, dh)| self.backward_part(p, pc, dh, kept, steps))
+            .collect();
+        let mut g = g;
+        if let Some(g) = g.as_deref_mut() {
+            // steps == kept == l here: each part's whole input and cache
+            let x_parts = split_lens_ref(x, &c.parts.block_lens(l, i));
+            for (k, (dgi, dgh)) in gates.iter().enumerate() {
+                let rows = steps * c.parts.0[k].len();
                 self.hidden
-                    .backward(p, Some(&mut *g), &c.h_prev, &dgh, rows, false);
-                self.input.backward(p, Some(g), x, &dgi, rows, want_dx)
+                    .weight_grads(g, &c.parts_cache[k].h_prev, dgh, rows);
+                self.input.weight_grads(g, x_parts[k], dgi, rows);
             }
-            None => self.input.backward(p, None, x, &dgi, rows, want_dx),
-        };
+        }
+        let dx = want_dx.then(|| {
+            let mut dx = vec![0.0f32; steps * n * i];
+            let dx_parts = split_lens(&mut dx, &c.parts.block_lens(steps, i));
+            for (k, ((dgi, _), dx_k)) in gates.iter().zip(dx_parts).enumerate() {
+                let rows = steps * c.parts.0[k].len();
+                self.input.input_grad_into(p, dgi, rows, dx_k);
+            }
+            dx
+        });
         profile::backward(start);
         dx
     }
 
-    /// One part's BPTT over its newest `steps` of the `kept` cached steps: the gate gradients into
-    /// `part.dgi`, `part.dgh`, and `dh_{t-1} = dh ⊙ z + dgh W_hhᵀ` on this thread.
-    fn backward_part(&self, p: &[f32], part: BackwardPart, kept: usize, steps: usize) {
+    /// One part's BPTT over its newest `steps` of the `kept` cached steps, from `dh` (its rows): returns the
+    /// gate gradients `(dgi, dgh)` (`[steps·m, 3H]` each), with `dh_{t-1} = dh ⊙ z + dgh W_hhᵀ` on this
+    /// thread.
+    fn backward_part(
+        &self,
+        p: &[f32],
+        c: &PartCache,
+        dh: &mut [f32],
+        kept: usize,
+        steps: usize,
+    ) -> (Vec<f32>, Vec<f32>) {
         let hd = self.h;
-        let m = part.dh.len() / hd;
+        let m = dh.len() / hd;
         let w_hh = &p[self.hidden.w..self.hidden.w + hd * 3 * hd];
+        let (mut dgi_all, mut dgh_all) = (
+            vec![0.0f32; steps * m * 3 * hd],
+            vec![0.0f32; steps * m * 3 * hd],
+        );
         for s in (0..steps).rev() {
             let t = kept - steps + s; // the step's index in the cache
             let block = t * m * hd..(t + 1) * m * hd;
-            let dgi = &mut part.dgi[s * m * 3 * hd..(s + 1) * m * 3 * hd];
-            let dgh = &mut part.dgh[s * m * 3 * hd..(s + 1) * m * 3 * hd];
+            let dgi = &mut dgi_all[s * m * 3 * hd..(s + 1) * m * 3 * hd];
+            let dgh = &mut dgh_all[s * m * 3 * hd..(s + 1) * m * 3 * hd];
             // dh becomes dh ⊙ z (the direct path to h_{t-1}); the gate gradients fill dgi, dgh
             gate_backward(
                 hd,
-                part.dh,
+                dh,
                 dgi,
                 dgh,
-                &part.h_prev[block.clone()],
-                &part.r[block.clone()],
-                &part.z[block.clone()],
-                &part.c[block.clone()],
-                &part.ghn[block],
+                &c.h_prev[block.clone()],
+                &c.r[block.clone()],
+                &c.z[block.clone()],
+                &c.c[block.clone()],
+                &c.ghn[block],
             );
             if s > 0 {
-                matmul_serial(part.dh, dgh, w_hh, m, 3 * hd, hd, false, true, true);
+                matmul_serial(dh, dgh, w_hh, m, 3 * hd, hd, false, true, true);
             }
         }
+        (dgi_all, dgh_all)
     }
 }
 
@@ -649,7 +581,7 @@ impl GruEncoder {
         let (pre, gru) = match keep {
             Keep::All => {
                 let pre = self.pre.forward(p, x_parts, n * l);
-                let gru = self.gru.forward(p, pre.out.clone(), n, l);
+                let gru = self.gru.forward(p, &pre.out, n, l);
                 (Some(pre), gru)
             }
             Keep::NewestStep => {
@@ -663,11 +595,11 @@ impl GruEncoder {
                     let at = parts.row(i, l - 1, l) * w;
                     gru_in[at..at + w].copy_from_slice(&newest.out[i * w..(i + 1) * w]);
                 }
-                (Some(newest), self.gru.forward_from(p, gru_in, n, l, l - 1))
+                (Some(newest), self.gru.forward_from(p, &gru_in, n, l, l - 1))
             }
             Keep::Nothing => {
                 let gru_in = self.pre.output(p, x_parts, n * l);
-                (None, self.gru.forward_from(p, gru_in, n, l, l))
+                (None, self.gru.forward_from(p, &gru_in, n, l, l))
             }
         };
         let mut out = self.post.forward(p, &gru.h_last, n);
@@ -696,14 +628,22 @@ impl GruEncoder {
             .unwrap();
         let last_only = matches!(want, InputGrad::LastStep(_));
         let want_x = g.is_some() || want != InputGrad::None;
-        // part-major `[L·n, p]`, or the newest step's `[n, p]` (batch order)
-        let mut d_pre = self
-            .gru
-            .backward(p, g.as_deref_mut(), &c.gru, dh, n, want_x, last_only)?;
         let pre = c
             .pre
             .as_ref()
             .expect("a backward pass through a forward pass that kept nothing");
+        // part-major `[L·n, p]`, or the newest step's `[n, p]` (batch order); the GRU's input is the
+        // preprocessor's output (read for the weight gradients, which need every step's)
+        let mut d_pre = self.gru.backward(
+            p,
+            g.as_deref_mut(),
+            &c.gru,
+            &pre.out,
+            dh,
+            n,
+            want_x,
+            last_only,
+        )?;
         let w = self.gru.input.i;
         let rows = pre.out.len() / w;
         if d_pre.len() / w < rows {
