@@ -614,11 +614,28 @@ mod cue {
         (1.0 + g[0] * g[1]) / 2.0
     }
 
-    /// B's view of the true state: the one-hot of (bin of a_{t-1}, c), `2·BINS` wide.
+    /// Whether B sees the agreement a_{t-1}·c alone (the default) or, with `CUE_JOINT`, (a_{t-1}, c).
+    pub fn agreement() -> bool {
+        std::env::var("CUE_JOINT").is_err()
+    }
+
+    /// The width of B's view.
+    pub fn b_width() -> usize {
+        if agreement() { BINS } else { 2 * BINS }
+    }
+
+    /// B's view of the true state: the one-hot of the bin of a_{t-1}·c, `BINS` wide (so every task z asks
+    /// for an agreement with the cue, and the best action is c times a function of z); or, with
+    /// `CUE_JOINT`, the one-hot of (bin of a_{t-1}, c), `2·BINS` wide (the best action for a z is then an
+    /// argmax within the cue's half of z).
     pub fn b_view(g: [f32; 2]) -> Vec<f32> {
-        let bin = (((g[0] + 1.0) / 2.0 * BINS as f32) as usize).min(BINS - 1);
-        let mut v = vec![0.0; 2 * BINS];
-        v[bin + if g[1] > 0.0 { BINS } else { 0 }] = 1.0;
+        let bin = |x: f32| (((x + 1.0) / 2.0 * BINS as f32) as usize).min(BINS - 1);
+        let mut v = vec![0.0; b_width()];
+        if agreement() {
+            v[bin(g[0] * g[1])] = 1.0;
+        } else {
+            v[bin(g[0]) + if g[1] > 0.0 { BINS } else { 0 }] = 1.0;
+        }
         v
     }
 
@@ -657,8 +674,9 @@ fn seq_window<const W: usize>(rows: &[[f32; W]], last: isize, len: usize) -> Vec
 fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
     use fbm::agents::fb::FbBatch;
     use fbm::agents::fb::fused::FusedFb;
-    let (n, od, ad, gd) = (128, 1, 1, 2 * cue::BINS);
-    let mut rng = StdRng::seed_from_u64(0);
+    let (n, od, ad, gd) = (128, 1, 1, cue::b_width());
+    let seed: u64 = std::env::var("CUE_SEED").map_or(0, |s| s.parse().unwrap());
+    let mut rng = StdRng::seed_from_u64(seed);
     let oracle = std::env::var("CUE_ORACLE").is_ok();
     let data: Vec<cue::Episode> = (0..2000)
         .map(|_| cue::random_episode(&mut rng, oracle))
@@ -677,7 +695,7 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
         ..FbConfig::default()
     };
     let dev = Default::default();
-    let mut agent = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, gd, 1, &dev);
+    let mut agent = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, gd, 1 + seed, &dev);
     let mut engine = FusedFb::from_agent(&agent);
     let l = cue::T;
     for step in 0..steps {
@@ -833,20 +851,27 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
 /// Memory helps where it must: on the cue task, FB-M (a GRU on F and π over the episode) should point the cue's
 /// way at every step of every episode, which memory-free FB cannot do (its action after the first step is one
 /// constant whatever the cue: it points the right way in half the steps and earns exactly 0.5). Same data,
-/// updates (15,000 of batch 128; `CUE_STEPS`), lr 1e-4 (`CUE_LR`), seed 0, actor head 512 wide
-/// (`CUE_ACTOR_HIDDEN`). About 9 minutes on 2 cores.
+/// updates (15,000 of batch 128; `CUE_STEPS`), lr 1e-4 (`CUE_LR`), actor head 512 wide (`CUE_ACTOR_HIDDEN`),
+/// seed `CUE_SEED` (default 0: data and draws from it, the agent from 1 + it). About 4.5 minutes on 2 cores.
 ///
-/// Not yet passing, so ignored. Measured here with the fused engine:
-/// - FB: mean reward 0.500, pointing the cue's way 0.500.
-/// - FB-M on this stream: 0.491, pointing 0.000. Its action depends on the cue, but it has the wrong sign for
-///   the inferred task at every step.
-/// - FB-M on another stream (an earlier version whose logging drew from the training stream): 0.582, pointing
-///   1.000, with actions +0.08…+0.15 at c = +1 and −0.18…−0.21 at c = −1.
+/// Measured here with the fused engine, B seeing the agreement a_{t-1}·c (the default), mean reward (pointing
+/// the cue's way) after 15,000 updates:
 ///
-/// So the actor's memory carries the cue, but which way it points for z_R is not reliable, and the actions stay
-/// small.
+/// | seed | FB | FB-M |
+/// |---|---|---|
+/// | 0 | 0.500 (0.500) | 0.593 (1.000) |
+/// | 1 | 0.500 (0.500) | 0.609 (1.000) |
+/// | 2 | 0.500 (0.500) | 0.562 (1.000) |
+/// | 3 | 0.500 (0.500) | 0.619 (0.700): fails the pointing bound |
 ///
-/// Also measured:
+/// FB-M's actions follow the cue at every step from the carried GRU state but stay small (|a| ≈ 0.1–0.2 at
+/// seed 0; the optimum, a = c, earns 1.0), so the memory is used but the actor is far from optimal.
+///
+/// With B seeing (a_{t-1}, c) (`CUE_JOINT=1`, the task of earlier sessions) FB-M's action also depends on the
+/// cue, but its sign for the inferred task depends on the stream and its size is tiny: seed 0 earned 0.491 and
+/// pointed the wrong way at every step (|a| ≈ 0.02), with F's Q(s, a, z_R) at t = 3 preferring a = c
+/// (30.0 against 25.3 at c = +1, 35.4 against 30.1 at c = −1), the same with the sliding-window evaluation
+/// (`CUE_WINDOW=1`). Earlier measurements with that view:
 /// - Head 64, lr 5e-4: 0.500 after 3,000 and after 10,000 updates. The actor's memory units die: ReLU units
 ///   alive fall from 36/64 at init to 17/64 after 1,000 updates.
 /// - Head 64, lr 1e-4: 0.503 after 6,000.
@@ -856,8 +881,9 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
 ///   inference are sound.
 ///
 /// `CUE_LOG=1` prints Q(s, a, z_R) at t = 3 for each cue and action, the live memory units and the actions.
+/// Ignored: it takes minutes, and one seed in four misses the pointing bound.
 #[test]
-#[ignore = "FB-M does not yet point the cue's way reliably (issue 10): see the measurements above"]
+#[ignore = "about 4.5 minutes; seeds 0-2 pass, seed 3 points the cue's way in 0.7 of the steps (issue 10): see above"]
 fn fbm_remembers_a_cue_that_fb_cannot() {
     let steps: usize = std::env::var("CUE_STEPS").map_or(15_000, |s| s.parse().unwrap());
     let only = std::env::var("CUE_ONLY").unwrap_or_default();
