@@ -468,8 +468,7 @@ impl Gru {
             .zip(split_lens(&mut dh, &c.parts.block_lens(1, hd)))
             .map(|(pc, dh)| self.backward_part(p, pc, dh, kept, steps))
             .collect();
-        let mut g = g;
-        if let Some(g) = g.as_deref_mut() {
+        if let Some(g) = g {
             // steps == kept == l here: each part's whole input and cache
             let x_parts = split_lens_ref(x, &c.parts.block_lens(l, i));
             for (k, (dgi, dgh)) in gates.iter().enumerate() {
