@@ -11,6 +11,8 @@ use fbm::nn::fused::burn_io::parameters;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 
+mod common;
+
 type B = Autodiff<NdArray>;
 
 fn cfg(n: usize) -> FbConfig {
@@ -87,14 +89,11 @@ fn close_params(a: &[f32], b: &[f32], lr: f32, steps: usize, ctx: &str) {
     );
 }
 
-/// `B::seed` sets one generator for the process, and the test harness runs tests in parallel: the tests that
-/// build agents run one at a time, so each starts from the same weights in every run (interleaved, their
-/// draws mixed, about one run in twenty started from weights where the two engines' rounding drove 2% of the
-/// parameters apart by more than 1% of lr at the resumed step).
-static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
 fn check(inputs: Inputs) {
-    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    // one agent-building test at a time (`common::serial`): interleaved, their draws mixed, and about one run
+    // in twenty started from weights where the two engines' rounding drove 2% of the parameters apart by more
+    // than 1% of lr at the resumed step
+    let _serial = common::serial();
     let (n, od, ad) = (24, 9, 4);
     let cfg = cfg(n);
     let dev = Default::default();

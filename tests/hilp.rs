@@ -23,14 +23,6 @@ use rand::{Rng, SeedableRng};
 
 type B = Autodiff<NdArray>;
 
-/// Burn's ndarray backend draws initial weights from one process-wide generator (`B::seed`), so tests that
-/// build agents run one at a time: each then starts from the same weights in every run.
-static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
-
 fn small(n: usize) -> HilpConfig {
     HilpConfig {
         archi: Archi {
@@ -171,7 +163,7 @@ fn solve_right(x: &[f64], sigma: &[Vec<f64>]) -> Vec<f64> {
 /// updated ψ. Checked for the plain ψ loss and the reference's q_loss form.
 #[test]
 fn hilp_losses_equal_a_direct_computation() {
-    let _serial = serial();
+    let _serial = common::serial();
     for q_loss in [false, true] {
         direct_check(HilpConfig {
             q_loss,
@@ -469,7 +461,7 @@ fn fused_check_on(cfg: HilpConfig, inputs: Inputs) {
 /// Adam states and running mean after several steps, for the default φ, bfms' normalised φ, and q_loss.
 #[test]
 fn fused_step_equals_burn_hilp() {
-    let _serial = serial();
+    let _serial = common::serial();
     fused_check(small(24));
     fused_check(HilpConfig {
         phi_norm: true,
@@ -494,7 +486,7 @@ fn memory(on: MemoryOn) -> Inputs {
 /// HILP-M: the same with GRU memory on φ, ψ and π, and at each memory location.
 #[test]
 fn fused_step_equals_burn_hilp_m() {
-    let _serial = serial();
+    let _serial = common::serial();
     for on in [MemoryOn::All, MemoryOn::FPi, MemoryOn::B] {
         fused_check_on(small(16), memory(on));
     }
@@ -615,7 +607,7 @@ fn chain_dataset(states: usize, episodes: usize, steps: usize) -> fbm::data::Dat
 /// 0.9 (the untrained φ's ρ is printed beside it).
 #[test]
 fn hilp_phi_orders_chain_states_by_temporal_distance() {
-    let _serial = serial();
+    let _serial = common::serial();
     use fbm::data::sampler::{HilpBatch, gather_hilp, plan_hilp_goals};
     use fbm::data::views::Views;
     use fbm::env::Occlusion;
@@ -683,7 +675,7 @@ fn hilp_phi_orders_chain_states_by_temporal_distance() {
 /// the weights' direction (cosine above 0.99), also with small reward noise.
 #[test]
 fn hilp_task_inference_recovers_linear_rewards() {
-    let _serial = serial();
+    let _serial = common::serial();
     let (od, ad, d, k) = (9, 4, 6, 4000);
     let cfg = small(8);
     let dev = Default::default();

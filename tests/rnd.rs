@@ -6,8 +6,6 @@
 
 mod common;
 
-use std::sync::Mutex;
-
 use burn::backend::{Autodiff, NdArray};
 use burn::module::AutodiffModule;
 use burn::nn::{LayerNorm, Linear};
@@ -25,12 +23,6 @@ use common::{rows, t, vals};
 
 type B = Autodiff<NdArray>;
 type I = NdArray;
-
-/// ndarray's generator is global: agents built from a seed must not interleave.
-static SERIAL: Mutex<()> = Mutex::new(());
-fn serial() -> std::sync::MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
-}
 
 const OD: usize = 7;
 const AD: usize = 3;
@@ -186,7 +178,7 @@ fn close(what: &str, got: f64, want: f64, tol: f64) {
 
 #[test]
 fn burn_update_matches_the_losses_written_out() {
-    let _g = serial();
+    let _g = common::serial();
     let cfg = small(16);
     let dev = Default::default();
     let mut agent = RndAgent::<B>::new(cfg.clone(), OD, AD, 3, &dev);
@@ -268,7 +260,7 @@ fn burn_update_matches_the_losses_written_out() {
 
 #[test]
 fn fused_update_matches_burn_step_by_step() {
-    let _g = serial();
+    let _g = common::serial();
     let cfg = small(32);
     let dev = Default::default();
     let mut burn_agent = RndAgent::<B>::new(cfg.clone(), OD, AD, 11, &dev);
@@ -393,7 +385,7 @@ fn running_statistics_follow_chan_from_the_prior() {
 
 #[test]
 fn initialisation_is_orthogonal_with_zero_biases() {
-    let _g = serial();
+    let _g = common::serial();
     let agent = RndAgent::<B>::new(small(4), OD, AD, 0, &Default::default());
     let critic = agent.critic.valid();
     for l in [&critic.q1_hidden, &critic.trunk] {

@@ -7,6 +7,14 @@ use std::process::{Command, Output};
 use fbm::agents::fb::FbConfig;
 use fbm::agents::fb::nets::Archi;
 
+/// Burn's ndarray backend draws initial weights from one process-wide generator (`B::seed`), and the
+/// harness runs a crate's tests in parallel: tests that build agents hold this lock, so each starts from the
+/// same weights in every run.
+pub fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// A fresh, empty folder under the system temp dir, unique to this test process.
 pub fn tmpdir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("fbm-test-{name}-{}", std::process::id()));

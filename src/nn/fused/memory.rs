@@ -357,11 +357,6 @@ impl Gru {
         self.forward_from(p, x, n, l, 0)
     }
 
-    /// The final state `[n, H]` alone.
-    pub fn output(&self, p: &[f32], x: &[f32], n: usize, l: usize) -> Vec<f32> {
-        self.forward_from(p, x, n, l, l).h_last
-    }
-
     /// The forward pass keeping steps `first..l` for BPTT, one task per part of the batch, each running its
     /// rows' recurrence over every step.
     pub fn forward_from(&self, p: &[f32], x: &[f32], n: usize, l: usize, first: usize) -> GruCache {
@@ -446,7 +441,7 @@ impl Gru {
         g: Option<&mut [f32]>,
         c: &GruCache,
         x: &[f32],
-        dh: Vec<f32>,
+        mut dh: Vec<f32>,
         n: usize,
         want_dx: bool,
         last_only: bool,
@@ -460,7 +455,6 @@ impl Gru {
             steps <= kept,
             "BPTT over {steps} steps from a cache that kept {kept}"
         );
-        let mut dh = dh;
         // per part, `[steps·m, 3H]` each
         let gates: Vec<(Vec<f32>, Vec<f32>)> = c
             .parts_cache
