@@ -20,18 +20,20 @@ use super::{FbAgent, FbConfig, FbInputs, FbMetrics, FbNets, FbNoise};
 use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, buffer, parameters, scatter};
 use crate::nn::fused::kernels::{add_into, cols, concat_rows as cat, fast_tanh, matmul};
-use crate::nn::fused::layers::{Mlp, MlpCache, NormCache, ParamIndex, SqrtDNorm};
+use crate::nn::fused::layers::{Local, Mlp, MlpCache, NormCache, ParamIndex, SqrtDNorm, two_mut};
 use crate::nn::fused::memory::{Encoder, EncoderCache, InputGrad, Keep};
 use crate::nn::fused::optim::{Adam, polyak};
 
 // ------------------------------------------------------------------------------------------------ F, B, π
 
-/// F(s, a, z): the (s, a) and (s, z) preprocessors and two heads over their concatenation.
+/// F(s, a, z): the (s, a) and (s, z) preprocessors and two heads over their concatenation. Each part sees
+/// its own slice of the buffer ([`Local`]), so the two preprocessors, and the two heads, run side by side
+/// (`rayon::join`), each writing its own gradients.
 pub(crate) struct FNet {
-    sa: Encoder,
-    sz: Mlp,
-    h1: Mlp,
-    h2: Mlp,
+    sa: Local<Encoder>,
+    sz: Local<Mlp>,
+    h1: Local<Mlp>,
+    h2: Local<Mlp>,
     /// Preprocessor output width.
     p: usize,
 }
@@ -46,10 +48,10 @@ pub(crate) struct FCache {
 impl FNet {
     pub(crate) fn from_burn<B: Backend>(f: &ForwardMap<B>, ix: &ParamIndex, p: usize) -> Self {
         FNet {
-            sa: Encoder::from_burn(&f.sa, ix),
-            sz: Mlp::from_burn(&f.sz, ix),
-            h1: Mlp::from_burn(&f.head1, ix),
-            h2: Mlp::from_burn(&f.head2, ix),
+            sa: Local::of(&Encoder::from_burn(&f.sa, ix)),
+            sz: Local::of(&Mlp::from_burn(&f.sz, ix)),
+            h1: Local::of(&Mlp::from_burn(&f.head1, ix)),
+            h2: Local::of(&Mlp::from_burn(&f.head2, ix)),
             p,
         }
     }
@@ -64,11 +66,19 @@ impl FNet {
         keep: Keep,
     ) -> FCache {
         let (od, d) = (obs.len() / n, z.len() / n);
-        let sa = self.sa.forward_keeping(w, sa, n, keep);
-        let sz = self.sz.forward(w, cat(obs, od, z, d), n);
+        let (sa, sz) = rayon::join(
+            || self.sa.net.forward_keeping(self.sa.of_buf(w), sa, n, keep),
+            || {
+                self.sz
+                    .net
+                    .forward(self.sz.of_buf(w), cat(obs, od, z, d), n)
+            },
+        );
         let h = cat(sa.out(), self.p, &sz.out, self.p); // [N, 2p]
-        let h1 = self.h1.forward(w, h.clone(), n);
-        let h2 = self.h2.forward(w, h, n);
+        let (h1, h2) = rayon::join(
+            || self.h1.net.forward(self.h1.of_buf(w), h.clone(), n),
+            || self.h2.net.forward(self.h2.of_buf(w), h.clone(), n),
+        );
         FCache { sa, sz, h1, h2 }
     }
 
@@ -78,7 +88,7 @@ impl FNet {
     pub(crate) fn backward(
         &self,
         w: &[f32],
-        mut g: Option<&mut [f32]>,
+        g: Option<&mut [f32]>,
         c: &FCache,
         d1: Vec<f32>,
         d2: Vec<f32>,
@@ -86,27 +96,51 @@ impl FNet {
         want: InputGrad,
     ) -> Option<Vec<f32>> {
         let p = self.p;
-        let mut dh = self
-            .h1
-            .backward(w, g.as_deref_mut(), &c.h1, d1, n, true)
-            .unwrap();
-        let dh2 = self
-            .h2
-            .backward(w, g.as_deref_mut(), &c.h2, d2, n, true)
-            .unwrap();
-        add_into(&mut dh, &dh2);
-        let d_sa = cols(&dh, 2 * p, 0, p);
-        if g.is_some() {
-            let d_sz = cols(&dh, 2 * p, p, p);
-            self.sz.backward(w, g.as_deref_mut(), &c.sz, d_sz, n, false);
+        let (h1, h2) = (&self.h1, &self.h2);
+        let head = |h: &Local<Mlp>, g: Option<&mut [f32]>, c: &MlpCache, d: Vec<f32>| {
+            h.net.backward(h.of_buf(w), g, c, d, n, true).unwrap()
+        };
+        match g {
+            Some(g) => {
+                let (mut dh, dh2) = {
+                    let (g1, g2) = two_mut(g, &h1.range, &h2.range);
+                    rayon::join(
+                        || head(h1, Some(g1), &c.h1, d1),
+                        || head(h2, Some(g2), &c.h2, d2),
+                    )
+                };
+                add_into(&mut dh, &dh2);
+                let (d_sa, d_sz) = (cols(&dh, 2 * p, 0, p), cols(&dh, 2 * p, p, p));
+                let (sa, sz) = (&self.sa, &self.sz);
+                let (g_sa, g_sz) = two_mut(g, &sa.range, &sz.range);
+                rayon::join(
+                    || {
+                        sa.net
+                            .backward(sa.of_buf(w), Some(g_sa), &c.sa, d_sa, n, want)
+                    },
+                    || {
+                        sz.net
+                            .backward(sz.of_buf(w), Some(g_sz), &c.sz, d_sz, n, false)
+                    },
+                )
+                .0
+            }
+            None => {
+                let (mut dh, dh2) =
+                    rayon::join(|| head(h1, None, &c.h1, d1), || head(h2, None, &c.h2, d2));
+                add_into(&mut dh, &dh2);
+                let d_sa = cols(&dh, 2 * p, 0, p);
+                let sa = &self.sa;
+                sa.net.backward(sa.of_buf(w), None, &c.sa, d_sa, n, want)
+            }
         }
-        self.sa.backward(w, g, &c.sa, d_sa, n, want)
     }
 }
 
-/// B(g): the trunk and the √d normalisation. HILP's φ is the same trunk, normalised or not.
+/// B(g): the trunk and the √d normalisation. HILP's φ is the same trunk, normalised or not. The trunk sees
+/// its own slice of the buffer ([`Local`]), so HILP runs its two φ networks side by side.
 pub(crate) struct BNet {
-    enc: Encoder,
+    enc: Local<Encoder>,
     norm: Option<SqrtDNorm>,
 }
 
@@ -129,14 +163,19 @@ impl BNet {
         norm: Option<usize>,
     ) -> Self {
         BNet {
-            enc: Encoder::from_burn(enc, ix),
+            enc: Local::of(&Encoder::from_burn(enc, ix)),
             norm: norm.map(|d| SqrtDNorm { d }),
         }
     }
 
+    /// The range of the buffer this network's parameters fill.
+    pub(crate) fn range(&self) -> &std::ops::Range<usize> {
+        &self.enc.range
+    }
+
     pub(crate) fn forward(&self, w: &[f32], goal: Vec<f32>, n: usize) -> BCache {
         // the trunk's output stays in its cache: the norm's and a final ReLU's backward passes read it
-        let enc = self.enc.forward(w, goal, n);
+        let enc = self.enc.net.forward(self.enc.of_buf(w), goal, n);
         match &self.norm {
             Some(norm) => {
                 let (out, c) = norm.forward(enc.out());
@@ -155,27 +194,46 @@ impl BNet {
     }
 
     pub(crate) fn output(&self, w: &[f32], goal: Vec<f32>, n: usize) -> Vec<f32> {
-        let out = self.enc.output(w, goal, n);
+        let out = self.enc.net.output(self.enc.of_buf(w), goal, n);
         match &self.norm {
             Some(norm) => norm.forward(&out).0,
             None => out,
         }
     }
 
+    /// Parameter gradients into `g`, the whole buffer.
     pub(crate) fn backward(&self, w: &[f32], g: &mut [f32], c: &BCache, dy: &[f32], n: usize) {
+        self.backward_in(w, &mut g[self.enc.range.clone()], c, dy, n)
+    }
+
+    /// Parameter gradients into `g_own`, this network's slice of the buffer ([`BNet::range`]).
+    pub(crate) fn backward_in(
+        &self,
+        w: &[f32],
+        g_own: &mut [f32],
+        c: &BCache,
+        dy: &[f32],
+        n: usize,
+    ) {
         let dx = match (&self.norm, &c.norm) {
             (Some(norm), Some(nc)) => norm.backward(c.enc.out(), nc, dy),
             _ => dy.to_vec(),
         };
-        self.enc
-            .backward(w, Some(g), &c.enc, dx, n, InputGrad::None);
+        self.enc.net.backward(
+            self.enc.of_buf(w),
+            Some(g_own),
+            &c.enc,
+            dx,
+            n,
+            InputGrad::None,
+        );
     }
 }
 
-/// π(s, z) = tanh(head([pre_s(s), pre_sz(o, z)])).
+/// π(s, z) = tanh(head([pre_s(s), pre_sz(o, z)])); the two preprocessors run side by side, as F's.
 pub(crate) struct ActorNet {
-    s: Encoder,
-    sz: Mlp,
+    s: Local<Encoder>,
+    sz: Local<Mlp>,
     head: Mlp,
     p: usize,
 }
@@ -191,8 +249,8 @@ pub(crate) struct ActorCache {
 impl ActorNet {
     pub(crate) fn from_burn<B: Backend>(a: &Actor<B>, ix: &ParamIndex, p: usize) -> Self {
         ActorNet {
-            s: Encoder::from_burn(&a.s, ix),
-            sz: Mlp::from_burn(&a.sz, ix),
+            s: Local::of(&Encoder::from_burn(&a.s, ix)),
+            sz: Local::of(&Mlp::from_burn(&a.sz, ix)),
             head: Mlp::from_burn(&a.head, ix),
             p,
         }
@@ -207,8 +265,14 @@ impl ActorNet {
         n: usize,
     ) -> ActorCache {
         let (od, d) = (obs.len() / n, z.len() / n);
-        let s = self.s.forward(w, pi, n);
-        let sz = self.sz.forward(w, cat(obs, od, z, d), n);
+        let (s, sz) = rayon::join(
+            || self.s.net.forward(self.s.of_buf(w), pi, n),
+            || {
+                self.sz
+                    .net
+                    .forward(self.sz.of_buf(w), cat(obs, od, z, d), n)
+            },
+        );
         let head = self
             .head
             .forward(w, cat(s.out(), self.p, &sz.out, self.p), n);
@@ -227,11 +291,19 @@ impl ActorNet {
             .head
             .backward(w, Some(&mut *g), &c.head, du, n, true)
             .unwrap();
-        let d_s = cols(&dh, 2 * p, 0, p);
-        self.s
-            .backward(w, Some(&mut *g), &c.s, d_s, n, InputGrad::None);
-        self.sz
-            .backward(w, Some(g), &c.sz, cols(&dh, 2 * p, p, p), n, false);
+        let (d_s, d_sz) = (cols(&dh, 2 * p, 0, p), cols(&dh, 2 * p, p, p));
+        let (s, sz) = (&self.s, &self.sz);
+        let (g_s, g_sz) = two_mut(g, &s.range, &sz.range);
+        rayon::join(
+            || {
+                s.net
+                    .backward(s.of_buf(w), Some(g_s), &c.s, d_s, n, InputGrad::None)
+            },
+            || {
+                sz.net
+                    .backward(sz.of_buf(w), Some(g_sz), &c.sz, d_sz, n, false)
+            },
+        );
     }
 }
 
@@ -384,10 +456,13 @@ impl FusedFb {
         let a_next = smoothed(&ac.mu, &noise.target_noise, clip);
         let next_sa = cat(&x.next_sa_prefix, sd - ad, &a_next, ad);
         // the target's values alone: its memory keeps no caches
-        let tf = self
-            .f
-            .forward(&self.target, next_sa, &x.next_obs, &z, n, Keep::Nothing);
-        let tb = self.b.output(&self.target, x.next_goal.clone(), n);
+        let (tf, tb) = rayon::join(
+            || {
+                self.f
+                    .forward(&self.target, next_sa, &x.next_obs, &z, n, Keep::Nothing)
+            },
+            || self.b.output(&self.target, x.next_goal.clone(), n),
+        );
         let (mut t1, mut t2) = (vec![0.0; n * n], vec![0.0; n * n]);
         matmul(&mut t1, &tf.h1.out, &tb, n, d, n, false, true, false);
         matmul(&mut t2, &tf.h2.out, &tb, n, d, n, false, true, false);
@@ -404,10 +479,13 @@ impl FusedFb {
             .collect();
 
         // online F(s, a, z), B(g')
-        let fc = self
-            .f
-            .forward(&self.nets, x.sa.clone(), &x.obs, &z, n, Keep::All);
-        let bc = self.b.forward(&self.nets, x.next_goal.clone(), n);
+        let (fc, bc) = rayon::join(
+            || {
+                self.f
+                    .forward(&self.nets, x.sa.clone(), &x.obs, &z, n, Keep::All)
+            },
+            || self.b.forward(&self.nets, x.next_goal.clone(), n),
+        );
         let pairs = (n * (n - 1)) as f32;
         let mut db = vec![0.0f32; n * d];
         let mut df = Vec::new();

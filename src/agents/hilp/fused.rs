@@ -20,7 +20,7 @@ use crate::agents::fb::nets::{Actor, ForwardMap, Inputs};
 use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, buffer, parameters, scatter};
 use crate::nn::fused::kernels::concat_rows as cat;
-use crate::nn::fused::layers::ParamIndex;
+use crate::nn::fused::layers::{ParamIndex, two_mut};
 use crate::nn::fused::memory::{InputGrad, Keep};
 use crate::nn::fused::optim::{Adam, polyak};
 
@@ -177,8 +177,8 @@ impl FusedHilp {
             let v_next: Vec<f32> = (0..n).map(|i| value_grad(row(1, i), row(2, i)).0).collect();
             (v_s, v_next)
         };
-        let (v1_s, v1_next) = target_values(&self.phi1);
-        let (v2_s, v2_next) = target_values(&self.phi2);
+        let ((v1_s, v1_next), (v2_s, v2_next)) =
+            rayon::join(|| target_values(&self.phi1), || target_values(&self.phi2));
         let reward: Vec<f32> = x.reached.iter().map(|e| e - 1.0).collect();
         let not_done: Vec<f32> = x.reached.iter().map(|e| 1.0 - e).collect();
         let (mut q1, mut q2, mut weight) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
@@ -194,35 +194,35 @@ impl FusedHilp {
         }
         m.phi_adv = (adv_sum / n as f64) as f32;
 
-        // the online φs over [s; g⁺]: Σ_k mean_i w_i (q_k,i − V_k(s_i, g⁺_i))²
+        // the online φs over [s; g⁺]: Σ_k mean_i w_i (q_k,i − V_k(s_i, g⁺_i))², the two side by side
         let s_goal = stack(&[&b.goal, &x.future_goal]);
-        let mut phi1_s = Vec::new();
-        for (k, (net, q)) in [(&self.phi1, &q1), (&self.phi2, &q2)]
-            .into_iter()
-            .enumerate()
-        {
-            let c = net.forward(&self.phi, s_goal.clone(), 2 * n);
+        let (weights, w) = (&self.phi, &weight);
+        let online = |net: &BNet, q: &[f32], g_own: &mut [f32]| {
+            let c = net.forward(weights, s_goal.clone(), 2 * n);
             let mut dy = vec![0.0f32; 2 * nd];
             let (mut loss, mut v_sum) = (0.0f64, 0.0f64);
             for i in 0..n {
                 let (v, dv_ds) = value_grad(&c.out[i * d..(i + 1) * d], &c.out[nd + i * d..][..d]);
                 let err = q[i] - v;
-                loss += (weight[i] * err * err) as f64;
+                loss += (w[i] * err * err) as f64;
                 v_sum += v as f64;
-                let dl_dv = -2.0 * weight[i] * err / n as f32;
+                let dl_dv = -2.0 * w[i] * err / n as f32;
                 for j in 0..d {
                     dy[i * d + j] = dl_dv * dv_ds[j];
                     dy[nd + i * d + j] = -dl_dv * dv_ds[j];
                 }
             }
-            m.phi_loss += (loss / n as f64) as f32;
-            if k == 0 {
-                m.phi_v = (v_sum / n as f64) as f32;
-                phi1_s = c.out[..nd].to_vec();
-            }
-            net.backward(&self.phi, &mut self.phi_g, &c, &dy, 2 * n);
-        }
-        update_mean(&mut self.running_mean, &phi1_s, cfg.mean_rate);
+            net.backward_in(weights, g_own, &c, &dy, 2 * n);
+            ((loss / n as f64) as f32, (v_sum / n as f64) as f32, c.out)
+        };
+        let (phi1, phi2) = (&self.phi1, &self.phi2);
+        let (g1, g2) = two_mut(&mut self.phi_g, phi1.range(), phi2.range());
+        let ((loss1, v1, out1), (loss2, _, _)) =
+            rayon::join(|| online(phi1, &q1, g1), || online(phi2, &q2, g2));
+        m.phi_loss = loss1 + loss2;
+        m.phi_v = v1;
+        let phi1_s = &out1[..nd];
+        update_mean(&mut self.running_mean, phi1_s, cfg.mean_rate);
         let features = centred(
             &self.phi1.output(&self.phi, b.next_goal.clone(), n),
             &self.running_mean,

@@ -50,6 +50,62 @@ impl ParamIndex {
     }
 }
 
+// ------------------------------------------------------------------------------------------------ views
+
+/// A layer's parameter spans in the flat buffer, and moving them: what [`Local`] needs.
+pub trait Spans: Clone {
+    /// Every `(offset, length)` of the layer's parameters.
+    fn spans(&self, out: &mut Vec<(usize, usize)>);
+    /// Subtracts `by` from every offset.
+    fn shift(&mut self, by: usize);
+}
+
+/// A sub-network seen within its own slice of the buffer, `range`, its offsets rebased to the slice: two
+/// sub-networks over disjoint slices read their weights and write their gradients side by side (FB's two F
+/// heads, HILP's two φ networks), with no shared buffer between the tasks.
+#[derive(Clone, Debug)]
+pub struct Local<T> {
+    pub net: T,
+    pub range: std::ops::Range<usize>,
+}
+
+impl<T: Spans> Local<T> {
+    pub fn of(net: &T) -> Self {
+        let mut spans = Vec::new();
+        net.spans(&mut spans);
+        let lo = spans
+            .iter()
+            .map(|s| s.0)
+            .min()
+            .expect("a layer with parameters");
+        let hi = spans.iter().map(|s| s.0 + s.1).max().unwrap();
+        let mut net = net.clone();
+        net.shift(lo);
+        Local { net, range: lo..hi }
+    }
+
+    /// The network's slice of a buffer (weights, or a target copy).
+    pub fn of_buf<'a>(&self, buf: &'a [f32]) -> &'a [f32] {
+        &buf[self.range.clone()]
+    }
+}
+
+/// The two slices `a` and `b` of `g`, which must not overlap.
+pub fn two_mut<'g>(
+    g: &'g mut [f32],
+    a: &std::ops::Range<usize>,
+    b: &std::ops::Range<usize>,
+) -> (&'g mut [f32], &'g mut [f32]) {
+    if a.end <= b.start {
+        let (lo, hi) = g.split_at_mut(b.start);
+        (&mut lo[a.clone()], &mut hi[..b.end - b.start])
+    } else {
+        assert!(b.end <= a.start, "overlapping parameter ranges");
+        let (lo, hi) = g.split_at_mut(a.start);
+        (&mut hi[..a.end - a.start], &mut lo[b.clone()])
+    }
+}
+
 // ------------------------------------------------------------------------------------------------ Linear
 
 /// `y = x W + b` with W `[i, o]` (Burn's layout) and b `[o]`.
@@ -59,6 +115,16 @@ pub struct Linear {
     pub b: usize,
     pub i: usize,
     pub o: usize,
+}
+
+impl Spans for Linear {
+    fn spans(&self, out: &mut Vec<(usize, usize)>) {
+        out.extend([(self.w, self.i * self.o), (self.b, self.o)]);
+    }
+    fn shift(&mut self, by: usize) {
+        self.w -= by;
+        self.b -= by;
+    }
 }
 
 impl Linear {
@@ -184,6 +250,16 @@ pub struct LayerNorm {
 pub struct LnCache {
     xhat: Vec<f32>,
     rstd: Vec<f32>,
+}
+
+impl Spans for LayerNorm {
+    fn spans(&self, out: &mut Vec<(usize, usize)>) {
+        out.extend([(self.gamma, self.dim), (self.beta, self.dim)]);
+    }
+    fn shift(&mut self, by: usize) {
+        self.gamma -= by;
+        self.beta -= by;
+    }
 }
 
 impl LayerNorm {
@@ -407,6 +483,27 @@ enum Saved {
     Input(Vec<f32>),
     Ln(LnCache),
     Nothing,
+}
+
+impl Spans for Mlp {
+    fn spans(&self, out: &mut Vec<(usize, usize)>) {
+        for l in &self.layers {
+            match l {
+                Layer::Linear(l) => l.spans(out),
+                Layer::LayerNorm(l) => l.spans(out),
+                Layer::Tanh | Layer::Relu => {}
+            }
+        }
+    }
+    fn shift(&mut self, by: usize) {
+        for l in &mut self.layers {
+            match l {
+                Layer::Linear(l) => l.shift(by),
+                Layer::LayerNorm(l) => l.shift(by),
+                Layer::Tanh | Layer::Relu => {}
+            }
+        }
+    }
 }
 
 impl Mlp {

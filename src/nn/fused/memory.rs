@@ -8,7 +8,7 @@ use rayon::prelude::*;
 use std::ops::Range;
 
 use super::kernels::{cols, fast_tanh, matmul_serial};
-use super::layers::{Linear, Mlp, MlpCache, ParamIndex, relu_backward, relu_forward};
+use super::layers::{Linear, Mlp, MlpCache, ParamIndex, Spans, relu_backward, relu_forward};
 use crate::nn::memory as burn_memory;
 
 /// Which input gradient an encoder's backward pass returns.
@@ -343,6 +343,17 @@ fn gate_backward_row(
     }
 }
 
+impl Spans for Gru {
+    fn spans(&self, out: &mut Vec<(usize, usize)>) {
+        self.input.spans(out);
+        self.hidden.spans(out);
+    }
+    fn shift(&mut self, by: usize) {
+        self.input.shift(by);
+        self.hidden.shift(by);
+    }
+}
+
 impl Gru {
     pub fn from_burn<B: Backend>(g: &burn_memory::Gru<B>, ix: &ParamIndex) -> Self {
         Gru {
@@ -548,6 +559,19 @@ pub struct GruEncoderCache {
     pub out: Vec<f32>,
 }
 
+impl Spans for GruEncoder {
+    fn spans(&self, out: &mut Vec<(usize, usize)>) {
+        self.pre.spans(out);
+        self.gru.spans(out);
+        self.post.spans(out);
+    }
+    fn shift(&mut self, by: usize) {
+        self.pre.shift(by);
+        self.gru.shift(by);
+        self.post.shift(by);
+    }
+}
+
 impl GruEncoder {
     pub fn from_burn<B: Backend>(e: &burn_memory::GruEncoder<B>, ix: &ParamIndex) -> Self {
         GruEncoder {
@@ -685,6 +709,21 @@ impl EncoderCache {
         match self {
             EncoderCache::Mlp(c) => &c.out,
             EncoderCache::Gru(c) => &c.out,
+        }
+    }
+}
+
+impl Spans for Encoder {
+    fn spans(&self, out: &mut Vec<(usize, usize)>) {
+        match self {
+            Encoder::Mlp(m) => m.spans(out),
+            Encoder::Gru(e) => e.spans(out),
+        }
+    }
+    fn shift(&mut self, by: usize) {
+        match self {
+            Encoder::Mlp(m) => m.shift(by),
+            Encoder::Gru(e) => e.shift(by),
         }
     }
 }
