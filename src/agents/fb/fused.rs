@@ -20,7 +20,9 @@ use super::{FbAgent, FbConfig, FbInputs, FbMetrics, FbNets, FbNoise};
 use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, buffer, parameters, scatter};
 use crate::nn::fused::kernels::{add_into, cols, concat_rows as cat, fast_tanh, matmul};
-use crate::nn::fused::layers::{Local, Mlp, MlpCache, NormCache, ParamIndex, SqrtDNorm, two_mut};
+use crate::nn::fused::layers::{
+    Local, Mlp, MlpCache, NormCache, ParamIndex, SqrtDNorm, two_mut, two_mut_at,
+};
 use crate::nn::fused::memory::{Encoder, EncoderCache, InputGrad, Keep};
 use crate::nn::fused::optim::{Adam, polyak};
 
@@ -34,6 +36,8 @@ pub(crate) struct FNet {
     sz: Local<Mlp>,
     h1: Local<Mlp>,
     h2: Local<Mlp>,
+    /// The range of the buffer F's parameters fill.
+    range: std::ops::Range<usize>,
     /// Preprocessor output width.
     p: usize,
 }
@@ -47,11 +51,23 @@ pub(crate) struct FCache {
 
 impl FNet {
     pub(crate) fn from_burn<B: Backend>(f: &ForwardMap<B>, ix: &ParamIndex, p: usize) -> Self {
+        let (sa, sz) = (
+            Local::of(&Encoder::from_burn(&f.sa, ix)),
+            Local::of(&Mlp::from_burn(&f.sz, ix)),
+        );
+        let (h1, h2) = (
+            Local::of(&Mlp::from_burn(&f.head1, ix)),
+            Local::of(&Mlp::from_burn(&f.head2, ix)),
+        );
+        let parts = [&sa.range, &sz.range, &h1.range, &h2.range];
+        let range = parts.iter().map(|r| r.start).min().unwrap()
+            ..parts.iter().map(|r| r.end).max().unwrap();
         FNet {
-            sa: Local::of(&Encoder::from_burn(&f.sa, ix)),
-            sz: Local::of(&Mlp::from_burn(&f.sz, ix)),
-            h1: Local::of(&Mlp::from_burn(&f.head1, ix)),
-            h2: Local::of(&Mlp::from_burn(&f.head2, ix)),
+            sa,
+            sz,
+            h1,
+            h2,
+            range,
             p,
         }
     }
@@ -82,8 +98,13 @@ impl FNet {
         FCache { sa, sz, h1, h2 }
     }
 
-    /// From `(dF1, dF2)`: parameter gradients into `g` when given; returns the gradient of F's (s, a) input
-    /// that `want` asks for.
+    /// The range of the buffer F's parameters fill.
+    pub(crate) fn range(&self) -> &std::ops::Range<usize> {
+        &self.range
+    }
+
+    /// From `(dF1, dF2)`: parameter gradients into `g` (the whole buffer) when given; returns the gradient of
+    /// F's (s, a) input that `want` asks for.
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn backward(
         &self,
@@ -95,15 +116,31 @@ impl FNet {
         n: usize,
         want: InputGrad,
     ) -> Option<Vec<f32>> {
-        let p = self.p;
+        let g_own = g.map(|g| &mut g[self.range.clone()]);
+        self.backward_in(w, g_own, c, d1, d2, n, want)
+    }
+
+    /// [`FNet::backward`] with `g_own`, F's slice of the gradient buffer ([`FNet::range`]).
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn backward_in(
+        &self,
+        w: &[f32],
+        g_own: Option<&mut [f32]>,
+        c: &FCache,
+        d1: Vec<f32>,
+        d2: Vec<f32>,
+        n: usize,
+        want: InputGrad,
+    ) -> Option<Vec<f32>> {
+        let (p, base) = (self.p, self.range.start);
         let (h1, h2) = (&self.h1, &self.h2);
         let head = |h: &Local<Mlp>, g: Option<&mut [f32]>, c: &MlpCache, d: Vec<f32>| {
             h.net.backward(h.of_buf(w), g, c, d, n, true).unwrap()
         };
-        match g {
+        match g_own {
             Some(g) => {
                 let (mut dh, dh2) = {
-                    let (g1, g2) = two_mut(g, &h1.range, &h2.range);
+                    let (g1, g2) = two_mut_at(g, base, &h1.range, &h2.range);
                     rayon::join(
                         || head(h1, Some(g1), &c.h1, d1),
                         || head(h2, Some(g2), &c.h2, d2),
@@ -112,7 +149,7 @@ impl FNet {
                 add_into(&mut dh, &dh2);
                 let (d_sa, d_sz) = (cols(&dh, 2 * p, 0, p), cols(&dh, 2 * p, p, p));
                 let (sa, sz) = (&self.sa, &self.sz);
-                let (g_sa, g_sz) = two_mut(g, &sa.range, &sz.range);
+                let (g_sa, g_sz) = two_mut_at(g, base, &sa.range, &sz.range);
                 rayon::join(
                     || {
                         sa.net
@@ -199,11 +236,6 @@ impl BNet {
             Some(norm) => norm.forward(&out).0,
             None => out,
         }
-    }
-
-    /// Parameter gradients into `g`, the whole buffer.
-    pub(crate) fn backward(&self, w: &[f32], g: &mut [f32], c: &BCache, dy: &[f32], n: usize) {
-        self.backward_in(w, &mut g[self.enc.range.clone()], c, dy, n)
     }
 
     /// Parameter gradients into `g_own`, this network's slice of the buffer ([`BNet::range`]).
@@ -539,16 +571,13 @@ impl FusedFb {
         matmul(&mut db, &c, &bc.out, n, n, d, false, false, true);
 
         let (d1, d2) = (df.remove(0), df.remove(0));
-        self.f.backward(
-            &self.nets,
-            Some(&mut self.nets_g),
-            &fc,
-            d1,
-            d2,
-            n,
-            InputGrad::None,
+        // F's and B's backward passes side by side, into their own slices of the gradient buffer
+        let (f, b, nets) = (&self.f, &self.b, &self.nets);
+        let (g_f, g_b) = two_mut(&mut self.nets_g, f.range(), b.range());
+        rayon::join(
+            || f.backward_in(nets, Some(g_f), &fc, d1, d2, n, InputGrad::None),
+            || b.backward_in(nets, g_b, &bc, &db, n),
         );
-        self.b.backward(&self.nets, &mut self.nets_g, &bc, &db, n);
         self.nets_adam.step(&mut self.nets, &mut self.nets_g);
 
         // actor: -mean min_k F_k(s', a, z)·z with the updated F; gradients reach the actor only

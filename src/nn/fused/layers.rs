@@ -90,6 +90,20 @@ impl<T: Spans> Local<T> {
     }
 }
 
+/// [`two_mut`] of `g`, a slice that starts at offset `base` of the buffer the ranges index.
+pub fn two_mut_at<'g>(
+    g: &'g mut [f32],
+    base: usize,
+    a: &std::ops::Range<usize>,
+    b: &std::ops::Range<usize>,
+) -> (&'g mut [f32], &'g mut [f32]) {
+    two_mut(
+        g,
+        &(a.start - base..a.end - base),
+        &(b.start - base..b.end - base),
+    )
+}
+
 /// The two slices `a` and `b` of `g`, which must not overlap.
 pub fn two_mut<'g>(
     g: &'g mut [f32],
