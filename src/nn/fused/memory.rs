@@ -37,24 +37,64 @@ pub enum Keep {
 /// Time spent in the GRU's forward and backward passes (all threads' wall time, as seconds), read by
 /// `fbm bench fb` to say where an FB-M step goes.
 pub mod profile {
-    use std::sync::atomic::{AtomicU64, Ordering};
+    //! Wall time inside GRU passes, for `fbm bench fb`. Passes can overlap (F's and B's run side by side),
+    //! so each kind counts the union of its passes' intervals: from the first pass that starts while none
+    //! runs to the moment none runs again.
+    use std::sync::Mutex;
     use std::time::Instant;
 
-    static FORWARD_NS: AtomicU64 = AtomicU64::new(0);
-    static BACKWARD_NS: AtomicU64 = AtomicU64::new(0);
+    #[derive(Default)]
+    struct Clock {
+        running: usize,
+        since: Option<Instant>,
+        total_ns: u128,
+    }
 
-    pub(super) fn forward(since: Instant) {
-        FORWARD_NS.fetch_add(since.elapsed().as_nanos() as u64, Ordering::Relaxed);
+    static FORWARD: Mutex<Clock> = Mutex::new(Clock {
+        running: 0,
+        since: None,
+        total_ns: 0,
+    });
+    static BACKWARD: Mutex<Clock> = Mutex::new(Clock {
+        running: 0,
+        since: None,
+        total_ns: 0,
+    });
+
+    /// Times one pass until dropped.
+    pub(super) struct Pass(&'static Mutex<Clock>);
+
+    fn start(clock: &'static Mutex<Clock>) -> Pass {
+        let mut c = clock.lock().unwrap();
+        if c.running == 0 {
+            c.since = Some(Instant::now());
+        }
+        c.running += 1;
+        Pass(clock)
     }
-    pub(super) fn backward(since: Instant) {
-        BACKWARD_NS.fetch_add(since.elapsed().as_nanos() as u64, Ordering::Relaxed);
+
+    impl Drop for Pass {
+        fn drop(&mut self) {
+            let mut c = self.0.lock().unwrap();
+            c.running -= 1;
+            if c.running == 0 {
+                let since = c.since.take().expect("a started clock");
+                c.total_ns += since.elapsed().as_nanos();
+            }
+        }
     }
+
+    pub(super) fn forward() -> Pass {
+        start(&FORWARD)
+    }
+    pub(super) fn backward() -> Pass {
+        start(&BACKWARD)
+    }
+
     /// (forward, backward) seconds since the last call.
     pub fn take() -> (f64, f64) {
-        (
-            FORWARD_NS.swap(0, Ordering::Relaxed) as f64 * 1e-9,
-            BACKWARD_NS.swap(0, Ordering::Relaxed) as f64 * 1e-9,
-        )
+        let take = |m: &Mutex<Clock>| std::mem::take(&mut m.lock().unwrap().total_ns) as f64 * 1e-9;
+        (take(&FORWARD), take(&BACKWARD))
     }
 }
 
@@ -371,7 +411,7 @@ impl Gru {
     /// The forward pass keeping steps `first..l` for BPTT, one task per part of the batch, each running its
     /// rows' recurrence over every step.
     pub fn forward_from(&self, p: &[f32], x: &[f32], n: usize, l: usize, first: usize) -> GruCache {
-        let start = std::time::Instant::now();
+        let _timed = profile::forward();
         let (hd, i) = (self.h, self.input.i);
         assert!(
             first <= l && x.len() == l * n * i,
@@ -384,7 +424,6 @@ impl Gru {
             .zip(split_lens(&mut h_last, &parts.block_lens(1, hd)))
             .map(|(x, h)| self.forward_part(p, x, h, l, first))
             .collect();
-        profile::forward(start);
         GruCache {
             parts_cache,
             h_last,
@@ -457,7 +496,7 @@ impl Gru {
         want_dx: bool,
         last_only: bool,
     ) -> Option<Vec<f32>> {
-        let start = std::time::Instant::now();
+        let _timed = profile::backward();
         let (hd, l, i) = (self.h, c.l, self.input.i);
         let last_only = last_only && g.is_none();
         let steps = if last_only { 1 } else { l };
@@ -492,7 +531,6 @@ impl Gru {
             }
             dx
         });
-        profile::backward(start);
         dx
     }
 
