@@ -220,3 +220,45 @@ fn fast_tanh_is_accurate() {
     eprintln!("fast_tanh: worst absolute error {worst:e} on [-20, 20]");
     assert!(worst < 1e-6, "fast_tanh error {worst}");
 }
+
+/// `two_mut` hands out exactly the two named ranges, whichever comes first in the buffer, and refuses
+/// overlapping ones; `Local` rebases a sub-network to its own slice.
+#[test]
+fn two_mut_and_local_views_name_the_right_slices() {
+    use fbm::nn::fused::layers::{Linear, Local, two_mut, two_mut_at};
+    let mut g: Vec<f32> = (0..20).map(|v| v as f32).collect();
+    for (a, b) in [(2..5, 9..12), (9..12, 2..5)] {
+        let (x, y) = two_mut(&mut g, &a, &b);
+        assert_eq!(x.to_vec(), a.clone().map(|v| v as f32).collect::<Vec<_>>());
+        assert_eq!(y.to_vec(), b.clone().map(|v| v as f32).collect::<Vec<_>>());
+        x[0] = -1.0;
+        y[0] = -2.0;
+        assert_eq!((g[a.start], g[b.start]), (-1.0, -2.0));
+        g[a.start] = a.start as f32;
+        g[b.start] = b.start as f32;
+    }
+    let (x, y) = two_mut_at(&mut g[4..], 4, &(6..8), &(14..16));
+    assert_eq!((x.to_vec(), y.to_vec()), (vec![6.0, 7.0], vec![14.0, 15.0]));
+    let overlap = std::panic::catch_unwind(move || {
+        let mut g = vec![0.0f32; 10];
+        let _ = two_mut(&mut g, &(2..6), &(5..8));
+    });
+    assert!(overlap.is_err(), "overlapping ranges must be refused");
+
+    // a Linear at offsets w = 7 (2 × 3) and b = 13 (3) rebased to its slice 7..16
+    let lin = Linear {
+        w: 7,
+        b: 13,
+        i: 2,
+        o: 3,
+    };
+    let local = Local::of(&lin);
+    assert_eq!(local.range, 7..16);
+    assert_eq!((local.net.w, local.net.b), (0, 6));
+    let buf: Vec<f32> = (0..20).map(|v| v as f32 * 0.1).collect();
+    let x = [1.0f32, -2.0];
+    assert_eq!(
+        local.net.forward(local.of_buf(&buf), &x, 1),
+        lin.forward(&buf, &x, 1)
+    );
+}
