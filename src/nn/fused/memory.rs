@@ -34,10 +34,9 @@ pub enum Keep {
     Nothing,
 }
 
-/// Time spent in the GRU's forward and backward passes (all threads' wall time, as seconds), read by
-/// `fbm bench fb` to say where an FB-M step goes.
 pub mod profile {
-    //! Wall time inside GRU passes, for `fbm bench fb`. Passes can overlap (F's and B's run side by side),
+    //! Wall time inside the GRU's forward and backward passes, read by `fbm bench fb` to say where an FB-M
+    //! step goes. Passes can overlap (F's and B's run side by side),
     //! so each kind counts the union of its passes' intervals: from the first pass that starts while none
     //! runs to the moment none runs again.
     use std::sync::Mutex;
