@@ -103,26 +103,11 @@ impl FNet {
         &self.range
     }
 
-    /// From `(dF1, dF2)`: parameter gradients into `g` (the whole buffer) when given; returns the gradient of
-    /// F's (s, a) input that `want` asks for.
+    /// From `(dF1, dF2)`: parameter gradients into `g_own` when given, F's slice of the gradient buffer
+    /// ([`FNet::range`]; all of it when the buffer holds F alone); returns the gradient of F's (s, a) input
+    /// that `want` asks for.
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn backward(
-        &self,
-        w: &[f32],
-        g: Option<&mut [f32]>,
-        c: &FCache,
-        d1: Vec<f32>,
-        d2: Vec<f32>,
-        n: usize,
-        want: InputGrad,
-    ) -> Option<Vec<f32>> {
-        let g_own = g.map(|g| &mut g[self.range.clone()]);
-        self.backward_in(w, g_own, c, d1, d2, n, want)
-    }
-
-    /// [`FNet::backward`] with `g_own`, F's slice of the gradient buffer ([`FNet::range`]).
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn backward_in(
         &self,
         w: &[f32],
         g_own: Option<&mut [f32]>,
@@ -133,6 +118,13 @@ impl FNet {
         want: InputGrad,
     ) -> Option<Vec<f32>> {
         let (p, base) = (self.p, self.range.start);
+        if let Some(g) = &g_own {
+            assert_eq!(
+                g.len(),
+                self.range.len(),
+                "F's slice of the gradient buffer"
+            );
+        }
         let (h1, h2) = (&self.h1, &self.h2);
         let head = |h: &Local<Mlp>, g: Option<&mut [f32]>, c: &MlpCache, d: Vec<f32>| {
             h.net.backward(h.of_buf(w), g, c, d, n, true).unwrap()
@@ -575,7 +567,7 @@ impl FusedFb {
         let (f, b, nets) = (&self.f, &self.b, &self.nets);
         let (g_f, g_b) = two_mut(&mut self.nets_g, f.range(), b.range());
         rayon::join(
-            || f.backward_in(nets, Some(g_f), &fc, d1, d2, n, InputGrad::None),
+            || f.backward(nets, Some(g_f), &fc, d1, d2, n, InputGrad::None),
             || b.backward_in(nets, g_b, &bc, &db, n),
         );
         self.nets_adam.step(&mut self.nets, &mut self.nets_g);
