@@ -91,9 +91,10 @@ impl FNet {
             },
         );
         let h = cat(sa.out(), self.p, &sz.out, self.p); // [N, 2p]
+        let h_copy = h.clone();
         let (h1, h2) = rayon::join(
-            || self.h1.net.forward(self.h1.of_buf(w), h.clone(), n),
-            || self.h2.net.forward(self.h2.of_buf(w), h.clone(), n),
+            || self.h1.net.forward(self.h1.of_buf(w), h, n),
+            || self.h2.net.forward(self.h2.of_buf(w), h_copy, n),
         );
         FCache { sa, sz, h1, h2 }
     }
@@ -110,7 +111,7 @@ impl FNet {
     pub(crate) fn backward(
         &self,
         w: &[f32],
-        g_own: Option<&mut [f32]>,
+        mut g_own: Option<&mut [f32]>,
         c: &FCache,
         d1: Vec<f32>,
         d2: Vec<f32>,
@@ -129,18 +130,21 @@ impl FNet {
         let head = |h: &Local<Mlp>, g: Option<&mut [f32]>, c: &MlpCache, d: Vec<f32>| {
             h.net.backward(h.of_buf(w), g, c, d, n, true).unwrap()
         };
-        match g_own {
+        let (g1, g2) = match g_own.as_deref_mut() {
             Some(g) => {
-                let (mut dh, dh2) = {
-                    let (g1, g2) = two_mut_at(g, base, &h1.range, &h2.range);
-                    rayon::join(
-                        || head(h1, Some(g1), &c.h1, d1),
-                        || head(h2, Some(g2), &c.h2, d2),
-                    )
-                };
-                add_into(&mut dh, &dh2);
-                let (d_sa, d_sz) = (cols(&dh, 2 * p, 0, p), cols(&dh, 2 * p, p, p));
-                let (sa, sz) = (&self.sa, &self.sz);
+                let (g1, g2) = two_mut_at(g, base, &h1.range, &h2.range);
+                (Some(g1), Some(g2))
+            }
+            None => (None, None),
+        };
+        let (mut dh, dh2) = rayon::join(|| head(h1, g1, &c.h1, d1), || head(h2, g2, &c.h2, d2));
+        add_into(&mut dh, &dh2);
+        let d_sa = cols(&dh, 2 * p, 0, p);
+        let (sa, sz) = (&self.sa, &self.sz);
+        match g_own {
+            // the (s, z) preprocessor's input gradient is never wanted: it runs only for its weights
+            Some(g) => {
+                let d_sz = cols(&dh, 2 * p, p, p);
                 let (g_sa, g_sz) = two_mut_at(g, base, &sa.range, &sz.range);
                 rayon::join(
                     || {
@@ -154,14 +158,7 @@ impl FNet {
                 )
                 .0
             }
-            None => {
-                let (mut dh, dh2) =
-                    rayon::join(|| head(h1, None, &c.h1, d1), || head(h2, None, &c.h2, d2));
-                add_into(&mut dh, &dh2);
-                let d_sa = cols(&dh, 2 * p, 0, p);
-                let sa = &self.sa;
-                sa.net.backward(sa.of_buf(w), None, &c.sa, d_sa, n, want)
-            }
+            None => sa.net.backward(sa.of_buf(w), None, &c.sa, d_sa, n, want),
         }
     }
 }

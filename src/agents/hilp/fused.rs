@@ -196,7 +196,7 @@ impl FusedHilp {
 
         // the online φs over [s; g⁺]: Σ_k mean_i w_i (q_k,i − V_k(s_i, g⁺_i))², the two side by side
         let s_goal = stack(&[&b.goal, &x.future_goal]);
-        let (weights, w) = (&self.phi, &weight);
+        let weights = &self.phi;
         let online = |net: &BNet, q: &[f32], g_own: &mut [f32]| {
             let c = net.forward(weights, s_goal.clone(), 2 * n);
             let mut dy = vec![0.0f32; 2 * nd];
@@ -204,9 +204,9 @@ impl FusedHilp {
             for i in 0..n {
                 let (v, dv_ds) = value_grad(&c.out[i * d..(i + 1) * d], &c.out[nd + i * d..][..d]);
                 let err = q[i] - v;
-                loss += (w[i] * err * err) as f64;
+                loss += (weight[i] * err * err) as f64;
                 v_sum += v as f64;
-                let dl_dv = -2.0 * w[i] * err / n as f32;
+                let dl_dv = -2.0 * weight[i] * err / n as f32;
                 for j in 0..d {
                     dy[i * d + j] = dl_dv * dv_ds[j];
                     dy[nd + i * d + j] = -dl_dv * dv_ds[j];

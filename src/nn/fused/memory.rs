@@ -36,29 +36,24 @@ pub enum Keep {
 
 pub mod profile {
     //! Wall time inside the GRU's forward and backward passes, read by `fbm bench fb` to say where an FB-M
-    //! step goes. Passes can overlap (F's and B's run side by side),
-    //! so each kind counts the union of its passes' intervals: from the first pass that starts while none
-    //! runs to the moment none runs again.
+    //! step goes. Passes can overlap (F's and B's run side by side), so each kind counts the union of its
+    //! passes' intervals: from the first pass that starts while none runs to the moment none runs again.
     use std::sync::Mutex;
     use std::time::Instant;
 
-    #[derive(Default)]
     struct Clock {
         running: usize,
         since: Option<Instant>,
         total_ns: u128,
     }
 
-    static FORWARD: Mutex<Clock> = Mutex::new(Clock {
+    const IDLE: Clock = Clock {
         running: 0,
         since: None,
         total_ns: 0,
-    });
-    static BACKWARD: Mutex<Clock> = Mutex::new(Clock {
-        running: 0,
-        since: None,
-        total_ns: 0,
-    });
+    };
+    static FORWARD: Mutex<Clock> = Mutex::new(IDLE);
+    static BACKWARD: Mutex<Clock> = Mutex::new(IDLE);
 
     /// Times one pass until dropped.
     pub(super) struct Pass(&'static Mutex<Clock>);
