@@ -516,7 +516,7 @@ impl Gru {
                 self.input.weight_grads(g, x_parts[k], dgi, rows);
             }
         }
-        let dx = want_dx.then(|| {
+        want_dx.then(|| {
             let mut dx = vec![0.0f32; steps * n * i];
             let dx_parts = split_lens(&mut dx, &c.parts.block_lens(steps, i));
             for (k, ((dgi, _), dx_k)) in gates.iter().zip(dx_parts).enumerate() {
@@ -524,8 +524,7 @@ impl Gru {
                 self.input.input_grad_into(p, dgi, rows, dx_k);
             }
             dx
-        });
-        dx
+        })
     }
 
     /// One part's BPTT over its newest `steps` of the `kept` cached steps, from `dh` (its rows): returns the
