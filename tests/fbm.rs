@@ -336,6 +336,89 @@ fn pairs(obs: &[f32], act: &[f32], n: usize, l: usize, od: usize, ad: usize) -> 
     v
 }
 
+/// With `agent.memory.actor_obs_z` a Burn FB-M step trains the actor's (o, z) memory (every one of its
+/// parameter tensors moves) and leaves the unused `Preprocessor(o, z)` as it was; the fused engine and HILP-M
+/// refuse the option in one sentence.
+#[test]
+fn actor_obs_z_memory_trains_on_burn_and_is_refused_elsewhere() {
+    let ds = collect(
+        Domain::Cheetah,
+        Collector::Random,
+        2,
+        5,
+        Dynamics::default(),
+        &|| {},
+    )
+    .unwrap();
+    let views = Views::new(&ds, Occlusion::None, Occlusion::Flickering { p: 0.3 }, 3);
+    let (od, ad) = (ds.meta.obs_dim, ds.meta.act_dim);
+    let (n, l, l_b, d) = (6, 3, 2, 4);
+    let cfg = small_cfg(n);
+    let inputs = Inputs::Memory(MemoryConfig {
+        actor_obs_z: true,
+        ..memory(l, l_b)
+    });
+    let dev = Default::default();
+    let mut agent = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 3, &dev);
+    let mut rng = StdRng::seed_from_u64(2);
+    let plan = plan_windows(&ds, n, &mut rng);
+    let mut w = WindowBatch::default();
+    let spec = WindowSpec {
+        l,
+        l_b,
+        padding: Padding::Zeros,
+    };
+    gather_windows(&ds, &views, spec, &plan, &mut w);
+    let x = FbInputs::windows(&w, inputs, od, ad, od);
+    let tensors = |agent: &FbAgent<B>| -> Vec<Vec<f32>> {
+        struct Each(Vec<Vec<f32>>);
+        impl ModuleVisitor<I> for Each {
+            fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<I, D>>) {
+                self.0.push(vals(p.val()));
+            }
+        }
+        let mut each = Each(Vec::new());
+        let actor = agent.model.actor.valid();
+        actor.sz_mem.expect("built").visit(&mut each);
+        each.0
+    };
+    let (mem_before, sz_before) = (tensors(&agent), parameters(&agent.model.actor.valid().sz));
+    for _ in 0..2 {
+        let noise = FbNoise::draw(n, d, ad, &cfg, &mut rng);
+        agent.step(&x, &noise);
+    }
+    let mem_after = tensors(&agent);
+    assert_eq!(mem_before.len(), mem_after.len());
+    for (k, (a, b)) in mem_before.iter().zip(&mem_after).enumerate() {
+        assert!(
+            a.iter().zip(b).any(|(x, y)| x != y),
+            "(o, z) memory tensor {k} did not move"
+        );
+    }
+    assert_eq!(
+        sz_before,
+        parameters(&agent.model.actor.valid().sz),
+        "the unused (o, z) preprocessor"
+    );
+
+    use fbm::agents::{Engine, Method, check_engine, resolve_config};
+    let section: toml::Table = toml::from_str("[memory]\nactor_obs_z = true").unwrap();
+    assert!(resolve_config(Method::Fbm, &section).is_ok());
+    assert!(check_engine(Method::Fbm, &section, Engine::Burn).is_ok());
+    let fused = check_engine(Method::Fbm, &section, Engine::Fused).expect_err("fused refuses it");
+    assert!(
+        fused.contains("agent.memory.actor_obs_z") && fused.contains("ndarray"),
+        "{fused}"
+    );
+    for method in [Method::Fb, Method::HilpM] {
+        let e = resolve_config(method, &section).expect_err("only FB-M has it");
+        assert!(e.contains("agent.memory.actor_obs_z"), "{method:?}: {e}");
+    }
+    let on_b: toml::Table = toml::from_str("[memory]\nactor_obs_z = true\non = \"b\"").unwrap();
+    let e = resolve_config(Method::Fbm, &on_b).expect_err("no actor memory to pair it with");
+    assert!(e.contains("agent.memory.on"), "{e}");
+}
+
 /// The FB-M losses of §5.4 on windows sampled from a real (noisy / flickering) dataset equal a direct
 /// computation that builds every window here from the sampler's histories: z mixed from B of the permuted
 /// goal windows; the target action from the actor on the staggered s' windows `(o_{k+1}, a_k)`; F̄ on the
@@ -493,22 +576,33 @@ fn fbm_losses_equal_a_direct_computation() {
 /// for two episodes in lockstep; after `reset`, the same actions again.
 #[test]
 fn carried_state_actions_equal_rerunning_the_prefix() {
-    policy_equals_rerunning(MemoryModel::Gru, 1e-5);
-    policy_equals_rerunning(MemoryModel::S4d, 1e-5);
+    policy_equals_rerunning(MemoryModel::Gru, 1e-5, false);
+    policy_equals_rerunning(MemoryModel::S4d, 1e-5, false);
+}
+
+/// The actor's (o, z) memory (`agent.memory.actor_obs_z`, the reference's `actor_obs_z_encoder`): its
+/// carried state gives the actions of re-running it over the prefix of `(o_k, a_{k-1}, z)` steps written
+/// out here, for the GRU, S4d and (sliding window) the transformer.
+#[test]
+fn actor_obs_z_memory_equals_rerunning_the_prefix() {
+    policy_equals_rerunning(MemoryModel::Gru, 1e-5, true);
+    policy_equals_rerunning(MemoryModel::S4d, 1e-5, true);
+    policy_equals_rerunning(MemoryModel::Transformer, 1e-6, true);
 }
 
 /// The transformer has no step mode: at env step τ the actor reads the sliding window of the last L
 /// staggered pairs, zero-padded like training, at positions τ − L + 1 … τ.
 #[test]
 fn transformer_slides_a_window_at_the_env_step_positions() {
-    policy_equals_rerunning(MemoryModel::Transformer, 1e-6);
+    policy_equals_rerunning(MemoryModel::Transformer, 1e-6, false);
 }
 
 /// The policy's actions at every step equal the actor re-run on what it should read there, built here from
 /// the observations and its own earlier actions (`a_{-1} = 0`): the whole prefix through a recurrent memory
 /// (the carried state), or the last L pairs, zero-padded, at the step's positions (window encoders); reset
-/// starts again from the first step.
-fn policy_equals_rerunning(model: MemoryModel, tol: f32) {
+/// starts again from the first step. With `obs_z`, the actor's (o, z) branch is a second memory, re-run here
+/// on the same steps with z appended to each (and the mean checked against `Actor::mean_at`'s).
+fn policy_equals_rerunning(model: MemoryModel, tol: f32, obs_z: bool) {
     let (od, ad, d, steps, episodes, l) = (5, 2, 4, 12, 2, 4);
     let dev = Default::default();
     let archi = small_cfg(2).archi;
@@ -522,6 +616,7 @@ fn policy_equals_rerunning(model: MemoryModel, tol: f32) {
             ff: 8,
             ..TransformerConfig::default()
         },
+        actor_obs_z: obs_z,
         ..memory(l, 3)
     });
     let zs = FbZeroShot {
@@ -544,6 +639,11 @@ fn policy_equals_rerunning(model: MemoryModel, tol: f32) {
     };
     let actions = run(&mut policy);
     let m = &zs.model;
+    assert_eq!(
+        m.actor.sz_mem.is_some(),
+        obs_z,
+        "the (o, z) memory exists only when asked for"
+    );
     let pair = od + ad;
     for e in 0..episodes {
         let mut prefix = Vec::new();
@@ -567,6 +667,33 @@ fn policy_equals_rerunning(model: MemoryModel, tol: f32) {
                 t(&z[e * d..(e + 1) * d], [1, d]),
                 t_last.as_ref().map(|t| t.as_slice()),
             ));
+            if obs_z {
+                // the (o, z) memory's input written out: each (o_k, a_{k-1}) step, then z
+                let sz_mem = m
+                    .actor
+                    .sz_mem
+                    .as_ref()
+                    .expect("actor_obs_z builds the (o, z) memory");
+                let with_z: Vec<f32> = input
+                    .chunks_exact(pair)
+                    .flat_map(|p| p.iter().chain(&z[e * d..(e + 1) * d]).copied())
+                    .collect();
+                let e_sz = sz_mem.forward_at(
+                    t(&with_z, [1, with_z.len()]),
+                    t_last.as_ref().map(|t| t.as_slice()),
+                );
+                let e_s = m.actor.s.forward_at(
+                    t(&input, [1, input.len()]),
+                    t_last.as_ref().map(|t| t.as_slice()),
+                );
+                let direct = vals(m.actor.mean_from(e_s, e_sz));
+                assert_close(
+                    &mu,
+                    &direct,
+                    1e-6,
+                    &format!("{model:?} (o, z) memory: episode {e} step {step}"),
+                );
+            }
             assert_close(
                 &actions[step][e * ad..(e + 1) * ad],
                 &mu,
@@ -696,7 +823,8 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
     };
     let dev = Default::default();
     let mut agent = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, gd, 1 + seed, &dev);
-    let mut engine = FusedFb::from_agent(&agent);
+    let burn = std::env::var("CUE_BURN").is_ok();
+    let mut engine = (!burn).then(|| FusedFb::from_agent(&agent));
     let l = cue::T;
     for step in 0..steps {
         let rows: Vec<(usize, usize)> = (0..n)
@@ -742,17 +870,16 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
             }
         };
         let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
-        let m = if std::env::var("CUE_BURN").is_ok() {
-            agent.step(&x, &noise)
-        } else {
-            engine.step(&x, &noise)
+        let m = match engine.as_mut() {
+            Some(engine) => engine.step(&x, &noise),
+            None => agent.step(&x, &noise),
         };
         // (logging must not draw from the training stream: the result would depend on CUE_LOG)
         if std::env::var("CUE_LOG").is_ok() && step % 500 == 0 {
             eprintln!("{m:?}");
         }
     }
-    if std::env::var("CUE_BURN").is_err() {
+    if let Some(engine) = &engine {
         engine.export_into(&mut agent);
     }
 
@@ -906,6 +1033,8 @@ fn fbm_remembers_a_cue_that_fb_cannot() {
                 } else {
                     fbm::agents::fb::nets::MemoryEval::Carried
                 },
+                // the reference's actor_obs_z_encoder (Burn only: with CUE_BURN=1)
+                actor_obs_z: std::env::var("CUE_OBS_Z").is_ok(),
                 ..MemoryConfig::default()
             }),
             steps,

@@ -35,6 +35,12 @@ pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Tab
     if method == Method::Fbm && m.model == crate::agents::fb::nets::MemoryModel::Transformer {
         m.transformer.check()?;
     }
+    if m.actor_obs_z && !(method == Method::Fbm && m.on != crate::agents::fb::nets::MemoryOn::B) {
+        return Err(
+            "agent.memory.actor_obs_z is FB-M's (o, z) memory of the actor: it needs run.method = \"fbm\" with agent.memory.on = \"all\" or \"f_pi\""
+                .into(),
+        );
+    }
     if cfg.batch_size < 2 {
         return Err("agent.batch_size must be at least 2".into());
     }
@@ -69,6 +75,12 @@ fn engine_supports(method: Method, cfg: &FbConfig, engine: Engine) -> Result<(),
             "the fused engine has no {:?} memory (agent.memory.model): train it with run.backend = \"ndarray\" or \"wgpu\" (--backend)",
             cfg.memory.model
         ));
+    }
+    if engine == Engine::Fused && method == Method::Fbm && cfg.memory.actor_obs_z {
+        return Err(
+            "the fused engine has no (o, z) memory for the actor (agent.memory.actor_obs_z): train it with run.backend = \"ndarray\" or \"wgpu\" (--backend)"
+                .into(),
+        );
     }
     Ok(())
 }

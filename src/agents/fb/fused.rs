@@ -366,6 +366,10 @@ pub struct FusedFb {
 impl FusedFb {
     /// The engine holding exactly an agent's weights, targets and Adam states.
     pub fn from_agent<B: AutodiffBackend>(agent: &FbAgent<B>) -> Self {
+        assert!(
+            agent.model.actor.sz_mem.is_none(),
+            "the fused engine has no (o, z) memory for the actor: refused when the agent is built"
+        );
         let cfg = agent.cfg;
         let (p, d) = (cfg.archi.preprocessor_dim, cfg.archi.z_dim);
         let nets = agent.model.nets.valid();

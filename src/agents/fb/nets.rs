@@ -183,6 +183,10 @@ pub struct MemoryConfig {
     pub transformer: TransformerConfig,
     /// The actor's memory in rollouts (`carried` needs a step mode: the transformer always slides a window).
     pub eval: MemoryEval,
+    /// The reference's `actor_obs_z_encoder` (off, the paper's default): the actor's (o, z) branch is a
+    /// second memory of the same model over the window of `(o_k, a_{k-1}, z)` instead of
+    /// `Preprocessor(o_last, z)`, so that what the memory remembers meets z before the head (Burn only).
+    pub actor_obs_z: bool,
 }
 
 impl Default for MemoryConfig {
@@ -198,6 +202,7 @@ impl Default for MemoryConfig {
             s4d_modes: 16,
             transformer: TransformerConfig::default(),
             eval: MemoryEval::Carried,
+            actor_obs_z: false,
         }
     }
 }
@@ -455,12 +460,14 @@ impl<B: Backend> BackwardMap<B> {
     }
 }
 
-/// π(s, z) → μ = tanh(head(concat[pre_s(o), pre_sz(o, z)])).
+/// π(s, z) → μ = tanh(head(concat[pre_s(o), pre_sz(o, z)])); with `agent.memory.actor_obs_z`, pre_sz is
+/// `sz_mem` over the window of `(o_k, a_{k-1}, z)` (and `sz` is unused).
 #[derive(Module, Debug)]
 pub struct Actor<B: Backend> {
     pub s: Encoder<B>,
     pub sz: Mlp<B>,
     pub head: Mlp<B>,
+    pub sz_mem: Option<Encoder<B>>,
 }
 
 impl<B: Backend> Actor<B> {
@@ -476,6 +483,10 @@ impl<B: Backend> Actor<B> {
             s: inputs.s_encoder(obs_dim, act_dim, p, true, device),
             sz: preprocessor(obs_dim + a.z_dim, p, 1, device),
             head: Mlp::new(2 * p, a.actor_hidden, 1, act_dim, false, false, device),
+            sz_mem: inputs
+                .f_memory()
+                .filter(|m| m.actor_obs_z)
+                .map(|_| inputs.s_encoder(obs_dim + a.z_dim, act_dim, p, true, device)),
         }
     }
 
@@ -489,6 +500,7 @@ impl<B: Backend> Actor<B> {
 
     pub fn power_step(mut self) -> Self {
         self.s = self.s.power_step();
+        self.sz_mem = self.sz_mem.map(Encoder::power_step);
         self
     }
 
@@ -500,13 +512,31 @@ impl<B: Backend> Actor<B> {
         z: Tensor<B, 2>,
         t_last: Option<&[usize]>,
     ) -> Tensor<B, 2> {
-        self.mean_from(self.s.forward_at(pi, t_last), obs, z)
+        let e_sz = match &self.sz_mem {
+            Some(enc) => {
+                let step = obs.dims()[1] + self.act_dim(); // (o_k, a_{k-1})
+                enc.forward_at(with_z_per_step(pi.clone(), step, z), t_last)
+            }
+            None => self.sz.forward(Tensor::cat(vec![obs, z], 1)),
+        }; // [N, p]
+        self.mean_from(self.s.forward_at(pi, t_last), e_sz)
     }
 
-    /// μ from the s encoder's output `e_s [N, p]` (the carried-state mode computes it step by step).
-    pub fn mean_from(&self, e_s: Tensor<B, 2>, obs: Tensor<B, 2>, z: Tensor<B, 2>) -> Tensor<B, 2> {
-        let e_sz = self.sz.forward(Tensor::cat(vec![obs, z], 1)); // [N, p]
+    /// μ from the s encoder's output `e_s [N, p]` and the (o, z) branch's `e_sz [N, p]` (the carried-state
+    /// mode computes them step by step).
+    pub fn mean_from(&self, e_s: Tensor<B, 2>, e_sz: Tensor<B, 2>) -> Tensor<B, 2> {
         tanh(self.head.forward(Tensor::cat(vec![e_s, e_sz], 1))) // [N, act]
+    }
+
+    /// The (o, z) branch at the last observation, without `sz_mem`: `Preprocessor(o_last, z)` `[N, p]`.
+    pub fn e_sz(&self, obs: Tensor<B, 2>, z: Tensor<B, 2>) -> Tensor<B, 2> {
+        self.sz.forward(Tensor::cat(vec![obs, z], 1))
+    }
+
+    /// The action width (the head's output).
+    pub fn act_dim(&self) -> usize {
+        let (linears, _, _) = self.head.parts();
+        linears.last().expect("the head has layers").weight.dims()[1]
     }
 
     /// The smoothed action of §1.3: `x = μ + clamp(σ ε, -c, c)`, clamped to ±(1 - 1e-6) with a straight-through
@@ -536,4 +566,19 @@ impl<B: Backend> Actor<B> {
         let clamped = x.clone().clamp(-1.0 + 1e-6, 1.0 - 1e-6);
         x.clone() + (clamped - x).detach()
     }
+}
+
+/// A window of `L` steps `[N, L·step]` with z appended to every step: `[N, L·(step + d)]` (the actor's
+/// (o, z) memory reads `(o_k, a_{k-1}, z)` per step).
+pub fn with_z_per_step<B: Backend>(
+    window: Tensor<B, 2>,
+    step: usize,
+    z: Tensor<B, 2>,
+) -> Tensor<B, 2> {
+    let [n, width] = window.dims();
+    let (l, d) = (width / step, z.dims()[1]);
+    assert_eq!(l * step, width, "a window of whole steps");
+    let steps = window.reshape([n, l, step]);
+    let zs = z.unsqueeze_dim::<3>(1).repeat_dim(1, l); // [N, L, d]
+    Tensor::cat(vec![steps, zs], 2).reshape([n, l * (step + d)])
 }

@@ -128,6 +128,8 @@ pub struct ActorPolicy<'a, B: Backend> {
     windows: Option<ActorWindows>,
     /// The actor memory's state `[n, H]` after the last step.
     state: Option<Tensor<B, 2>>,
+    /// The state of the actor's (o, z) memory (`agent.memory.actor_obs_z`) after the last step.
+    state_sz: Option<Tensor<B, 2>>,
     last_actions: Vec<f32>,
 }
 
@@ -150,6 +152,7 @@ impl<'a, B: Backend> ActorPolicy<'a, B> {
             z,
             windows: None,
             state: None,
+            state_sz: None,
             last_actions: Vec::new(),
         }
     }
@@ -181,13 +184,26 @@ impl<'a, B: Backend> ActorPolicy<'a, B> {
             }
         };
         let x_t = concat_rows(obs, od, &self.last_actions, ad);
+        let e_sz = match &actor.sz_mem {
+            Some(enc) => {
+                let state_sz = match self.state_sz.take() {
+                    Some(h) => h,
+                    None => enc.start(n, dev).expect("a recurrent encoder"),
+                };
+                let xz_t = concat_rows(&x_t, od + ad, &self.z, self.z_dim); // (o_t, a_{t-1}, z)
+                let (state_sz, e_sz) =
+                    enc.step(tensor2(&xz_t, n, od + ad + self.z_dim, dev), state_sz);
+                self.state_sz = Some(state_sz);
+                e_sz
+            }
+            None => actor.e_sz(
+                tensor2(obs, n, od, dev),
+                tensor2(&self.z, n, self.z_dim, dev),
+            ),
+        };
         let (state, e_s) = actor.s.step(tensor2(&x_t, n, od + ad, dev), state);
         self.state = Some(state);
-        let a = to_vec(actor.mean_from(
-            e_s,
-            tensor2(obs, n, od, dev),
-            tensor2(&self.z, n, self.z_dim, dev),
-        ));
+        let a = to_vec(actor.mean_from(e_s, e_sz));
         self.last_actions.clone_from(&a);
         a
     }
@@ -210,6 +226,7 @@ impl<B: Backend> Policy for ActorPolicy<'_, B> {
     fn reset(&mut self) {
         self.windows = None;
         self.state = None;
+        self.state_sz = None;
         self.last_actions.clear();
     }
 

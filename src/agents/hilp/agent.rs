@@ -39,6 +39,12 @@ pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Tab
             m.model
         ));
     }
+    if m.actor_obs_z {
+        return Err(
+            "agent.memory.actor_obs_z is FB-M's (o, z) memory of the actor; HILP-M's actor has none: remove it"
+                .into(),
+        );
+    }
     if m.b_relu {
         return Err(
             "agent.memory.b_relu is FB-M's ReLU before B's normalisation; HILP-M's φ has none: remove it"
