@@ -134,6 +134,20 @@ impl fbm::train::Progress for Bars {
     }
 }
 
+/// A new run's `--backend` as one more `--set run.backend=…`, so that the config is checked with the backend it
+/// will train on (a config naming the fused engine, with a memory only Burn has, trains with `--backend ndarray`).
+fn with_backend(
+    set: &[String],
+    backend: Option<fbm::backend::Compute>,
+    new_run: bool,
+) -> Vec<String> {
+    let mut set = set.to_vec();
+    if let (Some(b), true) = (backend, new_run) {
+        set.push(format!("run.backend={b}"));
+    }
+    set
+}
+
 pub(crate) fn train(a: TrainArgs) -> Result<()> {
     use fbm::train;
     let train::RunStart {
@@ -145,7 +159,7 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
         a.config.as_deref(),
         a.out.clone(),
         a.resume.as_deref(),
-        &a.set,
+        &with_backend(&a.set, a.backend, a.resume.is_none()),
     )?;
     if let Some(b) = a.backend {
         cfg.run.backend = b;
