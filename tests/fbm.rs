@@ -419,6 +419,32 @@ fn actor_obs_z_memory_trains_on_burn_and_is_refused_elsewhere() {
     assert!(e.contains("agent.memory.on"), "{e}");
 }
 
+/// `agent.memory.actor_obs_z` end to end through `fbm train` and `fbm eval` on ndarray; `--backend fused`
+/// is refused in one sentence with nothing written, and `--backend ndarray` rescues a config that names the
+/// fused engine (the config is checked with the flag's backend).
+#[test]
+fn fbm_with_actor_obs_z_trains_evaluates_and_is_refused_by_fused() {
+    let set = [
+        "run.method=fbm",
+        "agent.memory.actor_obs_z=true",
+        "agent.memory.l=3",
+        "agent.memory.l_b=2",
+        "agent.memory.gru_dim=8",
+    ];
+    let (dir, args) = common::burn_only_memory_end_to_end("obs-z-train", &set, "(o, z)");
+    let rescued = dir.join("rescued");
+    let mut a: Vec<&str> = args.iter().map(String::as_str).collect();
+    a.extend(["--set", "run.backend=\"fused\"", "--set", "run.steps=5"]);
+    a.extend(["--backend", "ndarray", "--out", rescued.to_str().unwrap()]);
+    common::ok(&common::fbm(&a));
+    let written = std::fs::read_to_string(rescued.join("config.toml")).unwrap();
+    assert!(
+        written.contains("backend = \"ndarray\"") && written.contains("actor_obs_z = true"),
+        "{written}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// The FB-M losses of §5.4 on windows sampled from a real (noisy / flickering) dataset equal a direct
 /// computation that builds every window here from the sampler's histories: z mixed from B of the permuted
 /// goal windows; the target action from the actor on the staggered s' windows `(o_{k+1}, a_k)`; F̄ on the
