@@ -925,10 +925,11 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
     let label_views: Vec<f32> = labels.iter().flat_map(|&g| cue::b_view(g)).collect();
     let z = zs.infer_z(&label_views, &vec![0; rewards.len()], &rewards);
     if std::env::var("CUE_LOG").is_ok() && inputs.f_steps().is_some() {
-        // Q(s, a, z_R) at t = 3 for each cue and action: does F read the cue from its history?
+        // Q(s, a, z_R) at t = 3 for each cue over a grid of actions: does F read the cue from its history, and
+        // is its Q monotone in a·c (the reward is) or peaked at a small action?
         let m = &zs.model;
         for c in [1.0f32, -1.0] {
-            for a in [1.0f32, -1.0] {
+            for a in [1.0f32, 0.6, 0.3, 0.15, 0.0, -0.15, -0.3, -0.6, -1.0] {
                 let mut win = Vec::new();
                 for k in 0..l {
                     let t = k as isize - (l as isize - 4); // the window ends at t = 3
@@ -1019,6 +1020,16 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
 ///
 /// FB-M's actions follow the cue at every step from the carried GRU state but stay small (|a| ≈ 0.1–0.2 at
 /// seed 0; the optimum, a = c, earns 1.0), so the memory is used but the actor is far from optimal.
+/// Where the gap is not (seed 0):
+/// - not the budget: 40,000 updates give 0.569 (pointing 1.000);
+/// - not the task or task inference: with the cue visible at every step (`CUE_ORACLE=1`), FB earns 0.855
+///   and FB-M 1.000 after 15,000 updates;
+/// - not the cue meeting z only in the actor's head: the reference's `actor_obs_z_encoder`
+///   (`agent.memory.actor_obs_z`, Burn only: `CUE_BURN=1 CUE_OBS_Z=1`) earns 0.608, against 0.598 for the
+///   default on Burn;
+/// - not the actor: F's own Q(s, a, z_R) at t = 3 (`CUE_LOG=1`, a grid of actions) peaks at a = 0.15·c
+///   (31.0 against 28.9 at a = c for c = +1; 31.2 against 29.4 for c = −1), and the actor sits there
+///   (μ = 0.16 and −0.20). The gap is in F's fit of the agreement a·c through its memory.
 ///
 /// With B seeing (a_{t-1}, c) (`CUE_JOINT=1`, the task of earlier sessions) FB-M's action also depends on the
 /// cue, but its sign for the inferred task depends on the stream and its size is tiny: seed 0 earned 0.491 and
