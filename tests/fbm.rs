@@ -336,12 +336,9 @@ fn pairs(obs: &[f32], act: &[f32], n: usize, l: usize, od: usize, ad: usize) -> 
     v
 }
 
-/// With `agent.memory.actor_obs_z` a Burn FB-M step trains the actor's (o, z) memory (every one of its
-/// parameter tensors moves) and leaves the unused `Preprocessor(o, z)` as it was; the fused engine and HILP-M
-/// refuse the option in one sentence.
-#[test]
-fn actor_obs_z_memory_trains_on_burn_and_is_refused_elsewhere() {
-    let ds = collect(
+/// Two random-policy cheetah episodes (seed 5), the data of the FB-M step tests.
+fn two_cheetah_episodes() -> fbm::data::Dataset {
+    collect(
         Domain::Cheetah,
         Collector::Random,
         2,
@@ -349,7 +346,15 @@ fn actor_obs_z_memory_trains_on_burn_and_is_refused_elsewhere() {
         Dynamics::default(),
         &|| {},
     )
-    .unwrap();
+    .unwrap()
+}
+
+/// With `agent.memory.actor_obs_z` a Burn FB-M step trains the actor's (o, z) memory (every one of its
+/// parameter tensors moves) and leaves the unused `Preprocessor(o, z)` as it was; the fused engine and HILP-M
+/// refuse the option in one sentence.
+#[test]
+fn actor_obs_z_memory_trains_on_burn_and_is_refused_elsewhere() {
+    let ds = two_cheetah_episodes();
     let views = Views::new(&ds, Occlusion::None, Occlusion::Flickering { p: 0.3 }, 3);
     let (od, ad) = (ds.meta.obs_dim, ds.meta.act_dim);
     let (n, l, l_b, d) = (6, 3, 2, 4);
@@ -452,15 +457,7 @@ fn fbm_with_actor_obs_z_trains_evaluates_and_is_refused_by_fused() {
 /// the actor loss at the s' windows.
 #[test]
 fn fbm_losses_equal_a_direct_computation() {
-    let ds = collect(
-        Domain::Cheetah,
-        Collector::Random,
-        2,
-        5,
-        Dynamics::default(),
-        &|| {},
-    )
-    .unwrap();
+    let ds = two_cheetah_episodes();
     let views = Views::new(
         &ds,
         Occlusion::Noisy { std: 0.2 },
