@@ -1041,7 +1041,8 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
 /// - Cue visible at every step (`CUE_ORACLE=1`): FB reaches 0.963 after 3,000, so the task, data and task
 ///   inference are sound.
 ///
-/// `CUE_LOG=1` prints Q(s, a, z_R) at t = 3 for each cue and action, the live memory units and the actions.
+/// `CUE_LOG=1` prints Q(s, a, z_R) at t = 3 for each cue and action, the live memory units and the actions;
+/// `CUE_GRU` sets the memories' GRU width (32).
 /// Ignored: it takes minutes, and one seed in four misses the pointing bound.
 #[test]
 #[ignore = "about 4.5 minutes; seeds 0-2 pass, seed 3 points the cue's way in 0.7 of the steps (issue 10): see above"]
@@ -1061,7 +1062,7 @@ fn fbm_remembers_a_cue_that_fb_cannot() {
                 on: fbm::agents::fb::nets::MemoryOn::FPi,
                 l: cue::T,
                 l_b: 1,
-                gru_dim: 32,
+                gru_dim: std::env::var("CUE_GRU").map_or(32, |s| s.parse().unwrap()),
                 eval: if std::env::var("CUE_WINDOW").is_ok() {
                     fbm::agents::fb::nets::MemoryEval::Window
                 } else {
