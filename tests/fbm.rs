@@ -1026,7 +1026,9 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
 ///   default on Burn;
 /// - not the actor: F's own Q(s, a, z_R) at t = 3 (`CUE_LOG=1`, a grid of actions) peaks at a = 0.15·c
 ///   (31.0 against 28.9 at a = c for c = +1; 31.2 against 29.4 for c = −1), and the actor sits there
-///   (μ = 0.16 and −0.20). The gap is in F's fit of the agreement a·c through its memory.
+///   (μ = 0.16 and −0.20). The gap is in F's fit of the agreement a·c through its memory;
+/// - not the memories' width: GRU 128 (`CUE_GRU=128`) earns 0.569, F's Q again peaking at a = 0.15·c (35.8
+///   against 33.9 at a = c for c = +1).
 ///
 /// With B seeing (a_{t-1}, c) (`CUE_JOINT=1`, the task of earlier sessions) FB-M's action also depends on the
 /// cue, but its sign for the inferred task depends on the stream and its size is tiny: seed 0 earned 0.491 and
