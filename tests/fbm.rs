@@ -349,6 +349,24 @@ fn two_cheetah_episodes() -> fbm::data::Dataset {
     .unwrap()
 }
 
+/// The §5.2 windows (zero-padded) of the sampled transitions `plan`.
+fn zero_padded_windows(
+    ds: &fbm::data::Dataset,
+    views: &Views,
+    l: usize,
+    l_b: usize,
+    plan: &[fbm::data::sampler::TransitionIdx],
+) -> WindowBatch {
+    let mut w = WindowBatch::default();
+    let spec = WindowSpec {
+        l,
+        l_b,
+        padding: Padding::Zeros,
+    };
+    gather_windows(ds, views, spec, plan, &mut w);
+    w
+}
+
 /// With `agent.memory.actor_obs_z` a Burn FB-M step trains the actor's (o, z) memory (every one of its
 /// parameter tensors moves) and leaves the unused `Preprocessor(o, z)` as it was; the fused engine and HILP-M
 /// refuse the option in one sentence.
@@ -367,13 +385,7 @@ fn actor_obs_z_memory_trains_on_burn_and_is_refused_elsewhere() {
     let mut agent = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 3, &dev);
     let mut rng = StdRng::seed_from_u64(2);
     let plan = plan_windows(&ds, n, &mut rng);
-    let mut w = WindowBatch::default();
-    let spec = WindowSpec {
-        l,
-        l_b,
-        padding: Padding::Zeros,
-    };
-    gather_windows(&ds, &views, spec, &plan, &mut w);
+    let w = zero_padded_windows(&ds, &views, l, l_b, &plan);
     let x = FbInputs::windows(&w, inputs, od, ad, od);
     let tensors = |agent: &FbAgent<B>| -> Vec<Vec<f32>> {
         struct Each(Vec<Vec<f32>>);
@@ -480,13 +492,7 @@ fn fbm_losses_equal_a_direct_computation() {
     let mut rng = StdRng::seed_from_u64(2);
     let mut plan = plan_windows(&ds, n - 1, &mut rng);
     plan.push(fbm::data::sampler::TransitionIdx { episode: 1, j: 1 }); // padded at the episode start
-    let mut w = WindowBatch::default();
-    let spec = WindowSpec {
-        l,
-        l_b,
-        padding: Padding::Zeros,
-    };
-    gather_windows(&ds, &views, spec, &plan, &mut w);
+    let w = zero_padded_windows(&ds, &views, l, l_b, &plan);
     let x = FbInputs::windows(&w, inputs, od, ad, od);
     let noise = FbNoise::draw(n, d, ad, &cfg, &mut rng);
     assert!(noise.mix.iter().any(|&m| m) && noise.mix.iter().any(|&m| !m));

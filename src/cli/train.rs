@@ -161,7 +161,8 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
         a.resume.as_deref(),
         &with_backend(&a.set, a.backend, a.resume.is_none()),
     )?;
-    if let Some(b) = a.backend {
+    // a new run's --backend went in as run.backend above; a resumed run takes its stored config's
+    if let (Some(b), Some(_)) = (a.backend, &a.resume) {
         cfg.run.backend = b;
         cfg.validate(&config_path)?;
     }

@@ -517,7 +517,7 @@ impl<B: Backend> Actor<B> {
                 let step = obs.dims()[1] + self.act_dim(); // (o_k, a_{k-1})
                 enc.forward_at(with_z_per_step(pi.clone(), step, z), t_last)
             }
-            None => self.sz.forward(Tensor::cat(vec![obs, z], 1)),
+            None => self.e_sz(obs, z),
         }; // [N, p]
         self.mean_from(self.s.forward_at(pi, t_last), e_sz)
     }
