@@ -299,6 +299,35 @@ pub fn report(reps: usize) -> Result<ReportBench, crate::report::ReportError> {
     })
 }
 
+/// The `--serve` protocol of `benches/paired.py`, which alternates two such servers' steps so that both
+/// are timed under the same load on a shared host: after the warm-up, prints `ready`, then for each `step`
+/// line on stdin runs one step and prints its milliseconds; ends at end of input or any other line. Returns
+/// a row with no time (`NaN`): the driver has the figures.
+pub fn serve_steps(mut step: impl FnMut()) -> FbStepTime {
+    use std::io::{BufRead, Write};
+    let mut out = std::io::stdout().lock();
+    let ready = writeln!(out, "ready").and_then(|()| out.flush());
+    if ready.is_ok() {
+        for line in std::io::stdin().lock().lines() {
+            match line {
+                Ok(l) if l.trim() == "step" => {}
+                _ => break,
+            }
+            let t = Instant::now();
+            step();
+            let ms = 1e3 * t.elapsed().as_secs_f64();
+            if writeln!(out, "{ms:.4}").and_then(|()| out.flush()).is_err() {
+                break;
+            }
+        }
+    }
+    FbStepTime {
+        ms_per_step: f64::NAN,
+        gru_forward_ms: None,
+        gru_backward_ms: None,
+    }
+}
+
 /// The sizes `fbm bench fb` times: (name, widths, batch, FB-M's window length L = L_B and GRU width).
 /// "paper" is algorithms §7 (L = 32, GRU 512); "small" a size these CPUs train at in hours (L = 8, GRU 256).
 pub const FB_SIZES: [(&str, crate::agents::fb::nets::Archi, usize, usize, usize); 2] = [
@@ -341,6 +370,8 @@ pub struct FbStepBench {
     pub inputs: crate::agents::fb::nets::Inputs,
     /// Time the hand-written CPU step instead of Burn's.
     pub fused: bool,
+    /// Serve single timed steps on stdin/stdout ([`serve_steps`]) instead of timing `steps`.
+    pub serve: bool,
 }
 
 /// Network inputs of the widths `inputs` reads, uniform in [-1, 1) (windows for FB-M).
@@ -401,6 +432,11 @@ impl crate::backend::BackendTask for FbStepBench {
         for _ in 0..2 {
             step(&mut rng);
         }
+        if self.serve {
+            return serve_steps(|| {
+                std::hint::black_box(step(&mut rng));
+            });
+        }
         profile::take();
         let t = Instant::now();
         for _ in 0..self.steps {
@@ -426,6 +462,8 @@ pub struct HilpStepBench {
     pub steps: usize,
     /// Time the hand-written CPU step instead of Burn's.
     pub fused: bool,
+    /// Serve single timed steps on stdin/stdout ([`serve_steps`]) instead of timing `steps`.
+    pub serve: bool,
 }
 
 impl crate::backend::BackendTask for HilpStepBench {
@@ -456,6 +494,11 @@ impl crate::backend::BackendTask for HilpStepBench {
         };
         for _ in 0..2 {
             step(&mut rng);
+        }
+        if self.serve {
+            return serve_steps(|| {
+                std::hint::black_box(step(&mut rng));
+            });
         }
         let t = Instant::now();
         for _ in 0..self.steps {

@@ -142,3 +142,53 @@ fn rollout_prints_a_return_table() {
     }
     assert_eq!(rows[0]["task"], "walker_stand");
 }
+
+/// `fbm bench fb --serve` speaks `benches/paired.py`'s protocol: `ready` after the warm-up, then one time
+/// in milliseconds per `step` line, until its input ends; it serves exactly one step kind.
+#[test]
+fn bench_fb_serves_single_timed_steps() {
+    use std::io::Write;
+    let mut child = common::fbm_command(&[
+        "bench",
+        "fb",
+        "--serve",
+        "--methods",
+        "hilp",
+        "--backends",
+        "fused",
+        "--sizes",
+        "small",
+    ])
+    .stdin(std::process::Stdio::piped())
+    .stdout(std::process::Stdio::piped())
+    .spawn()
+    .unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(b"step\nstep\nstep\n")
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 4, "{text}");
+    assert_eq!(lines[0], "ready");
+    for l in &lines[1..] {
+        let ms: f64 = l.parse().unwrap_or_else(|_| panic!("not a time: {l}"));
+        assert!(ms > 0.0 && ms < 60_000.0, "{ms}");
+    }
+    let out = fbm(&[
+        "bench",
+        "fb",
+        "--serve",
+        "--methods",
+        "fb,hilp",
+        "--backends",
+        "fused",
+        "--sizes",
+        "small",
+    ]);
+    assert_fails_with(&out, &["--serve times one step"]);
+}

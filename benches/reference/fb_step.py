@@ -8,12 +8,14 @@ as the reference implementations write the step and "lean": with the two savings
 (one actor forward serves the target action and the actor loss, as the actor is not updated in between; the
 actor loss back-propagates through F without F's weight gradients), so that the comparison is like for like.
 
-Usage: benches/reference/fb_step.py [--steps 10] [--threads 2]   (needs `pip install torch`)
+Usage: benches/reference/fb_step.py [--steps 10] [--threads 2] [--serve paper|small [--lean]]   (needs `pip install torch`;
+--serve: one size's steps timed one at a time for benches/paired.py)
 """
 import argparse
 import copy
 import json
 import math
+import sys
 import time
 
 import torch
@@ -90,7 +92,7 @@ def polyak(pairs, tau=0.01):
                 pt.mul_(1 - tau).add_(tau * ps)
 
 
-def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False):
+def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False, timer=None):
     f, b, actor = Forward(od, ad, d, p, fh), Backward(od, d, bh), Actor(od, ad, d, p, ah)
     f_t, b_t = copy.deepcopy(f), copy.deepcopy(b)
     opt_fb = torch.optim.Adam(list(f.parameters()) + list(b.parameters()), lr=1e-4, eps=1e-8)
@@ -127,7 +129,7 @@ def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False):
         clamped_step(opt_a, actor.parameters())
         polyak(((f_t, f), (b_t, b)))
 
-    return timed(step, steps)
+    return (timer or timed)(step, steps)
 
 
 def timed(step, steps):
@@ -140,16 +142,38 @@ def timed(step, steps):
     return 1e3 * (time.perf_counter() - t) / steps
 
 
+def serve(step, _steps=None):
+    """The `--serve` protocol of benches/paired.py: two warm-up steps, `ready`, then one timed step per
+    `step` line read, its milliseconds written back; ends at end of input."""
+    for _ in range(2):
+        step()
+    print("ready", flush=True)
+    for line in sys.stdin:
+        if line.strip() != "step":
+            break
+        t = time.perf_counter()
+        step()
+        print(f"{1e3 * (time.perf_counter() - t):.4f}", flush=True)
+    return None
+
+
 def main(bench=bench, doc=__doc__):
-    """Times `bench` at the paper's size and the small size, as written and lean; prints JSON."""
+    """Times `bench` at the paper's size and the small size, as written and lean; prints JSON (or, with
+    `--serve SIZE`, serves one size's steps to benches/paired.py)."""
     ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--serve", choices=["paper", "small"], help="serve this size's steps on stdin/stdout")
+    ap.add_argument("--lean", action="store_true", help="with --serve: the lean step")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     paper_size = (24, 6, 50, 512, 1024, 512, 1024, 512)
     small_size = (24, 6, 50, 256, 256, 256, 256, 256)
+    if args.serve:
+        size = paper_size if args.serve == "paper" else small_size
+        bench(*size, 0, lean=args.lean, timer=serve)
+        return
     out = {"torch": torch.__version__, "threads": args.threads}
     out["paper_ms"] = bench(*paper_size, args.steps)
     out["small_ms"] = bench(*small_size, args.steps)

@@ -9,7 +9,8 @@ action slot, the actor at the s' windows), element-wise gradient clamp ±1, Adam
 Random windows of walker's widths (obs 24, act 6). Prints JSON: ms per step at the paper's size (widths as
 §5.3, batch 512, L = L_B = 32) and at the small size (widths 256, batch 256, L = L_B = 8).
 
-Usage: benches/reference/fbm_step.py [--steps 5] [--threads 2]   (needs `pip install torch`)
+Usage: benches/reference/fbm_step.py [--steps 5] [--threads 2] [--serve paper|small]   (needs `pip install torch`;
+--serve: one size's steps timed one at a time for benches/paired.py)
 """
 import argparse
 import copy
@@ -21,7 +22,7 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
-from fb_step import clamped_step, fb_loss, polyak, preprocessor, smooth
+from fb_step import clamped_step, fb_loss, polyak, preprocessor, serve, smooth, timed
 
 
 class EncGru(nn.Module):
@@ -68,7 +69,7 @@ class Actor(nn.Module):
         return smooth(mu, noise)
 
 
-def bench(od, ad, d, p, fh, ah, hd, n, l, steps):
+def bench(od, ad, d, p, fh, ah, hd, n, l, steps, timer=None):
     f, b, actor = Forward(od, ad, d, p, fh, hd), Backward(od, ad, d, p, hd), Actor(od, ad, d, p, ah, hd)
     f_t, b_t = copy.deepcopy(f), copy.deepcopy(b)
     opt_fb = torch.optim.Adam(list(f.parameters()) + list(b.parameters()), lr=1e-4, eps=1e-8)
@@ -106,12 +107,7 @@ def bench(od, ad, d, p, fh, ah, hd, n, l, steps):
         clamped_step(opt_a, actor.parameters())
         polyak(((f_t, f), (b_t, b)))
 
-    for _ in range(2):
-        step()
-    t = time.perf_counter()
-    for _ in range(steps):
-        step()
-    return 1e3 * (time.perf_counter() - t) / steps
+    return (timer or timed)(step, steps)
 
 
 def main():
@@ -119,10 +115,14 @@ def main():
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--sizes", default="paper,small")
+    ap.add_argument("--serve", choices=["paper", "small"], help="serve this size's steps on stdin/stdout (benches/paired.py)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     sizes = {"paper": (24, 6, 50, 512, 1024, 1024, 512, 512, 32), "small": (24, 6, 50, 256, 256, 256, 256, 256, 8)}
+    if args.serve:
+        bench(*sizes[args.serve], 0, timer=serve)
+        return
     out = {"torch": torch.__version__, "threads": args.threads}
     for name in args.sizes.split(","):
         out[f"{name}_ms"] = bench(*sizes[name], args.steps)

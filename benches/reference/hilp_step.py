@@ -11,7 +11,8 @@ Prints JSON: ms per step at the paper's size and at a small CPU size, as the ref
 "lean" (one actor forward for the target action and the actor loss; the actor loss without ψ's weight
 gradients), the two savings fbm's fused step makes.
 
-Usage: benches/reference/hilp_step.py [--steps 10] [--threads 2]   (needs `pip install torch`)
+Usage: benches/reference/hilp_step.py [--steps 10] [--threads 2] [--serve paper|small [--lean]]   (needs `pip install torch`;
+--serve: one size's steps timed one at a time for benches/paired.py)
 """
 import copy
 import math
@@ -31,7 +32,7 @@ def value(phi, s, g):
     return -((phi(s) - phi(g)).pow(2).sum(1).clamp_min(1e-6).sqrt())
 
 
-def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False):
+def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False, timer=None):
     phi1, phi2 = phi_net(od, d, bh), phi_net(od, d, bh)
     phi1_t, phi2_t = copy.deepcopy(phi1), copy.deepcopy(phi2)
     sf, actor = Forward(od, ad, d, p, fh), Actor(od, ad, d, p, ah)
@@ -97,7 +98,7 @@ def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False):
         clamped_step(opt_a, actor.parameters())
         polyak(((sf_t, sf),))
 
-    return timed(step, steps)
+    return (timer or timed)(step, steps)
 
 
 if __name__ == "__main__":

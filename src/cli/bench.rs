@@ -31,6 +31,9 @@ pub(crate) enum BenchCommand {
         /// Print JSON on stdout.
         #[arg(long)]
         json: bool,
+        /// Serve single timed steps on stdin/stdout for `benches/paired.py` (one method, backend and size).
+        #[arg(long)]
+        serve: bool,
     },
     /// Report statistics on 6 methods × 12 tasks × 5 seeds (synthetic scores): the full summary with CIs.
     Report {
@@ -102,8 +105,17 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
             sizes: only,
             memory,
             json,
+            serve,
         } => {
             use fbm::agents::fb::nets::{Inputs, MemoryConfig, MemoryModel};
+            anyhow::ensure!(
+                !serve
+                    || (methods.len() == 1
+                        && backends.len() == 1
+                        && only.len() == 1
+                        && memory.len() <= 1),
+                "--serve times one step: give exactly one of --methods, --backends and --sizes (and at most one --memory)"
+            );
             let memory = if memory.is_empty() {
                 vec![MemoryModel::Gru]
             } else {
@@ -150,6 +162,10 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                     {
                         let fused = b.engine == fbm::agents::Engine::Fused;
                         if fused && method == "fbm" && model != MemoryModel::Gru {
+                            anyhow::ensure!(
+                                !serve,
+                                "the fused engine has no {model:?} memory: serve it with --backends ndarray"
+                            );
                             if !json {
                                 println!(
                                     "{b:<8} fbm/{:<11} {name:<6}: the fused engine has no {model:?} memory",
@@ -176,6 +192,7 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                                     batch,
                                     steps,
                                     fused,
+                                    serve,
                                 },
                             )?
                         } else {
@@ -187,9 +204,13 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                                     steps,
                                     inputs,
                                     fused,
+                                    serve,
                                 },
                             )?
                         };
+                        if serve {
+                            return Ok(());
+                        }
                         if !json {
                             let split = match (t.gru_forward_ms, t.gru_backward_ms) {
                                 (Some(f), Some(g)) => format!(
