@@ -499,6 +499,39 @@ enum Saved {
     Nothing,
 }
 
+/// Rows `rows` of a row-major array of `n` rows.
+fn gather(x: &[f32], rows: &[usize], n: usize) -> Vec<f32> {
+    let w = x.len() / n;
+    let mut out = Vec::with_capacity(rows.len() * w);
+    for &r in rows {
+        out.extend_from_slice(&x[r * w..(r + 1) * w]);
+    }
+    out
+}
+
+impl MlpCache {
+    /// The cache of the same forward pass over rows `rows` alone (of `n`): a backward pass over a subset of
+    /// the batch, where the other rows' output gradients are zero.
+    pub fn gather_rows(&self, rows: &[usize], n: usize) -> MlpCache {
+        let saved = self
+            .saved
+            .iter()
+            .map(|s| match s {
+                Saved::Input(x) => Saved::Input(gather(x, rows, n)),
+                Saved::Ln(c) => Saved::Ln(LnCache {
+                    xhat: gather(&c.xhat, rows, n),
+                    rstd: gather(&c.rstd, rows, n),
+                }),
+                Saved::Nothing => Saved::Nothing,
+            })
+            .collect();
+        MlpCache {
+            saved,
+            out: gather(&self.out, rows, n),
+        }
+    }
+}
+
 impl Spans for Mlp {
     fn spans(&self, out: &mut Vec<(usize, usize)>) {
         for l in &self.layers {
