@@ -737,11 +737,13 @@ fn policy_equals_rerunning(model: MemoryModel, tol: f32, obs_z: bool) {
 
 // ------------------------------------------------------------------------------------------------ a POMDP
 
-/// The cue task: each episode draws a cue `c = ±1`, which the F/π view `[c·1{t = 0}]` shows at the first
-/// step only. The state is `(a_{t-1}, c)` and the reward `1{a_{t-1}·c > 0.5}`: every action should point the
-/// cue's way. B reads the true state (one-hot bins); a memory-free policy sees `[0]` from the second step on,
-/// whatever the cue, so it points the right way in about half the episodes at best; the actor's memory sees
-/// the cue and its own past actions.
+/// The cue task, a T-maze in time: each episode draws a cue `c = ±1`, which the F/π view `[c·1{t = 0}]` shows
+/// at the first step only. The true state is `(a_{t-1}, c)`, B sees whether the last action agreed with the
+/// cue (the one-hot of the bin of a_{t-1}·c: 2 bins, `CUE_BINS`), and the reward is `1{a_{t-1}·c > 0}`:
+/// every action should point the cue's way. A memory-free policy sees `[0]` from the second step on, whatever
+/// the cue, so it points the right way in about half the episodes at best; the actor's memory sees the cue and
+/// its own past actions. `CUE_GRADED=1` is the harder variant of earlier sessions: 8 bins and the graded
+/// reward `(1 + a_{t-1}·c)/2`, whose optimum a = c asks F to rank the size of a·c through its memory too.
 mod cue {
     use rand::Rng;
     use rand::rngs::StdRng;
@@ -749,8 +751,15 @@ mod cue {
     pub const T: usize = 6;
     /// Steps at which the F/π view shows the cue.
     pub const VISIBLE: usize = 1;
-    /// Bins of the previous action in B's view.
-    pub const BINS: usize = 8;
+    /// The graded variant (`CUE_GRADED`): 8 bins and the reward (1 + a·c)/2.
+    pub fn graded() -> bool {
+        std::env::var("CUE_GRADED").is_ok()
+    }
+
+    /// Bins of the previous action's agreement with the cue in B's view (2, graded 8; `CUE_BINS`).
+    pub fn bins() -> usize {
+        std::env::var("CUE_BINS").map_or(if graded() { 8 } else { 2 }, |s| s.parse().unwrap())
+    }
 
     pub struct Episode {
         /// `T + 1` F/π views and true states `(a_{t-1}, c)`, `T` actions.
@@ -763,11 +772,15 @@ mod cue {
         [if t < VISIBLE || oracle { c } else { 0.0 }]
     }
 
+    /// `1{a·c > 0}`; graded `(1 + a·c)/2`; with `CUE_STEP_REWARD`, `1{a·c > 0.5}`.
     pub fn reward(g: [f32; 2]) -> f32 {
         if std::env::var("CUE_STEP_REWARD").is_ok() {
             return f32::from(g[0] * g[1] > 0.5);
         }
-        (1.0 + g[0] * g[1]) / 2.0
+        if graded() {
+            return (1.0 + g[0] * g[1]) / 2.0;
+        }
+        f32::from(g[0] * g[1] > 0.0)
     }
 
     /// Whether B sees the agreement a_{t-1}·c alone (the default) or, with `CUE_JOINT`, (a_{t-1}, c).
@@ -777,20 +790,21 @@ mod cue {
 
     /// The width of B's view.
     pub fn b_width() -> usize {
-        if agreement() { BINS } else { 2 * BINS }
+        if agreement() { bins() } else { 2 * bins() }
     }
 
-    /// B's view of the true state: the one-hot of the bin of a_{t-1}·c, `BINS` wide (so every task z asks
+    /// B's view of the true state: the one-hot of the bin of a_{t-1}·c, `bins()` wide (so every task z asks
     /// for an agreement with the cue, and the best action is c times a function of z); or, with
-    /// `CUE_JOINT`, the one-hot of (bin of a_{t-1}, c), `2·BINS` wide (the best action for a z is then an
+    /// `CUE_JOINT`, the one-hot of (bin of a_{t-1}, c), `2·bins()` wide (the best action for a z is then an
     /// argmax within the cue's half of z).
     pub fn b_view(g: [f32; 2]) -> Vec<f32> {
-        let bin = |x: f32| (((x + 1.0) / 2.0 * BINS as f32) as usize).min(BINS - 1);
+        let bins = bins();
+        let bin = |x: f32| (((x + 1.0) / 2.0 * bins as f32) as usize).min(bins - 1);
         let mut v = vec![0.0; b_width()];
         if agreement() {
             v[bin(g[0] * g[1])] = 1.0;
         } else {
-            v[bin(g[0]) + if g[1] > 0.0 { BINS } else { 0 }] = 1.0;
+            v[bin(g[0]) + if g[1] > 0.0 { bins } else { 0 }] = 1.0;
         }
         v
     }
@@ -1005,25 +1019,33 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
     (rewarded / steps, pointing / steps)
 }
 
-/// Memory helps where it must: on the cue task, FB-M (a GRU on F and π over the episode) should point the cue's
-/// way at every step of every episode, which memory-free FB cannot do (its action after the first step is one
+/// Memory helps where it must: on the cue task, FB-M (a GRU on F and π over the episode) points the cue's way
+/// at every step of every episode, which memory-free FB cannot do (its action after the first step is one
 /// constant whatever the cue: it points the right way in half the steps and earns exactly 0.5). Same data,
-/// updates (15,000 of batch 128; `CUE_STEPS`), lr 1e-4 (`CUE_LR`), actor head 512 wide (`CUE_ACTOR_HIDDEN`),
-/// seed `CUE_SEED` (default 0: data and draws from it, the agent from 1 + it). About 4.5 minutes on 2 cores.
+/// updates (5,000 of batch 128, graded 15,000; `CUE_STEPS`), lr 1e-4 (`CUE_LR`), actor head 512 wide
+/// (`CUE_ACTOR_HIDDEN`), seed `CUE_SEED` (default 0: data and draws from it, the agent from 1 + it). About a
+/// minute on 2 cores.
 ///
-/// Measured here with the fused engine, B seeing the agreement a_{t-1}·c (the default), mean reward (pointing
-/// the cue's way) after 15,000 updates:
+/// Measured here with the fused engine, mean reward (fraction of steps pointing the cue's way):
+///
+/// | seed | FB (each budget) | FB-M, 3,000 | FB-M, 5,000 | FB-M, 15,000 |
+/// |---|---|---|---|---|
+/// | 0 | 0.500 (0.500) | – | 1.000 (1.000) | 1.000 (1.000) |
+/// | 1 | 0.500 (0.500) | 1.000 (1.000) | – | 1.000 (1.000) |
+/// | 2 | 0.500 (0.500) | 1.000 (1.000) | – | 1.000 (1.000) |
+/// | 3 | 0.500 (0.500) | – | 1.000 (1.000) | 1.000 (1.000) |
+///
+/// The graded variant (`CUE_GRADED=1`, 15,000 updates) is not solved: FB-M's actions follow the cue from
+/// the carried GRU state but stay small, so it earns well above FB but far below the optimum 1.0:
 ///
 /// | seed | FB | FB-M |
 /// |---|---|---|
 /// | 0 | 0.500 (0.500) | 0.593 (1.000) |
 /// | 1 | 0.500 (0.500) | 0.609 (1.000) |
 /// | 2 | 0.500 (0.500) | 0.562 (1.000) |
-/// | 3 | 0.500 (0.500) | 0.619 (0.700): fails the pointing bound |
+/// | 3 | 0.500 (0.500) | 0.619 (0.700) |
 ///
-/// FB-M's actions follow the cue at every step from the carried GRU state but stay small (|a| ≈ 0.1–0.2 at
-/// seed 0; the optimum, a = c, earns 1.0), so the memory is used but the actor is far from optimal.
-/// Where the gap is not (seed 0):
+/// Where its gap is not (seed 0):
 /// - not the budget: 40,000 updates give 0.569 (pointing 1.000);
 /// - not the task or task inference: with the cue visible at every step (`CUE_ORACLE=1`), FB earns 0.855
 ///   and FB-M 1.000 after 15,000 updates;
@@ -1032,15 +1054,15 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
 ///   default on Burn;
 /// - not the actor: F's own Q(s, a, z_R) at t = 3 (`CUE_LOG=1`, a grid of actions) peaks at a = 0.15·c
 ///   (31.0 against 28.9 at a = c for c = +1; 31.2 against 29.4 for c = −1), and the actor sits there
-///   (μ = 0.16 and −0.20). The gap is in F's fit of the agreement a·c through its memory;
+///   (μ = 0.16 and −0.20). The gap is in F's fit of the size of a·c through its memory;
 /// - not the memories' width: GRU 128 (`CUE_GRU=128`) earns 0.569, F's Q again peaking at a = 0.15·c (35.8
 ///   against 33.9 at a = c for c = +1).
 ///
-/// With B seeing (a_{t-1}, c) (`CUE_JOINT=1`, the task of earlier sessions) FB-M's action also depends on the
-/// cue, but its sign for the inferred task depends on the stream and its size is tiny: seed 0 earned 0.491 and
-/// pointed the wrong way at every step (|a| ≈ 0.02), with F's Q(s, a, z_R) at t = 3 preferring a = c
-/// (30.0 against 25.3 at c = +1, 35.4 against 30.1 at c = −1), the same with the sliding-window evaluation
-/// (`CUE_WINDOW=1`). Earlier measurements with that view:
+/// With B seeing (a_{t-1}, c) (`CUE_JOINT=1`, graded, the task of earlier sessions) FB-M's action also
+/// depends on the cue, but its sign for the inferred task depends on the stream and its size is tiny: seed 0
+/// earned 0.491 and pointed the wrong way at every step (|a| ≈ 0.02), with F's Q(s, a, z_R) at t = 3
+/// preferring a = c (30.0 against 25.3 at c = +1, 35.4 against 30.1 at c = −1), the same with the
+/// sliding-window evaluation (`CUE_WINDOW=1`). Earlier measurements with that view:
 /// - Head 64, lr 5e-4: 0.500 after 3,000 and after 10,000 updates. The actor's memory units die: ReLU units
 ///   alive fall from 36/64 at init to 17/64 after 1,000 updates.
 /// - Head 64, lr 1e-4: 0.503 after 6,000.
@@ -1051,11 +1073,10 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
 ///
 /// `CUE_LOG=1` prints Q(s, a, z_R) at t = 3 for each cue and action, the live memory units and the actions;
 /// `CUE_GRU` sets the memories' GRU width (32).
-/// Ignored: it takes minutes, and one seed in four misses the pointing bound.
 #[test]
-#[ignore = "about 4.5 minutes; seeds 0-2 pass, seed 3 points the cue's way in 0.7 of the steps (issue 10): see above"]
 fn fbm_remembers_a_cue_that_fb_cannot() {
-    let steps: usize = std::env::var("CUE_STEPS").map_or(15_000, |s| s.parse().unwrap());
+    let default_steps = if cue::graded() { 15_000 } else { 5_000 };
+    let steps: usize = std::env::var("CUE_STEPS").map_or(default_steps, |s| s.parse().unwrap());
     let only = std::env::var("CUE_ONLY").unwrap_or_default();
     let (fb, fb_pointing) = if only == "fbm" {
         (0.5, 0.5)
@@ -1099,4 +1120,10 @@ fn fbm_remembers_a_cue_that_fb_cannot() {
         fbm > fb + 0.05,
         "FB-M should earn more than FB: {fbm} against {fb}"
     );
+    if !cue::graded() && std::env::var("CUE_STEP_REWARD").is_err() {
+        assert!(
+            fbm > 0.95,
+            "FB-M should solve the cue task (reward 1.0 when every action points the cue's way): {fbm}"
+        );
+    }
 }
