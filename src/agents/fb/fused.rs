@@ -161,13 +161,12 @@ impl FNet {
             None => sa.net.backward(sa.of_buf(w), None, &c.sa, d_sa, n, want),
         }
     }
-}
 
-impl FNet {
     /// The gradient of F's (s, a) input that `want` asks for, of a loss that reads head 1 at rows `rows1`
     /// and head 2 at the other rows (`d1` and `d2`: those rows' output gradients, in `rows1`'s order and in
     /// row order): each head back-propagates its own rows only, half the heads' work of
     /// [`FNet::backward`] with zero gradients in the other head's rows. No parameter gradients.
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn input_grad_split(
         &self,
         w: &[f32],
