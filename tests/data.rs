@@ -311,6 +311,43 @@ fn cli_dataset_commands() {
     assert_eq!(v["transitions"], 2000);
     assert_eq!(v["meta"]["domain"], "quadruped");
     assert_eq!(v["meta"]["mujoco_version"], "3.17.0");
+    // --rewards: every task's reward at every stored state, against the simulator's own reward there
+    let r = std::process::Command::new(exe)
+        .args(["dataset", "info", "--json", "--rewards"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    let ds = fbm::data::store::load(&out).unwrap();
+    let mut sim = fbm::env::Simulator::new(Domain::Quadruped, ds.meta.dynamics).unwrap();
+    let tasks = v["rewards"].as_array().unwrap();
+    assert_eq!(tasks.len(), Domain::Quadruped.task_names().len());
+    for (k, t) in tasks.iter().enumerate() {
+        let rewards: Vec<f64> = (0..ds.rows())
+            .map(|row| {
+                sim.set_state(ds.physics_row(row)).unwrap();
+                sim.reward(k) as f32 as f64
+            })
+            .collect();
+        let mean = rewards.iter().sum::<f64>() / rewards.len() as f64;
+        let above = rewards.iter().filter(|&&x| x > 0.5).count() as f64 / rewards.len() as f64;
+        let max = rewards.iter().cloned().fold(f64::MIN, f64::max);
+        assert_eq!(
+            t["task"],
+            format!("quadruped_{}", Domain::Quadruped.task_names()[k])
+        );
+        assert!(
+            (t["mean"].as_f64().unwrap() - mean).abs() < 1e-9,
+            "{t} {mean}"
+        );
+        assert!(
+            (t["above_half"].as_f64().unwrap() - above).abs() < 1e-12,
+            "{t} {above}"
+        );
+        assert!((t["max"].as_f64().unwrap() - max).abs() < 1e-9, "{t} {max}");
+        assert!(t["p99"].as_f64().unwrap() <= max);
+    }
     // import of a mismatched domain: one error line naming the file, exit 1, no output file
     let src = dir.join("src");
     std::fs::create_dir_all(&src).unwrap();

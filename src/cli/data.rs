@@ -79,6 +79,10 @@ pub(crate) enum DatasetCommand {
         /// state dimensions and their quantile ranges (`data::coverage`).
         #[arg(long)]
         coverage: bool,
+        /// Also every task's reward over the dataset's states, relabelled from the stored physics (loads the
+        /// whole file): the mean, the fraction of states above 0.5, the 99th percentile and the maximum.
+        #[arg(long)]
+        rewards: bool,
     },
     /// Check a dataset in full: every column chunk against its checksums, the schema, the episode index and
     /// every value's finiteness. Exit 1 when anything is wrong.
@@ -267,19 +271,32 @@ pub(crate) fn dataset_command(c: DatasetCommand) -> Result<()> {
             path,
             json,
             coverage,
+            rewards,
         } => {
             let i = fbm::data::store::info(&path)?;
-            let cov = if coverage {
-                Some(fbm::data::coverage::coverage(&fbm::data::store::load(
-                    &path,
-                )?))
+            let ds = if coverage || rewards {
+                Some(fbm::data::store::load(&path)?)
             } else {
                 None
+            };
+            let cov = ds
+                .as_ref()
+                .filter(|_| coverage)
+                .map(fbm::data::coverage::coverage);
+            let task_rewards = match ds.as_ref().filter(|_| rewards) {
+                Some(ds) => Some(
+                    fbm::data::coverage::task_rewards(ds)
+                        .with_context(|| format!("relabelling {}", path.display()))?,
+                ),
+                None => None,
             };
             if json {
                 let mut v = serde_json::to_value(&i)?;
                 if let Some(c) = &cov {
                     v["coverage"] = serde_json::to_value(c)?;
+                }
+                if let Some(r) = &task_rewards {
+                    v["rewards"] = serde_json::to_value(r)?;
                 }
                 println!("{}", serde_json::to_string_pretty(&v)?);
             } else {
@@ -323,6 +340,22 @@ pub(crate) fn dataset_command(c: DatasetCommand) -> Result<()> {
                 );
                 if let Some(c) = &cov {
                     print_coverage(c);
+                }
+                if let Some(r) = &task_rewards {
+                    println!(
+                        "  rewards over {} states (relabelled from physics)",
+                        i.transitions + i.episodes
+                    );
+                    println!(
+                        "    {:<24} {:>8} {:>10} {:>8} {:>8}",
+                        "task", "mean", "share>0.5", "p99", "max"
+                    );
+                    for t in r {
+                        println!(
+                            "    {:<24} {:>8.4} {:>10.4} {:>8.4} {:>8.4}",
+                            t.task, t.mean, t.above_half, t.p99, t.max
+                        );
+                    }
                 }
             }
         }

@@ -292,3 +292,43 @@ pub fn coverage(ds: &Dataset) -> CoverageReport {
         dims,
     }
 }
+
+/// One task's reward over a dataset's states: how much of the task's signal the data holds.
+#[derive(Clone, Debug, Serialize)]
+pub struct TaskRewards {
+    pub task: String,
+    /// Mean over every row (every stored state).
+    pub mean: f64,
+    /// Fraction of rows whose reward is above 0.5.
+    pub above_half: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+/// Every task of the dataset's domain, relabelled at every row from its physics state under the dataset's
+/// own dynamics (`fbm dataset info --rewards`).
+pub fn task_rewards(ds: &Dataset) -> Result<Vec<TaskRewards>, super::DataError> {
+    let rows: Vec<usize> = (0..ds.rows()).collect();
+    ds.meta
+        .domain
+        .tasks()
+        .map(|task| {
+            let mut r = super::sampler::relabel_rows(ds, task, ds.meta.dynamics, &rows)?;
+            let n = r.len().max(1) as f64;
+            let mean = r.iter().map(|&x| x as f64).sum::<f64>() / n;
+            let above_half = r.iter().filter(|&&x| x > 0.5).count() as f64 / n;
+            r.sort_by(f32::total_cmp);
+            let at = |q: f64| {
+                r.get(((r.len() as f64 - 1.0) * q).round() as usize)
+                    .map_or(0.0, |&x| x as f64)
+            };
+            Ok(TaskRewards {
+                task: task.to_string(),
+                mean,
+                above_half,
+                p99: at(0.99),
+                max: at(1.0),
+            })
+        })
+        .collect()
+}
