@@ -208,15 +208,18 @@ impl Coverage {
     }
 }
 
+/// The `p` quantile of sorted `v` by nearest rank (NaN when empty).
+fn nearest_rank(v: &[f32], p: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v[((p * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)] as f64
+}
+
 /// One key dimension's quantiles and occupied bins over `states` (sorted in place).
 fn dim_coverage(d: &KeyDim, mut v: Vec<f32>) -> DimCoverage {
     v.sort_by(|a, b| a.total_cmp(b));
-    let q = |p: f64| -> f64 {
-        if v.is_empty() {
-            return f64::NAN;
-        }
-        v[((p * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)] as f64
-    };
+    let q = |p: f64| nearest_rank(&v, p);
     let mut bins: Vec<usize> = v.iter().map(|x| d.bin(*x as f64)).collect();
     bins.dedup();
     DimCoverage {
@@ -309,26 +312,24 @@ pub struct TaskRewards {
 /// own dynamics (`fbm dataset info --rewards`).
 pub fn task_rewards(ds: &Dataset) -> Result<Vec<TaskRewards>, super::DataError> {
     let rows: Vec<usize> = (0..ds.rows()).collect();
-    ds.meta
+    let per_row = super::sampler::relabel_rows_every_task(ds, ds.meta.dynamics, &rows)?;
+    let n = per_row.len().max(1) as f64;
+    Ok(ds
+        .meta
         .domain
         .tasks()
         .map(|task| {
-            let mut r = super::sampler::relabel_rows(ds, task, ds.meta.dynamics, &rows)?;
-            let n = r.len().max(1) as f64;
+            let mut r: Vec<f32> = per_row.iter().map(|all| all[task.index]).collect();
             let mean = r.iter().map(|&x| x as f64).sum::<f64>() / n;
             let above_half = r.iter().filter(|&&x| x > 0.5).count() as f64 / n;
             r.sort_by(f32::total_cmp);
-            let at = |q: f64| {
-                r.get(((r.len() as f64 - 1.0) * q).round() as usize)
-                    .map_or(0.0, |&x| x as f64)
-            };
-            Ok(TaskRewards {
+            TaskRewards {
                 task: task.to_string(),
                 mean,
                 above_half,
-                p99: at(0.99),
-                max: at(1.0),
-            })
+                p99: nearest_rank(&r, 0.99),
+                max: nearest_rank(&r, 1.0),
+            }
         })
-        .collect()
+        .collect())
 }

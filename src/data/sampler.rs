@@ -444,20 +444,42 @@ pub fn relabel_rows(
             format!("cannot label a {} dataset", ds.meta.domain),
         ));
     }
+    relabel_with(ds, dynamics, rows, |sim| sim.reward(task.index) as f32)
+}
+
+/// Every task's reward at dataset rows, `[row][task]` in registry order, relabelled like [`relabel_rows`]
+/// with one state set per row.
+pub fn relabel_rows_every_task(
+    ds: &Dataset,
+    dynamics: Dynamics,
+    rows: &[usize],
+) -> Result<Vec<Vec<f32>>, DataError> {
+    relabel_with(ds, dynamics, rows, |sim| {
+        sim.rewards().into_iter().map(|r| r as f32).collect()
+    })
+}
+
+/// `read` of the simulator set to each row's physics state, in parallel (one simulator per chunk).
+fn relabel_with<T: Send>(
+    ds: &Dataset,
+    dynamics: Dynamics,
+    rows: &[usize],
+    read: impl Fn(&Simulator) -> T + Sync,
+) -> Result<Vec<T>, DataError> {
     let chunk = rows.len().div_ceil(rayon::current_num_threads()).max(1);
-    let parts: Vec<Vec<f32>> = rows
+    let parts: Vec<Vec<T>> = rows
         .par_chunks(chunk)
-        .map(|rs| -> Result<Vec<f32>, DataError> {
-            let mut sim = Simulator::new(task.domain, dynamics)?;
+        .map(|rs| -> Result<Vec<T>, DataError> {
+            let mut sim = Simulator::new(ds.meta.domain, dynamics)?;
             rs.iter()
                 .map(|&r| {
                     sim.set_state(ds.physics_row(r))?;
-                    Ok(sim.reward(task.index) as f32)
+                    Ok(read(&sim))
                 })
                 .collect()
         })
         .collect::<Result<_, _>>()?;
-    Ok(parts.concat())
+    Ok(parts.into_iter().flatten().collect())
 }
 
 /// K labelled samples for zero-shot task inference: states `s' = o_j` (`j ∈ [1, T - 1]`, so that B's window

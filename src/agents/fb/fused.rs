@@ -163,26 +163,19 @@ impl FNet {
     }
 
     /// The gradient of F's (s, a) input that `want` asks for, of a loss that reads head 1 at rows `rows1`
-    /// and head 2 at the other rows (`d1` and `d2`: those rows' output gradients, in `rows1`'s order and in
-    /// row order): each head back-propagates its own rows only, half the heads' work of
+    /// and head 2 at rows `rows2` (together every row once; `d1` and `d2`: those rows' output gradients, in
+    /// the same order): each head back-propagates its own rows only, half the heads' work of
     /// [`FNet::backward`] with zero gradients in the other head's rows. No parameter gradients.
-    #[allow(clippy::too_many_arguments)]
     pub(crate) fn input_grad_split(
         &self,
         w: &[f32],
         c: &FCache,
-        rows1: &[usize],
-        d1: Vec<f32>,
-        d2: Vec<f32>,
+        (rows1, d1): (&[usize], Vec<f32>),
+        (rows2, d2): (&[usize], Vec<f32>),
         n: usize,
         want: InputGrad,
     ) -> Option<Vec<f32>> {
         let p = self.p;
-        let mut in1 = vec![false; n];
-        for &r in rows1 {
-            in1[r] = true;
-        }
-        let rows2: Vec<usize> = (0..n).filter(|&r| !in1[r]).collect();
         let (h1, h2) = (&self.h1, &self.h2);
         let head = |h: &Local<Mlp>, c: &MlpCache, rows: &[usize], d: Vec<f32>| {
             if rows.is_empty() {
@@ -193,13 +186,10 @@ impl FNet {
                 .backward(h.of_buf(w), None, &c, d, rows.len(), true)
                 .unwrap()
         };
-        let (dh1, dh2) = rayon::join(
-            || head(h1, &c.h1, rows1, d1),
-            || head(h2, &c.h2, &rows2, d2),
-        );
+        let (dh1, dh2) = rayon::join(|| head(h1, &c.h1, rows1, d1), || head(h2, &c.h2, rows2, d2));
         // the (s, a) half of each row's input gradient, from the head that read it
         let mut d_sa = vec![0.0f32; n * p];
-        for (rows, dh) in [(rows1, &dh1), (&rows2[..], &dh2)] {
+        for (rows, dh) in [(rows1, &dh1), (rows2, &dh2)] {
             for (j, &r) in rows.iter().enumerate() {
                 d_sa[r * p..(r + 1) * p].copy_from_slice(&dh[j * 2 * p..j * 2 * p + p]);
             }
@@ -683,7 +673,8 @@ impl ActorStep<'_> {
             Keep::NewestStep,
         );
         // each row's loss reads the head with the smaller Q: its gradient -z/N reaches that head only
-        let (mut rows1, mut d1, mut d2) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut rows1, mut d1, mut rows2, mut d2) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let mut q_sum = 0.0f64;
         for i in 0..n {
             let zi = &z[i * d..(i + 1) * d];
@@ -696,12 +687,12 @@ impl ActorStep<'_> {
             };
             let (q1, q2) = (q(&fa.h1.out), q(&fa.h2.out));
             q_sum += q1.min(q2) as f64;
-            let dst = if q1 <= q2 {
-                rows1.push(i);
-                &mut d1
+            let (rows, dst) = if q1 <= q2 {
+                (&mut rows1, &mut d1)
             } else {
-                &mut d2
+                (&mut rows2, &mut d2)
             };
+            rows.push(i);
             dst.extend(zi.iter().map(|zv| -zv / n as f32));
         }
         let da = self
@@ -709,9 +700,8 @@ impl ActorStep<'_> {
             .input_grad_split(
                 self.f_weights,
                 &fa,
-                &rows1,
-                d1,
-                d2,
+                (&rows1, d1),
+                (&rows2, d2),
                 n,
                 InputGrad::LastStep(ad),
             )
