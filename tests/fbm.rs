@@ -26,24 +26,10 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 mod common;
-use common::{direct_losses, dot, rows, t, vals};
+use common::{assert_close, direct_losses, dot, param_grads, random, rows, t, vals};
 
 type B = Autodiff<NdArray>;
 type I = NdArray;
-
-fn random(n: usize, rng: &mut StdRng) -> Vec<f32> {
-    (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect()
-}
-
-fn assert_close(a: &[f32], b: &[f32], tol: f32, what: &str) {
-    assert_eq!(a.len(), b.len(), "{what}: lengths");
-    for (k, (x, y)) in a.iter().zip(b).enumerate() {
-        assert!(
-            (x - y).abs() <= tol * y.abs().max(1.0),
-            "{what}[{k}]: {x} vs {y}"
-        );
-    }
-}
 
 /// `[rows, cols]` row-major, transposed.
 fn transpose(v: &[f32], rows: usize, cols: usize) -> Vec<f32> {
@@ -206,17 +192,6 @@ fn gru_equals_a_per_gate_loop() {
     }
 }
 
-/// Every parameter gradient of a module in visit order (the fused engine's buffer layout).
-struct Grads<'a>(&'a <B as AutodiffBackend>::Gradients, Vec<f32>);
-impl ModuleVisitor<B> for Grads<'_> {
-    fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<B, D>>) {
-        let g = p
-            .grad(self.0)
-            .unwrap_or_else(|| Tensor::zeros(p.val().shape(), &Default::default()));
-        self.1.extend(vals(g));
-    }
-}
-
 /// The fused Enc_GRU (per-step preprocessor, GRU, post-layer and ReLU) equals Burn's forward pass, and its
 /// hand-written backward (BPTT over the window) equals Burn's autodiff: every parameter gradient, the input
 /// gradient, and the newest step's input gradient alone.
@@ -255,8 +230,7 @@ fn encoder_on_this_pool(n: usize) {
         let x = t::<B, 2>(&xv, [n, l * step]).require_grad();
         let y = enc.forward(x.clone());
         let grads = (y.clone() * t::<B, 2>(&dy, [n, out])).sum().backward();
-        let mut burn_g = Grads(&grads, Vec::new());
-        enc.visit(&mut burn_g);
+        let burn_g = param_grads(&enc, &grads);
 
         let cache = fused.forward(&w, xv.clone(), n);
         assert_close(&cache.out, &vals(y), 1e-5, "output");
@@ -264,7 +238,7 @@ fn encoder_on_this_pool(n: usize) {
         let dx = fused
             .backward(&w, Some(&mut g), &cache, dy.clone(), n, InputGrad::All)
             .unwrap();
-        assert_close(&g, &burn_g.1, 1e-4, "parameter gradients");
+        assert_close(&g, &burn_g, 1e-4, "parameter gradients");
         let burn_dx = vals(x.grad(&grads).unwrap());
         assert_close(&dx, &burn_dx, 1e-4, "input gradient");
         // the newest step's last 2 inputs alone, without parameter gradients (one step of the recursion)
@@ -448,7 +422,7 @@ fn fbm_with_actor_obs_z_trains_evaluates_and_is_refused_by_fused() {
         "agent.memory.l_b=2",
         "agent.memory.gru_dim=8",
     ];
-    let (dir, args) = common::burn_only_memory_end_to_end("obs-z-train", &set, "(o, z)");
+    let (dir, args) = common::memory_end_to_end("obs-z-train", &set, Some("(o, z)"));
     let rescued = dir.join("rescued");
     let mut a: Vec<&str> = args.iter().map(String::as_str).collect();
     a.extend(["--set", "run.backend=\"fused\"", "--set", "run.steps=5"]);

@@ -1,11 +1,11 @@
 //! The hand-written CPU step (`agents::fused`) against Burn's autodiff step (`FbAgent`, itself checked
 //! against direct loss computations in tests/fb.rs): the same metrics and the same weights, targets and Adam
-//! states after several steps, for FB, FB-stack and FB-M (every memory location), and a lossless round trip through an `FbAgent`.
+//! states after several steps, for FB, FB-stack and FB-M (every memory location; the GRU and S4d memories), and a lossless round trip through an `FbAgent`.
 
 use burn::backend::{Autodiff, NdArray};
 use burn::module::AutodiffModule;
 use fbm::agents::fb::fused::FusedFb;
-use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryOn, StackConfig};
+use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryModel, MemoryOn, StackConfig};
 use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbMetrics, FbNoise};
 use fbm::nn::fused::burn_io::parameters;
 use rand::SeedableRng;
@@ -186,6 +186,18 @@ fn memory(on: MemoryOn) -> Inputs {
 #[test]
 fn fused_step_equals_burn_fbm() {
     check(memory(MemoryOn::All));
+}
+
+#[test]
+fn fused_step_equals_burn_fbm_s4d() {
+    check(Inputs::Memory(MemoryConfig {
+        model: MemoryModel::S4d,
+        s4d_modes: 4,
+        ..match memory(MemoryOn::All) {
+            Inputs::Memory(m) => m,
+            _ => unreachable!(),
+        }
+    }));
 }
 
 #[test]

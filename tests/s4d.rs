@@ -1,8 +1,9 @@
 //! The S4d memory (algorithms §5.9) against a direct computation written here: the layer's convolution mode
 //! (training) and its step mode (evaluation) against the explicit complex recurrence, in float64, on a
 //! 64-step sequence; the encoder's carried state against re-encoding every prefix; gradients into every
-//! parameter (Δ, A, C, D and the linears); FB-M with S4d memory trained and evaluated end to end on ndarray,
-//! and refused with one sentence on the fused engine.
+//! parameter (Δ, A, C, D and the linears); the fused engine's S4d encoder against Burn's autodiff (output,
+//! every parameter gradient, the input gradients for each `Keep`); FB-M with S4d memory trained and
+//! evaluated end to end on ndarray and on the fused engine.
 
 use burn::backend::{Autodiff, NdArray};
 use burn::module::Param;
@@ -12,7 +13,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 mod common;
-use common::{burn_only_memory_end_to_end, t, vals};
+use common::{memory_end_to_end, t, vals};
 
 type I = NdArray;
 type B = Autodiff<NdArray>;
@@ -209,7 +210,7 @@ fn s4d_gradients_reach_every_parameter() {
 }
 
 #[test]
-fn fbm_with_s4d_memory_trains_and_evaluates_on_ndarray_and_is_refused_by_fused() {
+fn fbm_with_s4d_memory_trains_and_evaluates_on_ndarray_and_fused() {
     let set = [
         "run.method=fbm",
         "agent.memory.model=\"s4d\"",
@@ -217,6 +218,91 @@ fn fbm_with_s4d_memory_trains_and_evaluates_on_ndarray_and_is_refused_by_fused()
         "agent.memory.l_b=3",
         "agent.memory.s4d_modes=4",
     ];
-    let (dir, _) = burn_only_memory_end_to_end("s4d-train", &set, "S4d");
+    let (dir, _) = memory_end_to_end("s4d-train", &set, None);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The fused S4d encoder (preprocessor, the S4 layer at the last position, exact GELU, GLU, post-layer and
+/// ReLU) equals Burn's forward pass, and its hand-written backward pass — the kernel's chain rule through
+/// the zero-order hold included — equals Burn's autodiff: every parameter gradient (log Δ, Re A, Im A, C, D
+/// and the linears), the input gradient, and the newest step's input gradient for each `Keep`.
+#[test]
+fn fused_s4d_encoder_equals_burn_autodiff() {
+    use burn::module::AutodiffModule;
+    use fbm::nn::fused::burn_io::parameters;
+    use fbm::nn::fused::layers::ParamIndex;
+    use fbm::nn::fused::memory::{InputGrad, Keep};
+    use fbm::nn::fused::s4d as fused;
+    let (n, l, step, p, m, out) = (6, 5, 4, 7, 3, 5);
+    let dev = Default::default();
+    for relu_out in [true, false] {
+        B::seed(&dev, 21);
+        let enc = S4dEncoder::<B>::new(step, p, m, out, relu_out, &dev);
+        let ix = ParamIndex::of(&enc);
+        let engine = fused::S4dEncoder::from_burn(&enc, &ix);
+        let w = parameters(&enc.valid());
+        let mut rng = StdRng::seed_from_u64(12);
+        let xv = common::random(n * l * step, &mut rng);
+        let dy = common::random(n * out, &mut rng);
+
+        let x = t::<B, 2>(&xv, [n, l * step]).require_grad();
+        let y = enc.forward(x.clone());
+        let grads = (y.clone() * t::<B, 2>(&dy, [n, out])).sum().backward();
+        let burn_g = common::param_grads(&enc, &grads);
+        let burn_dx = vals(x.grad(&grads).unwrap());
+
+        let cache = engine.forward_keeping(&w, xv.clone(), n, Keep::All);
+        common::assert_close(&cache.out, &vals(y), 1e-5, "output");
+        let mut g = vec![0.0; ix.len];
+        let dx = engine
+            .backward(&w, Some(&mut g), &cache, dy.clone(), n, InputGrad::All)
+            .unwrap();
+        let worst = g
+            .iter()
+            .zip(&burn_g)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        eprintln!(
+            "fused S4d (relu_out {relu_out}): worst parameter gradient difference {worst:.2e}"
+        );
+        common::assert_close(&g, &burn_g, 1e-4, "parameter gradients");
+        // each of the S4 layer's parameters has a gradient (not all zeros)
+        for (what, at, len) in [
+            ("log Δ", engine.s4.log_dt, p),
+            ("Re A", engine.s4.log_a_real, p * m),
+            ("Im A", engine.s4.a_imag, p * m),
+            ("Re C", engine.s4.c_real, p * m),
+            ("Im C", engine.s4.c_imag, p * m),
+            ("D", engine.s4.d, p),
+        ] {
+            assert!(g[at..at + len].iter().any(|&v| v != 0.0), "{what}");
+        }
+        common::assert_close(&dx, &burn_dx, 1e-4, "input gradient");
+        let expect: Vec<f32> = burn_dx
+            .chunks_exact(l * step)
+            .flat_map(|r| r[l * step - 2..].to_vec())
+            .collect();
+        let last = engine
+            .backward(&w, None, &cache, dy.clone(), n, InputGrad::LastStep(2))
+            .unwrap();
+        common::assert_close(&last, &expect, 1e-4, "newest step's input gradient");
+        let newest = engine.forward_keeping(&w, xv.clone(), n, Keep::NewestStep);
+        common::assert_close(
+            &newest.out,
+            &cache.out,
+            1e-6,
+            "output, keeping the newest step",
+        );
+        let last_kept = engine
+            .backward(&w, None, &newest, dy.clone(), n, InputGrad::LastStep(2))
+            .unwrap();
+        common::assert_close(
+            &last_kept,
+            &expect,
+            1e-4,
+            "newest step's input gradient, keeping the newest step",
+        );
+        let nothing = engine.forward_keeping(&w, xv.clone(), n, Keep::Nothing);
+        common::assert_close(&nothing.out, &cache.out, 1e-6, "output, keeping nothing");
+    }
 }

@@ -19,7 +19,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
 mod common;
-use common::{burn_only_memory_end_to_end, fbm, t, vals};
+use common::{fbm, memory_end_to_end, t, vals};
 
 type I = NdArray;
 type B = Autodiff<NdArray>;
@@ -431,7 +431,7 @@ fn fbm_with_transformer_memory_trains_evaluates_and_is_refused_by_fused() {
         "agent.memory.transformer.heads=2",
         "agent.memory.transformer.ff=16",
     ];
-    let (dir, args) = burn_only_memory_end_to_end("transformer-train", &set, "Transformer");
+    let (dir, args) = memory_end_to_end("transformer-train", &set, Some("Transformer"));
     // sizes that cannot build a layer: one sentence, nothing written
     let bad = dir.join("bad");
     let mut a: Vec<&str> = args.iter().map(String::as_str).collect();

@@ -161,7 +161,7 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                         .filter(|(n, ..)| only.is_empty() || only.iter().any(|s| s == n))
                     {
                         let fused = b.engine == fbm::agents::Engine::Fused;
-                        if fused && method == "fbm" && model != MemoryModel::Gru {
+                        if fused && method == "fbm" && model == MemoryModel::Transformer {
                             anyhow::ensure!(
                                 !serve,
                                 "the fused engine has no {model:?} memory: serve it with --backends ndarray"

@@ -248,14 +248,15 @@ pub fn interrupted_and_whole_runs(cfg: &Path, dir: &Path) -> (PathBuf, PathBuf) 
     (a, b)
 }
 
-/// FB-M with a memory model that only Burn's backends have, end to end: `fbm train` of
-/// [`tiny_config`] (20 steps, evaluations at 0, 10 and 20) with `set` on ndarray, finite training logs,
-/// `fbm eval` of the checkpoint, and `--backend fused` refused with one sentence naming `model` and nothing
-/// written. Returns the test's folder and the `train` arguments (without `--backend` and `--out`).
-pub fn burn_only_memory_end_to_end(
+/// FB-M with a memory model end to end: `fbm train` of [`tiny_config`] (20 steps, evaluations at 0, 10 and
+/// 20) with `set` on ndarray, finite training logs, `fbm eval` of the checkpoint; then `--backend fused`:
+/// with `refused = Some(model)` (a memory only Burn's backends have) refused with one sentence naming
+/// `model` and nothing written, with `None` trained there too (finite logs, three evaluations). Returns the
+/// test's folder and the `train` arguments (without `--backend` and `--out`).
+pub fn memory_end_to_end(
     name: &str,
     set: &[&str],
-    model: &str,
+    refused: Option<&str>,
 ) -> (PathBuf, Vec<String>) {
     let dir = tmpdir(name);
     let cfg = dir.join("tiny.toml");
@@ -306,6 +307,17 @@ pub fn burn_only_memory_end_to_end(
         "--out",
         fused.to_str().unwrap(),
     ]));
+    let Some(model) = refused else {
+        ok(&o);
+        let trained = std::fs::read_to_string(fused.join("train.csv")).unwrap();
+        assert!(trained.lines().skip(1).all(|l| {
+            l.split(',')
+                .all(|x| x.parse::<f64>().is_ok_and(f64::is_finite))
+        }));
+        let eval = std::fs::read_to_string(fused.join("eval.csv")).unwrap();
+        assert_eq!(eval.lines().count(), 1 + 3, "fused evaluations:\n{eval}");
+        return (dir, args);
+    };
     assert_eq!(o.status.code(), Some(1));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(
@@ -328,4 +340,50 @@ pub fn t<B: burn::prelude::Backend, const D: usize>(
 /// A tensor's values, row-major.
 pub fn vals<B: burn::prelude::Backend, const D: usize>(x: burn::prelude::Tensor<B, D>) -> Vec<f32> {
     x.into_data().convert::<f32>().into_vec().unwrap()
+}
+
+/// Every parameter gradient of a module in visit order (the fused engine's buffer layout), zeros where a
+/// parameter got none.
+pub fn param_grads<M: burn::module::Module<AutodiffNd>>(
+    m: &M,
+    grads: &<AutodiffNd as burn::tensor::backend::AutodiffBackend>::Gradients,
+) -> Vec<f32> {
+    struct Grads<'a>(
+        &'a <AutodiffNd as burn::tensor::backend::AutodiffBackend>::Gradients,
+        Vec<f32>,
+    );
+    impl burn::module::ModuleVisitor<AutodiffNd> for Grads<'_> {
+        fn visit_float<const D: usize>(
+            &mut self,
+            p: &burn::module::Param<burn::prelude::Tensor<AutodiffNd, D>>,
+        ) {
+            let g = p.grad(self.0).unwrap_or_else(|| {
+                burn::prelude::Tensor::zeros(p.val().shape(), &Default::default())
+            });
+            self.1.extend(vals(g));
+        }
+    }
+    let mut v = Grads(grads, Vec::new());
+    m.visit(&mut v);
+    v.1
+}
+
+/// Burn's autodiff on ndarray, the backend the engine checks run on.
+pub type AutodiffNd = burn::backend::Autodiff<burn::backend::NdArray>;
+
+/// `n` uniform draws in [-1, 1).
+pub fn random(n: usize, rng: &mut rand::rngs::StdRng) -> Vec<f32> {
+    use rand::Rng;
+    (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect()
+}
+
+/// Element-wise closeness, relative to the larger of |b| and 1.
+pub fn assert_close(a: &[f32], b: &[f32], tol: f32, what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}: lengths");
+    for (k, (x, y)) in a.iter().zip(b).enumerate() {
+        assert!(
+            (x - y).abs() <= tol * y.abs().max(1.0),
+            "{what}[{k}]: {x} vs {y}"
+        );
+    }
 }

@@ -65,11 +65,11 @@ pub fn inputs(method: Method, cfg: &FbConfig) -> Inputs {
     }
 }
 
-/// The fused engine has the GRU memory only (the S4d and transformer models train on Burn's backends).
+/// The fused engine has the GRU and S4d memories (the transformer trains on Burn's backends).
 fn engine_supports(method: Method, cfg: &FbConfig, engine: Engine) -> Result<(), String> {
     if engine == Engine::Fused
         && method == Method::Fbm
-        && cfg.memory.model != crate::agents::fb::nets::MemoryModel::Gru
+        && cfg.memory.model == crate::agents::fb::nets::MemoryModel::Transformer
     {
         return Err(format!(
             "the fused engine has no {:?} memory (agent.memory.model): train it with run.backend = \"ndarray\" or \"wgpu\" (--backend)",

@@ -1,6 +1,6 @@
 //! The fused engine's memory models, mirroring `nn::memory`: an [`Encoder`] of windows `[n, L·in] -> [n,
-//! out]` (an MLP over the flattened window, or Enc_GRU), with the GRU's backward pass through time written
-//! out (truncated BPTT over the whole window, h0 = 0).
+//! out]` (an MLP over the flattened window, Enc_GRU, or S4d from [`super::s4d`]), with the GRU's backward
+//! pass through time written out (truncated BPTT over the whole window, h0 = 0).
 
 use burn::prelude::*;
 use rayon::prelude::*;
@@ -9,6 +9,7 @@ use std::ops::Range;
 
 use super::kernels::{cols, fast_tanh, matmul_serial};
 use super::layers::{Linear, Mlp, MlpCache, ParamIndex, Spans, relu_backward, relu_forward};
+use super::s4d::{S4dEncoder, S4dEncoderCache};
 use crate::nn::memory as burn_memory;
 
 /// Which input gradient an encoder's backward pass returns.
@@ -728,11 +729,13 @@ impl GruEncoder {
 pub enum Encoder {
     Mlp(Mlp),
     Gru(GruEncoder),
+    S4d(S4dEncoder),
 }
 
 pub enum EncoderCache {
     Mlp(MlpCache),
     Gru(GruEncoderCache),
+    S4d(S4dEncoderCache),
 }
 
 impl EncoderCache {
@@ -740,6 +743,7 @@ impl EncoderCache {
         match self {
             EncoderCache::Mlp(c) => &c.out,
             EncoderCache::Gru(c) => &c.out,
+            EncoderCache::S4d(c) => &c.out,
         }
     }
 }
@@ -749,12 +753,14 @@ impl Spans for Encoder {
         match self {
             Encoder::Mlp(m) => m.spans(out),
             Encoder::Gru(e) => e.spans(out),
+            Encoder::S4d(e) => e.spans(out),
         }
     }
     fn shift(&mut self, by: usize) {
         match self {
             Encoder::Mlp(m) => m.shift(by),
             Encoder::Gru(e) => e.shift(by),
+            Encoder::S4d(e) => e.shift(by),
         }
     }
 }
@@ -764,8 +770,9 @@ impl Encoder {
         match e {
             burn_memory::Encoder::Mlp(m) => Encoder::Mlp(Mlp::from_burn(m, ix)),
             burn_memory::Encoder::Gru(g) => Encoder::Gru(GruEncoder::from_burn(g, ix)),
-            burn_memory::Encoder::S4d(_) | burn_memory::Encoder::Transformer(_) => unreachable!(
-                "the fused engine has no S4d or transformer memory: refused when the agent is built"
+            burn_memory::Encoder::S4d(s) => Encoder::S4d(S4dEncoder::from_burn(s, ix)),
+            burn_memory::Encoder::Transformer(_) => unreachable!(
+                "the fused engine has no transformer memory: refused when the agent is built"
             ),
         }
     }
@@ -780,6 +787,7 @@ impl Encoder {
         match self {
             Encoder::Mlp(m) => EncoderCache::Mlp(m.forward(p, x, n)),
             Encoder::Gru(e) => EncoderCache::Gru(e.forward_keeping(p, x, n, keep)),
+            Encoder::S4d(e) => EncoderCache::S4d(e.forward_keeping(p, x, n, keep)),
         }
     }
 
@@ -787,6 +795,7 @@ impl Encoder {
         match self {
             Encoder::Mlp(m) => m.output(p, x, n),
             Encoder::Gru(e) => e.forward_keeping(p, x, n, Keep::Nothing).out,
+            Encoder::S4d(e) => e.forward_keeping(p, x, n, Keep::Nothing).out,
         }
     }
 
@@ -812,6 +821,7 @@ impl Encoder {
                 })
             }
             (Encoder::Gru(e), EncoderCache::Gru(c)) => e.backward(p, g, c, dy, n, want),
+            (Encoder::S4d(e), EncoderCache::S4d(c)) => e.backward(p, g, c, dy, n, want),
             _ => unreachable!("a cache of another encoder"),
         }
     }

@@ -6,7 +6,8 @@
 //! - [`layers`]: `Linear`, `LayerNorm`, `Tanh`, `ReLU`, the `Mlp` built from them, the √d normalisation; each
 //!   layer's parameters are offsets into one flat buffer, found by visiting the Burn module it mirrors
 //!   ([`layers::ParamIndex`]), so the architecture is never restated here.
-//! - [`memory`]: the memory models over windows (an MLP over the flattened window, Enc_GRU with its BPTT).
+//! - [`memory`]: the memory models over windows (an MLP over the flattened window, Enc_GRU with its BPTT,
+//!   S4d from [`s4d`]: its convolution kernel's backward pass through the zero-order hold).
 //! - [`optim`]: Adam over one buffer (its own settings, the element-wise clamp), Polyak averaging.
 //! - [`burn_io`]: buffers to and from Burn modules and Burn's Adam records, losslessly.
 //!
@@ -20,3 +21,4 @@ pub mod kernels;
 pub mod layers;
 pub mod memory;
 pub mod optim;
+pub mod s4d;

@@ -12,7 +12,7 @@ use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::Distribution;
-use burn::tensor::activation::{gelu, glu, relu};
+use burn::tensor::activation::{glu, relu};
 
 use crate::nn::Mlp;
 
@@ -218,9 +218,12 @@ impl<B: Backend> S4dEncoder<B> {
         2 * self.s4.channels() * self.s4.modes()
     }
 
-    /// GELU, `Linear(H→2H)` + GLU, and the post-layer.
+    /// GELU, `Linear(H→2H)` + GLU, and the post-layer. GELU is written out as `x·(1 + erf(x/√2))/2`, so
+    /// that autodiff takes its exact derivative (Burn 0.21's `gelu` back-propagates the tanh approximation's
+    /// derivative); the fused engine's S4d does the same.
     fn head(&self, y: Tensor<B, 2>) -> Tensor<B, 2> {
-        let g = glu(self.mix.forward(gelu(y)), 1);
+        let gelu = y.clone() * ((y * std::f64::consts::FRAC_1_SQRT_2).erf() + 1.0) * 0.5;
+        let g = glu(self.mix.forward(gelu), 1);
         let out = self.post.forward(g);
         if self.relu_out { relu(out) } else { out }
     }
