@@ -447,3 +447,94 @@ fn fbm_with_transformer_memory_trains_evaluates_and_is_refused_by_fused() {
     assert!(!bad.exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The fused transformer encoder (preprocessor, embedding and positions, the NormFormer layer at the last
+/// position with its σ-reparameterised linears, the final LayerNorm, post-layer and ReLU) equals Burn's
+/// forward pass with dropout off, and its hand-written backward pass equals Burn's autodiff: every parameter
+/// gradient (γ of each σ-linear through σ̂, the heads' scales, the LayerNorms; none into u, v), the input
+/// gradient and the newest step's; its power iteration on the buffer equals the Burn model's.
+#[test]
+fn fused_transformer_encoder_equals_burn_autodiff() {
+    use burn::module::AutodiffModule;
+    use fbm::nn::fused::burn_io::parameters;
+    use fbm::nn::fused::layers::ParamIndex;
+    use fbm::nn::fused::memory::InputGrad;
+    use fbm::nn::fused::transformer as fused;
+    let (n, l, step, p, out) = (5, 4, 3, 6, 4);
+    let dev = Default::default();
+    let cfg = TransformerConfig {
+        dim: 8,
+        heads: 2,
+        ff: 12,
+        dropout: 0.0,
+        positions: Positions::Absolute,
+    };
+    for relu_out in [true, false] {
+        B::seed(&dev, 31);
+        let enc = TransformerEncoder::<B>::new(step, p, &cfg, out, relu_out, &dev).power_step();
+        let ix = ParamIndex::of(&enc);
+        let engine = fused::TransformerEncoder::from_burn(&enc, &ix);
+        let w = parameters(&enc.valid());
+        let mut rng = StdRng::seed_from_u64(13);
+        let xv = common::random(n * l * step, &mut rng);
+        let dy = common::random(n * out, &mut rng);
+        // windows at the episode's start (negative positions for the padded steps) and later
+        let t_last: Vec<usize> = (0..n).map(|i| [0, 2, 3, 17, 250][i]).collect();
+
+        let x = t::<B, 2>(&xv, [n, l * step]).require_grad();
+        let y = enc.forward(x.clone(), &t_last);
+        let grads = (y.clone() * t::<B, 2>(&dy, [n, out])).sum().backward();
+        let burn_g = common::param_grads(&enc, &grads);
+        let burn_dx = vals(x.grad(&grads).unwrap());
+
+        let cache = engine.forward(&w, xv.clone(), &t_last, n, None);
+        common::assert_close(&cache.out_rows, &vals(y), 1e-5, "output");
+        let mut g = vec![0.0; ix.len];
+        let dx = engine
+            .backward(&w, Some(&mut g), &cache, dy.clone(), n, InputGrad::All)
+            .unwrap();
+        let worst = g
+            .iter()
+            .zip(&burn_g)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        eprintln!(
+            "fused transformer (relu_out {relu_out}): worst parameter gradient difference {worst:.2e}"
+        );
+        common::assert_close(&g, &burn_g, 1e-4, "parameter gradients");
+        for (what, s) in [
+            ("qkv", &engine.qkv),
+            ("out", &engine.out),
+            ("ff1", &engine.ff1),
+            ("ff2", &engine.ff2),
+        ] {
+            assert!(g[s.gamma] != 0.0, "{what}: no gradient into γ");
+            assert!(
+                g[s.u..s.u + s.o]
+                    .iter()
+                    .chain(&g[s.v..s.v + s.i])
+                    .all(|&v| v == 0.0),
+                "{what}: a gradient into u or v"
+            );
+        }
+        common::assert_close(&dx, &burn_dx, 1e-4, "input gradient");
+        let expect: Vec<f32> = burn_dx
+            .chunks_exact(l * step)
+            .flat_map(|r| r[l * step - 2..].to_vec())
+            .collect();
+        let last = engine
+            .backward(&w, None, &cache, dy.clone(), n, InputGrad::LastStep(2))
+            .unwrap();
+        common::assert_close(&last, &expect, 1e-4, "newest step's input gradient");
+
+        // the power iteration on the buffer
+        let mut stepped = w.clone();
+        engine.power_step(&mut stepped);
+        common::assert_close(
+            &stepped,
+            &parameters(&enc.valid().power_step()),
+            1e-5,
+            "power step",
+        );
+    }
+}

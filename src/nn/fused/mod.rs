@@ -22,3 +22,4 @@ pub mod layers;
 pub mod memory;
 pub mod optim;
 pub mod s4d;
+pub mod transformer;
