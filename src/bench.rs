@@ -356,7 +356,7 @@ pub const FB_METHODS: [&str; 3] = ["fb", "fbm", "hilp"];
 pub struct FbStepTime {
     /// Milliseconds per update (after two warm-up updates).
     pub ms_per_step: f64,
-    /// Of which (fused engine only) the GRU forward passes and their backward passes through time.
+    /// Of which (fused engine, GRU memory only) the GRU forward passes and their backward passes through time.
     pub gru_forward_ms: Option<f64>,
     pub gru_backward_ms: Option<f64>,
 }
@@ -445,7 +445,8 @@ impl crate::backend::BackendTask for FbStepBench {
         let per_step = |s: f64| 1e3 * s / self.steps as f64;
         let ms_per_step = per_step(t.elapsed().as_secs_f64());
         let (fwd, bwd) = profile::take();
-        let gru = self.fused && self.inputs.f_steps().is_some();
+        let gru = self.fused
+            && matches!(self.inputs, crate::agents::fb::nets::Inputs::Memory(m) if m.model == crate::agents::fb::nets::MemoryModel::Gru);
         FbStepTime {
             ms_per_step,
             gru_forward_ms: gru.then(|| per_step(fwd)),

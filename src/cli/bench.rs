@@ -25,7 +25,7 @@ pub(crate) enum BenchCommand {
         /// Sizes to time: paper, small (default: both).
         #[arg(long, value_delimiter = ',')]
         sizes: Vec<String>,
-        /// FB-M's memory models to time: gru, s4d, transformer (default: gru; the fused engine has the GRU only).
+        /// FB-M's memory models to time: gru, s4d, transformer (default: gru; the fused engine has the GRU and S4d).
         #[arg(long, value_delimiter = ',')]
         memory: Vec<fbm::agents::fb::nets::MemoryModel>,
         /// Print JSON on stdout.
