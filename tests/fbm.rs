@@ -8,7 +8,6 @@ use burn::backend::{Autodiff, NdArray};
 use burn::module::{AutodiffModule, Module, ModuleVisitor, Param};
 use burn::prelude::*;
 use burn::tensor::activation::{sigmoid, tanh};
-use burn::tensor::backend::AutodiffBackend;
 use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryEval, MemoryModel};
 use fbm::agents::fb::policy::FbZeroShot;
 use fbm::agents::fb::{FbAgent, FbConfig, FbInputs, FbModel, FbNoise};

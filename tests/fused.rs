@@ -1,6 +1,6 @@
 //! The hand-written CPU step (`agents::fused`) against Burn's autodiff step (`FbAgent`, itself checked
 //! against direct loss computations in tests/fb.rs): the same metrics and the same weights, targets and Adam
-//! states after several steps, for FB, FB-stack and FB-M (every memory location; the GRU and S4d memories), and a lossless round trip through an `FbAgent`.
+//! states after several steps, for FB, FB-stack and FB-M (every memory location; the GRU, S4d and transformer memories), and a lossless round trip through an `FbAgent`.
 
 use burn::backend::{Autodiff, NdArray};
 use burn::module::AutodiffModule;
@@ -8,6 +8,7 @@ use fbm::agents::fb::fused::FusedFb;
 use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryModel, MemoryOn, StackConfig};
 use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbMetrics, FbNoise};
 use fbm::nn::fused::burn_io::parameters;
+use fbm::nn::memory::TransformerConfig;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 
@@ -193,6 +194,26 @@ fn fused_step_equals_burn_fbm_s4d() {
     check(Inputs::Memory(MemoryConfig {
         model: MemoryModel::S4d,
         s4d_modes: 4,
+        ..match memory(MemoryOn::All) {
+            Inputs::Memory(m) => m,
+            _ => unreachable!(),
+        }
+    }));
+}
+
+/// The transformer memory with dropout off (Burn's masks come from its own generator; the fused engine
+/// draws its own): the σ-linears' power iteration, positions and attention step by step.
+#[test]
+fn fused_step_equals_burn_fbm_transformer() {
+    check(Inputs::Memory(MemoryConfig {
+        model: MemoryModel::Transformer,
+        transformer: TransformerConfig {
+            dim: 8,
+            heads: 2,
+            ff: 12,
+            dropout: 0.0,
+            ..TransformerConfig::default()
+        },
         ..match memory(MemoryOn::All) {
             Inputs::Memory(m) => m,
             _ => unreachable!(),

@@ -4,8 +4,8 @@
 //! the post-layer, at every position of a small window with random parameters; the last-position pooling and
 //! the causal mask; the power iteration (one step by its formula, many steps to the largest singular value);
 //! gradients into every parameter (γ of each σ-reparameterised linear included) and none into u, v; FB-M
-//! with the transformer trained and evaluated on ndarray, refused with one sentence on the fused engine and
-//! for sizes that build no layer (exact resume: `tests/train.rs`; the evaluation's sliding window at the env
+//! with the transformer trained and evaluated on ndarray and on the fused engine, refused with one sentence
+//! for sizes that build no layer; the fused encoder against Burn's autodiff (exact resume: `tests/train.rs`; the evaluation's sliding window at the env
 //! step's positions: `tests/fbm.rs`).
 
 use burn::backend::{Autodiff, NdArray};
@@ -421,7 +421,7 @@ fn transformer_gradients_reach_every_parameter_and_not_u_v() {
 }
 
 #[test]
-fn fbm_with_transformer_memory_trains_evaluates_and_is_refused_by_fused() {
+fn fbm_with_transformer_memory_trains_and_evaluates_on_ndarray_and_fused() {
     let set = [
         "run.method=fbm",
         "agent.memory.model=\"transformer\"",
@@ -431,7 +431,7 @@ fn fbm_with_transformer_memory_trains_evaluates_and_is_refused_by_fused() {
         "agent.memory.transformer.heads=2",
         "agent.memory.transformer.ff=16",
     ];
-    let (dir, args) = memory_end_to_end("transformer-train", &set, Some("Transformer"));
+    let (dir, args) = memory_end_to_end("transformer-train", &set, None);
     // sizes that cannot build a layer: one sentence, nothing written
     let bad = dir.join("bad");
     let mut a: Vec<&str> = args.iter().map(String::as_str).collect();

@@ -25,7 +25,7 @@ pub(crate) enum BenchCommand {
         /// Sizes to time: paper, small (default: both).
         #[arg(long, value_delimiter = ',')]
         sizes: Vec<String>,
-        /// FB-M's memory models to time: gru, s4d, transformer (default: gru; the fused engine has the GRU and S4d).
+        /// FB-M's memory models to time: gru, s4d, transformer (default: gru).
         #[arg(long, value_delimiter = ',')]
         memory: Vec<fbm::agents::fb::nets::MemoryModel>,
         /// Print JSON on stdout.
@@ -161,19 +161,6 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                         .filter(|(n, ..)| only.is_empty() || only.iter().any(|s| s == n))
                     {
                         let fused = b.engine == fbm::agents::Engine::Fused;
-                        if fused && method == "fbm" && model == MemoryModel::Transformer {
-                            anyhow::ensure!(
-                                !serve,
-                                "the fused engine has no {model:?} memory: serve it with --backends ndarray"
-                            );
-                            if !json {
-                                println!(
-                                    "{b:<8} fbm/{:<11} {name:<6}: the fused engine has no {model:?} memory",
-                                    model.name()
-                                );
-                            }
-                            continue;
-                        }
                         let inputs = match method {
                             "fbm" => Inputs::Memory(MemoryConfig {
                                 l,

@@ -65,17 +65,8 @@ pub fn inputs(method: Method, cfg: &FbConfig) -> Inputs {
     }
 }
 
-/// The fused engine has the GRU and S4d memories (the transformer trains on Burn's backends).
+/// The fused engine has every memory model (GRU, S4d, transformer) but not the actor's (o, z) memory.
 fn engine_supports(method: Method, cfg: &FbConfig, engine: Engine) -> Result<(), String> {
-    if engine == Engine::Fused
-        && method == Method::Fbm
-        && cfg.memory.model == crate::agents::fb::nets::MemoryModel::Transformer
-    {
-        return Err(format!(
-            "the fused engine has no {:?} memory (agent.memory.model): train it with run.backend = \"ndarray\" or \"wgpu\" (--backend)",
-            cfg.memory.model
-        ));
-    }
     if engine == Engine::Fused && method == Method::Fbm && cfg.memory.actor_obs_z {
         return Err(
             "the fused engine has no (o, z) memory for the actor (agent.memory.actor_obs_z): train it with run.backend = \"ndarray\" or \"wgpu\" (--backend)"

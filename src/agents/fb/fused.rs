@@ -16,14 +16,14 @@ use burn::prelude::*;
 use burn::tensor::backend::AutodiffBackend;
 
 use super::nets::{Actor, BackwardMap, ForwardMap, Inputs};
-use super::{FbAgent, FbConfig, FbInputs, FbMetrics, FbNets, FbNoise};
+use super::{FbAgent, FbConfig, FbInputs, FbMetrics, FbNets, FbNoise, at};
 use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, buffer, parameters, scatter};
 use crate::nn::fused::kernels::{add_into, cols, concat_rows as cat, fast_tanh, matmul};
 use crate::nn::fused::layers::{
     Local, Mlp, MlpCache, NormCache, ParamIndex, SqrtDNorm, two_mut, two_mut_at,
 };
-use crate::nn::fused::memory::{Encoder, EncoderCache, InputGrad, Keep};
+use crate::nn::fused::memory::{Encoder, EncoderCache, InputGrad, Keep, Windows, dropout_stream};
 use crate::nn::fused::optim::{Adam, polyak};
 
 // ------------------------------------------------------------------------------------------------ F, B, π
@@ -72,6 +72,8 @@ impl FNet {
         }
     }
 
+    /// `win`: the (s, a) windows' time indices and dropout.
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn forward(
         &self,
         w: &[f32],
@@ -80,10 +82,11 @@ impl FNet {
         z: &[f32],
         n: usize,
         keep: Keep,
+        win: Windows,
     ) -> FCache {
         let (od, d) = (obs.len() / n, z.len() / n);
         let (sa, sz) = rayon::join(
-            || self.sa.net.forward_keeping(self.sa.of_buf(w), sa, n, keep),
+            || self.sa.net.forward_in(self.sa.of_buf(w), sa, n, keep, win),
             || {
                 self.sz
                     .net
@@ -102,6 +105,11 @@ impl FNet {
     /// The range of the buffer F's parameters fill.
     pub(crate) fn range(&self) -> &std::ops::Range<usize> {
         &self.range
+    }
+
+    /// The memory's once-per-update power iteration (the transformer's) on F's weights `w`.
+    pub(crate) fn power_step(&self, w: &mut [f32]) {
+        self.sa.net.power_step(&mut w[self.sa.range.clone()]);
     }
 
     /// From `(dF1, dF2)`: parameter gradients into `g_own` when given, F's slice of the gradient buffer
@@ -236,9 +244,18 @@ impl BNet {
         &self.enc.range
     }
 
-    pub(crate) fn forward(&self, w: &[f32], goal: Vec<f32>, n: usize) -> BCache {
+    /// The memory's once-per-update power iteration (the transformer's) on B's weights `w`.
+    pub(crate) fn power_step(&self, w: &mut [f32]) {
+        self.enc.net.power_step(&mut w[self.enc.range.clone()]);
+    }
+
+    /// `win`: the goal windows' time indices and dropout.
+    pub(crate) fn forward(&self, w: &[f32], goal: Vec<f32>, n: usize, win: Windows) -> BCache {
         // the trunk's output stays in its cache: the norm's and a final ReLU's backward passes read it
-        let enc = self.enc.net.forward(self.enc.of_buf(w), goal, n);
+        let enc = self
+            .enc
+            .net
+            .forward_in(self.enc.of_buf(w), goal, n, Keep::All, win);
         match &self.norm {
             Some(norm) => {
                 let (out, c) = norm.forward(enc.out());
@@ -256,8 +273,9 @@ impl BNet {
         }
     }
 
-    pub(crate) fn output(&self, w: &[f32], goal: Vec<f32>, n: usize) -> Vec<f32> {
-        let out = self.enc.net.output(self.enc.of_buf(w), goal, n);
+    /// Without dropout; `win` gives the goal windows' time indices.
+    pub(crate) fn output(&self, w: &[f32], goal: Vec<f32>, n: usize, win: Windows) -> Vec<f32> {
+        let out = self.enc.net.output_in(self.enc.of_buf(w), goal, n, win);
         match &self.norm {
             Some(norm) => norm.forward(&out).0,
             None => out,
@@ -314,6 +332,12 @@ impl ActorNet {
         }
     }
 
+    /// The memory's once-per-update power iteration (the transformer's) on the actor's weights `w`.
+    pub(crate) fn power_step(&self, w: &mut [f32]) {
+        self.s.net.power_step(&mut w[self.s.range.clone()]);
+    }
+
+    /// `win`: the actor windows' time indices and dropout.
     pub(crate) fn forward(
         &self,
         w: &[f32],
@@ -321,10 +345,15 @@ impl ActorNet {
         obs: &[f32],
         z: &[f32],
         n: usize,
+        win: Windows,
     ) -> ActorCache {
         let (od, d) = (obs.len() / n, z.len() / n);
         let (s, sz) = rayon::join(
-            || self.s.net.forward(self.s.of_buf(w), pi, n),
+            || {
+                self.s
+                    .net
+                    .forward_in(self.s.of_buf(w), pi, n, Keep::All, win)
+            },
             || {
                 self.sz
                     .net
@@ -455,8 +484,8 @@ impl FusedFb {
     pub fn export_into<B: AutodiffBackend>(&self, agent: &mut FbAgent<B>) {
         let dev = agent.device.clone();
         // the same layout, with the receiving agent's parameter ids (which its Adam records are keyed by)
-        let nets_ix = ParamIndex::of(&agent.model.nets.valid());
-        let actor_ix = ParamIndex::of(&agent.model.actor.valid());
+        let nets_ix = ParamIndex::of_trainable(&agent.model.nets);
+        let actor_ix = ParamIndex::of_trainable(&agent.model.actor);
         assert_eq!(
             (nets_ix.len, actor_ix.len),
             (self.nets_ix.len, self.actor_ix.len),
@@ -491,6 +520,15 @@ impl FusedFb {
         );
         assert_eq!(n, cfg.batch_size, "batch of the wrong size");
         let clip = cfg.actor_noise_clip as f32;
+        // the transformer memory's power iteration (once per update, before the losses, as Burn's step)
+        self.f.power_step(&mut self.nets);
+        self.b.power_step(&mut self.nets);
+        self.actor.power_step(&mut self.actor_p);
+        // time indices: s windows end at t, s' windows at t + 1; dropout in the training forward passes
+        // (each with its own masks) when the update has a dropout seed
+        let next_t = x.next_t();
+        let (t, next_t) = (at(&x.t), at(&next_t));
+        let drop = |stream: u64| noise.dropout_seed.map(|s| dropout_stream(s, stream));
 
         // z: the prior, with mixed rows replaced by B (online) of the permuted batch goals
         let mut z = noise.z_prior.clone();
@@ -504,26 +542,49 @@ impl FusedFb {
                         .copied()
                 })
                 .collect();
-            let bz = self.b.output(&self.nets, goals, rows.len());
+            let t_goals: Option<Vec<usize>> =
+                t.map(|t| rows.iter().map(|&i| t[noise.perm[i]]).collect());
+            let win = Windows {
+                t_last: t_goals.as_deref(),
+                dropout: None,
+            };
+            let bz = self.b.output(&self.nets, goals, rows.len(), win);
             for (k, &i) in rows.iter().enumerate() {
                 z[i * d..(i + 1) * d].copy_from_slice(&bz[k * d..(k + 1) * d]);
             }
         }
 
         // target M̄ = γ_i min_k F̄_k(s', a', z) B̄(g')ᵀ. The actor is not updated before its own loss, so its
-        // forward pass at (s', z) serves both the target action and the actor loss.
-        let ac = self
-            .actor
-            .forward(&self.actor_p, x.next_pi.clone(), &x.next_obs, &z, n);
+        // forward pass at (s', z) serves both the target action and the actor loss (but with dropout, which
+        // the loss's pass has and the target's has not).
+        let at_next = Windows {
+            t_last: next_t,
+            dropout: None,
+        };
+        let ac = self.actor.forward(
+            &self.actor_p,
+            x.next_pi.clone(),
+            &x.next_obs,
+            &z,
+            n,
+            at_next,
+        );
         let a_next = smoothed(&ac.mu, &noise.target_noise, clip);
         let next_sa = cat(&x.next_sa_prefix, sd - ad, &a_next, ad);
         // the target's values alone: its memory keeps no caches
         let (tf, tb) = rayon::join(
             || {
-                self.f
-                    .forward(&self.target, next_sa, &x.next_obs, &z, n, Keep::Nothing)
+                self.f.forward(
+                    &self.target,
+                    next_sa,
+                    &x.next_obs,
+                    &z,
+                    n,
+                    Keep::Nothing,
+                    at_next,
+                )
             },
-            || self.b.output(&self.target, x.next_goal.clone(), n),
+            || self.b.output(&self.target, x.next_goal.clone(), n, at_next),
         );
         let (mut t1, mut t2) = (vec![0.0; n * n], vec![0.0; n * n]);
         matmul(&mut t1, &tf.h1.out, &tb, n, d, n, false, true, false);
@@ -543,10 +604,20 @@ impl FusedFb {
         // online F(s, a, z), B(g')
         let (fc, bc) = rayon::join(
             || {
+                let win = Windows {
+                    t_last: t,
+                    dropout: drop(1),
+                };
                 self.f
-                    .forward(&self.nets, x.sa.clone(), &x.obs, &z, n, Keep::All)
+                    .forward(&self.nets, x.sa.clone(), &x.obs, &z, n, Keep::All, win)
             },
-            || self.b.forward(&self.nets, x.next_goal.clone(), n),
+            || {
+                let win = Windows {
+                    t_last: next_t,
+                    dropout: drop(2),
+                };
+                self.b.forward(&self.nets, x.next_goal.clone(), n, win)
+            },
         );
         let pairs = (n * (n - 1)) as f32;
         let mut db = vec![0.0f32; n * d];
@@ -618,12 +689,21 @@ impl FusedFb {
             sa_dim: sd,
             act_dim: ad,
             clip,
+            f_dropout: drop(4),
         };
+        let ac_loss = drop(3).map(|seed| {
+            let win = Windows {
+                t_last: next_t,
+                dropout: Some(seed),
+            };
+            self.actor
+                .forward(&self.actor_p, x.next_pi.clone(), &x.next_obs, &z, n, win)
+        });
         m.actor_loss = parts.update(
             &mut self.actor_p,
             &mut self.actor_g,
             &mut self.actor_adam,
-            &ac,
+            ac_loss.as_ref().unwrap_or(&ac),
             x,
             &z,
             &noise.actor_noise,
@@ -645,6 +725,8 @@ pub(crate) struct ActorStep<'a> {
     pub sa_dim: usize,
     pub act_dim: usize,
     pub clip: f32,
+    /// The dropout seed of F's forward pass (the transformer memory's; `None` without dropout).
+    pub f_dropout: Option<u64>,
 }
 
 impl ActorStep<'_> {
@@ -664,6 +746,11 @@ impl ActorStep<'_> {
         let n = x.discount.len();
         let d = z.len() / n;
         let a = smoothed(&ac.mu, noise, self.clip);
+        let next_t = x.next_t();
+        let win = Windows {
+            t_last: at(&next_t),
+            dropout: self.f_dropout,
+        };
         let fa = self.f.forward(
             self.f_weights,
             cat(&x.next_sa_prefix, sd - ad, &a, ad),
@@ -671,6 +758,7 @@ impl ActorStep<'_> {
             z,
             n,
             Keep::NewestStep,
+            win,
         );
         // each row's loss reads the head with the smaller Q: its gradient -z/N reaches that head only
         let (mut rows1, mut d1, mut rows2, mut d2) =

@@ -21,7 +21,7 @@ use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, buffer, parameters, scatter};
 use crate::nn::fused::kernels::concat_rows as cat;
 use crate::nn::fused::layers::{ParamIndex, two_mut};
-use crate::nn::fused::memory::{InputGrad, Keep};
+use crate::nn::fused::memory::{InputGrad, Keep, Windows};
 use crate::nn::fused::optim::{Adam, polyak};
 
 /// `V = −√max(‖a − b‖², 1e-6)` of two rows and `∂V/∂a` (`∂V/∂b` is its negative; zero below the clamp).
@@ -171,7 +171,7 @@ impl FusedHilp {
         let gamma_h = cfg.phi_discount as f32;
         let all = stack(&[&b.goal, &b.next_goal, &x.future_goal]);
         let target_values = |net: &BNet| {
-            let e = net.output(&self.phi_target, all.clone(), 3 * n); // [3N, d]
+            let e = net.output(&self.phi_target, all.clone(), 3 * n, Windows::NONE); // [3N, d]
             let row = |k: usize, i: usize| &e[(k * n + i) * d..(k * n + i + 1) * d];
             let v_s: Vec<f32> = (0..n).map(|i| value_grad(row(0, i), row(2, i)).0).collect();
             let v_next: Vec<f32> = (0..n).map(|i| value_grad(row(1, i), row(2, i)).0).collect();
@@ -198,7 +198,7 @@ impl FusedHilp {
         let s_goal = stack(&[&b.goal, &x.future_goal]);
         let weights = &self.phi;
         let online = |net: &BNet, q: &[f32], g_own: &mut [f32]| {
-            let c = net.forward(weights, s_goal.clone(), 2 * n);
+            let c = net.forward(weights, s_goal.clone(), 2 * n, Windows::NONE);
             let mut dy = vec![0.0f32; 2 * nd];
             let (mut loss, mut v_sum) = (0.0f64, 0.0f64);
             for i in 0..n {
@@ -224,7 +224,9 @@ impl FusedHilp {
         let phi1_s = &out1[..nd];
         update_mean(&mut self.running_mean, phi1_s, cfg.mean_rate);
         let features = centred(
-            &self.phi1.output(&self.phi, b.next_goal.clone(), n),
+            &self
+                .phi1
+                .output(&self.phi, b.next_goal.clone(), n, Windows::NONE),
             &self.running_mean,
         ); // [N, d], the online φ_1 before its step
         let z = mix_z(&features, noise, d);
@@ -232,14 +234,25 @@ impl FusedHilp {
         // ψ: target φ(s') + γ ψ̄*(s', a', z), ψ̄* the head with the smaller ψ̄_k·z. The actor is not updated
         // before its own loss, so its forward pass at (s', z) serves the target action and the actor loss.
         let clip = cfg.actor_noise_clip as f32;
-        let ac = self
-            .actor
-            .forward(&self.actor_p, b.next_pi.clone(), &b.next_obs, &z, n);
+        let ac = self.actor.forward(
+            &self.actor_p,
+            b.next_pi.clone(),
+            &b.next_obs,
+            &z,
+            n,
+            Windows::NONE,
+        );
         let a_next = smoothed(&ac.mu, &noise.target_noise, clip);
         let next_sa = cat(&b.next_sa_prefix, sd - ad, &a_next, ad);
-        let tf = self
-            .sf_net
-            .forward(&self.sf_target, next_sa, &b.next_obs, &z, n, Keep::Nothing);
+        let tf = self.sf_net.forward(
+            &self.sf_target,
+            next_sa,
+            &b.next_obs,
+            &z,
+            n,
+            Keep::Nothing,
+            Windows::NONE,
+        );
         let dot = |f: &[f32], i: usize| -> f32 {
             f[i * d..(i + 1) * d]
                 .iter()
@@ -259,9 +272,15 @@ impl FusedHilp {
                 target[i * d + j] = features[i * d + j] + g * head[i * d + j];
             }
         }
-        let fc = self
-            .sf_net
-            .forward(&self.sf, b.sa.clone(), &b.obs, &z, n, Keep::All);
+        let fc = self.sf_net.forward(
+            &self.sf,
+            b.sa.clone(),
+            &b.obs,
+            &z,
+            n,
+            Keep::All,
+            Windows::NONE,
+        );
         let (mut d1, mut d2) = (vec![0.0f32; nd], vec![0.0f32; nd]);
         let mut sf_loss = 0.0f64;
         for (psi, dpsi) in [(&fc.h1.out, &mut d1), (&fc.h2.out, &mut d2)] {
@@ -305,6 +324,7 @@ impl FusedHilp {
             sa_dim: sd,
             act_dim: ad,
             clip,
+            f_dropout: None,
         };
         m.actor_loss = parts.update(
             &mut self.actor_p,

@@ -118,7 +118,7 @@ pub fn adam_from_burn<B: AutodiffBackend, M: AutodiffModule<B>>(
     a
 }
 
-/// The buffer's Adam state as Burn's record for the parameters of `ix`.
+/// The buffer's Adam state as Burn's record for the parameters of `ix` (but its frozen ones).
 pub fn adam_to_burn<B: AutodiffBackend, M: AutodiffModule<B>>(
     a: &Adam,
     ix: &ParamIndex,
@@ -129,6 +129,10 @@ pub fn adam_to_burn<B: AutodiffBackend, M: AutodiffModule<B>>(
         return rec;
     }
     for (id, at, shape) in &ix.params {
+        if ix.frozen.contains(id) {
+            // no gradient, so no optimiser state (Burn's Adam never steps it)
+            continue;
+        }
         let n: usize = shape.iter().product();
         let (m1, m2) = (a.m[*at..*at + n].to_vec(), a.v[*at..*at + n].to_vec());
         let r = match shape.len() {

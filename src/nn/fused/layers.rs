@@ -20,6 +20,9 @@ pub struct ParamIndex {
     /// `(id, offset, shape)` in visit order.
     pub params: Vec<(ParamId, usize, Vec<usize>)>,
     offsets: HashMap<ParamId, usize>,
+    /// Parameters without gradients (the transformer's power-iteration vectors), when indexed from an
+    /// autodiff module ([`ParamIndex::of_trainable`]): they have no optimiser state.
+    pub frozen: std::collections::HashSet<ParamId>,
 }
 
 struct Visit<'a>(&'a mut ParamIndex);
@@ -33,11 +36,29 @@ impl<B: Backend> ModuleVisitor<B> for Visit<'_> {
     }
 }
 
+struct Frozen<'a>(&'a mut std::collections::HashSet<ParamId>);
+impl<B: Backend> ModuleVisitor<B> for Frozen<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        if !param.val().is_require_grad() {
+            self.0.insert(param.id);
+        }
+    }
+}
+
 impl ParamIndex {
     /// The layout of `module`'s parameters, in Burn's visit order.
     pub fn of<B: Backend, M: Module<B>>(module: &M) -> Self {
         let mut ix = ParamIndex::default();
         module.visit(&mut Visit(&mut ix));
+        ix
+    }
+
+    /// [`ParamIndex::of`] an autodiff module, noting the parameters without gradients.
+    pub fn of_trainable<B: burn::tensor::backend::AutodiffBackend, M: Module<B>>(
+        module: &M,
+    ) -> Self {
+        let mut ix = Self::of(module);
+        module.visit(&mut Frozen(&mut ix.frozen));
         ix
     }
 

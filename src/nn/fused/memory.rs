@@ -1,6 +1,7 @@
 //! The fused engine's memory models, mirroring `nn::memory`: an [`Encoder`] of windows `[n, L·in] -> [n,
-//! out]` (an MLP over the flattened window, Enc_GRU, or S4d from [`super::s4d`]), with the GRU's backward
-//! pass through time written out (truncated BPTT over the whole window, h0 = 0).
+//! out]` (an MLP over the flattened window, Enc_GRU, S4d from [`super::s4d`] or the transformer from
+//! [`super::transformer`]), with the GRU's backward pass through time written out (truncated BPTT over the
+//! whole window, h0 = 0). [`Windows`] carries what the transformer reads besides the windows.
 
 use burn::prelude::*;
 use rayon::prelude::*;
@@ -10,6 +11,7 @@ use std::ops::Range;
 use super::kernels::{cols, fast_tanh, matmul_serial};
 use super::layers::{Linear, Mlp, MlpCache, ParamIndex, Spans, relu_backward, relu_forward};
 use super::s4d::{S4dEncoder, S4dEncoderCache};
+use super::transformer::{TransformerCache, TransformerEncoder};
 use crate::nn::memory as burn_memory;
 
 /// Which input gradient an encoder's backward pass returns.
@@ -730,12 +732,40 @@ pub enum Encoder {
     Mlp(Mlp),
     Gru(GruEncoder),
     S4d(S4dEncoder),
+    Transformer(TransformerEncoder),
 }
 
 pub enum EncoderCache {
     Mlp(MlpCache),
     Gru(GruEncoderCache),
     S4d(S4dEncoderCache),
+    Transformer(TransformerCache),
+}
+
+/// What a forward pass over windows reads besides them: each window's newest time index (the transformer's
+/// positions; `None` for flat inputs) and, for a training forward pass of a model with dropout, the seed of
+/// its masks (`None`: no dropout, as Burn's forward passes off the autodiff graph).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Windows<'a> {
+    pub t_last: Option<&'a [usize]>,
+    pub dropout: Option<u64>,
+}
+
+impl Windows<'_> {
+    /// No time indices and no dropout.
+    pub const NONE: Windows<'static> = Windows {
+        t_last: None,
+        dropout: None,
+    };
+}
+
+/// A seed of its own for each of one update's forward passes with dropout (`stream` numbers them).
+pub fn dropout_stream(seed: u64, stream: u64) -> u64 {
+    // splitmix64 of the pair: nearby seeds and streams give unrelated masks
+    let mut x = seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^ (x >> 31)
 }
 
 impl EncoderCache {
@@ -744,6 +774,7 @@ impl EncoderCache {
             EncoderCache::Mlp(c) => &c.out,
             EncoderCache::Gru(c) => &c.out,
             EncoderCache::S4d(c) => &c.out,
+            EncoderCache::Transformer(c) => &c.out_rows,
         }
     }
 }
@@ -754,6 +785,7 @@ impl Spans for Encoder {
             Encoder::Mlp(m) => m.spans(out),
             Encoder::Gru(e) => e.spans(out),
             Encoder::S4d(e) => e.spans(out),
+            Encoder::Transformer(e) => e.spans(out),
         }
     }
     fn shift(&mut self, by: usize) {
@@ -761,6 +793,7 @@ impl Spans for Encoder {
             Encoder::Mlp(m) => m.shift(by),
             Encoder::Gru(e) => e.shift(by),
             Encoder::S4d(e) => e.shift(by),
+            Encoder::Transformer(e) => e.shift(by),
         }
     }
 }
@@ -771,9 +804,9 @@ impl Encoder {
             burn_memory::Encoder::Mlp(m) => Encoder::Mlp(Mlp::from_burn(m, ix)),
             burn_memory::Encoder::Gru(g) => Encoder::Gru(GruEncoder::from_burn(g, ix)),
             burn_memory::Encoder::S4d(s) => Encoder::S4d(S4dEncoder::from_burn(s, ix)),
-            burn_memory::Encoder::Transformer(_) => unreachable!(
-                "the fused engine has no transformer memory: refused when the agent is built"
-            ),
+            burn_memory::Encoder::Transformer(t) => {
+                Encoder::Transformer(TransformerEncoder::from_burn(t, ix))
+            }
         }
     }
 
@@ -784,18 +817,63 @@ impl Encoder {
 
     /// [`Encoder::forward`] keeping what `keep` asks for (an MLP keeps everything: its window is one input).
     pub fn forward_keeping(&self, p: &[f32], x: Vec<f32>, n: usize, keep: Keep) -> EncoderCache {
+        self.forward_in(p, x, n, keep, Windows::NONE)
+    }
+
+    /// [`Encoder::forward_keeping`] with the windows' time indices and dropout (the transformer reads them;
+    /// it keeps everything).
+    pub fn forward_in(
+        &self,
+        p: &[f32],
+        x: Vec<f32>,
+        n: usize,
+        keep: Keep,
+        win: Windows,
+    ) -> EncoderCache {
         match self {
             Encoder::Mlp(m) => EncoderCache::Mlp(m.forward(p, x, n)),
             Encoder::Gru(e) => EncoderCache::Gru(e.forward_keeping(p, x, n, keep)),
             Encoder::S4d(e) => EncoderCache::S4d(e.forward_keeping(p, x, n, keep)),
+            Encoder::Transformer(e) => {
+                let t_last = win.t_last.expect(
+                    "the transformer memory reads each window's time index: pass Windows::t_last",
+                );
+                let l = x.len() / (n * e.step);
+                let masks = win.dropout.and_then(|seed| e.dropout_masks(seed, n, l));
+                EncoderCache::Transformer(e.forward(p, x, t_last, n, masks))
+            }
         }
     }
 
     pub fn output(&self, p: &[f32], x: Vec<f32>, n: usize) -> Vec<f32> {
+        self.output_in(p, x, n, Windows::NONE)
+    }
+
+    /// The output alone, with the windows' time indices (no dropout: the callers are target networks and
+    /// z from B, which Burn runs off the autodiff graph).
+    pub fn output_in(&self, p: &[f32], x: Vec<f32>, n: usize, win: Windows) -> Vec<f32> {
         match self {
             Encoder::Mlp(m) => m.output(p, x, n),
             Encoder::Gru(e) => e.forward_keeping(p, x, n, Keep::Nothing).out,
             Encoder::S4d(e) => e.forward_keeping(p, x, n, Keep::Nothing).out,
+            Encoder::Transformer(_) => {
+                let win = Windows {
+                    dropout: None,
+                    ..win
+                };
+                match self.forward_in(p, x, n, Keep::Nothing, win) {
+                    EncoderCache::Transformer(c) => c.out_rows,
+                    _ => unreachable!(),
+                }
+            }
+        }
+    }
+
+    /// The once-per-update power iteration of σ-reparameterised weights (the transformer's), on the
+    /// encoder's slice of the buffer; nothing for the other kinds.
+    pub fn power_step(&self, p: &mut [f32]) {
+        if let Encoder::Transformer(e) = self {
+            e.power_step(p);
         }
     }
 
@@ -822,6 +900,9 @@ impl Encoder {
             }
             (Encoder::Gru(e), EncoderCache::Gru(c)) => e.backward(p, g, c, dy, n, want),
             (Encoder::S4d(e), EncoderCache::S4d(c)) => e.backward(p, g, c, dy, n, want),
+            (Encoder::Transformer(e), EncoderCache::Transformer(c)) => {
+                e.backward(p, g, c, dy, n, want)
+            }
             _ => unreachable!("a cache of another encoder"),
         }
     }

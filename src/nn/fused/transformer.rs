@@ -203,6 +203,8 @@ pub struct TransformerEncoder {
     pub relu_out: bool,
     pub step: usize,
     pub positions: burn_tf::Positions,
+    /// The dropout probability of the embedding and the feed-forward branch (both the layer's).
+    pub dropout: f64,
 }
 
 /// What the backward pass reads; windows in batch order (row i's steps are rows `i·L .. (i+1)·L`).
@@ -297,7 +299,29 @@ impl TransformerEncoder {
             relu_out: e.relu_out,
             step: e.step_dim,
             positions: e.positions,
+            dropout: layer.dropout.prob,
         }
+    }
+
+    /// Masks for a training forward pass over `n` windows of `l` steps, drawn from `seed` (`None` without
+    /// dropout): each entry kept with probability 1 − p and then scaled by 1/(1 − p), as Burn's dropout.
+    pub fn dropout_masks(&self, seed: u64, n: usize, l: usize) -> Option<DropoutMasks> {
+        use rand::{Rng, SeedableRng};
+        let p = self.dropout;
+        if p <= 0.0 {
+            return None;
+        }
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let keep = (1.0 / (1.0 - p)) as f32;
+        let mut draw = |len: usize| -> Vec<f32> {
+            (0..len)
+                .map(|_| if rng.random::<f64>() < p { 0.0 } else { keep })
+                .collect()
+        };
+        let d = self.dim();
+        let embed = draw(n * l * d);
+        let ff = draw(n * d);
+        Some(DropoutMasks { embed, ff })
     }
 
     fn dim(&self) -> usize {
