@@ -113,10 +113,13 @@ fn fbm_resume_continues_exactly() {
     resume_check("fbm", "fused");
 }
 
-/// The transformer's dropout masks and power-iteration vectors resume too.
+/// The transformer's dropout masks and power-iteration vectors resume too, on Burn and on the fused engine
+/// (its own masks, from each update's dropout seed); and S4d on the fused engine.
 #[test]
 fn fbm_transformer_resume_continues_exactly() {
     resume_check("fbm:transformer", "ndarray");
+    resume_check("fbm:transformer", "fused");
+    resume_check("fbm:s4d", "fused");
 }
 
 fn resume_check(method: &str, backend: &str) {
