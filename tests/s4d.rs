@@ -257,15 +257,7 @@ fn fused_s4d_encoder_equals_burn_autodiff() {
         let dx = engine
             .backward(&w, Some(&mut g), &cache, dy.clone(), n, InputGrad::All)
             .unwrap();
-        let worst = g
-            .iter()
-            .zip(&burn_g)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
-        eprintln!(
-            "fused S4d (relu_out {relu_out}): worst parameter gradient difference {worst:.2e}"
-        );
-        common::assert_close(&g, &burn_g, 1e-4, "parameter gradients");
+        common::assert_grads_close(&g, &burn_g, &format!("fused S4d (relu_out {relu_out})"));
         // each of the S4 layer's parameters has a gradient (not all zeros)
         for (what, at, len) in [
             ("log Δ", engine.s4.log_dt, p),

@@ -493,15 +493,11 @@ fn fused_transformer_encoder_equals_burn_autodiff() {
         let dx = engine
             .backward(&w, Some(&mut g), &cache, dy.clone(), n, InputGrad::All)
             .unwrap();
-        let worst = g
-            .iter()
-            .zip(&burn_g)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
-        eprintln!(
-            "fused transformer (relu_out {relu_out}): worst parameter gradient difference {worst:.2e}"
+        common::assert_grads_close(
+            &g,
+            &burn_g,
+            &format!("fused transformer (relu_out {relu_out})"),
         );
-        common::assert_close(&g, &burn_g, 1e-4, "parameter gradients");
         for (what, s) in [
             ("qkv", &engine.qkv),
             ("out", &engine.out),

@@ -387,3 +387,15 @@ pub fn assert_close(a: &[f32], b: &[f32], tol: f32, what: &str) {
         );
     }
 }
+
+/// A hand-written engine's parameter gradients `g` against Burn's autodiff `burn_g` ([`assert_close`] at
+/// 1e-4), printing the worst difference under `what`.
+pub fn assert_grads_close(g: &[f32], burn_g: &[f32], what: &str) {
+    let worst = g
+        .iter()
+        .zip(burn_g)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    eprintln!("{what}: worst parameter gradient difference {worst:.2e}");
+    assert_close(g, burn_g, 1e-4, &format!("{what}: parameter gradients"));
+}

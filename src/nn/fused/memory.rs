@@ -732,14 +732,14 @@ pub enum Encoder {
     Mlp(Mlp),
     Gru(GruEncoder),
     S4d(S4dEncoder),
-    Transformer(TransformerEncoder),
+    Transformer(Box<TransformerEncoder>),
 }
 
 pub enum EncoderCache {
     Mlp(MlpCache),
     Gru(GruEncoderCache),
     S4d(S4dEncoderCache),
-    Transformer(TransformerCache),
+    Transformer(Box<TransformerCache>),
 }
 
 /// What a forward pass over windows reads besides them: each window's newest time index (the transformer's
@@ -805,7 +805,7 @@ impl Encoder {
             burn_memory::Encoder::Gru(g) => Encoder::Gru(GruEncoder::from_burn(g, ix)),
             burn_memory::Encoder::S4d(s) => Encoder::S4d(S4dEncoder::from_burn(s, ix)),
             burn_memory::Encoder::Transformer(t) => {
-                Encoder::Transformer(TransformerEncoder::from_burn(t, ix))
+                Encoder::Transformer(Box::new(TransformerEncoder::from_burn(t, ix)))
             }
         }
     }
@@ -840,7 +840,7 @@ impl Encoder {
                 );
                 let l = x.len() / (n * e.step);
                 let masks = win.dropout.and_then(|seed| e.dropout_masks(seed, n, l));
-                EncoderCache::Transformer(e.forward(p, x, t_last, n, masks))
+                EncoderCache::Transformer(Box::new(e.forward(p, x, t_last, n, masks)))
             }
         }
     }

@@ -596,5 +596,9 @@ impl TransformerEncoder {
 fn sinusoid(position: f32, k: usize, dim: usize) -> f32 {
     let freq = (-(2.0 * (k / 2) as f64 / dim as f64) * 10000f64.ln()).exp() as f32;
     let angle = position * freq;
-    if k % 2 == 0 { angle.sin() } else { angle.cos() }
+    if k.is_multiple_of(2) {
+        angle.sin()
+    } else {
+        angle.cos()
+    }
 }
