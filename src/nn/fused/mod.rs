@@ -7,7 +7,8 @@
 //!   layer's parameters are offsets into one flat buffer, found by visiting the Burn module it mirrors
 //!   ([`layers::ParamIndex`]), so the architecture is never restated here.
 //! - [`memory`]: the memory models over windows (an MLP over the flattened window, Enc_GRU with its BPTT,
-//!   S4d from [`s4d`]: its convolution kernel's backward pass through the zero-order hold).
+//!   S4d from [`s4d`]: its convolution kernel's backward pass through the zero-order hold, the transformer
+//!   from [`transformer`]: σ-reparameterised linears and the newest query's attention).
 //! - [`optim`]: Adam over one buffer (its own settings, the element-wise clamp), Polyak averaging.
 //! - [`burn_io`]: buffers to and from Burn modules and Burn's Adam records, losslessly.
 //!
