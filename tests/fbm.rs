@@ -244,10 +244,7 @@ fn encoder_on_this_pool(n: usize) {
         let last = fused
             .backward(&w, None, &cache, dy.clone(), n, InputGrad::LastStep(2))
             .unwrap();
-        let expect: Vec<f32> = burn_dx
-            .chunks_exact(l * step)
-            .flat_map(|r| r[l * step - 2..].to_vec())
-            .collect();
+        let expect = common::last_cols(&burn_dx, l * step, 2);
         assert_close(&last, &expect, 1e-4, "newest step's input gradient");
         // a forward pass that kept the newest step alone gives the same output and the same gradient, and
         // one that kept nothing the same output

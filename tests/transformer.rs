@@ -514,10 +514,7 @@ fn fused_transformer_encoder_equals_burn_autodiff() {
             );
         }
         common::assert_close(&dx, &burn_dx, 1e-4, "input gradient");
-        let expect: Vec<f32> = burn_dx
-            .chunks_exact(l * step)
-            .flat_map(|r| r[l * step - 2..].to_vec())
-            .collect();
+        let expect = common::last_cols(&burn_dx, l * step, 2);
         let last = engine
             .backward(&w, None, &cache, dy.clone(), n, InputGrad::LastStep(2))
             .unwrap();

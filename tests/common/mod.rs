@@ -399,3 +399,11 @@ pub fn assert_grads_close(g: &[f32], burn_g: &[f32], what: &str) {
     eprintln!("{what}: worst parameter gradient difference {worst:.2e}");
     assert_close(g, burn_g, 1e-4, &format!("{what}: parameter gradients"));
 }
+
+/// The last `s` columns of each row of `x` (rows of `width`), written out here: the newest step's part of
+/// a window's gradient.
+pub fn last_cols(x: &[f32], width: usize, s: usize) -> Vec<f32> {
+    x.chunks_exact(width)
+        .flat_map(|r| r[width - s..].to_vec())
+        .collect()
+}

@@ -689,7 +689,10 @@ impl FusedFb {
             sa_dim: sd,
             act_dim: ad,
             clip,
-            f_dropout: drop(4),
+            f_windows: Windows {
+                t_last: next_t,
+                dropout: drop(4),
+            },
         };
         let ac_loss = drop(3).map(|seed| {
             let win = Windows {
@@ -725,8 +728,9 @@ pub(crate) struct ActorStep<'a> {
     pub sa_dim: usize,
     pub act_dim: usize,
     pub clip: f32,
-    /// The dropout seed of F's forward pass (the transformer memory's; `None` without dropout).
-    pub f_dropout: Option<u64>,
+    /// What F's forward pass at the s' windows reads besides them: their time indices and its dropout seed
+    /// (the transformer memory's; [`Windows::NONE`] for inputs without either).
+    pub f_windows: Windows<'a>,
 }
 
 impl ActorStep<'_> {
@@ -746,11 +750,6 @@ impl ActorStep<'_> {
         let n = x.discount.len();
         let d = z.len() / n;
         let a = smoothed(&ac.mu, noise, self.clip);
-        let next_t = x.next_t();
-        let win = Windows {
-            t_last: at(&next_t),
-            dropout: self.f_dropout,
-        };
         let fa = self.f.forward(
             self.f_weights,
             cat(&x.next_sa_prefix, sd - ad, &a, ad),
@@ -758,7 +757,7 @@ impl ActorStep<'_> {
             z,
             n,
             Keep::NewestStep,
-            win,
+            self.f_windows,
         );
         // each row's loss reads the head with the smaller Q: its gradient -z/N reaches that head only
         let (mut rows1, mut d1, mut rows2, mut d2) =

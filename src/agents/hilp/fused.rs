@@ -324,7 +324,7 @@ impl FusedHilp {
             sa_dim: sd,
             act_dim: ad,
             clip,
-            f_dropout: None,
+            f_windows: Windows::NONE,
         };
         m.actor_loss = parts.update(
             &mut self.actor_p,
