@@ -295,6 +295,11 @@ fn sinusoidal_positions_and_window_positions() {
         vec![6.0, 7.0, 8.0],
         "the reference's t + 1 + i"
     );
+    assert_eq!(
+        window_positions(&[5, 0, 999], 3, Positions::Window),
+        vec![0.0, 1.0, 2.0, 0.0, 1.0, 2.0, 0.0, 1.0, 2.0],
+        "order within the window, whatever the time"
+    );
 }
 
 #[test]

@@ -16,7 +16,8 @@
 //!
 //! Positions: a window whose newest step has time index t (its index in the episode) puts step i of L at
 //! `t − (L − 1) + i`, the absolute timestep (padded steps before the episode's start get negative positions,
-//! the same in training and in evaluation's sliding window); `shifted` is the reference's `t + 1 + i`.
+//! the same in training and in evaluation's sliding window); `shifted` is the reference's `t + 1 + i`;
+//! `window` puts step i at i whatever the time (order within the window only).
 //! Pooling reads the last position only, so training computes the attention of that one query against the
 //! window's L keys; [`TransformerEncoder::forward_all`] computes every position under the causal mask.
 //! Dropout (p = `dropout`) is Burn's: active only on an autodiff backend (forwards followed by `backward()`).
@@ -40,6 +41,10 @@ pub enum Positions {
     Absolute,
     /// The reference's indexing: `t + 1 + i` (shifted by L relative to absolute time).
     Shifted,
+    /// Step i of every window is at position i: the order within the window, no time index (an fbm
+    /// option beyond the references: with a time index F·B can tell a transition's pair apart from
+    /// ρ's samples by their times alone).
+    Window,
 }
 
 /// The transformer's sizes (`[agent.memory.transformer]`); the defaults are the paper's.
@@ -199,6 +204,7 @@ pub fn window_positions(t_last: &[usize], l: usize, positions: Positions) -> Vec
             (0..l).map(move |i| match positions {
                 Positions::Absolute => t as f32 - (l - 1) as f32 + i as f32,
                 Positions::Shifted => (t + 1 + i) as f32,
+                Positions::Window => i as f32,
             })
         })
         .collect()
