@@ -172,6 +172,24 @@ fn the_other_paper_sweeps_plan_their_cells() {
     let check = plan_of("sweeps/memory_model_check.toml");
     assert_eq!(check.cells.len(), 4 * 2);
     assert!(check.cells.iter().all(|c| c.invalid.is_none()));
+    // the CPU-sized runs at 100k: the memory in F, B and the actor, and in F and the actor only
+    for (file, on) in [
+        ("sweeps/memory_model_rnd_100k.toml", None),
+        (
+            "sweeps/memory_model_fpi_rnd_100k.toml",
+            Some("on = \"f_pi\""),
+        ),
+    ] {
+        let plan = plan_of(file);
+        for c in &plan.cells {
+            assert!(c.invalid.is_none(), "{file}: {:?}", c.invalid);
+            let config = c.config.as_ref().unwrap();
+            assert!(config.contains("steps = 100000"), "{file}: {}", c.name);
+            if let Some(on) = on {
+                assert!(config.contains(on), "{file}: {}", c.name);
+            }
+        }
+    }
 }
 
 fn parse(text: &str) -> Result<Sweep, String> {
