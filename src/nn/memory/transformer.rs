@@ -42,8 +42,7 @@ pub enum Positions {
     /// The reference's indexing: `t + 1 + i` (shifted by L relative to absolute time).
     Shifted,
     /// Step i of every window is at position i: the order within the window, no time index (an fbm
-    /// option beyond the references: with a time index F·B can tell a transition's pair apart from
-    /// ρ's samples by their times alone).
+    /// option beyond the references, to test what the time index does; README, "memory models").
     Window,
 }
 
