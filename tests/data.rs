@@ -602,8 +602,9 @@ fn hilp_goals_match_the_naive_reference_and_mix_as_specified() {
         } else {
             fut += 1;
             offsets += d.offset as f64;
-            let future = d.at.j + d.offset; // controllable_agent: future index, goal = o_{future-1}, clipped
-            start + (future - 1).min(t)
+            // §4.2: the future index j + k clipped to the episode length T, the goal o_{future-1}
+            let future = (d.at.j + d.offset).min(t);
+            start + future - 1
         };
         assert_eq!(row, naive);
         assert!(d.offset >= 1);
@@ -616,6 +617,78 @@ fn hilp_goals_match_the_naive_reference_and_mix_as_specified() {
     // geometric(p = 0.01) offsets have mean 100
     let mean = offsets / fut as f64;
     assert!((mean - 100.0).abs() < 3.0, "mean offset {mean}");
+}
+
+/// The §4.2 rule on a hand-made layout, the expected rows written out: episode 0 has T = 3 transitions
+/// (rows 0..=3, o_0..o_3), episode 1 has T = 5 (rows 4..=9, o_0..o_5). For s = o_{j-1}, s' = o_j and a
+/// geometric offset k ≥ 1 the future index is min(j + k, T) and the goal is o_{future-1}: s' when k = 1
+/// and j < T, o_{T-1} at the latest, s itself when j = T. Random goals are o_0..o_{T-1} of a random episode.
+#[test]
+fn hilp_goal_rows_follow_the_spec_on_a_hand_made_layout() {
+    let ds = synthetic(Domain::Walker, &[3, 5], 0);
+    assert_eq!(ds.episode_starts, vec![0, 4, 10]);
+    let future_only = HilpGoalSpec {
+        future: 0.99,
+        p_cur: 0.0,
+        p_rand: 0.0,
+    };
+    // (episode, j, k) -> expected dataset row
+    let cases = [
+        ((0, 1, 1), 1),  // s' = o_1
+        ((0, 1, 2), 2),  // o_2 = o_{T-1}
+        ((0, 1, 50), 2), // clipped: o_{T-1}, never o_T (row 3)
+        ((0, 2, 1), 2),  // s' = o_2
+        ((0, 3, 1), 2),  // j = T: s = o_2
+        ((0, 3, 9), 2),  // j = T, any k: s
+        ((1, 1, 1), 5),  // s' = o_1 of episode 1 (row 4 + 1)
+        ((1, 2, 2), 7),  // o_3
+        ((1, 4, 1), 8),  // s' = o_4 = o_{T-1}
+        ((1, 4, 2), 8),  // clipped to o_4, never o_5 (row 9)
+        ((1, 5, 1), 8),  // j = T: s = o_4
+    ];
+    let draw = |episode: usize, j: usize, offset: usize, u_cur: f64, u_rand: f64| HilpGoalDraw {
+        at: TransitionIdx { episode, j },
+        offset,
+        u_cur,
+        u_rand,
+        random_row: 6,
+    };
+    for ((e, j, k), want) in cases {
+        let d = draw(e, j, k, 0.5, 0.5);
+        assert_eq!(
+            hilp_goal_row(&ds, future_only, &d),
+            want,
+            "episode {e}, j = {j}, k = {k}"
+        );
+    }
+    // the current state s = o_{j-1} and the random row replace the future one as the draws say
+    let mixed = HilpGoalSpec::default(); // p_cur 0.2, p_rand 0.3: current when u_cur < 0.2 / 0.7
+    assert_eq!(hilp_goal_row(&ds, mixed, &draw(1, 3, 1, 0.1, 0.9)), 6); // s = o_2 of episode 1
+    assert_eq!(hilp_goal_row(&ds, mixed, &draw(1, 3, 1, 0.5, 0.9)), 7); // future: s' = o_3
+    assert_eq!(hilp_goal_row(&ds, mixed, &draw(0, 2, 1, 0.1, 0.1)), 6); // the random row wins
+    // random goals: every row but an episode's last one, each episode half of the time
+    let mut rng = StdRng::seed_from_u64(5);
+    let at = vec![TransitionIdx { episode: 0, j: 1 }; 20_000];
+    let mut seen = [0usize; 10];
+    for d in draw_hilp_goals(&ds, at, mixed, &mut rng) {
+        seen[d.random_row] += 1;
+    }
+    assert_eq!(
+        (seen[3], seen[9]),
+        (0, 0),
+        "a last state o_T drawn as a random goal: {seen:?}"
+    );
+    for (row, &c) in seen.iter().enumerate() {
+        let want = match row {
+            0..=2 => 10_000.0 / 3.0,
+            4..=8 => 10_000.0 / 5.0,
+            _ => continue,
+        };
+        assert!(
+            (c as f64 - want).abs() < 0.1 * want,
+            "row {row}: {c} draws, expected about {want}"
+        );
+    }
 }
 
 #[test]

@@ -323,8 +323,10 @@ pub fn draw_hilp_goals(
             let offset = geom.sample(rng) as usize + 1;
             let u_cur = rng.random::<f64>();
             let u_rand = rng.random::<f64>();
+            // a uniformly random state o_0..o_{T-1} of a uniformly random episode (§4.2: every goal is a state
+            // some transition starts from)
             let e = rng.random_range(0..ds.episodes());
-            let random_row = ds.episode_starts[e] + rng.random_range(0..ds.episode(e).len());
+            let random_row = ds.episode_starts[e] + rng.random_range(0..ds.episode_len(e));
             HilpGoalDraw {
                 at,
                 offset,
@@ -336,12 +338,15 @@ pub fn draw_hilp_goals(
         .collect()
 }
 
-/// The goal row of a draw: the future state `o_{min(j-1+offset, T)}`, replaced by the current state with
-/// probability `p_cur / (1 - p_rand)`, then by the random state with probability `p_rand`.
+/// The goal row of a draw (algorithms §4.2): the future index `min(j + offset, T)` and the goal
+/// `o_{future - 1}` (so `s'` at the earliest, `o_{T-1}` at the latest, and `s` itself when `j = T`), replaced
+/// by the current state with probability `p_cur / (1 - p_rand)`, then by the random state with probability
+/// `p_rand`.
 pub fn hilp_goal_row(ds: &Dataset, spec: HilpGoalSpec, d: &HilpGoalDraw) -> usize {
     let start = ds.episode_starts[d.at.episode];
     let t = ds.episode_len(d.at.episode);
-    let mut row = start + (d.at.j - 1 + d.offset).min(t);
+    let future = (d.at.j + d.offset).min(t);
+    let mut row = start + future - 1;
     if spec.p_rand < 1.0 && d.u_cur < spec.p_cur / (1.0 - spec.p_rand) {
         row = start + d.at.j - 1;
     }
@@ -381,7 +386,7 @@ pub fn gather_hilp(
 }
 
 /// HILP-M's batch: the §5.2 windows, and per row B's window of `(g_k, a_k)` pairs ending at its goal g⁺
-/// (the goal's index clamped to `T - 1`, so that its action exists, as for every B window).
+/// (every goal of §4.2 is some `o_k` with `k ≤ T - 1`, so its action exists, as for every B window).
 #[derive(Clone, Debug, Default)]
 pub struct HilpWindowBatch {
     pub windows: WindowBatch,
@@ -421,7 +426,11 @@ pub fn gather_hilp_windows(
         .map(|d| {
             let row = hilp_goal_row(ds, spec, d);
             let episode = episode_of(ds, row);
-            let j = (row - ds.episode_starts[episode]).min(ds.episode_len(episode) - 1);
+            let j = row - ds.episode_starts[episode];
+            debug_assert!(
+                j < ds.episode_len(episode),
+                "a HILP goal is never an episode's last state"
+            );
             TransitionIdx { episode, j }
         })
         .collect();
