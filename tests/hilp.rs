@@ -218,7 +218,8 @@ fn direct_check(cfg: HilpConfig) {
         v1_sum += v1;
     }
 
-    // running mean, features, z
+    // features with φ̄ from before the step (§4.8), then the running mean's update, z
+    let before: Vec<f64> = agent.running_mean.iter().map(|&m| m as f64).collect();
     let mean: Vec<f64> = (0..d)
         .map(|j| {
             let batch = o1s.iter().map(|r| r[j]).sum::<f64>() / n as f64;
@@ -227,7 +228,7 @@ fn direct_check(cfg: HilpConfig) {
         .collect();
     let feats: Vec<Vec<f64>> = emb(&po.phi1, &b.next_goal)
         .into_iter()
-        .map(|r| r.iter().zip(&mean).map(|(a, m)| a - m).collect())
+        .map(|r| r.iter().zip(&before).map(|(a, m)| a - m).collect())
         .collect();
     let sigma: Vec<Vec<f64>> = (0..d)
         .map(|i| {

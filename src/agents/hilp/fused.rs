@@ -221,14 +221,14 @@ impl FusedHilp {
             rayon::join(|| online(phi1, &q1, g1), || online(phi2, &q2, g2));
         m.phi_loss = loss1 + loss2;
         m.phi_v = v1;
-        let phi1_s = &out1[..nd];
-        update_mean(&mut self.running_mean, phi1_s, cfg.mean_rate);
+        // z mixing and the cumulant φ(s') − φ̄ read φ̄ from before this step's update (§4.8)
         let features = centred(
             &self
                 .phi1
                 .output(&self.phi, b.next_goal.clone(), n, Windows::NONE),
             &self.running_mean,
         ); // [N, d], the online φ_1 before its step
+        update_mean(&mut self.running_mean, &out1[..nd], cfg.mean_rate);
         let z = mix_z(&features, noise, d);
 
         // ψ: target φ(s') + γ ψ̄*(s', a', z), ψ̄* the head with the smaller ψ̄_k·z. The actor is not updated

@@ -608,14 +608,16 @@ impl<B: AutodiffBackend> HilpAgent<B> {
     }
 
     /// One training step (§4.8, bfms' order): the φ loss (its targets Polyak-averaged towards the online φs
-    /// before φ steps, as the reference does inside the loss), the running mean, z, the ψ loss and step, the
+    /// before φ steps, as the reference does inside the loss), the features φ(s') − φ̄ with the φ̄ of before
+    /// this step, the running mean's update, z, the ψ loss and step, the
     /// φ step, the actor loss with the updated ψ and its step, the Polyak update of ψ's target.
     pub fn step(&mut self, x: &HilpInputs, noise: &FbNoise) -> HilpMetrics {
         let (n, d) = (x.reached.len(), self.cfg.archi.z_dim);
         assert_eq!(n, self.cfg.batch_size, "batch of the wrong size");
         let (phi_loss, mut metrics, phi1_s) = self.phi_loss(x);
-        update_mean(&mut self.running_mean, &phi1_s, self.cfg.mean_rate);
+        // z mixing and the cumulant φ(s') − φ̄ read φ̄ from before this step's update (§4.8)
         let features = self.features(&x.fb.next_goal); // [N, d]
+        update_mean(&mut self.running_mean, &phi1_s, self.cfg.mean_rate);
         let z = mix_z(&features, noise, d);
 
         let sf_loss = self.sf_loss(x, noise, &features, &z);
