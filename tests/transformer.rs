@@ -291,11 +291,6 @@ fn sinusoidal_positions_and_window_positions() {
         vec![3.0, 4.0, 5.0, -2.0, -1.0, 0.0]
     );
     assert_eq!(
-        window_positions(&[5], 3, Positions::Shifted),
-        vec![6.0, 7.0, 8.0],
-        "the reference's t + 1 + i"
-    );
-    assert_eq!(
         window_positions(&[5, 0, 999], 3, Positions::Window),
         vec![0.0, 1.0, 2.0, 0.0, 1.0, 2.0, 0.0, 1.0, 2.0],
         "order within the window, whatever the time"

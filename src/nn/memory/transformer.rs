@@ -16,8 +16,10 @@
 //!
 //! Positions: a window whose newest step has time index t (its index in the episode) puts step i of L at
 //! `t − (L − 1) + i`, the absolute timestep (padded steps before the episode's start get negative positions,
-//! the same in training and in evaluation's sliding window); `shifted` is the reference's `t + 1 + i`;
-//! `window` puts step i at i whatever the time (order within the window only).
+//! the same in training and in evaluation's sliding window); `window` puts step i at i whatever the time
+//! (order within the window only). The reference's offset indices (algorithms §5.8: every window of a
+//! training sample at `j + i` with j one past the newest step of s, evaluation at the env step) are not
+//! offered: the spec calls them a quirk, and no option here reproduced them.
 //! Pooling reads the last position only, so training computes the attention of that one query against the
 //! window's L keys; [`TransformerEncoder::forward_all`] computes every position under the causal mask.
 //! Dropout (p = `dropout`) is Burn's: active only on an autodiff backend (forwards followed by `backward()`).
@@ -39,8 +41,6 @@ use crate::nn::Mlp;
 pub enum Positions {
     /// Step i of a window ending at time t is at `t − (L − 1) + i` (the spec's cleaner choice).
     Absolute,
-    /// The reference's indexing: `t + 1 + i` (shifted by L relative to absolute time).
-    Shifted,
     /// Step i of every window is at position i: the order within the window, no time index (an fbm
     /// option beyond the references, to test what the time index does; README, "memory models").
     Window,
@@ -202,7 +202,6 @@ pub fn window_positions(t_last: &[usize], l: usize, positions: Positions) -> Vec
         .flat_map(|&t| {
             (0..l).map(move |i| match positions {
                 Positions::Absolute => t as f32 - (l - 1) as f32 + i as f32,
-                Positions::Shifted => (t + 1 + i) as f32,
                 Positions::Window => i as f32,
             })
         })
