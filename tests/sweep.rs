@@ -577,3 +577,229 @@ variant = [
     );
     let _ = std::fs::remove_dir_all(&tmp);
 }
+
+#[test]
+fn table3_mini_plans_54_cells_of_one_size() {
+    let plan = plan_of("sweeps/table3_mini.toml");
+    assert_eq!(plan.cells.len(), 2 * 2 * 4 * 3 + 2 * 3);
+    assert!(
+        plan.cells.iter().all(|c| c.invalid.is_none()),
+        "{:?}",
+        plan.cells.iter().find(|c| c.invalid.is_some())
+    );
+    for method in ["fb", "hilp", "fb_stack", "fbm"] {
+        for domain in ["walker", "quadruped"] {
+            for setting in ["noisy", "flickering"] {
+                let seeds: Vec<u64> = plan
+                    .cells
+                    .iter()
+                    .filter(|c| c.method == method && c.domain == domain && c.setting == setting)
+                    .map(|c| c.seed)
+                    .collect();
+                assert_eq!(seeds, [0, 1, 2], "{method} {domain} {setting}");
+            }
+        }
+    }
+    let oracle: Vec<(String, String, u64)> = plan
+        .cells
+        .iter()
+        .filter(|c| c.method == "mdp")
+        .map(|c| (c.domain.clone(), c.setting.clone(), c.seed))
+        .collect();
+    assert_eq!(oracle.len(), 6);
+    assert!(oracle.iter().all(|(_, s, _)| s == "none"));
+    // the seed axis is the slowest: the first 18 cells are seed 0's whole table
+    assert!(plan.cells[..18].iter().all(|c| c.seed == 0));
+    for c in &plan.cells {
+        let cfg = fbm::train::config::TrainConfig::parse(
+            c.config.as_ref().unwrap(),
+            Path::new("cell"),
+            &[],
+        )
+        .unwrap();
+        let text = c.config.as_ref().unwrap();
+        // one size, data, budget and protocol for every method and domain
+        assert_eq!(
+            (
+                cfg.run.steps,
+                cfg.eval.every,
+                cfg.eval.episodes,
+                cfg.eval.labels
+            ),
+            (100_000, 20_000, 5, 10_000),
+            "{}",
+            c.name
+        );
+        for line in [
+            "batch_size = 128",
+            "z_dim = 50",
+            "forward_hidden = 128",
+            "backward_hidden = 128",
+            "actor_hidden = 128",
+            "preprocessor_dim = 128",
+            "gru_dim = 128",
+            &format!("path = \"datasets/{}_rnd_200.parquet\"", c.domain),
+        ] {
+            assert!(text.contains(line), "{}: no `{line}`", c.name);
+        }
+        let occlusion = match c.setting.as_str() {
+            "noisy" => "noisy:0.2",
+            "flickering" => "flickering:0.2",
+            _ => "none",
+        };
+        assert!(
+            text.contains(&format!("occlusion_f = \"{occlusion}\"")),
+            "{}",
+            c.name
+        );
+        assert!(
+            text.contains(&format!("occlusion_b = \"{occlusion}\"")),
+            "{}",
+            c.name
+        );
+        match c.method.as_str() {
+            "fbm" => assert!(text.contains("l = 4\nl_b = 4") && text.contains("on = \"all\"")),
+            "fb_stack" => assert!(text.contains("[agent.stack]\nb_relu = false\nl = 4\nl_b = 4")),
+            "hilp" => {
+                assert!(text.contains("phi_hidden = 128"), "{}", c.name);
+                let per_domain = if c.domain == "walker" {
+                    "phi_discount = 0.96"
+                } else {
+                    "q_loss = true"
+                };
+                assert!(text.contains(per_domain), "{}", c.name);
+            }
+            _ => {}
+        }
+    }
+}
+
+/// The long-sweep workflow: export the finished cells' small files, report from them, and a later run on
+/// another folder runs only the cells missing there, to the same evaluations.
+#[test]
+fn exported_results_are_reported_and_skipped_by_a_later_run() {
+    let tmp = tmpdir("sweep-results");
+    let first = tmp.join("first");
+    let results = tmp.join("results");
+    let smoke = repo("sweeps/smoke.toml");
+    let smoke = smoke.to_str().unwrap();
+    ok(&sweep_run(smoke, &first, &[]).output().unwrap());
+    ok(&fbm(&[
+        "sweep",
+        "export",
+        first.to_str().unwrap(),
+        "--to",
+        results.to_str().unwrap(),
+    ]));
+    let cells = [
+        "method=fb__seed=0",
+        "method=fb__seed=1",
+        "method=hilp__seed=0",
+        "method=hilp__seed=1",
+    ];
+    for c in cells {
+        let mut files: Vec<String> = std::fs::read_dir(results.join(c))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        files.sort();
+        assert_eq!(
+            files,
+            ["config.toml", "eval.csv", "run.json", "train.csv"],
+            "{c}"
+        );
+    }
+    // a second export writes nothing
+    let o = fbm(&[
+        "sweep",
+        "export",
+        first.to_str().unwrap(),
+        "--to",
+        results.to_str().unwrap(),
+    ]);
+    ok(&o);
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("0 cells written"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+
+    // `fbm report` reads the results folder itself: both methods, two seeds each
+    let rep = tmp.join("report");
+    let o = fbm(&[
+        "report",
+        results.to_str().unwrap(),
+        "--out",
+        rep.to_str().unwrap(),
+        "--no-figures",
+        "--reps",
+        "200",
+    ]);
+    ok(&o);
+    let table = String::from_utf8_lossy(&o.stdout);
+    for m in ["fb", "hilp"] {
+        let row = table
+            .lines()
+            .find(|l| l.starts_with(m) && l.contains("walker/noisy"))
+            .unwrap_or_else(|| panic!("{table}"));
+        assert!(row.trim_end().ends_with(" 2"), "{row}");
+    }
+
+    // one cell missing, one whose committed config differs: a run elsewhere runs exactly those two
+    std::fs::remove_dir_all(results.join("method=hilp__seed=1")).unwrap();
+    let other = results.join("method=fb__seed=1/config.toml");
+    let text = std::fs::read_to_string(&other).unwrap();
+    std::fs::write(&other, text.replace("seed = 1", "seed = 7")).unwrap();
+    let second = tmp.join("second");
+    let r = results.to_str().unwrap();
+    let o = sweep_run(smoke, &second, &["--results", r])
+        .output()
+        .unwrap();
+    ok(&o);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("2 of 4 cells are finished in"), "{e}");
+    for (c, ran) in [
+        (cells[0], false),
+        (cells[1], true),
+        (cells[2], false),
+        (cells[3], true),
+    ] {
+        let run = second.join("cells").join(c).join("run");
+        assert_eq!(run.join("eval.csv").is_file(), ran, "{c}");
+        if ran {
+            // the rerun gives the first run's evaluations exactly
+            assert_eq!(
+                std::fs::read_to_string(run.join("eval.csv")).unwrap(),
+                std::fs::read_to_string(first.join("cells").join(c).join("run/eval.csv")).unwrap(),
+                "{c}"
+            );
+        }
+    }
+    // status counts the committed cells
+    let o = fbm(&[
+        "sweep",
+        "status",
+        second.to_str().unwrap(),
+        "--results",
+        r,
+        "--json",
+    ]);
+    ok(&o);
+    let states: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let names: Vec<(&str, &str)> = states
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| (s["cell"].as_str().unwrap(), s["state"].as_str().unwrap()))
+        .collect();
+    assert_eq!(
+        names,
+        [
+            (cells[0], "committed"),
+            (cells[1], "done"),
+            (cells[2], "committed"),
+            (cells[3], "done")
+        ]
+    );
+    let _ = std::fs::remove_dir_all(&tmp);
+}

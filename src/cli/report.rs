@@ -40,12 +40,19 @@ pub(crate) struct ReportArgs {
     json: bool,
 }
 
-/// Sweep directories (with a plan.json) replaced by the runs of their cells that have evaluations.
+/// Sweep directories (with a plan.json) replaced by the runs of their cells that have evaluations, and a
+/// results folder (`fbm sweep export`'s: no run.json of its own, run folders inside) by its run folders.
 fn expand_sweeps(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     for p in inputs {
         if !fbm::train::sweep::is_sweep_dir(p) {
-            out.push(p.clone());
+            match results_runs(p)? {
+                Some(runs) => {
+                    eprintln!("results {}: {} runs", p.display(), runs.len());
+                    out.extend(runs);
+                }
+                None => out.push(p.clone()),
+            }
             continue;
         }
         let (runs, missing) = fbm::train::sweep::run_dirs(p)?;
@@ -67,6 +74,21 @@ fn expand_sweeps(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
         out.extend(runs);
     }
     Ok(out)
+}
+
+/// The run folders (holding run.json) directly inside `dir`, sorted, when `dir` is not a run folder itself
+/// and holds at least one; `None` otherwise.
+fn results_runs(dir: &std::path::Path) -> Result<Option<Vec<PathBuf>>> {
+    if !dir.is_dir() || dir.join("run.json").exists() {
+        return Ok(None);
+    }
+    let mut runs: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("{}: cannot list the folder", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("run.json").is_file())
+        .collect();
+    runs.sort();
+    Ok((!runs.is_empty()).then_some(runs))
 }
 
 pub(crate) fn report(a: ReportArgs) -> Result<()> {

@@ -6,6 +6,7 @@ use anyhow::{Context, Result, bail};
 use clap::Subcommand;
 
 use fbm::train::sweep::cell::{self, CellState, Outcome};
+use fbm::train::sweep::results;
 use fbm::train::sweep::slurm::{self, SlurmOptions};
 use fbm::train::sweep::{Plan, Sweep};
 
@@ -23,6 +24,10 @@ pub(crate) enum SweepCommand {
     Status(StatusArgs),
     /// `fbm report` over the cells that have evaluations.
     Report(SweepReportArgs),
+    /// Copy each done cell's small files (config.toml, run.json, eval.csv, train.csv; no checkpoints) to
+    /// `<results>/<cell>/`, for committing; `fbm report <results>` reads them and `fbm sweep run --results`
+    /// skips them.
+    Export(ExportArgs),
     /// Run one cell of a planned sweep directory (what a Slurm array task runs).
     #[command(hide = true)]
     Cell(CellArgs),
@@ -67,6 +72,21 @@ pub(crate) struct RunArgs {
     /// Cells at once (each gets the machine's cores divided by this as its worker threads).
     #[arg(long, default_value_t = 1)]
     jobs: usize,
+    /// A results folder (`fbm sweep export`'s): cells finished there, with the same config, are not run.
+    #[arg(long)]
+    results: Option<PathBuf>,
+}
+
+#[derive(clap::Args, Debug)]
+pub(crate) struct ExportArgs {
+    /// The sweep file, or its sweep directory.
+    sweep: PathBuf,
+    /// The sweep directory (default: runs/sweeps/<the file's name>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// The results folder, e.g. results/table3_mini.
+    #[arg(long)]
+    to: PathBuf,
 }
 
 #[derive(clap::Args, Debug)]
@@ -106,6 +126,9 @@ pub(crate) struct StatusArgs {
     /// Print JSON on stdout.
     #[arg(long)]
     json: bool,
+    /// A results folder: cells finished there count as done (state `committed`) when not done here.
+    #[arg(long)]
+    results: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -143,6 +166,7 @@ pub(crate) fn sweep_command(c: SweepCommand) -> Result<()> {
         SweepCommand::Slurm(a) => slurm_command(a),
         SweepCommand::Status(a) => status(a),
         SweepCommand::Report(a) => report(a),
+        SweepCommand::Export(a) => export(a),
         SweepCommand::Cell(a) => run_one(a),
     }
 }
@@ -227,7 +251,17 @@ fn planned(at: &Where) -> Result<(Plan, PathBuf)> {
 }
 
 fn run(a: RunArgs) -> Result<()> {
-    let (plan, dir) = planned(&a.at)?;
+    let (mut plan, dir) = planned(&a.at)?;
+    if let Some(r) = &a.results {
+        let before = plan.cells.len();
+        plan.cells.retain(|c| !results::committed(r, c));
+        eprintln!(
+            "sweep {}: {} of {before} cells are finished in {} and not run again",
+            plan.name,
+            before - plan.cells.len(),
+            r.display()
+        );
+    }
     let exe = exe()?;
     let runnable = plan.cells.iter().filter(|c| c.invalid.is_none()).count();
     eprintln!(
@@ -356,7 +390,21 @@ fn sweep_dir(arg: &Path, out: Option<&PathBuf>) -> Result<PathBuf> {
 fn status(a: StatusArgs) -> Result<()> {
     let dir = sweep_dir(&a.sweep, a.out.as_ref())?;
     let plan = Plan::read(&dir)?;
-    let states: Vec<_> = plan.cells.iter().map(|c| cell::status(&dir, c)).collect();
+    let states: Vec<_> = plan
+        .cells
+        .iter()
+        .map(|c| {
+            let mut s = cell::status(&dir, c);
+            if let Some(r) = &a.results
+                && s.state != CellState::Done
+                && results::committed(r, c)
+            {
+                s.state = CellState::Committed;
+                s.step = c.steps;
+            }
+            s
+        })
+        .collect();
     if a.json {
         println!("{}", serde_json::to_string_pretty(&states)?);
         return Ok(());
@@ -390,6 +438,24 @@ fn status(a: StatusArgs) -> Result<()> {
     }
     let counts: Vec<String> = counts.iter().map(|(n, k)| format!("{k} {n}")).collect();
     println!("{} cells: {}", states.len(), counts.join(", "));
+    Ok(())
+}
+
+fn export(a: ExportArgs) -> Result<()> {
+    let dir = sweep_dir(&a.sweep, a.out.as_ref())?;
+    let plan = Plan::read(&dir)?;
+    let e = results::export(&dir, &plan, &a.to)?;
+    for c in &e.written {
+        eprintln!("{c}: written to {}", a.to.join(c).display());
+    }
+    eprintln!(
+        "sweep {}: {} cells written to {}, {} there already, {} not done (left out)",
+        plan.name,
+        e.written.len(),
+        a.to.display(),
+        e.unchanged.len(),
+        e.not_done.len()
+    );
     Ok(())
 }
 

@@ -26,6 +26,8 @@ pub enum CellState {
     Interrupted,
     Failed(String),
     Done,
+    /// Not done in the sweep directory, finished in a results folder (`fbm sweep status --results`).
+    Committed,
 }
 
 impl CellState {
@@ -37,6 +39,7 @@ impl CellState {
             CellState::Interrupted => "interrupted",
             CellState::Failed(_) => "failed",
             CellState::Done => "done",
+            CellState::Committed => "committed",
         }
     }
 }

@@ -41,6 +41,7 @@
 //! `run/`, its run directory. A cell's state is read from these files alone ([`cell`]).
 
 pub mod cell;
+pub mod results;
 pub mod slurm;
 
 use std::path::{Path, PathBuf};
