@@ -8,7 +8,7 @@ use fbm::agents::fb::fused::FusedFb;
 use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryModel, MemoryOn, StackConfig};
 use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbMetrics, FbNoise};
 use fbm::nn::fused::burn_io::parameters;
-use fbm::nn::memory::TransformerConfig;
+use fbm::nn::memory::{Power, TransformerConfig};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 
@@ -202,23 +202,28 @@ fn fused_step_equals_burn_fbm_s4d() {
 }
 
 /// The transformer memory with dropout off (Burn's masks come from its own generator; the fused engine
-/// draws its own): the σ-linears' power iteration, positions and attention step by step.
+/// draws its own): the σ-linears' power iteration, positions and attention step by step, with the
+/// reference's schedule (a power step before every forward pass, the targets' u and v their own) and with
+/// fbm's earlier one (once per update, u and v Polyak-averaged).
 #[test]
 fn fused_step_equals_burn_fbm_transformer() {
-    check(Inputs::Memory(MemoryConfig {
-        model: MemoryModel::Transformer,
-        transformer: TransformerConfig {
-            dim: 8,
-            heads: 2,
-            ff: 12,
-            dropout: 0.0,
-            ..TransformerConfig::default()
-        },
-        ..match memory(MemoryOn::All) {
-            Inputs::Memory(m) => m,
-            _ => unreachable!(),
-        }
-    }));
+    for power in [Power::EveryForward, Power::PerUpdate] {
+        check(Inputs::Memory(MemoryConfig {
+            model: MemoryModel::Transformer,
+            transformer: TransformerConfig {
+                dim: 8,
+                heads: 2,
+                ff: 12,
+                dropout: 0.0,
+                power,
+                ..TransformerConfig::default()
+            },
+            ..match memory(MemoryOn::All) {
+                Inputs::Memory(m) => m,
+                _ => unreachable!(),
+            }
+        }));
+    }
 }
 
 #[test]

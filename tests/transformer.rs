@@ -208,6 +208,7 @@ fn small_encoder<Bk: Backend>(
         ff: 12,
         dropout,
         positions: Positions::Absolute,
+        ..TransformerConfig::default()
     };
     TransformerEncoder::new(step_dim, 6, &cfg, out, false, &dev)
 }
@@ -468,6 +469,7 @@ fn fused_transformer_encoder_equals_burn_autodiff() {
         ff: 12,
         dropout: 0.0,
         positions: Positions::Absolute,
+        ..TransformerConfig::default()
     };
     for relu_out in [true, false] {
         B::seed(&dev, 31);
@@ -528,6 +530,251 @@ fn fused_transformer_encoder_equals_burn_autodiff() {
             &parameters(&enc.valid().power_step()),
             1e-5,
             "power step",
+        );
+    }
+}
+
+/// The σ-linears of a transformer memory: `(Wᵀ [in, out] as Burn stores it, u [out], v [in])` in f64.
+fn sigma_state<Bk: Backend>(
+    e: &fbm::nn::memory::Encoder<Bk>,
+) -> Vec<(Vec<f64>, Vec<f64>, Vec<f64>)> {
+    let fbm::nn::memory::Encoder::Transformer(t) = e else {
+        panic!("a transformer memory")
+    };
+    let l = &t.layer;
+    [&l.qkv, &l.out, &l.ff1, &l.ff2]
+        .iter()
+        .map(|s| (f64s(s.weight.val()), f64s(s.u.val()), f64s(s.v.val())))
+        .collect()
+}
+
+/// One power-iteration step written out: `v = unit(W u)` over Wᵀ `[in, out]` stored row-major, then
+/// `u = unit(W v)`: returns (u, v).
+fn power_direct(wt: &[f64], u: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    let (o, i) = (u.len(), wt.len() / u.len());
+    let unit = |x: Vec<f64>| {
+        let n = x.iter().map(|a| a * a).sum::<f64>().sqrt().max(1e-12);
+        x.into_iter().map(|a| a / n).collect::<Vec<f64>>()
+    };
+    let un = unit(u.to_vec());
+    let v = unit(
+        (0..i)
+            .map(|r| (0..o).map(|c| wt[r * o + c] * un[c]).sum())
+            .collect(),
+    );
+    let u = unit(
+        (0..o)
+            .map(|c| (0..i).map(|r| wt[r * o + c] * v[r]).sum())
+            .collect(),
+    );
+    (u, v)
+}
+
+fn assert_uv(got: &[(Vec<f64>, Vec<f64>, Vec<f64>)], want: &[(Vec<f64>, Vec<f64>)], what: &str) {
+    for (k, ((_, u, v), (wu, wv))) in got.iter().zip(want).enumerate() {
+        for (a, b) in u.iter().zip(wu).chain(v.iter().zip(wv)) {
+            assert!(
+                (a - b).abs() < 1e-5,
+                "{what}, σ-linear {k}: {a} against {b}"
+            );
+        }
+    }
+}
+
+/// `steps` written-out power steps from each σ-linear's (W, u): the weights `w_from` (another copy's, e.g.
+/// after an optimiser step) where given.
+fn stepped(
+    s: &[(Vec<f64>, Vec<f64>, Vec<f64>)],
+    w_from: &[(Vec<f64>, Vec<f64>, Vec<f64>)],
+    steps: usize,
+) -> Vec<(Vec<f64>, Vec<f64>)> {
+    s.iter()
+        .zip(w_from)
+        .map(|((_, u, v), (w, _, _))| {
+            let (mut u, mut v) = (u.clone(), v.clone());
+            for _ in 0..steps {
+                (u, v) = power_direct(w, &u);
+            }
+            (u, v)
+        })
+        .collect()
+}
+
+/// The reference's training schedule of the σ-reparameterisation (algorithms §5.8, §9 item 21), checked
+/// against power steps written out here: each network runs one power step before each of its forward passes
+/// of an update (B: z mixing and B(g'); the actor: the target action and the actor loss; F: the FB loss, then
+/// the actor loss after F's optimiser step; each target once), and Polyak averaging leaves the targets' u and
+/// v alone. fbm's earlier schedule: one step of the online networks, u and v averaged into the targets.
+#[test]
+fn training_runs_the_power_schedule_asked_for() {
+    use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryModel};
+    use fbm::agents::fb::{FbAgent, FbConfig, FbNoise};
+    use fbm::nn::memory::Power;
+    let (n, od, ad) = (8, 5, 2);
+    let dev = Default::default();
+    for power in [Power::EveryForward, Power::PerUpdate] {
+        let inputs = Inputs::Memory(MemoryConfig {
+            model: MemoryModel::Transformer,
+            l: 3,
+            l_b: 3,
+            transformer: TransformerConfig {
+                dim: 8,
+                heads: 2,
+                ff: 12,
+                dropout: 0.0,
+                power,
+                ..TransformerConfig::default()
+            },
+            ..MemoryConfig::default()
+        });
+        let cfg = FbConfig {
+            archi: Archi {
+                z_dim: 4,
+                preprocessor_dim: 6,
+                forward_hidden: 10,
+                backward_hidden: 10,
+                actor_hidden: 10,
+            },
+            batch_size: n,
+            lr: 1e-2,
+            ..FbConfig::default()
+        };
+        let mut agent = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 3, &dev);
+        let mut fused = fbm::agents::fb::fused::FusedFb::from_agent(&agent);
+        let mut rng = StdRng::seed_from_u64(4);
+        // the targets start as copies; after the update the online u has moved two steps and the target's
+        // one, so an average of u into the target would show
+        let f_bar0 = sigma_state(&agent.f_target.sa);
+        let (f0, b0, a0) = (
+            sigma_state(&agent.model.nets.f.sa),
+            sigma_state(&agent.model.nets.b.enc),
+            sigma_state(&agent.model.actor.s),
+        );
+        let x = fbm::bench::random_fb_inputs(inputs, n, od, ad, &mut rng);
+        let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
+        agent.step(&x, &noise);
+        fused.step(&x, &noise);
+        let mut from_fused = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 9, &dev);
+        fused.export_into(&mut from_fused);
+        for (engine, agent) in [("burn", &agent), ("fused", &from_fused)] {
+            let (f1, b1, a1) = (
+                sigma_state(&agent.model.nets.f.sa),
+                sigma_state(&agent.model.nets.b.enc),
+                sigma_state(&agent.model.actor.s),
+            );
+            let (f_bar1, b_bar1) = (
+                sigma_state(&agent.f_target.sa),
+                sigma_state(&agent.b_target.enc),
+            );
+            let ctx = format!("{engine} {power:?}");
+            match power {
+                Power::EveryForward => {
+                    assert_uv(&b1, &stepped(&b0, &b0, 2), &format!("{ctx} B"));
+                    assert_uv(&a1, &stepped(&a0, &a0, 2), &format!("{ctx} actor"));
+                    let once = stepped(&f0, &f0, 1);
+                    let once: Vec<_> = once
+                        .into_iter()
+                        .zip(&f0)
+                        .map(|((u, v), (w, _, _))| (w.clone(), u, v))
+                        .collect();
+                    assert_uv(&f1, &stepped(&once, &f1, 1), &format!("{ctx} F"));
+                    assert_uv(
+                        &f_bar1,
+                        &stepped(&f_bar0, &f_bar0, 1),
+                        &format!("{ctx} F target"),
+                    );
+                    assert_uv(&b_bar1, &stepped(&b0, &b0, 1), &format!("{ctx} B target"));
+                }
+                Power::PerUpdate => {
+                    assert_uv(&b1, &stepped(&b0, &b0, 1), &format!("{ctx} B"));
+                    assert_uv(&a1, &stepped(&a0, &a0, 1), &format!("{ctx} actor"));
+                    assert_uv(&f1, &stepped(&f0, &f0, 1), &format!("{ctx} F"));
+                    // averaged: (1 − τ) ū + τ u
+                    let tau = cfg.tau;
+                    let avg: Vec<(Vec<f64>, Vec<f64>)> = f_bar0
+                        .iter()
+                        .zip(&f1)
+                        .map(|((_, tu, tv), (_, u, v))| {
+                            let mix = |a: &[f64], b: &[f64]| -> Vec<f64> {
+                                a.iter()
+                                    .zip(b)
+                                    .map(|(x, y)| (1.0 - tau) * x + tau * y)
+                                    .collect()
+                            };
+                            (mix(tu, u), mix(tv, v))
+                        })
+                        .collect();
+                    assert_uv(&f_bar1, &avg, &format!("{ctx} F target"));
+                }
+            }
+        }
+    }
+}
+
+/// The reference's train mode: a training copy applies dropout in every forward pass, off the autodiff graph
+/// too (the targets, z mixing's B, the target action); an inference copy, and fbm's earlier mode, only on
+/// the graph (none on a plain backend).
+#[test]
+fn train_mode_copies_apply_dropout_off_the_graph() {
+    use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryModel};
+    use fbm::agents::fb::{FbAgent, FbConfig};
+    let (n, step_dim, out, l) = (4, 3, 5, 6);
+    let enc = small_encoder::<I>(step_dim, out, 0.5, 1);
+    let mut rng = StdRng::seed_from_u64(3);
+    let x: Vec<f32> = (0..n * l * step_dim)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let t_last = [5usize, 6, 7, 8];
+    let run = |e: &TransformerEncoder<I>| vals(e.forward(t(&x, [n, l * step_dim]), &t_last));
+    assert_eq!(run(&enc), run(&enc), "an inference copy draws no masks");
+    let train = enc.clone().train_mode(true);
+    assert_ne!(
+        run(&train),
+        run(&train),
+        "a training copy draws masks in every pass"
+    );
+    assert_eq!(run(&train.train_mode(false)), run(&enc));
+
+    for train_mode_dropout in [true, false] {
+        let inputs = Inputs::Memory(MemoryConfig {
+            model: MemoryModel::Transformer,
+            l: 3,
+            l_b: 3,
+            transformer: TransformerConfig {
+                dim: 8,
+                heads: 2,
+                ff: 12,
+                train_mode_dropout,
+                ..TransformerConfig::default()
+            },
+            ..MemoryConfig::default()
+        });
+        let cfg = FbConfig {
+            archi: Archi {
+                z_dim: 4,
+                preprocessor_dim: 6,
+                forward_hidden: 10,
+                backward_hidden: 10,
+                actor_hidden: 10,
+            },
+            batch_size: 4,
+            ..FbConfig::default()
+        };
+        let agent = FbAgent::<B>::with_inputs(cfg, inputs, 5, 2, 5, 3, &Default::default());
+        let goals: Vec<f32> = (0..4 * 3 * 7)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let b_bar = |_: ()| {
+            vals(
+                agent
+                    .b_target
+                    .forward_at(t(&goals, [4, 21]), Some(&[3, 4, 5, 6])),
+            )
+        };
+        assert_eq!(
+            b_bar(()) != b_bar(()),
+            train_mode_dropout,
+            "target B's passes draw masks exactly in train mode"
         );
     }
 }

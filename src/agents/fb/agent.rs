@@ -156,7 +156,7 @@ impl<B: AutodiffBackend> FbAgent<B> {
 
     fn zero_shot_model(&self) -> Box<dyn ZeroShot> {
         Box::new(FbZeroShot {
-            model: self.model.valid(),
+            model: self.model.valid().train_mode(false),
             dims: Dims {
                 obs: self.obs_dim,
                 act: self.act_dim,

@@ -24,7 +24,8 @@ use crate::nn::fused::layers::{
     Local, Mlp, MlpCache, NormCache, ParamIndex, SqrtDNorm, two_mut, two_mut_at,
 };
 use crate::nn::fused::memory::{Encoder, EncoderCache, InputGrad, Keep, Windows, dropout_stream};
-use crate::nn::fused::optim::{Adam, polyak};
+use crate::nn::fused::optim::{Adam, polyak, polyak_except};
+use crate::nn::memory::Power;
 
 // ------------------------------------------------------------------------------------------------ F, B, π
 
@@ -427,6 +428,13 @@ pub struct FusedFb {
     actor_g: Vec<f32>,
     nets_adam: Adam,
     actor_adam: Adam,
+    /// The transformer's power iteration before every forward pass, each network's u and v its own
+    /// (algorithms §5.8), rather than once per update.
+    power_every_forward: bool,
+    /// Dropout in the training passes off the graph too (the reference's train mode).
+    train_mode_dropout: bool,
+    /// `(offset, length)` in `nets` (and `target`) of the parameters without gradients (u and v).
+    frozen: Vec<(usize, usize)>,
 }
 
 impl FusedFb {
@@ -450,8 +458,19 @@ impl FusedFb {
             "B target",
         ));
         let settings = cfg.adam();
+        let trainable = ParamIndex::of_trainable(&agent.model.nets);
+        let frozen = trainable
+            .params
+            .iter()
+            .filter(|(id, _, _)| trainable.frozen.contains(id))
+            .map(|(_, offset, shape)| (*offset, shape.iter().product()))
+            .collect();
+        let tf = agent.model.inputs.transformer();
         FusedFb {
             cfg,
+            power_every_forward: tf.is_some_and(|t| t.power == Power::EveryForward),
+            train_mode_dropout: tf.is_some_and(|t| t.train_mode_dropout),
+            frozen,
             inputs: agent.model.inputs,
             obs_dim: agent.obs_dim,
             act_dim: agent.act_dim,
@@ -520,17 +539,26 @@ impl FusedFb {
         );
         assert_eq!(n, cfg.batch_size, "batch of the wrong size");
         let clip = cfg.actor_noise_clip as f32;
-        // the transformer memory's power iteration (once per update, before the losses, as Burn's step)
-        self.f.power_step(&mut self.nets);
-        self.b.power_step(&mut self.nets);
-        self.actor.power_step(&mut self.actor_p);
+        // the transformer memory's power iteration: before each network's every forward pass (the
+        // reference), or once per update before the losses; the same schedule as Burn's step
+        let every = self.power_every_forward;
+        if !every {
+            self.f.power_step(&mut self.nets);
+            self.b.power_step(&mut self.nets);
+            self.actor.power_step(&mut self.actor_p);
+        }
         // time indices: s windows end at t, s' windows at t + 1; dropout in the training forward passes
-        // (each with its own masks) when the update has a dropout seed
+        // (each with its own masks) when the update has a dropout seed, off the graph too in train mode
         let next_t = x.next_t();
         let (t, next_t) = (at(&x.t), at(&next_t));
         let drop = |stream: u64| noise.dropout_seed.map(|s| dropout_stream(s, stream));
+        let train_mode = self.train_mode_dropout;
+        let drop_off_graph = |stream: u64| drop(stream).filter(|_| train_mode);
 
         // z: the prior, with mixed rows replaced by B (online) of the permuted batch goals
+        if every {
+            self.b.power_step(&mut self.nets);
+        }
         let mut z = noise.z_prior.clone();
         let rows: Vec<usize> = (0..n).filter(|&i| noise.mix[i]).collect();
         if !rows.is_empty() {
@@ -546,7 +574,7 @@ impl FusedFb {
                 t.map(|t| rows.iter().map(|&i| t[noise.perm[i]]).collect());
             let win = Windows {
                 t_last: t_goals.as_deref(),
-                dropout: None,
+                dropout: drop_off_graph(5),
             };
             let bz = self.b.output(&self.nets, goals, rows.len(), win);
             for (k, &i) in rows.iter().enumerate() {
@@ -556,10 +584,16 @@ impl FusedFb {
 
         // target M̄ = γ_i min_k F̄_k(s', a', z) B̄(g')ᵀ. The actor is not updated before its own loss, so its
         // forward pass at (s', z) serves both the target action and the actor loss (but with dropout, which
-        // the loss's pass has and the target's has not).
-        let at_next = Windows {
+        // the loss's pass has and the target's has not in fbm's earlier mode, or with a power step between
+        // the two).
+        if every {
+            self.actor.power_step(&mut self.actor_p);
+            self.f.power_step(&mut self.target);
+            self.b.power_step(&mut self.target);
+        }
+        let at_next = |dropout: Option<u64>| Windows {
             t_last: next_t,
-            dropout: None,
+            dropout,
         };
         let ac = self.actor.forward(
             &self.actor_p,
@@ -567,7 +601,7 @@ impl FusedFb {
             &x.next_obs,
             &z,
             n,
-            at_next,
+            at_next(drop_off_graph(6)),
         );
         let a_next = smoothed(&ac.mu, &noise.target_noise, clip);
         let next_sa = cat(&x.next_sa_prefix, sd - ad, &a_next, ad);
@@ -581,10 +615,13 @@ impl FusedFb {
                     &z,
                     n,
                     Keep::Nothing,
-                    at_next,
+                    at_next(drop_off_graph(7)),
                 )
             },
-            || self.b.output(&self.target, x.next_goal.clone(), n, at_next),
+            || {
+                let win = at_next(drop_off_graph(8));
+                self.b.output(&self.target, x.next_goal.clone(), n, win)
+            },
         );
         let (mut t1, mut t2) = (vec![0.0; n * n], vec![0.0; n * n]);
         matmul(&mut t1, &tf.h1.out, &tb, n, d, n, false, true, false);
@@ -602,6 +639,10 @@ impl FusedFb {
             .collect();
 
         // online F(s, a, z), B(g')
+        if every {
+            self.f.power_step(&mut self.nets);
+            self.b.power_step(&mut self.nets);
+        }
         let (fc, bc) = rayon::join(
             || {
                 let win = Windows {
@@ -682,6 +723,10 @@ impl FusedFb {
         self.nets_adam.step(&mut self.nets, &mut self.nets_g);
 
         // actor: -mean min_k F_k(s', a, z)·z with the updated F; gradients reach the actor only
+        if every {
+            self.actor.power_step(&mut self.actor_p);
+            self.f.power_step(&mut self.nets);
+        }
         let parts = ActorStep {
             f: &self.f,
             f_weights: &self.nets,
@@ -694,11 +739,9 @@ impl FusedFb {
                 dropout: drop(4),
             },
         };
-        let ac_loss = drop(3).map(|seed| {
-            let win = Windows {
-                t_last: next_t,
-                dropout: Some(seed),
-            };
+        // a pass of its own when its masks or its power step make it differ from the target action's
+        let ac_loss = (every || drop(3).is_some()).then(|| {
+            let win = at_next(drop(3));
             self.actor
                 .forward(&self.actor_p, x.next_pi.clone(), &x.next_obs, &z, n, win)
         });
@@ -713,7 +756,12 @@ impl FusedFb {
         );
         m.q = -m.actor_loss;
 
-        polyak(&mut self.target, &self.nets, cfg.tau as f32);
+        if every {
+            // u and v are each network's own buffers: the targets keep theirs
+            polyak_except(&mut self.target, &self.nets, cfg.tau as f32, &self.frozen);
+        } else {
+            polyak(&mut self.target, &self.nets, cfg.tau as f32);
+        }
         m
     }
 }

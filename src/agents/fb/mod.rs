@@ -22,7 +22,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::data::sampler::{TransitionBatch, WindowBatch, stack_pairs};
-use crate::nn::{AdamSettings, adam, materialize, polyak, tensor2, to_vec};
+use crate::nn::{AdamSettings, adam, materialize, polyak, polyak_trainable, tensor2, to_vec};
 use nets::{
     Actor, Archi, BackwardMap, ForwardMap, Inputs, MemoryConfig, StackConfig, normalize_sqrt_d,
 };
@@ -154,8 +154,8 @@ impl<B: Backend> FbModel<B> {
         model
     }
 
-    /// The once-per-update power iteration of every memory's σ-reparameterised weights (F's, B's and the
-    /// actor's; the identity without a transformer).
+    /// One power-iteration step of every memory's σ-reparameterised weights (F's, B's and the actor's; the
+    /// identity without a transformer).
     pub fn power_step(mut self) -> Self {
         self.nets.f = self.nets.f.power_step();
         self.nets.b = self.nets.b.power_step();
@@ -163,14 +163,18 @@ impl<B: Backend> FbModel<B> {
         self
     }
 
+    /// A copy whose transformers apply dropout in every forward pass (`on`: the training agent's model) or
+    /// only on the autodiff graph (inference).
+    pub fn train_mode(mut self, on: bool) -> Self {
+        self.nets.f = self.nets.f.train_mode(on);
+        self.nets.b = self.nets.b.train_mode(on);
+        self.actor = self.actor.train_mode(on);
+        self
+    }
+
     /// Whether any network applies dropout in training (the transformer memory).
     pub fn has_dropout(&self) -> bool {
-        match self.inputs {
-            Inputs::Memory(m) => {
-                m.model == nets::MemoryModel::Transformer && m.transformer.dropout > 0.0
-            }
-            _ => false,
-        }
+        self.inputs.transformer().is_some_and(|t| t.dropout > 0.0)
     }
 
     /// `normalize_sqrt_d` of z rows. `[n·d] -> [n·d]`.
@@ -642,11 +646,16 @@ impl<B: AutodiffBackend> FbAgent<B> {
         let n = cfg.batch_size;
         let eye = Tensor::<B, 2>::eye(n, device);
         let off = eye.clone().neg().add_scalar(1.0);
+        // the reference's train mode: dropout in every training pass, the targets' included (§9 item 21)
+        let train = model
+            .inputs
+            .transformer()
+            .is_some_and(|t| t.train_mode_dropout);
         FbAgent {
             cfg,
-            model,
-            f_target,
-            b_target,
+            model: model.train_mode(train),
+            f_target: f_target.train_mode(train),
+            b_target: b_target.train_mode(train),
             fb_optim: adam(&cfg.adam()),
             actor_optim: adam(&cfg.adam()),
             obs_dim,
@@ -661,7 +670,7 @@ impl<B: AutodiffBackend> FbAgent<B> {
     /// The FB measure loss and the orthonormality loss (§2.3, §2.4) for one batch, on the autodiff graph.
     /// Returns (total, metrics-so-far, z used).
     pub fn fb_loss(
-        &self,
+        &mut self,
         batch: &FbInputs,
         noise: &FbNoise,
     ) -> (Tensor<B, 1>, FbMetrics, Tensor<B, 2>) {
@@ -693,6 +702,10 @@ impl<B: AutodiffBackend> FbAgent<B> {
             .map(|t| noise.perm.iter().map(|&i| t[i]).collect())
             .unwrap_or_default();
         let next_t = batch.next_t();
+        let every = self.power_every_forward();
+        if every {
+            self.model.nets.b = self.model.nets.b.clone().power_step();
+        }
         let b_mix = self.model.nets.b.valid().forward_at(goal, at(&t_perm)); // [N, d]
         let mask = Tensor::<Inner<B>, 2, Bool>::from_data(
             TensorData::new(
@@ -708,6 +721,11 @@ impl<B: AutodiffBackend> FbAgent<B> {
         let z_inner = tensor2::<Inner<B>>(&noise.z_prior, n, d, dev).mask_where(mask, b_mix); // [N, d]
 
         // target: M̄ = min_k F̄_k(s', a', z) B̄(g')ᵀ with a' ~ π(s', z) smoothed, all without a graph
+        if every {
+            self.model.actor = self.model.actor.clone().power_step();
+            self.f_target = self.f_target.clone().power_step();
+            self.b_target = self.b_target.clone().power_step();
+        }
         let actor = self.model.actor.valid();
         let a_next = actor.noisy_at(
             next_pi,
@@ -737,6 +755,10 @@ impl<B: AutodiffBackend> FbAgent<B> {
         let target = Tensor::<B, 2>::from_inner(target);
 
         // online
+        if every {
+            self.model.nets.f = self.model.nets.f.clone().power_step();
+            self.model.nets.b = self.model.nets.b.clone().power_step();
+        }
         let z = Tensor::<B, 2>::from_inner(z_inner);
         let (f1, f2) = self
             .model
@@ -803,7 +825,10 @@ impl<B: AutodiffBackend> FbAgent<B> {
     /// [`FbAgent::update`] on prepared network inputs (FB or FB-stack).
     pub fn step(&mut self, batch: &FbInputs, noise: &FbNoise) -> FbMetrics {
         let lr = self.cfg.lr;
-        self.model = self.model.clone().power_step();
+        let every = self.power_every_forward();
+        if !every {
+            self.model = self.model.clone().power_step();
+        }
         if let Some(seed) = noise.dropout_seed {
             // the transformer's dropout draws from Burn's generator: seeded per update, so that a resumed run
             // draws the same masks
@@ -814,6 +839,10 @@ impl<B: AutodiffBackend> FbAgent<B> {
         let nets = self.model.nets.clone();
         self.model.nets = self.fb_optim.step(lr, nets, grads);
 
+        if every {
+            self.model.actor = self.model.actor.clone().power_step();
+            self.model.nets.f = self.model.nets.f.clone().power_step();
+        }
         let actor_loss = self.actor_loss(batch, noise, z);
         metrics.actor_loss = actor_loss.clone().into_scalar().elem::<f32>();
         metrics.q = -metrics.actor_loss;
@@ -822,10 +851,26 @@ impl<B: AutodiffBackend> FbAgent<B> {
         let actor = self.model.actor.clone();
         self.model.actor = self.actor_optim.step(lr, actor, grads);
 
-        let valid = self.model.nets.valid();
-        self.f_target = polyak(self.f_target.clone(), &valid.f, self.cfg.tau);
-        self.b_target = polyak(self.b_target.clone(), &valid.b, self.cfg.tau);
+        if every {
+            // u and v are each network's own buffers: the targets keep theirs
+            let nets = &self.model.nets;
+            self.f_target = polyak_trainable(self.f_target.clone(), &nets.f, self.cfg.tau);
+            self.b_target = polyak_trainable(self.b_target.clone(), &nets.b, self.cfg.tau);
+        } else {
+            let valid = self.model.nets.valid();
+            self.f_target = polyak(self.f_target.clone(), &valid.f, self.cfg.tau);
+            self.b_target = polyak(self.b_target.clone(), &valid.b, self.cfg.tau);
+        }
         metrics
+    }
+
+    /// Whether the transformer's power iteration runs before every forward pass (algorithms §5.8) rather
+    /// than once per update.
+    fn power_every_forward(&self) -> bool {
+        self.model
+            .inputs
+            .transformer()
+            .is_some_and(|t| t.power == crate::nn::memory::Power::EveryForward)
     }
 }
 

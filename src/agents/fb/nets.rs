@@ -8,6 +8,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::sampler::{Padding, WindowSpec};
 use crate::nn::memory::{Encoder, GruEncoder, S4dEncoder, TransformerConfig, TransformerEncoder};
+
+/// The transformer memory, as the `map_transformers` methods see it.
+type Tf<B> = TransformerEncoder<B>;
 pub use crate::nn::{Mlp, normalize_sqrt_d};
 
 /// Widths of the networks; the defaults are the paper's (F (1024, 1024), B (512, 512), preprocessors
@@ -208,6 +211,13 @@ impl Default for MemoryConfig {
 }
 
 impl Inputs {
+    /// The transformer memory's settings, when the networks have one.
+    pub fn transformer(self) -> Option<TransformerConfig> {
+        match self {
+            Inputs::Memory(m) if m.model == MemoryModel::Transformer => Some(m.transformer),
+            _ => None,
+        }
+    }
     /// Steps in F's and the actor's windows, when they read windows (`None`: the current step only).
     pub fn f_steps(self) -> Option<usize> {
         match self {
@@ -401,10 +411,21 @@ impl<B: Backend> ForwardMap<B> {
         self.forward_at(sa, obs, z, None)
     }
 
-    /// The memory's once-per-update power iteration (σ-reparameterised transformer weights).
-    pub fn power_step(mut self) -> Self {
-        self.sa = self.sa.power_step();
+    /// `f` applied to the memory's transformer (none without one).
+    pub fn map_transformers(mut self, f: &impl Fn(Tf<B>) -> Tf<B>) -> Self {
+        self.sa = self.sa.map_transformer(f);
         self
+    }
+
+    /// One power-iteration step of the memory's σ-reparameterised transformer weights.
+    pub fn power_step(self) -> Self {
+        self.map_transformers(&Tf::power_step)
+    }
+
+    /// A copy whose transformer applies dropout in every forward pass (`on`: a training copy) or only on the
+    /// autodiff graph.
+    pub fn train_mode(self, on: bool) -> Self {
+        self.map_transformers(&|t| t.train_mode(on))
     }
 
     /// [`ForwardMap::forward`] with the (s, a) windows' newest time indices `t_last [N]` (the transformer's
@@ -449,9 +470,20 @@ impl<B: Backend> BackwardMap<B> {
         self.forward_at(goal, None)
     }
 
-    pub fn power_step(mut self) -> Self {
-        self.enc = self.enc.power_step();
+    /// `f` applied to the memory's transformer (none without one).
+    pub fn map_transformers(mut self, f: &impl Fn(Tf<B>) -> Tf<B>) -> Self {
+        self.enc = self.enc.map_transformer(f);
         self
+    }
+
+    /// One power-iteration step of the memory's σ-reparameterised transformer weights.
+    pub fn power_step(self) -> Self {
+        self.map_transformers(&Tf::power_step)
+    }
+
+    /// See [`ForwardMap::train_mode`].
+    pub fn train_mode(self, on: bool) -> Self {
+        self.map_transformers(&|t| t.train_mode(on))
     }
 
     /// With the goal windows' newest time indices `t_last [N]`.
@@ -498,10 +530,21 @@ impl<B: Backend> Actor<B> {
         self.mean_at(pi, obs, z, None)
     }
 
-    pub fn power_step(mut self) -> Self {
-        self.s = self.s.power_step();
-        self.sz_mem = self.sz_mem.map(Encoder::power_step);
+    /// `f` applied to the memories' transformers (none without one).
+    pub fn map_transformers(mut self, f: &impl Fn(Tf<B>) -> Tf<B>) -> Self {
+        self.s = self.s.map_transformer(f);
+        self.sz_mem = self.sz_mem.map(|e| e.map_transformer(f));
         self
+    }
+
+    /// One power-iteration step of the memories' σ-reparameterised transformer weights.
+    pub fn power_step(self) -> Self {
+        self.map_transformers(&Tf::power_step)
+    }
+
+    /// See [`ForwardMap::train_mode`].
+    pub fn train_mode(self, on: bool) -> Self {
+        self.map_transformers(&|t| t.train_mode(on))
     }
 
     /// μ with the actor windows' newest time indices `t_last [N]`.

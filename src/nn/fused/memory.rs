@@ -849,28 +849,22 @@ impl Encoder {
         self.output_in(p, x, n, Windows::NONE)
     }
 
-    /// The output alone, with the windows' time indices (no dropout: the callers are target networks and
-    /// z from B, which Burn runs off the autodiff graph).
+    /// The output alone, with the windows' time indices and, for the transformer's training passes off the
+    /// graph (the reference's train mode: targets, z from B), their dropout.
     pub fn output_in(&self, p: &[f32], x: Vec<f32>, n: usize, win: Windows) -> Vec<f32> {
         match self {
             Encoder::Mlp(m) => m.output(p, x, n),
             Encoder::Gru(e) => e.forward_keeping(p, x, n, Keep::Nothing).out,
             Encoder::S4d(e) => e.forward_keeping(p, x, n, Keep::Nothing).out,
-            Encoder::Transformer(_) => {
-                let win = Windows {
-                    dropout: None,
-                    ..win
-                };
-                match self.forward_in(p, x, n, Keep::Nothing, win) {
-                    EncoderCache::Transformer(c) => c.out_rows,
-                    _ => unreachable!(),
-                }
-            }
+            Encoder::Transformer(_) => match self.forward_in(p, x, n, Keep::Nothing, win) {
+                EncoderCache::Transformer(c) => c.out_rows,
+                _ => unreachable!(),
+            },
         }
     }
 
-    /// The once-per-update power iteration of σ-reparameterised weights (the transformer's), on the
-    /// encoder's slice of the buffer; nothing for the other kinds.
+    /// One power-iteration step of σ-reparameterised weights (the transformer's), on the encoder's slice of
+    /// the buffer; nothing for the other kinds.
     pub fn power_step(&self, p: &mut [f32]) {
         if let Encoder::Transformer(e) = self {
             e.power_step(p);

@@ -78,3 +78,16 @@ pub fn polyak(target: &mut [f32], online: &[f32], tau: f32) {
                 .for_each(|(t, o)| *t = *t * (1.0 - tau) + o * tau);
         });
 }
+
+/// [`polyak`] but for the spans `(offset, length)` of `keep`, which keep the target's values (parameters
+/// that are each network's own buffers: the transformer's power-iteration vectors).
+pub fn polyak_except(target: &mut [f32], online: &[f32], tau: f32, keep: &[(usize, usize)]) {
+    let kept: Vec<Vec<f32>> = keep
+        .iter()
+        .map(|&(o, l)| target[o..o + l].to_vec())
+        .collect();
+    polyak(target, online, tau);
+    for (&(o, l), v) in keep.iter().zip(kept) {
+        target[o..o + l].copy_from_slice(&v);
+    }
+}

@@ -18,7 +18,7 @@ use burn::prelude::*;
 
 pub use gru::{Gru, GruEncoder};
 pub use s4d::{S4d, S4dEncoder};
-pub use transformer::{Positions, TransformerConfig, TransformerEncoder};
+pub use transformer::{Positions, Power, TransformerConfig, TransformerEncoder};
 
 use crate::nn::Mlp;
 
@@ -91,13 +91,21 @@ impl<B: Backend> Encoder<B> {
         matches!(self, Encoder::Transformer(_))
     }
 
-    /// The once-per-training-update refresh of σ-reparameterised weights (the transformer's power
-    /// iteration); the identity for the other kinds.
-    pub fn power_step(self) -> Self {
+    /// `f` applied to the transformer; the identity for the other kinds.
+    pub fn map_transformer(
+        self,
+        f: &impl Fn(TransformerEncoder<B>) -> TransformerEncoder<B>,
+    ) -> Self {
         match self {
-            Encoder::Transformer(t) => Encoder::Transformer(t.power_step()),
+            Encoder::Transformer(t) => Encoder::Transformer(f(t)),
             other => other,
         }
+    }
+
+    /// One refresh of σ-reparameterised weights (the transformer's power iteration); the identity for the
+    /// other kinds.
+    pub fn power_step(self) -> Self {
+        self.map_transformer(&TransformerEncoder::power_step)
     }
 
     /// The state before an episode's first step (`None` for window encoders).

@@ -10,9 +10,10 @@
 //! - x ← x + Dropout(FF2(LN4(LeakyReLU(FF1(LN3(x)))))), FF1 `D→ff`, FF2 `ff→D`, LeakyReLU slope 0.01.
 //!
 //! Every qkv, output and feed-forward linear is σ-reparameterised: `W_eff = γ / σ̂(W) · W` with a learnable
-//! scalar γ (init 1) and `σ̂ = uᵀ W v` from unit vectors u, v that one power-iteration step per training
-//! update refreshes ([`TransformerEncoder::power_step`]); u and v are parameters without gradients, so they
-//! are checkpointed and Polyak-averaged into the targets with the weights (σ̂ normalises them first).
+//! scalar γ (init 1) and `σ̂ = uᵀ W v` from unit vectors u, v that a power-iteration step refreshes
+//! ([`TransformerEncoder::power_step`]); u and v are parameters without gradients, so they are checkpointed.
+//! [`Power`] says when training steps them: before every forward pass of every network, the targets' own
+//! u and v left out of Polyak averaging (the reference), or once per update with u and v averaged.
 //!
 //! Positions: a window whose newest step has time index t (its index in the episode) puts step i of L at
 //! `t − (L − 1) + i`, the absolute timestep (padded steps before the episode's start get negative positions,
@@ -22,7 +23,9 @@
 //! offered: the spec calls them a quirk, and no option here reproduced them.
 //! Pooling reads the last position only, so training computes the attention of that one query against the
 //! window's L keys; [`TransformerEncoder::forward_all`] computes every position under the causal mask.
-//! Dropout (p = `dropout`) is Burn's: active only on an autodiff backend (forwards followed by `backward()`).
+//! Dropout (p = `dropout`) is Burn's, active only on an autodiff backend (forwards followed by `backward()`),
+//! unless a training copy asks for it in every pass ([`TransformerEncoder::train_mode`]: the reference's
+//! train mode, targets and passes without gradients included).
 
 use burn::module::{Module, Param};
 use burn::nn::{
@@ -46,6 +49,19 @@ pub enum Positions {
     Window,
 }
 
+/// How training runs the σ-reparameterisation's power iteration (`agent.memory.transformer.power`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Power {
+    /// The reference's (algorithms §5.8, §9 item 21): every network, online and target, runs one power step
+    /// before each of its forward passes in a training update; u and v are buffers of their own network,
+    /// so Polyak averaging leaves the targets' u and v alone.
+    EveryForward,
+    /// fbm's earlier choice: one power step of the online networks per update, before the losses; u and v
+    /// are Polyak-averaged into the targets with the weights.
+    PerUpdate,
+}
+
 /// The transformer's sizes (`[agent.memory.transformer]`); the defaults are the paper's.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -59,6 +75,11 @@ pub struct TransformerConfig {
     /// Dropout after the embedding and on the feed-forward branch, in training only (0.05).
     pub dropout: f64,
     pub positions: Positions,
+    pub power: Power,
+    /// Dropout in every forward pass of a training update, the target networks' and the passes without a
+    /// gradient (z mixing's B, the target action) included: the reference's train mode (§9 item 21).
+    /// `false`: only in the passes that back-propagate, as fbm did before.
+    pub train_mode_dropout: bool,
 }
 
 impl Default for TransformerConfig {
@@ -69,6 +90,8 @@ impl Default for TransformerConfig {
             ff: 256,
             dropout: 0.05,
             positions: Positions::Absolute,
+            power: Power::EveryForward,
+            train_mode_dropout: true,
         }
     }
 }
@@ -208,6 +231,16 @@ pub fn window_positions(t_last: &[usize], l: usize, positions: Positions) -> Vec
         .collect()
 }
 
+/// Dropout as Burn's (each entry kept with probability 1 − p, then scaled by 1/(1 − p)), on any backend when
+/// `train` is set (a training pass off the autodiff graph), otherwise Burn's own (autodiff backends only).
+fn dropout<B: Backend, const D: usize>(d: &Dropout, train: bool, x: Tensor<B, D>) -> Tensor<B, D> {
+    if !train || d.prob == 0.0 {
+        return d.forward(x);
+    }
+    let keep = x.random_like(Distribution::Bernoulli(1.0 - d.prob));
+    x * keep * (1.0 / (1.0 - d.prob))
+}
+
 /// The NormFormer layer of §5.8.
 #[derive(Module, Debug)]
 pub struct NormFormerLayer<B: Backend> {
@@ -229,6 +262,9 @@ pub struct NormFormerLayer<B: Backend> {
     pub dropout: Dropout,
     #[module(skip)]
     pub heads: usize,
+    /// Dropout in every forward pass, on any backend (a training copy; [`TransformerEncoder::train_mode`]).
+    #[module(skip)]
+    pub train: bool,
 }
 
 impl<B: Backend> NormFormerLayer<B> {
@@ -246,6 +282,7 @@ impl<B: Backend> NormFormerLayer<B> {
             ff2: SigmaLinear::new(ff, d, true, device),
             dropout: DropoutConfig::new(cfg.dropout).init(),
             heads: cfg.heads,
+            train: false,
         }
     }
 
@@ -299,7 +336,7 @@ impl<B: Backend> NormFormerLayer<B> {
         let h = self.ln3.forward(x.clone()).reshape([n * q_len, d]);
         let h = self.ln4.forward(leaky_relu(self.ff1.forward(h), 0.01)); // [N·q, ff]
         let ff = self.ff2.forward(h).reshape([n, q_len, d]);
-        x + self.dropout.forward(ff)
+        x + dropout(&self.dropout, self.train, ff)
     }
 
     pub fn power_step(mut self) -> Self {
@@ -330,6 +367,9 @@ pub struct TransformerEncoder<B: Backend> {
     pub relu_out: bool,
     #[module(skip)]
     pub positions: Positions,
+    /// Dropout in every forward pass, on any backend (a training copy; [`TransformerEncoder::train_mode`]).
+    #[module(skip)]
+    pub train: bool,
 }
 
 impl<B: Backend> TransformerEncoder<B> {
@@ -353,6 +393,7 @@ impl<B: Backend> TransformerEncoder<B> {
             step_dim,
             relu_out,
             positions: cfg.positions,
+            train: false,
         }
     }
 
@@ -371,7 +412,7 @@ impl<B: Backend> TransformerEncoder<B> {
         let e = self.embed.forward(steps.reshape([n * l, p])); // [N·L, D]
         let pos = window_positions(t_last, l, self.positions);
         let e = e + sinusoidal::<B>(&pos, d, &self.embed.weight.device());
-        self.dropout.forward(e.reshape([n, l, d]))
+        dropout(&self.dropout, self.train, e.reshape([n, l, d]))
     }
 
     fn head(&self, y: Tensor<B, 2>) -> Tensor<B, 2> {
@@ -401,6 +442,14 @@ impl<B: Backend> TransformerEncoder<B> {
 
     pub fn power_step(mut self) -> Self {
         self.layer = self.layer.power_step();
+        self
+    }
+
+    /// A copy whose every forward pass applies dropout, off the autodiff graph too (`on`), or only on it
+    /// (Burn's rule: evaluation and inference copies).
+    pub fn train_mode(mut self, on: bool) -> Self {
+        self.train = on;
+        self.layer.train = on;
         self
     }
 }
