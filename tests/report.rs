@@ -364,3 +364,127 @@ fn duplicate_runs_and_repeated_episodes_are_refused() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The exact bootstrap distribution of a statistic over independently resampled columns of two runs each:
+/// every column's resample is one of four equally likely index pairs. Returns (value, probability) sorted
+/// by value, equal values merged.
+fn exact_distribution(columns: &[Vec<f64>], stat: &dyn Fn(&[Vec<f64>]) -> f64) -> Vec<(f64, f64)> {
+    assert!(columns.iter().all(|c| c.len() == 2));
+    let k = columns.len();
+    let mut out: Vec<(f64, f64)> = Vec::new();
+    for code in 0..4usize.pow(k as u32) {
+        let resampled: Vec<Vec<f64>> = (0..k)
+            .map(|m| {
+                let pick = (code >> (2 * m)) & 3; // the index pair of column m
+                vec![columns[m][pick & 1], columns[m][pick >> 1]]
+            })
+            .collect();
+        out.push((stat(&resampled), 1.0 / 4f64.powi(k as i32)));
+    }
+    out.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut merged: Vec<(f64, f64)> = Vec::new();
+    for (v, p) in out {
+        match merged.last_mut() {
+            Some((w, q)) if (*w - v).abs() < 1e-12 => *q += p,
+            _ => merged.push((v, p)),
+        }
+    }
+    merged
+}
+
+/// The q-quantile (0 < q < 1) of a discrete distribution, asserted to lie well inside one atom (at least
+/// `margin` of probability from its edges), where an empirical percentile of many replicates is that atom.
+fn quantile(dist: &[(f64, f64)], q: f64, margin: f64) -> f64 {
+    let mut cum = 0.0;
+    for &(v, p) in dist {
+        if q < cum + p {
+            assert!(
+                q - cum > margin && cum + p - q > margin,
+                "quantile {q} within {margin} of an atom's edge ({cum}, {})",
+                cum + p
+            );
+            return v;
+        }
+        cum += p;
+    }
+    dist.last().unwrap().0
+}
+
+/// The stratified bootstrap pinned exactly: with two runs per column, its distribution is enumerable (4 index
+/// pairs per column), so a percentile interval from 50,000 replicates is a closed-form quantile of it. IQM
+/// over 2 runs × 2 tasks (n = 4, one cut per side: the mean of the middle two), and P(X > Y) with X and Y
+/// resampled independently (rliable's StratifiedIndependentBootstrap).
+#[test]
+fn stratified_bootstrap_intervals_equal_the_enumerated_distribution() {
+    use fbm::report::stats::{iqm_ci, probability_of_improvement, probability_of_improvement_ci};
+    // columns = tasks, two runs (seeds) each
+    let x = vec![vec![0.10, 0.70], vec![0.40, 0.95]];
+    let y = vec![vec![0.30, 0.50], vec![0.20, 0.90]];
+    let iqm_direct = |cols: &[Vec<f64>]| {
+        let mut v: Vec<f64> = cols.iter().flatten().copied().collect();
+        v.sort_by(f64::total_cmp);
+        (v[1] + v[2]) / 2.0
+    };
+    let dist = exact_distribution(&x, &iqm_direct);
+    for (ci, margin) in [(0.95, 0.01), (0.8, 0.01)] {
+        let got = iqm_ci(
+            &x,
+            Bootstrap {
+                reps: 50_000,
+                ci,
+                seed: 3,
+            },
+        );
+        let a = (1.0 - ci) / 2.0;
+        assert_eq!(got.point, iqm_direct(&x));
+        assert_eq!(got.point, (0.40 + 0.70) / 2.0);
+        let (lo, hi) = (quantile(&dist, a, margin), quantile(&dist, 1.0 - a, margin));
+        assert!(
+            (got.low - lo).abs() < 1e-12 && (got.high - hi).abs() < 1e-12,
+            "ci {ci}: {got:?}, exact [{lo}, {hi}]"
+        );
+    }
+    // P(X > Y): per task the Mann–Whitney count over the 2 × 2 pairs, averaged over tasks; written out:
+    // task 0: 0.10 beats neither, 0.70 beats both (2 of 4); task 1: 0.40 beats 0.20, 0.95 beats both (3 of 4)
+    assert_eq!(
+        probability_of_improvement(&x, &y),
+        (2.0 / 4.0 + 3.0 / 4.0) / 2.0
+    );
+    let poi_direct = |cols: &[Vec<f64>]| {
+        let (xs, ys) = cols.split_at(2);
+        let mut total = 0.0;
+        for m in 0..2 {
+            let mut u = 0.0;
+            for a in &xs[m] {
+                for b in &ys[m] {
+                    u += if a > b {
+                        1.0
+                    } else if a == b {
+                        0.5
+                    } else {
+                        0.0
+                    };
+                }
+            }
+            total += u / 4.0;
+        }
+        total / 2.0
+    };
+    let both: Vec<Vec<f64>> = x.iter().chain(&y).cloned().collect();
+    let dist = exact_distribution(&both, &poi_direct);
+    let got = probability_of_improvement_ci(
+        &x,
+        &y,
+        Bootstrap {
+            reps: 50_000,
+            ci: 0.95,
+            seed: 5,
+        },
+    );
+    let (lo, hi) = (quantile(&dist, 0.025, 0.005), quantile(&dist, 0.975, 0.005));
+    assert_eq!(got.point, 0.625);
+    assert!(
+        (got.low - lo).abs() < 1e-12 && (got.high - hi).abs() < 1e-12,
+        "{got:?}, exact [{lo}, {hi}]"
+    );
+}
