@@ -5,7 +5,7 @@
 # told apart. Usage: scripts/memory_ablation_report.sh OUT LABEL=RUN_DIR [LABEL=RUN_DIR ...] [--poi A:B ...]
 # (arguments from the first one starting with -- on go to `fbm report`). SETTING=flickering writes that
 # setting for every run instead of each eval.csv's own (runs told apart by their run.setting label).
-# The memory-model ablation at the CPU size (README, "memory models"):
+# The memory-model ablation at the CPU size (docs/results.md, "Memory models at 100,000 updates"):
 #   scripts/memory_ablation_report.sh runs/report_memory_100k \
 #     fb=runs/sweeps/fbm_flickering_rnd_100k/cells/method=fb__seed=0/run ... \
 #     fbm_s4d=runs/sweeps/memory_model_rnd_100k/cells/method=fbm_s4d__seed=0/run ...

@@ -142,8 +142,11 @@ fn resume_check(method: &str, backend: &str) {
     let dev = Default::default();
     let (ma, sa) = load_agent(&a.join("checkpoints/latest"));
     let (mb, sb) = load_agent(&b.join("checkpoints/latest"));
-    // the inference models (on the autodiff backend the transformer's dropout would be active)
-    let (ma, mb) = (ma.model.valid(), mb.model.valid());
+    // the inference models (a training agent's model applies the transformer's dropout in every pass)
+    let (ma, mb) = (
+        ma.model.valid().train_mode(false),
+        mb.model.valid().train_mode(false),
+    );
     assert_eq!((sa, sb), (40, 40));
     let obs: Vec<f32> = (0..17 * 3).map(|i| (i as f32 * 0.37).sin()).collect();
     let z: Vec<f32> = (0..8 * 3).map(|i| (i as f32 * 0.11).cos()).collect();

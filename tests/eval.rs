@@ -1,0 +1,284 @@
+//! Zero-shot evaluation (`train::eval`) against direct computations: which states task inference labels,
+//! their rewards relabelled by the simulator under the asked dynamics, the view B reads there, FB's z
+//! written out, and rollouts under changed dynamics checked through the physics' masses.
+
+use std::cell::RefCell;
+
+use burn::backend::NdArray;
+use fbm::agents::fb::FbModel;
+use fbm::agents::fb::nets::{Archi, Inputs};
+use fbm::agents::fb::policy::FbZeroShot;
+use fbm::agents::{Dims, LabelInput, ZeroShot};
+use fbm::data::collect;
+use fbm::data::views::Views;
+use fbm::env::{Domain, Dynamics, Env, Environment, Occlusion, Simulator, Task};
+use fbm::rollout::Policy;
+use fbm::train::eval::{EvalSpec, evaluate, infer_task_z};
+
+type I = NdArray;
+
+/// A real FB model that records what task inference hands it and what its policy sees.
+struct Recording {
+    inner: FbZeroShot<I>,
+    inferred: RefCell<Vec<(Vec<f32>, Vec<usize>, Vec<f32>)>>,
+    seen: RefCell<Vec<Vec<f32>>>,
+}
+
+impl ZeroShot for Recording {
+    fn z_dim(&self) -> usize {
+        self.inner.z_dim()
+    }
+    fn label_input(&self) -> LabelInput {
+        self.inner.label_input()
+    }
+    fn infer_z(&self, labels: &[f32], t_last: &[usize], rewards: &[f32]) -> Vec<f32> {
+        self.inferred
+            .borrow_mut()
+            .push((labels.to_vec(), t_last.to_vec(), rewards.to_vec()));
+        self.inner.infer_z(labels, t_last, rewards)
+    }
+    fn policy(&self, z: Vec<f32>) -> Box<dyn Policy + '_> {
+        Box::new(ZeroActions {
+            seen: &self.seen,
+            act: self.inner.dims.act,
+            n: z.len() / self.z_dim(),
+        })
+    }
+}
+
+/// Zero actions, recording every observation batch it is shown.
+struct ZeroActions<'a> {
+    seen: &'a RefCell<Vec<Vec<f32>>>,
+    act: usize,
+    n: usize,
+}
+
+impl Policy for ZeroActions<'_> {
+    fn reset(&mut self) {}
+    fn act(&mut self, obs: &[f32]) -> Vec<f32> {
+        self.seen.borrow_mut().push(obs.to_vec());
+        vec![0.0; self.n * self.act]
+    }
+}
+
+fn recording_fb(domain: Domain) -> Recording {
+    let (od, ad) = (domain.obs_dim(), domain.act_dim());
+    let archi = Archi {
+        z_dim: 6,
+        preprocessor_dim: 16,
+        forward_hidden: 16,
+        backward_hidden: 16,
+        actor_hidden: 16,
+    };
+    let dev = Default::default();
+    Recording {
+        inner: FbZeroShot {
+            model: FbModel::<I>::with_inputs(od, ad, od, &archi, Inputs::Flat, &dev),
+            dims: Dims {
+                obs: od,
+                act: ad,
+                goal: od,
+            },
+            device: dev,
+        },
+        inferred: RefCell::new(Vec::new()),
+        seen: RefCell::new(Vec::new()),
+    }
+}
+
+/// Task inference on a small random dataset whose B view flickers (p = 0.5) and whose F view is exact: every
+/// label is the B-view row of the dataset state at its time index (never the F view), its reward is the
+/// simulator's at that state's stored physics under mass × 2 (uniform scaling leaves it equal to the nominal
+/// one: walker's rewards read positions, orientations and centre-of-mass velocities), and
+/// FB's z is √d · normalise(mean_k r_k B(label_k)), written out here from B's outputs.
+#[test]
+fn task_inference_labels_states_as_written_out() {
+    let domain = Domain::Walker;
+    let ds = collect::collect(
+        domain,
+        collect::Collector::Random,
+        3,
+        1,
+        Dynamics::default(),
+        &|| {},
+    )
+    .unwrap();
+    let views = Views::new(&ds, Occlusion::None, Occlusion::Flickering { p: 0.5 }, 4);
+    let heavy = Dynamics {
+        mass: 2.0,
+        ..Dynamics::default()
+    };
+    let task: Task = "walker_run".parse().unwrap();
+    let model = recording_fb(domain);
+    let spec = EvalSpec {
+        dataset: &ds,
+        views: &views,
+        tasks: &[task],
+        episodes: 1,
+        labels: 200,
+        occlusion: Occlusion::None,
+        dynamics: heavy,
+        seed: 7,
+    };
+    let z = infer_task_z(&model, &spec, task).unwrap();
+    let (labels, t_last, rewards) = model.inferred.borrow()[0].clone();
+    let od = domain.obs_dim();
+    assert_eq!(
+        (labels.len(), t_last.len(), rewards.len()),
+        (200 * od, 200, 200)
+    );
+    let (b_view, f_view) = (views.b.obs(&ds), views.f.obs(&ds));
+    let mut heavy_sim = Simulator::new(domain, heavy).unwrap();
+    let mut nominal_sim = Simulator::new(domain, Dynamics::default()).unwrap();
+    let mut zeroed = 0;
+    for k in 0..200 {
+        let label = &labels[k * od..(k + 1) * od];
+        // the dataset rows at this time index whose B view is the label
+        let rows: Vec<usize> = (0..ds.episodes())
+            .map(|e| ds.episode_starts[e] + t_last[k])
+            .filter(|&r| {
+                r < ds.episode_starts[ds.episodes()] && &b_view[r * od..(r + 1) * od] == label
+            })
+            .collect();
+        assert!(
+            !rows.is_empty(),
+            "label {k} is no B-view state at time {}",
+            t_last[k]
+        );
+        assert!(
+            (1..=ds.episode_len(0)).contains(&t_last[k]),
+            "label {k} at time {}",
+            t_last[k]
+        );
+        // a flickered (zero) label may match several episodes at this time: its reward must be one of theirs
+        let reward_at = |sim: &mut Simulator, r: usize| {
+            sim.set_state(ds.physics_row(r)).unwrap();
+            sim.reward(task.index) as f32
+        };
+        let r = rows
+            .iter()
+            .copied()
+            .find(|&r| reward_at(&mut heavy_sim, r) == rewards[k])
+            .unwrap_or_else(|| {
+                panic!(
+                    "label {k}: reward {} is no candidate's under mass × 2",
+                    rewards[k]
+                )
+            });
+        if label.iter().all(|&v| v == 0.0) {
+            zeroed += 1;
+            assert_ne!(
+                &f_view[r * od..(r + 1) * od],
+                label,
+                "a flickered label must come from B's view"
+            );
+        } else {
+            assert_eq!(rows.len(), 1, "label {k}");
+        }
+        // uniform mass scaling leaves these centre-of-mass rewards unchanged, so mass × 2 is not told apart
+        // from the nominal model here; the rollout test below checks the scaled physics
+        assert_eq!(reward_at(&mut nominal_sim, r), rewards[k], "label {k}");
+    }
+    assert!(
+        zeroed > 50,
+        "p = 0.5 flickering should zero about half the labels, got {zeroed}"
+    );
+
+    // FB's task inference written out: B of each label, the reward-weighted mean, √d-normalised
+    let dev = Default::default();
+    let b = fbm::nn::to_vec(
+        model
+            .inner
+            .model
+            .nets
+            .b
+            .forward(fbm::nn::tensor2::<I>(&labels, 200, od, &dev)),
+    );
+    let d = model.z_dim();
+    let mut mean = vec![0.0f64; d];
+    for k in 0..200 {
+        for j in 0..d {
+            mean[j] += rewards[k] as f64 * b[k * d + j] as f64 / 200.0;
+        }
+    }
+    let norm = mean.iter().map(|v| v * v).sum::<f64>().sqrt();
+    for j in 0..d {
+        let want = mean[j] * (d as f64).sqrt() / norm;
+        assert!(
+            (z[j] as f64 - want).abs() < 1e-5,
+            "z[{j}] {} against {want}",
+            z[j]
+        );
+    }
+}
+
+/// `evaluate` under mass × 2 rolls out the scaled model: the first observations its policy sees are those of
+/// an env built here with the same reset seed and dynamics, whose physics' masses are twice the nominal
+/// model's; the nominal env's trajectory differs.
+#[test]
+fn evaluation_rolls_out_the_scaled_model() {
+    let domain = Domain::Walker;
+    let ds = collect::collect(
+        domain,
+        collect::Collector::Random,
+        2,
+        1,
+        Dynamics::default(),
+        &|| {},
+    )
+    .unwrap();
+    let views = Views::new(&ds, Occlusion::None, Occlusion::None, 0);
+    let heavy = Dynamics {
+        mass: 2.0,
+        ..Dynamics::default()
+    };
+    let task: Task = "walker_walk".parse().unwrap();
+    let model = recording_fb(domain);
+    let spec = EvalSpec {
+        dataset: &ds,
+        views: &views,
+        tasks: &[task],
+        episodes: 1,
+        labels: 50,
+        occlusion: Occlusion::None,
+        dynamics: heavy,
+        seed: 11,
+    };
+    let returns = evaluate(&model, &spec).unwrap();
+    assert_eq!(returns.len(), 1);
+    let seen = model.seen.borrow();
+    assert_eq!(
+        seen.len(),
+        1000,
+        "one observation batch per step of the episode"
+    );
+    // the same episode written out: the reset seed of (task 0, episode 0) as evaluation derives it
+    let (reset_seed, _, _) = fbm::rollout::episode_seeds(spec.seed ^ 1 << 32, 0);
+    let od = domain.obs_dim();
+    let run = |dynamics: Dynamics| -> (Vec<Vec<f32>>, Vec<f64>) {
+        let mut env = Env::new(task, reset_seed, dynamics).unwrap();
+        let mut obs = vec![0.0; od];
+        env.reset(&mut obs).unwrap();
+        let mut out = vec![obs.clone()];
+        for _ in 0..999 {
+            env.step(&vec![0.0; domain.act_dim()], &mut obs).unwrap();
+            out.push(obs.clone());
+        }
+        (out, env.simulator().physics().body_mass().to_vec())
+    };
+    let (scaled, masses) = run(heavy);
+    let (nominal, nominal_masses) = run(Dynamics::default());
+    for (m, n) in masses.iter().zip(&nominal_masses) {
+        assert!((m - 2.0 * n).abs() < 1e-12, "mass {m} against 2 × {n}");
+    }
+    assert_eq!(
+        &seen[..],
+        &scaled[..],
+        "evaluation's observations are the scaled env's"
+    );
+    assert_ne!(
+        &seen[..],
+        &nominal[..],
+        "the nominal env's trajectory is another"
+    );
+}
