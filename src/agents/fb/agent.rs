@@ -59,9 +59,10 @@ fn parse(section: &toml::Table) -> Result<FbConfig, String> {
 /// registry sends only these four methods here).
 pub fn inputs(method: Method, cfg: &FbConfig) -> Inputs {
     match method {
+        Method::Fb | Method::Mdp => Inputs::Flat,
         Method::FbStack => Inputs::Stack(cfg.stack),
         Method::Fbm => Inputs::Memory(cfg.memory),
-        _ => Inputs::Flat,
+        Method::Hilp | Method::HilpM => unreachable!("the registry sends {method:?} to agents::hilp"),
     }
 }
 

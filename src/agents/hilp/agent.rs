@@ -85,8 +85,11 @@ fn config(section: &toml::Table) -> Result<HilpConfig, AgentError> {
 /// What the networks read: HILP-M's memory, or flat transitions (the registry sends only these two methods).
 pub fn inputs(method: Method, cfg: &HilpConfig) -> Inputs {
     match method {
+        Method::Hilp => Inputs::Flat,
         Method::HilpM => Inputs::Memory(cfg.memory),
-        _ => Inputs::Flat,
+        Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
+            unreachable!("the registry sends {method:?} to agents::fb")
+        }
     }
 }
 
