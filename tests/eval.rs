@@ -282,3 +282,28 @@ fn evaluation_rolls_out_the_scaled_model() {
         "the nominal env's trajectory is another"
     );
 }
+
+/// The oracle sees true states whatever the occlusion asked for: both training views and the evaluation
+/// rollouts' occlusion are `none` for `mdp`, and as asked for every other method.
+#[test]
+fn the_oracle_sees_true_states_whatever_the_occlusion() {
+    use fbm::train::config::TrainConfig;
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/smoke.toml");
+    for method in ["mdp", "fb", "fbm", "hilp"] {
+        let overrides = [
+            format!("run.method={method}"),
+            "env.occlusion_f=flickering:0.3".to_string(),
+            "env.occlusion_b=noisy:0.1".to_string(),
+        ];
+        let cfg = TrainConfig::load_with(&path, &[], &overrides).unwrap();
+        let want = if method == "mdp" {
+            (Occlusion::None, Occlusion::None)
+        } else {
+            (
+                Occlusion::Flickering { p: 0.3 },
+                Occlusion::Noisy { std: 0.1 },
+            )
+        };
+        assert_eq!(cfg.views(), want, "{method}");
+    }
+}
