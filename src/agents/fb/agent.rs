@@ -62,7 +62,9 @@ pub fn inputs(method: Method, cfg: &FbConfig) -> Inputs {
         Method::Fb | Method::Mdp => Inputs::Flat,
         Method::FbStack => Inputs::Stack(cfg.stack),
         Method::Fbm => Inputs::Memory(cfg.memory),
-        Method::Hilp | Method::HilpM => unreachable!("the registry sends {method:?} to agents::hilp"),
+        Method::Hilp | Method::HilpM => {
+            unreachable!("the registry sends {method:?} to agents::hilp")
+        }
     }
 }
 
