@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Table 3-mini's report from the cells committed under results/table3_mini (docs/results.md): `fbm report`
+# over them, P(FB-M > X) for each baseline that has cells, and the aggregate figure copied to
+# docs/figures/table3_mini_aggregate.png. Usage: scripts/table3_mini_report.sh [OUT] (default
+# reports/table3_mini; extra `fbm report` options after it).
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+fbm=${FBM:-target/release/fbm}
+out=${1:-reports/table3_mini}
+shift || true
+results=results/table3_mini
+[ -d "$results" ] || { echo "$results: no committed cells yet (fbm sweep export DIR --to $results)" >&2; exit 1; }
+poi=()
+if compgen -G "$results/*method=fbm" > /dev/null; then
+  for m in fb hilp fb_stack; do
+    compgen -G "$results/*method=$m" > /dev/null && poi+=(--poi "fbm:$m")
+  done
+fi
+"$fbm" report "$results" --out "$out" "${poi[@]}" "$@"
+mkdir -p docs/figures
+cp "$out/aggregate.png" docs/figures/table3_mini_aggregate.png
