@@ -534,6 +534,40 @@ fn fused_transformer_encoder_equals_burn_autodiff() {
     }
 }
 
+/// FB-M with a tiny transformer memory (D = 8, 2 heads, d_ff 12, L = L_B = 3) and tiny widths, batch `n`;
+/// the rest of the transformer's settings from `tf`.
+fn tiny_transformer_fbm(
+    tf: TransformerConfig,
+    n: usize,
+) -> (fbm::agents::fb::nets::Inputs, fbm::agents::fb::FbConfig) {
+    use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryModel};
+    let inputs = Inputs::Memory(MemoryConfig {
+        model: MemoryModel::Transformer,
+        l: 3,
+        l_b: 3,
+        transformer: TransformerConfig {
+            dim: 8,
+            heads: 2,
+            ff: 12,
+            ..tf
+        },
+        ..MemoryConfig::default()
+    });
+    let cfg = fbm::agents::fb::FbConfig {
+        archi: Archi {
+            z_dim: 4,
+            preprocessor_dim: 6,
+            forward_hidden: 10,
+            backward_hidden: 10,
+            actor_hidden: 10,
+        },
+        batch_size: n,
+        lr: 1e-2,
+        ..fbm::agents::fb::FbConfig::default()
+    };
+    (inputs, cfg)
+}
+
 /// The σ-linears of a transformer memory: `(Wᵀ [in, out] as Burn stores it, u [out], v [in])` in f64.
 fn sigma_state<Bk: Backend>(
     e: &fbm::nn::memory::Encoder<Bk>,
@@ -607,38 +641,19 @@ fn stepped(
 /// v alone. fbm's earlier schedule: one step of the online networks, u and v averaged into the targets.
 #[test]
 fn training_runs_the_power_schedule_asked_for() {
-    use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryModel};
-    use fbm::agents::fb::{FbAgent, FbConfig, FbNoise};
+    use fbm::agents::fb::{FbAgent, FbNoise};
     use fbm::nn::memory::Power;
     let (n, od, ad) = (8, 5, 2);
     let dev = Default::default();
     for power in [Power::EveryForward, Power::PerUpdate] {
-        let inputs = Inputs::Memory(MemoryConfig {
-            model: MemoryModel::Transformer,
-            l: 3,
-            l_b: 3,
-            transformer: TransformerConfig {
-                dim: 8,
-                heads: 2,
-                ff: 12,
+        let (inputs, cfg) = tiny_transformer_fbm(
+            TransformerConfig {
                 dropout: 0.0,
                 power,
                 ..TransformerConfig::default()
             },
-            ..MemoryConfig::default()
-        });
-        let cfg = FbConfig {
-            archi: Archi {
-                z_dim: 4,
-                preprocessor_dim: 6,
-                forward_hidden: 10,
-                backward_hidden: 10,
-                actor_hidden: 10,
-            },
-            batch_size: n,
-            lr: 1e-2,
-            ..FbConfig::default()
-        };
+            n,
+        );
         let mut agent = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 3, &dev);
         let mut fused = fbm::agents::fb::fused::FusedFb::from_agent(&agent);
         let mut rng = StdRng::seed_from_u64(4);
@@ -716,8 +731,7 @@ fn training_runs_the_power_schedule_asked_for() {
 /// the graph (none on a plain backend).
 #[test]
 fn train_mode_copies_apply_dropout_off_the_graph() {
-    use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryModel};
-    use fbm::agents::fb::{FbAgent, FbConfig};
+    use fbm::agents::fb::FbAgent;
     let (n, step_dim, out, l) = (4, 3, 5, 6);
     let enc = small_encoder::<I>(step_dim, out, 0.5, 1);
     let mut rng = StdRng::seed_from_u64(3);
@@ -736,30 +750,13 @@ fn train_mode_copies_apply_dropout_off_the_graph() {
     assert_eq!(run(&train.train_mode(false)), run(&enc));
 
     for train_mode_dropout in [true, false] {
-        let inputs = Inputs::Memory(MemoryConfig {
-            model: MemoryModel::Transformer,
-            l: 3,
-            l_b: 3,
-            transformer: TransformerConfig {
-                dim: 8,
-                heads: 2,
-                ff: 12,
+        let (inputs, cfg) = tiny_transformer_fbm(
+            TransformerConfig {
                 train_mode_dropout,
                 ..TransformerConfig::default()
             },
-            ..MemoryConfig::default()
-        });
-        let cfg = FbConfig {
-            archi: Archi {
-                z_dim: 4,
-                preprocessor_dim: 6,
-                forward_hidden: 10,
-                backward_hidden: 10,
-                actor_hidden: 10,
-            },
-            batch_size: 4,
-            ..FbConfig::default()
-        };
+            4,
+        );
         let agent = FbAgent::<B>::with_inputs(cfg, inputs, 5, 2, 5, 3, &Default::default());
         let goals: Vec<f32> = (0..4 * 3 * 7)
             .map(|_| rng.random_range(-1.0..1.0))

@@ -133,50 +133,19 @@ impl<B: Backend> ModuleVisitor<B> for Collect<B> {
     }
 }
 
-/// `θ_tgt ← τ θ + (1 - τ) θ_tgt` over the parameters, in the same visit order.
+/// `θ_tgt ← τ θ + (1 - τ) θ_tgt` over the parameters, in the same visit order, for those whose flag is set;
+/// the others keep the target's values.
 struct Polyak<B: Backend> {
-    online: std::vec::IntoIter<Tensor<B, 1>>,
+    online: std::vec::IntoIter<(Tensor<B, 1>, bool)>,
     tau: f64,
 }
 impl<B: Backend> ModuleMapper<B> for Polyak<B> {
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
-        let (id, target, mapper): (ParamId, Tensor<B, D>, _) = param.consume();
-        let online = self
-            .online
-            .next()
-            .expect("online and target modules differ")
-            .reshape(target.shape());
-        Param::from_mapped_value(
-            id,
-            target.mul_scalar(1.0 - self.tau) + online.mul_scalar(self.tau),
-            mapper,
-        )
-    }
-}
-
-/// Every parameter of an autodiff module as its inner tensor, with whether it takes gradients.
-struct CollectTrainable<B: AutodiffBackend>(Vec<(Tensor<B::InnerBackend, 1>, bool)>);
-impl<B: AutodiffBackend> ModuleVisitor<B> for CollectTrainable<B> {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
-        let v = param.val();
-        let trainable = v.is_require_grad();
-        self.0.push((v.inner().flatten(0, D - 1), trainable));
-    }
-}
-
-/// [`polyak`] over the trainable parameters: those without gradients (the transformer's power-iteration
-/// vectors, each network's own buffers) keep the target's values. `online` is the autodiff module.
-struct PolyakTrainable<B: Backend> {
-    online: std::vec::IntoIter<(Tensor<B, 1>, bool)>,
-    tau: f64,
-}
-impl<B: Backend> ModuleMapper<B> for PolyakTrainable<B> {
-    fn map_float<const D: usize>(&mut self, param: Param<Tensor<B, D>>) -> Param<Tensor<B, D>> {
-        let (online, trainable) = self
+        let (online, averaged) = self
             .online
             .next()
             .expect("online and target modules differ");
-        if !trainable {
+        if !averaged {
             return param;
         }
         let (id, target, mapper): (ParamId, Tensor<B, D>, _) = param.consume();
@@ -189,17 +158,14 @@ impl<B: Backend> ModuleMapper<B> for PolyakTrainable<B> {
     }
 }
 
-/// `θ_tgt ← τ θ + (1 - τ) θ_tgt` over the trainable parameters of the autodiff module `online`; the
-/// target's other parameters stay as they are.
-pub fn polyak_trainable<B: AutodiffBackend, M: AutodiffModule<B>>(
-    target: M::InnerModule,
-    online: &M,
+/// `target` with [`Polyak`] applied, given the online parameters in visit order and whether to average each.
+fn polyak_with<B: Backend, M: Module<B>>(
+    target: M,
+    online: Vec<(Tensor<B, 1>, bool)>,
     tau: f64,
-) -> M::InnerModule {
-    let mut c = CollectTrainable::<B>(Vec::new());
-    online.visit(&mut c);
-    let mut p = PolyakTrainable {
-        online: c.0.into_iter(),
+) -> M {
+    let mut p = Polyak {
+        online: online.into_iter(),
         tau,
     };
     let out = target.map(&mut p);
@@ -210,19 +176,33 @@ pub fn polyak_trainable<B: AutodiffBackend, M: AutodiffModule<B>>(
     out
 }
 
+/// Every parameter of an autodiff module as its inner tensor, with whether it takes gradients.
+struct CollectTrainable<B: AutodiffBackend>(Vec<(Tensor<B::InnerBackend, 1>, bool)>);
+impl<B: AutodiffBackend> ModuleVisitor<B> for CollectTrainable<B> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<B, D>>) {
+        let v = param.val();
+        let trainable = v.is_require_grad();
+        self.0.push((v.inner().flatten(0, D - 1), trainable));
+    }
+}
+
+/// `θ_tgt ← τ θ + (1 - τ) θ_tgt` over the trainable parameters of the autodiff module `online`; the
+/// target's others (the transformer's power-iteration vectors, each network's own buffers) keep their values.
+pub fn polyak_trainable<B: AutodiffBackend, M: AutodiffModule<B>>(
+    target: M::InnerModule,
+    online: &M,
+    tau: f64,
+) -> M::InnerModule {
+    let mut c = CollectTrainable::<B>(Vec::new());
+    online.visit(&mut c);
+    polyak_with(target, c.0, tau)
+}
+
+/// `θ_tgt ← τ θ + (1 - τ) θ_tgt` over every parameter.
 pub fn polyak<B: Backend, M: Module<B>>(target: M, online: &M, tau: f64) -> M {
     let mut c = Collect(Vec::new());
     online.visit(&mut c);
-    let mut p = Polyak {
-        online: c.0.into_iter(),
-        tau,
-    };
-    let out = target.map(&mut p);
-    assert!(
-        p.online.next().is_none(),
-        "online and target modules differ"
-    );
-    out
+    polyak_with(target, c.0.into_iter().map(|t| (t, true)).collect(), tau)
 }
 
 /// A row-major `[rows, cols]` tensor from CPU data.
