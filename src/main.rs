@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 use cli::bench::{BenchCommand, bench_command};
 use cli::data::{CollectArgs, DatasetCommand, collect, dataset_command};
 use cli::env::{EnvCommand, RolloutArgs, env_command, rollout};
+use cli::prompt::{PromptArgs, prompt};
 use cli::report::{ReportArgs, report};
 use cli::sweep::{SweepCommand, sweep_command};
 use cli::train::{ConfigArgs, EvalArgs, TrainArgs, config, evaluate, train};
@@ -29,6 +30,9 @@ enum Command {
     Config(ConfigArgs),
     /// Evaluate a checkpoint zero-shot: infer z per task from labelled dataset states, roll out, print returns.
     Eval(EvalArgs),
+    /// Prompt a checkpoint zero-shot (by task, by rewards over dataset states, or by a stored z), roll the
+    /// policy out and print the rollouts' returns on every task of the domain.
+    Prompt(PromptArgs),
     /// Roll out a uniform random policy and print every task's return (mean and IQM over episodes).
     Rollout(RolloutArgs),
     /// Inspect the simulator: replay actions from a physics state, relabel stored states, list tasks.
@@ -70,6 +74,7 @@ fn main() {
         Command::Train(a) => train(a),
         Command::Config(a) => config(a),
         Command::Eval(a) => evaluate(a),
+        Command::Prompt(a) => prompt(a),
         Command::Env(c) => env_command(c),
         Command::Collect(a) => collect(a),
         Command::Dataset(c) => dataset_command(c),

@@ -3,6 +3,10 @@
 //! written out, and rollouts under changed dynamics checked through the physics' masses.
 
 use std::cell::RefCell;
+use std::path::Path;
+
+mod common;
+use common::{fbm, ok, tiny_config, tmpdir};
 
 use burn::backend::NdArray;
 use fbm::agents::fb::FbModel;
@@ -306,4 +310,139 @@ fn the_oracle_sees_true_states_whatever_the_occlusion() {
         };
         assert_eq!(cfg.views(), want, "{method}");
     }
+}
+
+fn json(o: &std::process::Output) -> serde_json::Value {
+    ok(o);
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
+/// `fbm prompt` by task equals `fbm eval` on that task (same z inference and episode seeds: the same
+/// returns bit for bit); by rewards, the task prompt's own labelled rows and rewards (`--labels-out`) give
+/// the same z and returns bit for bit; by a stored z (`--save-z`) the same returns; every rollout is scored
+/// on all four tasks. Bad prompt files are one sentence naming the file, exit 1, and write nothing.
+#[test]
+fn prompts_by_task_rewards_and_z_agree_with_eval() {
+    let dir = tmpdir("prompt");
+    let cfg = dir.join("c.toml");
+    std::fs::write(&cfg, tiny_config(&dir, 20, 20)).unwrap();
+    let run = dir.join("run");
+    common::train(&cfg, &run, &[]);
+    let (run_s, d) = (run.to_str().unwrap(), |f: &str| {
+        dir.join(f).to_str().unwrap().to_string()
+    });
+    let base = [
+        "prompt",
+        "--checkpoint",
+        run_s,
+        "--episodes",
+        "2",
+        "--labels",
+        "300",
+        "--json",
+    ];
+    let with =
+        |more: &[&str]| -> Vec<String> { base.iter().chain(more).map(|s| s.to_string()).collect() };
+    let call = |args: Vec<String>| fbm(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let by_task = json(&call(with(&[
+        "--task",
+        "cheetah_run",
+        "--save-z",
+        &d("z.json"),
+        "--labels-out",
+        &d("labels.csv"),
+    ])));
+    let eval = json(&fbm(&[
+        "eval",
+        "--checkpoint",
+        run_s,
+        "--tasks",
+        "cheetah_run",
+        "--episodes",
+        "2",
+        "--labels",
+        "300",
+        "--json",
+    ]));
+    let returns = |v: &serde_json::Value, task: &str| -> Vec<f64> {
+        v["tasks"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|t| t["task"] == task)
+            .unwrap_or_else(|| panic!("no {task} in {v}"))["returns"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
+    assert_eq!(
+        returns(&by_task, "cheetah_run"),
+        returns(&eval, "cheetah_run")
+    );
+    assert_eq!(
+        by_task["tasks"].as_array().unwrap().len(),
+        4,
+        "scored on every cheetah task"
+    );
+    let labels = std::fs::read_to_string(dir.join("labels.csv")).unwrap();
+    assert_eq!(labels.lines().count(), 301);
+    assert!(labels.starts_with("row,reward\n"));
+
+    // the same rows and rewards as a user's file: the same z and returns (rollouts seeded as cheetah_run's,
+    // the domain's first task... so name it to compare)
+    let by_rewards = json(&call(with(&["--rewards", &d("labels.csv")])));
+    let by_z = json(&call(with(&["--z", &d("z.json")])));
+    let first: fbm::env::Task = "cheetah_walk".parse().unwrap();
+    assert_eq!(
+        first.domain.tasks().next().unwrap(),
+        first,
+        "prompts without --task roll out as the first task"
+    );
+    assert_eq!(
+        by_rewards["z"], by_task["z"],
+        "z from the same labels and rewards"
+    );
+    assert_eq!(by_rewards["z"], by_z["z"]);
+    for t in [
+        "cheetah_walk",
+        "cheetah_run",
+        "cheetah_walk_backward",
+        "cheetah_run_backward",
+    ] {
+        assert_eq!(returns(&by_rewards, t), returns(&by_z, t), "{t}");
+    }
+
+    // bad files: one line naming the file, exit 1, no --save-z written
+    let bad_csv = dir.join("bad.csv");
+    for (text, what) in [
+        ("reward,row\n1.0,x\n", "numbers"),
+        ("state,value\n3,1.0\n", "row` and `reward"),
+        ("row,reward\n99999999,1.0\n", "past the dataset"),
+    ] {
+        std::fs::write(&bad_csv, text).unwrap();
+        let out = d("never.json");
+        let o = call(with(&[
+            "--rewards",
+            bad_csv.to_str().unwrap(),
+            "--save-z",
+            &out,
+        ]));
+        assert_eq!(o.status.code(), Some(1));
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            e.contains(bad_csv.to_str().unwrap()) && e.contains(what),
+            "{e}"
+        );
+        assert_eq!(e.trim().lines().count(), 1, "{e}");
+        assert!(!Path::new(&out).exists());
+    }
+    let bad_z = dir.join("z_short.json");
+    std::fs::write(&bad_z, r#"{"z": [1.0, 2.0]}"#).unwrap();
+    let o = call(with(&["--z", bad_z.to_str().unwrap()]));
+    assert_eq!(o.status.code(), Some(1));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("z_short.json") && e.contains("8"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -7,10 +7,12 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 
 use crate::agents::{LabelInput, ZeroShot};
-use crate::data::sampler::{gather_goal_windows, plan_transitions, relabel_rows, stack_pairs};
+use crate::data::sampler::{
+    TransitionIdx, gather_goal_windows, plan_transitions, relabel_rows, stack_pairs,
+};
 use crate::data::views::Views;
 use crate::data::{DataError, Dataset};
-use crate::env::{Dynamics, Env, Occluded, Occlusion, Task};
+use crate::env::{Dynamics, Env, Environment, Occluded, Occlusion, Task};
 
 /// One evaluation episode's return.
 #[derive(Clone, Debug, PartialEq)]
@@ -41,31 +43,151 @@ pub fn infer_task_z(
     spec: &EvalSpec,
     task: Task,
 ) -> Result<Vec<f32>, DataError> {
+    let (rows, rewards) = task_labels(model, spec, task)?;
+    let plan: Vec<TransitionIdx> = rows
+        .iter()
+        .map(|&r| {
+            let episode = spec.dataset.episode_starts.partition_point(|&s| s <= r) - 1;
+            TransitionIdx {
+                episode,
+                j: r - spec.dataset.episode_starts[episode],
+            }
+        })
+        .collect();
+    Ok(infer_z_at(model, spec, &plan, &rewards))
+}
+
+/// The labelled states task inference uses for `task` (dataset rows of s' = o_j, their time indices j and
+/// rewards relabelled under `spec.dynamics`), drawn as [`infer_task_z`] draws them.
+pub fn task_labels(
+    model: &dyn ZeroShot,
+    spec: &EvalSpec,
+    task: Task,
+) -> Result<(Vec<usize>, Vec<f32>), DataError> {
     let ds = spec.dataset;
     let mut rng = StdRng::seed_from_u64(spec.seed ^ 0x5EED_0000 ^ task.index as u64);
-    let input = model.label_input();
     // a window ending at o_j pairs it with a_j, which exists for j ≤ T - 1
-    let margin = usize::from(input != LabelInput::State);
+    let margin = usize::from(model.label_input() != LabelInput::State);
     let plan = plan_transitions(ds, spec.labels, margin, &mut rng);
-    // the labelled states s' = o_j: their B-view observations (B sees them) and their relabelled rewards
     let rows: Vec<usize> = plan
         .iter()
         .map(|p| ds.episode_starts[p.episode] + p.j)
         .collect();
-    let (od, ad, b) = (ds.meta.obs_dim, ds.meta.act_dim, spec.views.b.obs(ds));
     let rewards = relabel_rows(ds, task, spec.dynamics, &rows)?;
-    let labels = match input {
-        LabelInput::State => rows
+    Ok((rows, rewards))
+}
+
+/// Why dataset row `row` cannot be a labelled state of `model`, if it cannot.
+fn label_row_error(ds: &Dataset, model: &dyn ZeroShot, row: usize) -> Option<String> {
+    let rows = ds.episode_starts[ds.episodes()];
+    if row >= rows {
+        return Some(format!("row {row} is past the dataset's {rows} rows"));
+    }
+    let e = ds.episode_starts.partition_point(|&s| s <= row) - 1;
+    let j = row - ds.episode_starts[e];
+    match model.label_input() {
+        LabelInput::State => None,
+        LabelInput::Windows { .. } if j == ds.episode_len(e) => Some(format!(
+            "row {row} is the last state of episode {e}, which has no action to end the model's window with"
+        )),
+        LabelInput::Windows { .. } => None,
+    }
+}
+
+/// z from labelled dataset rows and their rewards (a user's own reward function): the model's label inputs at
+/// those rows, built as [`infer_task_z`] builds them. A row the model cannot read is an error naming it.
+pub fn infer_z_from_rows(
+    model: &dyn ZeroShot,
+    spec: &EvalSpec,
+    rows: &[usize],
+    rewards: &[f32],
+) -> Result<Vec<f32>, String> {
+    assert_eq!(rows.len(), rewards.len(), "one reward per row");
+    let ds = spec.dataset;
+    if let Some(why) = rows.iter().find_map(|&r| label_row_error(ds, model, r)) {
+        return Err(why);
+    }
+    let plan: Vec<TransitionIdx> = rows
+        .iter()
+        .map(|&r| {
+            let episode = ds.episode_starts.partition_point(|&s| s <= r) - 1;
+            TransitionIdx {
+                episode,
+                j: r - ds.episode_starts[episode],
+            }
+        })
+        .collect();
+    Ok(infer_z_at(model, spec, &plan, rewards))
+}
+
+/// The model's z from labelled states `plan` (s' = o_j) and their rewards.
+fn infer_z_at(
+    model: &dyn ZeroShot,
+    spec: &EvalSpec,
+    plan: &[TransitionIdx],
+    rewards: &[f32],
+) -> Vec<f32> {
+    let ds = spec.dataset;
+    let (od, ad, b) = (ds.meta.obs_dim, ds.meta.act_dim, spec.views.b.obs(ds));
+    let labels = match model.label_input() {
+        LabelInput::State => plan
             .iter()
-            .flat_map(|&r| b[r * od..(r + 1) * od].iter().copied())
+            .map(|p| ds.episode_starts[p.episode] + p.j)
+            .flat_map(|r| b[r * od..(r + 1) * od].iter().copied())
             .collect(),
         LabelInput::Windows { l_b, padding } => {
-            let (g, a) = gather_goal_windows(ds, spec.views, l_b, padding, &plan);
+            let (g, a) = gather_goal_windows(ds, spec.views, l_b, padding, plan);
             stack_pairs(&g, &a, plan.len(), l_b, od, ad) // [K, L_B·(obs + act)]
         }
     };
     let t_last: Vec<usize> = plan.iter().map(|p| p.j).collect();
-    Ok(model.infer_z(&labels, &t_last, &rewards))
+    model.infer_z(&labels, &t_last, rewards)
+}
+
+/// The envs of evaluation's episodes of `task` at its position `ti` in the task list: each with its own
+/// reset and occlusion seeds.
+fn task_envs(task: Task, ti: usize, spec: &EvalSpec) -> Result<Vec<Occluded<Env>>, DataError> {
+    (0..spec.episodes)
+        .map(|e| {
+            let (reset_seed, occ_seed, _) =
+                crate::rollout::episode_seeds(spec.seed ^ (ti as u64 + 1) << 32, e);
+            Ok(Occluded::new(
+                Env::new(task, reset_seed, spec.dynamics)?,
+                spec.occlusion,
+                occ_seed,
+            ))
+        })
+        .collect()
+}
+
+/// A prompt's rollouts: `spec.episodes` episodes of the policy for one `z`, in lockstep, each scored on every
+/// task of the domain (in registry order) from the same trajectory. The episodes reset and occlude as
+/// evaluation's episodes of `task` do when it is the only task asked for, so a prompt by `task` earns that
+/// task's evaluation returns.
+pub fn rollout_z(
+    model: &dyn ZeroShot,
+    spec: &EvalSpec,
+    task: Task,
+    z: &[f32],
+) -> Result<Vec<Vec<f64>>, DataError> {
+    let mut envs = task_envs(task, 0, spec)?;
+    let n_tasks = task.domain.tasks().count();
+    let all_z: Vec<f32> = (0..envs.len()).flat_map(|_| z.iter().copied()).collect();
+    let mut policy = model.policy(all_z);
+    let mut returns = vec![vec![0.0f64; n_tasks]; envs.len()];
+    crate::rollout::run(
+        &mut envs,
+        policy.as_mut(),
+        |_, _| {},
+        |step| {
+            for (r, env) in returns.iter_mut().zip(step.envs) {
+                for (acc, x) in r.iter_mut().zip(env.simulator().rewards()) {
+                    *acc += x;
+                }
+            }
+        },
+    )?;
+    Ok(returns)
 }
 
 /// Runs `episodes` rollouts of every task with the model's policy for z_task, all episodes in lockstep;
@@ -79,18 +201,8 @@ pub fn evaluate(model: &dyn ZeroShot, spec: &EvalSpec) -> Result<Vec<EpisodeRetu
     // one env per (task, episode), each with its own reset and occlusion seeds
     let mut envs: Vec<(usize, usize, Occluded<Env>)> = Vec::new();
     for (ti, &task) in spec.tasks.iter().enumerate() {
-        for e in 0..spec.episodes {
-            let (reset_seed, occ_seed, _) =
-                crate::rollout::episode_seeds(spec.seed ^ (ti as u64 + 1) << 32, e);
-            envs.push((
-                ti,
-                e,
-                Occluded::new(
-                    Env::new(task, reset_seed, spec.dynamics)?,
-                    spec.occlusion,
-                    occ_seed,
-                ),
-            ));
+        for (e, env) in task_envs(task, ti, spec)?.into_iter().enumerate() {
+            envs.push((ti, e, env));
         }
     }
     let z: Vec<f32> = envs

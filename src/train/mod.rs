@@ -572,6 +572,98 @@ impl BackendTask for EvalTask<'_> {
     }
 }
 
+/// Where a prompt's z comes from.
+pub enum PromptSource {
+    /// Task inference for the prompt's task, as evaluation infers it.
+    Task,
+    /// Labelled dataset rows with a user's rewards (read from `path`).
+    Rows {
+        path: PathBuf,
+        rows: Vec<usize>,
+        rewards: Vec<f32>,
+    },
+    /// A stored z (read from `path`).
+    Z { path: PathBuf, z: Vec<f32> },
+}
+
+/// `fbm prompt`: a z from `source`, and `episodes` rollouts of its policy seeded as evaluation's episodes of
+/// `task` (eval::rollout_z).
+pub struct PromptTask<'a> {
+    pub checkpoint: PathBuf,
+    pub dataset: &'a Dataset,
+    pub views: &'a Views,
+    pub task: crate::env::Task,
+    pub source: PromptSource,
+    pub episodes: usize,
+    pub labels: usize,
+    pub occlusion: crate::env::Occlusion,
+    pub dynamics: crate::env::Dynamics,
+    pub seed: u64,
+}
+
+/// What a prompt used and earned.
+pub struct PromptOutput {
+    pub z: Vec<f32>,
+    /// For a task prompt, the labelled rows and their rewards.
+    pub labels: Option<(Vec<usize>, Vec<f32>)>,
+    /// Per episode, the return of every task of the domain (registry order).
+    pub returns: Vec<Vec<f64>>,
+}
+
+impl BackendTask for PromptTask<'_> {
+    type Output = Result<PromptOutput>;
+    fn run<B: AutodiffBackend>(self, device: B::Device) -> Result<PromptOutput> {
+        let (model, _, _) =
+            checkpoint::load_zero_shot::<B::InnerBackend>(&self.checkpoint, &device)?;
+        let model = model.as_ref();
+        let tasks = [self.task];
+        let spec = EvalSpec {
+            dataset: self.dataset,
+            views: self.views,
+            tasks: &tasks,
+            episodes: self.episodes,
+            labels: self.labels,
+            occlusion: self.occlusion,
+            dynamics: self.dynamics,
+            seed: self.seed,
+        };
+        let (z, labels) = match self.source {
+            PromptSource::Task => {
+                let labels = eval::task_labels(model, &spec, self.task)?;
+                (eval::infer_task_z(model, &spec, self.task)?, Some(labels))
+            }
+            PromptSource::Rows {
+                path,
+                rows,
+                rewards,
+            } => {
+                let z = eval::infer_z_from_rows(model, &spec, &rows, &rewards)
+                    .map_err(|why| anyhow::anyhow!("{}: {why}", path.display()))?;
+                (z, None)
+            }
+            PromptSource::Z { path, z } => {
+                anyhow::ensure!(
+                    z.len() == model.z_dim(),
+                    "{}: z has {} values; this model's z has {}",
+                    path.display(),
+                    z.len(),
+                    model.z_dim()
+                );
+                (z, None)
+            }
+        };
+        let returns = eval::rollout_z(model, &spec, self.task, &z)?;
+        Ok(PromptOutput { z, labels, returns })
+    }
+}
+
+pub fn run_prompt_task(
+    kind: crate::backend::BackendKind,
+    task: PromptTask,
+) -> Result<PromptOutput> {
+    dispatch(kind, task)?
+}
+
 pub fn run_eval_task(
     kind: crate::backend::BackendKind,
     task: EvalTask,

@@ -1,0 +1,223 @@
+//! `fbm prompt`: ask a trained model for a behaviour zero-shot, by task, by rewards a user computed over
+//! dataset states, or by a stored z; roll it out and score the rollouts on every task of the domain.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+
+use fbm::env::{Dynamics, Occlusion, Task};
+use fbm::report::stats::{iqm, mean};
+
+#[derive(clap::Args, Debug)]
+#[command(group(clap::ArgGroup::new("prompt").required(true).args(["task", "rewards", "z"])))]
+pub(crate) struct PromptArgs {
+    /// A checkpoint directory, or a run directory (its checkpoints/latest).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Infer z for one of the domain's tasks, as `fbm eval` does.
+    #[arg(long)]
+    task: Option<String>,
+    /// Infer z from a CSV with a header `row,reward`: dataset rows of the run's dataset (labelled states) and
+    /// the reward a user's own function gives each.
+    #[arg(long)]
+    rewards: Option<PathBuf>,
+    /// Use a stored z (a JSON file with `"z": [...]`, as `--save-z` writes).
+    #[arg(long)]
+    z: Option<PathBuf>,
+    /// Write the z used to this JSON file.
+    #[arg(long)]
+    save_z: Option<PathBuf>,
+    /// With --task: write the labelled rows and their rewards as a `row,reward` CSV (a --rewards file).
+    #[arg(long, requires = "task")]
+    labels_out: Option<PathBuf>,
+    /// Rollouts of the prompted policy.
+    #[arg(long, default_value_t = 5)]
+    episodes: usize,
+    /// Labelled samples for --task.
+    #[arg(long)]
+    labels: Option<usize>,
+    /// Occlusion of the rollouts' observations (default: the run's F/π occlusion).
+    #[arg(long)]
+    occlusion: Option<Occlusion>,
+    /// Rollout (and --task relabelling) dynamics.
+    #[arg(long, default_value = "1.0")]
+    dynamics: Dynamics,
+    /// Seed of the labels, resets and occlusion.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Backend: ndarray, flex or wgpu (default: the run's).
+    #[arg(long)]
+    backend: Option<fbm::backend::Compute>,
+    /// Print JSON on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The `row,reward` CSV of `--rewards`.
+fn read_rewards(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read the rewards file", path.display()))?;
+    let mut lines = text.lines().enumerate();
+    let header: Vec<&str> = lines
+        .next()
+        .map(|(_, h)| h.split(',').map(str::trim).collect())
+        .unwrap_or_default();
+    let (Some(ri), Some(wi)) = (
+        header.iter().position(|h| *h == "row"),
+        header.iter().position(|h| *h == "reward"),
+    ) else {
+        bail!(
+            "{}: the first line must name the columns `row` and `reward` (dataset row, its reward)",
+            path.display()
+        );
+    };
+    let (mut rows, mut rewards) = (Vec::new(), Vec::new());
+    for (i, line) in lines.filter(|(_, l)| !l.trim().is_empty()) {
+        let f: Vec<&str> = line.split(',').map(str::trim).collect();
+        let bad = || {
+            format!(
+                "{}:{}: expected `row,reward` numbers",
+                path.display(),
+                i + 1
+            )
+        };
+        let row = f
+            .get(ri)
+            .and_then(|v| v.parse::<usize>().ok())
+            .with_context(bad)?;
+        let reward = f
+            .get(wi)
+            .and_then(|v| v.parse::<f32>().ok())
+            .with_context(bad)?;
+        if !reward.is_finite() {
+            bail!("{}:{}: the reward is {reward}", path.display(), i + 1);
+        }
+        rows.push(row);
+        rewards.push(reward);
+    }
+    if rows.is_empty() {
+        bail!("{}: no labelled rows", path.display());
+    }
+    Ok((rows, rewards))
+}
+
+/// A stored z (its length is checked against the model's when it is loaded).
+fn read_z(path: &Path) -> Result<Vec<f32>> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read the z file", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    let z: Vec<f32> = v["z"]
+        .as_array()
+        .and_then(|a| a.iter().map(|x| x.as_f64().map(|x| x as f32)).collect())
+        .with_context(|| format!("{}: expected {{\"z\": [numbers]}}", path.display()))?;
+    if z.iter().any(|x| !x.is_finite()) {
+        bail!("{}: z holds a value that is not finite", path.display());
+    }
+    Ok(z)
+}
+
+fn write_atomic(path: &Path, text: &str) -> Result<()> {
+    fbm::atomic::write_file(
+        path,
+        |t| std::fs::write(t, text).with_context(|| format!("cannot write {}", t.display())),
+        |p, e| anyhow::anyhow!("{}: {e}", p.display()),
+    )
+}
+
+pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
+    use fbm::train::{self, PromptSource, PromptTask};
+    let ckpt = train::checkpoint::resolve(&a.checkpoint)?;
+    let (state, cfg) = train::checkpoint::read_state(&ckpt)?;
+    let kind = a.backend.unwrap_or(cfg.run.backend).backend;
+    anyhow::ensure!(kind.compiled(), fbm::backend::MissingBackend(kind));
+    if let Some(d) = cfg.data.datasets.iter().find(|d| !d.path.exists()) {
+        bail!(
+            "{}: the run's dataset {} is missing; task inference needs its states",
+            ckpt.display(),
+            d.path.display()
+        );
+    }
+    let dataset = train::prepare_datasets(&cfg, &ckpt.join("config.toml"), &train::NoProgress)?;
+    let (f, b) = cfg.views();
+    let views = fbm::data::views::Views::new(&dataset, f, b, cfg.run.seed);
+    let domain = cfg.env.domain;
+    let task: Task = match &a.task {
+        Some(t) => t.parse()?,
+        None => domain.tasks().next().expect("a domain has tasks"),
+    };
+    if task.domain != domain {
+        bail!("task {task} is not a {domain} task (the checkpoint's domain)");
+    }
+    let source = match (&a.task, &a.rewards, &a.z) {
+        (Some(_), _, _) => PromptSource::Task,
+        (_, Some(p), _) => {
+            let (rows, rewards) = read_rewards(p)?;
+            PromptSource::Rows {
+                path: p.clone(),
+                rows,
+                rewards,
+            }
+        }
+        (_, _, Some(p)) => PromptSource::Z {
+            path: p.clone(),
+            z: read_z(p)?,
+        },
+        _ => unreachable!("clap requires one of --task, --rewards, --z"),
+    };
+    let out = train::run_prompt_task(
+        kind,
+        PromptTask {
+            checkpoint: ckpt.clone(),
+            dataset: &dataset,
+            views: &views,
+            task,
+            source,
+            episodes: a.episodes,
+            labels: a.labels.unwrap_or(cfg.eval.labels),
+            occlusion: a.occlusion.unwrap_or(f),
+            dynamics: a.dynamics,
+            seed: a.seed,
+        },
+    )?;
+    if let Some(p) = &a.save_z {
+        let json = serde_json::json!({"z": out.z, "checkpoint": ckpt, "step": state.step});
+        write_atomic(p, &serde_json::to_string_pretty(&json)?)?;
+    }
+    if let (Some(p), Some((rows, rewards))) = (&a.labels_out, &out.labels) {
+        let mut text = String::from("row,reward\n");
+        for (r, w) in rows.iter().zip(rewards) {
+            text += &format!("{r},{w}\n");
+        }
+        write_atomic(p, &text)?;
+    }
+    let names: Vec<String> = domain.tasks().map(|t| t.name()).collect();
+    let per_task: Vec<Vec<f64>> = (0..names.len())
+        .map(|k| out.returns.iter().map(|r| r[k]).collect())
+        .collect();
+    if a.json {
+        let tasks: Vec<_> = names
+            .iter()
+            .zip(&per_task)
+            .map(|(t, v)| serde_json::json!({"task": t, "mean": mean(v), "iqm": iqm(v), "returns": v}))
+            .collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "checkpoint": ckpt, "step": state.step, "z": out.z, "tasks": tasks
+            }))?
+        );
+    } else {
+        println!(
+            "{} at step {}: {} rollouts of the prompted z, scored on every {domain} task",
+            ckpt.display(),
+            state.step,
+            a.episodes
+        );
+        println!("{:<26} {:>10} {:>10}", "task", "mean", "IQM");
+        for (t, v) in names.iter().zip(&per_task) {
+            println!("{t:<26} {:>10.1} {:>10.1}", mean(v), iqm(v));
+        }
+    }
+    Ok(())
+}
