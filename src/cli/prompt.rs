@@ -127,20 +127,15 @@ fn write_atomic(path: &Path, text: &str) -> Result<()> {
 
 pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
     use fbm::train::{self, PromptSource, PromptTask};
-    let ckpt = train::checkpoint::resolve(&a.checkpoint)?;
-    let (state, cfg) = train::checkpoint::read_state(&ckpt)?;
-    let kind = a.backend.unwrap_or(cfg.run.backend).backend;
-    anyhow::ensure!(kind.compiled(), fbm::backend::MissingBackend(kind));
-    if let Some(d) = cfg.data.datasets.iter().find(|d| !d.path.exists()) {
-        bail!(
-            "{}: the run's dataset {} is missing; task inference needs its states",
-            ckpt.display(),
-            d.path.display()
-        );
-    }
-    let dataset = train::prepare_datasets(&cfg, &ckpt.join("config.toml"), &train::NoProgress)?;
-    let (f, b) = cfg.views();
-    let views = fbm::data::views::Views::new(&dataset, f, b, cfg.run.seed);
+    let super::train::Loaded {
+        ckpt,
+        state,
+        cfg,
+        kind,
+        dataset,
+        views,
+    } = super::train::load_for_eval(&a.checkpoint, a.backend)?;
+    let f = cfg.views().0;
     let domain = cfg.env.domain;
     let task: Task = match &a.task {
         Some(t) => t.parse()?,

@@ -204,12 +204,27 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
     Ok(())
 }
 
-pub(crate) fn evaluate(a: EvalArgs) -> Result<()> {
+/// What evaluating a checkpoint needs: the checkpoint, its state and config, the Burn backend to run on
+/// (`backend`, or the run's), and the run's dataset with its views.
+pub(crate) struct Loaded {
+    pub ckpt: PathBuf,
+    pub state: fbm::train::checkpoint::CheckpointState,
+    pub cfg: fbm::train::config::TrainConfig,
+    pub kind: fbm::backend::BackendKind,
+    pub dataset: fbm::data::Dataset,
+    pub views: fbm::data::views::Views,
+}
+
+/// Resolves a checkpoint (or a run directory's latest) and loads the dataset task inference reads.
+pub(crate) fn load_for_eval(
+    checkpoint: &std::path::Path,
+    backend: Option<fbm::backend::Compute>,
+) -> Result<Loaded> {
     use fbm::train;
-    let ckpt = train::checkpoint::resolve(&a.checkpoint)?;
+    let ckpt = train::checkpoint::resolve(checkpoint)?;
     let (state, cfg) = train::checkpoint::read_state(&ckpt)?;
     // evaluation runs on a Burn backend (the fused engine trains only)
-    let kind = a.backend.unwrap_or(cfg.run.backend).backend;
+    let kind = backend.unwrap_or(cfg.run.backend).backend;
     anyhow::ensure!(kind.compiled(), fbm::backend::MissingBackend(kind));
     let mut missing = cfg.data.datasets.iter().filter(|d| !d.path.exists());
     if let Some(d) = missing.next() {
@@ -222,6 +237,27 @@ pub(crate) fn evaluate(a: EvalArgs) -> Result<()> {
     let dataset = train::prepare_datasets(&cfg, &ckpt.join("config.toml"), &train::NoProgress)?;
     let (f, b) = cfg.views();
     let views = fbm::data::views::Views::new(&dataset, f, b, cfg.run.seed);
+    Ok(Loaded {
+        ckpt,
+        state,
+        cfg,
+        kind,
+        dataset,
+        views,
+    })
+}
+
+pub(crate) fn evaluate(a: EvalArgs) -> Result<()> {
+    use fbm::train;
+    let Loaded {
+        ckpt,
+        state,
+        cfg,
+        kind,
+        dataset,
+        views,
+    } = load_for_eval(&a.checkpoint, a.backend)?;
+    let f = cfg.views().0;
     let tasks = if a.tasks.is_empty() {
         cfg.tasks().map_err(anyhow::Error::msg)?
     } else {
