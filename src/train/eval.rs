@@ -44,17 +44,12 @@ pub fn infer_task_z(
     task: Task,
 ) -> Result<Vec<f32>, DataError> {
     let (rows, rewards) = task_labels(model, spec, task)?;
-    let plan: Vec<TransitionIdx> = rows
-        .iter()
-        .map(|&r| {
-            let episode = spec.dataset.episode_starts.partition_point(|&s| s <= r) - 1;
-            TransitionIdx {
-                episode,
-                j: r - spec.dataset.episode_starts[episode],
-            }
-        })
-        .collect();
-    Ok(infer_z_at(model, spec, &plan, &rewards))
+    Ok(infer_z_at(
+        model,
+        spec,
+        &plan_of_rows(spec.dataset, &rows),
+        &rewards,
+    ))
 }
 
 /// The labelled states task inference uses for `task` (dataset rows of s' = o_j, their time indices j and
@@ -107,8 +102,12 @@ pub fn infer_z_from_rows(
     if let Some(why) = rows.iter().find_map(|&r| label_row_error(ds, model, r)) {
         return Err(why);
     }
-    let plan: Vec<TransitionIdx> = rows
-        .iter()
+    Ok(infer_z_at(model, spec, &plan_of_rows(ds, rows), rewards))
+}
+
+/// Dataset rows as labelled states s' = o_j: their episodes and time indices.
+fn plan_of_rows(ds: &Dataset, rows: &[usize]) -> Vec<TransitionIdx> {
+    rows.iter()
         .map(|&r| {
             let episode = ds.episode_starts.partition_point(|&s| s <= r) - 1;
             TransitionIdx {
@@ -116,8 +115,7 @@ pub fn infer_z_from_rows(
                 j: r - ds.episode_starts[episode],
             }
         })
-        .collect();
-    Ok(infer_z_at(model, spec, &plan, rewards))
+        .collect()
 }
 
 /// The model's z from labelled states `plan` (s' = o_j) and their rewards.

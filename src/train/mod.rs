@@ -629,8 +629,11 @@ impl BackendTask for PromptTask<'_> {
         };
         let (z, labels) = match self.source {
             PromptSource::Task => {
-                let labels = eval::task_labels(model, &spec, self.task)?;
-                (eval::infer_task_z(model, &spec, self.task)?, Some(labels))
+                // the labels evaluation draws for the task, relabelled once, and z from them as eval infers it
+                let (rows, rewards) = eval::task_labels(model, &spec, self.task)?;
+                let z = eval::infer_z_from_rows(model, &spec, &rows, &rewards)
+                    .map_err(anyhow::Error::msg)?;
+                (z, Some((rows, rewards)))
             }
             PromptSource::Rows {
                 path,
