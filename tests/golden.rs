@@ -258,3 +258,89 @@ fn cli_replay_and_relabel_match_dm_control() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Every task's reward against the code that defines it (dm_control's suite, ExORL's and controllable_agent's
+/// custom tasks; `scripts/make_task_golden.py`), on states far outside the data: speeds to ±16 m/s, spins,
+/// lifted, tipped and upside-down bodies, so every branch of every reward is reached (the fixture records the
+/// quantities each reward branches on, read with the reference's accessors, and this test checks the coverage
+/// from them too).
+#[test]
+fn every_task_matches_its_defining_code_on_every_branch() {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/golden_tasks.json");
+    let g: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    for domain in Domain::ALL {
+        let d = &g[domain.name()];
+        let mut sim = Simulator::new(domain, Dynamics::default()).unwrap();
+        let states = d["states"].as_array().unwrap();
+        assert!(states.len() >= 100, "{domain}: {} states", states.len());
+        let mut worst = 0.0f64;
+        for (i, s) in states.iter().enumerate() {
+            sim.set_state(&f64s(s)).unwrap();
+            for (n, r) in domain.task_names().iter().zip(sim.rewards()) {
+                let want = d["rewards"][i][n].as_f64().unwrap();
+                worst = worst.max((r - want).abs());
+                assert!(
+                    (r - want).abs() <= 1e-9,
+                    "{domain} state {i} task {n}: fbm {r} vs {} {want}",
+                    d["references"][n]
+                );
+            }
+        }
+        // the branches: each reward's upper plateau, its slope and its floor are reached
+        let q = |name: &str| -> Vec<f64> {
+            d["regions"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|r| r[name].as_f64().unwrap())
+                .collect()
+        };
+        let reached = |name: &str, lo: f64, hi: f64| {
+            let n = q(name).iter().filter(|&&x| lo <= x && x < hi).count();
+            assert!(n >= 2, "{domain}: {n} states with {name} in [{lo}, {hi})");
+        };
+        let inf = f64::INFINITY;
+        match domain {
+            Domain::Walker => {
+                // stand: height ≥ 1.2 plateau, the Gaussian slope down to 0.6 and below; walk 1 m/s with a
+                // 0.5 margin, run 8 m/s with a 4 margin; flip: angular momentum 5 with a 5 margin
+                for (lo, hi) in [(1.2, inf), (0.6, 1.2), (-inf, 0.6)] {
+                    reached("torso_height", lo, hi);
+                }
+                for (lo, hi) in [(8.0, inf), (4.0, 8.0), (1.0, 4.0), (0.0, 1.0), (-inf, 0.0)] {
+                    reached("horizontal_velocity", lo, hi);
+                }
+                for (lo, hi) in [(5.0, inf), (0.0, 5.0), (-inf, 0.0)] {
+                    reached("angmomentum", lo, hi);
+                }
+                reached("torso_upright", -1.0, -0.5);
+            }
+            Domain::Cheetah => {
+                // run 10 and walk 2 m/s forward and backward, each linear from 0
+                for (lo, hi) in [
+                    (10.0, inf),
+                    (2.0, 10.0),
+                    (0.0, 2.0),
+                    (-2.0, 0.0),
+                    (-10.0, -2.0),
+                    (-inf, -10.0),
+                ] {
+                    reached("speed", lo, hi);
+                }
+            }
+            Domain::Quadruped => {
+                // jump: centre of mass at 1 m (linear from 0.5 at the ground); walk 0.5 and run 5 m/s in the
+                // torso's frame; upright from upside down to level
+                for (lo, hi) in [(1.0, inf), (0.0, 1.0)] {
+                    reached("com_height", lo, hi);
+                }
+                for (lo, hi) in [(5.0, inf), (0.5, 5.0), (0.0, 0.5), (-inf, 0.0)] {
+                    reached("torso_velocity_x", lo, hi);
+                }
+                reached("torso_upright", -1.0, -0.5);
+                reached("torso_upright", 0.9, 1.0 + 1e-9);
+            }
+        }
+        eprintln!("{domain}: {} states, worst reward difference {worst:e}", states.len());
+    }
+}
