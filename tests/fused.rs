@@ -8,6 +8,7 @@ use fbm::agents::fb::fused::FusedFb;
 use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryModel, MemoryOn, StackConfig};
 use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbMetrics, FbNoise};
 use fbm::nn::fused::burn_io::parameters;
+use fbm::nn::fused::layers::ParamIndex;
 use fbm::nn::memory::{Power, TransformerConfig};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
@@ -27,8 +28,34 @@ fn cfg(n: usize) -> FbConfig {
         },
         batch_size: n,
         lr: 1e-3,
+        adam_epsilon: ADAM_EPSILON,
         ..FbConfig::default()
     }
+}
+
+/// Which network and parameter tensor the flat index `i` of [`all_params`] falls in.
+fn locate(a: &FbAgent<B>, mut i: usize) -> String {
+    let m = a.model.valid();
+    let parts = [
+        ("F", ParamIndex::of(&m.nets.f)),
+        ("B", ParamIndex::of(&m.nets.b)),
+        ("actor", ParamIndex::of(&m.actor)),
+        ("F target", ParamIndex::of(&a.f_target)),
+        ("B target", ParamIndex::of(&a.b_target)),
+    ];
+    for (name, ix) in parts {
+        if i < ix.len {
+            let (k, (_, at, shape)) = ix
+                .params
+                .iter()
+                .enumerate()
+                .rfind(|(_, p)| p.1 <= i)
+                .unwrap();
+            return format!("{name} tensor {k} {shape:?}, element {}", i - at);
+        }
+        i -= ix.len;
+    }
+    unreachable!()
 }
 
 fn all_params(a: &FbAgent<B>) -> Vec<f32> {
@@ -64,80 +91,86 @@ fn close_metrics(a: &FbMetrics, b: &FbMetrics, ctx: &str) {
     }
 }
 
-/// Parameters agree to a small fraction of the total movement: Adam moves every parameter by about lr per
-/// step whatever its gradient, so a gradient whose sign flips with rounding can move one parameter the other
-/// way; allow that for a handful only.
-fn close_params(a: &[f32], b: &[f32], lr: f32, steps: usize, ctx: &str) {
+/// Adam's ε in these checks: Adam divides each gradient by its own running scale, so at the default 1e-8 a
+/// gradient at the rounding level moves its parameter by a full lr in whichever direction rounding picks, and
+/// no bound below lr could hold (the old rule allowed 2·lr a step and 0.1% of the values free: it passed a
+/// flipped sign in a B bias gradient). With ε = 1e-3 a gradient g moves its parameter by lr·g/(|g| + ε):
+/// the engines' gradients differ by up to ~1e-5 (the S4d's and the transformer's exponentials and power steps),
+/// which moves a parameter by a hundredth of lr, while a gradient of 1e-2 still moves it by 0.9 lr, so an
+/// error in a gradient (a flipped sign, a missing term) shows as a difference of order lr. The arithmetic under
+/// test is the same at every ε.
+const ADAM_EPSILON: f32 = 1e-3;
+
+/// Every parameter (F, B, the actor, both targets) agrees to 5% of lr after one step from the same state:
+/// no allowance, no exceptions. Measured worst over seeds 7, 11, 23: 2.5% of lr (the transformer's first
+/// step, where Adam's step depends most on g); FB and FB-stack below 0.02%. A flipped sign in B's bias
+/// gradients gives 2.0 lr.
+fn close_params(agent: &FbAgent<B>, other: &FbAgent<B>, lr: f32, ctx: &str) {
+    let (a, b) = (&all_params(agent), &all_params(other));
     assert_eq!(a.len(), b.len());
-    let tight = (0..a.len())
-        .filter(|&i| (a[i] - b[i]).abs() > 0.01 * lr)
-        .count();
-    let worst = (0..a.len())
-        .map(|i| (a[i] - b[i]).abs())
-        .fold(0.0f32, f32::max);
+    let (worst_at, worst) = (0..a.len())
+        .map(|i| (i, (a[i] - b[i]).abs()))
+        .fold((0, 0.0f32), |w, x| if x.1 > w.1 { x } else { w });
     eprintln!(
-        "{ctx}: {} parameters, {tight} differ by more than 1% of lr, worst {worst:e}",
-        a.len()
+        "{ctx}: {} parameters, worst difference {worst:e} = {:.4} lr ({})",
+        a.len(),
+        worst / lr,
+        locate(agent, worst_at)
     );
     assert!(
-        tight * 1000 <= a.len(),
-        "{ctx}: {tight} of {} parameters differ by more than 1% of lr",
-        a.len()
-    );
-    assert!(
-        worst <= 2.0 * lr * steps as f32,
-        "{ctx}: worst parameter difference {worst}"
+        worst <= 0.05 * lr,
+        "{ctx}: {} differs by {worst:e} = {:.3} lr (bound 0.05 lr)",
+        locate(agent, worst_at),
+        worst / lr
     );
 }
 
 fn check(inputs: Inputs) {
-    // one agent-building test at a time (`common::serial`): interleaved, their draws mixed, and about one run
-    // in twenty started from weights where the two engines' rounding drove 2% of the parameters apart by more
-    // than 1% of lr at the resumed step
+    // one agent-building test at a time (`common::serial`): interleaved, their draws mixed
     let _serial = common::serial();
     let (n, od, ad) = (24, 9, 4);
     let cfg = cfg(n);
+    let lr = cfg.lr as f32;
     let dev = Default::default();
     let ctx = format!("{inputs:?}");
+    let mut rng = StdRng::seed_from_u64(7);
+
+    // three steps run apart on the two engines: the metrics agree at every step (rounding compounds into the
+    // weights, so they are compared step by step below)
     let mut burn = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 5, &dev);
     let mut fused = FusedFb::from_agent(&burn);
-    let mut rng = StdRng::seed_from_u64(7);
-    let steps = 3;
-    for s in 0..steps {
+    for s in 0..3 {
         let x = batch(inputs, n, od, ad, &mut rng);
         let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
-        let a = burn.step(&x, &noise);
-        let b = fused.step(&x, &noise);
-        close_metrics(&a, &b, &format!("{ctx} step {s}"));
+        close_metrics(
+            &burn.step(&x, &noise),
+            &fused.step(&x, &noise),
+            &format!("{ctx} apart, step {s}"),
+        );
     }
-    let mut out = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 99, &dev);
-    fused.export_into(&mut out);
-    close_params(
-        &all_params(&burn),
-        &all_params(&out),
-        cfg.lr as f32,
-        steps,
-        &format!("{ctx} after {steps} steps"),
-    );
 
-    // from an agent with Adam states (t = 3): one more step each, then compare weights, targets and moments
-    // (the moments through one further Burn step of both)
-    let mut fused = FusedFb::from_agent(&burn);
-    let x = batch(inputs, n, od, ad, &mut rng);
-    let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
-    close_metrics(
-        &burn.step(&x, &noise),
-        &fused.step(&x, &noise),
-        &format!("{ctx} resumed step"),
-    );
-    fused.export_into(&mut out);
-    close_params(
-        &all_params(&burn),
-        &all_params(&out),
-        cfg.lr as f32,
-        steps + 1,
-        &format!("{ctx} resumed"),
-    );
+    // step by step from Burn's state (weights, targets, Adam moments and t): metrics, then every parameter
+    let mut burn = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 5, &dev);
+    let mut out = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 99, &dev);
+    for s in 0..4 {
+        let mut fused = FusedFb::from_agent(&burn);
+        let x = batch(inputs, n, od, ad, &mut rng);
+        let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
+        close_metrics(
+            &burn.step(&x, &noise),
+            &fused.step(&x, &noise),
+            &format!("{ctx} step {s}"),
+        );
+        fused.export_into(&mut out);
+        close_params(
+            &burn,
+            &out,
+            lr,
+            &format!("{ctx} after step {s}"),
+        );
+    }
+
+    // the exported Adam moments: one more Burn step of the exported agent and of Burn's own
     let x = batch(inputs, n, od, ad, &mut rng);
     let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
     close_metrics(
@@ -146,10 +179,9 @@ fn check(inputs: Inputs) {
         &format!("{ctx} exported Adam step"),
     );
     close_params(
-        &all_params(&burn),
-        &all_params(&out),
-        cfg.lr as f32,
-        steps + 2,
+        &burn,
+        &out,
+        lr,
         &format!("{ctx} exported Adam"),
     );
 
