@@ -345,49 +345,38 @@ fn close_metrics(a: &HilpMetrics, b: &HilpMetrics, ctx: &str) {
     }
 }
 
-/// The state in groups: (name, values, the learning rate that moves them, values allowed to differ).
-/// V(s, g) depends on φ(s) − φ(g) only, so the biases of φ's last layer (d per network, unless φ is
-/// normalised) have a zero gradient up to rounding, and Adam turns that rounding into steps of ±lr in
-/// either engine: they are allowed to differ.
-fn groups(a: &HilpAgent<B>) -> Vec<(&'static str, Vec<f32>, f32, usize)> {
-    let c = a.cfg;
-    let free = if c.phi_norm { 0 } else { 2 * c.archi.z_dim };
-    let (lr, phi_lr) = (c.lr as f32, c.phi_lr as f32);
+/// The state in groups: (name, values, the learning rate that moves them).
+fn groups(a: &HilpAgent<B>) -> Vec<(&'static str, Vec<f32>, f32)> {
+    let (lr, phi_lr) = (a.cfg.lr as f32, a.cfg.phi_lr as f32);
     vec![
-        ("phi", parameters(&a.phi.valid()), phi_lr, free),
-        ("phi_target", parameters(&a.phi_target), phi_lr, free),
-        ("sf", parameters(&a.sf.valid()), lr, 0),
-        ("sf_target", parameters(&a.sf_target), lr, 0),
-        ("actor", parameters(&a.actor.valid()), lr, 0),
-        ("running_mean", a.running_mean.clone(), phi_lr, 0),
+        ("phi", parameters(&a.phi.valid()), phi_lr),
+        ("phi_target", parameters(&a.phi_target), phi_lr),
+        ("sf", parameters(&a.sf.valid()), lr),
+        ("sf_target", parameters(&a.sf_target), lr),
+        ("actor", parameters(&a.actor.valid()), lr),
+        ("running_mean", a.running_mean.clone(), phi_lr),
     ]
 }
 
-/// Every group agrees to a small fraction of Adam's per-step movement: besides the group's allowance, at most
-/// 3 + 1/500 of its values differ by more than 1% of its learning rate, none by more than 2 lr a step. Adam
-/// moves every parameter by about lr whatever its gradient, so a parameter whose gradient nearly cancels can
-/// take either sign from rounding; an error in a layer would move hundreds.
-fn close_params(a: &HilpAgent<B>, b: &HilpAgent<B>, steps: usize, ctx: &str) {
-    for ((name, x, lr, free), (_, y, _, _)) in groups(a).into_iter().zip(groups(b)) {
+/// Every value of every group within 5% of the group's learning rate after one step from the same state, no
+/// allowance. The check runs with Adam's ε at 1e-3 (as tests/fused.rs, which says why): at the default 1e-8
+/// a gradient that is zero up to rounding (φ's last biases when φ is not normalised: V(s, g) reads
+/// φ(s) − φ(g), where they cancel) moves its parameter by ±lr in whichever direction rounding picks.
+fn close_params(a: &HilpAgent<B>, b: &HilpAgent<B>, ctx: &str) {
+    for ((name, x, lr), (_, y, _)) in groups(a).into_iter().zip(groups(b)) {
         assert_eq!(x.len(), y.len());
-        let loose = (0..x.len())
-            .filter(|&i| (x[i] - y[i]).abs() > 0.01 * lr)
-            .count();
-        let worst = (0..x.len())
-            .map(|i| (x[i] - y[i]).abs())
-            .fold(0.0f32, f32::max);
+        let (at, worst) = (0..x.len())
+            .map(|i| (i, (x[i] - y[i]).abs()))
+            .fold((0, 0.0f32), |w, v| if v.1 > w.1 { v } else { w });
         eprintln!(
-            "{ctx} {name}: {} values, {loose} differ by more than 1% of lr, worst {worst:e}",
-            x.len()
+            "{ctx} {name}: {} values, worst difference {worst:e} = {:.4} lr (value {at})",
+            x.len(),
+            worst / lr
         );
         assert!(
-            loose <= free + 3 + x.len() / 500,
-            "{ctx} {name}: {loose} of {} values differ",
-            x.len()
-        );
-        assert!(
-            worst <= 2.0 * lr * steps as f32,
-            "{ctx} {name}: worst difference {worst}"
+            worst <= 0.05 * lr,
+            "{ctx} {name}: value {at} differs by {worst:e} = {:.3} lr (bound 0.05 lr)",
+            worst / lr
         );
     }
 }
@@ -420,6 +409,7 @@ fn fused_check(cfg: HilpConfig) {
 fn fused_check_on(cfg: HilpConfig, inputs: Inputs) {
     let cfg = HilpConfig {
         phi_lr: 1e-5,
+        adam_epsilon: 1e-3,
         ..cfg
     };
     let (n, od, ad, d) = (cfg.batch_size, 9, 4, cfg.archi.z_dim);
@@ -441,7 +431,7 @@ fn fused_check_on(cfg: HilpConfig, inputs: Inputs) {
             &format!("{ctx} step {s}"),
         );
         fused.export_into(&mut out);
-        close_params(&burn, &out, 1, &format!("{ctx} after step {s}"));
+        close_params(&burn, &out, &format!("{ctx} after step {s}"));
     }
     // the exported Adam moments: one more Burn step of the exported agent and of the original
     let x = random_inputs(inputs, n, od, ad, &mut rng);
@@ -451,7 +441,7 @@ fn fused_check_on(cfg: HilpConfig, inputs: Inputs) {
         &out.step(&x, &noise),
         &format!("{ctx} exported Adam"),
     );
-    close_params(&burn, &out, 2, &format!("{ctx} exported"));
+    close_params(&burn, &out, &format!("{ctx} exported"));
     // a round trip through a HilpAgent loses nothing
     let mut again = HilpAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 123, &dev);
     FusedHilp::from_agent(&out).export_into(&mut again);
