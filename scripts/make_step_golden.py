@@ -1,0 +1,214 @@
+#!/usr/bin/env python3
+"""FB's training update in PyTorch (float64), from fbm's initial weights, batches and random draws.
+
+Reads tests/fixtures/step_inputs_fb.json (written by fbm: `cargo test --release --test step_golden --
+--ignored write_step_inputs`) and writes tests/fixtures/step_golden_fb.json, which
+tests/step_golden.rs compares both fbm engines against.
+
+The update is written here from the spec (algorithms §1–§2), with torch.nn layers, autograd and
+torch.optim.Adam; nothing of fbm's is imported:
+  - F(s, a, z): [pre_sa(s, a), pre_sz(s, z)] -> two heads Linear -> ReLU -> Linear; a preprocessor is
+    Linear -> LayerNorm -> Tanh -> Linear -> ReLU. B(g): Linear -> LN -> Tanh -> Linear -> ReLU -> Linear,
+    then sqrt(d) x / max(|x|, 1e-12). π(s, z) = tanh(head([pre_s(s), pre_sz(s, z)])).
+  - z: the prior rows, with the masked rows replaced by B(g_perm(i)) of the online B, without gradient.
+  - target: γ_i · min_k F̄_k(s', a', z) B̄(g')ᵀ, with a' = clamp(π(s', z) + clip(ε_target, ±0.3), ±(1 − 1e-6)).
+  - FB loss per head: ½ Σ_{i≠j} (M_ij − target_ij)² / (N(N−1)) − mean_i M_ii; orthonormality
+    Σ_{i≠j} C_ij² / (N(N−1)) − 2 mean_i C_ii with C = B(g') B(g')ᵀ.
+  - one Adam step on F ∪ B after an element-wise gradient clamp to ±1; then the actor loss
+    −mean_i min_k F_k(s', a_i, z_i)·z_i through the updated F, with a = π(s', z) + clip(ε_actor, ±0.3) and a
+    straight-through clamp, and an Adam step on the actor alone (clamped the same); then Polyak τ on the targets.
+Weights are converted from Burn's layout (Linear weight [in, out]; a module's Linear layers first, then its
+LayerNorm) to torch's.
+
+Usage: .venv-torch/bin/python scripts/make_step_golden.py   (pip install torch numpy)
+"""
+import json
+import math
+import os
+
+import torch
+from torch import nn
+
+torch.set_default_dtype(torch.float64)
+HERE = os.path.dirname(os.path.abspath(__file__))
+FIXTURES = os.path.join(HERE, "..", "tests", "fixtures")
+
+
+def preprocessor(i, p):
+    return nn.Sequential(nn.Linear(i, p), nn.LayerNorm(p, eps=1e-5), nn.Tanh(), nn.Linear(p, p), nn.ReLU())
+
+
+def head(i, h, o):
+    return nn.Sequential(nn.Linear(i, h), nn.ReLU(), nn.Linear(h, o))
+
+
+class Forward(nn.Module):
+    def __init__(self, od, ad, d, p, h):
+        super().__init__()
+        self.sa, self.sz = preprocessor(od + ad, p), preprocessor(od + d, p)
+        self.h1, self.h2 = head(2 * p, h, d), head(2 * p, h, d)
+
+    def forward(self, sa, s, z):
+        x = torch.cat([self.sa(sa), self.sz(torch.cat([s, z], 1))], 1)
+        return self.h1(x), self.h2(x)
+
+    def burn_order(self):
+        return [*burn_order(self.sa), *burn_order(self.sz), *burn_order(self.h1), *burn_order(self.h2)]
+
+
+class Backward(nn.Module):
+    def __init__(self, gd, d, h):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(gd, h), nn.LayerNorm(h, eps=1e-5), nn.Tanh(), nn.Linear(h, h),
+                                 nn.ReLU(), nn.Linear(h, d))
+        self.d = d
+
+    def forward(self, g):
+        x = self.net(g)
+        return math.sqrt(self.d) * x / x.norm(dim=1, keepdim=True).clamp_min(1e-12)
+
+    def burn_order(self):
+        return burn_order(self.net)
+
+
+class Actor(nn.Module):
+    def __init__(self, od, ad, d, p, h):
+        super().__init__()
+        self.s, self.sz = preprocessor(od, p), preprocessor(od + d, p)
+        self.head = head(2 * p, h, ad)
+
+    def forward(self, s, z):
+        return torch.tanh(self.head(torch.cat([self.s(s), self.sz(torch.cat([s, z], 1))], 1)))
+
+    def burn_order(self):
+        return [*burn_order(self.s), *burn_order(self.sz), *burn_order(self.head)]
+
+
+def burn_order(seq):
+    """A Sequential's parameters in Burn's visit order: every Linear (weight, bias), then the LayerNorm."""
+    linears = [m for m in seq if isinstance(m, nn.Linear)]
+    norms = [m for m in seq if isinstance(m, nn.LayerNorm)]
+    return [p for m in linears + norms for p in (m.weight, m.bias)]
+
+
+def load(module, tensors):
+    params = module.burn_order()
+    assert len(params) == len(tensors), (len(params), len(tensors))
+    with torch.no_grad():
+        for p, t in zip(params, tensors):
+            v = torch.tensor(t["values"]).reshape(t["shape"])
+            if v.dim() == 2:
+                v = v.T  # Burn's [in, out] to torch's [out, in]
+            assert tuple(v.shape) == tuple(p.shape), (v.shape, p.shape)
+            p.copy_(v)
+
+
+def dump(module):
+    out = []
+    for p in module.burn_order():
+        v = p.detach()
+        if v.dim() == 2:
+            v = v.T
+        out.append({"shape": list(v.shape), "values": v.reshape(-1).tolist()})
+    return out
+
+
+def grads(module):
+    out = []
+    for p in module.burn_order():
+        g = p.grad.detach() if p.grad is not None else torch.zeros_like(p)
+        if g.dim() == 2:
+            g = g.T
+        out.append({"shape": list(g.shape), "values": g.reshape(-1).tolist()})
+    return out
+
+
+def smooth(mu, eps, clip):
+    x = mu + eps.clamp(-clip, clip)
+    return x + (x.clamp(-1 + 1e-6, 1 - 1e-6) - x).detach()
+
+
+def main():
+    with open(os.path.join(FIXTURES, "step_inputs_fb.json")) as f:
+        inp = json.load(f)
+    n, od, ad, d = inp["n"], inp["obs_dim"], inp["act_dim"], inp["z_dim"]
+    p = inp["f"][1]["shape"][0]
+    # widths from the shapes: F's first head Linear is tensor 12 ([2p, h]), B's first Linear [gd, bh], the
+    # actor's head Linear tensor 12 ([2p, ah])
+    fh = inp["f"][12]["shape"][1]
+    bh = inp["b"][0]["shape"][1]
+    ah = inp["actor"][12]["shape"][1]
+    f, b, actor = Forward(od, ad, d, p, fh), Backward(od, d, bh), Actor(od, ad, d, p, ah)
+    load(f, inp["f"]), load(b, inp["b"]), load(actor, inp["actor"])
+    f_t, b_t = Forward(od, ad, d, p, fh), Backward(od, d, bh)
+    f_t.load_state_dict(f.state_dict()), b_t.load_state_dict(b.state_dict())
+    lr, eps, clamp, tau = inp["lr"], inp["adam_epsilon"], inp["grad_clip"], inp["tau"]
+    opt_fb = torch.optim.Adam(list(f.parameters()) + list(b.parameters()), lr=lr, eps=eps)
+    opt_a = torch.optim.Adam(actor.parameters(), lr=lr, eps=eps)
+    off = 1 - torch.eye(n)
+    pairs = n * (n - 1)
+    clip = inp["actor_noise_clip"]
+    steps = []
+    for s in inp["steps"]:
+        t = lambda k, w: torch.tensor(s[k]).reshape(n, w)
+        obs, sa, next_obs = t("obs", od), t("sa", od + ad), t("next_obs", od)
+        goal, next_goal = t("goal", od), t("next_goal", od)
+        gamma = inp["discount"] * torch.tensor(s["discount"]).reshape(n, 1)
+        z = t("z_prior", d).clone()
+        with torch.no_grad():
+            b_mix = b(goal[torch.tensor(s["perm"])])
+            mix = torch.tensor(s["mix"])
+            z[mix] = b_mix[mix]
+            a_next = smooth(actor(next_obs, z), t("target_noise", ad), clip)
+            tf1, tf2 = f_t(torch.cat([next_obs, a_next], 1), next_obs, z)
+            tb = b_t(next_goal)
+            target = gamma * torch.minimum(tf1 @ tb.T, tf2 @ tb.T)
+        f1, f2 = f(sa, obs, z)
+        bn = b(next_goal)
+        fb, diag_sum, off_sum = 0, 0.0, 0.0
+        for fk in (f1, f2):
+            m = fk @ bn.T
+            off_k = 0.5 * ((m - target).pow(2) * off).sum() / pairs
+            diag_k = m.diagonal().mean()
+            fb = fb + off_k - diag_k
+            diag_sum, off_sum = diag_sum + diag_k.item(), off_sum + off_k.item()
+        c = bn @ bn.T
+        ortho_off = (c.pow(2) * off).sum() / pairs
+        ortho = ortho_off - 2 * c.diagonal().mean()
+        opt_fb.zero_grad(set_to_none=True)
+        (fb + inp["ortho_coef"] * ortho).backward()
+        grad_f, grad_b = grads(f), grads(b)
+        for q in list(f.parameters()) + list(b.parameters()):
+            q.grad.clamp_(-clamp, clamp)
+        opt_fb.step()
+
+        a = smooth(actor(next_obs, z.detach()), t("actor_noise", ad), clip)
+        q1, q2 = f(torch.cat([next_obs, a], 1), next_obs, z.detach())
+        actor_loss = -torch.minimum((q1 * z).sum(1), (q2 * z).sum(1)).mean()
+        opt_a.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        for q in actor.parameters():
+            q.grad.clamp_(-clamp, clamp)
+        opt_a.step()
+        f.zero_grad(set_to_none=True)
+        with torch.no_grad():
+            for tgt, src in ((f_t, f), (b_t, b)):
+                for pt, ps in zip(tgt.parameters(), src.parameters()):
+                    pt.mul_(1 - tau).add_(tau * ps)
+        steps.append({
+            "metrics": {"fb_loss": fb.item(), "fb_diag": diag_sum, "fb_offdiag": off_sum,
+                        "ortho_loss": ortho.item(), "ortho_offdiag": ortho_off.item(),
+                        "actor_loss": actor_loss.item()},
+            "grad_f": grad_f, "grad_b": grad_b,
+            "weights": {"f": dump(f), "b": dump(b), "actor": dump(actor), "f_target": dump(f_t),
+                        "b_target": dump(b_t)},
+        })
+        print(f"step {len(steps) - 1}: fb {fb.item():.6f} ortho {ortho.item():.6f} actor {actor_loss.item():.6f}")
+    path = os.path.join(FIXTURES, "step_golden_fb.json")
+    with open(path, "w") as f_out:
+        json.dump({"torch": torch.__version__, "dtype": "float64", "steps": steps}, f_out)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,290 @@
+//! FB's training update against PyTorch: two updates from the same weights, batches and random draws,
+//! computed by `scripts/make_step_golden.py` with torch.nn layers, autograd and torch.optim.Adam from the
+//! spec (algorithms §1–§2), and by both fbm engines (Burn's autodiff and the fused CPU step).
+//!
+//! `tests/fixtures/step_inputs_fb.json` (weights, batches, draws) is written by fbm
+//! (`cargo test --release --test step_golden -- --ignored write_step_inputs`); the script reads it and writes
+//! `tests/fixtures/step_golden_fb.json` (the losses, F ∪ B's FB-loss gradients before the ±1 clamp, and every
+//! weight after each update: F, B, the actor and both targets).
+
+use std::path::PathBuf;
+
+use burn::backend::{Autodiff, NdArray};
+use burn::module::{AutodiffModule, Module, ModuleVisitor, Param};
+use burn::prelude::Tensor;
+use burn::tensor::backend::AutodiffBackend;
+use fbm::agents::fb::fused::FusedFb;
+use fbm::agents::fb::nets::Archi;
+use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbMetrics, FbNoise};
+use fbm::nn::fused::burn_io::{parameters, scatter};
+use fbm::nn::fused::layers::ParamIndex;
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use serde_json::{Value, json};
+
+mod common;
+
+type B = Autodiff<NdArray>;
+
+const N: usize = 16;
+const OBS: usize = 7;
+const ACT: usize = 3;
+const STEPS: usize = 2;
+
+/// A small FB; Adam's ε at 1e-3 for the reason tests/fused.rs gives (a rounding-level gradient must not move a
+/// weight by a full lr), so that the weights after Adam can be held to a small fraction of lr.
+fn cfg() -> FbConfig {
+    FbConfig {
+        archi: Archi {
+            z_dim: 4,
+            preprocessor_dim: 16,
+            forward_hidden: 24,
+            backward_hidden: 16,
+            actor_hidden: 24,
+        },
+        batch_size: N,
+        lr: 1e-3,
+        adam_epsilon: 1e-3,
+        ..FbConfig::default()
+    }
+}
+
+fn fixture(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
+}
+
+/// A module's tensors in Burn's visit order, each as `{shape, values}`.
+fn tensors<BK: burn::prelude::Backend, M: Module<BK>>(m: &M) -> Value {
+    let ix = ParamIndex::of(m);
+    let flat = parameters(m);
+    Value::Array(
+        ix.params
+            .iter()
+            .map(|(_, at, shape)| {
+                let len: usize = shape.iter().product();
+                json!({"shape": shape, "values": flat[*at..at + len]})
+            })
+            .collect(),
+    )
+}
+
+fn flat_of(v: &Value) -> Vec<f32> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|t| t["values"].as_array().unwrap().iter())
+        .map(|x| x.as_f64().unwrap() as f32)
+        .collect()
+}
+
+fn f32s(v: &Value) -> Vec<f32> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap() as f32)
+        .collect()
+}
+
+fn draws(rng: &mut StdRng) -> (FbInputs, FbNoise) {
+    let c = cfg();
+    let mut b = FbBatch::random(N, OBS, ACT, OBS, rng);
+    b.discount[3] = 0.0;
+    let x = FbInputs::flat(&b, OBS, ACT);
+    let noise = FbNoise::draw(N, c.archi.z_dim, ACT, &c, rng);
+    (x, noise)
+}
+
+/// Writes the inputs the PyTorch script reads: the initial weights, and each update's batch and draws.
+#[test]
+#[ignore = "writes tests/fixtures/step_inputs_fb.json; run by hand before scripts/make_step_golden.py"]
+fn write_step_inputs() {
+    let dev = Default::default();
+    let c = cfg();
+    let agent = FbAgent::<B>::new(c, OBS, ACT, OBS, 3, &dev);
+    let m = agent.model.valid();
+    let mut rng = StdRng::seed_from_u64(11);
+    let steps: Vec<Value> = (0..STEPS)
+        .map(|_| {
+            let (x, noise) = draws(&mut rng);
+            json!({
+                "obs": x.obs, "sa": x.sa, "next_obs": x.next_obs, "goal": x.goal,
+                "next_goal": x.next_goal, "discount": x.discount,
+                "z_prior": noise.z_prior, "mix": noise.mix, "perm": noise.perm,
+                "target_noise": noise.target_noise, "actor_noise": noise.actor_noise,
+            })
+        })
+        .collect();
+    let body = json!({
+        "n": N, "obs_dim": OBS, "act_dim": ACT, "z_dim": c.archi.z_dim,
+        "lr": c.lr, "adam_epsilon": c.adam_epsilon, "grad_clip": c.grad_clip, "discount": c.discount,
+        "tau": c.tau, "ortho_coef": c.ortho_coef, "actor_noise_clip": c.actor_noise_clip,
+        "f": tensors(&m.nets.f), "b": tensors(&m.nets.b), "actor": tensors(&m.actor),
+        "steps": steps,
+    });
+    std::fs::write(fixture("step_inputs_fb.json"), body.to_string()).unwrap();
+}
+
+/// An agent holding the fixture's initial weights (targets equal to the online networks, fresh Adam).
+fn agent_from(inputs: &Value) -> FbAgent<B> {
+    let dev = Default::default();
+    let mut a = FbAgent::<B>::new(cfg(), OBS, ACT, OBS, 99, &dev);
+    a.model.nets.f = scatter(a.model.nets.f.clone(), &flat_of(&inputs["f"]));
+    a.model.nets.b = scatter(a.model.nets.b.clone(), &flat_of(&inputs["b"]));
+    a.model.actor = scatter(a.model.actor.clone(), &flat_of(&inputs["actor"]));
+    a.f_target = a.model.nets.f.valid();
+    a.b_target = a.model.nets.b.valid();
+    a
+}
+
+fn step_of(s: &Value) -> (FbInputs, FbNoise) {
+    let x = FbInputs {
+        obs: f32s(&s["obs"]),
+        sa: f32s(&s["sa"]),
+        next_obs: f32s(&s["next_obs"]),
+        next_sa_prefix: f32s(&s["next_obs"]),
+        next_pi: f32s(&s["next_obs"]),
+        goal: f32s(&s["goal"]),
+        next_goal: f32s(&s["next_goal"]),
+        discount: f32s(&s["discount"]),
+        t: Vec::new(),
+    };
+    let noise = FbNoise {
+        z_prior: f32s(&s["z_prior"]),
+        mix: s["mix"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_bool().unwrap())
+            .collect(),
+        perm: s["perm"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap() as usize)
+            .collect(),
+        target_noise: f32s(&s["target_noise"]),
+        actor_noise: f32s(&s["actor_noise"]),
+        dropout_seed: None,
+    };
+    (x, noise)
+}
+
+fn check_metrics(got: &FbMetrics, want: &Value, ctx: &str) -> f32 {
+    let mut worst = 0.0f32;
+    for (name, x) in [
+        ("fb_loss", got.fb_loss),
+        ("fb_diag", got.fb_diag),
+        ("fb_offdiag", got.fb_offdiag),
+        ("ortho_loss", got.ortho_loss),
+        ("ortho_offdiag", got.ortho_offdiag),
+        ("actor_loss", got.actor_loss),
+    ] {
+        let y = want[name].as_f64().unwrap() as f32;
+        let rel = (x - y).abs() / y.abs().max(1.0);
+        worst = worst.max(rel);
+        assert!(rel <= 1e-5, "{ctx} {name}: fbm {x} vs PyTorch {y}");
+    }
+    worst
+}
+
+/// Every weight within 5% of lr of PyTorch's (the bound of tests/fused.rs), the worst returned in units of lr.
+fn check_weights(a: &FbAgent<B>, want: &Value, ctx: &str) -> f32 {
+    let lr = cfg().lr as f32;
+    let m = a.model.valid();
+    let mut worst = 0.0f32;
+    for (name, got) in [
+        ("f", parameters(&m.nets.f)),
+        ("b", parameters(&m.nets.b)),
+        ("actor", parameters(&m.actor)),
+        ("f_target", parameters(&a.f_target)),
+        ("b_target", parameters(&a.b_target)),
+    ] {
+        let w = flat_of(&want[name]);
+        assert_eq!(got.len(), w.len(), "{ctx} {name}: parameter count");
+        for (i, (x, y)) in got.iter().zip(&w).enumerate() {
+            let d = (x - y).abs() / lr;
+            worst = worst.max(d);
+            assert!(
+                d <= 0.05,
+                "{ctx} {name}[{i}]: fbm {x} vs PyTorch {y} ({d:.3} lr)"
+            );
+        }
+    }
+    worst
+}
+
+#[test]
+fn fb_update_matches_pytorch() {
+    let _serial = common::serial();
+    let read = |n: &str| -> Value {
+        serde_json::from_str(&std::fs::read_to_string(fixture(n)).unwrap()).unwrap()
+    };
+    let (inputs, golden) = (read("step_inputs_fb.json"), read("step_golden_fb.json"));
+    let steps = inputs["steps"].as_array().unwrap();
+    let want = golden["steps"].as_array().unwrap();
+    assert_eq!((steps.len(), want.len()), (STEPS, STEPS));
+
+    // the FB loss's gradients on F ∪ B at the first update, before the ±1 clamp (Burn's autodiff)
+    let mut burn = agent_from(&inputs);
+    let (x, noise) = step_of(&steps[0]);
+    let (loss, _, _) = burn.fb_loss(&x, &noise);
+    let grads = loss.backward();
+    let mut worst_grad = 0.0f32;
+    for (name, want_g) in [("f", &want[0]["grad_f"]), ("b", &want[0]["grad_b"])] {
+        let params = if name == "f" {
+            grad_values(&burn.model.nets.f, &grads)
+        } else {
+            grad_values(&burn.model.nets.b, &grads)
+        };
+        let w = flat_of(want_g);
+        assert_eq!(params.len(), w.len());
+        for (i, (g, y)) in params.iter().zip(&w).enumerate() {
+            let d = (g - y).abs() / y.abs().max(1.0);
+            worst_grad = worst_grad.max(d);
+            assert!(d <= 1e-4, "grad {name}[{i}]: fbm {g} vs PyTorch {y}");
+        }
+    }
+
+    // two whole updates on each engine
+    let mut burn = agent_from(&inputs);
+    let mut fused = FusedFb::from_agent(&burn);
+    let mut out = agent_from(&inputs);
+    let (mut worst_m, mut worst_w) = ([0.0f32; 2], [0.0f32; 2]);
+    for (s, (step, want)) in steps.iter().zip(want).enumerate() {
+        let (x, noise) = step_of(step);
+        worst_m[0] = worst_m[0].max(check_metrics(&burn.step(&x, &noise), &want["metrics"], &format!("burn step {s}")));
+        worst_m[1] = worst_m[1].max(check_metrics(&fused.step(&x, &noise), &want["metrics"], &format!("fused step {s}")));
+        worst_w[0] = worst_w[0].max(check_weights(&burn, &want["weights"], &format!("burn after step {s}")));
+        fused.export_into(&mut out);
+        worst_w[1] = worst_w[1].max(check_weights(&out, &want["weights"], &format!("fused after step {s}")));
+    }
+    eprintln!(
+        "FB against PyTorch {}: gradients worst relative {worst_grad:e}; metrics worst relative burn {:e}, fused {:e}; weights worst burn {:.4} lr, fused {:.4} lr",
+        golden["torch"], worst_m[0], worst_m[1], worst_w[0], worst_w[1]
+    );
+}
+
+/// A module's gradients in visit order (zeros where a parameter got none).
+fn grad_values<M: Module<B>>(m: &M, grads: &<B as AutodiffBackend>::Gradients) -> Vec<f32> {
+    struct Visit<'a> {
+        grads: &'a <B as AutodiffBackend>::Gradients,
+        out: Vec<f32>,
+    }
+    impl ModuleVisitor<B> for Visit<'_> {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<B, D>>) {
+            let v = p.val();
+            match v.grad(self.grads) {
+                Some(g) => self.out.extend(g.into_data().to_vec::<f32>().unwrap()),
+                None => self
+                    .out
+                    .extend(std::iter::repeat_n(0.0, v.shape().num_elements())),
+            }
+        }
+    }
+    let mut v = Visit {
+        grads,
+        out: Vec::new(),
+    };
+    m.visit(&mut v);
+    v.out
+}
