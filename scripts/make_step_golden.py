@@ -1,9 +1,11 @@
 #!/usr/bin/env python3
-"""FB's training update in PyTorch (float64), from fbm's initial weights, batches and random draws.
+"""FB's and FB-stack's training update in PyTorch (float64), from fbm's initial weights, batches and draws.
 
-Reads tests/fixtures/step_inputs_fb.json (written by fbm: `cargo test --release --test step_golden --
---ignored write_step_inputs`) and writes tests/fixtures/step_golden_fb.json, which
-tests/step_golden.rs compares both fbm engines against.
+Reads tests/fixtures/step_inputs_{fb,fb_stack}.json (written by fbm: `cargo test --release --test step_golden
+-- --ignored write_step_inputs`) and writes tests/fixtures/step_golden_{fb,fb_stack}.json, which
+tests/step_golden.rs compares both fbm engines against. FB-stack is the same update on stacked windows: F's
+(s, a) input, the actor's s input and B's input are windows of (o, a) steps, F's and the actor's (s, z) input
+the window's last observation, and its B ends in a ReLU before the normalisation.
 
 The update is written here from the spec (algorithms §1–§2), with torch.nn layers, autograd and
 torch.optim.Adam; nothing of fbm's is imported:
@@ -34,8 +36,11 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 FIXTURES = os.path.join(HERE, "..", "tests", "fixtures")
 
 
-def preprocessor(i, p):
-    return nn.Sequential(nn.Linear(i, p), nn.LayerNorm(p, eps=1e-5), nn.Tanh(), nn.Linear(p, p), nn.ReLU())
+def preprocessor(i, p, depth=1):
+    """Linear -> LN -> Tanh, depth - 1 blocks Linear -> ReLU, then Linear -> ReLU (algorithms §1.2; FB-stack's
+    window encoders have depth 3, §3)."""
+    blocks = [m for _ in range(depth - 1) for m in (nn.Linear(p, p), nn.ReLU())]
+    return nn.Sequential(nn.Linear(i, p), nn.LayerNorm(p, eps=1e-5), nn.Tanh(), *blocks, nn.Linear(p, p), nn.ReLU())
 
 
 def head(i, h, o):
@@ -43,9 +48,9 @@ def head(i, h, o):
 
 
 class Forward(nn.Module):
-    def __init__(self, od, ad, d, p, h):
+    def __init__(self, sa_dim, od, d, p, h, depth):
         super().__init__()
-        self.sa, self.sz = preprocessor(od + ad, p), preprocessor(od + d, p)
+        self.sa, self.sz = preprocessor(sa_dim, p, depth), preprocessor(od + d, p)
         self.h1, self.h2 = head(2 * p, h, d), head(2 * p, h, d)
 
     def forward(self, sa, s, z):
@@ -57,10 +62,11 @@ class Forward(nn.Module):
 
 
 class Backward(nn.Module):
-    def __init__(self, gd, d, h):
+    def __init__(self, gd, d, h, relu):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(gd, h), nn.LayerNorm(h, eps=1e-5), nn.Tanh(), nn.Linear(h, h),
-                                 nn.ReLU(), nn.Linear(h, d))
+        layers = [nn.Linear(gd, h), nn.LayerNorm(h, eps=1e-5), nn.Tanh(), nn.Linear(h, h), nn.ReLU(),
+                  nn.Linear(h, d)]
+        self.net = nn.Sequential(*layers, *([nn.ReLU()] if relu else []))
         self.d = d
 
     def forward(self, g):
@@ -72,13 +78,13 @@ class Backward(nn.Module):
 
 
 class Actor(nn.Module):
-    def __init__(self, od, ad, d, p, h):
+    def __init__(self, pi_dim, od, ad, d, p, h, depth):
         super().__init__()
-        self.s, self.sz = preprocessor(od, p), preprocessor(od + d, p)
+        self.s, self.sz = preprocessor(pi_dim, p, depth), preprocessor(od + d, p)
         self.head = head(2 * p, h, ad)
 
-    def forward(self, s, z):
-        return torch.tanh(self.head(torch.cat([self.s(s), self.sz(torch.cat([s, z], 1))], 1)))
+    def forward(self, pi, s, z):
+        return torch.tanh(self.head(torch.cat([self.s(pi), self.sz(torch.cat([s, z], 1))], 1)))
 
     def burn_order(self):
         return [*burn_order(self.s), *burn_order(self.sz), *burn_order(self.head)]
@@ -128,19 +134,21 @@ def smooth(mu, eps, clip):
     return x + (x.clamp(-1 + 1e-6, 1 - 1e-6) - x).detach()
 
 
-def main():
-    with open(os.path.join(FIXTURES, "step_inputs_fb.json")) as f:
+def golden(name):
+    with open(os.path.join(FIXTURES, f"step_inputs_{name}.json")) as f:
         inp = json.load(f)
     n, od, ad, d = inp["n"], inp["obs_dim"], inp["act_dim"], inp["z_dim"]
-    p = inp["f"][1]["shape"][0]
-    # widths from the shapes: F's first head Linear is tensor 12 ([2p, h]), B's first Linear [gd, bh], the
-    # actor's head Linear tensor 12 ([2p, ah])
-    fh = inp["f"][12]["shape"][1]
-    bh = inp["b"][0]["shape"][1]
-    ah = inp["actor"][12]["shape"][1]
-    f, b, actor = Forward(od, ad, d, p, fh), Backward(od, d, bh), Actor(od, ad, d, p, ah)
+    sd, pd, gd = inp["sa_dim"], inp["pi_dim"], inp["b_dim"]
+    depth = 3 if name == "fb_stack" else 1
+    # widths from the shapes: F's first preprocessor bias [p], the heads' first Linear (F's and the actor's
+    # fourth-last tensor, [2p, h]), B's first Linear [gd, bh]
+    p, fh = inp["f"][1]["shape"][0], inp["f"][-8]["shape"][1]
+    bh, ah = inp["b"][0]["shape"][1], inp["actor"][-4]["shape"][1]
+    make_f = lambda: Forward(sd, od, d, p, fh, depth)
+    make_b = lambda: Backward(gd, d, bh, inp["b_relu"])
+    f, b, actor = make_f(), make_b(), Actor(pd, od, ad, d, p, ah, depth)
     load(f, inp["f"]), load(b, inp["b"]), load(actor, inp["actor"])
-    f_t, b_t = Forward(od, ad, d, p, fh), Backward(od, d, bh)
+    f_t, b_t = make_f(), make_b()
     f_t.load_state_dict(f.state_dict()), b_t.load_state_dict(b.state_dict())
     lr, eps, clamp, tau = inp["lr"], inp["adam_epsilon"], inp["grad_clip"], inp["tau"]
     opt_fb = torch.optim.Adam(list(f.parameters()) + list(b.parameters()), lr=lr, eps=eps)
@@ -151,16 +159,17 @@ def main():
     steps = []
     for s in inp["steps"]:
         t = lambda k, w: torch.tensor(s[k]).reshape(n, w)
-        obs, sa, next_obs = t("obs", od), t("sa", od + ad), t("next_obs", od)
-        goal, next_goal = t("goal", od), t("next_goal", od)
+        obs, sa, next_obs = t("obs", od), t("sa", sd), t("next_obs", od)
+        prefix, next_pi = t("next_sa_prefix", sd - ad), t("next_pi", pd)
+        goal, next_goal = t("goal", gd), t("next_goal", gd)
         gamma = inp["discount"] * torch.tensor(s["discount"]).reshape(n, 1)
         z = t("z_prior", d).clone()
         with torch.no_grad():
             b_mix = b(goal[torch.tensor(s["perm"])])
             mix = torch.tensor(s["mix"])
             z[mix] = b_mix[mix]
-            a_next = smooth(actor(next_obs, z), t("target_noise", ad), clip)
-            tf1, tf2 = f_t(torch.cat([next_obs, a_next], 1), next_obs, z)
+            a_next = smooth(actor(next_pi, next_obs, z), t("target_noise", ad), clip)
+            tf1, tf2 = f_t(torch.cat([prefix, a_next], 1), next_obs, z)
             tb = b_t(next_goal)
             target = gamma * torch.minimum(tf1 @ tb.T, tf2 @ tb.T)
         f1, f2 = f(sa, obs, z)
@@ -182,8 +191,8 @@ def main():
             q.grad.clamp_(-clamp, clamp)
         opt_fb.step()
 
-        a = smooth(actor(next_obs, z.detach()), t("actor_noise", ad), clip)
-        q1, q2 = f(torch.cat([next_obs, a], 1), next_obs, z.detach())
+        a = smooth(actor(next_pi, next_obs, z.detach()), t("actor_noise", ad), clip)
+        q1, q2 = f(torch.cat([prefix, a], 1), next_obs, z.detach())
         actor_loss = -torch.minimum((q1 * z).sum(1), (q2 * z).sum(1)).mean()
         opt_a.zero_grad(set_to_none=True)
         actor_loss.backward()
@@ -203,11 +212,17 @@ def main():
             "weights": {"f": dump(f), "b": dump(b), "actor": dump(actor), "f_target": dump(f_t),
                         "b_target": dump(b_t)},
         })
-        print(f"step {len(steps) - 1}: fb {fb.item():.6f} ortho {ortho.item():.6f} actor {actor_loss.item():.6f}")
-    path = os.path.join(FIXTURES, "step_golden_fb.json")
+        print(f"{name} step {len(steps) - 1}: fb {fb.item():.6f} ortho {ortho.item():.6f} "
+              f"actor {actor_loss.item():.6f}")
+    path = os.path.join(FIXTURES, f"step_golden_{name}.json")
     with open(path, "w") as f_out:
         json.dump({"torch": torch.__version__, "dtype": "float64", "steps": steps}, f_out)
     print(f"wrote {path}")
+
+
+def main():
+    for name in ("fb", "fb_stack"):
+        golden(name)
 
 
 if __name__ == "__main__":

@@ -94,7 +94,7 @@ fn close_metrics(a: &FbMetrics, b: &FbMetrics, ctx: &str) {
 /// Adam's ε in these checks: Adam divides each gradient by its own running scale, so at the default 1e-8 a
 /// gradient at the rounding level moves its parameter by a full lr in whichever direction rounding picks, and
 /// no bound below lr could hold (the old rule allowed 2·lr a step and 0.1% of the values free: it passed a
-/// flipped sign in a B bias gradient). With ε = 1e-3 a gradient g moves its parameter by lr·g/(|g| + ε):
+/// flipped sign in six values of B's LayerNorm-bias gradient). With ε = 1e-3 a gradient g moves its parameter by lr·g/(|g| + ε):
 /// the engines' gradients differ by up to ~1e-5 (the S4d's and the transformer's exponentials and power steps),
 /// which moves a parameter by a hundredth of lr, while a gradient of 1e-2 still moves it by 0.9 lr, so an
 /// error in a gradient (a flipped sign, a missing term) shows as a difference of order lr. The arithmetic under
@@ -103,7 +103,7 @@ const ADAM_EPSILON: f32 = 1e-3;
 
 /// Every parameter (F, B, the actor, both targets) agrees to 5% of lr after one step from the same state:
 /// no allowance, no exceptions. Measured worst over seeds 7, 11, 23: 2.5% of lr (the transformer's first
-/// step, where Adam's step depends most on g); FB and FB-stack below 0.02%. A flipped sign in B's bias
+/// step, where Adam's step depends most on g); FB and FB-stack below 0.02%. A flipped sign in B's LayerNorm-bias
 /// gradients gives 2.0 lr.
 fn close_params(agent: &FbAgent<B>, other: &FbAgent<B>, lr: f32, ctx: &str) {
     let (a, b) = (&all_params(agent), &all_params(other));

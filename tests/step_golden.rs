@@ -1,10 +1,10 @@
-//! FB's training update against PyTorch: two updates from the same weights, batches and random draws,
+//! FB's and FB-stack's training update against PyTorch: two updates from the same weights, batches and random draws,
 //! computed by `scripts/make_step_golden.py` with torch.nn layers, autograd and torch.optim.Adam from the
 //! spec (algorithms §1–§2), and by both fbm engines (Burn's autodiff and the fused CPU step).
 //!
-//! `tests/fixtures/step_inputs_fb.json` (weights, batches, draws) is written by fbm
-//! (`cargo test --release --test step_golden -- --ignored write_step_inputs`); the script reads it and writes
-//! `tests/fixtures/step_golden_fb.json` (the losses, F ∪ B's FB-loss gradients before the ±1 clamp, and every
+//! `tests/fixtures/step_inputs_{fb,fb_stack}.json` (weights, batches, draws) are written by fbm
+//! (`cargo test --release --test step_golden -- --ignored write_step_inputs`); the script reads them and writes
+//! `tests/fixtures/step_golden_{fb,fb_stack}.json` (the losses, F ∪ B's FB-loss gradients before the ±1 clamp, and every
 //! weight after each update: F, B, the actor and both targets).
 
 use std::path::PathBuf;
@@ -14,7 +14,7 @@ use burn::module::{AutodiffModule, Module, ModuleVisitor, Param};
 use burn::prelude::Tensor;
 use burn::tensor::backend::AutodiffBackend;
 use fbm::agents::fb::fused::FusedFb;
-use fbm::agents::fb::nets::Archi;
+use fbm::agents::fb::nets::{Archi, Inputs, StackConfig};
 use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbMetrics, FbNoise};
 use fbm::nn::fused::burn_io::{parameters, scatter};
 use fbm::nn::fused::layers::ParamIndex;
@@ -85,49 +85,78 @@ fn f32s(v: &Value) -> Vec<f32> {
         .collect()
 }
 
-fn draws(rng: &mut StdRng) -> (FbInputs, FbNoise) {
+/// The methods checked: FB, and FB-stack (F and π read 3 stacked steps, B 2, B with its final ReLU).
+fn cases() -> [(&'static str, Inputs); 2] {
+    [
+        ("fb", Inputs::Flat),
+        (
+            "fb_stack",
+            Inputs::Stack(StackConfig {
+                l: 3,
+                l_b: 2,
+                b_relu: true,
+                ..StackConfig::default()
+            }),
+        ),
+    ]
+}
+
+fn draws(inputs: Inputs, rng: &mut StdRng) -> (FbInputs, FbNoise) {
     let c = cfg();
-    let mut b = FbBatch::random(N, OBS, ACT, OBS, rng);
-    b.discount[3] = 0.0;
-    let x = FbInputs::flat(&b, OBS, ACT);
+    let x = match inputs {
+        Inputs::Flat => {
+            let mut b = FbBatch::random(N, OBS, ACT, OBS, rng);
+            b.discount[3] = 0.0;
+            FbInputs::flat(&b, OBS, ACT)
+        }
+        windowed => {
+            let mut x = fbm::bench::random_fb_inputs(windowed, N, OBS, ACT, rng);
+            x.discount[3] = 0.0;
+            x
+        }
+    };
     let noise = FbNoise::draw(N, c.archi.z_dim, ACT, &c, rng);
     (x, noise)
 }
 
 /// Writes the inputs the PyTorch script reads: the initial weights, and each update's batch and draws.
 #[test]
-#[ignore = "writes tests/fixtures/step_inputs_fb.json; run by hand before scripts/make_step_golden.py"]
+#[ignore = "writes tests/fixtures/step_inputs_*.json; run by hand before scripts/make_step_golden.py"]
 fn write_step_inputs() {
     let dev = Default::default();
     let c = cfg();
-    let agent = FbAgent::<B>::new(c, OBS, ACT, OBS, 3, &dev);
-    let m = agent.model.valid();
-    let mut rng = StdRng::seed_from_u64(11);
-    let steps: Vec<Value> = (0..STEPS)
-        .map(|_| {
-            let (x, noise) = draws(&mut rng);
-            json!({
-                "obs": x.obs, "sa": x.sa, "next_obs": x.next_obs, "goal": x.goal,
-                "next_goal": x.next_goal, "discount": x.discount,
-                "z_prior": noise.z_prior, "mix": noise.mix, "perm": noise.perm,
-                "target_noise": noise.target_noise, "actor_noise": noise.actor_noise,
+    for (name, inputs) in cases() {
+        let agent = FbAgent::<B>::with_inputs(c, inputs, OBS, ACT, OBS, 3, &dev);
+        let m = agent.model.valid();
+        let mut rng = StdRng::seed_from_u64(11);
+        let steps: Vec<Value> = (0..STEPS)
+            .map(|_| {
+                let (x, noise) = draws(inputs, &mut rng);
+                json!({
+                    "obs": x.obs, "sa": x.sa, "next_obs": x.next_obs, "next_sa_prefix": x.next_sa_prefix,
+                    "next_pi": x.next_pi, "goal": x.goal, "next_goal": x.next_goal, "discount": x.discount,
+                    "z_prior": noise.z_prior, "mix": noise.mix, "perm": noise.perm,
+                    "target_noise": noise.target_noise, "actor_noise": noise.actor_noise,
+                })
             })
-        })
-        .collect();
-    let body = json!({
-        "n": N, "obs_dim": OBS, "act_dim": ACT, "z_dim": c.archi.z_dim,
-        "lr": c.lr, "adam_epsilon": c.adam_epsilon, "grad_clip": c.grad_clip, "discount": c.discount,
-        "tau": c.tau, "ortho_coef": c.ortho_coef, "actor_noise_clip": c.actor_noise_clip,
-        "f": tensors(&m.nets.f), "b": tensors(&m.nets.b), "actor": tensors(&m.actor),
-        "steps": steps,
-    });
-    std::fs::write(fixture("step_inputs_fb.json"), body.to_string()).unwrap();
+            .collect();
+        let body = json!({
+            "method": name, "n": N, "obs_dim": OBS, "act_dim": ACT, "z_dim": c.archi.z_dim,
+            "sa_dim": inputs.sa_dim(OBS, ACT), "pi_dim": inputs.pi_dim(OBS, ACT),
+            "b_dim": inputs.b_dim(OBS, ACT), "b_relu": inputs.b_relu(),
+            "lr": c.lr, "adam_epsilon": c.adam_epsilon, "grad_clip": c.grad_clip, "discount": c.discount,
+            "tau": c.tau, "ortho_coef": c.ortho_coef, "actor_noise_clip": c.actor_noise_clip,
+            "f": tensors(&m.nets.f), "b": tensors(&m.nets.b), "actor": tensors(&m.actor),
+            "steps": steps,
+        });
+        std::fs::write(fixture(&format!("step_inputs_{name}.json")), body.to_string()).unwrap();
+    }
 }
 
 /// An agent holding the fixture's initial weights (targets equal to the online networks, fresh Adam).
-fn agent_from(inputs: &Value) -> FbAgent<B> {
+fn agent_from(kind: Inputs, inputs: &Value) -> FbAgent<B> {
     let dev = Default::default();
-    let mut a = FbAgent::<B>::new(cfg(), OBS, ACT, OBS, 99, &dev);
+    let mut a = FbAgent::<B>::with_inputs(cfg(), kind, OBS, ACT, OBS, 99, &dev);
     a.model.nets.f = scatter(a.model.nets.f.clone(), &flat_of(&inputs["f"]));
     a.model.nets.b = scatter(a.model.nets.b.clone(), &flat_of(&inputs["b"]));
     a.model.actor = scatter(a.model.actor.clone(), &flat_of(&inputs["actor"]));
@@ -141,8 +170,8 @@ fn step_of(s: &Value) -> (FbInputs, FbNoise) {
         obs: f32s(&s["obs"]),
         sa: f32s(&s["sa"]),
         next_obs: f32s(&s["next_obs"]),
-        next_sa_prefix: f32s(&s["next_obs"]),
-        next_pi: f32s(&s["next_obs"]),
+        next_sa_prefix: f32s(&s["next_sa_prefix"]),
+        next_pi: f32s(&s["next_pi"]),
         goal: f32s(&s["goal"]),
         next_goal: f32s(&s["next_goal"]),
         discount: f32s(&s["discount"]),
@@ -213,25 +242,25 @@ fn check_weights(a: &FbAgent<B>, want: &Value, ctx: &str) -> f32 {
     worst
 }
 
-#[test]
-fn fb_update_matches_pytorch() {
+fn matches_pytorch(name: &str, kind: Inputs) {
     let _serial = common::serial();
-    let read = |n: &str| -> Value {
-        serde_json::from_str(&std::fs::read_to_string(fixture(n)).unwrap()).unwrap()
+    let read = |n: String| -> Value {
+        serde_json::from_str(&std::fs::read_to_string(fixture(&n)).unwrap()).unwrap()
     };
-    let (inputs, golden) = (read("step_inputs_fb.json"), read("step_golden_fb.json"));
+    let inputs = read(format!("step_inputs_{name}.json"));
+    let golden = read(format!("step_golden_{name}.json"));
     let steps = inputs["steps"].as_array().unwrap();
     let want = golden["steps"].as_array().unwrap();
     assert_eq!((steps.len(), want.len()), (STEPS, STEPS));
 
     // the FB loss's gradients on F ∪ B at the first update, before the ±1 clamp (Burn's autodiff)
-    let mut burn = agent_from(&inputs);
+    let mut burn = agent_from(kind, &inputs);
     let (x, noise) = step_of(&steps[0]);
     let (loss, _, _) = burn.fb_loss(&x, &noise);
     let grads = loss.backward();
     let mut worst_grad = 0.0f32;
-    for (name, want_g) in [("f", &want[0]["grad_f"]), ("b", &want[0]["grad_b"])] {
-        let params = if name == "f" {
+    for (net, want_g) in [("f", &want[0]["grad_f"]), ("b", &want[0]["grad_b"])] {
+        let params = if net == "f" {
             grad_values(&burn.model.nets.f, &grads)
         } else {
             grad_values(&burn.model.nets.b, &grads)
@@ -241,27 +270,37 @@ fn fb_update_matches_pytorch() {
         for (i, (g, y)) in params.iter().zip(&w).enumerate() {
             let d = (g - y).abs() / y.abs().max(1.0);
             worst_grad = worst_grad.max(d);
-            assert!(d <= 1e-4, "grad {name}[{i}]: fbm {g} vs PyTorch {y}");
+            assert!(d <= 1e-4, "{name} grad {net}[{i}]: fbm {g} vs PyTorch {y}");
         }
     }
 
     // two whole updates on each engine
-    let mut burn = agent_from(&inputs);
+    let mut burn = agent_from(kind, &inputs);
     let mut fused = FusedFb::from_agent(&burn);
-    let mut out = agent_from(&inputs);
+    let mut out = agent_from(kind, &inputs);
     let (mut worst_m, mut worst_w) = ([0.0f32; 2], [0.0f32; 2]);
     for (s, (step, want)) in steps.iter().zip(want).enumerate() {
         let (x, noise) = step_of(step);
-        worst_m[0] = worst_m[0].max(check_metrics(&burn.step(&x, &noise), &want["metrics"], &format!("burn step {s}")));
-        worst_m[1] = worst_m[1].max(check_metrics(&fused.step(&x, &noise), &want["metrics"], &format!("fused step {s}")));
-        worst_w[0] = worst_w[0].max(check_weights(&burn, &want["weights"], &format!("burn after step {s}")));
+        worst_m[0] = worst_m[0].max(check_metrics(&burn.step(&x, &noise), &want["metrics"], &format!("{name} burn step {s}")));
+        worst_m[1] = worst_m[1].max(check_metrics(&fused.step(&x, &noise), &want["metrics"], &format!("{name} fused step {s}")));
+        worst_w[0] = worst_w[0].max(check_weights(&burn, &want["weights"], &format!("{name} burn after step {s}")));
         fused.export_into(&mut out);
-        worst_w[1] = worst_w[1].max(check_weights(&out, &want["weights"], &format!("fused after step {s}")));
+        worst_w[1] = worst_w[1].max(check_weights(&out, &want["weights"], &format!("{name} fused after step {s}")));
     }
     eprintln!(
-        "FB against PyTorch {}: gradients worst relative {worst_grad:e}; metrics worst relative burn {:e}, fused {:e}; weights worst burn {:.4} lr, fused {:.4} lr",
+        "{name} against PyTorch {}: gradients worst relative {worst_grad:e}; metrics worst relative burn {:e}, fused {:e}; weights worst burn {:.4} lr, fused {:.4} lr",
         golden["torch"], worst_m[0], worst_m[1], worst_w[0], worst_w[1]
     );
+}
+
+#[test]
+fn fb_update_matches_pytorch() {
+    matches_pytorch("fb", cases()[0].1);
+}
+
+#[test]
+fn fb_stack_update_matches_pytorch() {
+    matches_pytorch("fb_stack", cases()[1].1);
 }
 
 /// A module's gradients in visit order (zeros where a parameter got none).
