@@ -94,11 +94,11 @@ fn close_metrics(a: &FbMetrics, b: &FbMetrics, ctx: &str) {
 /// Adam's ε in these checks: Adam divides each gradient by its own running scale, so at the default 1e-8 a
 /// gradient at the rounding level moves its parameter by a full lr in whichever direction rounding picks, and
 /// no bound below lr could hold (the old rule allowed 2·lr a step and 0.1% of the values free: it passed a
-/// flipped sign in six values of B's LayerNorm-bias gradient). With ε = 1e-3 a gradient g moves its parameter by lr·g/(|g| + ε):
-/// the engines' gradients differ by up to ~1e-5 (the S4d's and the transformer's exponentials and power steps),
-/// which moves a parameter by a hundredth of lr, while a gradient of 1e-2 still moves it by 0.9 lr, so an
-/// error in a gradient (a flipped sign, a missing term) shows as a difference of order lr. The arithmetic under
-/// test is the same at every ε.
+/// flipped sign in six values of B's LayerNorm-bias gradient). With ε = 1e-3 a gradient g moves its parameter
+/// by lr·g/(|g| + ε): the engines' gradients differ by up to ~1e-5 (the S4d's and the transformer's
+/// exponentials and power steps), which moves a parameter by a hundredth of lr, while a gradient of 1e-2
+/// still moves it by 0.9 lr, so an error in a gradient (a flipped sign, a missing term) shows as a difference
+/// of order lr. The arithmetic under test is the same at every ε.
 const ADAM_EPSILON: f32 = 1e-3;
 
 /// Every parameter (F, B, the actor, both targets) agrees to 5% of lr after one step from the same state:
@@ -162,12 +162,7 @@ fn check(inputs: Inputs) {
             &format!("{ctx} step {s}"),
         );
         fused.export_into(&mut out);
-        close_params(
-            &burn,
-            &out,
-            lr,
-            &format!("{ctx} after step {s}"),
-        );
+        close_params(&burn, &out, lr, &format!("{ctx} after step {s}"));
     }
 
     // the exported Adam moments: one more Burn step of the exported agent and of Burn's own
@@ -178,12 +173,7 @@ fn check(inputs: Inputs) {
         &out.step(&x, &noise),
         &format!("{ctx} exported Adam step"),
     );
-    close_params(
-        &burn,
-        &out,
-        lr,
-        &format!("{ctx} exported Adam"),
-    );
+    close_params(&burn, &out, lr, &format!("{ctx} exported Adam"));
 
     // a round trip through an FbAgent loses nothing
     let mut again = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 123, &dev);

@@ -341,6 +341,9 @@ fn every_task_matches_its_defining_code_on_every_branch() {
                 reached("torso_upright", 0.9, 1.0 + 1e-9);
             }
         }
-        eprintln!("{domain}: {} states, worst reward difference {worst:e}", states.len());
+        eprintln!(
+            "{domain}: {} states, worst reward difference {worst:e}",
+            states.len()
+        );
     }
 }

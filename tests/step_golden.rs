@@ -1,11 +1,11 @@
-//! FB's and FB-stack's training update against PyTorch: two updates from the same weights, batches and random draws,
-//! computed by `scripts/make_step_golden.py` with torch.nn layers, autograd and torch.optim.Adam from the
-//! spec (algorithms §1–§2), and by both fbm engines (Burn's autodiff and the fused CPU step).
+//! FB's and FB-stack's training update against PyTorch: two updates from the same weights, batches and random
+//! draws, computed by `scripts/make_step_golden.py` with torch.nn layers, autograd and torch.optim.Adam from
+//! the spec (algorithms §1–§2), and by both fbm engines (Burn's autodiff and the fused CPU step).
 //!
-//! `tests/fixtures/step_inputs_{fb,fb_stack}.json` (weights, batches, draws) are written by fbm
-//! (`cargo test --release --test step_golden -- --ignored write_step_inputs`); the script reads them and writes
-//! `tests/fixtures/step_golden_{fb,fb_stack}.json` (the losses, F ∪ B's FB-loss gradients before the ±1 clamp, and every
-//! weight after each update: F, B, the actor and both targets).
+//! `tests/fixtures/step_inputs_{fb,fb_stack}.json` (weights, batches, draws) are written by fbm (`cargo test
+//! --release --test step_golden -- --ignored write_step_inputs`); the script reads them and writes
+//! `tests/fixtures/step_golden_{fb,fb_stack}.json` (the losses, F ∪ B's FB-loss gradients before the ±1
+//! clamp, and every weight after each update: F, B, the actor and both targets).
 
 use std::path::PathBuf;
 
@@ -50,7 +50,9 @@ fn cfg() -> FbConfig {
 }
 
 fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(name)
 }
 
 /// A module's tensors in Burn's visit order, each as `{shape, values}`.
@@ -149,7 +151,11 @@ fn write_step_inputs() {
             "f": tensors(&m.nets.f), "b": tensors(&m.nets.b), "actor": tensors(&m.actor),
             "steps": steps,
         });
-        std::fs::write(fixture(&format!("step_inputs_{name}.json")), body.to_string()).unwrap();
+        std::fs::write(
+            fixture(&format!("step_inputs_{name}.json")),
+            body.to_string(),
+        )
+        .unwrap();
     }
 }
 
@@ -281,11 +287,27 @@ fn matches_pytorch(name: &str, kind: Inputs) {
     let (mut worst_m, mut worst_w) = ([0.0f32; 2], [0.0f32; 2]);
     for (s, (step, want)) in steps.iter().zip(want).enumerate() {
         let (x, noise) = step_of(step);
-        worst_m[0] = worst_m[0].max(check_metrics(&burn.step(&x, &noise), &want["metrics"], &format!("{name} burn step {s}")));
-        worst_m[1] = worst_m[1].max(check_metrics(&fused.step(&x, &noise), &want["metrics"], &format!("{name} fused step {s}")));
-        worst_w[0] = worst_w[0].max(check_weights(&burn, &want["weights"], &format!("{name} burn after step {s}")));
+        worst_m[0] = worst_m[0].max(check_metrics(
+            &burn.step(&x, &noise),
+            &want["metrics"],
+            &format!("{name} burn step {s}"),
+        ));
+        worst_m[1] = worst_m[1].max(check_metrics(
+            &fused.step(&x, &noise),
+            &want["metrics"],
+            &format!("{name} fused step {s}"),
+        ));
+        worst_w[0] = worst_w[0].max(check_weights(
+            &burn,
+            &want["weights"],
+            &format!("{name} burn after step {s}"),
+        ));
         fused.export_into(&mut out);
-        worst_w[1] = worst_w[1].max(check_weights(&out, &want["weights"], &format!("{name} fused after step {s}")));
+        worst_w[1] = worst_w[1].max(check_weights(
+            &out,
+            &want["weights"],
+            &format!("{name} fused after step {s}"),
+        ));
     }
     eprintln!(
         "{name} against PyTorch {}: gradients worst relative {worst_grad:e}; metrics worst relative burn {:e}, fused {:e}; weights worst burn {:.4} lr, fused {:.4} lr",
