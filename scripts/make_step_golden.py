@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
-"""FB's and FB-stack's training update in PyTorch (float64), from fbm's initial weights, batches and draws.
+"""FB's, FB-stack's and HILP's training updates in PyTorch (float64), from fbm's initial weights, batches and
+draws.
 
-Reads tests/fixtures/step_inputs_{fb,fb_stack}.json (written by fbm: `cargo test --release --test step_golden
--- --ignored write_step_inputs`) and writes tests/fixtures/step_golden_{fb,fb_stack}.json, which
+Reads tests/fixtures/step_inputs_{fb,fb_stack,hilp}.json (written by fbm: `cargo test --release --test step_golden
+-- --ignored write_step_inputs`) and writes tests/fixtures/step_golden_{fb,fb_stack,hilp}.json, which
 tests/step_golden.rs compares both fbm engines against. FB-stack is the same update on stacked windows: F's
 (s, a) input, the actor's s input and B's input are windows of (o, a) steps, F's and the actor's (s, z) input
 the window's last observation, and its B ends in a ReLU before the normalisation.
@@ -220,9 +221,141 @@ def golden(name):
     print(f"wrote {path}")
 
 
+class Phi(nn.Module):
+    """φ(g): Linear -> LN -> Tanh -> Linear -> ReLU -> Linear, unnormalised (algorithms §4.1, the decisions table)."""
+
+    def __init__(self, gd, d, h):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(gd, h), nn.LayerNorm(h, eps=1e-5), nn.Tanh(), nn.Linear(h, h),
+                                 nn.ReLU(), nn.Linear(h, d))
+
+    def forward(self, g):
+        return self.net(g)
+
+    def burn_order(self):
+        return burn_order(self.net)
+
+
+def value(phi_s, phi_g):
+    """V(s, g) = −sqrt(max(|φ(s) − φ(g)|², 1e-6)), [N, 1]."""
+    return -(phi_s - phi_g).pow(2).sum(1, keepdim=True).clamp_min(1e-6).sqrt()
+
+
+def polyak(target, online, tau):
+    with torch.no_grad():
+        for pt, ps in zip(target.parameters(), online.parameters()):
+            pt.mul_(1 - tau).add_(tau * ps)
+
+
+def clamped_step(opt, params, clamp):
+    for q in params:
+        q.grad.clamp_(-clamp, clamp)
+    opt.step()
+
+
+def hilp_golden():
+    """HILP's update (algorithms §4.3-§4.8, in §4.8's order): the value loss on the two φs with targets from
+    the target φs; the cumulant φ_1(s') − φ̄ with φ̄ from before this update, then φ̄'s update with φ_1(s); z
+    mixing by the features' pseudo-inverse second moment; the ψ loss and step; the φ targets' Polyak step, then
+    φ's step; the actor loss through the updated ψ and its step; ψ's target's Polyak step."""
+    with open(os.path.join(FIXTURES, "step_inputs_hilp.json")) as f:
+        inp = json.load(f)
+    n, od, ad, d = inp["n"], inp["obs_dim"], inp["act_dim"], inp["z_dim"]
+    p, fh = inp["psi"][1]["shape"][0], inp["psi"][-8]["shape"][1]
+    ph, ah = inp["phi1"][0]["shape"][1], inp["actor"][-4]["shape"][1]
+    phi1, phi2 = Phi(od, d, ph), Phi(od, d, ph)
+    psi, actor = Forward(od + ad, od, d, p, fh, 1), Actor(od, od, ad, d, p, ah, 1)
+    load(phi1, inp["phi1"]), load(phi2, inp["phi2"]), load(psi, inp["psi"]), load(actor, inp["actor"])
+    phi1_t, phi2_t, psi_t = Phi(od, d, ph), Phi(od, d, ph), Forward(od + ad, od, d, p, fh, 1)
+    for t, o in ((phi1_t, phi1), (phi2_t, phi2), (psi_t, psi)):
+        t.load_state_dict(o.state_dict())
+    mean = torch.tensor(inp["running_mean"])
+    eps, clamp = inp["adam_epsilon"], inp["grad_clip"]
+    opt_phi = torch.optim.Adam(list(phi1.parameters()) + list(phi2.parameters()), lr=inp["phi_lr"], eps=eps)
+    opt_psi = torch.optim.Adam(psi.parameters(), lr=inp["lr"], eps=eps)
+    opt_a = torch.optim.Adam(actor.parameters(), lr=inp["lr"], eps=eps)
+    gamma_h, tau_e, clip = inp["phi_discount"], inp["expectile"], inp["actor_noise_clip"]
+    steps = []
+    for s in inp["steps"]:
+        t = lambda k, w: torch.tensor(s[k]).reshape(n, w)
+        obs, sa, next_obs = t("obs", od), t("sa", od + ad), t("next_obs", od)
+        g_s, g_next, g_plus = t("goal", od), t("next_goal", od), t("future_goal", od)
+        reached = torch.tensor(s["reached"]).reshape(n, 1)
+        gamma = inp["discount"] * torch.tensor(s["discount"]).reshape(n, 1)
+
+        # the value loss (§4.3)
+        with torch.no_grad():
+            reward, not_done = reached - 1, 1 - reached
+            v_s, v_next = [], []
+            for phi_t in (phi1_t, phi2_t):
+                g = phi_t(g_plus)
+                v_s.append(value(phi_t(g_s), g))
+                v_next.append(value(phi_t(g_next), g))
+            q = reward + gamma_h * not_done * torch.minimum(v_next[0], v_next[1])
+            adv = q - (v_s[0] + v_s[1]) / 2
+            weight = torch.where(adv >= 0, tau_e, 1 - tau_e)
+            q_k = [reward + gamma_h * not_done * v for v in v_next]
+        phi1_s = phi1(g_s)
+        v1 = value(phi1_s, phi1(g_plus))
+        v2 = value(phi2(g_s), phi2(g_plus))
+        phi_loss = (weight * (q_k[0] - v1).pow(2)).mean() + (weight * (q_k[1] - v2).pow(2)).mean()
+
+        # cumulant, running mean, z (§4.4, §4.5, §4.8)
+        with torch.no_grad():
+            features = phi1(g_next) - mean
+            mean = (1 - inp["mean_rate"]) * mean + inp["mean_rate"] * phi1_s.mean(0)
+            z = t("z_prior", d).clone()
+            pinv = torch.linalg.pinv(features.T @ features / n, hermitian=True)
+            for i in range(n):
+                if s["mix"][i]:
+                    w = features[s["perm"][i]] @ pinv
+                    z[i] = math.sqrt(d) * w / w.norm().clamp_min(1e-12)
+
+        # the ψ loss (§4.4): the target head with the smaller ψ̄·z, row by row
+        with torch.no_grad():
+            a_next = smooth(actor(next_obs, next_obs, z), t("target_noise", ad), clip)
+            t1, t2 = psi_t(torch.cat([next_obs, a_next], 1), next_obs, z)
+            first = ((t1 * z).sum(1, keepdim=True) <= (t2 * z).sum(1, keepdim=True)).double()
+            target = features + gamma * (first * t1 + (1 - first) * t2)
+        psi1, psi2 = psi(sa, obs, z)
+        sf_loss = (psi1 - target).pow(2).mean() + (psi2 - target).pow(2).mean()
+        opt_psi.zero_grad(set_to_none=True)
+        sf_loss.backward()
+        clamped_step(opt_psi, psi.parameters(), clamp)
+
+        polyak(phi1_t, phi1, inp["phi_tau"]), polyak(phi2_t, phi2, inp["phi_tau"])
+        opt_phi.zero_grad(set_to_none=True)
+        phi_loss.backward()
+        clamped_step(opt_phi, list(phi1.parameters()) + list(phi2.parameters()), clamp)
+
+        a = smooth(actor(next_obs, next_obs, z), t("actor_noise", ad), clip)
+        q1, q2 = psi(torch.cat([next_obs, a], 1), next_obs, z)
+        actor_loss = -torch.minimum((q1 * z).sum(1), (q2 * z).sum(1)).mean()
+        opt_a.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        clamped_step(opt_a, actor.parameters(), clamp)
+        psi.zero_grad(set_to_none=True)
+        polyak(psi_t, psi, inp["tau"])
+        steps.append({
+            "metrics": {"phi_loss": phi_loss.item(), "phi_v": v1.mean().item(), "phi_adv": adv.mean().item(),
+                        "sf_loss": sf_loss.item(), "actor_loss": actor_loss.item()},
+            "running_mean": mean.tolist(),
+            "weights": {"phi1": dump(phi1), "phi2": dump(phi2), "phi1_target": dump(phi1_t),
+                        "phi2_target": dump(phi2_t), "psi": dump(psi), "psi_target": dump(psi_t),
+                        "actor": dump(actor)},
+        })
+        print(f"hilp step {len(steps) - 1}: phi {phi_loss.item():.6f} sf {sf_loss.item():.6f} "
+              f"actor {actor_loss.item():.6f} mixed {sum(s['mix'])} reached {int(reached.sum())}")
+    path = os.path.join(FIXTURES, "step_golden_hilp.json")
+    with open(path, "w") as f_out:
+        json.dump({"torch": torch.__version__, "dtype": "float64", "steps": steps}, f_out)
+    print(f"wrote {path}")
+
+
 def main():
     for name in ("fb", "fb_stack"):
         golden(name)
+    hilp_golden()
 
 
 if __name__ == "__main__":

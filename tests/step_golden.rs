@@ -16,6 +16,8 @@ use burn::tensor::backend::AutodiffBackend;
 use fbm::agents::fb::fused::FusedFb;
 use fbm::agents::fb::nets::{Archi, Inputs, StackConfig};
 use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbMetrics, FbNoise};
+use fbm::agents::hilp::fused::FusedHilp;
+use fbm::agents::hilp::{HilpAgent, HilpConfig, HilpInputs, HilpMetrics};
 use fbm::nn::fused::burn_io::{parameters, scatter};
 use fbm::nn::fused::layers::ParamIndex;
 use rand::SeedableRng;
@@ -348,4 +350,165 @@ fn grad_values<M: Module<B>>(m: &M, grads: &<B as AutodiffBackend>::Gradients) -
     };
     m.visit(&mut v);
     v.out
+}
+
+// ------------------------------------------------------------------------------------------------ HILP
+
+/// A small HILP with the running mean φ̄ started away from zero (so that the order of its update matters), φ
+/// unnormalised, γ_H 0.96, an expectile of 0.7 (so that the value loss's weights differ); Adam's ε as above.
+fn hilp_cfg() -> HilpConfig {
+    HilpConfig {
+        archi: cfg().archi,
+        phi_hidden: 16,
+        batch_size: N,
+        lr: 1e-3,
+        phi_lr: 1e-3,
+        adam_epsilon: 1e-3,
+        phi_discount: 0.96,
+        expectile: 0.7,
+        ..HilpConfig::default()
+    }
+}
+
+fn hilp_draws(rng: &mut StdRng) -> (HilpInputs, FbNoise) {
+    let c = hilp_cfg();
+    let mut x = HilpInputs::random(N, OBS, ACT, rng);
+    x.fb.discount[3] = 0.0;
+    let noise = FbNoise::sample(N, c.archi.z_dim, ACT, c.z_mix_ratio, c.actor_noise_std, rng);
+    (x, noise)
+}
+
+#[test]
+#[ignore = "writes tests/fixtures/step_inputs_hilp.json; run by hand before scripts/make_step_golden.py"]
+fn write_hilp_step_inputs() {
+    let dev = Default::default();
+    let c = hilp_cfg();
+    let agent = HilpAgent::<B>::new(c, OBS, ACT, OBS, 3, &dev);
+    let mut rng = StdRng::seed_from_u64(12);
+    let running_mean: Vec<f32> = (0..c.archi.z_dim).map(|k| 0.1 * (k as f32 - 1.5)).collect();
+    let steps: Vec<Value> = (0..STEPS)
+        .map(|_| {
+            let (x, noise) = hilp_draws(&mut rng);
+            let b = &x.fb;
+            json!({
+                "obs": b.obs, "sa": b.sa, "next_obs": b.next_obs, "next_sa_prefix": b.next_sa_prefix,
+                "next_pi": b.next_pi, "goal": b.goal, "next_goal": b.next_goal, "discount": b.discount,
+                "future_goal": x.future_goal,
+                "reached": x.reached, "z_prior": noise.z_prior, "mix": noise.mix, "perm": noise.perm,
+                "target_noise": noise.target_noise, "actor_noise": noise.actor_noise,
+            })
+        })
+        .collect();
+    let phi = agent.phi.valid();
+    let body = json!({
+        "method": "hilp", "n": N, "obs_dim": OBS, "act_dim": ACT, "z_dim": c.archi.z_dim,
+        "lr": c.lr, "phi_lr": c.phi_lr, "adam_epsilon": c.adam_epsilon, "grad_clip": c.grad_clip,
+        "discount": c.discount, "tau": c.tau, "phi_discount": c.phi_discount, "phi_tau": c.phi_tau,
+        "expectile": c.expectile, "mean_rate": c.mean_rate, "actor_noise_clip": c.actor_noise_clip,
+        "phi1": tensors(&phi.phi1), "phi2": tensors(&phi.phi2), "psi": tensors(&agent.sf.valid()),
+        "actor": tensors(&agent.actor.valid()), "running_mean": running_mean, "steps": steps,
+    });
+    std::fs::write(fixture("step_inputs_hilp.json"), body.to_string()).unwrap();
+}
+
+fn hilp_from(inputs: &Value) -> HilpAgent<B> {
+    let dev = Default::default();
+    let mut a = HilpAgent::<B>::new(hilp_cfg(), OBS, ACT, OBS, 99, &dev);
+    a.phi.phi1 = scatter(a.phi.phi1.clone(), &flat_of(&inputs["phi1"]));
+    a.phi.phi2 = scatter(a.phi.phi2.clone(), &flat_of(&inputs["phi2"]));
+    a.sf = scatter(a.sf.clone(), &flat_of(&inputs["psi"]));
+    a.actor = scatter(a.actor.clone(), &flat_of(&inputs["actor"]));
+    a.phi_target = a.phi.valid();
+    a.sf_target = a.sf.valid();
+    a.running_mean = f32s(&inputs["running_mean"]);
+    a
+}
+
+fn hilp_step_of(s: &Value) -> (HilpInputs, FbNoise) {
+    let (fb, noise) = step_of(s);
+    let x = HilpInputs {
+        fb,
+        future_goal: f32s(&s["future_goal"]),
+        reached: f32s(&s["reached"]),
+    };
+    (x, noise)
+}
+
+fn hilp_check(a: &HilpAgent<B>, m: &HilpMetrics, want: &Value, ctx: &str) -> (f32, f32) {
+    let mut worst_m = 0.0f32;
+    for (name, x) in [
+        ("phi_loss", m.phi_loss),
+        ("phi_v", m.phi_v),
+        ("phi_adv", m.phi_adv),
+        ("sf_loss", m.sf_loss),
+        ("actor_loss", m.actor_loss),
+    ] {
+        let y = want["metrics"][name].as_f64().unwrap() as f32;
+        let rel = (x - y).abs() / y.abs().max(1.0);
+        worst_m = worst_m.max(rel);
+        assert!(rel <= 1e-5, "{ctx} {name}: fbm {x} vs PyTorch {y}");
+    }
+    let lr = hilp_cfg().lr as f32;
+    let phi = a.phi.valid();
+    let mut worst_w = 0.0f32;
+    for (name, got) in [
+        ("phi1", parameters(&phi.phi1)),
+        ("phi2", parameters(&phi.phi2)),
+        ("phi1_target", parameters(&a.phi_target.phi1)),
+        ("phi2_target", parameters(&a.phi_target.phi2)),
+        ("psi", parameters(&a.sf.valid())),
+        ("psi_target", parameters(&a.sf_target)),
+        ("actor", parameters(&a.actor.valid())),
+    ] {
+        let w = flat_of(&want["weights"][name]);
+        assert_eq!(got.len(), w.len(), "{ctx} {name}: parameter count");
+        for (i, (x, y)) in got.iter().zip(&w).enumerate() {
+            let d = (x - y).abs() / lr;
+            worst_w = worst_w.max(d);
+            assert!(
+                d <= 0.05,
+                "{ctx} {name}[{i}]: fbm {x} vs PyTorch {y} ({d:.3} lr)"
+            );
+        }
+    }
+    let mean = f32s(&want["running_mean"]);
+    for (k, (x, y)) in a.running_mean.iter().zip(&mean).enumerate() {
+        assert!(
+            (x - y).abs() <= 1e-6,
+            "{ctx} running mean [{k}]: fbm {x} vs PyTorch {y}"
+        );
+    }
+    (worst_m, worst_w)
+}
+
+#[test]
+fn hilp_update_matches_pytorch() {
+    let _serial = common::serial();
+    let read = |n: &str| -> Value {
+        serde_json::from_str(&std::fs::read_to_string(fixture(n)).unwrap()).unwrap()
+    };
+    let (inputs, golden) = (read("step_inputs_hilp.json"), read("step_golden_hilp.json"));
+    let steps = inputs["steps"].as_array().unwrap();
+    let want = golden["steps"].as_array().unwrap();
+    assert_eq!((steps.len(), want.len()), (STEPS, STEPS));
+    let mut burn = hilp_from(&inputs);
+    let mut fused = FusedHilp::from_agent(&burn);
+    let mut out = hilp_from(&inputs);
+    let (mut worst_m, mut worst_w) = ([0.0f32; 2], [0.0f32; 2]);
+    for (s, (step, want)) in steps.iter().zip(want).enumerate() {
+        let (x, noise) = hilp_step_of(step);
+        let m = burn.step(&x, &noise);
+        let (a, b) = hilp_check(&burn, &m, want, &format!("hilp burn step {s}"));
+        worst_m[0] = worst_m[0].max(a);
+        worst_w[0] = worst_w[0].max(b);
+        let m = fused.step(&x, &noise);
+        fused.export_into(&mut out);
+        let (a, b) = hilp_check(&out, &m, want, &format!("hilp fused step {s}"));
+        worst_m[1] = worst_m[1].max(a);
+        worst_w[1] = worst_w[1].max(b);
+    }
+    eprintln!(
+        "hilp against PyTorch {}: metrics worst relative burn {:e}, fused {:e}; weights worst burn {:.4} lr, fused {:.4} lr",
+        golden["torch"], worst_m[0], worst_m[1], worst_w[0], worst_w[1]
+    );
 }
