@@ -473,3 +473,77 @@ fn configs_resolve_through_their_bases() {
         "{e}"
     );
 }
+
+/// A Burn update makes no host read (`nn::host_reads`: every `to_vec` and `scalar` in the project) when
+/// the training loop has not asked for its metrics, the loop's state between log steps: FB and FB-M (the GRU
+/// on F, B and π) none at all, HILP the two its design needs (φ_1(s) for the running mean φ̄, the features
+/// for z mixing, whose pseudo-inverse is taken on the host). At a log step: FB's eight metric reads (two per F head, three for the losses, the actor's), HILP's
+/// five more.
+#[test]
+fn burn_updates_read_the_host_only_at_log_steps() {
+    use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryOn};
+    use fbm::agents::fb::{FbConfig, FbNoise};
+    use fbm::agents::hilp::{HilpAgent, HilpConfig, HilpInputs};
+    use fbm::nn::host_reads;
+    use rand::SeedableRng;
+    use rand::rngs::StdRng;
+
+    let _serial = common::serial();
+    let (n, od, ad) = (16, 7, 3);
+    let dev = Default::default();
+    let archi = Archi {
+        z_dim: 4,
+        preprocessor_dim: 16,
+        forward_hidden: 16,
+        backward_hidden: 16,
+        actor_hidden: 16,
+    };
+    let mut rng = StdRng::seed_from_u64(1);
+    let fbm_inputs = Inputs::Memory(MemoryConfig {
+        on: MemoryOn::All,
+        l: 3,
+        l_b: 2,
+        gru_dim: 8,
+        ..MemoryConfig::default()
+    });
+    for (name, inputs) in [("fb", Inputs::Flat), ("fbm", fbm_inputs)] {
+        let cfg = FbConfig {
+            archi,
+            batch_size: n,
+            ..FbConfig::default()
+        };
+        let mut agent = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 1, &dev);
+        for (read, want) in [(false, 0), (true, 8), (false, 0)] {
+            agent.read_metrics = read;
+            let x = fbm::bench::random_fb_inputs(inputs, n, od, ad, &mut rng);
+            let noise = FbNoise::draw(n, 4, ad, &cfg, &mut rng);
+            let before = host_reads();
+            let m = agent.step(&x, &noise);
+            let reads = host_reads() - before;
+            eprintln!("{name}: read_metrics {read}: {reads} host reads in one update");
+            assert_eq!(reads, want, "{name} with read_metrics {read}");
+            assert_eq!(
+                m.fb_loss != 0.0,
+                read,
+                "{name}: metrics only when asked for"
+            );
+        }
+    }
+    let cfg = HilpConfig {
+        archi,
+        phi_hidden: 16,
+        batch_size: n,
+        ..HilpConfig::default()
+    };
+    let mut agent = HilpAgent::<B>::new(cfg, od, ad, od, 1, &dev);
+    for (read, want) in [(false, 2), (true, 7), (false, 2)] {
+        agent.read_metrics = read;
+        let x = HilpInputs::random(n, od, ad, &mut rng);
+        let noise = FbNoise::sample(n, 4, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
+        let before = host_reads();
+        agent.step(&x, &noise);
+        let reads = host_reads() - before;
+        eprintln!("hilp: read_metrics {read}: {reads} host reads in one update");
+        assert_eq!(reads, want, "hilp with read_metrics {read}");
+    }
+}

@@ -106,6 +106,10 @@ pub trait Agent {
     /// One update on `batch`; the step's own random draws (z samples, policy noise) come from `rng`, which
     /// the loop derives from (seed, step) after sampling the batch with it.
     fn step(&mut self, batch: &Batch, rng: &mut StdRng) -> Metrics;
+    /// Whether the next steps return their metrics. Off, a Burn agent skips reading its losses back to the
+    /// host (each read waits for the device's queue to drain) and returns empty metrics; the training loop
+    /// asks for them at log steps only. The fused engine computes them on the host anyway.
+    fn read_metrics(&mut self, _on: bool) {}
     /// Writes the whole training state (weights, targets, optimiser states) into `dir`, which exists and is
     /// empty; `load_agent` (below) reads it back.
     fn save(&mut self, dir: &Path) -> Result<(), AgentError>;
@@ -157,6 +161,9 @@ impl<A: FusedPair> Agent for FusedBeside<A> {
     fn step(&mut self, batch: &Batch, rng: &mut StdRng) -> Metrics {
         self.in_sync = false;
         self.agent.step_on(&mut self.engine, batch, rng)
+    }
+    fn read_metrics(&mut self, on: bool) {
+        self.agent.read_metrics(on);
     }
     fn save(&mut self, dir: &Path) -> Result<(), AgentError> {
         self.sync();

@@ -218,8 +218,30 @@ pub fn tensor2<B: Backend>(
 
 /// A tensor's values, row-major, on the CPU.
 pub fn to_vec<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
+    count_host_read();
     t.into_data()
         .convert::<f32>()
         .into_vec::<f32>()
         .expect("float tensor")
+}
+
+thread_local! {
+    static HOST_READS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+fn count_host_read() {
+    HOST_READS.with(|c| c.set(c.get() + 1));
+}
+
+/// How many device-to-host reads ([`to_vec`], [`scalar`]) this thread has made: each one waits for the
+/// device's queue to drain, so a training update should make none between log steps (tests/train.rs).
+pub fn host_reads() -> usize {
+    HOST_READS.with(|c| c.get())
+}
+
+/// A one-element tensor's value on the host (a counted read, as [`to_vec`]).
+pub fn scalar<B: Backend>(t: Tensor<B, 1>) -> f32 {
+    use burn::tensor::ElementConversion;
+    count_host_read();
+    t.into_scalar().elem::<f32>()
 }

@@ -407,20 +407,27 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
     let mut window_steps = 0u64;
     let every = std::time::Duration::from_secs_f64(cfg.run.checkpoint_minutes * 60.0);
     let mut last_checkpoint = Instant::now();
+    // the metrics of the last step that read them: a Burn agent reads its losses back to the host (a wait for
+    // the device) at log steps only, where they are written, checked for NaN and shown
+    let mut m = Metrics::default();
     for step in start..cfg.run.steps {
+        let done = step + 1;
+        let log_now = done % cfg.run.log_every.max(1) == 0 || done == cfg.run.steps;
         let mut rng = step_rng(cfg.run.seed, step);
         let batch = sample(spec, &plan, &mut rng, &mut spare);
-        let m = agent.step(&batch, &mut rng);
+        agent.read_metrics(log_now);
+        let step_metrics = agent.step(&batch, &mut rng);
         spare = Some(batch);
+        if !step_metrics.0.is_empty() {
+            m = step_metrics;
+        }
         if let Some((name, value)) = m.non_finite() {
             bail!(
-                "training diverged at step {}: {name} is {value} (lower the agent's lr or check the dataset)",
-                step + 1
+                "training diverged by step {done}: {name} is {value} (lower the agent's lr or check the dataset)"
             );
         }
         window_steps += 1;
-        let done = step + 1;
-        if done % cfg.run.log_every.max(1) == 0 || done == cfg.run.steps {
+        if log_now {
             let sps = window_steps as f64 / window.elapsed().as_secs_f64();
             let mut line = done.to_string();
             for (_, v) in &m.0 {

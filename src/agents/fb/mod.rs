@@ -22,7 +22,9 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::data::sampler::{TransitionBatch, WindowBatch, stack_pairs};
-use crate::nn::{AdamSettings, adam, materialize, polyak, polyak_trainable, tensor2, to_vec};
+use crate::nn::{
+    AdamSettings, adam, materialize, polyak, polyak_trainable, scalar, tensor2, to_vec,
+};
 use nets::{
     Actor, Archi, BackwardMap, ForwardMap, Inputs, MemoryConfig, StackConfig, normalize_sqrt_d,
 };
@@ -597,6 +599,10 @@ pub struct FbAgent<B: AutodiffBackend> {
     pub act_dim: usize,
     pub goal_dim: usize,
     pub device: B::Device,
+    /// Whether [`FbAgent::step`] reads its metrics back to the host (eight reads, each waiting for the device's
+    /// queue to drain). The training loop turns it on at log steps only ([`crate::agents::Agent::read_metrics`]);
+    /// with it off the step returns zeros and makes no host read.
+    pub read_metrics: bool,
     /// Constant masks `[N, N]`: the identity and its complement.
     eye: Tensor<B, 2>,
     off: Tensor<B, 2>,
@@ -662,6 +668,7 @@ impl<B: AutodiffBackend> FbAgent<B> {
             act_dim,
             goal_dim,
             device: device.clone(),
+            read_metrics: true,
             eye,
             off,
         }
@@ -778,8 +785,10 @@ impl<B: AutodiffBackend> FbAgent<B> {
                 .div_scalar(pairs)
                 .mul_scalar(0.5); // [1]
             let diag = m.mul(self.eye.clone()).sum().div_scalar(n as f64); // [1]
-            off_sum += off.clone().into_scalar().elem::<f32>();
-            diag_sum += diag.clone().into_scalar().elem::<f32>();
+            if self.read_metrics {
+                off_sum += scalar(off.clone());
+                diag_sum += scalar(diag.clone());
+            }
             fb = fb + off - diag;
         }
         let c = b_next.clone().matmul(b_next.transpose()); // [N, N]
@@ -791,14 +800,17 @@ impl<B: AutodiffBackend> FbAgent<B> {
             .div_scalar(pairs); // [1]
         let ortho_diag = c.mul(self.eye.clone()).sum().div_scalar(n as f64); // [1]
         let ortho = ortho_off.clone() - ortho_diag.mul_scalar(2.0);
-        let fb_value = fb.clone().into_scalar().elem::<f32>();
-        let metrics = FbMetrics {
-            fb_loss: fb_value,
-            fb_diag: diag_sum,
-            fb_offdiag: off_sum,
-            ortho_loss: ortho.clone().into_scalar().elem::<f32>(),
-            ortho_offdiag: ortho_off.into_scalar().elem::<f32>(),
-            ..Default::default()
+        let metrics = if self.read_metrics {
+            FbMetrics {
+                fb_loss: scalar(fb.clone()),
+                fb_diag: diag_sum,
+                fb_offdiag: off_sum,
+                ortho_loss: scalar(ortho.clone()),
+                ortho_offdiag: scalar(ortho_off),
+                ..Default::default()
+            }
+        } else {
+            FbMetrics::default()
         };
         (fb + ortho.mul_scalar(self.cfg.ortho_coef), metrics, z)
     }
@@ -844,8 +856,10 @@ impl<B: AutodiffBackend> FbAgent<B> {
             self.model.nets.f = self.model.nets.f.clone().power_step();
         }
         let actor_loss = self.actor_loss(batch, noise, z);
-        metrics.actor_loss = actor_loss.clone().into_scalar().elem::<f32>();
-        metrics.q = -metrics.actor_loss;
+        if self.read_metrics {
+            metrics.actor_loss = scalar(actor_loss.clone());
+            metrics.q = -metrics.actor_loss;
+        }
         // F receives gradients from this loss too; only the actor's are kept
         let grads = GradientsParams::from_grads(actor_loss.backward(), &self.model.actor);
         let actor = self.model.actor.clone();

@@ -174,7 +174,15 @@ impl<B: AutodiffBackend> Agent for HilpAgent<B> {
     }
     fn step(&mut self, batch: &Batch, rng: &mut StdRng) -> Metrics {
         let (inputs, noise) = self.prepare(batch, rng);
-        HilpAgent::step(self, &inputs, &noise).named()
+        let m = HilpAgent::step(self, &inputs, &noise);
+        if self.read_metrics {
+            m.named()
+        } else {
+            Metrics::default()
+        }
+    }
+    fn read_metrics(&mut self, on: bool) {
+        self.read_metrics = on;
     }
     fn save(&mut self, dir: &Path) -> Result<(), AgentError> {
         save_files(self, dir)

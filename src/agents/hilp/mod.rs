@@ -22,7 +22,9 @@ use super::fb::{FbBatch, FbInputs, FbNoise, actor_loss, last_step};
 use crate::data::sampler::{HilpBatch, HilpGoalSpec, HilpWindowBatch, stack_pairs};
 use crate::nn::linalg::{gram, least_squares, pinv_symmetric};
 use crate::nn::memory::{Encoder, GruEncoder};
-use crate::nn::{AdamSettings, Mlp, adam, materialize, normalize_sqrt_d, polyak, tensor2, to_vec};
+use crate::nn::{
+    AdamSettings, Mlp, adam, materialize, normalize_sqrt_d, polyak, scalar, tensor2, to_vec,
+};
 
 /// HILP's hyper-parameters; the defaults are algorithms §4 and §7 (bfms-with-memory's HILP, with the
 /// decisions table's unnormalised φ and centred cumulant).
@@ -339,6 +341,11 @@ fn to_sqrt_d(w: &[f64]) -> Vec<f32> {
     w.iter().map(|v| (v * sqrt_d / norm) as f32).collect()
 }
 
+/// The mean of float32 values, summed in float64.
+fn mean_f64(v: &[f32]) -> f32 {
+    v.iter().map(|&a| a as f64).sum::<f64>() as f32 / v.len() as f32
+}
+
 /// The weights of the value loss: τ_e where adv ≥ 0, else 1 − τ_e.
 pub fn expectile_weight(adv: f32, expectile: f64) -> f32 {
     if adv >= 0.0 {
@@ -380,6 +387,10 @@ pub struct HilpAgent<B: AutodiffBackend> {
     pub actor_optim: OptimizerAdaptor<Adam, Actor<B>, B>,
     /// The running mean φ̄ of φ_1(s) `[d]`.
     pub running_mean: Vec<f32>,
+    /// Whether [`HilpAgent::step`] reads its metrics back to the host (five reads). Two reads per update
+    /// remain whatever it says: φ_1(s) for the running mean φ̄ and the features φ_1(s') − φ̄ for z mixing,
+    /// whose pseudo-inverse is taken on the host in float64 (§4.5).
+    pub read_metrics: bool,
     pub obs_dim: usize,
     pub act_dim: usize,
     pub goal_dim: usize,
@@ -479,6 +490,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
             sf_optim: adam(&cfg.adam()),
             actor_optim: adam(&cfg.adam()),
             running_mean,
+            read_metrics: true,
             obs_dim,
             act_dim,
             goal_dim,
@@ -510,12 +522,15 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         let next_v = v1_next.clone().min_pair(v2_next.clone());
         let q = reward.clone() + not_done.clone().mul(next_v).mul_scalar(gamma);
         let v_target = (v1_s + v2_s).mul_scalar(0.5);
-        let adv = to_vec(q - v_target); // [N]
-        let weight: Vec<f32> = adv
-            .iter()
-            .map(|&a| expectile_weight(a, self.cfg.expectile))
-            .collect();
-        let weight = Tensor::<B, 2>::from_inner(tensor2(&weight, n, 1, dev)); // [N, 1]
+        let adv = q - v_target; // [N, 1]
+        // the expectile weights on the device: τ_e where adv ≥ 0, else 1 − τ_e ([`expectile_weight`])
+        let (above, below) = (
+            expectile_weight(0.0, self.cfg.expectile),
+            expectile_weight(-1.0, self.cfg.expectile),
+        );
+        let weight = Tensor::<Inner<B>, 2>::full([n, 1], below, dev)
+            .mask_fill(adv.clone().greater_equal_elem(0.0), above);
+        let weight = Tensor::<B, 2>::from_inner(weight); // [N, 1]
         let q1 = reward.clone() + not_done.clone().mul(v1_next).mul_scalar(gamma);
         let q2 = reward + not_done.mul(v2_next).mul_scalar(gamma);
 
@@ -524,17 +539,20 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         let phi1_s = self.phi.phi1.forward(s.clone()); // [N, d]
         let v1 = value(phi1_s.clone(), self.phi.phi1.forward(goal.clone())); // [N, 1]
         let v2 = value(self.phi.phi2.forward(s), self.phi.phi2.forward(goal));
-        let v1_mean = v1.clone().mean().into_scalar().elem::<f32>();
+        let v1_mean = self.read_metrics.then(|| scalar(v1.clone().mean()));
         let mut loss = Tensor::<B, 1>::zeros([1], dev);
         for (q_k, v_k) in [(q1, v1), (q2, v2)] {
             let err = Tensor::<B, 2>::from_inner(q_k) - v_k; // [N, 1]
             loss = loss + (err.powi_scalar(2) * weight.clone()).mean();
         }
-        let metrics = HilpMetrics {
-            phi_loss: loss.clone().into_scalar().elem::<f32>(),
-            phi_v: v1_mean,
-            phi_adv: adv.iter().map(|&a| a as f64).sum::<f64>() as f32 / n as f32,
-            ..Default::default()
+        let metrics = match v1_mean {
+            Some(phi_v) => HilpMetrics {
+                phi_loss: scalar(loss.clone()),
+                phi_v,
+                phi_adv: mean_f64(&to_vec(adv)),
+                ..Default::default()
+            },
+            None => HilpMetrics::default(),
         };
         (loss, metrics, to_vec(phi1_s.detach()))
     }
@@ -621,7 +639,9 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         let z = mix_z(&features, noise, d);
 
         let sf_loss = self.sf_loss(x, noise, &features, &z);
-        metrics.sf_loss = sf_loss.clone().into_scalar().elem::<f32>();
+        if self.read_metrics {
+            metrics.sf_loss = scalar(sf_loss.clone());
+        }
         let grads = GradientsParams::from_grads(sf_loss.backward(), &self.sf);
         self.sf = self.sf_optim.step(self.cfg.lr, self.sf.clone(), grads);
 
@@ -644,8 +664,10 @@ impl<B: AutodiffBackend> HilpAgent<B> {
             z,
             clip,
         );
-        metrics.actor_loss = loss.clone().into_scalar().elem::<f32>();
-        metrics.q = -metrics.actor_loss;
+        if self.read_metrics {
+            metrics.actor_loss = scalar(loss.clone());
+            metrics.q = -metrics.actor_loss;
+        }
         let grads = GradientsParams::from_grads(loss.backward(), &self.actor);
         self.actor = self
             .actor_optim

@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::agents::files::{load_module, load_optim, save_module, save_optim};
 use crate::agents::{AgentError, Metrics};
-use crate::nn::{AdamSettings, Mlp, adam, materialize, polyak, tensor2, to_vec};
+use crate::nn::{AdamSettings, Mlp, adam, materialize, polyak, scalar, tensor2, to_vec};
 
 type Inner<B> = <B as AutodiffBackend>::InnerBackend;
 
@@ -573,7 +573,7 @@ impl<B: AutodiffBackend> Explorer for RndAgent<B> {
         let rnd_loss = (Tensor::from_inner(target_features.clone()) - prediction)
             .powi_scalar(2)
             .mean();
-        let loss_value = rnd_loss.clone().into_scalar().elem::<f32>();
+        let loss_value = scalar(rnd_loss.clone());
         let grads = GradientsParams::from_grads(rnd_loss.backward(), &self.predictor);
         self.predictor = self
             .predictor_optim
@@ -605,10 +605,10 @@ impl<B: AutodiffBackend> Explorer for RndAgent<B> {
         let target_q = Tensor::<B, 2>::from_inner(target_q); // [N, 1], no gradient
         let obs = self.t(&batch.obs, od);
         let (q1, q2) = self.critic.forward(obs.clone(), self.t(&batch.action, ad));
-        let q1_mean = q1.clone().mean().into_scalar().elem::<f32>();
+        let q1_mean = scalar(q1.clone().mean());
         let critic_loss =
             (q1 - target_q.clone()).powi_scalar(2).mean() + (q2 - target_q).powi_scalar(2).mean();
-        let critic_loss_value = critic_loss.clone().into_scalar().elem::<f32>();
+        let critic_loss_value = scalar(critic_loss.clone());
         let grads = GradientsParams::from_grads(critic_loss.backward(), &self.critic);
         self.critic = self.critic_optim.step(cfg.lr, self.critic.clone(), grads);
 
@@ -617,7 +617,7 @@ impl<B: AutodiffBackend> Explorer for RndAgent<B> {
         let action = clamp_straight_through(mu + self.t(&noise.actor_action, ad));
         let (q1_pi, q2_pi) = self.critic.forward(obs, action);
         let actor_loss = q1_pi.min_pair(q2_pi).mean().neg();
-        let actor_loss_value = actor_loss.clone().into_scalar().elem::<f32>();
+        let actor_loss_value = scalar(actor_loss.clone());
         let grads = GradientsParams::from_grads(actor_loss.backward(), &self.actor);
         self.actor = self.actor_optim.step(cfg.lr, self.actor.clone(), grads);
 
