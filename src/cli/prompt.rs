@@ -5,15 +5,12 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 
-use fbm::env::{Dynamics, Occlusion, Task};
+use fbm::env::Task;
 use fbm::report::stats::{iqm, mean};
 
 #[derive(clap::Args, Debug)]
 #[command(group(clap::ArgGroup::new("prompt").required(true).args(["task", "rewards", "z"])))]
 pub(crate) struct PromptArgs {
-    /// A checkpoint directory, or a run directory (its checkpoints/latest).
-    #[arg(long)]
-    checkpoint: PathBuf,
     /// Infer z for one of the domain's tasks, as `fbm eval` does.
     #[arg(long)]
     task: Option<String>,
@@ -33,24 +30,8 @@ pub(crate) struct PromptArgs {
     /// Rollouts of the prompted policy.
     #[arg(long, default_value_t = 5)]
     episodes: usize,
-    /// Labelled samples for --task.
-    #[arg(long)]
-    labels: Option<usize>,
-    /// Occlusion of the rollouts' observations (default: the run's F/π occlusion).
-    #[arg(long)]
-    occlusion: Option<Occlusion>,
-    /// Rollout (and --task relabelling) dynamics.
-    #[arg(long, default_value = "1.0")]
-    dynamics: Dynamics,
-    /// Seed of the labels, resets and occlusion.
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
-    /// Backend: ndarray, flex or wgpu (default: the run's).
-    #[arg(long)]
-    backend: Option<fbm::backend::Compute>,
-    /// Print JSON on stdout.
-    #[arg(long)]
-    json: bool,
+    #[command(flatten)]
+    model: super::train::ModelArgs,
 }
 
 /// The `row,reward` CSV of `--rewards`.
@@ -134,7 +115,7 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
         kind,
         dataset,
         views,
-    } = super::train::load_for_eval(&a.checkpoint, a.backend)?;
+    } = super::train::load_for_eval(&a.model.checkpoint, a.model.backend)?;
     let f = cfg.views().0;
     let domain = cfg.env.domain;
     let task: Task = match &a.task {
@@ -169,10 +150,10 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
             task,
             source,
             episodes: a.episodes,
-            labels: a.labels.unwrap_or(cfg.eval.labels),
-            occlusion: a.occlusion.unwrap_or(f),
-            dynamics: a.dynamics,
-            seed: a.seed,
+            labels: a.model.labels.unwrap_or(cfg.eval.labels),
+            occlusion: a.model.occlusion.unwrap_or(f),
+            dynamics: a.model.dynamics,
+            seed: a.model.seed,
         },
     )?;
     if let Some(p) = &a.save_z {
@@ -190,7 +171,7 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
     let per_task: Vec<Vec<f64>> = (0..names.len())
         .map(|k| out.returns.iter().map(|r| r[k]).collect())
         .collect();
-    if a.json {
+    if a.model.json {
         let tasks: Vec<_> = names
             .iter()
             .zip(&per_task)

@@ -41,33 +41,40 @@ pub(crate) struct ConfigArgs {
 
 #[derive(clap::Args, Debug)]
 pub(crate) struct EvalArgs {
-    /// A checkpoint directory, or a run directory (its checkpoints/latest).
-    #[arg(long)]
-    checkpoint: PathBuf,
     /// Tasks to evaluate (comma-separated; default: the run's).
     #[arg(long, value_delimiter = ',')]
     tasks: Vec<String>,
     /// Rollouts per task.
     #[arg(long)]
     episodes: Option<usize>,
+    #[command(flatten)]
+    pub(crate) model: ModelArgs,
+}
+
+/// What `fbm eval` and `fbm prompt` share: the checkpoint, how its rollouts run, and the output.
+#[derive(clap::Args, Debug)]
+pub(crate) struct ModelArgs {
+    /// A checkpoint directory, or a run directory (its checkpoints/latest).
+    #[arg(long)]
+    pub(crate) checkpoint: PathBuf,
     /// Labelled samples for task inference.
     #[arg(long)]
-    labels: Option<usize>,
+    pub(crate) labels: Option<usize>,
     /// Occlusion of the rollouts' observations (default: the run's F/π occlusion).
     #[arg(long)]
-    occlusion: Option<Occlusion>,
-    /// Evaluation dynamics (default: nominal).
+    pub(crate) occlusion: Option<Occlusion>,
+    /// Dynamics of the rollouts and of the task labels' relabelling.
     #[arg(long, default_value = "1.0")]
-    dynamics: Dynamics,
+    pub(crate) dynamics: Dynamics,
     /// Seed of the labels, resets and occlusion.
     #[arg(long, default_value_t = 1)]
-    seed: u64,
+    pub(crate) seed: u64,
     /// Backend: ndarray, flex or wgpu (default: the run's).
     #[arg(long)]
-    backend: Option<fbm::backend::Compute>,
+    pub(crate) backend: Option<fbm::backend::Compute>,
     /// Print JSON on stdout.
     #[arg(long)]
-    json: bool,
+    pub(crate) json: bool,
 }
 
 /// Progress bars for `fbm train`, on stderr, hidden when it is not a terminal.
@@ -256,7 +263,7 @@ pub(crate) fn evaluate(a: EvalArgs) -> Result<()> {
         kind,
         dataset,
         views,
-    } = load_for_eval(&a.checkpoint, a.backend)?;
+    } = load_for_eval(&a.model.checkpoint, a.model.backend)?;
     let f = cfg.views().0;
     let tasks = if a.tasks.is_empty() {
         cfg.tasks().map_err(anyhow::Error::msg)?
@@ -279,20 +286,20 @@ pub(crate) fn evaluate(a: EvalArgs) -> Result<()> {
         cfg: &cfg,
         tasks,
         episodes: a.episodes.unwrap_or(cfg.eval.episodes),
-        labels: a.labels.unwrap_or(cfg.eval.labels),
-        occlusion: a.occlusion.unwrap_or(f),
-        dynamics: a.dynamics,
-        seed: a.seed,
+        labels: a.model.labels.unwrap_or(cfg.eval.labels),
+        occlusion: a.model.occlusion.unwrap_or(f),
+        dynamics: a.model.dynamics,
+        seed: a.model.seed,
     };
     let returns = train::run_eval_task(kind, task)?;
     let mut rows: Vec<(String, String, Vec<f64>)> = Vec::new();
     for r in &returns {
         match rows.iter_mut().find(|x| x.1 == r.task.name()) {
             Some(x) => x.2.push(r.ret),
-            None => rows.push((cfg.setting(&a.dynamics), r.task.name(), vec![r.ret])),
+            None => rows.push((cfg.setting(&a.model.dynamics), r.task.name(), vec![r.ret])),
         }
     }
-    if a.json {
+    if a.model.json {
         let v: Vec<_> = rows
             .iter()
             .map(|(s, t, v)| serde_json::json!({"setting": s, "task": t, "mean": mean(v), "iqm": iqm(v), "returns": v}))
