@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
-"""FB's, FB-stack's and HILP's training updates in PyTorch (float64), from fbm's initial weights, batches and
-draws.
+"""FB's, FB-stack's, FB-M's (GRU in F, B and π) and HILP's training updates in PyTorch (float64), from
+fbm's initial weights, batches and draws.
 
-Reads tests/fixtures/step_inputs_{fb,fb_stack,hilp}.json (written by fbm: `cargo test --release --test step_golden
--- --ignored write_step_inputs`) and writes tests/fixtures/step_golden_{fb,fb_stack,hilp}.json, which
+Reads tests/fixtures/step_inputs_{fb,fb_stack,fbm,hilp}.json (written by fbm: `cargo test --release --test step_golden
+-- --ignored write_step_inputs`) and writes tests/fixtures/step_golden_{fb,fb_stack,fbm,hilp}.json, which
 tests/step_golden.rs compares both fbm engines against. FB-stack is the same update on stacked windows: F's
 (s, a) input, the actor's s input and B's input are windows of (o, a) steps, F's and the actor's (s, z) input
 the window's last observation, and its B ends in a ReLU before the normalisation.
@@ -44,14 +44,44 @@ def preprocessor(i, p, depth=1):
     return nn.Sequential(nn.Linear(i, p), nn.LayerNorm(p, eps=1e-5), nn.Tanh(), *blocks, nn.Linear(p, p), nn.ReLU())
 
 
+class GruEncoder(nn.Module):
+    """FB-M's window encoder (algorithms §5.3): the preprocessor on every step of a window [N, L·step]
+    (oldest first), torch.nn.GRU from a zero state, Linear(H → out) on the final hidden state, then ReLU where
+    `relu` (F and π; not B)."""
+
+    def __init__(self, step, p, hidden, out, relu):
+        super().__init__()
+        self.step, self.pre = step, preprocessor(step, p)
+        self.gru = nn.GRU(p, hidden, batch_first=True)
+        self.post = nn.Linear(hidden, out)
+        self.relu = relu
+
+    def forward(self, x):
+        n = x.shape[0]
+        e = self.pre(x.reshape(-1, self.step)).reshape(n, -1, self.pre[0].out_features)
+        _, h = self.gru(e)
+        y = self.post(h[0])
+        return torch.relu(y) if self.relu else y
+
+    def burn_order(self):
+        g = self.gru
+        return [*burn_order(self.pre), g.weight_ih_l0, g.bias_ih_l0, g.weight_hh_l0, g.bias_hh_l0,
+                self.post.weight, self.post.bias]
+
+
+def order(m):
+    return m.burn_order() if hasattr(m, "burn_order") else burn_order(m)
+
+
 def head(i, h, o):
     return nn.Sequential(nn.Linear(i, h), nn.ReLU(), nn.Linear(h, o))
 
 
 class Forward(nn.Module):
-    def __init__(self, sa_dim, od, d, p, h, depth):
+    def __init__(self, sa_dim, od, d, p, h, depth, gru=None):
         super().__init__()
-        self.sa, self.sz = preprocessor(sa_dim, p, depth), preprocessor(od + d, p)
+        self.sa = GruEncoder(*gru, p, True) if gru else preprocessor(sa_dim, p, depth)
+        self.sz = preprocessor(od + d, p)
         self.h1, self.h2 = head(2 * p, h, d), head(2 * p, h, d)
 
     def forward(self, sa, s, z):
@@ -59,15 +89,15 @@ class Forward(nn.Module):
         return self.h1(x), self.h2(x)
 
     def burn_order(self):
-        return [*burn_order(self.sa), *burn_order(self.sz), *burn_order(self.h1), *burn_order(self.h2)]
+        return [*order(self.sa), *burn_order(self.sz), *burn_order(self.h1), *burn_order(self.h2)]
 
 
 class Backward(nn.Module):
-    def __init__(self, gd, d, h, relu):
+    def __init__(self, gd, d, h, relu, gru=None):
         super().__init__()
         layers = [nn.Linear(gd, h), nn.LayerNorm(h, eps=1e-5), nn.Tanh(), nn.Linear(h, h), nn.ReLU(),
                   nn.Linear(h, d)]
-        self.net = nn.Sequential(*layers, *([nn.ReLU()] if relu else []))
+        self.net = GruEncoder(*gru, d, relu) if gru else nn.Sequential(*layers, *([nn.ReLU()] if relu else []))
         self.d = d
 
     def forward(self, g):
@@ -75,20 +105,21 @@ class Backward(nn.Module):
         return math.sqrt(self.d) * x / x.norm(dim=1, keepdim=True).clamp_min(1e-12)
 
     def burn_order(self):
-        return burn_order(self.net)
+        return order(self.net)
 
 
 class Actor(nn.Module):
-    def __init__(self, pi_dim, od, ad, d, p, h, depth):
+    def __init__(self, pi_dim, od, ad, d, p, h, depth, gru=None):
         super().__init__()
-        self.s, self.sz = preprocessor(pi_dim, p, depth), preprocessor(od + d, p)
+        self.s = GruEncoder(*gru, p, True) if gru else preprocessor(pi_dim, p, depth)
+        self.sz = preprocessor(od + d, p)
         self.head = head(2 * p, h, ad)
 
     def forward(self, pi, s, z):
         return torch.tanh(self.head(torch.cat([self.s(pi), self.sz(torch.cat([s, z], 1))], 1)))
 
     def burn_order(self):
-        return [*burn_order(self.s), *burn_order(self.sz), *burn_order(self.head)]
+        return [*order(self.s), *burn_order(self.sz), *burn_order(self.head)]
 
 
 def burn_order(seq):
@@ -145,9 +176,13 @@ def golden(name):
     # fourth-last tensor, [2p, h]), B's first Linear [gd, bh]
     p, fh = inp["f"][1]["shape"][0], inp["f"][-8]["shape"][1]
     bh, ah = inp["b"][0]["shape"][1], inp["actor"][-4]["shape"][1]
-    make_f = lambda: Forward(sd, od, d, p, fh, depth)
-    make_b = lambda: Backward(gd, d, bh, inp["b_relu"])
-    f, b, actor = make_f(), make_b(), Actor(pd, od, ad, d, p, ah, depth)
+    # FB-M: the GRU's width from its hidden weight [H, 3H] (F's tensor 8: after the preprocessor's six and the
+    # input projection's two); every window step is an (o, a) pair (B's: (g, a))
+    gru = (od + ad, p, inp["f"][8]["shape"][0]) if inp.get("memory") else None
+    bgru = gru
+    make_f = lambda: Forward(sd, od, d, p, fh, depth, gru)
+    make_b = lambda: Backward(gd, d, bh, inp["b_relu"], bgru)
+    f, b, actor = make_f(), make_b(), Actor(pd, od, ad, d, p, ah, depth, gru)
     load(f, inp["f"]), load(b, inp["b"]), load(actor, inp["actor"])
     f_t, b_t = make_f(), make_b()
     f_t.load_state_dict(f.state_dict()), b_t.load_state_dict(b.state_dict())
@@ -353,7 +388,7 @@ def hilp_golden():
 
 
 def main():
-    for name in ("fb", "fb_stack"):
+    for name in ("fb", "fb_stack", "fbm"):
         golden(name)
     hilp_golden()
 
