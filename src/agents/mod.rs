@@ -117,6 +117,12 @@ pub trait Agent {
     fn zero_shot(&mut self) -> Box<dyn ZeroShot>;
 }
 
+/// An update's metrics as [`Agent::read_metrics`] asked for them: all of them, or none (a Burn agent that
+/// was not asked has not read them back from the device).
+pub(crate) fn asked_metrics(read: bool, named: impl FnOnce() -> Metrics) -> Metrics {
+    if read { named() } else { Metrics::default() }
+}
+
 /// A Burn agent whose training step also runs on the fused CPU engine: the pair that [`FusedBeside`]
 /// drives. The engine owns the state while training; the Burn agent is brought up to date from it
 /// (losslessly) before it saves or serves evaluation.

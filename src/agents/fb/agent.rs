@@ -177,11 +177,7 @@ impl<B: AutodiffBackend> Agent for FbAgent<B> {
     fn step(&mut self, batch: &Batch, rng: &mut StdRng) -> Metrics {
         let (inputs, noise) = self.prepare(batch, rng);
         let m = FbAgent::step(self, &inputs, &noise);
-        if self.read_metrics {
-            m.named()
-        } else {
-            Metrics::default()
-        }
+        crate::agents::asked_metrics(self.read_metrics, || m.named())
     }
     fn read_metrics(&mut self, on: bool) {
         self.read_metrics = on;
