@@ -223,23 +223,16 @@ def golden(name):
         opt_fb.zero_grad(set_to_none=True)
         (fb + inp["ortho_coef"] * ortho).backward()
         grad_f, grad_b = grads(f), grads(b)
-        for q in list(f.parameters()) + list(b.parameters()):
-            q.grad.clamp_(-clamp, clamp)
-        opt_fb.step()
+        clamped_step(opt_fb, list(f.parameters()) + list(b.parameters()), clamp)
 
         a = smooth(actor(next_pi, next_obs, z.detach()), t("actor_noise", ad), clip)
         q1, q2 = f(torch.cat([prefix, a], 1), next_obs, z.detach())
         actor_loss = -torch.minimum((q1 * z).sum(1), (q2 * z).sum(1)).mean()
         opt_a.zero_grad(set_to_none=True)
         actor_loss.backward()
-        for q in actor.parameters():
-            q.grad.clamp_(-clamp, clamp)
-        opt_a.step()
+        clamped_step(opt_a, actor.parameters(), clamp)
         f.zero_grad(set_to_none=True)
-        with torch.no_grad():
-            for tgt, src in ((f_t, f), (b_t, b)):
-                for pt, ps in zip(tgt.parameters(), src.parameters()):
-                    pt.mul_(1 - tau).add_(tau * ps)
+        polyak(f_t, f, tau), polyak(b_t, b, tau)
         steps.append({
             "metrics": {"fb_loss": fb.item(), "fb_diag": diag_sum, "fb_offdiag": off_sum,
                         "ortho_loss": ortho.item(), "ortho_offdiag": ortho_off.item(),
