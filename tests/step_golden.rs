@@ -218,16 +218,10 @@ fn step_of(s: &Value) -> (FbInputs, FbNoise) {
     (x, noise)
 }
 
-fn check_metrics(got: &FbMetrics, want: &Value, ctx: &str) -> f32 {
+/// Each named metric within 1e-5 of PyTorch's, relative to max(|PyTorch's|, 1); the worst returned.
+fn metrics_within(got: &[(&str, f32)], want: &Value, ctx: &str) -> f32 {
     let mut worst = 0.0f32;
-    for (name, x) in [
-        ("fb_loss", got.fb_loss),
-        ("fb_diag", got.fb_diag),
-        ("fb_offdiag", got.fb_offdiag),
-        ("ortho_loss", got.ortho_loss),
-        ("ortho_offdiag", got.ortho_offdiag),
-        ("actor_loss", got.actor_loss),
-    ] {
+    for &(name, x) in got {
         let y = want[name].as_f64().unwrap() as f32;
         let rel = (x - y).abs() / y.abs().max(1.0);
         worst = worst.max(rel);
@@ -236,18 +230,11 @@ fn check_metrics(got: &FbMetrics, want: &Value, ctx: &str) -> f32 {
     worst
 }
 
-/// Every weight within 5% of lr of PyTorch's (the bound of tests/fused.rs), the worst returned in units of lr.
-fn check_weights(a: &FbAgent<B>, want: &Value, ctx: &str) -> f32 {
-    let lr = cfg().lr as f32;
-    let m = a.model.valid();
+/// Every weight of every named network within 5% of lr of PyTorch's (the bound of tests/fused.rs), the worst
+/// returned in units of lr.
+fn weights_within(nets: Vec<(&str, Vec<f32>)>, want: &Value, lr: f32, ctx: &str) -> f32 {
     let mut worst = 0.0f32;
-    for (name, got) in [
-        ("f", parameters(&m.nets.f)),
-        ("b", parameters(&m.nets.b)),
-        ("actor", parameters(&m.actor)),
-        ("f_target", parameters(&a.f_target)),
-        ("b_target", parameters(&a.b_target)),
-    ] {
+    for (name, got) in nets {
         let w = flat_of(&want[name]);
         assert_eq!(got.len(), w.len(), "{ctx} {name}: parameter count");
         for (i, (x, y)) in got.iter().zip(&w).enumerate() {
@@ -260,6 +247,30 @@ fn check_weights(a: &FbAgent<B>, want: &Value, ctx: &str) -> f32 {
         }
     }
     worst
+}
+
+fn check_metrics(got: &FbMetrics, want: &Value, ctx: &str) -> f32 {
+    let got = [
+        ("fb_loss", got.fb_loss),
+        ("fb_diag", got.fb_diag),
+        ("fb_offdiag", got.fb_offdiag),
+        ("ortho_loss", got.ortho_loss),
+        ("ortho_offdiag", got.ortho_offdiag),
+        ("actor_loss", got.actor_loss),
+    ];
+    metrics_within(&got, want, ctx)
+}
+
+fn check_weights(a: &FbAgent<B>, want: &Value, ctx: &str) -> f32 {
+    let m = a.model.valid();
+    let nets = vec![
+        ("f", parameters(&m.nets.f)),
+        ("b", parameters(&m.nets.b)),
+        ("actor", parameters(&m.actor)),
+        ("f_target", parameters(&a.f_target)),
+        ("b_target", parameters(&a.b_target)),
+    ];
+    weights_within(nets, want, cfg().lr as f32, ctx)
 }
 
 /// `grad_tol`: the gradients' bound, relative to max(|PyTorch's|, 1).
@@ -459,23 +470,16 @@ fn hilp_step_of(s: &Value) -> (HilpInputs, FbNoise) {
 }
 
 fn hilp_check(a: &HilpAgent<B>, m: &HilpMetrics, want: &Value, ctx: &str) -> (f32, f32) {
-    let mut worst_m = 0.0f32;
-    for (name, x) in [
+    let got = [
         ("phi_loss", m.phi_loss),
         ("phi_v", m.phi_v),
         ("phi_adv", m.phi_adv),
         ("sf_loss", m.sf_loss),
         ("actor_loss", m.actor_loss),
-    ] {
-        let y = want["metrics"][name].as_f64().unwrap() as f32;
-        let rel = (x - y).abs() / y.abs().max(1.0);
-        worst_m = worst_m.max(rel);
-        assert!(rel <= 1e-5, "{ctx} {name}: fbm {x} vs PyTorch {y}");
-    }
-    let lr = hilp_cfg().lr as f32;
+    ];
+    let worst_m = metrics_within(&got, &want["metrics"], ctx);
     let phi = a.phi.valid();
-    let mut worst_w = 0.0f32;
-    for (name, got) in [
+    let nets = vec![
         ("phi1", parameters(&phi.phi1)),
         ("phi2", parameters(&phi.phi2)),
         ("phi1_target", parameters(&a.phi_target.phi1)),
@@ -483,18 +487,8 @@ fn hilp_check(a: &HilpAgent<B>, m: &HilpMetrics, want: &Value, ctx: &str) -> (f3
         ("psi", parameters(&a.sf.valid())),
         ("psi_target", parameters(&a.sf_target)),
         ("actor", parameters(&a.actor.valid())),
-    ] {
-        let w = flat_of(&want["weights"][name]);
-        assert_eq!(got.len(), w.len(), "{ctx} {name}: parameter count");
-        for (i, (x, y)) in got.iter().zip(&w).enumerate() {
-            let d = (x - y).abs() / lr;
-            worst_w = worst_w.max(d);
-            assert!(
-                d <= 0.05,
-                "{ctx} {name}[{i}]: fbm {x} vs PyTorch {y} ({d:.3} lr)"
-            );
-        }
-    }
+    ];
+    let worst_w = weights_within(nets, &want["weights"], hilp_cfg().lr as f32, ctx);
     let mean = f32s(&want["running_mean"]);
     for (k, (x, y)) in a.running_mean.iter().zip(&mean).enumerate() {
         assert!(
