@@ -176,13 +176,16 @@ def golden(name):
     # fourth-last tensor, [2p, h]), B's first Linear [gd, bh]
     p, fh = inp["f"][1]["shape"][0], inp["f"][-8]["shape"][1]
     bh, ah = inp["b"][0]["shape"][1], inp["actor"][-4]["shape"][1]
-    # FB-M: the GRU's width from its hidden weight [H, 3H] (F's tensor 8: after the preprocessor's six and the
-    # input projection's two); every window step is an (o, a) pair (B's: (g, a))
-    gru = (od + ad, p, inp["f"][8]["shape"][0]) if inp.get("memory") else None
-    bgru = gru
-    make_f = lambda: Forward(sd, od, d, p, fh, depth, gru)
+    # FB-M: the GRU's width and which networks carry it are in the fixture (`memory`: on all, f_pi or b); every
+    # window step is an (o, a) pair (B's: (g, a))
+    memory = inp.get("memory") or {}
+    on = memory.get("on")
+    gru = (od + ad, p, memory["gru_dim"]) if memory else None
+    fgru = gru if on in ("all", "f_pi") else None
+    bgru = gru if on in ("all", "b") else None
+    make_f = lambda: Forward(sd, od, d, p, fh, depth, fgru)
     make_b = lambda: Backward(gd, d, bh, inp["b_relu"], bgru)
-    f, b, actor = make_f(), make_b(), Actor(pd, od, ad, d, p, ah, depth, gru)
+    f, b, actor = make_f(), make_b(), Actor(pd, od, ad, d, p, ah, depth, fgru)
     load(f, inp["f"]), load(b, inp["b"]), load(actor, inp["actor"])
     f_t, b_t = make_f(), make_b()
     f_t.load_state_dict(f.state_dict()), b_t.load_state_dict(b.state_dict())
@@ -381,7 +384,7 @@ def hilp_golden():
 
 
 def main():
-    for name in ("fb", "fb_stack", "fbm"):
+    for name in ("fb", "fb_stack", "fbm", "fbm_f_pi", "fbm_b"):
         golden(name)
     hilp_golden()
 

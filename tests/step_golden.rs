@@ -1,11 +1,13 @@
-//! FB's and FB-stack's training update against PyTorch: two updates from the same weights, batches and random
-//! draws, computed by `scripts/make_step_golden.py` with torch.nn layers, autograd and torch.optim.Adam from
-//! the spec (algorithms §1–§2), and by both fbm engines (Burn's autodiff and the fused CPU step).
+//! The training update against PyTorch for FB, FB-stack, FB-M (GRU on F, B and π; on F and π; on B) and HILP:
+//! two updates from the same weights, batches and random draws, computed by `scripts/make_step_golden.py`
+//! with torch.nn layers, torch.nn.GRU, autograd and torch.optim.Adam in float64 from the spec (algorithms
+//! §1–§5), and by both fbm engines (Burn's autodiff and the fused CPU step).
 //!
-//! `tests/fixtures/step_inputs_{fb,fb_stack}.json` (weights, batches, draws) are written by fbm (`cargo test
-//! --release --test step_golden -- --ignored write_step_inputs`); the script reads them and writes
-//! `tests/fixtures/step_golden_{fb,fb_stack}.json` (the losses, F ∪ B's FB-loss gradients before the ±1
-//! clamp, and every weight after each update: F, B, the actor and both targets).
+//! `tests/fixtures/step_inputs_*.json` (weights, batches, draws) are written by fbm (`cargo test --release
+//! --test step_golden -- --ignored write_`); the script reads them and writes
+//! `tests/fixtures/step_golden_*.json` (the losses, F ∪ B's FB-loss gradients before the ±1 clamp, and every
+//! weight after each update: F, B, the actor and both targets; for HILP φ₁, φ₂, ψ, the actor, their targets
+//! and φ̄).
 
 use std::path::PathBuf;
 
@@ -90,8 +92,8 @@ fn f32s(v: &Value) -> Vec<f32> {
 }
 
 /// The methods checked: FB, FB-stack (F and π read 3 stacked steps, B 2, B with its final ReLU) and FB-M
-/// (a GRU of width 8 in F, B and π over the same windows).
-fn cases() -> [(&'static str, Inputs); 3] {
+/// with its GRU on F, B and π, on F and π only, and on B only (the paper's memory-location ablation).
+fn cases() -> [(&'static str, Inputs); 5] {
     [
         ("fb", Inputs::Flat),
         (
@@ -103,17 +105,21 @@ fn cases() -> [(&'static str, Inputs); 3] {
                 ..StackConfig::default()
             }),
         ),
-        (
-            "fbm",
-            Inputs::Memory(MemoryConfig {
-                on: MemoryOn::All,
-                l: 3,
-                l_b: 2,
-                gru_dim: 8,
-                ..MemoryConfig::default()
-            }),
-        ),
+        ("fbm", fbm_on(MemoryOn::All)),
+        ("fbm_f_pi", fbm_on(MemoryOn::FPi)),
+        ("fbm_b", fbm_on(MemoryOn::B)),
     ]
+}
+
+/// FB-M with a GRU of width 8 on the given networks (F and π over windows of 3 steps, B over 2).
+fn fbm_on(on: MemoryOn) -> Inputs {
+    Inputs::Memory(MemoryConfig {
+        on,
+        l: 3,
+        l_b: 2,
+        gru_dim: 8,
+        ..MemoryConfig::default()
+    })
 }
 
 fn draws(inputs: Inputs, rng: &mut StdRng) -> (FbInputs, FbNoise) {
@@ -159,7 +165,10 @@ fn write_step_inputs() {
             "method": name, "n": N, "obs_dim": OBS, "act_dim": ACT, "z_dim": c.archi.z_dim,
             "sa_dim": inputs.sa_dim(OBS, ACT), "pi_dim": inputs.pi_dim(OBS, ACT),
             "b_dim": inputs.b_dim(OBS, ACT), "b_relu": inputs.b_relu(),
-            "memory": matches!(inputs, Inputs::Memory(_)),
+            "memory": match inputs {
+                Inputs::Memory(m) => json!({"on": m.on, "gru_dim": m.gru_dim}),
+                _ => Value::Null,
+            },
             "lr": c.lr, "adam_epsilon": c.adam_epsilon, "grad_clip": c.grad_clip, "discount": c.discount,
             "tau": c.tau, "ortho_coef": c.ortho_coef, "actor_noise_clip": c.actor_noise_clip,
             "f": tensors(&m.nets.f), "b": tensors(&m.nets.b), "actor": tensors(&m.actor),
@@ -175,8 +184,13 @@ fn write_step_inputs() {
 
 /// An agent holding the fixture's initial weights (targets equal to the online networks, fresh Adam).
 fn agent_from(kind: Inputs, inputs: &Value) -> FbAgent<B> {
+    agent_on::<B>(kind, inputs)
+}
+
+/// [`agent_from`] on any autodiff backend (float64 NdArray for the gradients' rounding-free check).
+fn agent_on<BK: AutodiffBackend>(kind: Inputs, inputs: &Value) -> FbAgent<BK> {
     let dev = Default::default();
-    let mut a = FbAgent::<B>::with_inputs(cfg(), kind, OBS, ACT, OBS, 99, &dev);
+    let mut a = FbAgent::<BK>::with_inputs(cfg(), kind, OBS, ACT, OBS, 99, &dev);
     a.model.nets.f = scatter(a.model.nets.f.clone(), &flat_of(&inputs["f"]));
     a.model.nets.b = scatter(a.model.nets.b.clone(), &flat_of(&inputs["b"]));
     a.model.actor = scatter(a.model.actor.clone(), &flat_of(&inputs["actor"]));
@@ -285,29 +299,10 @@ fn matches_pytorch(name: &str, kind: Inputs, grad_tol: f32) {
     let want = golden["steps"].as_array().unwrap();
     assert_eq!((steps.len(), want.len()), (STEPS, STEPS));
 
-    // the FB loss's gradients on F ∪ B at the first update, before the ±1 clamp (Burn's autodiff)
-    let mut burn = agent_from(kind, &inputs);
-    let (x, noise) = step_of(&steps[0]);
-    let (loss, _, _) = burn.fb_loss(&x, &noise);
-    let grads = loss.backward();
-    let mut worst_grad = 0.0f32;
-    for (net, want_g) in [("f", &want[0]["grad_f"]), ("b", &want[0]["grad_b"])] {
-        let params = if net == "f" {
-            grad_values(&burn.model.nets.f, &grads)
-        } else {
-            grad_values(&burn.model.nets.b, &grads)
-        };
-        let w = flat_of(want_g);
-        assert_eq!(params.len(), w.len());
-        for (i, (g, y)) in params.iter().zip(&w).enumerate() {
-            let d = (g - y).abs() / y.abs().max(1.0);
-            worst_grad = worst_grad.max(d);
-            assert!(
-                d <= grad_tol,
-                "{name} grad {net}[{i}]: fbm {g} vs PyTorch {y}"
-            );
-        }
-    }
+    // the FB loss's gradients on F ∪ B at the first update, before the ±1 clamp: Burn's autodiff in float32
+    // (the engine that trains) to `grad_tol`, and the same graph in float64 to 1e-6
+    let (worst_grad, worst_at) = gradients_within::<B>(name, kind, &inputs, &want[0], grad_tol);
+    let worst_64 = float64_gradients(name);
 
     // two whole updates on each engine
     let mut burn = agent_from(kind, &inputs);
@@ -339,7 +334,7 @@ fn matches_pytorch(name: &str, kind: Inputs, grad_tol: f32) {
         ));
     }
     eprintln!(
-        "{name} against PyTorch {}: gradients worst relative {worst_grad:e}; metrics worst relative burn {:e}, fused {:e}; weights worst burn {:.4} lr, fused {:.4} lr",
+        "{name} against PyTorch {}: gradients worst relative {worst_grad:e} ({worst_at}), in float64 {worst_64:e}; metrics worst relative burn {:e}, fused {:e}; weights worst burn {:.4} lr, fused {:.4} lr",
         golden["torch"], worst_m[0], worst_m[1], worst_w[0], worst_w[1]
     );
 }
@@ -354,37 +349,135 @@ fn fb_stack_update_matches_pytorch() {
     matches_pytorch("fb_stack", cases()[1].1, 1e-5);
 }
 
-/// FB-M's gradients to 2e-4: three entries of B's first-layer weight (one input feature) differ from float64
-/// PyTorch's by 1.2e-4 on Burn's autodiff, every other entry by ~1e-6; not traced yet. The fused engine's
-/// weights after the update agree with PyTorch's to 1e-4 lr, Burn's to 0.006 lr.
+/// FB-M's float32 gradients to 2e-4 where B has the GRU: a few entries of B's first-layer weight differ from
+/// float64 PyTorch's by 1.2e-4 (memory on all) and 1.3e-4 (on B) in Burn's float32 autodiff, every other entry
+/// by ~1e-6. It is float32 rounding, not a wrong graph: the same Burn graph in float64 agrees with PyTorch to
+/// 1.8e-7 on every entry (held to 1e-6). The fused engine's weights after the update agree with PyTorch's to
+/// 1e-4 lr, Burn's to 0.006 lr.
 #[test]
 fn fbm_update_matches_pytorch() {
     matches_pytorch("fbm", cases()[2].1, 2e-4);
 }
 
-/// A module's gradients in visit order (zeros where a parameter got none).
-fn grad_values<M: Module<B>>(m: &M, grads: &<B as AutodiffBackend>::Gradients) -> Vec<f32> {
-    struct Visit<'a> {
-        grads: &'a <B as AutodiffBackend>::Gradients,
+#[test]
+fn fbm_memory_on_f_pi_update_matches_pytorch() {
+    matches_pytorch("fbm_f_pi", cases()[3].1, 1e-5);
+}
+
+#[test]
+fn fbm_memory_on_b_update_matches_pytorch() {
+    matches_pytorch("fbm_b", cases()[4].1, 2e-4);
+}
+
+/// Burn's FB-loss gradients for case `name` computed in float64, against PyTorch's to 1e-6; the worst relative
+/// difference. Burn keeps one default float dtype per device for the whole process, set by the first tensor
+/// made (f32 here, by the other tests), so the float64 graph runs in a child process of this test binary
+/// ([`float64_gradients_child`]), which checks that its tensors really are float64.
+fn float64_gradients(name: &str) -> f32 {
+    let out = std::process::Command::new(std::env::current_exe().unwrap())
+        .args([
+            "--exact",
+            "float64_gradients_child",
+            "--ignored",
+            "--nocapture",
+        ])
+        .env("FBM_STEP_GOLDEN_CASE", name)
+        .output()
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).to_string() + &String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{name} float64 gradients:\n{text}");
+    let line = text
+        .lines()
+        .find_map(|l| l.strip_prefix("float64 worst "))
+        .unwrap_or_else(|| panic!("{name}: the child printed no result:\n{text}"));
+    line.trim().parse().unwrap()
+}
+
+/// The child of [`float64_gradients`]; without `FBM_STEP_GOLDEN_CASE` (a plain `--ignored` run) it does nothing.
+#[test]
+#[ignore = "run by float64_gradients in a process of its own"]
+fn float64_gradients_child() {
+    type B64 = Autodiff<NdArray<f64>>;
+    let Ok(name) = std::env::var("FBM_STEP_GOLDEN_CASE") else {
+        return;
+    };
+    let probe = Tensor::<B64, 1>::from_floats([1.0], &Default::default());
+    assert_eq!(
+        probe.dtype(),
+        burn::tensor::DType::F64,
+        "the child's tensors are not float64"
+    );
+    let kind = cases().into_iter().find(|(n, _)| *n == name).unwrap().1;
+    let read = |n: String| -> Value {
+        serde_json::from_str(&std::fs::read_to_string(fixture(&n)).unwrap()).unwrap()
+    };
+    let inputs = read(format!("step_inputs_{name}.json"));
+    let golden = read(format!("step_golden_{name}.json"));
+    let (worst, at) = gradients_within::<B64>(&name, kind, &inputs, &golden["steps"][0], 1e-6);
+    eprintln!("{name} float64 gradients, worst at {at}");
+    println!("float64 worst {worst:e}");
+}
+
+/// A module's gradients in visit order (zeros where a parameter got none), as f32.
+fn grad_values<BK: AutodiffBackend, M: Module<BK>>(m: &M, grads: &BK::Gradients) -> Vec<f32> {
+    struct Visit<'a, BK: AutodiffBackend> {
+        grads: &'a BK::Gradients,
         out: Vec<f32>,
     }
-    impl ModuleVisitor<B> for Visit<'_> {
-        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<B, D>>) {
+    impl<BK: AutodiffBackend> ModuleVisitor<BK> for Visit<'_, BK> {
+        fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<BK, D>>) {
             let v = p.val();
             match v.grad(self.grads) {
-                Some(g) => self.out.extend(g.into_data().to_vec::<f32>().unwrap()),
+                Some(g) => self
+                    .out
+                    .extend(g.into_data().convert::<f32>().to_vec::<f32>().unwrap()),
                 None => self
                     .out
                     .extend(std::iter::repeat_n(0.0, v.shape().num_elements())),
             }
         }
     }
-    let mut v = Visit {
+    let mut v = Visit::<BK> {
         grads,
         out: Vec::new(),
     };
     m.visit(&mut v);
     v.out
+}
+
+/// The FB loss's gradients on F ∪ B at the fixture's first update, before the ±1 clamp, on backend `BK`,
+/// against PyTorch's: each entry within `tol` of PyTorch's relative to max(|PyTorch's|, 1). The worst
+/// relative difference and where it is.
+fn gradients_within<BK: AutodiffBackend>(
+    name: &str,
+    kind: Inputs,
+    inputs: &Value,
+    want: &Value,
+    tol: f32,
+) -> (f32, String) {
+    let mut agent = agent_on::<BK>(kind, inputs);
+    let (x, noise) = step_of(&inputs["steps"][0]);
+    let (loss, _, _) = agent.fb_loss(&x, &noise);
+    let grads = loss.backward();
+    let (mut worst, mut at) = (0.0f32, String::new());
+    for (net, want_g) in [("f", &want["grad_f"]), ("b", &want["grad_b"])] {
+        let got = if net == "f" {
+            grad_values(&agent.model.nets.f, &grads)
+        } else {
+            grad_values(&agent.model.nets.b, &grads)
+        };
+        let w = flat_of(want_g);
+        assert_eq!(got.len(), w.len());
+        for (i, (g, y)) in got.iter().zip(&w).enumerate() {
+            let d = (g - y).abs() / y.abs().max(1.0);
+            if d > worst {
+                (worst, at) = (d, format!("{net}[{i}]: fbm {g} vs PyTorch {y}"));
+            }
+            assert!(d <= tol, "{name} grad {net}[{i}]: fbm {g} vs PyTorch {y}");
+        }
+    }
+    (worst, at)
 }
 
 // ------------------------------------------------------------------------------------------------ HILP
