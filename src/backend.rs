@@ -1,10 +1,10 @@
 //! The one place that names Burn backends. Code elsewhere is generic over `B: AutodiffBackend` and runs
 //! through [`dispatch`], which picks the backend chosen on the command line among those compiled in (cargo
-//! features `ndarray`, `flex`, `wgpu`).
+//! features `ndarray`, `flex`, `wgpu`, `cuda`).
 //!
 //! A backend is where tensors live; an engine ([`Engine`]) is what computes an agent's training step: Burn's
 //! autodiff on that backend, or the hand-written CPU layers of `nn::fused`. Users set both with one knob,
-//! [`Compute`] (`--backend fused|ndarray|flex|wgpu`): `fused` is the fused engine with ndarray serving
+//! [`Compute`] (`--backend fused|ndarray|flex|wgpu|cuda`): `fused` is the fused engine with ndarray serving
 //! evaluation and checkpoints.
 
 use std::fmt;
@@ -25,6 +25,8 @@ pub enum BackendKind {
     Flex,
     /// burn-wgpu on the default GPU adapter (Vulkan; Mesa's llvmpipe on a CPU-only machine).
     Wgpu,
+    /// burn-cuda on the first NVIDIA GPU (CubeCL; the driver is loaded at run time).
+    Cuda,
 }
 
 impl BackendKind {
@@ -33,6 +35,7 @@ impl BackendKind {
             BackendKind::Ndarray => "ndarray",
             BackendKind::Flex => "flex",
             BackendKind::Wgpu => "wgpu",
+            BackendKind::Cuda => "cuda",
         }
     }
     /// Whether this build has the backend (its cargo feature).
@@ -41,7 +44,31 @@ impl BackendKind {
             BackendKind::Ndarray => cfg!(feature = "ndarray"),
             BackendKind::Flex => cfg!(feature = "flex"),
             BackendKind::Wgpu => cfg!(feature = "wgpu"),
+            BackendKind::Cuda => cfg!(feature = "cuda"),
         }
+    }
+    /// What this build runs the backend with, for benchmark reports: the Burn type (a `Fusion<…>` wrapper
+    /// means kernel fusion is on), and whether autotune is compiled in (fbm's `wgpu` and `cuda` features turn
+    /// on Burn's `fusion` and `autotune`).
+    pub fn settings(self) -> serde_json::Value {
+        let gpu = matches!(self, BackendKind::Wgpu | BackendKind::Cuda);
+        let burn_type = match self {
+            #[cfg(feature = "ndarray")]
+            BackendKind::Ndarray => std::any::type_name::<burn::backend::NdArray>(),
+            #[cfg(feature = "flex")]
+            BackendKind::Flex => std::any::type_name::<burn::backend::Flex>(),
+            #[cfg(feature = "wgpu")]
+            BackendKind::Wgpu => std::any::type_name::<burn::backend::Wgpu>(),
+            #[cfg(feature = "cuda")]
+            BackendKind::Cuda => std::any::type_name::<burn::backend::Cuda>(),
+            #[allow(unreachable_patterns)]
+            _ => "not compiled",
+        };
+        serde_json::json!({
+            "burn_type": burn_type,
+            "fusion": burn_type.contains("Fusion<"),
+            "autotune": gpu && self.compiled(),
+        })
     }
 }
 
@@ -71,7 +98,7 @@ impl Compute {
         }
     }
     /// Every choice, in the order benchmarks list them.
-    pub const ALL: [Compute; 4] = [
+    pub const ALL: [Compute; 5] = [
         Compute::FUSED,
         Compute {
             engine: Engine::Burn,
@@ -84,6 +111,10 @@ impl Compute {
         Compute {
             engine: Engine::Burn,
             backend: BackendKind::Wgpu,
+        },
+        Compute {
+            engine: Engine::Burn,
+            backend: BackendKind::Cuda,
         },
     ];
     pub fn name(self) -> &'static str {
@@ -109,7 +140,9 @@ impl FromStr for Compute {
         Compute::ALL
             .into_iter()
             .find(|c| c.name() == s)
-            .ok_or_else(|| format!("unknown backend '{s}': expected ndarray, flex, wgpu or fused"))
+            .ok_or_else(|| {
+                format!("unknown backend '{s}': expected ndarray, flex, wgpu, cuda or fused")
+            })
     }
 }
 
@@ -152,6 +185,10 @@ pub fn dispatch<T: BackendTask>(kind: BackendKind, task: T) -> Result<T::Output,
         #[cfg(feature = "wgpu")]
         BackendKind::Wgpu => {
             Ok(task.run::<burn::backend::Autodiff<burn::backend::Wgpu>>(Default::default()))
+        }
+        #[cfg(feature = "cuda")]
+        BackendKind::Cuda => {
+            Ok(task.run::<burn::backend::Autodiff<burn::backend::Cuda>>(Default::default()))
         }
         #[allow(unreachable_patterns)]
         other => Err(MissingBackend(other)),

@@ -372,6 +372,9 @@ pub struct FbStepBench {
     pub fused: bool,
     /// Serve single timed steps on stdin/stdout ([`serve_steps`]) instead of timing `steps`.
     pub serve: bool,
+    /// Burn: read the update's metrics back after every update (one host round trip each), as fbm did before
+    /// issue 33; off, the metrics stay on the device as between the training loop's log steps.
+    pub metrics_every_step: bool,
 }
 
 /// Network inputs of the widths `inputs` reads, uniform in [-1, 1) (windows for FB-M).
@@ -419,6 +422,7 @@ impl crate::backend::BackendTask for FbStepBench {
         };
         let (od, ad) = (24, 6);
         let mut agent = FbAgent::<B>::with_inputs(cfg, self.inputs, od, ad, od, 0, &device);
+        agent.read_metrics = self.metrics_every_step;
         let inputs = random_fb_inputs(self.inputs, n, od, ad, &mut StdRng::seed_from_u64(0));
         let mut fused = self.fused.then(|| FusedFb::from_agent(&agent));
         let mut rng = StdRng::seed_from_u64(1);
@@ -432,9 +436,13 @@ impl crate::backend::BackendTask for FbStepBench {
         for _ in 0..2 {
             step(&mut rng);
         }
+        // a GPU backend queues work: each timing waits for the queue to drain
+        let sync = || B::sync(&device).expect("the backend's queue failed");
+        sync();
         if self.serve {
             return serve_steps(|| {
                 std::hint::black_box(step(&mut rng));
+                sync();
             });
         }
         profile::take();
@@ -442,6 +450,7 @@ impl crate::backend::BackendTask for FbStepBench {
         for _ in 0..self.steps {
             std::hint::black_box(step(&mut rng));
         }
+        sync();
         let per_step = |s: f64| 1e3 * s / self.steps as f64;
         let ms_per_step = per_step(t.elapsed().as_secs_f64());
         let (fwd, bwd) = profile::take();
@@ -465,6 +474,9 @@ pub struct HilpStepBench {
     pub fused: bool,
     /// Serve single timed steps on stdin/stdout ([`serve_steps`]) instead of timing `steps`.
     pub serve: bool,
+    /// Burn: read the update's metrics back after every update (one host round trip each), as fbm did before
+    /// issue 33; off, the metrics stay on the device as between the training loop's log steps.
+    pub metrics_every_step: bool,
 }
 
 impl crate::backend::BackendTask for HilpStepBench {
@@ -482,6 +494,7 @@ impl crate::backend::BackendTask for HilpStepBench {
         };
         let (od, ad) = (24, 6);
         let mut agent = HilpAgent::<B>::new(cfg, od, ad, od, 0, &device);
+        agent.read_metrics = self.metrics_every_step;
         let inputs = HilpInputs::random(n, od, ad, &mut StdRng::seed_from_u64(0));
         let mut fused = self.fused.then(|| FusedHilp::from_agent(&agent));
         let mut rng = StdRng::seed_from_u64(1);
@@ -496,15 +509,20 @@ impl crate::backend::BackendTask for HilpStepBench {
         for _ in 0..2 {
             step(&mut rng);
         }
+        // a GPU backend queues work: each timing waits for the queue to drain
+        let sync = || B::sync(&device).expect("the backend's queue failed");
+        sync();
         if self.serve {
             return serve_steps(|| {
                 std::hint::black_box(step(&mut rng));
+                sync();
             });
         }
         let t = Instant::now();
         for _ in 0..self.steps {
             std::hint::black_box(step(&mut rng));
         }
+        sync();
         FbStepTime {
             ms_per_step: 1e3 * t.elapsed().as_secs_f64() / self.steps as f64,
             gru_forward_ms: None,

@@ -476,8 +476,8 @@ fn configs_resolve_through_their_bases() {
 
 /// A Burn update makes no host read (`nn::host_reads`: every `to_vec` and `scalar` in the project) when
 /// the training loop has not asked for its metrics, the loop's state between log steps: FB and FB-M (the GRU
-/// on F, B and π) none at all, HILP the two its design needs (φ_1(s) for the running mean φ̄, the features
-/// for z mixing, whose pseudo-inverse is taken on the host). At a log step: FB's eight metric reads (two per F head, three for the losses, the actor's), HILP's
+/// on F, B and π) none at all, HILP the one its design needs (φ_1(s) for the running mean φ̄ and φ_1(s') for
+/// the features whose pseudo-inverse mixes z, taken on the host, in one read). At a log step: FB's eight metric reads (two per F head, three for the losses, the actor's), HILP's
 /// five more.
 #[test]
 fn burn_updates_read_the_host_only_at_log_steps() {
@@ -536,7 +536,7 @@ fn burn_updates_read_the_host_only_at_log_steps() {
         ..HilpConfig::default()
     };
     let mut agent = HilpAgent::<B>::new(cfg, od, ad, od, 1, &dev);
-    for (read, want) in [(false, 2), (true, 7), (false, 2)] {
+    for (read, want) in [(false, 1), (true, 6), (false, 1)] {
         agent.read_metrics = read;
         let x = HilpInputs::random(n, od, ad, &mut rng);
         let noise = FbNoise::sample(n, 4, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
@@ -546,4 +546,88 @@ fn burn_updates_read_the_host_only_at_log_steps() {
         eprintln!("hilp: read_metrics {read}: {reads} host reads in one update");
         assert_eq!(reads, want, "hilp with read_metrics {read}");
     }
+}
+
+/// A Burn update uploads each batch field once (`nn::host_uploads`: every `tensor2` and `upload`), never per
+/// row or per window: the count is the same at batch 16 and 48, and for FB-M at windows of 2 and 6 steps.
+/// (FB's 16 include three fields uploaded a second time for the actor loss, `fb::actor_loss`, which HILP
+/// shares: next_obs, next_pi and the next (s, a) prefix.)
+#[test]
+fn burn_updates_upload_each_batch_field_once() {
+    use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryOn};
+    use fbm::agents::fb::{FbConfig, FbNoise};
+    use fbm::agents::hilp::{HilpAgent, HilpConfig, HilpInputs};
+    use fbm::nn::host_uploads;
+    use rand::SeedableRng;
+    use rand::rngs::StdRng;
+
+    let _serial = common::serial();
+    let (od, ad) = (7, 3);
+    let dev = Default::default();
+    let archi = Archi {
+        z_dim: 4,
+        preprocessor_dim: 16,
+        forward_hidden: 16,
+        backward_hidden: 16,
+        actor_hidden: 16,
+    };
+    let mut rng = StdRng::seed_from_u64(2);
+    let fbm_at = |l: usize| {
+        Inputs::Memory(MemoryConfig {
+            on: MemoryOn::All,
+            l,
+            l_b: l,
+            gru_dim: 8,
+            ..MemoryConfig::default()
+        })
+    };
+    let mut counts = Vec::new();
+    for (name, inputs) in [
+        ("fb", Inputs::Flat),
+        ("fbm l=2", fbm_at(2)),
+        ("fbm l=6", fbm_at(6)),
+    ] {
+        for n in [16, 48] {
+            let cfg = FbConfig {
+                archi,
+                batch_size: n,
+                ..FbConfig::default()
+            };
+            let mut agent = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 1, &dev);
+            agent.read_metrics = false;
+            let x = fbm::bench::random_fb_inputs(inputs, n, od, ad, &mut rng);
+            let noise = FbNoise::draw(n, 4, ad, &cfg, &mut rng);
+            let before = host_uploads();
+            agent.step(&x, &noise);
+            let uploads = host_uploads() - before;
+            eprintln!("{name}, batch {n}: {uploads} uploads in one update");
+            counts.push((name, uploads));
+        }
+    }
+    let fb = counts[0].1;
+    assert!(
+        fb > 0 && counts.iter().all(|&(_, c)| c == fb),
+        "uploads per update depend on the batch or the window: {counts:?}"
+    );
+    let mut hilp = Vec::new();
+    for n in [16, 48] {
+        let cfg = HilpConfig {
+            archi,
+            phi_hidden: 16,
+            batch_size: n,
+            ..HilpConfig::default()
+        };
+        let mut agent = HilpAgent::<B>::new(cfg, od, ad, od, 1, &dev);
+        agent.read_metrics = false;
+        let x = HilpInputs::random(n, od, ad, &mut rng);
+        let noise = FbNoise::sample(n, 4, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
+        let before = host_uploads();
+        agent.step(&x, &noise);
+        hilp.push(host_uploads() - before);
+    }
+    eprintln!("hilp: {hilp:?} uploads in one update at batch 16, 48");
+    assert!(
+        hilp[0] > 0 && hilp[0] == hilp[1],
+        "HILP's uploads depend on the batch: {hilp:?}"
+    );
 }

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The FB update step of algorithms §2 in PyTorch, timed on the CPU: the reference for `fbm bench fb`.
+"""The FB update step of algorithms §2 in PyTorch, timed on the CPU (or a CUDA GPU): the reference for `fbm bench fb`.
 
 Same architecture (preprocessors, two F heads, B normalised to √d, actor), same losses (measure loss with the
 min of the target heads, orthonormality, DDPG actor with the straight-through clamp), element-wise gradient
@@ -8,7 +8,7 @@ as the reference implementations write the step and "lean": with the two savings
 (one actor forward serves the target action and the actor loss, as the actor is not updated in between; the
 actor loss back-propagates through F without F's weight gradients), so that the comparison is like for like.
 
-Usage: benches/reference/fb_step.py [--steps 10] [--threads 2] [--serve paper|small [--lean]]   (needs `pip install torch`;
+Usage: benches/reference/fb_step.py [--steps 10] [--threads 2] [--device cpu|cuda] [--serve paper|small [--lean]]   (needs `pip install torch`;
 --serve: one size's steps timed one at a time for benches/paired.py)
 """
 import argparse
@@ -132,13 +132,27 @@ def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False, timer=None):
     return (timer or timed)(step, steps)
 
 
+_sync = lambda: None  # waits for the device's queue (CUDA); nothing on the CPU
+
+
+def use_device(device):
+    """Builds every tensor and module on `device` (cpu or cuda) from here on; the timers wait for its queue."""
+    global _sync
+    torch.set_default_device(device)
+    if device.startswith("cuda"):
+        _sync = torch.cuda.synchronize
+    return device
+
+
 def timed(step, steps):
     """Milliseconds per call of `step` over `steps` calls, after two warm-up calls."""
     for _ in range(2):
         step()
+    _sync()
     t = time.perf_counter()
     for _ in range(steps):
         step()
+    _sync()
     return 1e3 * (time.perf_counter() - t) / steps
 
 
@@ -147,12 +161,14 @@ def serve(step, _steps=None):
     `step` line read, its milliseconds written back; ends at end of input."""
     for _ in range(2):
         step()
+    _sync()
     print("ready", flush=True)
     for line in sys.stdin:
         if line.strip() != "step":
             break
         t = time.perf_counter()
         step()
+        _sync()
         print(f"{1e3 * (time.perf_counter() - t):.4f}", flush=True)
     return None
 
@@ -165,7 +181,9 @@ def main(bench=bench, doc=__doc__):
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--serve", choices=["paper", "small"], help="serve this size's steps on stdin/stdout")
     ap.add_argument("--lean", action="store_true", help="with --serve: the lean step")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda")
     args = ap.parse_args()
+    use_device(args.device)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     paper_size = (24, 6, 50, 512, 1024, 512, 1024, 512)
@@ -174,7 +192,7 @@ def main(bench=bench, doc=__doc__):
         size = paper_size if args.serve == "paper" else small_size
         bench(*size, 0, lean=args.lean, timer=serve)
         return
-    out = {"torch": torch.__version__, "threads": args.threads}
+    out = {"torch": torch.__version__, "threads": args.threads, "device": args.device}
     out["paper_ms"] = bench(*paper_size, args.steps)
     out["small_ms"] = bench(*small_size, args.steps)
     out["paper_lean_ms"] = bench(*paper_size, args.steps, lean=True)

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The FB-M update step of algorithms §5.4 in PyTorch (torch.nn.GRU), timed on the CPU: the reference for
+"""The FB-M update step of algorithms §5.4 in PyTorch (torch.nn.GRU), timed on the CPU (or a CUDA GPU): the reference for
 `fbm bench fb --methods fbm`.
 
 Enc_GRU as §5.3 (per-step preprocessor Linear → LayerNorm → Tanh → Linear → ReLU, a 1-layer GRU from h0 = 0,
@@ -9,7 +9,7 @@ action slot, the actor at the s' windows), element-wise gradient clamp ±1, Adam
 Random windows of walker's widths (obs 24, act 6). Prints JSON: ms per step at the paper's size (widths as
 §5.3, batch 512, L = L_B = 32) and at the small size (widths 256, batch 256, L = L_B = 8).
 
-Usage: benches/reference/fbm_step.py [--steps 5] [--threads 2] [--serve paper|small]   (needs `pip install torch`;
+Usage: benches/reference/fbm_step.py [--steps 5] [--threads 2] [--device cpu|cuda] [--serve paper|small]   (needs `pip install torch`;
 --serve: one size's steps timed one at a time for benches/paired.py)
 """
 import argparse
@@ -22,7 +22,7 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
-from fb_step import clamped_step, fb_loss, polyak, preprocessor, serve, smooth, timed
+from fb_step import clamped_step, fb_loss, polyak, preprocessor, serve, smooth, timed, use_device
 
 
 class EncGru(nn.Module):
@@ -116,14 +116,16 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--sizes", default="paper,small")
     ap.add_argument("--serve", choices=["paper", "small"], help="serve this size's steps on stdin/stdout (benches/paired.py)")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda")
     args = ap.parse_args()
+    use_device(args.device)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     sizes = {"paper": (24, 6, 50, 512, 1024, 1024, 512, 512, 32), "small": (24, 6, 50, 256, 256, 256, 256, 256, 8)}
     if args.serve:
         bench(*sizes[args.serve], 0, timer=serve)
         return
-    out = {"torch": torch.__version__, "threads": args.threads}
+    out = {"torch": torch.__version__, "threads": args.threads, "device": args.device}
     for name in args.sizes.split(","):
         out[f"{name}_ms"] = bench(*sizes[name], args.steps)
     print(json.dumps(out))

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""The HILP update step of algorithms §4 in PyTorch, timed on the CPU: the reference for `fbm bench fb
+"""The HILP update step of algorithms §4 in PyTorch, timed on the CPU (or a CUDA GPU): the reference for `fbm bench fb
 --methods hilp`.
 
 Same networks as fbm's HILP (two φ MLPs `Linear → LN → Tanh → Linear → ReLU → Linear` to d, unnormalised, with
@@ -11,7 +11,7 @@ Prints JSON: ms per step at the paper's size and at a small CPU size, as the ref
 "lean" (one actor forward for the target action and the actor loss; the actor loss without ψ's weight
 gradients), the two savings fbm's fused step makes.
 
-Usage: benches/reference/hilp_step.py [--steps 10] [--threads 2] [--serve paper|small [--lean]]   (needs `pip install torch`;
+Usage: benches/reference/hilp_step.py [--steps 10] [--threads 2] [--device cpu|cuda] [--serve paper|small [--lean]]   (needs `pip install torch`;
 --serve: one size's steps timed one at a time for benches/paired.py)
 """
 import copy

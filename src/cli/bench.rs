@@ -34,6 +34,10 @@ pub(crate) enum BenchCommand {
         /// Serve single timed steps on stdin/stdout for `benches/paired.py` (one method, backend and size).
         #[arg(long)]
         serve: bool,
+        /// Burn backends: read the metrics back after every update (a host round trip each), as the training
+        /// loop does only at its log steps; without it the timed updates never wait for the host.
+        #[arg(long)]
+        metrics_every_step: bool,
     },
     /// Report statistics on 6 methods × 12 tasks × 5 seeds (synthetic scores): the full summary with CIs.
     Report {
@@ -106,6 +110,7 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
             memory,
             json,
             serve,
+            metrics_every_step,
         } => {
             use fbm::agents::fb::nets::{Inputs, MemoryConfig, MemoryModel};
             anyhow::ensure!(
@@ -180,6 +185,7 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                                     steps,
                                     fused,
                                     serve,
+                                    metrics_every_step,
                                 },
                             )?
                         } else {
@@ -192,6 +198,7 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                                     inputs,
                                     fused,
                                     serve,
+                                    metrics_every_step,
                                 },
                             )?
                         };
@@ -221,6 +228,8 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
                             "method": method, "memory": memory, "backend": b.name(), "size": name, "batch": batch,
                             "l": window, "ms_per_step": t.ms_per_step,
                             "gru_forward_ms": t.gru_forward_ms, "gru_backward_ms": t.gru_backward_ms,
+                            "metrics_every_step": metrics_every_step && !fused,
+                            "backend_settings": b.backend.settings(),
                         }));
                     }
                 }

@@ -35,7 +35,7 @@ pub(crate) struct CollectArgs {
     /// Seed of the reset, policy and (RND) update streams and of the networks' initialisation.
     #[arg(long)]
     seed: Option<u64>,
-    /// RND: the engine, fused (the CPU engine) or a Burn backend (ndarray, flex, wgpu).
+    /// RND: the engine, fused (the CPU engine) or a Burn backend (ndarray, flex, wgpu, cuda).
     #[arg(long)]
     backend: Option<fbm::backend::Compute>,
     /// RND: hidden width of every network (URLB 1024).

@@ -24,7 +24,7 @@ pub(crate) struct TrainArgs {
     /// Continue the run in this directory from its latest checkpoint (its config; `--set` may raise run.steps).
     #[arg(long, conflicts_with_all = ["config", "out"])]
     resume: Option<PathBuf>,
-    /// Backend override: ndarray, flex, wgpu or fused (the hand-written CPU step).
+    /// Backend override: ndarray, flex, wgpu, cuda or fused (the hand-written CPU step).
     #[arg(long)]
     backend: Option<fbm::backend::Compute>,
 }

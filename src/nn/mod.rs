@@ -213,7 +213,16 @@ pub fn tensor2<B: Backend>(
     device: &B::Device,
 ) -> Tensor<B, 2> {
     assert_eq!(v.len(), rows * cols, "tensor data of the wrong size");
-    Tensor::from_data(TensorData::new(v.to_vec(), [rows, cols]), device)
+    upload(TensorData::new(v.to_vec(), [rows, cols]), device)
+}
+
+/// A tensor of any kind from host data: a counted upload ([`host_uploads`]).
+pub fn upload<B: Backend, const D: usize, K: burn::tensor::BasicOps<B>>(
+    data: TensorData,
+    device: &B::Device,
+) -> Tensor<B, D, K> {
+    HOST_UPLOADS.with(|c| c.set(c.get() + 1));
+    Tensor::from_data(data, device)
 }
 
 /// A tensor's values, row-major, on the CPU.
@@ -227,6 +236,13 @@ pub fn to_vec<B: Backend, const D: usize>(t: Tensor<B, D>) -> Vec<f32> {
 
 thread_local! {
     static HOST_READS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+    static HOST_UPLOADS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+/// How many host-to-device uploads ([`tensor2`], [`upload`]) this thread has made: an update uploads each
+/// batch field once, whatever the batch size or window length (tests/train.rs).
+pub fn host_uploads() -> usize {
+    HOST_UPLOADS.with(|c| c.get())
 }
 
 fn count_host_read() {

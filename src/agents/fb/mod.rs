@@ -697,7 +697,7 @@ impl<B: AutodiffBackend> FbAgent<B> {
         let next_goal = tensor2::<B>(&batch.next_goal, n, gd, dev); // [N, b_dim]
 
         // z: the sphere prior, with masked rows replaced by B (online, no grad) of another batch state g_{P(i)}
-        let perm = Tensor::<Inner<B>, 1, Int>::from_data(
+        let perm: Tensor<Inner<B>, 1, Int> = crate::nn::upload(
             TensorData::new(
                 noise.perm.iter().map(|&i| i as i64).collect::<Vec<_>>(),
                 [n],
@@ -714,7 +714,7 @@ impl<B: AutodiffBackend> FbAgent<B> {
             self.model.nets.b = self.model.nets.b.clone().power_step();
         }
         let b_mix = self.model.nets.b.valid().forward_at(goal, at(&t_perm)); // [N, d]
-        let mask = Tensor::<Inner<B>, 2, Bool>::from_data(
+        let mask: Tensor<Inner<B>, 2, Bool> = crate::nn::upload(
             TensorData::new(
                 noise
                     .mix
@@ -746,10 +746,9 @@ impl<B: AutodiffBackend> FbAgent<B> {
         let (tf1, tf2) = self
             .f_target
             .forward_at(next_sa, next_obs, z_inner.clone(), at(&next_t)); // [N, d] each
-        let tb = self.b_target.forward_at(
-            tensor2::<Inner<B>>(&batch.next_goal, n, gd, dev),
-            at(&next_t),
-        ); // [N, d]
+        let tb = self
+            .b_target
+            .forward_at(next_goal.clone().inner(), at(&next_t)); // [N, d]
         let m_bar = tf1
             .matmul(tb.clone().transpose())
             .min_pair(tf2.matmul(tb.transpose())); // [N, N]

@@ -499,8 +499,8 @@ impl<B: AutodiffBackend> HilpAgent<B> {
     }
 
     /// The Hilbert value loss (§4.3) on the autodiff graph, with its metrics and φ_1(s) (for the running
-    /// mean). Targets come from the target φs without a graph.
-    pub fn phi_loss(&self, x: &HilpInputs) -> (Tensor<B, 1>, HilpMetrics, Vec<f32>) {
+    /// mean, without a graph). Targets come from the target φs without a graph.
+    pub fn phi_loss(&self, x: &HilpInputs) -> (Tensor<B, 1>, HilpMetrics, Tensor<Inner<B>, 2>) {
         let (n, gd, dev) = (x.reached.len(), self.phi_width(), &self.device);
         let gamma = self.cfg.phi_discount;
         let s = tensor2::<Inner<B>>(&x.fb.goal, n, gd, dev); // [N, g]
@@ -554,7 +554,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
             },
             None => HilpMetrics::default(),
         };
-        (loss, metrics, to_vec(phi1_s.detach()))
+        (loss, metrics, phi1_s.inner())
     }
 
     /// Width of φ's input: a goal, or B's window of `(g_k, a_k)` pairs.
@@ -633,9 +633,18 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         let (n, d) = (x.reached.len(), self.cfg.archi.z_dim);
         assert_eq!(n, self.cfg.batch_size, "batch of the wrong size");
         let (phi_loss, mut metrics, phi1_s) = self.phi_loss(x);
-        // z mixing and the cumulant φ(s') − φ̄ read φ̄ from before this step's update (§4.8)
-        let features = self.features(&x.fb.next_goal); // [N, d]
-        update_mean(&mut self.running_mean, &phi1_s, self.cfg.mean_rate);
+        // z mixing and the cumulant φ(s') − φ̄ read φ̄ from before this step's update (§4.8); φ_1(s') and
+        // φ_1(s) come to the host in one read (the pseudo-inverse and the float64 mean are taken there)
+        let w = self.phi_width();
+        let phi1_next = self
+            .phi
+            .phi1
+            .valid()
+            .forward(tensor2(&x.fb.next_goal, n, w, &self.device)); // [N, d]
+        let both = to_vec(Tensor::cat(vec![phi1_next, phi1_s], 0)); // [2N, d]
+        let (phi1_next, phi1_s) = both.split_at(n * d);
+        let features = centred(phi1_next, &self.running_mean); // [N, d]
+        update_mean(&mut self.running_mean, phi1_s, self.cfg.mean_rate);
         let z = mix_z(&features, noise, d);
 
         let sf_loss = self.sf_loss(x, noise, &features, &z);
