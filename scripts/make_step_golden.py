@@ -284,20 +284,27 @@ def clamped_step(opt, params, clamp):
     opt.step()
 
 
-def hilp_golden():
+def hilp_golden(name="hilp"):
     """HILP's update (algorithms §4.3-§4.8, in §4.8's order): the value loss on the two φs with targets from
     the target φs; the cumulant φ_1(s') − φ̄ with φ̄ from before this update, then φ̄'s update with φ_1(s); z
     mixing by the features' pseudo-inverse second moment; the ψ loss and step; the φ targets' Polyak step, then
     φ's step; the actor loss through the updated ψ and its step; ψ's target's Polyak step."""
-    with open(os.path.join(FIXTURES, "step_inputs_hilp.json")) as f:
+    with open(os.path.join(FIXTURES, f"step_inputs_{name}.json")) as f:
         inp = json.load(f)
     n, od, ad, d = inp["n"], inp["obs_dim"], inp["act_dim"], inp["z_dim"]
     p, fh = inp["psi"][1]["shape"][0], inp["psi"][-8]["shape"][1]
     ph, ah = inp["phi1"][0]["shape"][1], inp["actor"][-4]["shape"][1]
-    phi1, phi2 = Phi(od, d, ph), Phi(od, d, ph)
-    psi, actor = Forward(od + ad, od, d, p, fh, 1), Actor(od, od, ad, d, p, ah, 1)
+    # HILP-M (`memory` in the fixture): φ is B's GRU encoder over (g, a) windows, unnormalised; ψ and π are
+    # FB-M's F and actor over (o, a) windows
+    memory = inp.get("memory")
+    gru = (od + ad, p, memory["gru_dim"]) if memory else None
+    sd, pd, gd = (inp["sa_dim"], inp["pi_dim"], inp["b_dim"]) if memory else (od + ad, od, od)
+    make_phi = (lambda: GruEncoder(*gru, d, False)) if memory else (lambda: Phi(gd, d, ph))
+    make_psi = lambda: Forward(sd, od, d, p, fh, 1, gru)
+    phi1, phi2 = make_phi(), make_phi()
+    psi, actor = make_psi(), Actor(pd, od, ad, d, p, ah, 1, gru)
     load(phi1, inp["phi1"]), load(phi2, inp["phi2"]), load(psi, inp["psi"]), load(actor, inp["actor"])
-    phi1_t, phi2_t, psi_t = Phi(od, d, ph), Phi(od, d, ph), Forward(od + ad, od, d, p, fh, 1)
+    phi1_t, phi2_t, psi_t = make_phi(), make_phi(), make_psi()
     for t, o in ((phi1_t, phi1), (phi2_t, phi2), (psi_t, psi)):
         t.load_state_dict(o.state_dict())
     mean = torch.tensor(inp["running_mean"])
@@ -309,8 +316,9 @@ def hilp_golden():
     steps = []
     for s in inp["steps"]:
         t = lambda k, w: torch.tensor(s[k]).reshape(n, w)
-        obs, sa, next_obs = t("obs", od), t("sa", od + ad), t("next_obs", od)
-        g_s, g_next, g_plus = t("goal", od), t("next_goal", od), t("future_goal", od)
+        obs, sa, next_obs = t("obs", od), t("sa", sd), t("next_obs", od)
+        prefix, next_pi = t("next_sa_prefix", sd - ad), t("next_pi", pd)
+        g_s, g_next, g_plus = t("goal", gd), t("next_goal", gd), t("future_goal", gd)
         reached = torch.tensor(s["reached"]).reshape(n, 1)
         gamma = inp["discount"] * torch.tensor(s["discount"]).reshape(n, 1)
 
@@ -344,8 +352,8 @@ def hilp_golden():
 
         # the ψ loss (§4.4): the target head with the smaller ψ̄·z, row by row
         with torch.no_grad():
-            a_next = smooth(actor(next_obs, next_obs, z), t("target_noise", ad), clip)
-            t1, t2 = psi_t(torch.cat([next_obs, a_next], 1), next_obs, z)
+            a_next = smooth(actor(next_pi, next_obs, z), t("target_noise", ad), clip)
+            t1, t2 = psi_t(torch.cat([prefix, a_next], 1), next_obs, z)
             first = ((t1 * z).sum(1, keepdim=True) <= (t2 * z).sum(1, keepdim=True)).double()
             target = features + gamma * (first * t1 + (1 - first) * t2)
         psi1, psi2 = psi(sa, obs, z)
@@ -359,8 +367,8 @@ def hilp_golden():
         phi_loss.backward()
         clamped_step(opt_phi, list(phi1.parameters()) + list(phi2.parameters()), clamp)
 
-        a = smooth(actor(next_obs, next_obs, z), t("actor_noise", ad), clip)
-        q1, q2 = psi(torch.cat([next_obs, a], 1), next_obs, z)
+        a = smooth(actor(next_pi, next_obs, z), t("actor_noise", ad), clip)
+        q1, q2 = psi(torch.cat([prefix, a], 1), next_obs, z)
         actor_loss = -torch.minimum((q1 * z).sum(1), (q2 * z).sum(1)).mean()
         opt_a.zero_grad(set_to_none=True)
         actor_loss.backward()
@@ -375,9 +383,9 @@ def hilp_golden():
                         "phi2_target": dump(phi2_t), "psi": dump(psi), "psi_target": dump(psi_t),
                         "actor": dump(actor)},
         })
-        print(f"hilp step {len(steps) - 1}: phi {phi_loss.item():.6f} sf {sf_loss.item():.6f} "
+        print(f"{name} step {len(steps) - 1}: phi {phi_loss.item():.6f} sf {sf_loss.item():.6f} "
               f"actor {actor_loss.item():.6f} mixed {sum(s['mix'])} reached {int(reached.sum())}")
-    path = os.path.join(FIXTURES, "step_golden_hilp.json")
+    path = os.path.join(FIXTURES, f"step_golden_{name}.json")
     with open(path, "w") as f_out:
         json.dump({"torch": torch.__version__, "dtype": "float64", "steps": steps}, f_out)
     print(f"wrote {path}")
@@ -386,7 +394,8 @@ def hilp_golden():
 def main():
     for name in ("fb", "fb_stack", "fbm", "fbm_f_pi", "fbm_b"):
         golden(name)
-    hilp_golden()
+    hilp_golden("hilp")
+    hilp_golden("hilp_m")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-//! The training update against PyTorch for FB, FB-stack, FB-M (GRU on F, B and π; on F and π; on B) and HILP:
+//! The training update against PyTorch for FB, FB-stack, FB-M (GRU on F, B and π; on F and π; on B), HILP
+//! and HILP-M (GRU on φ, ψ and π):
 //! two updates from the same weights, batches and random draws, computed by `scripts/make_step_golden.py`
 //! with torch.nn layers, torch.nn.GRU, autograd and torch.optim.Adam in float64 from the spec (algorithms
 //! §1–§5), and by both fbm engines (Burn's autodiff and the fused CPU step).
@@ -498,50 +499,85 @@ fn hilp_cfg() -> HilpConfig {
     }
 }
 
-fn hilp_draws(rng: &mut StdRng) -> (HilpInputs, FbNoise) {
+/// HILP, and HILP-M with a GRU of width 8 on φ, ψ and π (windows of 3 steps, φ's of 2).
+fn hilp_cases() -> [(&'static str, Inputs); 2] {
+    [("hilp", Inputs::Flat), ("hilp_m", fbm_on(MemoryOn::All))]
+}
+
+fn hilp_draws(inputs: Inputs, rng: &mut StdRng) -> (HilpInputs, FbNoise) {
     let c = hilp_cfg();
-    let mut x = HilpInputs::random(N, OBS, ACT, rng);
+    let mut x = match inputs {
+        Inputs::Flat => HilpInputs::random(N, OBS, ACT, rng),
+        windowed => {
+            // FB-M's random windows; every fourth g⁺ window is the one at s, so that goal is reached
+            let fb = fbm::bench::random_fb_inputs(windowed, N, OBS, ACT, rng);
+            let w = windowed.b_dim(OBS, ACT);
+            let mut future_goal = FbBatch::random(N, w, 1, 1, rng).obs;
+            let mut reached = vec![0.0; N];
+            for i in (0..N).step_by(4) {
+                future_goal[i * w..(i + 1) * w].copy_from_slice(&fb.goal[i * w..(i + 1) * w]);
+                reached[i] = 1.0;
+            }
+            HilpInputs {
+                fb,
+                future_goal,
+                reached,
+            }
+        }
+    };
     x.fb.discount[3] = 0.0;
     let noise = FbNoise::sample(N, c.archi.z_dim, ACT, c.z_mix_ratio, c.actor_noise_std, rng);
     (x, noise)
 }
 
 #[test]
-#[ignore = "writes tests/fixtures/step_inputs_hilp.json; run by hand before scripts/make_step_golden.py"]
+#[ignore = "writes tests/fixtures/step_inputs_hilp*.json; run by hand before scripts/make_step_golden.py"]
 fn write_hilp_step_inputs() {
     let dev = Default::default();
     let c = hilp_cfg();
-    let agent = HilpAgent::<B>::new(c, OBS, ACT, OBS, 3, &dev);
-    let mut rng = StdRng::seed_from_u64(12);
-    let running_mean: Vec<f32> = (0..c.archi.z_dim).map(|k| 0.1 * (k as f32 - 1.5)).collect();
-    let steps: Vec<Value> = (0..STEPS)
-        .map(|_| {
-            let (x, noise) = hilp_draws(&mut rng);
-            let b = &x.fb;
-            json!({
-                "obs": b.obs, "sa": b.sa, "next_obs": b.next_obs, "next_sa_prefix": b.next_sa_prefix,
-                "next_pi": b.next_pi, "goal": b.goal, "next_goal": b.next_goal, "discount": b.discount,
-                "future_goal": x.future_goal,
-                "reached": x.reached, "z_prior": noise.z_prior, "mix": noise.mix, "perm": noise.perm,
-                "target_noise": noise.target_noise, "actor_noise": noise.actor_noise,
+    for (name, inputs) in hilp_cases() {
+        let agent = HilpAgent::<B>::with_inputs(c, inputs, OBS, ACT, OBS, 3, &dev);
+        let mut rng = StdRng::seed_from_u64(12);
+        let running_mean: Vec<f32> = (0..c.archi.z_dim).map(|k| 0.1 * (k as f32 - 1.5)).collect();
+        let steps: Vec<Value> = (0..STEPS)
+            .map(|_| {
+                let (x, noise) = hilp_draws(inputs, &mut rng);
+                let b = &x.fb;
+                json!({
+                    "obs": b.obs, "sa": b.sa, "next_obs": b.next_obs, "next_sa_prefix": b.next_sa_prefix,
+                    "next_pi": b.next_pi, "goal": b.goal, "next_goal": b.next_goal, "discount": b.discount,
+                    "future_goal": x.future_goal,
+                    "reached": x.reached, "z_prior": noise.z_prior, "mix": noise.mix, "perm": noise.perm,
+                    "target_noise": noise.target_noise, "actor_noise": noise.actor_noise,
+                })
             })
-        })
-        .collect();
-    let phi = agent.phi.valid();
-    let body = json!({
-        "method": "hilp", "n": N, "obs_dim": OBS, "act_dim": ACT, "z_dim": c.archi.z_dim,
-        "lr": c.lr, "phi_lr": c.phi_lr, "adam_epsilon": c.adam_epsilon, "grad_clip": c.grad_clip,
-        "discount": c.discount, "tau": c.tau, "phi_discount": c.phi_discount, "phi_tau": c.phi_tau,
-        "expectile": c.expectile, "mean_rate": c.mean_rate, "actor_noise_clip": c.actor_noise_clip,
-        "phi1": tensors(&phi.phi1), "phi2": tensors(&phi.phi2), "psi": tensors(&agent.sf.valid()),
-        "actor": tensors(&agent.actor.valid()), "running_mean": running_mean, "steps": steps,
-    });
-    std::fs::write(fixture("step_inputs_hilp.json"), body.to_string()).unwrap();
+            .collect();
+        let phi = agent.phi.valid();
+        let mut body = json!({
+            "method": name, "n": N, "obs_dim": OBS, "act_dim": ACT, "z_dim": c.archi.z_dim,
+            "lr": c.lr, "phi_lr": c.phi_lr, "adam_epsilon": c.adam_epsilon, "grad_clip": c.grad_clip,
+            "discount": c.discount, "tau": c.tau, "phi_discount": c.phi_discount, "phi_tau": c.phi_tau,
+            "expectile": c.expectile, "mean_rate": c.mean_rate, "actor_noise_clip": c.actor_noise_clip,
+            "phi1": tensors(&phi.phi1), "phi2": tensors(&phi.phi2), "psi": tensors(&agent.sf.valid()),
+            "actor": tensors(&agent.actor.valid()), "running_mean": running_mean, "steps": steps,
+        });
+        if let Inputs::Memory(m) = inputs {
+            body["memory"] = json!({"on": m.on, "gru_dim": m.gru_dim});
+            body["sa_dim"] = json!(inputs.sa_dim(OBS, ACT));
+            body["pi_dim"] = json!(inputs.pi_dim(OBS, ACT));
+            body["b_dim"] = json!(inputs.b_dim(OBS, ACT));
+        }
+        std::fs::write(
+            fixture(&format!("step_inputs_{name}.json")),
+            body.to_string(),
+        )
+        .unwrap();
+    }
 }
 
-fn hilp_from(inputs: &Value) -> HilpAgent<B> {
+fn hilp_from(kind: Inputs, inputs: &Value) -> HilpAgent<B> {
     let dev = Default::default();
-    let mut a = HilpAgent::<B>::new(hilp_cfg(), OBS, ACT, OBS, 99, &dev);
+    let mut a = HilpAgent::<B>::with_inputs(hilp_cfg(), kind, OBS, ACT, OBS, 99, &dev);
     a.phi.phi1 = scatter(a.phi.phi1.clone(), &flat_of(&inputs["phi1"]));
     a.phi.phi2 = scatter(a.phi.phi2.clone(), &flat_of(&inputs["phi2"]));
     a.sf = scatter(a.sf.clone(), &flat_of(&inputs["psi"]));
@@ -592,34 +628,44 @@ fn hilp_check(a: &HilpAgent<B>, m: &HilpMetrics, want: &Value, ctx: &str) -> (f3
     (worst_m, worst_w)
 }
 
-#[test]
-fn hilp_update_matches_pytorch() {
+fn hilp_matches_pytorch(name: &str, kind: Inputs) {
     let _serial = common::serial();
-    let read = |n: &str| -> Value {
-        serde_json::from_str(&std::fs::read_to_string(fixture(n)).unwrap()).unwrap()
+    let read = |n: String| -> Value {
+        serde_json::from_str(&std::fs::read_to_string(fixture(&n)).unwrap()).unwrap()
     };
-    let (inputs, golden) = (read("step_inputs_hilp.json"), read("step_golden_hilp.json"));
+    let inputs = read(format!("step_inputs_{name}.json"));
+    let golden = read(format!("step_golden_{name}.json"));
     let steps = inputs["steps"].as_array().unwrap();
     let want = golden["steps"].as_array().unwrap();
     assert_eq!((steps.len(), want.len()), (STEPS, STEPS));
-    let mut burn = hilp_from(&inputs);
+    let mut burn = hilp_from(kind, &inputs);
     let mut fused = FusedHilp::from_agent(&burn);
-    let mut out = hilp_from(&inputs);
+    let mut out = hilp_from(kind, &inputs);
     let (mut worst_m, mut worst_w) = ([0.0f32; 2], [0.0f32; 2]);
     for (s, (step, want)) in steps.iter().zip(want).enumerate() {
         let (x, noise) = hilp_step_of(step);
         let m = burn.step(&x, &noise);
-        let (a, b) = hilp_check(&burn, &m, want, &format!("hilp burn step {s}"));
+        let (a, b) = hilp_check(&burn, &m, want, &format!("{name} burn step {s}"));
         worst_m[0] = worst_m[0].max(a);
         worst_w[0] = worst_w[0].max(b);
         let m = fused.step(&x, &noise);
         fused.export_into(&mut out);
-        let (a, b) = hilp_check(&out, &m, want, &format!("hilp fused step {s}"));
+        let (a, b) = hilp_check(&out, &m, want, &format!("{name} fused step {s}"));
         worst_m[1] = worst_m[1].max(a);
         worst_w[1] = worst_w[1].max(b);
     }
     eprintln!(
-        "hilp against PyTorch {}: metrics worst relative burn {:e}, fused {:e}; weights worst burn {:.4} lr, fused {:.4} lr",
+        "{name} against PyTorch {}: metrics worst relative burn {:e}, fused {:e}; weights worst burn {:.4} lr, fused {:.4} lr",
         golden["torch"], worst_m[0], worst_m[1], worst_w[0], worst_w[1]
     );
+}
+
+#[test]
+fn hilp_update_matches_pytorch() {
+    hilp_matches_pytorch("hilp", hilp_cases()[0].1);
+}
+
+#[test]
+fn hilp_m_update_matches_pytorch() {
+    hilp_matches_pytorch("hilp_m", hilp_cases()[1].1);
 }
