@@ -474,6 +474,17 @@ fn configs_resolve_through_their_bases() {
     );
 }
 
+/// Widths 16 and z 4: the host-traffic tests' networks.
+fn tiny_archi() -> fbm::agents::fb::nets::Archi {
+    fbm::agents::fb::nets::Archi {
+        z_dim: 4,
+        preprocessor_dim: 16,
+        forward_hidden: 16,
+        backward_hidden: 16,
+        actor_hidden: 16,
+    }
+}
+
 /// A Burn update makes no host read (`nn::host_reads`: every `to_vec` and `scalar` in the project) when
 /// the training loop has not asked for its metrics, the loop's state between log steps: FB and FB-M (the GRU
 /// on F, B and π) none at all, HILP the one its design needs (φ_1(s) for the running mean φ̄ and φ_1(s') for
@@ -481,7 +492,7 @@ fn configs_resolve_through_their_bases() {
 /// five more.
 #[test]
 fn burn_updates_read_the_host_only_at_log_steps() {
-    use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryOn};
+    use fbm::agents::fb::nets::{Inputs, MemoryConfig, MemoryOn};
     use fbm::agents::fb::{FbConfig, FbNoise};
     use fbm::agents::hilp::{HilpAgent, HilpConfig, HilpInputs};
     use fbm::nn::host_reads;
@@ -491,13 +502,7 @@ fn burn_updates_read_the_host_only_at_log_steps() {
     let _serial = common::serial();
     let (n, od, ad) = (16, 7, 3);
     let dev = Default::default();
-    let archi = Archi {
-        z_dim: 4,
-        preprocessor_dim: 16,
-        forward_hidden: 16,
-        backward_hidden: 16,
-        actor_hidden: 16,
-    };
+    let archi = tiny_archi();
     let mut rng = StdRng::seed_from_u64(1);
     let fbm_inputs = Inputs::Memory(MemoryConfig {
         on: MemoryOn::All,
@@ -554,7 +559,7 @@ fn burn_updates_read_the_host_only_at_log_steps() {
 /// shares: next_obs, next_pi and the next (s, a) prefix.)
 #[test]
 fn burn_updates_upload_each_batch_field_once() {
-    use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryOn};
+    use fbm::agents::fb::nets::{Inputs, MemoryConfig, MemoryOn};
     use fbm::agents::fb::{FbConfig, FbNoise};
     use fbm::agents::hilp::{HilpAgent, HilpConfig, HilpInputs};
     use fbm::nn::host_uploads;
@@ -564,13 +569,7 @@ fn burn_updates_upload_each_batch_field_once() {
     let _serial = common::serial();
     let (od, ad) = (7, 3);
     let dev = Default::default();
-    let archi = Archi {
-        z_dim: 4,
-        preprocessor_dim: 16,
-        forward_hidden: 16,
-        backward_hidden: 16,
-        actor_hidden: 16,
-    };
+    let archi = tiny_archi();
     let mut rng = StdRng::seed_from_u64(2);
     let fbm_at = |l: usize| {
         Inputs::Memory(MemoryConfig {
