@@ -60,6 +60,11 @@ fn fixture(name: &str) -> PathBuf {
         .join(name)
 }
 
+/// A fixture file's JSON.
+fn read_fixture(name: &str) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(fixture(name)).unwrap()).unwrap()
+}
+
 /// A module's tensors in Burn's visit order, each as `{shape, values}`.
 fn tensors<BK: burn::prelude::Backend, M: Module<BK>>(m: &M) -> Value {
     let ix = ParamIndex::of(m);
@@ -291,11 +296,8 @@ fn check_weights(a: &FbAgent<B>, want: &Value, ctx: &str) -> f32 {
 /// `grad_tol`: the gradients' bound, relative to max(|PyTorch's|, 1).
 fn matches_pytorch(name: &str, kind: Inputs, grad_tol: f32) {
     let _serial = common::serial();
-    let read = |n: String| -> Value {
-        serde_json::from_str(&std::fs::read_to_string(fixture(&n)).unwrap()).unwrap()
-    };
-    let inputs = read(format!("step_inputs_{name}.json"));
-    let golden = read(format!("step_golden_{name}.json"));
+    let inputs = read_fixture(&format!("step_inputs_{name}.json"));
+    let golden = read_fixture(&format!("step_golden_{name}.json"));
     let steps = inputs["steps"].as_array().unwrap();
     let want = golden["steps"].as_array().unwrap();
     assert_eq!((steps.len(), want.len()), (STEPS, STEPS));
@@ -410,11 +412,8 @@ fn float64_gradients_child() {
         "the child's tensors are not float64"
     );
     let kind = cases().into_iter().find(|(n, _)| *n == name).unwrap().1;
-    let read = |n: String| -> Value {
-        serde_json::from_str(&std::fs::read_to_string(fixture(&n)).unwrap()).unwrap()
-    };
-    let inputs = read(format!("step_inputs_{name}.json"));
-    let golden = read(format!("step_golden_{name}.json"));
+    let inputs = read_fixture(&format!("step_inputs_{name}.json"));
+    let golden = read_fixture(&format!("step_golden_{name}.json"));
     let (worst, at) = gradients_within::<B64>(&name, kind, &inputs, &golden["steps"][0], 1e-6);
     eprintln!("{name} float64 gradients, worst at {at}");
     println!("float64 worst {worst:e}");
@@ -630,11 +629,8 @@ fn hilp_check(a: &HilpAgent<B>, m: &HilpMetrics, want: &Value, ctx: &str) -> (f3
 
 fn hilp_matches_pytorch(name: &str, kind: Inputs) {
     let _serial = common::serial();
-    let read = |n: String| -> Value {
-        serde_json::from_str(&std::fs::read_to_string(fixture(&n)).unwrap()).unwrap()
-    };
-    let inputs = read(format!("step_inputs_{name}.json"));
-    let golden = read(format!("step_golden_{name}.json"));
+    let inputs = read_fixture(&format!("step_inputs_{name}.json"));
+    let golden = read_fixture(&format!("step_golden_{name}.json"));
     let steps = inputs["steps"].as_array().unwrap();
     let want = golden["steps"].as_array().unwrap();
     assert_eq!((steps.len(), want.len()), (STEPS, STEPS));
