@@ -562,16 +562,14 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         self.inputs.b_dim(self.goal_dim, self.act_dim)
     }
 
-    /// The centred features φ_1(g) − φ̄ of rows `goals [N·phi_width]` with the current online φ_1 (no graph).
-    pub fn features(&self, goals: &[f32]) -> Vec<f32> {
+    /// φ_1(g) of rows `goals [N·phi_width]` with the current online φ_1, on the device (no graph).
+    pub fn phi1_of(&self, goals: &[f32]) -> Tensor<Inner<B>, 2> {
         let w = self.phi_width();
         let n = goals.len() / w;
-        let phi = self
-            .phi
+        self.phi
             .phi1
             .valid()
-            .forward(tensor2(goals, n, w, &self.device));
-        centred(&to_vec(phi), &self.running_mean)
+            .forward(tensor2(goals, n, w, &self.device))
     }
 
     /// The successor-feature TD loss (§4.4) for the z of this batch; `features` are φ(s') − φ̄.
@@ -635,12 +633,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         let (phi_loss, mut metrics, phi1_s) = self.phi_loss(x);
         // z mixing and the cumulant φ(s') − φ̄ read φ̄ from before this step's update (§4.8); φ_1(s') and
         // φ_1(s) come to the host in one read (the pseudo-inverse and the float64 mean are taken there)
-        let w = self.phi_width();
-        let phi1_next = self
-            .phi
-            .phi1
-            .valid()
-            .forward(tensor2(&x.fb.next_goal, n, w, &self.device)); // [N, d]
+        let phi1_next = self.phi1_of(&x.fb.next_goal); // [N, d]
         let both = to_vec(Tensor::cat(vec![phi1_next, phi1_s], 0)); // [2N, d]
         let (phi1_next, phi1_s) = both.split_at(n * d);
         let features = centred(phi1_next, &self.running_mean); // [N, d]
