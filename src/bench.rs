@@ -302,8 +302,8 @@ pub fn report(reps: usize) -> Result<ReportBench, crate::report::ReportError> {
 /// The `--serve` protocol of `benches/paired.py`, which alternates two such servers' steps so that both
 /// are timed under the same load on a shared host: after the warm-up, prints `ready`, then for each `step`
 /// line on stdin runs one step and prints its milliseconds; ends at end of input or any other line. Returns
-/// a row with no time (`NaN`): the driver has the figures.
-pub fn serve_steps(mut step: impl FnMut()) -> FbStepTime {
+/// nothing: the driver has the figures.
+pub fn serve_steps(mut step: impl FnMut()) {
     use std::io::{BufRead, Write};
     let mut out = std::io::stdout().lock();
     let ready = writeln!(out, "ready").and_then(|()| out.flush());
@@ -321,11 +321,43 @@ pub fn serve_steps(mut step: impl FnMut()) -> FbStepTime {
             }
         }
     }
-    FbStepTime {
-        ms_per_step: f64::NAN,
-        gru_forward_ms: None,
-        gru_backward_ms: None,
+}
+
+/// The row of a served bench (`--serve`): no time (`NaN`), the driver has the figures.
+const SERVED: FbStepTime = FbStepTime {
+    ms_per_step: f64::NAN,
+    gru_forward_ms: None,
+    gru_backward_ms: None,
+};
+
+/// Two warm-up calls of `step`, then either [`serve_steps`] (`serve`; returns `None`) or the milliseconds
+/// per call over `steps` calls. A GPU backend queues work, so each timing waits for `device`'s queue to
+/// drain (`B::sync`). The fused engine's GRU profile (`nn::fused::memory::profile`) is reset before the timed calls.
+fn timed_steps<B: burn::prelude::Backend>(
+    device: &B::Device,
+    steps: usize,
+    serve: bool,
+    mut step: impl FnMut(),
+) -> Option<f64> {
+    let sync = || B::sync(device).expect("the backend's queue failed");
+    for _ in 0..2 {
+        step();
     }
+    sync();
+    if serve {
+        serve_steps(|| {
+            step();
+            sync();
+        });
+        return None;
+    }
+    crate::nn::fused::memory::profile::take();
+    let t = Instant::now();
+    for _ in 0..steps {
+        step();
+    }
+    sync();
+    Some(1e3 * t.elapsed().as_secs_f64() / steps as f64)
 }
 
 /// The sizes `fbm bench fb` times: (name, widths, batch, FB-M's window length L = L_B and GRU width).
@@ -433,26 +465,12 @@ impl crate::backend::BackendTask for FbStepBench {
                 None => agent.step(&inputs, &noise),
             }
         };
-        for _ in 0..2 {
-            step(&mut rng);
-        }
-        // a GPU backend queues work: each timing waits for the queue to drain
-        let sync = || B::sync(&device).expect("the backend's queue failed");
-        sync();
-        if self.serve {
-            return serve_steps(|| {
-                std::hint::black_box(step(&mut rng));
-                sync();
-            });
-        }
-        profile::take();
-        let t = Instant::now();
-        for _ in 0..self.steps {
+        let Some(ms_per_step) = timed_steps::<B>(&device, self.steps, self.serve, || {
             std::hint::black_box(step(&mut rng));
-        }
-        sync();
+        }) else {
+            return SERVED;
+        };
         let per_step = |s: f64| 1e3 * s / self.steps as f64;
-        let ms_per_step = per_step(t.elapsed().as_secs_f64());
         let (fwd, bwd) = profile::take();
         let gru = self.fused
             && matches!(self.inputs, crate::agents::fb::nets::Inputs::Memory(m) if m.model == crate::agents::fb::nets::MemoryModel::Gru);
@@ -506,25 +524,13 @@ impl crate::backend::BackendTask for HilpStepBench {
                 None => agent.step(&inputs, &noise),
             }
         };
-        for _ in 0..2 {
-            step(&mut rng);
-        }
-        // a GPU backend queues work: each timing waits for the queue to drain
-        let sync = || B::sync(&device).expect("the backend's queue failed");
-        sync();
-        if self.serve {
-            return serve_steps(|| {
-                std::hint::black_box(step(&mut rng));
-                sync();
-            });
-        }
-        let t = Instant::now();
-        for _ in 0..self.steps {
+        let Some(ms_per_step) = timed_steps::<B>(&device, self.steps, self.serve, || {
             std::hint::black_box(step(&mut rng));
-        }
-        sync();
+        }) else {
+            return SERVED;
+        };
         FbStepTime {
-            ms_per_step: 1e3 * t.elapsed().as_secs_f64() / self.steps as f64,
+            ms_per_step,
             gru_forward_ms: None,
             gru_backward_ms: None,
         }
