@@ -485,6 +485,16 @@ fn tiny_archi() -> fbm::agents::fb::nets::Archi {
     }
 }
 
+/// HILP on [`tiny_archi`] with φ of width 16, batch `n`.
+fn tiny_hilp(n: usize) -> fbm::agents::hilp::HilpConfig {
+    fbm::agents::hilp::HilpConfig {
+        archi: tiny_archi(),
+        phi_hidden: 16,
+        batch_size: n,
+        ..fbm::agents::hilp::HilpConfig::default()
+    }
+}
+
 /// A Burn update makes no host read (`nn::host_reads`: every `to_vec` and `scalar` in the project) when
 /// the training loop has not asked for its metrics, the loop's state between log steps: FB and FB-M (the GRU
 /// on F, B and π) none at all, HILP the one its design needs (φ_1(s) for the running mean φ̄ and φ_1(s') for
@@ -494,7 +504,7 @@ fn tiny_archi() -> fbm::agents::fb::nets::Archi {
 fn burn_updates_read_the_host_only_at_log_steps() {
     use fbm::agents::fb::nets::{Inputs, MemoryConfig, MemoryOn};
     use fbm::agents::fb::{FbConfig, FbNoise};
-    use fbm::agents::hilp::{HilpAgent, HilpConfig, HilpInputs};
+    use fbm::agents::hilp::{HilpAgent, HilpInputs};
     use fbm::nn::host_reads;
     use rand::SeedableRng;
     use rand::rngs::StdRng;
@@ -534,12 +544,7 @@ fn burn_updates_read_the_host_only_at_log_steps() {
             );
         }
     }
-    let cfg = HilpConfig {
-        archi,
-        phi_hidden: 16,
-        batch_size: n,
-        ..HilpConfig::default()
-    };
+    let cfg = tiny_hilp(n);
     let mut agent = HilpAgent::<B>::new(cfg, od, ad, od, 1, &dev);
     for (read, want) in [(false, 1), (true, 6), (false, 1)] {
         agent.read_metrics = read;
@@ -561,7 +566,7 @@ fn burn_updates_read_the_host_only_at_log_steps() {
 fn burn_updates_upload_each_batch_field_once() {
     use fbm::agents::fb::nets::{Inputs, MemoryConfig, MemoryOn};
     use fbm::agents::fb::{FbConfig, FbNoise};
-    use fbm::agents::hilp::{HilpAgent, HilpConfig, HilpInputs};
+    use fbm::agents::hilp::{HilpAgent, HilpInputs};
     use fbm::nn::host_uploads;
     use rand::SeedableRng;
     use rand::rngs::StdRng;
@@ -610,12 +615,7 @@ fn burn_updates_upload_each_batch_field_once() {
     );
     let mut hilp = Vec::new();
     for n in [16, 48] {
-        let cfg = HilpConfig {
-            archi,
-            phi_hidden: 16,
-            batch_size: n,
-            ..HilpConfig::default()
-        };
+        let cfg = tiny_hilp(n);
         let mut agent = HilpAgent::<B>::new(cfg, od, ad, od, 1, &dev);
         agent.read_metrics = false;
         let x = HilpInputs::random(n, od, ad, &mut rng);
