@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Packs what scripts/gpu_check.sh needs on a GPU machine that has no Rust toolchain and no network into one
-# git-ignored folder (default .gpu/, about 40 MB): fbm and the wgpu_smoke test built here with
+# git-ignored folder (default .gpu/; fbm alone compresses to 14.7 MB): fbm and the wgpu_smoke test built here with
 # --features wgpu,cuda, stripped and xz-compressed, the MuJoCo library and model files (.mujoco/), and the
 # smoke config's dataset. On the GPU machine, from the repository root:
 #
