@@ -12,6 +12,8 @@
 //! - [`data`]: datasets (Parquet store, ExORL import, collection, occluded views, samplers). Knows episodes
 //!   and windows, nothing of networks.
 //! - [`inspect`]: the JSON replay / relabel harness behind `fbm env`.
+//! - [`render`]: pictures of the simulations by MuJoCo's renderer in an offscreen EGL context, GIF and PNG
+//!   files (`fbm render`). Knows MuJoCo's visualisation, nothing of agents.
 //! - [`report`]: IQM, stratified bootstrap CIs, the paper's tables and figures from evaluation scores.
 //!   Knows numbers, nothing of Burn.
 //! - [`rollout`]: running policies in environments, episodes in parallel.
@@ -28,6 +30,7 @@ pub mod env;
 pub mod explore;
 pub mod inspect;
 pub mod nn;
+pub mod render;
 pub mod report;
 pub mod rollout;
 pub mod train;

@@ -9,6 +9,7 @@ use cli::bench::{BenchCommand, bench_command};
 use cli::data::{CollectArgs, DatasetCommand, collect, dataset_command};
 use cli::env::{EnvCommand, RolloutArgs, env_command, rollout};
 use cli::prompt::{PromptArgs, prompt};
+use cli::render::{RenderArgs, render};
 use cli::report::{ReportArgs, report};
 use cli::sweep::{SweepCommand, sweep_command};
 use cli::train::{ConfigArgs, EvalArgs, TrainArgs, config, evaluate, train};
@@ -33,6 +34,9 @@ enum Command {
     /// Prompt a checkpoint zero-shot (by task, by rewards over dataset states, or by a stored z), roll the
     /// policy out and print the rollouts' returns on every task of the domain.
     Prompt(PromptArgs),
+    /// Draw rollouts with MuJoCo's renderer (offscreen EGL) as an animated GIF or PNG frames: a checkpoint
+    /// prompted by a task (several side by side), random actions, or a dataset episode replayed.
+    Render(RenderArgs),
     /// Roll out a uniform random policy and print every task's return (mean and IQM over episodes).
     Rollout(RolloutArgs),
     /// Inspect the simulator: replay actions from a physics state, relabel stored states, list tasks.
@@ -75,6 +79,7 @@ fn main() {
         Command::Config(a) => config(a),
         Command::Eval(a) => evaluate(a),
         Command::Prompt(a) => prompt(a),
+        Command::Render(a) => render(a),
         Command::Env(c) => env_command(c),
         Command::Collect(a) => collect(a),
         Command::Dataset(c) => dataset_command(c),

@@ -56,6 +56,13 @@ pub struct Step<'a, E> {
     pub info: &'a [StepInfo],
 }
 
+/// Something that watches a rollout besides the scoring (a frame recorder, a state logger): it sees the
+/// environments and first observations after the reset, then every step.
+pub trait Watcher<E> {
+    fn first(&mut self, _envs: &[E], _obs: &[f32]) {}
+    fn step(&mut self, _step: &Step<E>) {}
+}
+
 /// Resets `envs`, then steps them in lockstep with `policy` for a whole episode (1000 steps); `first` sees
 /// the environments and first observations after the reset, `observe` each step. Returns every episode's
 /// task return.

@@ -5,6 +5,7 @@ pub mod bench;
 pub mod data;
 pub mod env;
 pub mod prompt;
+pub mod render;
 pub mod report;
 pub mod sweep;
 pub mod train;

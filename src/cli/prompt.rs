@@ -30,6 +30,16 @@ pub(crate) struct PromptArgs {
     /// Rollouts of the prompted policy.
     #[arg(long, default_value_t = 5)]
     episodes: usize,
+    /// Draw the rollouts (one after another) into this animated GIF with MuJoCo's renderer (offscreen EGL);
+    /// the picture options are `fbm render`'s.
+    #[arg(long)]
+    render: Option<PathBuf>,
+    #[command(flatten)]
+    pictures: super::render::PictureArgs,
+    /// Write the visited states of the rollouts in the dataset layout (Parquet: true observations, actions,
+    /// physics states), for scoring them with one's own reward function.
+    #[arg(long)]
+    states_out: Option<PathBuf>,
     #[command(flatten)]
     model: super::train::ModelArgs,
 }
@@ -141,6 +151,27 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
         },
         _ => unreachable!("clap requires one of --task, --rewards, --z"),
     };
+    let title = format!("{} step {}", cfg.run.method, state.step);
+    let mut recorder = match (&a.render, &a.pictures.frames_dir) {
+        (None, None) => None,
+        _ => {
+            let mut r = fbm::render::Recorder::new(a.pictures.spec(domain, title)?, task.name());
+            // fail before the rollouts on a machine without EGL
+            r.open(&fbm::env::Simulator::new(domain, a.model.dynamics)?)?;
+            Some(r)
+        }
+    };
+    let mut log = a
+        .states_out
+        .as_ref()
+        .map(|_| fbm::data::collect::StateLog::new());
+    let mut watchers: Vec<&mut dyn fbm::rollout::Watcher<_>> = Vec::new();
+    if let Some(r) = recorder.as_mut() {
+        watchers.push(r);
+    }
+    if let Some(l) = log.as_mut() {
+        watchers.push(l);
+    }
     let out = train::run_prompt_task(
         kind,
         PromptTask {
@@ -154,8 +185,23 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
             occlusion: a.model.occlusion.unwrap_or(f),
             dynamics: a.model.dynamics,
             seed: a.model.seed,
+            watchers,
         },
     )?;
+    if let Some(r) = recorder.as_mut() {
+        r.finish()?;
+        let frames: Vec<fbm::render::Frame> = r.clip().into_iter().cloned().collect();
+        super::render::write_frames(&a.pictures, a.render.as_deref(), &frames)?;
+        eprintln!(
+            "rendered {} frames on {}",
+            r.rendered,
+            r.gl_renderer().unwrap_or("?")
+        );
+    }
+    if let (Some(p), Some(log)) = (&a.states_out, log) {
+        let ds = log.into_dataset(domain, a.model.seed, a.model.dynamics);
+        fbm::data::store::save(&ds, p)?;
+    }
     if let Some(p) = &a.save_z {
         let json = serde_json::json!({"z": out.z, "checkpoint": ckpt, "step": state.step});
         write_atomic(p, &serde_json::to_string_pretty(&json)?)?;

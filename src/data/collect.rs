@@ -118,3 +118,65 @@ pub fn collect(
     }
     Ok(ds)
 }
+
+/// A rollout's visited states in the dataset layout (`fbm prompt --states-out`): per episode, row 0 the reset
+/// with the dummy zero action, row t the action taken and the true observation and physics state that
+/// followed (as collection records them; the occluded observations the agent saw are not stored).
+pub struct StateLog {
+    episodes: Vec<Episode>,
+}
+
+impl StateLog {
+    pub fn new() -> StateLog {
+        StateLog {
+            episodes: Vec::new(),
+        }
+    }
+
+    fn record(ep: &mut Episode, sim: &crate::env::Simulator) {
+        ep.obs.extend_from_slice(&sim.observation());
+        sim.physics().write_state(&mut ep.physics);
+    }
+
+    /// The recorded episodes as a dataset of `domain` (collector `prompt`).
+    pub fn into_dataset(self, domain: Domain, seed: u64, dynamics: Dynamics) -> Dataset {
+        let meta = DatasetMeta::new(domain, "prompt", Some(seed), dynamics, mujoco_version());
+        let mut ds = Dataset::new(meta);
+        for e in &self.episodes {
+            ds.push_episode(&e.obs, &e.actions, &e.physics);
+        }
+        ds
+    }
+}
+
+impl Default for StateLog {
+    fn default() -> Self {
+        StateLog::new()
+    }
+}
+
+impl<E: crate::env::Environment> crate::rollout::Watcher<E> for StateLog {
+    fn first(&mut self, envs: &[E], _obs: &[f32]) {
+        self.episodes = envs
+            .iter()
+            .map(|env| {
+                let sim = env.simulator();
+                let mut ep = Episode {
+                    obs: Vec::new(),
+                    actions: vec![0.0; sim.domain().act_dim()],
+                    physics: Vec::new(),
+                };
+                StateLog::record(&mut ep, sim);
+                ep
+            })
+            .collect();
+    }
+    fn step(&mut self, s: &crate::rollout::Step<E>) {
+        let ad = s.actions.len() / s.envs.len().max(1);
+        for (i, (ep, env)) in self.episodes.iter_mut().zip(s.envs).enumerate() {
+            ep.actions
+                .extend_from_slice(&s.actions[i * ad..(i + 1) * ad]);
+            StateLog::record(ep, env.simulator());
+        }
+    }
+}

@@ -92,6 +92,22 @@ impl Physics {
             .name_to_id(kind, name)
             .ok_or_else(|| EnvError::Model(format!("the model has no {kind:?} named '{name}'")))
     }
+    /// The name of object `id` of `kind` ("" when it has none).
+    pub fn name_of(&self, kind: MjtObjBase, id: usize) -> &str {
+        self.model.id_to_name(kind, id).unwrap_or("")
+    }
+    /// Cameras of the model.
+    pub fn ncam(&self) -> usize {
+        self.m().ncam.max(0) as usize
+    }
+    /// The raw model, for MuJoCo's visualisation calls (`crate::render`), which only read it.
+    pub(crate) fn model_ptr(&self) -> *const ffi::mjModel {
+        self.m()
+    }
+    /// The raw data, for `mjv_updateScene` (`crate::render`), which reads it and writes nothing.
+    pub(crate) fn data_ptr(&self) -> *mut ffi::mjData {
+        self.data.as_ptr()
+    }
     /// `jnt_type` of every joint (mjtJoint as i32).
     pub fn joint_types(&self) -> &[i32] {
         let n = self.m().njnt as usize;

@@ -13,6 +13,7 @@ use crate::data::sampler::{
 use crate::data::views::Views;
 use crate::data::{DataError, Dataset};
 use crate::env::{Dynamics, Env, Environment, Occluded, Occlusion, Task};
+use crate::rollout::Watcher;
 
 /// One evaluation episode's return.
 #[derive(Clone, Debug, PartialEq)]
@@ -162,22 +163,32 @@ fn task_envs(task: Task, ti: usize, spec: &EvalSpec) -> Result<Vec<Occluded<Env>
 /// task of the domain (in registry order) from the same trajectory. The episodes reset and occlude as
 /// evaluation's episodes of `task` do when it is the only task asked for, so a prompt by `task` earns that
 /// task's evaluation returns.
+/// `watchers` see the rollout as it runs (`fbm prompt --render`, `--states-out`); they do not change it.
 pub fn rollout_z(
     model: &dyn ZeroShot,
     spec: &EvalSpec,
     task: Task,
     z: &[f32],
+    watchers: &mut [&mut dyn Watcher<Occluded<Env>>],
 ) -> Result<Vec<Vec<f64>>, DataError> {
     let mut envs = task_envs(task, 0, spec)?;
     let n_tasks = task.domain.tasks().count();
     let all_z: Vec<f32> = (0..envs.len()).flat_map(|_| z.iter().copied()).collect();
     let mut policy = model.policy(all_z);
     let mut returns = vec![vec![0.0f64; n_tasks]; envs.len()];
+    // both callbacks reach the watchers (one at a time)
+    let watchers = std::cell::RefCell::new(watchers);
     crate::rollout::run(
         &mut envs,
         policy.as_mut(),
-        |_, _| {},
+        |envs, obs| {
+            watchers
+                .borrow_mut()
+                .iter_mut()
+                .for_each(|w| w.first(envs, obs))
+        },
         |step| {
+            watchers.borrow_mut().iter_mut().for_each(|w| w.step(&step));
             for (r, env) in returns.iter_mut().zip(step.envs) {
                 for (acc, x) in r.iter_mut().zip(env.simulator().rewards()) {
                     *acc += x;

@@ -606,6 +606,8 @@ pub struct PromptTask<'a> {
     pub occlusion: crate::env::Occlusion,
     pub dynamics: crate::env::Dynamics,
     pub seed: u64,
+    /// What watches the rollouts besides the scoring (`--render`'s recorder, `--states-out`'s log).
+    pub watchers: Vec<&'a mut dyn crate::rollout::Watcher<crate::env::Occluded<crate::env::Env>>>,
 }
 
 /// What a prompt used and earned.
@@ -662,7 +664,8 @@ impl BackendTask for PromptTask<'_> {
                 (z, None)
             }
         };
-        let returns = eval::rollout_z(model, &spec, self.task, &z)?;
+        let mut watchers = self.watchers;
+        let returns = eval::rollout_z(model, &spec, self.task, &z, &mut watchers)?;
         Ok(PromptOutput { z, labels, returns })
     }
 }
