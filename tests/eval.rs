@@ -41,6 +41,9 @@ impl ZeroShot for Recording {
             .push((labels.to_vec(), t_last.to_vec(), rewards.to_vec()));
         self.inner.infer_z(labels, t_last, rewards)
     }
+    fn infer_goal_z(&self, label: &[f32], t_last: usize) -> Vec<f32> {
+        self.inner.infer_goal_z(label, t_last)
+    }
     fn policy(&self, z: Vec<f32>) -> Box<dyn Policy + '_> {
         Box::new(ZeroActions {
             seen: &self.seen,
@@ -444,5 +447,122 @@ fn prompts_by_task_rewards_and_z_agree_with_eval() {
     assert_eq!(o.status.code(), Some(1));
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("z_short.json") && e.contains("8"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Goal prompts: z for a goal row is the model's goal inference, which for FB is task inference with that
+/// row as the only labelled state with reward 1 (z = √d·B(g)/‖B(g)‖: the same z bit for bit as `--rewards`
+/// with one row), and for HILP the least-squares z of that one labelled state (its minimum-norm solution is
+/// φ(g) − φ̄, normalised: equal to float tolerance, the pseudo-inverse being computed in float64); a goal
+/// given as the row's physics state gives the same z as the row where B sees true observations; the
+/// rollouts report their distance to the goal; bad goal files are one sentence.
+#[test]
+fn goal_prompts_are_one_labelled_state_with_reward_one() {
+    let dir = tmpdir("goal");
+    let cfg = dir.join("c.toml");
+    std::fs::write(&cfg, tiny_config(&dir, 20, 20)).unwrap();
+    let row = 1037usize; // episode 1, step 36
+    std::fs::write(dir.join("one.csv"), format!("row,reward\n{row},1\n")).unwrap();
+    let z_of = |v: &serde_json::Value| -> Vec<f64> {
+        v["z"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
+    for (method, exact) in [("fb", true), ("hilp", false)] {
+        let run = dir.join(method);
+        common::train(
+            &cfg,
+            &run,
+            &[&format!("run.method={method}"), "env.occlusion_b=none"],
+        );
+        let call = |more: &[&str]| {
+            let mut a = vec![
+                "prompt",
+                "--checkpoint",
+                run.to_str().unwrap(),
+                "--episodes",
+                "2",
+                "--json",
+            ];
+            a.extend(more);
+            fbm(&a)
+        };
+        let by_goal = json(&call(&["--goal-row", &row.to_string()]));
+        let by_rewards = json(&call(&["--rewards", dir.join("one.csv").to_str().unwrap()]));
+        let (zg, zr) = (z_of(&by_goal), z_of(&by_rewards));
+        let d = zg.len() as f64;
+        let norm = zg.iter().map(|x| x * x).sum::<f64>().sqrt();
+        assert!(
+            (norm - d.sqrt()).abs() < 1e-4,
+            "{method}: ‖z‖ = {norm}, √d = {}",
+            d.sqrt()
+        );
+        let worst = zg
+            .iter()
+            .zip(&zr)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        println!("{method}: goal z vs one-row reward z, worst |Δ| {worst:e}");
+        if exact {
+            assert_eq!(zg, zr, "{method}");
+        } else {
+            assert!(worst < 1e-4, "{method}: {worst}");
+        }
+        // distances: per episode, the closest approach is at most the final and the mean distance
+        let dist = by_goal["goal_distance"].as_array().unwrap();
+        assert_eq!(dist.len(), 2);
+        for e in dist {
+            let (f, c, m) = (
+                e["final"].as_f64().unwrap(),
+                e["closest"].as_f64().unwrap(),
+                e["mean"].as_f64().unwrap(),
+            );
+            assert!(c <= f && c <= m && c >= 0.0, "{e}");
+        }
+        // the same goal as a physics state
+        let ds = fbm::data::store::load(&dir.join("data.parquet")).unwrap();
+        let goal = dir.join("goal.json");
+        std::fs::write(
+            &goal,
+            serde_json::json!({"physics": ds.physics_row(row)}).to_string(),
+        )
+        .unwrap();
+        let by_state = json(&call(&["--goal", goal.to_str().unwrap()]));
+        let worst = z_of(&by_state)
+            .iter()
+            .zip(&zg)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-5, "{method}: goal state vs goal row: {worst}");
+    }
+    // bad goals: one sentence naming the file or the argument, exit 1
+    let run = dir.join("fb");
+    let short = dir.join("short.json");
+    std::fs::write(&short, r#"{"physics": [0.0, 1.0]}"#).unwrap();
+    for (args, says) in [
+        (
+            vec!["--goal", short.to_str().unwrap()],
+            "short.json: a cheetah physics state has 18 values",
+        ),
+        (vec!["--goal-row", "x7"], "expected ROW or DATASET:ROW"),
+        (vec!["--goal-row", "99999999"], "past the dataset"),
+    ] {
+        let mut a = vec![
+            "prompt",
+            "--checkpoint",
+            run.to_str().unwrap(),
+            "--episodes",
+            "1",
+        ];
+        a.extend(args);
+        let o = fbm(&a);
+        assert_eq!(o.status.code(), Some(1), "{a:?}");
+        let e = String::from_utf8_lossy(&o.stderr);
+        assert!(e.contains(says), "{a:?}: {e}");
+        assert_eq!(e.trim().lines().count(), 1, "{e}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -210,6 +210,10 @@ pub trait ZeroShot {
     /// labelled states' time indices in their episodes `[K]` (the newest step of windows), their rewards
     /// `[K]` -> `[d]`.
     fn infer_z(&self, labels: &[f32], t_last: &[usize], rewards: &[f32]) -> Vec<f32>;
+    /// z for reaching one goal (`fbm prompt --goal`): `label [width]` the goal's label input (as
+    /// [`ZeroShot::label_input`] says; the newest step of a window has time index `t_last`) -> `[d]`. FB: B(g)
+    /// normalised to √d as training normalises z; HILP: its centred feature φ(g) − φ̄ normalised to √d.
+    fn infer_goal_z(&self, label: &[f32], t_last: usize) -> Vec<f32>;
     /// A policy for `z.len() / d` episodes stepped in lockstep, episode i acting for `z[i·d..(i+1)·d]`.
     fn policy(&self, z: Vec<f32>) -> Box<dyn Policy + '_>;
 }

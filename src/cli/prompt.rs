@@ -9,7 +9,7 @@ use fbm::env::Task;
 use fbm::report::stats::{iqm, mean};
 
 #[derive(clap::Args, Debug)]
-#[command(group(clap::ArgGroup::new("prompt").required(true).args(["task", "rewards", "z"])))]
+#[command(group(clap::ArgGroup::new("prompt").required(true).args(["task", "rewards", "z", "goal", "goal_row"])))]
 pub(crate) struct PromptArgs {
     /// Infer z for one of the domain's tasks, as `fbm eval` does.
     #[arg(long)]
@@ -21,6 +21,15 @@ pub(crate) struct PromptArgs {
     /// Use a stored z (a JSON file with `"z": [...]`, as `--save-z` writes).
     #[arg(long)]
     z: Option<PathBuf>,
+    /// Reach a goal: a JSON file with the goal's physics state, `{"physics": [qpos | qvel | act]}` (a
+    /// dataset's `physics` row layout). z is the model's goal inference (FB: B(g); HILP: φ(g) − φ̄; both
+    /// normalised to √d) of the state's true observation.
+    #[arg(long)]
+    goal: Option<PathBuf>,
+    /// Reach the state at a dataset row: `ROW` of the run's dataset, or `DATASET:ROW` of another dataset of the
+    /// domain (memory models read B's window ending there).
+    #[arg(long)]
+    goal_row: Option<String>,
     /// Write the z used to this JSON file.
     #[arg(long)]
     save_z: Option<PathBuf>,
@@ -108,6 +117,50 @@ fn read_z(path: &Path) -> Result<Vec<f32>> {
     Ok(z)
 }
 
+/// A goal's physics state, `{"physics": [...]}`, of the domain's length.
+fn read_goal(path: &Path, domain: fbm::env::Domain) -> Result<Vec<f64>> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read the goal file", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    let physics: Vec<f64> = v["physics"]
+        .as_array()
+        .and_then(|a| a.iter().map(|x| x.as_f64()).collect())
+        .with_context(|| {
+            format!(
+                "{}: expected {{\"physics\": [numbers]}} (qpos | qvel | act)",
+                path.display()
+            )
+        })?;
+    if physics.len() != domain.state_dim() {
+        bail!(
+            "{}: a {domain} physics state has {} values (qpos | qvel | act), the file has {}",
+            path.display(),
+            domain.state_dim(),
+            physics.len()
+        );
+    }
+    if physics.iter().any(|x| !x.is_finite()) {
+        bail!(
+            "{}: the physics state holds a value that is not finite",
+            path.display()
+        );
+    }
+    Ok(physics)
+}
+
+/// `ROW` or `DATASET:ROW`.
+fn parse_goal_row(s: &str) -> Result<(Option<PathBuf>, usize)> {
+    let (path, row) = match s.rsplit_once(':') {
+        Some((p, r)) => (Some(PathBuf::from(p)), r),
+        None => (None, s),
+    };
+    let row = row.trim().parse::<usize>().with_context(|| {
+        format!("--goal-row {s:?}: expected ROW or DATASET:ROW, with ROW a dataset row number")
+    })?;
+    Ok((path, row))
+}
+
 fn write_atomic(path: &Path, text: &str) -> Result<()> {
     fbm::atomic::write_file(
         path,
@@ -135,6 +188,7 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
     if task.domain != domain {
         bail!("task {task} is not a {domain} task (the checkpoint's domain)");
     }
+    let mut goal_data = None;
     let source = match (&a.task, &a.rewards, &a.z) {
         (Some(_), _, _) => PromptSource::Task,
         (_, Some(p), _) => {
@@ -149,7 +203,39 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
             path: p.clone(),
             z: read_z(p)?,
         },
-        _ => unreachable!("clap requires one of --task, --rewards, --z"),
+        _ => match (&a.goal, &a.goal_row) {
+            (Some(p), _) => PromptSource::GoalState {
+                what: p.display().to_string(),
+                physics: read_goal(p, domain)?,
+            },
+            (_, Some(spec)) => {
+                let (path, row) = parse_goal_row(spec)?;
+                if let Some(p) = path {
+                    let ds = fbm::data::store::load(&p)?;
+                    if ds.meta.domain != domain {
+                        bail!(
+                            "{}: a {} dataset, but the checkpoint is a {domain} run",
+                            p.display(),
+                            ds.meta.domain
+                        );
+                    }
+                    let (vf, vb) = cfg.views();
+                    let v = fbm::data::views::Views::new(&ds, vf, vb, cfg.run.seed);
+                    goal_data = Some((p, ds, v));
+                }
+                let (what, ds, v) = match &goal_data {
+                    Some((p, ds, v)) => (format!("{}:{row}", p.display()), ds, v),
+                    None => (format!("the run's dataset, row {row}"), &dataset, &views),
+                };
+                PromptSource::GoalRow {
+                    what,
+                    dataset: ds,
+                    views: v,
+                    row,
+                }
+            }
+            _ => unreachable!("clap requires one of --task, --rewards, --z, --goal, --goal-row"),
+        },
     };
     let title = format!("{} step {}", cfg.run.method, state.step);
     let mut recorder = match (&a.render, &a.pictures.frames_dir) {
@@ -223,12 +309,16 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
             .zip(&per_task)
             .map(|(t, v)| serde_json::json!({"task": t, "mean": mean(v), "iqm": iqm(v), "returns": v}))
             .collect();
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&serde_json::json!({
-                "checkpoint": ckpt, "step": state.step, "z": out.z, "tasks": tasks
-            }))?
-        );
+        let mut j = serde_json::json!({
+            "checkpoint": ckpt, "step": state.step, "z": out.z, "tasks": tasks
+        });
+        if let Some(d) = &out.goal_distances {
+            j["goal_distance"] = serde_json::json!(d
+                .iter()
+                .map(|(last, closest, avg)| serde_json::json!({"final": last, "closest": closest, "mean": avg}))
+                .collect::<Vec<_>>());
+        }
+        println!("{}", serde_json::to_string_pretty(&j)?);
     } else {
         println!(
             "{} at step {}: {} rollouts of the prompted z, scored on every {domain} task",
@@ -239,6 +329,16 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
         println!("{:<26} {:>10} {:>10}", "task", "mean", "IQM");
         for (t, v) in names.iter().zip(&per_task) {
             println!("{t:<26} {:>10.1} {:>10.1}", mean(v), iqm(v));
+        }
+        if let Some(d) = &out.goal_distances {
+            println!("distance of the true observation to the goal's (Euclidean), per episode:");
+            println!(
+                "{:<10} {:>10} {:>10} {:>10}",
+                "episode", "final", "closest", "mean"
+            );
+            for (e, (last, closest, avg)) in d.iter().enumerate() {
+                println!("{:<10} {last:>10.3} {closest:>10.3} {avg:>10.3}", e + 1);
+            }
         }
     }
     Ok(())

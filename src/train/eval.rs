@@ -126,8 +126,107 @@ fn infer_z_at(
     plan: &[TransitionIdx],
     rewards: &[f32],
 ) -> Vec<f32> {
-    let ds = spec.dataset;
-    let (od, ad, b) = (ds.meta.obs_dim, ds.meta.act_dim, spec.views.b.obs(ds));
+    let (labels, t_last) = labels_at(model, spec.dataset, spec.views, plan);
+    model.infer_z(&labels, &t_last, rewards)
+}
+
+/// z for reaching the state at a dataset row (`fbm prompt --goal-row`): the model's label input there (the
+/// B view of the state, or B's window ending there), through [`ZeroShot::infer_goal_z`]. `views` are the
+/// dataset's views under the run's occlusions.
+pub fn goal_z_of_row(
+    model: &dyn ZeroShot,
+    ds: &Dataset,
+    views: &Views,
+    row: usize,
+) -> Result<Vec<f32>, String> {
+    if let Some(why) = label_row_error(ds, model, row) {
+        return Err(why);
+    }
+    let (labels, t_last) = labels_at(model, ds, views, &plan_of_rows(ds, &[row]));
+    Ok(model.infer_goal_z(&labels, t_last[0]))
+}
+
+/// z for reaching a physics state (`fbm prompt --goal F.json`): the state's true observation as the only
+/// state of an episode (a memory model's window holds it alone, padded as at an episode's start). Also
+/// returns that observation.
+pub fn goal_z_of_state(
+    model: &dyn ZeroShot,
+    domain: crate::env::Domain,
+    dynamics: Dynamics,
+    physics: &[f64],
+) -> Result<(Vec<f32>, Vec<f32>), DataError> {
+    let mut sim = crate::env::Simulator::new(domain, dynamics)?;
+    sim.set_state(physics)?;
+    let obs = sim.observation();
+    let meta = crate::data::DatasetMeta::new(domain, "goal", None, dynamics, "");
+    let mut ds = Dataset::new(meta);
+    let obs2: Vec<f32> = obs.iter().chain(&obs).copied().collect();
+    let phys2: Vec<f64> = physics.iter().chain(physics).copied().collect();
+    ds.push_episode(&obs2, &vec![0.0; 2 * domain.act_dim()], &phys2);
+    let views = Views::new(&ds, Occlusion::None, Occlusion::None, 0);
+    let z = goal_z_of_row(model, &ds, &views, 0).map_err(|why| DataError::invalid("goal", why))?;
+    Ok((z, obs))
+}
+
+/// How close rollouts came to a goal: per episode, the Euclidean distance between the true observation and
+/// the goal's, at the end, at the closest approach, and on average over the steps.
+pub struct GoalDistance {
+    goal: Vec<f32>,
+    /// Per episode: (last, closest, sum over steps, steps).
+    per_episode: Vec<(f64, f64, f64, usize)>,
+}
+
+impl GoalDistance {
+    pub fn new(goal_obs: Vec<f32>) -> GoalDistance {
+        GoalDistance {
+            goal: goal_obs,
+            per_episode: Vec::new(),
+        }
+    }
+    fn distance(&self, sim: &crate::env::Simulator) -> f64 {
+        let o = sim.observation();
+        o.iter()
+            .zip(&self.goal)
+            .map(|(a, b)| ((a - b) as f64).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    }
+    /// Per episode: (final distance, closest approach, mean distance over the steps).
+    pub fn summary(&self) -> Vec<(f64, f64, f64)> {
+        self.per_episode
+            .iter()
+            .map(|&(last, min, sum, n)| (last, min, sum / n.max(1) as f64))
+            .collect()
+    }
+}
+
+impl<E: Environment> Watcher<E> for GoalDistance {
+    fn first(&mut self, envs: &[E], _obs: &[f32]) {
+        self.per_episode = envs
+            .iter()
+            .map(|e| {
+                let d = self.distance(e.simulator());
+                (d, d, 0.0, 0)
+            })
+            .collect();
+    }
+    fn step(&mut self, s: &crate::rollout::Step<E>) {
+        for (i, e) in s.envs.iter().enumerate() {
+            let d = self.distance(e.simulator());
+            let p = &mut self.per_episode[i];
+            *p = (d, p.1.min(d), p.2 + d, p.3 + 1);
+        }
+    }
+}
+
+/// The label inputs of labelled states `plan` and their time indices.
+fn labels_at(
+    model: &dyn ZeroShot,
+    ds: &Dataset,
+    views: &Views,
+    plan: &[TransitionIdx],
+) -> (Vec<f32>, Vec<usize>) {
+    let (od, ad, b) = (ds.meta.obs_dim, ds.meta.act_dim, views.b.obs(ds));
     let labels = match model.label_input() {
         LabelInput::State => plan
             .iter()
@@ -135,12 +234,12 @@ fn infer_z_at(
             .flat_map(|r| b[r * od..(r + 1) * od].iter().copied())
             .collect(),
         LabelInput::Windows { l_b, padding } => {
-            let (g, a) = gather_goal_windows(ds, spec.views, l_b, padding, plan);
+            let (g, a) = gather_goal_windows(ds, views, l_b, padding, plan);
             stack_pairs(&g, &a, plan.len(), l_b, od, ad) // [K, L_B·(obs + act)]
         }
     };
     let t_last: Vec<usize> = plan.iter().map(|p| p.j).collect();
-    model.infer_z(&labels, &t_last, rewards)
+    (labels, t_last)
 }
 
 /// The envs of evaluation's episodes of `task` at its position `ti` in the task list: each with its own

@@ -580,7 +580,7 @@ impl BackendTask for EvalTask<'_> {
 }
 
 /// Where a prompt's z comes from.
-pub enum PromptSource {
+pub enum PromptSource<'a> {
     /// Task inference for the prompt's task, as evaluation infers it.
     Task,
     /// Labelled dataset rows with a user's rewards (read from `path`).
@@ -591,6 +591,15 @@ pub enum PromptSource {
     },
     /// A stored z (read from `path`).
     Z { path: PathBuf, z: Vec<f32> },
+    /// Goal inference for the state at `row` of `dataset` (its views under the run's occlusions).
+    GoalRow {
+        what: String,
+        dataset: &'a Dataset,
+        views: &'a Views,
+        row: usize,
+    },
+    /// Goal inference for a physics state (`qpos | qvel | act`, read from `what`).
+    GoalState { what: String, physics: Vec<f64> },
 }
 
 /// `fbm prompt`: a z from `source`, and `episodes` rollouts of its policy seeded as evaluation's episodes of
@@ -600,7 +609,7 @@ pub struct PromptTask<'a> {
     pub dataset: &'a Dataset,
     pub views: &'a Views,
     pub task: crate::env::Task,
-    pub source: PromptSource,
+    pub source: PromptSource<'a>,
     pub episodes: usize,
     pub labels: usize,
     pub occlusion: crate::env::Occlusion,
@@ -617,6 +626,9 @@ pub struct PromptOutput {
     pub labels: Option<(Vec<usize>, Vec<f32>)>,
     /// Per episode, the return of every task of the domain (registry order).
     pub returns: Vec<Vec<f64>>,
+    /// For a goal prompt, per episode: the distance of the true observation to the goal's at the end, at the
+    /// closest approach and on average (eval::GoalDistance).
+    pub goal_distances: Option<Vec<(f64, f64, f64)>>,
 }
 
 impl BackendTask for PromptTask<'_> {
@@ -636,6 +648,7 @@ impl BackendTask for PromptTask<'_> {
             dynamics: self.dynamics,
             seed: self.seed,
         };
+        let mut goal = None;
         let (z, labels) = match self.source {
             PromptSource::Task => {
                 // the labels evaluation draws for the task, relabelled once, and z from them as eval infers it
@@ -663,10 +676,41 @@ impl BackendTask for PromptTask<'_> {
                 );
                 (z, None)
             }
+            PromptSource::GoalRow {
+                what,
+                dataset,
+                views,
+                row,
+            } => {
+                let z = eval::goal_z_of_row(model, dataset, views, row)
+                    .map_err(|why| anyhow::anyhow!("{what}: {why}"))?;
+                goal = Some(eval::GoalDistance::new(dataset.obs_row(row).to_vec()));
+                (z, None)
+            }
+            PromptSource::GoalState { what, physics } => {
+                let (z, obs) =
+                    eval::goal_z_of_state(model, self.task.domain, self.dynamics, &physics)
+                        .map_err(|e| anyhow::anyhow!("{what}: {e}"))?;
+                goal = Some(eval::GoalDistance::new(obs));
+                (z, None)
+            }
         };
-        let mut watchers = self.watchers;
+        let mut watchers: Vec<&mut dyn crate::rollout::Watcher<_>> = self
+            .watchers
+            .into_iter()
+            .map(|w| -> &mut dyn crate::rollout::Watcher<_> { w })
+            .collect();
+        if let Some(g) = goal.as_mut() {
+            watchers.push(g);
+        }
         let returns = eval::rollout_z(model, &spec, self.task, &z, &mut watchers)?;
-        Ok(PromptOutput { z, labels, returns })
+        drop(watchers);
+        Ok(PromptOutput {
+            z,
+            labels,
+            returns,
+            goal_distances: goal.map(|g| g.summary()),
+        })
     }
 }
 

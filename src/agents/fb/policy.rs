@@ -103,6 +103,15 @@ impl<B: Backend> ZeroShot for FbZeroShot<B> {
             .infer_z_at(labels, width, t, rewards, &self.device)
     }
 
+    fn infer_goal_z(&self, label: &[f32], t_last: usize) -> Vec<f32> {
+        let width = self.model.inputs.b_dim(self.dims.goal, self.dims.act);
+        assert_eq!(label.len(), width, "one goal");
+        let t = [t_last];
+        let t = self.model.nets.b.enc.reads_positions().then_some(&t[..]);
+        let b = self.model.backward_at(label, width, t, &self.device);
+        self.model.project_z(&b, &self.device)
+    }
+
     fn policy(&self, z: Vec<f32>) -> Box<dyn Policy + '_> {
         let m = &self.model;
         Box::new(ActorPolicy::new(

@@ -335,7 +335,7 @@ pub fn infer_z(features: &[f32], rewards: &[f32], d: usize) -> Vec<f32> {
 }
 
 /// `normalize_sqrt_d` of one float64 row, as float32: `√d · w / max(‖w‖, 1e-12)`.
-fn to_sqrt_d(w: &[f64]) -> Vec<f32> {
+pub(crate) fn to_sqrt_d(w: &[f64]) -> Vec<f32> {
     let norm = w.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
     let sqrt_d = (w.len() as f64).sqrt();
     w.iter().map(|v| (v * sqrt_d / norm) as f32).collect()
