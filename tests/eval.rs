@@ -522,6 +522,15 @@ fn goal_prompts_are_one_labelled_state_with_reward_one() {
             );
             assert!(c <= f && c <= m && c >= 0.0, "{e}");
         }
+        // the baseline: a random z of norm √d, measured against the same goal on the same episodes
+        let base = json(&call(&["--goal-row", &row.to_string(), "--random-z"]));
+        let zb = z_of(&base);
+        let nb = zb.iter().map(|x| x * x).sum::<f64>().sqrt();
+        assert!(
+            (nb - d.sqrt()).abs() < 1e-4 && zb != zg,
+            "{method}: random z {zb:?}"
+        );
+        assert_eq!(base["goal_distance"].as_array().unwrap().len(), 2);
         // the same goal as a physics state
         let ds = fbm::data::store::load(&dir.join("data.parquet")).unwrap();
         let goal = dir.join("goal.json");

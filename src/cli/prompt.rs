@@ -30,6 +30,11 @@ pub(crate) struct PromptArgs {
     /// domain (memory models read B's window ending there).
     #[arg(long)]
     goal_row: Option<String>,
+    /// Roll out a random z (a standard normal draw seeded by `--seed`, normalised to √d) instead of the
+    /// prompt's, scored the same way: the baseline that says whether the prompt matters (with `--goal` or
+    /// `--goal-row`, the distances to that goal).
+    #[arg(long)]
+    random_z: bool,
     /// Write the z used to this JSON file.
     #[arg(long)]
     save_z: Option<PathBuf>,
@@ -271,6 +276,7 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
             occlusion: a.model.occlusion.unwrap_or(f),
             dynamics: a.model.dynamics,
             seed: a.model.seed,
+            random_z: a.random_z.then_some(a.model.seed),
             watchers,
         },
     )?;

@@ -244,6 +244,7 @@ fn checkpoint_clips(a: &RenderArgs) -> Result<Clips> {
                 occlusion: a.occlusion.unwrap_or(cfg.views().0),
                 dynamics: a.dynamics,
                 seed: a.seed,
+                random_z: None,
                 watchers: vec![&mut recorder],
             },
         )?;

@@ -615,6 +615,9 @@ pub struct PromptTask<'a> {
     pub occlusion: crate::env::Occlusion,
     pub dynamics: crate::env::Dynamics,
     pub seed: u64,
+    /// Roll out a random z instead of the inferred one (a standard normal draw from this seed, normalised to
+    /// √d): the baseline of a prompt, measured the same way (a goal prompt still reports its distances).
+    pub random_z: Option<u64>,
     /// What watches the rollouts besides the scoring (`--render`'s recorder, `--states-out`'s log).
     pub watchers: Vec<&'a mut dyn crate::rollout::Watcher<crate::env::Occluded<crate::env::Env>>>,
 }
@@ -693,6 +696,19 @@ impl BackendTask for PromptTask<'_> {
                         .map_err(|e| anyhow::anyhow!("{what}: {e}"))?;
                 goal = Some(eval::GoalDistance::new(obs));
                 (z, None)
+            }
+        };
+        let z = match self.random_z {
+            None => z,
+            Some(seed) => {
+                use rand_distr::Distribution;
+                let mut rng = StdRng::seed_from_u64(seed);
+                let w: Vec<f64> = (0..z.len())
+                    .map(|_| rand_distr::StandardNormal.sample(&mut rng))
+                    .collect();
+                let norm = w.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+                let sqrt_d = (z.len() as f64).sqrt();
+                w.iter().map(|x| (x * sqrt_d / norm) as f32).collect()
             }
         };
         let mut watchers: Vec<&mut dyn crate::rollout::Watcher<_>> = self
