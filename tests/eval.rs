@@ -546,17 +546,53 @@ fn goal_prompts_are_one_labelled_state_with_reward_one() {
             .map(|(a, b)| (a - b).abs())
             .fold(0.0, f64::max);
         assert!(worst < 1e-5, "{method}: goal state vs goal row: {worst}");
+        // rewards over physics states: labelled rows given as their states give the rows' z (B sees true
+        // observations here); three rows with their own rewards
+        let labelled = [(row, 1.0f32), (1500, 0.25), (77, -0.5)];
+        let mut rows_csv = String::from("row,reward\n");
+        let sd = ds.meta.physics_dim;
+        let mut head: Vec<String> = (0..sd).map(|k| format!("phys_{k}")).collect();
+        head.push("reward".into());
+        let mut states_csv = head.join(",") + "\n";
+        for (r, w) in labelled {
+            rows_csv += &format!("{r},{w}\n");
+            let p: Vec<String> = ds.physics_row(r).iter().map(|x| format!("{x:?}")).collect();
+            states_csv += &format!("{},{w}\n", p.join(","));
+        }
+        std::fs::write(dir.join("rows3.csv"), rows_csv).unwrap();
+        std::fs::write(dir.join("states3.csv"), states_csv).unwrap();
+        let z_rows = z_of(&json(&call(&[
+            "--rewards",
+            dir.join("rows3.csv").to_str().unwrap(),
+        ])));
+        let z_states = z_of(&json(&call(&[
+            "--rewards",
+            dir.join("states3.csv").to_str().unwrap(),
+        ])));
+        let worst = z_rows
+            .iter()
+            .zip(&z_states)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        println!("{method}: z from rows vs from their physics states, worst |Δ| {worst:e}");
+        assert!(worst < 1e-4, "{method}: {worst}");
     }
     // bad goals: one sentence naming the file or the argument, exit 1
     let run = dir.join("fb");
     let short = dir.join("short.json");
     std::fs::write(&short, r#"{"physics": [0.0, 1.0]}"#).unwrap();
+    let few = dir.join("few.csv");
+    std::fs::write(&few, "phys_0,phys_1,reward\n0.1,0.2,1.0\n").unwrap();
     for (args, says) in [
         (
             vec!["--goal", short.to_str().unwrap()],
             "short.json: a cheetah physics state has 18 values",
         ),
         (vec!["--goal-row", "x7"], "expected ROW or DATASET:ROW"),
+        (
+            vec!["--rewards", few.to_str().unwrap()],
+            "found 2 `phys_` columns, but a cheetah physics state has 18",
+        ),
         (vec!["--goal-row", "99999999"], "past the dataset"),
     ] {
         let mut a = vec![

@@ -14,8 +14,9 @@ pub(crate) struct PromptArgs {
     /// Infer z for one of the domain's tasks, as `fbm eval` does.
     #[arg(long)]
     task: Option<String>,
-    /// Infer z from a CSV with a header `row,reward`: dataset rows of the run's dataset (labelled states) and
-    /// the reward a user's own function gives each.
+    /// Infer z from a CSV of labelled states and the reward a user's own function gives each: a header
+    /// `row,reward` (rows of the run's dataset), or `phys_0,…,phys_{n-1},reward` (physics states,
+    /// `qpos | qvel | act`, read through their true observations).
     #[arg(long)]
     rewards: Option<PathBuf>,
     /// Use a stored z (a JSON file with `"z": [...]`, as `--save-z` writes).
@@ -58,8 +59,16 @@ pub(crate) struct PromptArgs {
     model: super::train::ModelArgs,
 }
 
-/// The `row,reward` CSV of `--rewards`.
-fn read_rewards(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
+/// What a `--rewards` CSV labels: dataset rows, or physics states.
+enum Labelled {
+    Rows(Vec<usize>),
+    /// `[n · state_dim]`
+    States(Vec<f64>),
+}
+
+/// The CSV of `--rewards`: a `reward` column beside either a `row` column (rows of the run's dataset) or the
+/// physics state's columns `phys_0` … `phys_{n-1}` (`qpos | qvel | act`, named as in fbm's Parquet datasets).
+fn read_rewards(path: &Path, domain: fbm::env::Domain) -> Result<(Labelled, Vec<f32>)> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("{}: cannot read the rewards file", path.display()))?;
     let mut lines = text.lines().enumerate();
@@ -67,29 +76,36 @@ fn read_rewards(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
         .next()
         .map(|(_, h)| h.split(',').map(str::trim).collect())
         .unwrap_or_default();
-    let (Some(ri), Some(wi)) = (
-        header.iter().position(|h| *h == "row"),
-        header.iter().position(|h| *h == "reward"),
-    ) else {
+    let col = |name: &str| header.iter().position(|h| *h == name);
+    let sd = domain.state_dim();
+    let phys: Option<Vec<usize>> = (0..sd).map(|k| col(&format!("phys_{k}"))).collect();
+    let (Some(wi), by_row) = (col("reward"), col("row")) else {
         bail!(
-            "{}: the first line must name the columns `row` and `reward` (dataset row, its reward)",
-            path.display()
+            "{}: the first line must name the columns `row` and `reward` (dataset row, its reward), or \
+             `phys_0` to `phys_{}` and `reward` (a {domain} physics state, its reward)",
+            path.display(),
+            sd - 1
         );
     };
-    let (mut rows, mut rewards) = (Vec::new(), Vec::new());
+    if by_row.is_none() && phys.is_none() {
+        let found = header.iter().filter(|h| h.starts_with("phys_")).count();
+        bail!(
+            "{}: found {found} `phys_` columns, but a {domain} physics state has {sd} (`phys_0` to `phys_{}`), \
+             and no `row` column; the first line must name the columns `row` and `reward`, or the state's \
+             columns and `reward`",
+            path.display(),
+            sd - 1
+        );
+    }
+    let (mut rows, mut physics, mut rewards) = (Vec::new(), Vec::new(), Vec::new());
     for (i, line) in lines.filter(|(_, l)| !l.trim().is_empty()) {
         let f: Vec<&str> = line.split(',').map(str::trim).collect();
-        let bad = || {
-            format!(
-                "{}:{}: expected `row,reward` numbers",
-                path.display(),
-                i + 1
-            )
+        let what = if by_row.is_some() {
+            "`row,reward`"
+        } else {
+            "state and reward"
         };
-        let row = f
-            .get(ri)
-            .and_then(|v| v.parse::<usize>().ok())
-            .with_context(bad)?;
+        let bad = || format!("{}:{}: expected {what} numbers", path.display(), i + 1);
         let reward = f
             .get(wi)
             .and_then(|v| v.parse::<f32>().ok())
@@ -97,13 +113,37 @@ fn read_rewards(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
         if !reward.is_finite() {
             bail!("{}:{}: the reward is {reward}", path.display(), i + 1);
         }
-        rows.push(row);
+        match (by_row, &phys) {
+            (Some(ri), _) => rows.push(
+                f.get(ri)
+                    .and_then(|v| v.parse::<usize>().ok())
+                    .with_context(bad)?,
+            ),
+            (None, Some(cols)) => {
+                for &c in cols {
+                    let x = f
+                        .get(c)
+                        .and_then(|v| v.parse::<f64>().ok())
+                        .with_context(bad)?;
+                    if !x.is_finite() {
+                        bail!("{}:{}: a state value is {x}", path.display(), i + 1);
+                    }
+                    physics.push(x);
+                }
+            }
+            (None, None) => unreachable!("checked above"),
+        }
         rewards.push(reward);
     }
-    if rows.is_empty() {
+    if rewards.is_empty() {
         bail!("{}: no labelled rows", path.display());
     }
-    Ok((rows, rewards))
+    let labelled = if by_row.is_some() {
+        Labelled::Rows(rows)
+    } else {
+        Labelled::States(physics)
+    };
+    Ok((labelled, rewards))
 }
 
 /// A stored z (its length is checked against the model's when it is loaded).
@@ -196,14 +236,18 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
     let mut goal_data = None;
     let source = match (&a.task, &a.rewards, &a.z) {
         (Some(_), _, _) => PromptSource::Task,
-        (_, Some(p), _) => {
-            let (rows, rewards) = read_rewards(p)?;
-            PromptSource::Rows {
+        (_, Some(p), _) => match read_rewards(p, domain)? {
+            (Labelled::Rows(rows), rewards) => PromptSource::Rows {
                 path: p.clone(),
                 rows,
                 rewards,
-            }
-        }
+            },
+            (Labelled::States(physics), rewards) => PromptSource::States {
+                path: p.clone(),
+                physics,
+                rewards,
+            },
+        },
         (_, _, Some(p)) => PromptSource::Z {
             path: p.clone(),
             z: read_z(p)?,

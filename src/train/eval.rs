@@ -146,26 +146,58 @@ pub fn goal_z_of_row(
     Ok(model.infer_goal_z(&labels, t_last[0]))
 }
 
-/// z for reaching a physics state (`fbm prompt --goal F.json`): the state's true observation as the only
-/// state of an episode (a memory model's window holds it alone, padded as at an episode's start). Also
-/// returns that observation.
+/// Physics states (`[n · state_dim]`) as a dataset of one-state episodes (each state twice, zero actions),
+/// with their true observations: a model reads each as the first state of an episode (a memory model's
+/// window holds it alone, padded as at an episode's start).
+fn states_as_episodes(
+    domain: crate::env::Domain,
+    dynamics: Dynamics,
+    physics: &[f64],
+) -> Result<Dataset, DataError> {
+    let sd = domain.state_dim();
+    let mut sim = crate::env::Simulator::new(domain, dynamics)?;
+    let meta = crate::data::DatasetMeta::new(domain, "states", None, dynamics, "");
+    let mut ds = Dataset::new(meta);
+    for state in physics.chunks_exact(sd) {
+        sim.set_state(state)?;
+        let obs = sim.observation();
+        let obs2: Vec<f32> = obs.iter().chain(&obs).copied().collect();
+        let phys2: Vec<f64> = state.iter().chain(state).copied().collect();
+        ds.push_episode(&obs2, &vec![0.0; 2 * domain.act_dim()], &phys2);
+    }
+    Ok(ds)
+}
+
+/// z for reaching a physics state (`fbm prompt --goal F.json`), from the state's true observation
+/// ([`states_as_episodes`]). Also returns that observation.
 pub fn goal_z_of_state(
     model: &dyn ZeroShot,
     domain: crate::env::Domain,
     dynamics: Dynamics,
     physics: &[f64],
 ) -> Result<(Vec<f32>, Vec<f32>), DataError> {
-    let mut sim = crate::env::Simulator::new(domain, dynamics)?;
-    sim.set_state(physics)?;
-    let obs = sim.observation();
-    let meta = crate::data::DatasetMeta::new(domain, "goal", None, dynamics, "");
-    let mut ds = Dataset::new(meta);
-    let obs2: Vec<f32> = obs.iter().chain(&obs).copied().collect();
-    let phys2: Vec<f64> = physics.iter().chain(physics).copied().collect();
-    ds.push_episode(&obs2, &vec![0.0; 2 * domain.act_dim()], &phys2);
+    let ds = states_as_episodes(domain, dynamics, physics)?;
     let views = Views::new(&ds, Occlusion::None, Occlusion::None, 0);
     let z = goal_z_of_row(model, &ds, &views, 0).map_err(|why| DataError::invalid("goal", why))?;
-    Ok((z, obs))
+    Ok((z, ds.obs_row(0).to_vec()))
+}
+
+/// z from physics states a user labelled with rewards (`fbm prompt --rewards` with `phys_*` columns): each
+/// state's true observation ([`states_as_episodes`]) as a labelled state, z inferred as the method infers it.
+pub fn infer_z_from_states(
+    model: &dyn ZeroShot,
+    domain: crate::env::Domain,
+    dynamics: Dynamics,
+    physics: &[f64],
+    rewards: &[f32],
+) -> Result<Vec<f32>, DataError> {
+    let ds = states_as_episodes(domain, dynamics, physics)?;
+    let views = Views::new(&ds, Occlusion::None, Occlusion::None, 0);
+    let plan: Vec<TransitionIdx> = (0..ds.episodes())
+        .map(|episode| TransitionIdx { episode, j: 0 })
+        .collect();
+    let (labels, t_last) = labels_at(model, &ds, &views, &plan);
+    Ok(model.infer_z(&labels, &t_last, rewards))
 }
 
 /// How close rollouts came to a goal: per episode, the Euclidean distance between the true observation and

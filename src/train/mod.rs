@@ -589,6 +589,12 @@ pub enum PromptSource<'a> {
         rows: Vec<usize>,
         rewards: Vec<f32>,
     },
+    /// Physics states (`[n · state_dim]`) with a user's rewards (read from `path`).
+    States {
+        path: PathBuf,
+        physics: Vec<f64>,
+        rewards: Vec<f32>,
+    },
     /// A stored z (read from `path`).
     Z { path: PathBuf, z: Vec<f32> },
     /// Goal inference for the state at `row` of `dataset` (its views under the run's occlusions).
@@ -667,6 +673,21 @@ impl BackendTask for PromptTask<'_> {
             } => {
                 let z = eval::infer_z_from_rows(model, &spec, &rows, &rewards)
                     .map_err(|why| anyhow::anyhow!("{}: {why}", path.display()))?;
+                (z, None)
+            }
+            PromptSource::States {
+                path,
+                physics,
+                rewards,
+            } => {
+                let z = eval::infer_z_from_states(
+                    model,
+                    self.task.domain,
+                    self.dynamics,
+                    &physics,
+                    &rewards,
+                )
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
                 (z, None)
             }
             PromptSource::Z { path, z } => {
