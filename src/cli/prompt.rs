@@ -381,7 +381,9 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
             println!("{t:<26} {:>10.1} {:>10.1}", mean(v), iqm(v));
         }
         if let Some(d) = &out.goal_distances {
-            println!("distance of the true observation to the goal's (Euclidean), per episode:");
+            println!(
+                "distance to the goal (Euclidean, the observation without its velocities), per episode:"
+            );
             println!(
                 "{:<10} {:>10} {:>10} {:>10}",
                 "episode", "final", "closest", "mean"

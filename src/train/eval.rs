@@ -200,26 +200,35 @@ pub fn infer_z_from_states(
     Ok(model.infer_z(&labels, &t_last, rewards))
 }
 
-/// How close rollouts came to a goal: per episode, the Euclidean distance between the true observation and
-/// the goal's, at the end, at the closest approach, and on average over the steps.
+/// How close rollouts came to a goal: per episode, the Euclidean distance between the pose part of the true
+/// observation and the goal's (the observation without the domain's velocity entries, `Domain::velocities`:
+/// a goal's velocities are not a state a policy can hold), at the end, at the closest approach, and on
+/// average over the steps.
 pub struct GoalDistance {
     goal: Vec<f32>,
+    /// Observation entries that are not velocities.
+    pose: Vec<usize>,
     /// Per episode: (last, closest, sum over steps, steps).
     per_episode: Vec<(f64, f64, f64, usize)>,
 }
 
 impl GoalDistance {
-    pub fn new(goal_obs: Vec<f32>) -> GoalDistance {
+    pub fn new(goal_obs: Vec<f32>, domain: crate::env::Domain) -> GoalDistance {
+        let velocities = domain.velocities();
+        let pose = (0..goal_obs.len())
+            .filter(|i| !velocities.iter().any(|r| r.contains(i)))
+            .collect();
         GoalDistance {
             goal: goal_obs,
+            pose,
             per_episode: Vec::new(),
         }
     }
     fn distance(&self, sim: &crate::env::Simulator) -> f64 {
         let o = sim.observation();
-        o.iter()
-            .zip(&self.goal)
-            .map(|(a, b)| ((a - b) as f64).powi(2))
+        self.pose
+            .iter()
+            .map(|&i| ((o[i] - self.goal[i]) as f64).powi(2))
             .sum::<f64>()
             .sqrt()
     }

@@ -708,14 +708,17 @@ impl BackendTask for PromptTask<'_> {
             } => {
                 let z = eval::goal_z_of_row(model, dataset, views, row)
                     .map_err(|why| anyhow::anyhow!("{what}: {why}"))?;
-                goal = Some(eval::GoalDistance::new(dataset.obs_row(row).to_vec()));
+                goal = Some(eval::GoalDistance::new(
+                    dataset.obs_row(row).to_vec(),
+                    self.task.domain,
+                ));
                 (z, None)
             }
             PromptSource::GoalState { what, physics } => {
                 let (z, obs) =
                     eval::goal_z_of_state(model, self.task.domain, self.dynamics, &physics)
                         .map_err(|e| anyhow::anyhow!("{what}: {e}"))?;
-                goal = Some(eval::GoalDistance::new(obs));
+                goal = Some(eval::GoalDistance::new(obs, self.task.domain));
                 (z, None)
             }
         };
