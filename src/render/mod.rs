@@ -92,7 +92,7 @@ impl Camera {
 }
 
 /// What is written over a frame: lines at the top left, and whether the frame is marked (a red border and a
-/// label at the top right), e.g. where the agent's observation was dropped.
+/// label at the bottom right), e.g. where the agent's observation was dropped.
 #[derive(Clone, Debug, Default)]
 pub struct Overlay {
     pub lines: Vec<String>,
@@ -297,7 +297,7 @@ impl Renderer {
                     }
                     ffi::mjr_overlay(
                         ffi::mjtFont_::mjFONT_NORMAL as i32,
-                        ffi::mjtGridPos_::mjGRID_TOPRIGHT as i32,
+                        ffi::mjtGridPos_::mjGRID_BOTTOMRIGHT as i32,
                         viewport,
                         mark.as_ptr(),
                         std::ptr::null(),
