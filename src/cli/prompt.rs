@@ -291,8 +291,7 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
         (None, None) => None,
         _ => {
             let mut r = fbm::render::Recorder::new(a.pictures.spec(domain, title)?, task.name());
-            // fail before the rollouts on a machine without EGL
-            r.open(&fbm::env::Simulator::new(domain, a.model.dynamics)?)?;
+            r.open_for(domain, a.model.dynamics)?;
             Some(r)
         }
     };
@@ -324,15 +323,15 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
             watchers,
         },
     )?;
-    if let Some(r) = recorder.as_mut() {
+    if let Some(mut r) = recorder {
         r.finish()?;
-        let frames: Vec<fbm::render::Frame> = r.clip().into_iter().cloned().collect();
-        super::render::write_frames(&a.pictures, a.render.as_deref(), &frames)?;
-        eprintln!(
+        let done = format!(
             "rendered {} frames on {}",
             r.rendered,
             r.gl_renderer().unwrap_or("?")
         );
+        super::render::write_frames(&a.pictures, a.render.as_deref(), &r.into_clip())?;
+        eprintln!("{done}");
     }
     if let (Some(p), Some(log)) = (&a.states_out, log) {
         let ds = log.into_dataset(domain, a.model.seed, a.model.dynamics);

@@ -230,7 +230,7 @@ fn checkpoint_clips(a: &RenderArgs) -> Result<Clips> {
         let task = task_of(a.task.as_deref(), d)?;
         let label = format!("{} step {}", cfg.run.method, state.step);
         let mut recorder = Recorder::new(a.pictures.spec(d, label.clone())?, task.name());
-        open_early(&mut recorder, d, a.dynamics)?;
+        recorder.open_for(d, a.dynamics)?;
         let out = fbm::train::run_prompt_task(
             kind,
             fbm::train::PromptTask {
@@ -258,18 +258,11 @@ fn checkpoint_clips(a: &RenderArgs) -> Result<Clips> {
         rendered += recorder.rendered;
         clips.push(Clip {
             label: format!("{} ({label}, {task})", ckpt.display()),
-            frames: recorder.clip().into_iter().cloned().collect(),
+            frames: recorder.into_clip(),
             returns: out.returns.iter().map(|r| r[k]).collect(),
         });
     }
     Ok((clips, gl, seconds, rendered))
-}
-
-/// Opens the renderer before a rollout, so that a machine without EGL fails at once.
-fn open_early(recorder: &mut Recorder, domain: Domain, dynamics: Dynamics) -> Result<()> {
-    let sim = Simulator::new(domain, dynamics)?;
-    recorder.open(&sim)?;
-    Ok(())
 }
 
 fn task_of(task: Option<&str>, domain: Domain) -> Result<Task> {
@@ -302,7 +295,7 @@ fn random_clip(a: &RenderArgs) -> Result<Clips> {
         a.pictures.spec(domain, "random actions".into())?,
         task.name(),
     );
-    open_early(&mut recorder, domain, a.dynamics)?;
+    recorder.open_for(domain, a.dynamics)?;
     let mut envs = Vec::new();
     let mut policy_seeds = Vec::new();
     for e in 0..a.episodes {
@@ -324,15 +317,16 @@ fn random_clip(a: &RenderArgs) -> Result<Clips> {
     )?;
     recorder.finish()?;
     let gl = recorder.gl_renderer().unwrap_or("?").to_string();
+    let (seconds, rendered) = (recorder.render_seconds, recorder.rendered);
     Ok((
         vec![Clip {
             label: format!("random actions ({task})"),
-            frames: recorder.clip().into_iter().cloned().collect(),
+            frames: recorder.into_clip(),
             returns,
         }],
         gl,
-        recorder.render_seconds,
-        recorder.rendered,
+        seconds,
+        rendered,
     ))
 }
 
@@ -349,10 +343,7 @@ fn dataset_clip(a: &RenderArgs) -> Result<Clips> {
         ds.episodes().saturating_sub(1)
     );
     let domain = ds.meta.domain;
-    let task = match &a.task {
-        Some(t) => task_of(Some(t), domain)?,
-        None => domain.tasks().next().expect("a domain has tasks"),
-    };
+    let task = task_of(a.task.as_deref(), domain)?;
     let k_task = domain
         .tasks()
         .position(|t| t == task)

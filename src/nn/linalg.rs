@@ -234,6 +234,13 @@ pub fn least_squares(x: &[f32], y: &[f32], d: usize) -> Vec<f64> {
         .collect()
 }
 
+/// `normalize_sqrt_d` of one float64 row, as float32: `√d · w / max(‖w‖, 1e-12)` (HILP's z, a random z).
+pub fn to_sqrt_d(w: &[f64]) -> Vec<f32> {
+    let norm = w.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
+    let sqrt_d = (w.len() as f64).sqrt();
+    w.iter().map(|v| (v * sqrt_d / norm) as f32).collect()
+}
+
 /// A `rows × cols` (row-major) matrix with orthonormal rows or columns, whichever are fewer, distributed as
 /// PyTorch's `nn.init.orthogonal_` makes it: the Q factor of a Gaussian matrix (transposed first when wide)
 /// with R's diagonal made positive, here by modified Gram–Schmidt in float64 (whose R diagonal is positive

@@ -50,6 +50,8 @@ pub enum RenderError {
     Size(String),
     #[error("{0}")]
     Write(String),
+    #[error(transparent)]
+    Env(#[from] crate::env::EnvError),
 }
 
 /// Which camera a picture is taken from.

@@ -2,7 +2,7 @@
 //! `observe` callbacks) and renders every episode's first frames, with an overlay of the task, the step, the
 //! return so far, and a mark where the flickering occlusion dropped the observation the agent acted on.
 
-use crate::env::{Environment, Occluded, Occlusion, Simulator};
+use crate::env::{Domain, Dynamics, Environment, Occluded, Occlusion, Simulator};
 use crate::rollout::{Step, Watcher};
 
 use super::{Camera, Frame, Overlay, RenderError, Renderer};
@@ -64,6 +64,12 @@ impl Recorder {
         Ok(())
     }
 
+    /// Makes the renderer for `domain` before a rollout, so that a machine without EGL fails at once.
+    pub fn open_for(&mut self, domain: Domain, dynamics: Dynamics) -> Result<(), RenderError> {
+        let sim = Simulator::new(domain, dynamics)?;
+        self.open(&sim)
+    }
+
     /// Ends the recording: the first error a frame met, if any.
     pub fn finish(&mut self) -> Result<(), RenderError> {
         match self.error.take() {
@@ -102,14 +108,9 @@ impl Recorder {
         self.episodes[i].push(f);
     }
 
-    /// Whether every episode has all its frames (a caller may stop stepping then).
-    pub fn full(&self) -> bool {
-        !self.episodes.is_empty() && self.episodes.iter().all(|e| e.len() >= self.spec.frames)
-    }
-
     /// The episodes' frames one after another, as one clip.
-    pub fn clip(&self) -> Vec<&Frame> {
-        self.episodes.iter().flatten().collect()
+    pub fn into_clip(self) -> Vec<Frame> {
+        self.episodes.into_iter().flatten().collect()
     }
 }
 

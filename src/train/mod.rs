@@ -730,9 +730,7 @@ impl BackendTask for PromptTask<'_> {
                 let w: Vec<f64> = (0..z.len())
                     .map(|_| rand_distr::StandardNormal.sample(&mut rng))
                     .collect();
-                let norm = w.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
-                let sqrt_d = (z.len() as f64).sqrt();
-                w.iter().map(|x| (x * sqrt_d / norm) as f32).collect()
+                crate::nn::linalg::to_sqrt_d(&w)
             }
         };
         let mut watchers: Vec<&mut dyn crate::rollout::Watcher<_>> = self

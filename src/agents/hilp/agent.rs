@@ -254,7 +254,7 @@ impl<B: Backend> ZeroShot for HilpZeroShot<B> {
     fn infer_goal_z(&self, label: &[f32], _t_last: usize) -> Vec<f32> {
         let phi: Vec<f64> = self.features(label).iter().map(|&x| x as f64).collect();
         assert_eq!(phi.len(), self.z_dim, "one goal");
-        super::to_sqrt_d(&phi)
+        crate::nn::linalg::to_sqrt_d(&phi)
     }
     fn policy(&self, z: Vec<f32>) -> Box<dyn Policy + '_> {
         Box::new(ActorPolicy::new(

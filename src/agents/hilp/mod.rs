@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use super::fb::nets::{Actor, Archi, ForwardMap, Inputs, MemoryConfig};
 use super::fb::{FbBatch, FbInputs, FbNoise, actor_loss, last_step};
 use crate::data::sampler::{HilpBatch, HilpGoalSpec, HilpWindowBatch, stack_pairs};
-use crate::nn::linalg::{gram, least_squares, pinv_symmetric};
+use crate::nn::linalg::{gram, least_squares, pinv_symmetric, to_sqrt_d};
 use crate::nn::memory::{Encoder, GruEncoder};
 use crate::nn::{
     AdamSettings, Mlp, adam, materialize, normalize_sqrt_d, polyak, scalar, tensor2, to_vec,
@@ -332,13 +332,6 @@ pub fn centred(phi: &[f32], mean: &[f32]) -> Vec<f32> {
 /// Task inference (§4.7): the least-squares z of `Φ z ≈ r` over K labelled features `[K·d]`, normalised to √d.
 pub fn infer_z(features: &[f32], rewards: &[f32], d: usize) -> Vec<f32> {
     to_sqrt_d(&least_squares(features, rewards, d))
-}
-
-/// `normalize_sqrt_d` of one float64 row, as float32: `√d · w / max(‖w‖, 1e-12)`.
-pub(crate) fn to_sqrt_d(w: &[f64]) -> Vec<f32> {
-    let norm = w.iter().map(|x| x * x).sum::<f64>().sqrt().max(1e-12);
-    let sqrt_d = (w.len() as f64).sqrt();
-    w.iter().map(|v| (v * sqrt_d / norm) as f32).collect()
 }
 
 /// The mean of float32 values, summed in float64.
