@@ -315,6 +315,33 @@ fn the_oracle_sees_true_states_whatever_the_occlusion() {
     }
 }
 
+/// A `--rewards` Parquet file with columns `__index_level_0__` (int64), `row` (int64) and `reward` (float).
+fn write_rewards_parquet(path: &Path, rows: &[i64], rewards: &[f32]) {
+    use parquet::data_type::{FloatType, Int64Type};
+    use parquet::file::writer::SerializedFileWriter;
+    let schema = parquet::schema::parser::parse_message_type(
+        "message schema { required int64 __index_level_0__; required int64 row; required float reward; }",
+    )
+    .unwrap();
+    let file = std::fs::File::create(path).unwrap();
+    let mut w =
+        SerializedFileWriter::new(file, std::sync::Arc::new(schema), Default::default()).unwrap();
+    let mut rg = w.next_row_group().unwrap();
+    let index: Vec<i64> = (0..rows.len() as i64).collect();
+    for c in 0..3 {
+        let mut col = rg.next_column().unwrap().unwrap();
+        match c {
+            0 => col.typed::<Int64Type>().write_batch(&index, None, None),
+            1 => col.typed::<Int64Type>().write_batch(rows, None, None),
+            _ => col.typed::<FloatType>().write_batch(rewards, None, None),
+        }
+        .unwrap();
+        col.close().unwrap();
+    }
+    rg.close().unwrap();
+    w.close().unwrap();
+}
+
 fn json(o: &std::process::Output) -> serde_json::Value {
     ok(o);
     serde_json::from_slice(&o.stdout).unwrap()
@@ -408,6 +435,19 @@ fn prompts_by_task_rewards_and_z_agree_with_eval() {
         "z from the same labels and rewards"
     );
     assert_eq!(by_rewards["z"], by_z["z"]);
+    // the same file as Parquet (as pandas writes it: an int64 row column, a float reward column, and an
+    // index column fbm does not read), written here with the parquet crate's own writer
+    let (rows, rewards): (Vec<i64>, Vec<f32>) = labels
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let (r, w) = l.split_once(',').unwrap();
+            (r.parse::<i64>().unwrap(), w.parse::<f32>().unwrap())
+        })
+        .unzip();
+    write_rewards_parquet(&dir.join("labels.parquet"), &rows, &rewards);
+    let by_parquet = json(&call(with(&["--rewards", &d("labels.parquet")])));
+    assert_eq!(by_parquet["z"], by_task["z"], "z from the Parquet labels");
     for t in [
         "cheetah_walk",
         "cheetah_run",
@@ -441,6 +481,13 @@ fn prompts_by_task_rewards_and_z_agree_with_eval() {
         assert_eq!(e.trim().lines().count(), 1, "{e}");
         assert!(!Path::new(&out).exists());
     }
+    let bad_parquet = dir.join("bad.parquet");
+    std::fs::write(&bad_parquet, b"PAR1 not really").unwrap();
+    let o = call(with(&["--rewards", bad_parquet.to_str().unwrap()]));
+    assert_eq!(o.status.code(), Some(1));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(e.contains("bad.parquet") && e.contains("Parquet"), "{e}");
+    assert_eq!(e.trim().lines().count(), 1, "{e}");
     let bad_z = dir.join("z_short.json");
     std::fs::write(&bad_z, r#"{"z": [1.0, 2.0]}"#).unwrap();
     let o = call(with(&["--z", bad_z.to_str().unwrap()]));

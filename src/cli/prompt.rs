@@ -14,9 +14,9 @@ pub(crate) struct PromptArgs {
     /// Infer z for one of the domain's tasks, as `fbm eval` does.
     #[arg(long)]
     task: Option<String>,
-    /// Infer z from a CSV of labelled states and the reward a user's own function gives each: a header
-    /// `row,reward` (rows of the run's dataset), or `phys_0,…,phys_{n-1},reward` (physics states,
-    /// `qpos | qvel | act`, read through their true observations).
+    /// Infer z from a CSV or Parquet file of labelled states and the reward a user's own function gives
+    /// each: columns `row,reward` (rows of the run's dataset), or `phys_0,…,phys_{n-1},reward` (physics
+    /// states, `qpos | qvel | act`, read through their true observations).
     #[arg(long)]
     rewards: Option<PathBuf>,
     /// Use a stored z (a JSON file with `"z": [...]`, as `--save-z` writes).
@@ -59,29 +59,157 @@ pub(crate) struct PromptArgs {
     model: super::train::ModelArgs,
 }
 
-/// What a `--rewards` CSV labels: dataset rows, or physics states.
+/// What a `--rewards` file labels: dataset rows, or physics states.
 enum Labelled {
     Rows(Vec<usize>),
     /// `[n · state_dim]`
     States(Vec<f64>),
 }
 
-/// The CSV of `--rewards`: a `reward` column beside either a `row` column (rows of the run's dataset) or the
-/// physics state's columns `phys_0` … `phys_{n-1}` (`qpos | qvel | act`, named as in fbm's Parquet datasets).
-fn read_rewards(path: &Path, domain: fbm::env::Domain) -> Result<(Labelled, Vec<f32>)> {
-    let text = std::fs::read_to_string(path)
+/// One value of a `--rewards` table: CSV text, or a Parquet column's value as stored (a float column's
+/// value is not printed and parsed again, so a stored f32 reward is read bit for bit).
+enum Cell {
+    Text(String),
+    Float(f32),
+    Double(f64),
+    Int(i64),
+    Missing,
+}
+
+impl Cell {
+    fn f32(&self) -> Option<f32> {
+        match self {
+            Cell::Text(s) => s.parse().ok(),
+            Cell::Float(x) => Some(*x),
+            Cell::Double(x) => Some(*x as f32),
+            Cell::Int(i) => Some(*i as f32),
+            Cell::Missing => None,
+        }
+    }
+    fn f64(&self) -> Option<f64> {
+        match self {
+            Cell::Text(s) => s.parse().ok(),
+            Cell::Float(x) => Some(*x as f64),
+            Cell::Double(x) => Some(*x),
+            Cell::Int(i) => Some(*i as f64),
+            Cell::Missing => None,
+        }
+    }
+    fn index(&self) -> Option<usize> {
+        match self {
+            Cell::Text(s) => s.parse().ok(),
+            Cell::Int(i) => usize::try_from(*i).ok(),
+            _ => None,
+        }
+    }
+}
+
+/// A `--rewards` file read as columns and rows, CSV or Parquet; `place[i]` names row i in messages
+/// (`FILE:LINE` for CSV, `FILE: row I` for Parquet).
+struct Table {
+    header: Vec<String>,
+    rows: Vec<Vec<Cell>>,
+    place: Vec<String>,
+}
+
+fn read_table(path: &Path) -> Result<Table> {
+    let bytes = std::fs::read(path)
         .with_context(|| format!("{}: cannot read the rewards file", path.display()))?;
+    if bytes.starts_with(b"PAR1") {
+        return read_parquet_table(path);
+    }
+    let text = String::from_utf8(bytes).map_err(|_| {
+        anyhow::anyhow!(
+            "{}: neither a CSV text file nor a Parquet file",
+            path.display()
+        )
+    })?;
     let mut lines = text.lines().enumerate();
-    let header: Vec<&str> = lines
+    let header = lines
         .next()
-        .map(|(_, h)| h.split(',').map(str::trim).collect())
+        .map(|(_, h)| h.split(',').map(|c| c.trim().to_string()).collect())
         .unwrap_or_default();
-    let col = |name: &str| header.iter().position(|h| *h == name);
+    let (mut rows, mut place) = (Vec::new(), Vec::new());
+    for (i, line) in lines.filter(|(_, l)| !l.trim().is_empty()) {
+        rows.push(
+            line.split(',')
+                .map(|c| Cell::Text(c.trim().to_string()))
+                .collect(),
+        );
+        place.push(format!("{}:{}", path.display(), i + 1));
+    }
+    Ok(Table {
+        header,
+        rows,
+        place,
+    })
+}
+
+/// A Parquet `--rewards` file: its top-level columns by name (integer, float and double columns; a null
+/// is a missing value), as pandas or pyarrow write them.
+fn read_parquet_table(path: &Path) -> Result<Table> {
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+    use parquet::record::Field;
+    let corrupt = |e: parquet::errors::ParquetError| {
+        anyhow::anyhow!(
+            "{}: not a readable Parquet file ({e}); write it again, or give a CSV",
+            path.display()
+        )
+    };
+    let file = std::fs::File::open(path)
+        .with_context(|| format!("{}: cannot read the rewards file", path.display()))?;
+    let reader = SerializedFileReader::new(file).map_err(corrupt)?;
+    let header: Vec<String> = reader
+        .metadata()
+        .file_metadata()
+        .schema_descr()
+        .root_schema()
+        .get_fields()
+        .iter()
+        .map(|f| f.name().to_string())
+        .collect();
+    let (mut rows, mut place) = (Vec::new(), Vec::new());
+    for (i, row) in reader.get_row_iter(None).map_err(corrupt)?.enumerate() {
+        let row = row.map_err(corrupt)?;
+        let cells = row
+            .get_column_iter()
+            .map(|(_, field)| match field {
+                Field::Float(x) => Cell::Float(*x),
+                Field::Double(x) => Cell::Double(*x),
+                Field::Byte(x) => Cell::Int(*x as i64),
+                Field::Short(x) => Cell::Int(*x as i64),
+                Field::Int(x) => Cell::Int(*x as i64),
+                Field::Long(x) => Cell::Int(*x),
+                Field::UByte(x) => Cell::Int(*x as i64),
+                Field::UShort(x) => Cell::Int(*x as i64),
+                Field::UInt(x) => Cell::Int(*x as i64),
+                Field::ULong(x) => i64::try_from(*x).map_or(Cell::Missing, Cell::Int),
+                Field::Str(s) => Cell::Text(s.clone()),
+                _ => Cell::Missing,
+            })
+            .collect();
+        rows.push(cells);
+        place.push(format!("{}: row {i}", path.display()));
+    }
+    Ok(Table {
+        header,
+        rows,
+        place,
+    })
+}
+
+/// The `--rewards` file (CSV or Parquet): a `reward` column beside either a `row` column (rows of the run's
+/// dataset) or the physics state's columns `phys_0` … `phys_{n-1}` (`qpos | qvel | act`, named as in fbm's
+/// Parquet datasets).
+fn read_rewards(path: &Path, domain: fbm::env::Domain) -> Result<(Labelled, Vec<f32>)> {
+    let table = read_table(path)?;
+    let header = &table.header;
+    let col = |name: &str| header.iter().position(|h| h == name);
     let sd = domain.state_dim();
     let phys: Option<Vec<usize>> = (0..sd).map(|k| col(&format!("phys_{k}"))).collect();
     let (Some(wi), by_row) = (col("reward"), col("row")) else {
         bail!(
-            "{}: the first line must name the columns `row` and `reward` (dataset row, its reward), or \
+            "{}: the columns must be `row` and `reward` (dataset row, its reward), or \
              `phys_0` to `phys_{}` and `reward` (a {domain} physics state, its reward)",
             path.display(),
             sd - 1
@@ -91,42 +219,31 @@ fn read_rewards(path: &Path, domain: fbm::env::Domain) -> Result<(Labelled, Vec<
         let found = header.iter().filter(|h| h.starts_with("phys_")).count();
         bail!(
             "{}: found {found} `phys_` columns, but a {domain} physics state has {sd} (`phys_0` to `phys_{}`), \
-             and no `row` column; the first line must name the columns `row` and `reward`, or the state's \
-             columns and `reward`",
+             and no `row` column; the columns must be `row` and `reward`, or the state's columns and \
+             `reward`",
             path.display(),
             sd - 1
         );
     }
+    let what = if by_row.is_some() {
+        "`row,reward`"
+    } else {
+        "state and reward"
+    };
     let (mut rows, mut physics, mut rewards) = (Vec::new(), Vec::new(), Vec::new());
-    for (i, line) in lines.filter(|(_, l)| !l.trim().is_empty()) {
-        let f: Vec<&str> = line.split(',').map(str::trim).collect();
-        let what = if by_row.is_some() {
-            "`row,reward`"
-        } else {
-            "state and reward"
-        };
-        let bad = || format!("{}:{}: expected {what} numbers", path.display(), i + 1);
-        let reward = f
-            .get(wi)
-            .and_then(|v| v.parse::<f32>().ok())
-            .with_context(bad)?;
+    for (f, place) in table.rows.iter().zip(&table.place) {
+        let bad = || format!("{place}: expected {what} numbers");
+        let reward = f.get(wi).and_then(Cell::f32).with_context(bad)?;
         if !reward.is_finite() {
-            bail!("{}:{}: the reward is {reward}", path.display(), i + 1);
+            bail!("{place}: the reward is {reward}");
         }
         match (by_row, &phys) {
-            (Some(ri), _) => rows.push(
-                f.get(ri)
-                    .and_then(|v| v.parse::<usize>().ok())
-                    .with_context(bad)?,
-            ),
+            (Some(ri), _) => rows.push(f.get(ri).and_then(Cell::index).with_context(bad)?),
             (None, Some(cols)) => {
                 for &c in cols {
-                    let x = f
-                        .get(c)
-                        .and_then(|v| v.parse::<f64>().ok())
-                        .with_context(bad)?;
+                    let x = f.get(c).and_then(Cell::f64).with_context(bad)?;
                     if !x.is_finite() {
-                        bail!("{}:{}: a state value is {x}", path.display(), i + 1);
+                        bail!("{place}: a state value is {x}");
                     }
                     physics.push(x);
                 }
