@@ -231,8 +231,8 @@ fn fused_s4d_encoder_equals_burn_autodiff() {
     use burn::module::AutodiffModule;
     use fbm::nn::fused::burn_io::parameters;
     use fbm::nn::fused::layers::ParamIndex;
+    use fbm::nn::fused::memory::s4d as fused;
     use fbm::nn::fused::memory::{InputGrad, Keep};
-    use fbm::nn::fused::s4d as fused;
     let (n, l, step, p, m, out) = (6, 5, 4, 7, 3, 5);
     let dev = Default::default();
     for relu_out in [true, false] {

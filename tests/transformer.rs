@@ -460,7 +460,7 @@ fn fused_transformer_encoder_equals_burn_autodiff() {
     use fbm::nn::fused::burn_io::parameters;
     use fbm::nn::fused::layers::ParamIndex;
     use fbm::nn::fused::memory::InputGrad;
-    use fbm::nn::fused::transformer as fused;
+    use fbm::nn::fused::memory::transformer as fused;
     let (n, l, step, p, out) = (5, 4, 3, 6, 4);
     let dev = Default::default();
     let cfg = TransformerConfig {

@@ -23,7 +23,9 @@ use crate::nn::fused::kernels::{add_into, cols, concat_rows as cat, fast_tanh, m
 use crate::nn::fused::layers::{
     Local, Mlp, MlpCache, NormCache, ParamIndex, SqrtDNorm, two_mut, two_mut_at,
 };
-use crate::nn::fused::memory::{Encoder, EncoderCache, InputGrad, Keep, Windows, dropout_stream};
+use crate::nn::fused::memory::{
+    Encoder, EncoderCache, InputGrad, Keep, PassOptions, dropout_stream,
+};
 use crate::nn::fused::optim::{Adam, polyak, polyak_except};
 use crate::nn::memory::Power;
 
@@ -83,7 +85,7 @@ impl FNet {
         z: &[f32],
         n: usize,
         keep: Keep,
-        win: Windows,
+        win: PassOptions,
     ) -> FCache {
         let (od, d) = (obs.len() / n, z.len() / n);
         let (sa, sz) = rayon::join(
@@ -251,7 +253,7 @@ impl BNet {
     }
 
     /// `win`: the goal windows' time indices and dropout.
-    pub(crate) fn forward(&self, w: &[f32], goal: Vec<f32>, n: usize, win: Windows) -> BCache {
+    pub(crate) fn forward(&self, w: &[f32], goal: Vec<f32>, n: usize, win: PassOptions) -> BCache {
         // the trunk's output stays in its cache: the norm's and a final ReLU's backward passes read it
         let enc = self
             .enc
@@ -275,7 +277,7 @@ impl BNet {
     }
 
     /// Without dropout; `win` gives the goal windows' time indices.
-    pub(crate) fn output(&self, w: &[f32], goal: Vec<f32>, n: usize, win: Windows) -> Vec<f32> {
+    pub(crate) fn output(&self, w: &[f32], goal: Vec<f32>, n: usize, win: PassOptions) -> Vec<f32> {
         let out = self.enc.net.output_in(self.enc.of_buf(w), goal, n, win);
         match &self.norm {
             Some(norm) => norm.forward(&out).0,
@@ -346,7 +348,7 @@ impl ActorNet {
         obs: &[f32],
         z: &[f32],
         n: usize,
-        win: Windows,
+        win: PassOptions,
     ) -> ActorCache {
         let (od, d) = (obs.len() / n, z.len() / n);
         let (s, sz) = rayon::join(
@@ -572,7 +574,7 @@ impl FusedFb {
                 .collect();
             let t_goals: Option<Vec<usize>> =
                 t.map(|t| rows.iter().map(|&i| t[noise.perm[i]]).collect());
-            let win = Windows {
+            let win = PassOptions {
                 t_last: t_goals.as_deref(),
                 dropout: drop_off_graph(5),
             };
@@ -591,7 +593,7 @@ impl FusedFb {
             self.f.power_step(&mut self.target);
             self.b.power_step(&mut self.target);
         }
-        let at_next = |dropout: Option<u64>| Windows {
+        let at_next = |dropout: Option<u64>| PassOptions {
             t_last: next_t,
             dropout,
         };
@@ -645,7 +647,7 @@ impl FusedFb {
         }
         let (fc, bc) = rayon::join(
             || {
-                let win = Windows {
+                let win = PassOptions {
                     t_last: t,
                     dropout: drop(1),
                 };
@@ -653,7 +655,7 @@ impl FusedFb {
                     .forward(&self.nets, x.sa.clone(), &x.obs, &z, n, Keep::All, win)
             },
             || {
-                let win = Windows {
+                let win = PassOptions {
                     t_last: next_t,
                     dropout: drop(2),
                 };
@@ -734,7 +736,7 @@ impl FusedFb {
             sa_dim: sd,
             act_dim: ad,
             clip,
-            f_windows: Windows {
+            f_pass: PassOptions {
                 t_last: next_t,
                 dropout: drop(4),
             },
@@ -777,8 +779,8 @@ pub(crate) struct ActorStep<'a> {
     pub act_dim: usize,
     pub clip: f32,
     /// What F's forward pass at the s' windows reads besides them: their time indices and its dropout seed
-    /// (the transformer memory's; [`Windows::NONE`] for inputs without either).
-    pub f_windows: Windows<'a>,
+    /// (the transformer memory's; [`PassOptions::NONE`] for inputs without either).
+    pub f_pass: PassOptions<'a>,
 }
 
 impl ActorStep<'_> {
@@ -805,7 +807,7 @@ impl ActorStep<'_> {
             z,
             n,
             Keep::NewestStep,
-            self.f_windows,
+            self.f_pass,
         );
         // each row's loss reads the head with the smaller Q: its gradient -z/N reaches that head only
         let (mut rows1, mut d1, mut rows2, mut d2) =

@@ -21,7 +21,7 @@ use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, buffer, parameters, scatter};
 use crate::nn::fused::kernels::concat_rows as cat;
 use crate::nn::fused::layers::{ParamIndex, two_mut};
-use crate::nn::fused::memory::{InputGrad, Keep, Windows};
+use crate::nn::fused::memory::{InputGrad, Keep, PassOptions};
 use crate::nn::fused::optim::{Adam, polyak};
 
 /// `V = −√max(‖a − b‖², 1e-6)` of two rows and `∂V/∂a` (`∂V/∂b` is its negative; zero below the clamp).
@@ -171,7 +171,7 @@ impl FusedHilp {
         let gamma_h = cfg.phi_discount as f32;
         let all = stack(&[&b.goal, &b.next_goal, &x.future_goal]);
         let target_values = |net: &BNet| {
-            let e = net.output(&self.phi_target, all.clone(), 3 * n, Windows::NONE); // [3N, d]
+            let e = net.output(&self.phi_target, all.clone(), 3 * n, PassOptions::NONE); // [3N, d]
             let row = |k: usize, i: usize| &e[(k * n + i) * d..(k * n + i + 1) * d];
             let v_s: Vec<f32> = (0..n).map(|i| value_grad(row(0, i), row(2, i)).0).collect();
             let v_next: Vec<f32> = (0..n).map(|i| value_grad(row(1, i), row(2, i)).0).collect();
@@ -198,7 +198,7 @@ impl FusedHilp {
         let s_goal = stack(&[&b.goal, &x.future_goal]);
         let weights = &self.phi;
         let online = |net: &BNet, q: &[f32], g_own: &mut [f32]| {
-            let c = net.forward(weights, s_goal.clone(), 2 * n, Windows::NONE);
+            let c = net.forward(weights, s_goal.clone(), 2 * n, PassOptions::NONE);
             let mut dy = vec![0.0f32; 2 * nd];
             let (mut loss, mut v_sum) = (0.0f64, 0.0f64);
             for i in 0..n {
@@ -225,7 +225,7 @@ impl FusedHilp {
         let features = centred(
             &self
                 .phi1
-                .output(&self.phi, b.next_goal.clone(), n, Windows::NONE),
+                .output(&self.phi, b.next_goal.clone(), n, PassOptions::NONE),
             &self.running_mean,
         ); // [N, d], the online φ_1 before its step
         update_mean(&mut self.running_mean, &out1[..nd], cfg.mean_rate);
@@ -240,7 +240,7 @@ impl FusedHilp {
             &b.next_obs,
             &z,
             n,
-            Windows::NONE,
+            PassOptions::NONE,
         );
         let a_next = smoothed(&ac.mu, &noise.target_noise, clip);
         let next_sa = cat(&b.next_sa_prefix, sd - ad, &a_next, ad);
@@ -251,7 +251,7 @@ impl FusedHilp {
             &z,
             n,
             Keep::Nothing,
-            Windows::NONE,
+            PassOptions::NONE,
         );
         let dot = |f: &[f32], i: usize| -> f32 {
             f[i * d..(i + 1) * d]
@@ -279,7 +279,7 @@ impl FusedHilp {
             &z,
             n,
             Keep::All,
-            Windows::NONE,
+            PassOptions::NONE,
         );
         let (mut d1, mut d2) = (vec![0.0f32; nd], vec![0.0f32; nd]);
         let mut sf_loss = 0.0f64;
@@ -324,7 +324,7 @@ impl FusedHilp {
             sa_dim: sd,
             act_dim: ad,
             clip,
-            f_windows: Windows::NONE,
+            f_pass: PassOptions::NONE,
         };
         m.actor_loss = parts.update(
             &mut self.actor_p,

@@ -6,9 +6,10 @@
 //! - [`layers`]: `Linear`, `LayerNorm`, `Tanh`, `ReLU`, the `Mlp` built from them, the √d normalisation; each
 //!   layer's parameters are offsets into one flat buffer, found by visiting the Burn module it mirrors
 //!   ([`layers::ParamIndex`]), so the architecture is never restated here.
-//! - [`memory`]: the memory models over windows (an MLP over the flattened window, Enc_GRU with its BPTT,
-//!   S4d from [`s4d`]: its convolution kernel's backward pass through the zero-order hold, the transformer
-//!   from [`transformer`]: σ-reparameterised linears and the newest query's attention).
+//! - [`memory`]: the memory models over windows, one file each as in `nn::memory` (an MLP over the flattened
+//!   window, Enc_GRU with its BPTT, S4d with its convolution kernel's backward pass through the zero-order
+//!   hold, the transformer with σ-reparameterised linears and the newest query's attention), the passes'
+//!   shared types in `memory::pass` and the dispatch in `memory::Encoder`.
 //! - [`optim`]: Adam over one buffer (its own settings, the element-wise clamp), Polyak averaging.
 //! - [`burn_io`]: buffers to and from Burn modules and Burn's Adam records, losslessly.
 //!
@@ -22,5 +23,3 @@ pub mod kernels;
 pub mod layers;
 pub mod memory;
 pub mod optim;
-pub mod s4d;
-pub mod transformer;

@@ -17,9 +17,9 @@
 
 use burn::prelude::*;
 
-use super::layers::{LayerNorm, Linear, LnCache, Mlp, MlpCache, ParamIndex, Spans};
-use super::layers::{relu_backward, relu_forward};
-use super::memory::InputGrad;
+use super::pass::InputGrad;
+use crate::nn::fused::layers::{LayerNorm, Linear, LnCache, Mlp, MlpCache, ParamIndex, Spans};
+use crate::nn::fused::layers::{relu_backward, relu_forward};
 use crate::nn::memory::transformer as burn_tf;
 
 /// LeakyReLU's negative slope in the feed-forward block.
@@ -108,7 +108,7 @@ impl SigmaLinear {
             Some(b) => p[b..b + self.o].repeat(n),
             None => vec![0.0; n * self.o],
         };
-        super::kernels::matmul(&mut y, x, &w_eff, n, self.i, self.o, false, false, true);
+        crate::nn::fused::kernels::matmul(&mut y, x, &w_eff, n, self.i, self.o, false, false, true);
         (y, SigmaCache { sigma, w_eff })
     }
 
@@ -128,7 +128,7 @@ impl SigmaLinear {
         let (i, o) = (self.i, self.o);
         if let Some(g) = g {
             let mut g_eff = vec![0.0f32; i * o]; // ∂L/∂W_eff = xᵀ dy
-            super::kernels::matmul(&mut g_eff, x, dy, i, n, o, true, false, false);
+            crate::nn::fused::kernels::matmul(&mut g_eff, x, dy, i, n, o, true, false, false);
             let w = self.weight(p);
             let gamma = p[self.gamma];
             let inner: f32 = g_eff.iter().zip(w).map(|(a, b)| a * b).sum();
@@ -152,7 +152,7 @@ impl SigmaLinear {
         }
         want_dx.then(|| {
             let mut dx = vec![0.0f32; n * i];
-            super::kernels::matmul(&mut dx, dy, &c.w_eff, n, o, i, false, true, false);
+            crate::nn::fused::kernels::matmul(&mut dx, dy, &c.w_eff, n, o, i, false, true, false);
             dx
         })
     }
@@ -585,7 +585,9 @@ impl TransformerEncoder {
             .pre
             .backward(p, g, &c.pre, d_pre, n * l, want != InputGrad::None)?;
         Some(match want {
-            InputGrad::LastStep(s) => super::kernels::cols(&dx, l * step, l * step - s, s),
+            InputGrad::LastStep(s) => {
+                crate::nn::fused::kernels::cols(&dx, l * step, l * step - s, s)
+            }
             _ => dx,
         })
     }

@@ -15,9 +15,11 @@
 
 use burn::prelude::*;
 
-use super::kernels::cols;
-use super::layers::{Linear, Mlp, MlpCache, ParamIndex, Spans, relu_backward, relu_forward};
-use super::memory::{InputGrad, Keep};
+use super::pass::{InputGrad, Keep};
+use crate::nn::fused::kernels::cols;
+use crate::nn::fused::layers::{
+    Linear, Mlp, MlpCache, ParamIndex, Spans, relu_backward, relu_forward,
+};
 use crate::nn::memory as burn_memory;
 
 /// A complex number in f64: just what the zero-order hold needs.

@@ -1,41 +1,18 @@
-//! The fused engine's memory models, mirroring `nn::memory`: an [`Encoder`] of windows `[n, L·in] -> [n,
-//! out]` (an MLP over the flattened window, Enc_GRU, S4d from [`super::s4d`] or the transformer from
-//! [`super::transformer`]), with the GRU's backward pass through time written out (truncated BPTT over the
-//! whole window, h0 = 0). [`Windows`] carries what the transformer reads besides the windows.
+//! Enc_GRU on the fused engine (`nn::memory::GruEncoder`): the GRU over a window with its backward pass
+//! through time written out (truncated BPTT over the whole window, h0 = 0), the batch split into parts that
+//! run side by side, and the wall-time [`profile`] `fbm bench fb` reads.
 
 use burn::prelude::*;
 use rayon::prelude::*;
 
 use std::ops::Range;
 
-use super::kernels::{cols, fast_tanh, matmul_serial};
-use super::layers::{Linear, Mlp, MlpCache, ParamIndex, Spans, relu_backward, relu_forward};
-use super::s4d::{S4dEncoder, S4dEncoderCache};
-use super::transformer::{TransformerCache, TransformerEncoder};
+use super::pass::{InputGrad, Keep};
+use crate::nn::fused::kernels::{cols, fast_tanh, matmul_serial};
+use crate::nn::fused::layers::{
+    Linear, Mlp, MlpCache, ParamIndex, Spans, relu_backward, relu_forward,
+};
 use crate::nn::memory as burn_memory;
-
-/// Which input gradient an encoder's backward pass returns.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum InputGrad {
-    None,
-    /// `[n, L·in]`, the whole window.
-    All,
-    /// `[n, s]`: the window's last `s` columns alone, inside its newest step (the actor loss's action, which
-    /// enters there only; the GRU's recursion then stops after one step).
-    LastStep(usize),
-}
-
-/// What an encoder's forward pass keeps for its backward pass.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Keep {
-    /// Everything: parameter gradients and any input gradient.
-    All,
-    /// The newest step's alone: enough for [`InputGrad::LastStep`] without parameter gradients (the actor
-    /// loss through F), where the GRU's recursion stops after one step. The older steps run without caches.
-    NewestStep,
-    /// Nothing: the output alone (target networks, z from B).
-    Nothing,
-}
 
 pub mod profile {
     //! Wall time inside the GRU's forward and backward passes, read by `fbm bench fb` to say where an FB-M
@@ -721,183 +698,5 @@ impl GruEncoder {
             }
             _ => c.gru.parts.reorder(&dx, l, step, true),
         })
-    }
-}
-
-// ------------------------------------------------------------------------------------------------ Encoder
-
-/// `nn::memory::Encoder` on the fused engine.
-#[derive(Clone, Debug)]
-pub enum Encoder {
-    Mlp(Mlp),
-    Gru(GruEncoder),
-    S4d(S4dEncoder),
-    Transformer(Box<TransformerEncoder>),
-}
-
-pub enum EncoderCache {
-    Mlp(MlpCache),
-    Gru(GruEncoderCache),
-    S4d(S4dEncoderCache),
-    Transformer(Box<TransformerCache>),
-}
-
-/// What a forward pass over windows reads besides them: each window's newest time index (the transformer's
-/// positions; `None` for flat inputs) and, for a training forward pass of a model with dropout, the seed of
-/// its masks (`None`: no dropout, as Burn's forward passes off the autodiff graph).
-#[derive(Clone, Copy, Debug, Default)]
-pub struct Windows<'a> {
-    pub t_last: Option<&'a [usize]>,
-    pub dropout: Option<u64>,
-}
-
-impl Windows<'_> {
-    /// No time indices and no dropout.
-    pub const NONE: Windows<'static> = Windows {
-        t_last: None,
-        dropout: None,
-    };
-}
-
-/// A seed of its own for each of one update's forward passes with dropout (`stream` numbers them).
-pub fn dropout_stream(seed: u64, stream: u64) -> u64 {
-    // splitmix64 of the pair: nearby seeds and streams give unrelated masks
-    let mut x = seed ^ stream.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    x ^ (x >> 31)
-}
-
-impl EncoderCache {
-    pub fn out(&self) -> &[f32] {
-        match self {
-            EncoderCache::Mlp(c) => &c.out,
-            EncoderCache::Gru(c) => &c.out,
-            EncoderCache::S4d(c) => &c.out,
-            EncoderCache::Transformer(c) => &c.out_rows,
-        }
-    }
-}
-
-impl Spans for Encoder {
-    fn spans(&self, out: &mut Vec<(usize, usize)>) {
-        match self {
-            Encoder::Mlp(m) => m.spans(out),
-            Encoder::Gru(e) => e.spans(out),
-            Encoder::S4d(e) => e.spans(out),
-            Encoder::Transformer(e) => e.spans(out),
-        }
-    }
-    fn shift(&mut self, by: usize) {
-        match self {
-            Encoder::Mlp(m) => m.shift(by),
-            Encoder::Gru(e) => e.shift(by),
-            Encoder::S4d(e) => e.shift(by),
-            Encoder::Transformer(e) => e.shift(by),
-        }
-    }
-}
-
-impl Encoder {
-    pub fn from_burn<B: Backend>(e: &burn_memory::Encoder<B>, ix: &ParamIndex) -> Self {
-        match e {
-            burn_memory::Encoder::Mlp(m) => Encoder::Mlp(Mlp::from_burn(m, ix)),
-            burn_memory::Encoder::Gru(g) => Encoder::Gru(GruEncoder::from_burn(g, ix)),
-            burn_memory::Encoder::S4d(s) => Encoder::S4d(S4dEncoder::from_burn(s, ix)),
-            burn_memory::Encoder::Transformer(t) => {
-                Encoder::Transformer(Box::new(TransformerEncoder::from_burn(t, ix)))
-            }
-        }
-    }
-
-    /// `x [n, L·in] -> [n, out]` with what the backward pass needs.
-    pub fn forward(&self, p: &[f32], x: Vec<f32>, n: usize) -> EncoderCache {
-        self.forward_keeping(p, x, n, Keep::All)
-    }
-
-    /// [`Encoder::forward`] keeping what `keep` asks for (an MLP keeps everything: its window is one input).
-    pub fn forward_keeping(&self, p: &[f32], x: Vec<f32>, n: usize, keep: Keep) -> EncoderCache {
-        self.forward_in(p, x, n, keep, Windows::NONE)
-    }
-
-    /// [`Encoder::forward_keeping`] with the windows' time indices and dropout (the transformer reads them;
-    /// it keeps everything).
-    pub fn forward_in(
-        &self,
-        p: &[f32],
-        x: Vec<f32>,
-        n: usize,
-        keep: Keep,
-        win: Windows,
-    ) -> EncoderCache {
-        match self {
-            Encoder::Mlp(m) => EncoderCache::Mlp(m.forward(p, x, n)),
-            Encoder::Gru(e) => EncoderCache::Gru(e.forward_keeping(p, x, n, keep)),
-            Encoder::S4d(e) => EncoderCache::S4d(e.forward_keeping(p, x, n, keep)),
-            Encoder::Transformer(e) => {
-                let t_last = win.t_last.expect(
-                    "the transformer memory reads each window's time index: pass Windows::t_last",
-                );
-                let l = x.len() / (n * e.step);
-                let masks = win.dropout.and_then(|seed| e.dropout_masks(seed, n, l));
-                EncoderCache::Transformer(Box::new(e.forward(p, x, t_last, n, masks)))
-            }
-        }
-    }
-
-    pub fn output(&self, p: &[f32], x: Vec<f32>, n: usize) -> Vec<f32> {
-        self.output_in(p, x, n, Windows::NONE)
-    }
-
-    /// The output alone, with the windows' time indices and, for the transformer's training passes off the
-    /// graph (the reference's train mode: targets, z from B), their dropout.
-    pub fn output_in(&self, p: &[f32], x: Vec<f32>, n: usize, win: Windows) -> Vec<f32> {
-        match self {
-            Encoder::Mlp(m) => m.output(p, x, n),
-            Encoder::Gru(e) => e.forward_keeping(p, x, n, Keep::Nothing).out,
-            Encoder::S4d(e) => e.forward_keeping(p, x, n, Keep::Nothing).out,
-            Encoder::Transformer(_) => match self.forward_in(p, x, n, Keep::Nothing, win) {
-                EncoderCache::Transformer(c) => c.out_rows,
-                _ => unreachable!(),
-            },
-        }
-    }
-
-    /// One power-iteration step of σ-reparameterised weights (the transformer's), on the encoder's slice of
-    /// the buffer; nothing for the other kinds.
-    pub fn power_step(&self, p: &mut [f32]) {
-        if let Encoder::Transformer(e) = self {
-            e.power_step(p);
-        }
-    }
-
-    /// From the output gradient `dy`: parameter gradients into `g` when given; the input gradient `want`s.
-    pub fn backward(
-        &self,
-        p: &[f32],
-        g: Option<&mut [f32]>,
-        c: &EncoderCache,
-        dy: Vec<f32>,
-        n: usize,
-        want: InputGrad,
-    ) -> Option<Vec<f32>> {
-        match (self, c) {
-            (Encoder::Mlp(m), EncoderCache::Mlp(c)) => {
-                let dx = m.backward(p, g, c, dy, n, want != InputGrad::None)?;
-                Some(match want {
-                    InputGrad::LastStep(s) => {
-                        let w = dx.len() / n;
-                        cols(&dx, w, w - s, s)
-                    }
-                    _ => dx,
-                })
-            }
-            (Encoder::Gru(e), EncoderCache::Gru(c)) => e.backward(p, g, c, dy, n, want),
-            (Encoder::S4d(e), EncoderCache::S4d(c)) => e.backward(p, g, c, dy, n, want),
-            (Encoder::Transformer(e), EncoderCache::Transformer(c)) => {
-                e.backward(p, g, c, dy, n, want)
-            }
-            _ => unreachable!("a cache of another encoder"),
-        }
     }
 }
