@@ -362,11 +362,17 @@ fn timed_steps<B: burn::prelude::Backend>(
 
 /// The sizes `fbm bench fb` times: (name, widths, batch, FB-M's window length L = L_B and GRU width).
 /// "paper" is algorithms §7 (L = 32, GRU 512); "small" a size these CPUs train at in hours (L = 8, GRU 256).
-pub const FB_SIZES: [(&str, crate::agents::fb::nets::Archi, usize, usize, usize); 2] = [
-    ("paper", crate::agents::fb::nets::Archi::PAPER, 512, 32, 512),
+pub const FB_SIZES: [(&str, crate::agents::core::nets::Archi, usize, usize, usize); 2] = [
+    (
+        "paper",
+        crate::agents::core::nets::Archi::PAPER,
+        512,
+        32,
+        512,
+    ),
     (
         "small",
-        crate::agents::fb::nets::Archi {
+        crate::agents::core::nets::Archi {
             z_dim: 50,
             preprocessor_dim: 256,
             forward_hidden: 256,
@@ -395,11 +401,11 @@ pub struct FbStepTime {
 
 /// The FB or FB-M update step, timed on the backend `B` at one size (walker dimensions).
 pub struct FbStepBench {
-    pub archi: crate::agents::fb::nets::Archi,
+    pub archi: crate::agents::core::nets::Archi,
     pub batch: usize,
     pub steps: usize,
     /// Flat (FB) or FB-M's memory.
-    pub inputs: crate::agents::fb::nets::Inputs,
+    pub inputs: crate::agents::core::nets::Inputs,
     /// Time the hand-written CPU step instead of Burn's.
     pub fused: bool,
     /// Serve single timed steps on stdin/stdout ([`serve_steps`]) instead of timing `steps`.
@@ -411,22 +417,22 @@ pub struct FbStepBench {
 
 /// Network inputs of the widths `inputs` reads, uniform in [-1, 1) (windows for FB-M).
 pub fn random_fb_inputs(
-    inputs: crate::agents::fb::nets::Inputs,
+    inputs: crate::agents::core::nets::Inputs,
     n: usize,
     od: usize,
     ad: usize,
     rng: &mut StdRng,
-) -> crate::agents::fb::FbInputs {
-    use crate::agents::fb::{FbBatch, FbInputs};
+) -> crate::agents::core::step::StepInputs {
+    use crate::agents::core::step::{FlatBatch, StepInputs};
     let (sd, pd, bd) = (
         inputs.sa_dim(od, ad),
         inputs.pi_dim(od, ad),
         inputs.b_dim(od, ad),
     );
-    let w = FbBatch::random(n, sd, pd, bd, rng);
-    let last = FbBatch::random(n, od, od, 1, rng);
-    let prefix = FbBatch::random(n, sd - ad, 1, 1, rng).obs;
-    FbInputs {
+    let w = FlatBatch::random(n, sd, pd, bd, rng);
+    let last = FlatBatch::random(n, od, od, 1, rng);
+    let prefix = FlatBatch::random(n, sd - ad, 1, 1, rng).obs;
+    StepInputs {
         obs: last.obs,
         sa: w.obs,
         next_obs: last.action,
@@ -444,7 +450,7 @@ impl crate::backend::BackendTask for FbStepBench {
     type Output = FbStepTime;
     fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> FbStepTime {
         use crate::agents::fb::fused::FusedFb;
-        use crate::agents::fb::{FbAgent, FbConfig, FbNoise};
+        use crate::agents::fb::{FbAgent, FbConfig};
         use crate::nn::fused::memory::profile;
         let n = self.batch;
         let cfg = FbConfig {
@@ -459,7 +465,7 @@ impl crate::backend::BackendTask for FbStepBench {
         let mut fused = self.fused.then(|| FusedFb::from_agent(&agent));
         let mut rng = StdRng::seed_from_u64(1);
         let mut step = |rng: &mut StdRng| {
-            let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, rng);
+            let noise = cfg.draw_noise(n, cfg.archi.z_dim, ad, rng);
             match &mut fused {
                 Some(f) => f.step(&inputs, &noise),
                 None => agent.step(&inputs, &noise),
@@ -473,7 +479,7 @@ impl crate::backend::BackendTask for FbStepBench {
         let per_step = |s: f64| 1e3 * s / self.steps as f64;
         let (fwd, bwd) = profile::take();
         let gru = self.fused
-            && matches!(self.inputs, crate::agents::fb::nets::Inputs::Memory(m) if m.model == crate::agents::fb::nets::MemoryModel::Gru);
+            && matches!(self.inputs, crate::agents::core::nets::Inputs::Memory(m) if m.model == crate::agents::core::nets::MemoryModel::Gru);
         FbStepTime {
             ms_per_step,
             gru_forward_ms: gru.then(|| per_step(fwd)),
@@ -485,7 +491,7 @@ impl crate::backend::BackendTask for FbStepBench {
 /// The HILP update step (algorithms §4.8), timed like [`FbStepBench`]: φ's hidden width is B's, ψ and the
 /// actor are FB's F and actor (walker dimensions).
 pub struct HilpStepBench {
-    pub archi: crate::agents::fb::nets::Archi,
+    pub archi: crate::agents::core::nets::Archi,
     pub batch: usize,
     pub steps: usize,
     /// Time the hand-written CPU step instead of Burn's.
@@ -500,7 +506,7 @@ pub struct HilpStepBench {
 impl crate::backend::BackendTask for HilpStepBench {
     type Output = FbStepTime;
     fn run<B: burn::tensor::backend::AutodiffBackend>(self, device: B::Device) -> FbStepTime {
-        use crate::agents::fb::FbNoise;
+        use crate::agents::core::step::StepNoise;
         use crate::agents::hilp::fused::FusedHilp;
         use crate::agents::hilp::{HilpAgent, HilpConfig, HilpInputs};
         let n = self.batch;
@@ -518,7 +524,7 @@ impl crate::backend::BackendTask for HilpStepBench {
         let mut rng = StdRng::seed_from_u64(1);
         let d = cfg.archi.z_dim;
         let mut step = |rng: &mut StdRng| {
-            let noise = FbNoise::sample(n, d, ad, cfg.z_mix_ratio, cfg.actor_noise_std, rng);
+            let noise = StepNoise::sample(n, d, ad, cfg.z_mix_ratio, cfg.actor_noise_std, rng);
             match &mut fused {
                 Some(f) => f.step(&inputs, &noise),
                 None => agent.step(&inputs, &noise),

@@ -9,8 +9,8 @@ mod common;
 use common::{fbm, ok, tiny_config, tmpdir};
 
 use burn::backend::NdArray;
+use fbm::agents::core::nets::{Archi, Inputs};
 use fbm::agents::fb::FbModel;
-use fbm::agents::fb::nets::{Archi, Inputs};
 use fbm::agents::fb::policy::FbZeroShot;
 use fbm::agents::{Dims, LabelInput, ZeroShot};
 use fbm::data::collect;

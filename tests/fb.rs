@@ -5,8 +5,10 @@ use burn::backend::{Autodiff, NdArray};
 use burn::module::AutodiffModule;
 use burn::prelude::*;
 use burn::tensor::TensorData;
-use fbm::agents::fb::nets::Archi;
-use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbNoise, concat_rows};
+use fbm::agents::core::nets::Archi;
+use fbm::agents::core::step::{FlatBatch, StepInputs};
+use fbm::agents::fb::{FbAgent, FbConfig};
+use fbm::nn::fused::kernels::concat_rows;
 use fbm::nn::polyak;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -54,11 +56,11 @@ fn losses_equal_a_direct_computation() {
     agent.f_target = polyak(agent.f_target.clone(), &perturbed.f, 0.5);
     agent.b_target = polyak(agent.b_target.clone(), &perturbed.b, 0.5);
     let mut rng = StdRng::seed_from_u64(1);
-    let mut batch = FbBatch::random(n, od, ad, od, &mut rng);
+    let mut batch = FlatBatch::random(n, od, ad, od, &mut rng);
     batch.discount[2] = 0.0; // a terminal row: γ_i = 0
-    let noise = FbNoise::draw(n, 4, ad, &cfg, &mut rng);
+    let noise = cfg.draw_noise(n, 4, ad, &mut rng);
     assert!(noise.mix.iter().any(|&m| m) && noise.mix.iter().any(|&m| !m));
-    let inputs = FbInputs::flat(&batch, od, ad);
+    let inputs = StepInputs::flat(&batch, od, ad);
     let (total, metrics, z_used) = agent.fb_loss(&inputs, &noise);
     let total = total.into_scalar().elem::<f32>() as f64;
 
@@ -210,7 +212,7 @@ fn tabular_chain_successor_measure() {
     };
     let mut rng = StdRng::seed_from_u64(5);
     for _ in 0..3000 {
-        let mut b = FbBatch::default();
+        let mut b = FlatBatch::default();
         for _ in 0..bsz {
             let s = rng.random_range(0..n_states);
             let s2 = (s + 1) % n_states;
@@ -221,12 +223,12 @@ fn tabular_chain_successor_measure() {
             b.action.push(rng.random_range(-1.0..1.0));
             b.discount.push(1.0);
         }
-        let noise = FbNoise::draw(bsz, n_states, 1, &cfg, &mut rng);
+        let noise = cfg.draw_noise(bsz, n_states, 1, &mut rng);
         agent.update(&b, &noise);
     }
     let m = agent.model.valid();
     let (mut err2, mut norm2) = (0.0, 0.0);
-    let z = fbm::agents::fb::sample_z_prior(1, n_states, &mut rng);
+    let z = fbm::agents::core::step::sample_z_prior(1, n_states, &mut rng);
     for s in 0..n_states {
         let goals: Vec<f32> = (0..n_states).flat_map(onehot).collect();
         let fb = m.successor_measure(&onehot(s), n_states, &[0.3], 1, &z, &goals, n_states, &dev);
@@ -284,7 +286,7 @@ fn targets_start_as_copies_and_records_round_trip() {
     let dev = Default::default();
     let agent = FbAgent::<B>::new(cfg, od, ad, od, 9, &dev);
     let mut rng = StdRng::seed_from_u64(2);
-    let batch = FbBatch::random(n, od, ad, od, &mut rng);
+    let batch = FlatBatch::random(n, od, ad, od, &mut rng);
     let z: Vec<f32> = (0..n * 4).map(|i| (i as f32 * 0.3).sin()).collect();
     let m = agent.model.valid();
     let (f_on, _) = m.nets.f.forward(

@@ -2,9 +2,10 @@
 //! dataset, and the evaluation's sliding windows against the training windows at the same time step.
 
 use burn::backend::{Autodiff, NdArray};
-use fbm::agents::fb::nets::{Archi, Inputs, StackConfig};
-use fbm::agents::fb::policy::ActorWindows;
-use fbm::agents::fb::{FbAgent, FbConfig, FbInputs, FbNoise};
+use fbm::agents::core::nets::{Archi, Inputs, StackConfig};
+use fbm::agents::core::policy::ActorWindows;
+use fbm::agents::core::step::StepInputs;
+use fbm::agents::fb::{FbAgent, FbConfig};
 use fbm::data::Dataset;
 use fbm::data::collect::{Collector, collect};
 use fbm::data::sampler::{
@@ -84,7 +85,7 @@ fn stacked_inputs_match_a_direct_construction() {
             plan.extend(plan_windows(&ds, 50, &mut StdRng::seed_from_u64(l as u64)));
             let mut w = WindowBatch::default();
             gather_windows(&ds, &views, WindowSpec { l, l_b, padding }, &plan, &mut w);
-            let x = FbInputs::windows(
+            let x = StepInputs::windows(
                 &w,
                 Inputs::Stack(StackConfig {
                     l,
@@ -159,7 +160,7 @@ fn evaluation_windows_are_the_training_windows() {
             .collect();
         let mut w = WindowBatch::default();
         gather_windows(&ds, &views, cfg.window(), &plan, &mut w);
-        let inputs = FbInputs::windows(&w, Inputs::Stack(cfg), od, ad, od);
+        let inputs = StepInputs::windows(&w, Inputs::Stack(cfg), od, ad, od);
         let (train, train_t) = (inputs.next_pi.clone(), inputs.next_t());
         let pd = cfg.l * (od + ad);
         let mut windows = ActorWindows::new(cfg.l, cfg.padding, &obs(0), od, ad);
@@ -224,9 +225,9 @@ fn fb_stack_updates_reduce_the_loss_on_a_fixed_batch() {
         &plan_windows(&ds, n, &mut rng),
         &mut w,
     );
-    let x = FbInputs::windows(&w, Inputs::Stack(stack), od, ad, od);
+    let x = StepInputs::windows(&w, Inputs::Stack(stack), od, ad, od);
     assert_eq!(x.sa.len(), n * 4 * (od + ad));
-    let noise = FbNoise::draw(n, 8, ad, &cfg, &mut rng);
+    let noise = cfg.draw_noise(n, 8, ad, &mut rng);
     let first = agent.step(&x, &noise);
     let mut last = first;
     for _ in 0..60 {

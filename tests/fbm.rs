@@ -8,9 +8,10 @@ use burn::backend::{Autodiff, NdArray};
 use burn::module::{AutodiffModule, Module, ModuleVisitor, Param};
 use burn::prelude::*;
 use burn::tensor::activation::{sigmoid, tanh};
-use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryEval, MemoryModel};
+use fbm::agents::core::nets::{Archi, Inputs, MemoryConfig, MemoryEval, MemoryModel};
+use fbm::agents::core::step::StepInputs;
 use fbm::agents::fb::policy::FbZeroShot;
-use fbm::agents::fb::{FbAgent, FbConfig, FbInputs, FbModel, FbNoise};
+use fbm::agents::fb::{FbAgent, FbConfig, FbModel};
 use fbm::agents::{Dims, ZeroShot};
 use fbm::data::collect::{Collector, collect};
 use fbm::data::sampler::{Padding, WindowBatch, WindowSpec, gather_windows, plan_windows};
@@ -356,7 +357,7 @@ fn actor_obs_z_memory_trains_on_burn_and_is_refused_elsewhere() {
     let mut rng = StdRng::seed_from_u64(2);
     let plan = plan_windows(&ds, n, &mut rng);
     let w = zero_padded_windows(&ds, &views, l, l_b, &plan);
-    let x = FbInputs::windows(&w, inputs, od, ad, od);
+    let x = StepInputs::windows(&w, inputs, od, ad, od);
     let tensors = |agent: &FbAgent<B>| -> Vec<Vec<f32>> {
         struct Each(Vec<Vec<f32>>);
         impl ModuleVisitor<I> for Each {
@@ -371,7 +372,7 @@ fn actor_obs_z_memory_trains_on_burn_and_is_refused_elsewhere() {
     };
     let (mem_before, sz_before) = (tensors(&agent), parameters(&agent.model.actor.valid().sz));
     for _ in 0..2 {
-        let noise = FbNoise::draw(n, d, ad, &cfg, &mut rng);
+        let noise = cfg.draw_noise(n, d, ad, &mut rng);
         agent.step(&x, &noise);
     }
     let mem_after = tensors(&agent);
@@ -463,8 +464,8 @@ fn fbm_losses_equal_a_direct_computation() {
     let mut plan = plan_windows(&ds, n - 1, &mut rng);
     plan.push(fbm::data::sampler::TransitionIdx { episode: 1, j: 1 }); // padded at the episode start
     let w = zero_padded_windows(&ds, &views, l, l_b, &plan);
-    let x = FbInputs::windows(&w, inputs, od, ad, od);
-    let noise = FbNoise::draw(n, d, ad, &cfg, &mut rng);
+    let x = StepInputs::windows(&w, inputs, od, ad, od);
+    let noise = cfg.draw_noise(n, d, ad, &mut rng);
     assert!(noise.mix.iter().any(|&m| m) && noise.mix.iter().any(|&m| !m));
     let (total, metrics, z_used) = agent.fb_loss(&x, &noise);
     let total = total.into_scalar().elem::<f32>() as f64;
@@ -812,7 +813,7 @@ fn seq_window<const W: usize>(rows: &[[f32; W]], last: isize, len: usize) -> Vec
 /// fraction of those steps whose action points the cue's way (a·c > 0)
 /// (half of each cue), acting for z inferred from 4,000 labelled states.
 fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
-    use fbm::agents::fb::FbBatch;
+    use fbm::agents::core::step::FlatBatch;
     use fbm::agents::fb::fused::FusedFb;
     let (n, od, ad, gd) = (128, 1, 1, cue::b_width());
     let seed: u64 = std::env::var("CUE_SEED").map_or(0, |s| s.parse().unwrap());
@@ -850,7 +851,7 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
             .collect();
         let x = match inputs {
             Inputs::Flat => {
-                let mut b = FbBatch::default();
+                let mut b = FlatBatch::default();
                 for &(e, t) in &rows {
                     let ep = &data[e];
                     b.obs.extend(ep.f[t]);
@@ -860,7 +861,7 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
                     b.next_goal.extend(cue::b_view(ep.g[t + 1]));
                     b.discount.push(1.0);
                 }
-                FbInputs::flat(&b, od, ad)
+                StepInputs::flat(&b, od, ad)
             }
             _ => {
                 let mut w = WindowBatch::default();
@@ -879,10 +880,10 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
                     w.next_goal_act_hist.extend(seq_window(&acts, t + 1, 1));
                     w.positions.push(t as usize + 1);
                 }
-                FbInputs::windows(&w, inputs, od, ad, gd)
+                StepInputs::windows(&w, inputs, od, ad, gd)
             }
         };
-        let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
+        let noise = cfg.draw_noise(n, cfg.archi.z_dim, ad, &mut rng);
         let m = match engine.as_mut() {
             Some(engine) => engine.step(&x, &noise),
             None => agent.step(&x, &noise),
@@ -1058,14 +1059,14 @@ fn fbm_remembers_a_cue_that_fb_cannot() {
     } else {
         cue_success(
             Inputs::Memory(MemoryConfig {
-                on: fbm::agents::fb::nets::MemoryOn::FPi,
+                on: fbm::agents::core::nets::MemoryOn::FPi,
                 l: cue::T,
                 l_b: 1,
                 gru_dim: std::env::var("CUE_GRU").map_or(32, |s| s.parse().unwrap()),
                 eval: if std::env::var("CUE_WINDOW").is_ok() {
-                    fbm::agents::fb::nets::MemoryEval::Window
+                    fbm::agents::core::nets::MemoryEval::Window
                 } else {
-                    fbm::agents::fb::nets::MemoryEval::Carried
+                    fbm::agents::core::nets::MemoryEval::Carried
                 },
                 // the reference's actor_obs_z_encoder (Burn only: with CUE_BURN=1)
                 actor_obs_z: std::env::var("CUE_OBS_Z").is_ok(),

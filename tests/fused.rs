@@ -4,9 +4,10 @@
 
 use burn::backend::{Autodiff, NdArray};
 use burn::module::AutodiffModule;
+use fbm::agents::core::nets::{Archi, Inputs, MemoryConfig, MemoryModel, MemoryOn, StackConfig};
+use fbm::agents::core::step::{FlatBatch, StepInputs};
 use fbm::agents::fb::fused::FusedFb;
-use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryModel, MemoryOn, StackConfig};
-use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbMetrics, FbNoise};
+use fbm::agents::fb::{FbAgent, FbConfig, FbMetrics};
 use fbm::nn::fused::burn_io::parameters;
 use fbm::nn::fused::layers::ParamIndex;
 use fbm::nn::memory::{Power, TransformerConfig};
@@ -66,12 +67,12 @@ fn all_params(a: &FbAgent<B>) -> Vec<f32> {
 }
 
 /// Inputs of width `inputs` from a random batch (for FB-stack: random windows of the right widths).
-fn batch(inputs: Inputs, n: usize, od: usize, ad: usize, rng: &mut StdRng) -> FbInputs {
+fn batch(inputs: Inputs, n: usize, od: usize, ad: usize, rng: &mut StdRng) -> StepInputs {
     match inputs {
         Inputs::Flat => {
-            let mut b = FbBatch::random(n, od, ad, od, rng);
+            let mut b = FlatBatch::random(n, od, ad, od, rng);
             b.discount[1] = 0.0;
-            FbInputs::flat(&b, od, ad)
+            StepInputs::flat(&b, od, ad)
         }
         windowed => fbm::bench::random_fb_inputs(windowed, n, od, ad, rng),
     }
@@ -141,7 +142,7 @@ fn check(inputs: Inputs) {
     let mut fused = FusedFb::from_agent(&burn);
     for s in 0..3 {
         let x = batch(inputs, n, od, ad, &mut rng);
-        let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
+        let noise = cfg.draw_noise(n, cfg.archi.z_dim, ad, &mut rng);
         close_metrics(
             &burn.step(&x, &noise),
             &fused.step(&x, &noise),
@@ -155,7 +156,7 @@ fn check(inputs: Inputs) {
     for s in 0..4 {
         let mut fused = FusedFb::from_agent(&burn);
         let x = batch(inputs, n, od, ad, &mut rng);
-        let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
+        let noise = cfg.draw_noise(n, cfg.archi.z_dim, ad, &mut rng);
         close_metrics(
             &burn.step(&x, &noise),
             &fused.step(&x, &noise),
@@ -167,7 +168,7 @@ fn check(inputs: Inputs) {
 
     // the exported Adam moments: one more Burn step of the exported agent and of Burn's own
     let x = batch(inputs, n, od, ad, &mut rng);
-    let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
+    let noise = cfg.draw_noise(n, cfg.archi.z_dim, ad, &mut rng);
     close_metrics(
         &burn.step(&x, &noise),
         &out.step(&x, &noise),

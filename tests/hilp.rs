@@ -10,8 +10,8 @@ use burn::prelude::*;
 use common::*;
 use fbm::agents::Dims;
 use fbm::agents::ZeroShot;
-use fbm::agents::fb::FbNoise;
-use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryOn};
+use fbm::agents::core::nets::{Archi, Inputs, MemoryConfig, MemoryOn};
+use fbm::agents::core::step::StepNoise;
 use fbm::agents::hilp::agent::{HilpZeroShot, load_hilp_agent};
 use fbm::agents::hilp::fused::FusedHilp;
 use fbm::agents::hilp::{HilpAgent, HilpConfig, HilpInputs, HilpMetrics};
@@ -179,7 +179,7 @@ fn direct_check(cfg: HilpConfig) {
     agent.running_mean = (0..d).map(|i| 0.1 * i as f32).collect();
     let mut rng = StdRng::seed_from_u64(11);
     let x = HilpInputs::random(n, od, ad, &mut rng);
-    let noise = FbNoise::sample(n, d, ad, 0.5, 0.2, &mut rng);
+    let noise = StepNoise::sample(n, d, ad, 0.5, 0.2, &mut rng);
     assert!(x.reached.iter().filter(|&&r| r == 1.0).count() >= n / 4);
     let t = |v: &[f32], w: usize| tensor2::<NdArray>(v, n, w, &dev);
     let b = &x.fb;
@@ -264,7 +264,7 @@ fn direct_check(cfg: HilpConfig) {
     };
     let mu = rows_of(actor0.mean(t(&b.next_pi, od), t(&b.next_obs, od), t(&z32, d)));
     let a_next = smoothed(mu.clone(), &noise.target_noise);
-    let sa_next = fbm::agents::fb::concat_rows(&b.next_obs, od, &a_next, ad);
+    let sa_next = fbm::nn::fused::kernels::concat_rows(&b.next_obs, od, &a_next, ad);
     let (tf1, tf2) = agent
         .sf_target
         .forward(t(&sa_next, od + ad), t(&b.next_obs, od), t(&z32, d));
@@ -309,7 +309,7 @@ fn direct_check(cfg: HilpConfig) {
     }
     // actor loss: the updated ψ at (s', smoothed μ(s', z)) with the actor before its step
     let a = smoothed(mu, &noise.actor_noise);
-    let sa = fbm::agents::fb::concat_rows(&b.next_obs, od, &a, ad);
+    let sa = fbm::nn::fused::kernels::concat_rows(&b.next_obs, od, &a, ad);
     let (f1, f2) = agent
         .sf
         .valid()
@@ -424,7 +424,7 @@ fn fused_check_on(cfg: HilpConfig, inputs: Inputs) {
     for s in 0..4 {
         let mut fused = FusedHilp::from_agent(&burn);
         let x = random_inputs(inputs, n, od, ad, &mut rng);
-        let noise = FbNoise::sample(n, d, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
+        let noise = StepNoise::sample(n, d, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
         close_metrics(
             &burn.step(&x, &noise),
             &fused.step(&x, &noise),
@@ -435,7 +435,7 @@ fn fused_check_on(cfg: HilpConfig, inputs: Inputs) {
     }
     // the exported Adam moments: one more Burn step of the exported agent and of the original
     let x = random_inputs(inputs, n, od, ad, &mut rng);
-    let noise = FbNoise::sample(n, d, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
+    let noise = StepNoise::sample(n, d, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
     close_metrics(
         &burn.step(&x, &noise),
         &out.step(&x, &noise),
@@ -650,7 +650,7 @@ fn hilp_phi_orders_chain_states_by_temporal_distance() {
         let plan = plan_hilp_goals(&ds, cfg.batch_size, cfg.goals, &mut rng);
         gather_hilp(&ds, &views, cfg.goals, &plan, &mut batch);
         let x = HilpInputs::new(&batch, states, 1);
-        let noise = FbNoise::sample(cfg.batch_size, 8, 1, 0.5, 0.2, &mut rng);
+        let noise = StepNoise::sample(cfg.batch_size, 8, 1, 0.5, 0.2, &mut rng);
         fused.step(&x, &noise);
     }
     let mut trained = HilpAgent::<B>::new(cfg, states, 1, states, 2, &dev);

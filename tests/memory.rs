@@ -11,8 +11,9 @@ use burn::backend::NdArray;
 #[test]
 fn memory_stays_flat_over_5000_updates() {
     use burn::backend::Autodiff;
-    use fbm::agents::fb::nets::Archi;
-    use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbNoise};
+    use fbm::agents::core::nets::Archi;
+    use fbm::agents::core::step::FlatBatch;
+    use fbm::agents::fb::{FbAgent, FbConfig};
     use rand::SeedableRng;
     let n = 32;
     let cfg = FbConfig {
@@ -29,15 +30,15 @@ fn memory_stays_flat_over_5000_updates() {
     let dev = Default::default();
     let mut agent = FbAgent::<Autodiff<NdArray>>::new(cfg, 17, 6, 17, 0, &dev);
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-    let batch = FbBatch::random(n, 17, 6, 17, &mut rng);
+    let batch = FlatBatch::random(n, 17, 6, 17, &mut rng);
     // Burn's agent, then the fused CPU step from the same state (sequentially: one process, one measurement
     // at a time)
     for fused in [false, true] {
         let mut engine = fused.then(|| fbm::agents::fb::fused::FusedFb::from_agent(&agent));
-        let inputs = fbm::agents::fb::FbInputs::flat(&batch, 17, 6);
+        let inputs = fbm::agents::core::step::StepInputs::flat(&batch, 17, 6);
         let mut after_warmup = 0;
         for i in 0..5000 {
-            let noise = FbNoise::draw(n, 8, 6, &cfg, &mut rng);
+            let noise = cfg.draw_noise(n, 8, 6, &mut rng);
             match &mut engine {
                 Some(e) => e.step(&inputs, &noise),
                 None => agent.update(&batch, &noise),

@@ -6,9 +6,9 @@ mod common;
 use common::rss_kb;
 
 use burn::backend::{Autodiff, NdArray};
+use fbm::agents::core::nets::{Archi, Inputs, MemoryConfig};
 use fbm::agents::fb::fused::FusedFb;
-use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig};
-use fbm::agents::fb::{FbAgent, FbConfig, FbNoise};
+use fbm::agents::fb::{FbAgent, FbConfig};
 use rand::SeedableRng;
 
 /// 2,000 FB-M updates (GRU memory on F, B and π, L = L_B = 8): resident memory grows by less than 5% after
@@ -41,7 +41,7 @@ fn fbm_memory_stays_flat_over_2000_updates() {
         let mut engine = fused.then(|| FusedFb::from_agent(&agent));
         let mut after_warmup = 0;
         for i in 0..2000 {
-            let noise = FbNoise::draw(n, 8, ad, &cfg, &mut rng);
+            let noise = cfg.draw_noise(n, 8, ad, &mut rng);
             match &mut engine {
                 Some(e) => e.step(&x, &noise),
                 None => agent.step(&x, &noise),

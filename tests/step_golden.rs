@@ -16,9 +16,10 @@ use burn::backend::{Autodiff, NdArray};
 use burn::module::{AutodiffModule, Module, ModuleVisitor, Param};
 use burn::prelude::Tensor;
 use burn::tensor::backend::AutodiffBackend;
+use fbm::agents::core::nets::{Archi, Inputs, MemoryConfig, MemoryOn, StackConfig};
+use fbm::agents::core::step::{FlatBatch, StepInputs, StepNoise};
 use fbm::agents::fb::fused::FusedFb;
-use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryOn, StackConfig};
-use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbInputs, FbMetrics, FbNoise};
+use fbm::agents::fb::{FbAgent, FbConfig, FbMetrics};
 use fbm::agents::hilp::fused::FusedHilp;
 use fbm::agents::hilp::{HilpAgent, HilpConfig, HilpInputs, HilpMetrics};
 use fbm::nn::fused::burn_io::{parameters, scatter};
@@ -128,13 +129,13 @@ fn fbm_on(on: MemoryOn) -> Inputs {
     })
 }
 
-fn draws(inputs: Inputs, rng: &mut StdRng) -> (FbInputs, FbNoise) {
+fn draws(inputs: Inputs, rng: &mut StdRng) -> (StepInputs, StepNoise) {
     let c = cfg();
     let x = match inputs {
         Inputs::Flat => {
-            let mut b = FbBatch::random(N, OBS, ACT, OBS, rng);
+            let mut b = FlatBatch::random(N, OBS, ACT, OBS, rng);
             b.discount[3] = 0.0;
-            FbInputs::flat(&b, OBS, ACT)
+            StepInputs::flat(&b, OBS, ACT)
         }
         windowed => {
             let mut x = fbm::bench::random_fb_inputs(windowed, N, OBS, ACT, rng);
@@ -142,7 +143,7 @@ fn draws(inputs: Inputs, rng: &mut StdRng) -> (FbInputs, FbNoise) {
             x
         }
     };
-    let noise = FbNoise::draw(N, c.archi.z_dim, ACT, &c, rng);
+    let noise = c.draw_noise(N, c.archi.z_dim, ACT, rng);
     (x, noise)
 }
 
@@ -205,8 +206,8 @@ fn agent_on<BK: AutodiffBackend>(kind: Inputs, inputs: &Value) -> FbAgent<BK> {
     a
 }
 
-fn step_of(s: &Value) -> (FbInputs, FbNoise) {
-    let x = FbInputs {
+fn step_of(s: &Value) -> (StepInputs, StepNoise) {
+    let x = StepInputs {
         obs: f32s(&s["obs"]),
         sa: f32s(&s["sa"]),
         next_obs: f32s(&s["next_obs"]),
@@ -217,7 +218,7 @@ fn step_of(s: &Value) -> (FbInputs, FbNoise) {
         discount: f32s(&s["discount"]),
         t: Vec::new(),
     };
-    let noise = FbNoise {
+    let noise = StepNoise {
         z_prior: f32s(&s["z_prior"]),
         mix: s["mix"]
             .as_array()
@@ -503,7 +504,7 @@ fn hilp_cases() -> [(&'static str, Inputs); 2] {
     [("hilp", Inputs::Flat), ("hilp_m", fbm_on(MemoryOn::All))]
 }
 
-fn hilp_draws(inputs: Inputs, rng: &mut StdRng) -> (HilpInputs, FbNoise) {
+fn hilp_draws(inputs: Inputs, rng: &mut StdRng) -> (HilpInputs, StepNoise) {
     let c = hilp_cfg();
     let mut x = match inputs {
         Inputs::Flat => HilpInputs::random(N, OBS, ACT, rng),
@@ -511,7 +512,7 @@ fn hilp_draws(inputs: Inputs, rng: &mut StdRng) -> (HilpInputs, FbNoise) {
             // FB-M's random windows; every fourth g⁺ window is the one at s, so that goal is reached
             let fb = fbm::bench::random_fb_inputs(windowed, N, OBS, ACT, rng);
             let w = windowed.b_dim(OBS, ACT);
-            let mut future_goal = FbBatch::random(N, w, 1, 1, rng).obs;
+            let mut future_goal = FlatBatch::random(N, w, 1, 1, rng).obs;
             let mut reached = vec![0.0; N];
             for i in (0..N).step_by(4) {
                 future_goal[i * w..(i + 1) * w].copy_from_slice(&fb.goal[i * w..(i + 1) * w]);
@@ -525,7 +526,7 @@ fn hilp_draws(inputs: Inputs, rng: &mut StdRng) -> (HilpInputs, FbNoise) {
         }
     };
     x.fb.discount[3] = 0.0;
-    let noise = FbNoise::sample(N, c.archi.z_dim, ACT, c.z_mix_ratio, c.actor_noise_std, rng);
+    let noise = StepNoise::sample(N, c.archi.z_dim, ACT, c.z_mix_ratio, c.actor_noise_std, rng);
     (x, noise)
 }
 
@@ -587,7 +588,7 @@ fn hilp_from(kind: Inputs, inputs: &Value) -> HilpAgent<B> {
     a
 }
 
-fn hilp_step_of(s: &Value) -> (HilpInputs, FbNoise) {
+fn hilp_step_of(s: &Value) -> (HilpInputs, StepNoise) {
     let (fb, noise) = step_of(s);
     let x = HilpInputs {
         fb,

@@ -475,8 +475,8 @@ fn configs_resolve_through_their_bases() {
 }
 
 /// Widths 16 and z 4: the host-traffic tests' networks.
-fn tiny_archi() -> fbm::agents::fb::nets::Archi {
-    fbm::agents::fb::nets::Archi {
+fn tiny_archi() -> fbm::agents::core::nets::Archi {
+    fbm::agents::core::nets::Archi {
         z_dim: 4,
         preprocessor_dim: 16,
         forward_hidden: 16,
@@ -502,8 +502,9 @@ fn tiny_hilp(n: usize) -> fbm::agents::hilp::HilpConfig {
 /// five more.
 #[test]
 fn burn_updates_read_the_host_only_at_log_steps() {
-    use fbm::agents::fb::nets::{Inputs, MemoryConfig, MemoryOn};
-    use fbm::agents::fb::{FbConfig, FbNoise};
+    use fbm::agents::core::nets::{Inputs, MemoryConfig, MemoryOn};
+    use fbm::agents::core::step::StepNoise;
+    use fbm::agents::fb::FbConfig;
     use fbm::agents::hilp::{HilpAgent, HilpInputs};
     use fbm::nn::host_reads;
     use rand::SeedableRng;
@@ -531,7 +532,7 @@ fn burn_updates_read_the_host_only_at_log_steps() {
         for (read, want) in [(false, 0), (true, 8), (false, 0)] {
             agent.read_metrics = read;
             let x = fbm::bench::random_fb_inputs(inputs, n, od, ad, &mut rng);
-            let noise = FbNoise::draw(n, 4, ad, &cfg, &mut rng);
+            let noise = cfg.draw_noise(n, 4, ad, &mut rng);
             let before = host_reads();
             let m = agent.step(&x, &noise);
             let reads = host_reads() - before;
@@ -549,7 +550,7 @@ fn burn_updates_read_the_host_only_at_log_steps() {
     for (read, want) in [(false, 1), (true, 6), (false, 1)] {
         agent.read_metrics = read;
         let x = HilpInputs::random(n, od, ad, &mut rng);
-        let noise = FbNoise::sample(n, 4, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
+        let noise = StepNoise::sample(n, 4, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
         let before = host_reads();
         agent.step(&x, &noise);
         let reads = host_reads() - before;
@@ -564,8 +565,9 @@ fn burn_updates_read_the_host_only_at_log_steps() {
 /// shares: next_obs, next_pi and the next (s, a) prefix.)
 #[test]
 fn burn_updates_upload_each_batch_field_once() {
-    use fbm::agents::fb::nets::{Inputs, MemoryConfig, MemoryOn};
-    use fbm::agents::fb::{FbConfig, FbNoise};
+    use fbm::agents::core::nets::{Inputs, MemoryConfig, MemoryOn};
+    use fbm::agents::core::step::StepNoise;
+    use fbm::agents::fb::FbConfig;
     use fbm::agents::hilp::{HilpAgent, HilpInputs};
     use fbm::nn::host_uploads;
     use rand::SeedableRng;
@@ -600,7 +602,7 @@ fn burn_updates_upload_each_batch_field_once() {
             let mut agent = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 1, &dev);
             agent.read_metrics = false;
             let x = fbm::bench::random_fb_inputs(inputs, n, od, ad, &mut rng);
-            let noise = FbNoise::draw(n, 4, ad, &cfg, &mut rng);
+            let noise = cfg.draw_noise(n, 4, ad, &mut rng);
             let before = host_uploads();
             agent.step(&x, &noise);
             let uploads = host_uploads() - before;
@@ -619,7 +621,7 @@ fn burn_updates_upload_each_batch_field_once() {
         let mut agent = HilpAgent::<B>::new(cfg, od, ad, od, 1, &dev);
         agent.read_metrics = false;
         let x = HilpInputs::random(n, od, ad, &mut rng);
-        let noise = FbNoise::sample(n, 4, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
+        let noise = StepNoise::sample(n, 4, ad, cfg.z_mix_ratio, cfg.actor_noise_std, &mut rng);
         let before = host_uploads();
         agent.step(&x, &noise);
         hilp.push(host_uploads() - before);

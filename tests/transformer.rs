@@ -539,8 +539,8 @@ fn fused_transformer_encoder_equals_burn_autodiff() {
 fn tiny_transformer_fbm(
     tf: TransformerConfig,
     n: usize,
-) -> (fbm::agents::fb::nets::Inputs, fbm::agents::fb::FbConfig) {
-    use fbm::agents::fb::nets::{Archi, Inputs, MemoryConfig, MemoryModel};
+) -> (fbm::agents::core::nets::Inputs, fbm::agents::fb::FbConfig) {
+    use fbm::agents::core::nets::{Archi, Inputs, MemoryConfig, MemoryModel};
     let inputs = Inputs::Memory(MemoryConfig {
         model: MemoryModel::Transformer,
         l: 3,
@@ -641,7 +641,7 @@ fn stepped(
 /// v alone. fbm's earlier schedule: one step of the online networks, u and v averaged into the targets.
 #[test]
 fn training_runs_the_power_schedule_asked_for() {
-    use fbm::agents::fb::{FbAgent, FbNoise};
+    use fbm::agents::fb::FbAgent;
     use fbm::nn::memory::Power;
     let (n, od, ad) = (8, 5, 2);
     let dev = Default::default();
@@ -666,7 +666,7 @@ fn training_runs_the_power_schedule_asked_for() {
             sigma_state(&agent.model.actor.s),
         );
         let x = fbm::bench::random_fb_inputs(inputs, n, od, ad, &mut rng);
-        let noise = FbNoise::draw(n, cfg.archi.z_dim, ad, &cfg, &mut rng);
+        let noise = cfg.draw_noise(n, cfg.archi.z_dim, ad, &mut rng);
         agent.step(&x, &noise);
         fused.step(&x, &noise);
         let mut from_fused = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 9, &dev);

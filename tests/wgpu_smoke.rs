@@ -7,8 +7,9 @@ mod common;
 use common::small_fb;
 
 use burn::backend::{Autodiff, NdArray, Wgpu};
-use fbm::agents::fb::nets::{Inputs, MemoryConfig, MemoryModel};
-use fbm::agents::fb::{FbAgent, FbBatch, FbConfig, FbMetrics, FbNoise};
+use fbm::agents::core::nets::{Inputs, MemoryConfig, MemoryModel};
+use fbm::agents::core::step::{FlatBatch, StepNoise};
+use fbm::agents::fb::{FbAgent, FbConfig, FbMetrics};
 use fbm::nn::memory::TransformerConfig;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
@@ -70,8 +71,8 @@ fn assert_close(a: &FbMetrics, b: &FbMetrics, what: &str) {
 fn fb_update_on_wgpu_matches_ndarray() {
     let n = 16;
     let cfg = small_fb(n, 8, 32);
-    let batch = FbBatch::random(n, 17, 6, 17, &mut StdRng::seed_from_u64(0));
-    let noise = FbNoise::draw(n, 8, 6, &cfg, &mut StdRng::seed_from_u64(1));
+    let batch = FlatBatch::random(n, 17, 6, 17, &mut StdRng::seed_from_u64(0));
+    let noise = cfg.draw_noise(n, 8, 6, &mut StdRng::seed_from_u64(1));
     let (mut cpu, mut gpu) = agents("fb", cfg, Inputs::Flat, 17, 6);
     assert_close(
         &cpu.update(&batch, &noise),
@@ -106,7 +107,7 @@ fn fbm_update_on_wgpu_matches_ndarray() {
             ..MemoryConfig::default()
         });
         let x = fbm::bench::random_fb_inputs(inputs, n, od, ad, &mut StdRng::seed_from_u64(0));
-        let noise = FbNoise::draw(n, 4, ad, &cfg, &mut StdRng::seed_from_u64(1));
+        let noise = cfg.draw_noise(n, 4, ad, &mut StdRng::seed_from_u64(1));
         let (mut cpu, mut gpu) = agents(&format!("fbm-{}", model.name()), cfg, inputs, od, ad);
         let what = format!("FB-M {}", model.name());
         assert_close(&cpu.step(&x, &noise), &gpu.step(&x, &noise), &what);
@@ -149,7 +150,7 @@ fn hilp_update_on_wgpu_matches_ndarray() {
                 reached,
             }
         };
-        let noise = FbNoise::sample(n, 4, ad, 0.5, 0.2, &mut StdRng::seed_from_u64(1));
+        let noise = StepNoise::sample(n, 4, ad, 0.5, 0.2, &mut StdRng::seed_from_u64(1));
         let mut cpu = HilpAgent::<Autodiff<NdArray>>::with_inputs(
             cfg,
             inputs,

@@ -14,6 +14,7 @@
 //! Agents know tensors and batches; they never read datasets or simulators. An agent writes its own files
 //! only into the folder that [`Agent::save`] is given.
 
+pub mod core;
 pub mod fb;
 pub mod files;
 pub mod hilp;

@@ -27,7 +27,7 @@ pub(crate) enum BenchCommand {
         sizes: Vec<String>,
         /// FB-M's memory models to time: gru, s4d, transformer (default: gru).
         #[arg(long, value_delimiter = ',')]
-        memory: Vec<fbm::agents::fb::nets::MemoryModel>,
+        memory: Vec<fbm::agents::core::nets::MemoryModel>,
         /// Print JSON on stdout.
         #[arg(long)]
         json: bool,
@@ -112,7 +112,7 @@ pub(crate) fn bench_command(c: BenchCommand) -> Result<()> {
             serve,
             metrics_every_step,
         } => {
-            use fbm::agents::fb::nets::{Inputs, MemoryConfig, MemoryModel};
+            use fbm::agents::core::nets::{Inputs, MemoryConfig, MemoryModel};
             anyhow::ensure!(
                 !serve
                     || (methods.len() == 1

@@ -4,8 +4,8 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use fbm::agents::core::nets::Archi;
 use fbm::agents::fb::FbConfig;
-use fbm::agents::fb::nets::Archi;
 
 /// Burn's ndarray backend draws initial weights from one process-wide generator (`B::seed`), and the
 /// harness runs a crate's tests in parallel: tests that build agents hold this lock, so each starts from the

@@ -9,9 +9,9 @@ use burn::tensor::backend::AutodiffBackend;
 use rand::rngs::StdRng;
 
 use super::fused::FusedFb;
-use super::nets::{BackwardMap, ForwardMap, Inputs};
 use super::policy::FbZeroShot;
-use super::{FbAgent, FbConfig, FbInputs, FbMetrics, FbModel, FbNoise};
+use super::{FbAgent, FbConfig, FbMetrics, FbModel, StepInputs, StepNoise};
+use crate::agents::core::nets::{BackwardMap, ForwardMap, Inputs};
 use crate::agents::files::{load_module, load_optim, save_module, save_optim};
 use crate::agents::{
     Agent, AgentError, Batch, BatchSpec, Dims, Engine, FusedPair, Method, Metrics, ZeroShot,
@@ -32,10 +32,10 @@ pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Tab
                 .into(),
         );
     }
-    if method == Method::Fbm && m.model == crate::agents::fb::nets::MemoryModel::Transformer {
+    if method == Method::Fbm && m.model == crate::agents::core::nets::MemoryModel::Transformer {
         m.transformer.check()?;
     }
-    if m.actor_obs_z && !(method == Method::Fbm && m.on != crate::agents::fb::nets::MemoryOn::B) {
+    if m.actor_obs_z && !(method == Method::Fbm && m.on != crate::agents::core::nets::MemoryOn::B) {
         return Err(
             "agent.memory.actor_obs_z is FB-M's (o, z) memory of the actor: it needs run.method = \"fbm\" with agent.memory.on = \"all\" or \"f_pi\""
                 .into(),
@@ -135,22 +135,18 @@ impl<B: AutodiffBackend> FbAgent<B> {
     }
 
     /// The network inputs of a sampled batch and the step's random draws (drawn after the batch).
-    fn prepare(&self, batch: &Batch, rng: &mut StdRng) -> (FbInputs, FbNoise) {
+    fn prepare(&self, batch: &Batch, rng: &mut StdRng) -> (StepInputs, StepNoise) {
         let (od, ad) = (self.obs_dim, self.act_dim);
         let inputs = match (batch, self.model.inputs) {
-            (Batch::Transitions(t), Inputs::Flat) => FbInputs::transitions(t, od, ad),
+            (Batch::Transitions(t), Inputs::Flat) => StepInputs::transitions(t, od, ad),
             (Batch::Windows(w), inputs @ (Inputs::Stack(_) | Inputs::Memory(_))) => {
-                FbInputs::windows(w, inputs, od, ad, self.goal_dim)
+                StepInputs::windows(w, inputs, od, ad, self.goal_dim)
             }
             _ => panic!("a batch of another kind than batch_spec asked for"),
         };
-        let mut noise = FbNoise::draw(
-            self.cfg.batch_size,
-            self.cfg.archi.z_dim,
-            ad,
-            &self.cfg,
-            rng,
-        );
+        let mut noise = self
+            .cfg
+            .draw_noise(self.cfg.batch_size, self.cfg.archi.z_dim, ad, rng);
         if self.model.has_dropout() {
             noise.dropout_seed = Some(rand::Rng::random(rng));
         }

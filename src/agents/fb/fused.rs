@@ -12,398 +12,19 @@
 
 use burn::module::AutodiffModule;
 use burn::optim::Optimizer;
-use burn::prelude::*;
 use burn::tensor::backend::AutodiffBackend;
 
-use super::nets::{Actor, BackwardMap, ForwardMap, Inputs};
-use super::{FbAgent, FbConfig, FbInputs, FbMetrics, FbNets, FbNoise, at};
+use super::{FbAgent, FbConfig, FbMetrics, FbNets};
+use crate::agents::core::fused::{ActorNet, ActorStep, BNet, FNet, smoothed};
+use crate::agents::core::nets::{Actor, Inputs};
+use crate::agents::core::step::{StepInputs, StepNoise, at};
 use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, buffer, parameters, scatter};
-use crate::nn::fused::kernels::{add_into, cols, concat_rows as cat, fast_tanh, matmul};
-use crate::nn::fused::layers::{
-    Local, Mlp, MlpCache, NormCache, ParamIndex, SqrtDNorm, two_mut, two_mut_at,
-};
-use crate::nn::fused::memory::{
-    Encoder, EncoderCache, InputGrad, Keep, PassOptions, dropout_stream,
-};
+use crate::nn::fused::kernels::{concat_rows as cat, matmul};
+use crate::nn::fused::layers::{ParamIndex, two_mut};
+use crate::nn::fused::memory::{InputGrad, Keep, PassOptions, dropout_stream};
 use crate::nn::fused::optim::{Adam, polyak, polyak_except};
 use crate::nn::memory::Power;
-
-// ------------------------------------------------------------------------------------------------ F, B, π
-
-/// F(s, a, z): the (s, a) and (s, z) preprocessors and two heads over their concatenation. Each part sees
-/// its own slice of the buffer ([`Local`]), so the two preprocessors, and the two heads, run side by side
-/// (`rayon::join`), each writing its own gradients.
-pub(crate) struct FNet {
-    sa: Local<Encoder>,
-    sz: Local<Mlp>,
-    h1: Local<Mlp>,
-    h2: Local<Mlp>,
-    /// The range of the buffer F's parameters fill.
-    range: std::ops::Range<usize>,
-    /// Preprocessor output width.
-    p: usize,
-}
-
-pub(crate) struct FCache {
-    sa: EncoderCache,
-    sz: MlpCache,
-    pub h1: MlpCache,
-    pub h2: MlpCache,
-}
-
-impl FNet {
-    pub(crate) fn from_burn<B: Backend>(f: &ForwardMap<B>, ix: &ParamIndex, p: usize) -> Self {
-        let (sa, sz) = (
-            Local::of(&Encoder::from_burn(&f.sa, ix)),
-            Local::of(&Mlp::from_burn(&f.sz, ix)),
-        );
-        let (h1, h2) = (
-            Local::of(&Mlp::from_burn(&f.head1, ix)),
-            Local::of(&Mlp::from_burn(&f.head2, ix)),
-        );
-        let parts = [&sa.range, &sz.range, &h1.range, &h2.range];
-        let range = parts.iter().map(|r| r.start).min().unwrap()
-            ..parts.iter().map(|r| r.end).max().unwrap();
-        FNet {
-            sa,
-            sz,
-            h1,
-            h2,
-            range,
-            p,
-        }
-    }
-
-    /// `win`: the (s, a) windows' time indices and dropout.
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn forward(
-        &self,
-        w: &[f32],
-        sa: Vec<f32>,
-        obs: &[f32],
-        z: &[f32],
-        n: usize,
-        keep: Keep,
-        win: PassOptions,
-    ) -> FCache {
-        let (od, d) = (obs.len() / n, z.len() / n);
-        let (sa, sz) = rayon::join(
-            || self.sa.net.forward_in(self.sa.of_buf(w), sa, n, keep, win),
-            || {
-                self.sz
-                    .net
-                    .forward(self.sz.of_buf(w), cat(obs, od, z, d), n)
-            },
-        );
-        let h = cat(sa.out(), self.p, &sz.out, self.p); // [N, 2p]
-        let h_copy = h.clone();
-        let (h1, h2) = rayon::join(
-            || self.h1.net.forward(self.h1.of_buf(w), h, n),
-            || self.h2.net.forward(self.h2.of_buf(w), h_copy, n),
-        );
-        FCache { sa, sz, h1, h2 }
-    }
-
-    /// The range of the buffer F's parameters fill.
-    pub(crate) fn range(&self) -> &std::ops::Range<usize> {
-        &self.range
-    }
-
-    /// The memory's once-per-update power iteration (the transformer's) on F's weights `w`.
-    pub(crate) fn power_step(&self, w: &mut [f32]) {
-        self.sa.net.power_step(&mut w[self.sa.range.clone()]);
-    }
-
-    /// From `(dF1, dF2)`: parameter gradients into `g_own` when given, F's slice of the gradient buffer
-    /// ([`FNet::range`]; all of it when the buffer holds F alone); returns the gradient of F's (s, a) input
-    /// that `want` asks for.
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn backward(
-        &self,
-        w: &[f32],
-        mut g_own: Option<&mut [f32]>,
-        c: &FCache,
-        d1: Vec<f32>,
-        d2: Vec<f32>,
-        n: usize,
-        want: InputGrad,
-    ) -> Option<Vec<f32>> {
-        let (p, base) = (self.p, self.range.start);
-        if let Some(g) = &g_own {
-            assert_eq!(
-                g.len(),
-                self.range.len(),
-                "F's slice of the gradient buffer"
-            );
-        }
-        let (h1, h2) = (&self.h1, &self.h2);
-        let head = |h: &Local<Mlp>, g: Option<&mut [f32]>, c: &MlpCache, d: Vec<f32>| {
-            h.net.backward(h.of_buf(w), g, c, d, n, true).unwrap()
-        };
-        let (g1, g2) = match g_own.as_deref_mut() {
-            Some(g) => {
-                let (g1, g2) = two_mut_at(g, base, &h1.range, &h2.range);
-                (Some(g1), Some(g2))
-            }
-            None => (None, None),
-        };
-        let (mut dh, dh2) = rayon::join(|| head(h1, g1, &c.h1, d1), || head(h2, g2, &c.h2, d2));
-        add_into(&mut dh, &dh2);
-        let d_sa = cols(&dh, 2 * p, 0, p);
-        let (sa, sz) = (&self.sa, &self.sz);
-        match g_own {
-            // the (s, z) preprocessor's input gradient is never wanted: it runs only for its weights
-            Some(g) => {
-                let d_sz = cols(&dh, 2 * p, p, p);
-                let (g_sa, g_sz) = two_mut_at(g, base, &sa.range, &sz.range);
-                rayon::join(
-                    || {
-                        sa.net
-                            .backward(sa.of_buf(w), Some(g_sa), &c.sa, d_sa, n, want)
-                    },
-                    || {
-                        sz.net
-                            .backward(sz.of_buf(w), Some(g_sz), &c.sz, d_sz, n, false)
-                    },
-                )
-                .0
-            }
-            None => sa.net.backward(sa.of_buf(w), None, &c.sa, d_sa, n, want),
-        }
-    }
-
-    /// The gradient of F's (s, a) input that `want` asks for, of a loss that reads head 1 at rows `rows1`
-    /// and head 2 at rows `rows2` (together every row once; `d1` and `d2`: those rows' output gradients, in
-    /// the same order): each head back-propagates its own rows only, half the heads' work of
-    /// [`FNet::backward`] with zero gradients in the other head's rows. No parameter gradients.
-    pub(crate) fn input_grad_split(
-        &self,
-        w: &[f32],
-        c: &FCache,
-        (rows1, d1): (&[usize], Vec<f32>),
-        (rows2, d2): (&[usize], Vec<f32>),
-        n: usize,
-        want: InputGrad,
-    ) -> Option<Vec<f32>> {
-        let p = self.p;
-        let (h1, h2) = (&self.h1, &self.h2);
-        let head = |h: &Local<Mlp>, c: &MlpCache, rows: &[usize], d: Vec<f32>| {
-            if rows.is_empty() {
-                return Vec::new();
-            }
-            let c = c.gather_rows(rows, n);
-            h.net
-                .backward(h.of_buf(w), None, &c, d, rows.len(), true)
-                .unwrap()
-        };
-        let (dh1, dh2) = rayon::join(|| head(h1, &c.h1, rows1, d1), || head(h2, &c.h2, rows2, d2));
-        // the (s, a) half of each row's input gradient, from the head that read it
-        let mut d_sa = vec![0.0f32; n * p];
-        for (rows, dh) in [(rows1, &dh1), (rows2, &dh2)] {
-            for (j, &r) in rows.iter().enumerate() {
-                d_sa[r * p..(r + 1) * p].copy_from_slice(&dh[j * 2 * p..j * 2 * p + p]);
-            }
-        }
-        self.sa
-            .net
-            .backward(self.sa.of_buf(w), None, &c.sa, d_sa, n, want)
-    }
-}
-
-/// B(g): the trunk and the √d normalisation. HILP's φ is the same trunk, normalised or not. The trunk sees
-/// its own slice of the buffer ([`Local`]), so HILP runs its two φ networks side by side.
-pub(crate) struct BNet {
-    enc: Local<Encoder>,
-    norm: Option<SqrtDNorm>,
-}
-
-pub(crate) struct BCache {
-    enc: EncoderCache,
-    norm: Option<NormCache>,
-    /// [N, d]
-    pub out: Vec<f32>,
-}
-
-impl BNet {
-    fn from_burn<B: Backend>(b: &BackwardMap<B>, ix: &ParamIndex, d: usize) -> Self {
-        Self::trunk(&b.enc, ix, Some(d))
-    }
-
-    /// A trunk, normalised to √d when `norm` gives d.
-    pub(crate) fn trunk<B: Backend>(
-        enc: &crate::nn::memory::Encoder<B>,
-        ix: &ParamIndex,
-        norm: Option<usize>,
-    ) -> Self {
-        BNet {
-            enc: Local::of(&Encoder::from_burn(enc, ix)),
-            norm: norm.map(|d| SqrtDNorm { d }),
-        }
-    }
-
-    /// The range of the buffer this network's parameters fill.
-    pub(crate) fn range(&self) -> &std::ops::Range<usize> {
-        &self.enc.range
-    }
-
-    /// The memory's once-per-update power iteration (the transformer's) on B's weights `w`.
-    pub(crate) fn power_step(&self, w: &mut [f32]) {
-        self.enc.net.power_step(&mut w[self.enc.range.clone()]);
-    }
-
-    /// `win`: the goal windows' time indices and dropout.
-    pub(crate) fn forward(&self, w: &[f32], goal: Vec<f32>, n: usize, win: PassOptions) -> BCache {
-        // the trunk's output stays in its cache: the norm's and a final ReLU's backward passes read it
-        let enc = self
-            .enc
-            .net
-            .forward_in(self.enc.of_buf(w), goal, n, Keep::All, win);
-        match &self.norm {
-            Some(norm) => {
-                let (out, c) = norm.forward(enc.out());
-                BCache {
-                    enc,
-                    norm: Some(c),
-                    out,
-                }
-            }
-            None => BCache {
-                out: enc.out().to_vec(),
-                enc,
-                norm: None,
-            },
-        }
-    }
-
-    /// Without dropout; `win` gives the goal windows' time indices.
-    pub(crate) fn output(&self, w: &[f32], goal: Vec<f32>, n: usize, win: PassOptions) -> Vec<f32> {
-        let out = self.enc.net.output_in(self.enc.of_buf(w), goal, n, win);
-        match &self.norm {
-            Some(norm) => norm.forward(&out).0,
-            None => out,
-        }
-    }
-
-    /// Parameter gradients into `g_own`, this network's slice of the buffer ([`BNet::range`]).
-    pub(crate) fn backward_in(
-        &self,
-        w: &[f32],
-        g_own: &mut [f32],
-        c: &BCache,
-        dy: &[f32],
-        n: usize,
-    ) {
-        let dx = match (&self.norm, &c.norm) {
-            (Some(norm), Some(nc)) => norm.backward(c.enc.out(), nc, dy),
-            _ => dy.to_vec(),
-        };
-        self.enc.net.backward(
-            self.enc.of_buf(w),
-            Some(g_own),
-            &c.enc,
-            dx,
-            n,
-            InputGrad::None,
-        );
-    }
-}
-
-/// π(s, z) = tanh(head([pre_s(s), pre_sz(o, z)])); the two preprocessors run side by side, as F's.
-pub(crate) struct ActorNet {
-    s: Local<Encoder>,
-    sz: Local<Mlp>,
-    head: Mlp,
-    p: usize,
-}
-
-pub(crate) struct ActorCache {
-    s: EncoderCache,
-    sz: MlpCache,
-    head: MlpCache,
-    /// μ = tanh(head output)
-    pub mu: Vec<f32>,
-}
-
-impl ActorNet {
-    pub(crate) fn from_burn<B: Backend>(a: &Actor<B>, ix: &ParamIndex, p: usize) -> Self {
-        ActorNet {
-            s: Local::of(&Encoder::from_burn(&a.s, ix)),
-            sz: Local::of(&Mlp::from_burn(&a.sz, ix)),
-            head: Mlp::from_burn(&a.head, ix),
-            p,
-        }
-    }
-
-    /// The memory's once-per-update power iteration (the transformer's) on the actor's weights `w`.
-    pub(crate) fn power_step(&self, w: &mut [f32]) {
-        self.s.net.power_step(&mut w[self.s.range.clone()]);
-    }
-
-    /// `win`: the actor windows' time indices and dropout.
-    pub(crate) fn forward(
-        &self,
-        w: &[f32],
-        pi: Vec<f32>,
-        obs: &[f32],
-        z: &[f32],
-        n: usize,
-        win: PassOptions,
-    ) -> ActorCache {
-        let (od, d) = (obs.len() / n, z.len() / n);
-        let (s, sz) = rayon::join(
-            || {
-                self.s
-                    .net
-                    .forward_in(self.s.of_buf(w), pi, n, Keep::All, win)
-            },
-            || {
-                self.sz
-                    .net
-                    .forward(self.sz.of_buf(w), cat(obs, od, z, d), n)
-            },
-        );
-        let head = self
-            .head
-            .forward(w, cat(s.out(), self.p, &sz.out, self.p), n);
-        let mu = head.out.iter().map(|&v| fast_tanh(v)).collect();
-        ActorCache { s, sz, head, mu }
-    }
-
-    pub(crate) fn backward(&self, w: &[f32], g: &mut [f32], c: &ActorCache, dmu: &[f32], n: usize) {
-        let p = self.p;
-        let du: Vec<f32> = dmu
-            .iter()
-            .zip(&c.mu)
-            .map(|(d, m)| d * (1.0 - m * m))
-            .collect();
-        let dh = self
-            .head
-            .backward(w, Some(&mut *g), &c.head, du, n, true)
-            .unwrap();
-        let (d_s, d_sz) = (cols(&dh, 2 * p, 0, p), cols(&dh, 2 * p, p, p));
-        let (s, sz) = (&self.s, &self.sz);
-        let (g_s, g_sz) = two_mut(g, &s.range, &sz.range);
-        rayon::join(
-            || {
-                s.net
-                    .backward(s.of_buf(w), Some(g_s), &c.s, d_s, n, InputGrad::None)
-            },
-            || {
-                sz.net
-                    .backward(sz.of_buf(w), Some(g_sz), &c.sz, d_sz, n, false)
-            },
-        );
-    }
-}
-
-/// `clamp(μ + clamp(noise, ±c), ±(1 - 1e-6))` (§1.3; the gradient passes straight through the outer clamp).
-pub(crate) fn smoothed(mu: &[f32], noise: &[f32], clip: f32) -> Vec<f32> {
-    mu.iter()
-        .zip(noise)
-        .map(|(m, e)| (m + e.clamp(-clip, clip)).clamp(-1.0 + 1e-6, 1.0 - 1e-6))
-        .collect()
-}
 
 // ------------------------------------------------------------------------------------------------ engine
 
@@ -531,14 +152,11 @@ impl FusedFb {
     }
 
     /// One training step (§2.7), the same as `FbAgent::step`.
-    pub fn step(&mut self, x: &FbInputs, noise: &FbNoise) -> FbMetrics {
+    pub fn step(&mut self, x: &StepInputs, noise: &StepNoise) -> FbMetrics {
         let cfg = self.cfg;
         let (n, d) = (x.discount.len(), cfg.archi.z_dim);
         let (od, ad) = (self.obs_dim, self.act_dim);
-        let (sd, bd) = (
-            self.inputs.sa_dim(od, ad),
-            self.inputs.b_dim(self.goal_dim, ad),
-        );
+        let sd = self.inputs.sa_dim(od, ad);
         assert_eq!(n, cfg.batch_size, "batch of the wrong size");
         let clip = cfg.actor_noise_clip as f32;
         // the transformer memory's power iteration: before each network's every forward pass (the
@@ -561,28 +179,7 @@ impl FusedFb {
         if every {
             self.b.power_step(&mut self.nets);
         }
-        let mut z = noise.z_prior.clone();
-        let rows: Vec<usize> = (0..n).filter(|&i| noise.mix[i]).collect();
-        if !rows.is_empty() {
-            let goals: Vec<f32> = rows
-                .iter()
-                .flat_map(|&i| {
-                    x.goal[noise.perm[i] * bd..(noise.perm[i] + 1) * bd]
-                        .iter()
-                        .copied()
-                })
-                .collect();
-            let t_goals: Option<Vec<usize>> =
-                t.map(|t| rows.iter().map(|&i| t[noise.perm[i]]).collect());
-            let win = PassOptions {
-                t_last: t_goals.as_deref(),
-                dropout: drop_off_graph(5),
-            };
-            let bz = self.b.output(&self.nets, goals, rows.len(), win);
-            for (k, &i) in rows.iter().enumerate() {
-                z[i * d..(i + 1) * d].copy_from_slice(&bz[k * d..(k + 1) * d]);
-            }
-        }
+        let z = self.mix_z(x, noise, t, drop_off_graph(5));
 
         // target M̄ = γ_i min_k F̄_k(s', a', z) B̄(g')ᵀ. The actor is not updated before its own loss, so its
         // forward pass at (s', z) serves both the target action and the actor loss (but with dropout, which
@@ -606,39 +203,13 @@ impl FusedFb {
             at_next(drop_off_graph(6)),
         );
         let a_next = smoothed(&ac.mu, &noise.target_noise, clip);
-        let next_sa = cat(&x.next_sa_prefix, sd - ad, &a_next, ad);
-        // the target's values alone: its memory keeps no caches
-        let (tf, tb) = rayon::join(
-            || {
-                self.f.forward(
-                    &self.target,
-                    next_sa,
-                    &x.next_obs,
-                    &z,
-                    n,
-                    Keep::Nothing,
-                    at_next(drop_off_graph(7)),
-                )
-            },
-            || {
-                let win = at_next(drop_off_graph(8));
-                self.b.output(&self.target, x.next_goal.clone(), n, win)
-            },
+        let target = self.target_measure(
+            x,
+            &z,
+            &a_next,
+            at_next(drop_off_graph(7)),
+            at_next(drop_off_graph(8)),
         );
-        let (mut t1, mut t2) = (vec![0.0; n * n], vec![0.0; n * n]);
-        matmul(&mut t1, &tf.h1.out, &tb, n, d, n, false, true, false);
-        matmul(&mut t2, &tf.h2.out, &tb, n, d, n, false, true, false);
-        let gamma: Vec<f32> = x
-            .discount
-            .iter()
-            .map(|&g| g * cfg.discount as f32)
-            .collect();
-        let target: Vec<f32> = t1
-            .iter()
-            .zip(&t2)
-            .enumerate()
-            .map(|(k, (a, b))| a.min(*b) * gamma[k / n])
-            .collect();
 
         // online F(s, a, z), B(g')
         if every {
@@ -662,59 +233,11 @@ impl FusedFb {
                 self.b.forward(&self.nets, x.next_goal.clone(), n, win)
             },
         );
-        let pairs = (n * (n - 1)) as f32;
-        let mut db = vec![0.0f32; n * d];
-        let mut df = Vec::new();
         let mut m = FbMetrics::default();
-        for fo in [&fc.h1.out, &fc.h2.out] {
-            let mut mm = vec![0.0; n * n];
-            matmul(&mut mm, fo, &bc.out, n, d, n, false, true, false);
-            let (mut off, mut diag) = (0.0f64, 0.0f64);
-            // dM = (M - T)∘off / P - I / N
-            for i in 0..n {
-                for j in 0..n {
-                    let k = i * n + j;
-                    if i == j {
-                        diag += mm[k] as f64;
-                        mm[k] = -1.0 / n as f32;
-                    } else {
-                        let e = mm[k] - target[k];
-                        off += (e * e) as f64;
-                        mm[k] = e / pairs;
-                    }
-                }
-            }
-            let (off, diag) = (0.5 * off / pairs as f64, diag / n as f64);
-            m.fb_offdiag += off as f32;
-            m.fb_diag += diag as f32;
-            m.fb_loss += (off - diag) as f32;
-            let mut dfk = vec![0.0; n * d];
-            matmul(&mut dfk, &mm, &bc.out, n, n, d, false, false, false); // dF = dM B
-            matmul(&mut db, &mm, fo, n, n, d, true, false, true); // dB += dMᵀ F
-            df.push(dfk);
-        }
-        // orthonormality: C = B Bᵀ, dC = 2 C∘off / P - 2 I / N, dB += λ 2 dC B
-        let mut c = vec![0.0; n * n];
-        matmul(&mut c, &bc.out, &bc.out, n, d, n, false, true, false);
-        let (mut c_off, mut c_diag) = (0.0f64, 0.0f64);
-        let lam = cfg.ortho_coef as f32;
-        for i in 0..n {
-            for j in 0..n {
-                let k = i * n + j;
-                if i == j {
-                    c_diag += c[k] as f64;
-                    c[k] = lam * 2.0 * (-2.0 / n as f32);
-                } else {
-                    c_off += (c[k] * c[k]) as f64;
-                    c[k] = lam * 2.0 * (2.0 * c[k] / pairs);
-                }
-            }
-        }
-        m.ortho_offdiag = (c_off / pairs as f64) as f32;
-        m.ortho_loss = (c_off / pairs as f64 - 2.0 * c_diag / n as f64) as f32;
-        matmul(&mut db, &c, &bc.out, n, n, d, false, false, true);
+        let ([d1, d2], mut db) =
+            fb_loss_grad([&fc.h1.out, &fc.h2.out], &bc.out, &target, n, d, &mut m);
+        ortho_grad(&bc.out, n, d, cfg.ortho_coef as f32, &mut db, &mut m);
 
-        let (d1, d2) = (df.remove(0), df.remove(0));
         // F's and B's backward passes side by side, into their own slices of the gradient buffer
         let (f, b, nets) = (&self.f, &self.b, &self.nets);
         let (g_f, g_b) = two_mut(&mut self.nets_g, f.range(), b.range());
@@ -768,83 +291,152 @@ impl FusedFb {
     }
 }
 
-/// The actor's update (§2.6) through an F (FB's F or HILP's ψ): `-mean_i min_k F_k(s'_i, a_i, z_i)·z_i` with
-/// the smoothed action of the actor's forward pass `ac` at (s', z); the loss back-propagates through F to
-/// the action only (F's weight gradients would be discarded), then through the actor, and Adam steps it.
-pub(crate) struct ActorStep<'a> {
-    pub f: &'a FNet,
-    pub f_weights: &'a [f32],
-    pub actor: &'a ActorNet,
-    pub sa_dim: usize,
-    pub act_dim: usize,
-    pub clip: f32,
-    /// What F's forward pass at the s' windows reads besides them: their time indices and its dropout seed
-    /// (the transformer memory's; [`PassOptions::NONE`] for inputs without either).
-    pub f_pass: PassOptions<'a>,
+impl FusedFb {
+    /// z for each row: the prior, with the mixed rows replaced by B (online) of the permuted batch goals.
+    fn mix_z(
+        &self,
+        x: &StepInputs,
+        noise: &StepNoise,
+        t: Option<&[usize]>,
+        dropout: Option<u64>,
+    ) -> Vec<f32> {
+        let (n, d) = (x.discount.len(), self.cfg.archi.z_dim);
+        let bd = self.inputs.b_dim(self.goal_dim, self.act_dim);
+        let mut z = noise.z_prior.clone();
+        let rows: Vec<usize> = (0..n).filter(|&i| noise.mix[i]).collect();
+        if !rows.is_empty() {
+            let goals: Vec<f32> = rows
+                .iter()
+                .flat_map(|&i| {
+                    x.goal[noise.perm[i] * bd..(noise.perm[i] + 1) * bd]
+                        .iter()
+                        .copied()
+                })
+                .collect();
+            let t_goals: Option<Vec<usize>> =
+                t.map(|t| rows.iter().map(|&i| t[noise.perm[i]]).collect());
+            let win = PassOptions {
+                t_last: t_goals.as_deref(),
+                dropout,
+            };
+            let bz = self.b.output(&self.nets, goals, rows.len(), win);
+            for (k, &i) in rows.iter().enumerate() {
+                z[i * d..(i + 1) * d].copy_from_slice(&bz[k * d..(k + 1) * d]);
+            }
+        }
+        z
+    }
+
+    /// The target measure `M̄ = γ_i min_k F̄_k(s', a', z) B̄(g')ᵀ` `[N, N]` from the target networks, at the
+    /// smoothed target action `a_next`; their values alone (the target's memory keeps no caches).
+    fn target_measure(
+        &self,
+        x: &StepInputs,
+        z: &[f32],
+        a_next: &[f32],
+        f_pass: PassOptions,
+        b_pass: PassOptions,
+    ) -> Vec<f32> {
+        let (n, d) = (x.discount.len(), self.cfg.archi.z_dim);
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        let sd = self.inputs.sa_dim(od, ad);
+        let next_sa = cat(&x.next_sa_prefix, sd - ad, a_next, ad);
+        let (tf, tb) = rayon::join(
+            || {
+                self.f.forward(
+                    &self.target,
+                    next_sa,
+                    &x.next_obs,
+                    z,
+                    n,
+                    Keep::Nothing,
+                    f_pass,
+                )
+            },
+            || self.b.output(&self.target, x.next_goal.clone(), n, b_pass),
+        );
+        let (mut t1, mut t2) = (vec![0.0; n * n], vec![0.0; n * n]);
+        matmul(&mut t1, &tf.h1.out, &tb, n, d, n, false, true, false);
+        matmul(&mut t2, &tf.h2.out, &tb, n, d, n, false, true, false);
+        let gamma: Vec<f32> = x
+            .discount
+            .iter()
+            .map(|&g| g * self.cfg.discount as f32)
+            .collect();
+        t1.iter()
+            .zip(&t2)
+            .enumerate()
+            .map(|(k, (a, b))| a.min(*b) * gamma[k / n])
+            .collect()
+    }
 }
 
-impl ActorStep<'_> {
-    /// Returns the actor loss.
-    #[allow(clippy::too_many_arguments)]
-    pub fn update(
-        &self,
-        actor_p: &mut [f32],
-        actor_g: &mut [f32],
-        adam: &mut Adam,
-        ac: &ActorCache,
-        x: &FbInputs,
-        z: &[f32],
-        noise: &[f32],
-    ) -> f32 {
-        let (sd, ad) = (self.sa_dim, self.act_dim);
-        let n = x.discount.len();
-        let d = z.len() / n;
-        let a = smoothed(&ac.mu, noise, self.clip);
-        let fa = self.f.forward(
-            self.f_weights,
-            cat(&x.next_sa_prefix, sd - ad, &a, ad),
-            &x.next_obs,
-            z,
-            n,
-            Keep::NewestStep,
-            self.f_pass,
-        );
-        // each row's loss reads the head with the smaller Q: its gradient -z/N reaches that head only
-        let (mut rows1, mut d1, mut rows2, mut d2) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        let mut q_sum = 0.0f64;
+/// The FB loss of each of F's heads against the target (§2.4): `M = F Bᵀ`, loss `½ mean_{i≠j} (M − M̄)² −
+/// mean_i M_ii`, summed over the heads into `m`. Returns each head's `dF = dM B` and `dB = Σ_k dM_kᵀ F_k`,
+/// with `dM = (M − M̄)∘off / P − I / N` (P = N(N − 1) pairs).
+fn fb_loss_grad(
+    heads: [&[f32]; 2],
+    b: &[f32],
+    target: &[f32],
+    n: usize,
+    d: usize,
+    m: &mut FbMetrics,
+) -> ([Vec<f32>; 2], Vec<f32>) {
+    let pairs = (n * (n - 1)) as f32;
+    let mut db = vec![0.0f32; n * d];
+    let mut df = Vec::new();
+    for fo in heads {
+        let mut mm = vec![0.0; n * n];
+        matmul(&mut mm, fo, b, n, d, n, false, true, false);
+        let (mut off, mut diag) = (0.0f64, 0.0f64);
+        // dM = (M - T)∘off / P - I / N
         for i in 0..n {
-            let zi = &z[i * d..(i + 1) * d];
-            let q = |f: &[f32]| -> f32 {
-                f[i * d..(i + 1) * d]
-                    .iter()
-                    .zip(zi)
-                    .map(|(a, b)| a * b)
-                    .sum()
-            };
-            let (q1, q2) = (q(&fa.h1.out), q(&fa.h2.out));
-            q_sum += q1.min(q2) as f64;
-            let (rows, dst) = if q1 <= q2 {
-                (&mut rows1, &mut d1)
-            } else {
-                (&mut rows2, &mut d2)
-            };
-            rows.push(i);
-            dst.extend(zi.iter().map(|zv| -zv / n as f32));
+            for j in 0..n {
+                let k = i * n + j;
+                if i == j {
+                    diag += mm[k] as f64;
+                    mm[k] = -1.0 / n as f32;
+                } else {
+                    let e = mm[k] - target[k];
+                    off += (e * e) as f64;
+                    mm[k] = e / pairs;
+                }
+            }
         }
-        let da = self
-            .f
-            .input_grad_split(
-                self.f_weights,
-                &fa,
-                (&rows1, d1),
-                (&rows2, d2),
-                n,
-                InputGrad::LastStep(ad),
-            )
-            .unwrap(); // [N, act]
-        self.actor.backward(actor_p, actor_g, ac, &da, n);
-        adam.step(actor_p, actor_g);
-        (-q_sum / n as f64) as f32
+        let (off, diag) = (0.5 * off / pairs as f64, diag / n as f64);
+        m.fb_offdiag += off as f32;
+        m.fb_diag += diag as f32;
+        m.fb_loss += (off - diag) as f32;
+        let mut dfk = vec![0.0; n * d];
+        matmul(&mut dfk, &mm, b, n, n, d, false, false, false); // dF = dM B
+        matmul(&mut db, &mm, fo, n, n, d, true, false, true); // dB += dMᵀ F
+        df.push(dfk);
     }
+    let d2 = df.pop().expect("two heads");
+    let d1 = df.pop().expect("two heads");
+    ([d1, d2], db)
+}
+
+/// B's orthonormality loss (§2.5) `mean_{i≠j} C_ij² − 2 mean_i C_ii` with `C = B Bᵀ`, into `m`, and its
+/// gradient with weight `lam` added to `db`: `dC = 2 C∘off / P − 2 I / N`, `dB += λ 2 dC B`.
+fn ortho_grad(b: &[f32], n: usize, d: usize, lam: f32, db: &mut [f32], m: &mut FbMetrics) {
+    let pairs = (n * (n - 1)) as f32;
+    let mut c = vec![0.0; n * n];
+    matmul(&mut c, b, b, n, d, n, false, true, false);
+    let (mut c_off, mut c_diag) = (0.0f64, 0.0f64);
+    for i in 0..n {
+        for j in 0..n {
+            let k = i * n + j;
+            if i == j {
+                c_diag += c[k] as f64;
+                c[k] = lam * 2.0 * (-2.0 / n as f32);
+            } else {
+                c_off += (c[k] * c[k]) as f64;
+                c[k] = lam * 2.0 * (2.0 * c[k] / pairs);
+            }
+        }
+    }
+    m.ortho_offdiag = (c_off / pairs as f64) as f32;
+    m.ortho_loss = (c_off / pairs as f64 - 2.0 * c_diag / n as f64) as f32;
+    matmul(db, &c, b, n, n, d, false, false, true);
 }

@@ -14,9 +14,9 @@ use super::fused::FusedHilp;
 use super::{
     HilpAgent, HilpConfig, HilpInputs, HilpMetrics, HilpNets, Phi, PhiNets, centred, infer_z,
 };
-use crate::agents::fb::FbNoise;
-use crate::agents::fb::nets::{Actor, ForwardMap, Inputs};
-use crate::agents::fb::policy::ActorPolicy;
+use crate::agents::core::nets::{Actor, ForwardMap, Inputs};
+use crate::agents::core::policy::ActorPolicy;
+use crate::agents::core::step::StepNoise;
 use crate::agents::files::{load_module, load_optim, save_module, save_optim};
 use crate::agents::{
     Agent, AgentError, Batch, BatchSpec, Dims, Engine, FusedPair, LabelInput, Method, Metrics,
@@ -33,7 +33,7 @@ pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Tab
             "agent.memory.l, agent.memory.l_b and agent.memory.gru_dim must be at least 1".into(),
         );
     }
-    if method == Method::HilpM && m.model != crate::agents::fb::nets::MemoryModel::Gru {
+    if method == Method::HilpM && m.model != crate::agents::core::nets::MemoryModel::Gru {
         return Err(format!(
             "agent.memory.model = {:?}: HILP-M has the GRU memory only",
             m.model
@@ -130,7 +130,7 @@ impl HilpMetrics {
 
 impl<B: AutodiffBackend> HilpAgent<B> {
     /// The network inputs of a sampled batch and the step's random draws (drawn after the batch).
-    pub fn prepare(&self, batch: &Batch, rng: &mut StdRng) -> (HilpInputs, FbNoise) {
+    pub fn prepare(&self, batch: &Batch, rng: &mut StdRng) -> (HilpInputs, StepNoise) {
         let (od, ad, gd) = (self.obs_dim, self.act_dim, self.goal_dim);
         let inputs = match (batch, self.inputs) {
             (Batch::Hilp(b), Inputs::Flat) => HilpInputs::new(b, od, ad),
@@ -140,7 +140,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
             _ => panic!("a batch of another kind than batch_spec asked for"),
         };
         let c = &self.cfg;
-        let noise = FbNoise::sample(
+        let noise = StepNoise::sample(
             c.batch_size,
             c.archi.z_dim,
             self.act_dim,

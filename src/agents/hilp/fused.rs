@@ -14,9 +14,9 @@ use super::{
     HilpAgent, HilpConfig, HilpInputs, HilpMetrics, PhiNets, centred, expectile_weight, mix_z,
     update_mean,
 };
-use crate::agents::fb::FbNoise;
-use crate::agents::fb::fused::{ActorNet, ActorStep, BNet, FNet, smoothed};
-use crate::agents::fb::nets::{Actor, ForwardMap, Inputs};
+use crate::agents::core::fused::{ActorNet, ActorStep, BNet, FNet, smoothed};
+use crate::agents::core::nets::{Actor, ForwardMap, Inputs};
+use crate::agents::core::step::StepNoise;
 use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, buffer, parameters, scatter};
 use crate::nn::fused::kernels::concat_rows as cat;
@@ -157,7 +157,7 @@ impl FusedHilp {
     }
 
     /// One training step, the same as `HilpAgent::step`.
-    pub fn step(&mut self, x: &HilpInputs, noise: &FbNoise) -> HilpMetrics {
+    pub fn step(&mut self, x: &HilpInputs, noise: &StepNoise) -> HilpMetrics {
         let cfg = self.cfg;
         let b = &x.fb;
         let (n, d) = (x.reached.len(), cfg.archi.z_dim);

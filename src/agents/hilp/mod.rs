@@ -17,8 +17,8 @@ use burn::tensor::backend::AutodiffBackend;
 use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
-use super::fb::nets::{Actor, Archi, ForwardMap, Inputs, MemoryConfig};
-use super::fb::{FbBatch, FbInputs, FbNoise, actor_loss, last_step};
+use super::core::nets::{Actor, Archi, ForwardMap, Inputs, MemoryConfig};
+use super::core::step::{FlatBatch, StepInputs, StepNoise, actor_loss, last_step};
 use crate::data::sampler::{HilpBatch, HilpGoalSpec, HilpWindowBatch, stack_pairs};
 use crate::nn::linalg::{gram, least_squares, pinv_symmetric, to_sqrt_d};
 use crate::nn::memory::{Encoder, GruEncoder};
@@ -192,7 +192,7 @@ pub fn value<B: Backend>(phi_s: Tensor<B, 2>, phi_g: Tensor<B, 2>) -> Tensor<B, 
 /// `fb.goal` and `fb.next_goal` φ's view of s and s' (HILP-M: B's windows ending there).
 #[derive(Clone, Debug, Default)]
 pub struct HilpInputs {
-    pub fb: FbInputs,
+    pub fb: StepInputs,
     /// `[N, b_dim]` φ's view of the goal g⁺.
     pub future_goal: Vec<f32>,
     /// `[N]` 1 where the goal is reached (`‖s − g⁺‖ < 1e-6`), else 0.
@@ -201,7 +201,7 @@ pub struct HilpInputs {
 
 impl HilpInputs {
     pub fn new(b: &HilpBatch, obs_dim: usize, act_dim: usize) -> Self {
-        let fb = FbInputs::transitions(&b.transitions, obs_dim, act_dim);
+        let fb = StepInputs::transitions(&b.transitions, obs_dim, act_dim);
         let reached = reached(&fb.goal, &b.future_goal, obs_dim);
         HilpInputs {
             fb,
@@ -210,7 +210,7 @@ impl HilpInputs {
         }
     }
 
-    /// HILP-M from windows: ψ and the actor read FB-M's windows (`FbInputs::windows`), φ B's windows ending
+    /// HILP-M from windows: ψ and the actor read FB-M's windows (`StepInputs::windows`), φ B's windows ending
     /// at s, s' and g⁺ (or their last step when φ has no memory). The goal is reached when the last
     /// observations of the windows at s and at g⁺ are the same.
     pub fn windows(
@@ -223,7 +223,7 @@ impl HilpInputs {
         let w = &b.windows;
         let n = w.positions.len();
         let l_b = inputs.window().expect("inputs that read windows").l_b;
-        let fb = FbInputs::windows(w, inputs, obs_dim, act_dim, goal_dim);
+        let fb = StepInputs::windows(w, inputs, obs_dim, act_dim, goal_dim);
         let future_last = last_step(&b.future_goal_hist, l_b, goal_dim);
         let reached = reached(
             &last_step(&w.goal_hist, l_b, goal_dim),
@@ -253,12 +253,12 @@ impl HilpInputs {
     /// Synthetic inputs of uniform values in [-1, 1) (benchmarks and tests): FB's random batch, random
     /// goals, and every fourth goal the current state (reached).
     pub fn random(n: usize, obs_dim: usize, act_dim: usize, rng: &mut StdRng) -> Self {
-        let fb = FbInputs::flat(
-            &FbBatch::random(n, obs_dim, act_dim, obs_dim, rng),
+        let fb = StepInputs::flat(
+            &FlatBatch::random(n, obs_dim, act_dim, obs_dim, rng),
             obs_dim,
             act_dim,
         );
-        let mut future_goal = FbBatch::random(n, obs_dim, 1, 1, rng).obs;
+        let mut future_goal = FlatBatch::random(n, obs_dim, 1, 1, rng).obs;
         for i in (0..n).step_by(4) {
             future_goal[i * obs_dim..(i + 1) * obs_dim]
                 .copy_from_slice(&fb.goal[i * obs_dim..(i + 1) * obs_dim]);
@@ -288,7 +288,7 @@ pub fn reached(s: &[f32], g: &[f32], dim: usize) -> Vec<f32> {
 /// The z of a training batch (§4.5): the sphere prior, with the mixed rows replaced by
 /// `normalize_sqrt_d(φ_{P(i)} Σ⁺)`, Σ = φᵀφ / N the features' second moment over the batch. `features
 /// [N·d]` are the centred features φ(g') − φ̄ of the batch's next states.
-pub fn mix_z(features: &[f32], noise: &FbNoise, d: usize) -> Vec<f32> {
+pub fn mix_z(features: &[f32], noise: &StepNoise, d: usize) -> Vec<f32> {
     let n = noise.mix.len();
     let mut z = noise.z_prior.clone();
     if !noise.mix.iter().any(|&m| m) {
@@ -569,7 +569,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
     pub fn sf_loss(
         &self,
         x: &HilpInputs,
-        noise: &FbNoise,
+        noise: &StepNoise,
         features: &[f32],
         z: &[f32],
     ) -> Tensor<B, 1> {
@@ -620,7 +620,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
     /// before φ steps, as the reference does inside the loss), the features φ(s') − φ̄ with the φ̄ of before
     /// this step, the running mean's update, z, the ψ loss and step, the
     /// φ step, the actor loss with the updated ψ and its step, the Polyak update of ψ's target.
-    pub fn step(&mut self, x: &HilpInputs, noise: &FbNoise) -> HilpMetrics {
+    pub fn step(&mut self, x: &HilpInputs, noise: &StepNoise) -> HilpMetrics {
         let (n, d) = (x.reached.len(), self.cfg.archi.z_dim);
         assert_eq!(n, self.cfg.batch_size, "batch of the wrong size");
         let (phi_loss, mut metrics, phi1_s) = self.phi_loss(x);
