@@ -113,11 +113,15 @@ struct Table {
 }
 
 fn read_table(path: &Path) -> Result<Table> {
-    let bytes = std::fs::read(path)
-        .with_context(|| format!("{}: cannot read the rewards file", path.display()))?;
-    if bytes.starts_with(b"PAR1") {
+    let cannot = || format!("{}: cannot read the rewards file", path.display());
+    // a Parquet file starts with its magic bytes; only a CSV is read here as text
+    let mut magic = [0u8; 4];
+    let mut file = std::fs::File::open(path).with_context(cannot)?;
+    if std::io::Read::read(&mut file, &mut magic).with_context(cannot)? == 4 && &magic == b"PAR1" {
         return read_parquet_table(path);
     }
+    drop(file);
+    let bytes = std::fs::read(path).with_context(cannot)?;
     let text = String::from_utf8(bytes).map_err(|_| {
         anyhow::anyhow!(
             "{}: neither a CSV text file nor a Parquet file",
