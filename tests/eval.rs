@@ -658,3 +658,61 @@ fn goal_prompts_are_one_labelled_state_with_reward_one() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A goal prompt on a trained oracle gets closer to its goal than a random z does, on the same episodes
+/// (same seed). The model is a committed checkpoint (`tests/fixtures/cheetah_oracle`, its README says how it
+/// was trained: the cheetah oracle, widths 128, batch 256, 20,000 updates on 20 random-action episodes), the
+/// goals eight of its dataset's states drawn as `scripts/goal_check.py --seed 1` draws them. Measured when the
+/// fixture was made: the closest approach is nearer with the goal's z on 8 of 8 goals (mean 0.212 against
+/// 0.327), the mean distance over the episode on 7 of 8, the final distance on 5 of 8 (mean 0.588 against
+/// 0.671). A broken goal inference (z not B(g), a wrong normalisation, the goal's observation built wrong)
+/// loses this margin: a random z is what such a z amounts to.
+#[test]
+fn goal_prompts_on_a_trained_oracle_beat_a_random_z() {
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/cheetah_oracle");
+    let goals: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fixture.join("goals.json")).unwrap()).unwrap();
+    let goals = goals["goals"].as_array().unwrap();
+    assert_eq!(goals.len(), 8);
+    let dir = tmpdir("goal_oracle");
+    // per goal: (final, closest, mean) averaged over the episodes, for the goal's z and a random z
+    let mut goal_z = Vec::new();
+    let mut random_z = Vec::new();
+    for g in goals {
+        let file = dir.join(format!("goal_{}.json", g["row"]));
+        std::fs::write(&file, serde_json::json!({"physics": g["physics"]}).to_string()).unwrap();
+        let call = |random: bool| {
+            let mut a = vec![
+                "prompt",
+                "--checkpoint",
+                fixture.to_str().unwrap(),
+                "--goal",
+                file.to_str().unwrap(),
+                "--episodes",
+                "2",
+                "--seed",
+                "1",
+                "--json",
+            ];
+            if random {
+                a.push("--random-z");
+            }
+            let out = json(&fbm(&a));
+            let d = out["goal_distance"].as_array().unwrap().clone();
+            assert_eq!(d.len(), 2);
+            let avg = |k: &str| d.iter().map(|e| e[k].as_f64().unwrap()).sum::<f64>() / 2.0;
+            [avg("final"), avg("closest"), avg("mean")]
+        };
+        goal_z.push(call(false));
+        random_z.push(call(true));
+    }
+    for (k, name) in ["final", "closest", "mean"].iter().enumerate() {
+        let wins = goal_z.iter().zip(&random_z).filter(|(a, b)| a[k] < b[k]).count();
+        let mean = |v: &[[f64; 3]]| v.iter().map(|x| x[k]).sum::<f64>() / v.len() as f64;
+        let (mg, mr) = (mean(&goal_z), mean(&random_z));
+        println!("{name}: the goal z is closer on {wins} of 8 goals (mean {mg:.3} vs {mr:.3})");
+        assert!(mg < mr, "{name}: goal z mean {mg} is not below the random z's {mr}");
+        let need = if *name == "closest" { 7 } else { 5 };
+        assert!(wins >= need, "{name}: the goal z is closer on only {wins} of 8 goals");
+    }
+}
