@@ -671,7 +671,8 @@ fn goal_prompts_are_one_labelled_state_with_reward_one() {
 fn goal_prompts_on_a_trained_oracle_beat_a_random_z() {
     let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/cheetah_oracle");
     let goals: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(fixture.join("goals.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(fixture.join("goals.json")).unwrap())
+            .unwrap();
     let goals = goals["goals"].as_array().unwrap();
     assert_eq!(goals.len(), 8);
     let dir = tmpdir("goal_oracle");
@@ -680,7 +681,11 @@ fn goal_prompts_on_a_trained_oracle_beat_a_random_z() {
     let mut random_z = Vec::new();
     for g in goals {
         let file = dir.join(format!("goal_{}.json", g["row"]));
-        std::fs::write(&file, serde_json::json!({"physics": g["physics"]}).to_string()).unwrap();
+        std::fs::write(
+            &file,
+            serde_json::json!({"physics": g["physics"]}).to_string(),
+        )
+        .unwrap();
         let call = |random: bool| {
             let mut a = vec![
                 "prompt",
@@ -707,12 +712,22 @@ fn goal_prompts_on_a_trained_oracle_beat_a_random_z() {
         random_z.push(call(true));
     }
     for (k, name) in ["final", "closest", "mean"].iter().enumerate() {
-        let wins = goal_z.iter().zip(&random_z).filter(|(a, b)| a[k] < b[k]).count();
+        let wins = goal_z
+            .iter()
+            .zip(&random_z)
+            .filter(|(a, b)| a[k] < b[k])
+            .count();
         let mean = |v: &[[f64; 3]]| v.iter().map(|x| x[k]).sum::<f64>() / v.len() as f64;
         let (mg, mr) = (mean(&goal_z), mean(&random_z));
         println!("{name}: the goal z is closer on {wins} of 8 goals (mean {mg:.3} vs {mr:.3})");
-        assert!(mg < mr, "{name}: goal z mean {mg} is not below the random z's {mr}");
+        assert!(
+            mg < mr,
+            "{name}: goal z mean {mg} is not below the random z's {mr}"
+        );
         let need = if *name == "closest" { 7 } else { 5 };
-        assert!(wins >= need, "{name}: the goal z is closer on only {wins} of 8 goals");
+        assert!(
+            wins >= need,
+            "{name}: the goal z is closer on only {wins} of 8 goals"
+        );
     }
 }
