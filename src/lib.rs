@@ -6,10 +6,10 @@
 //! - [`atomic`]: atomic file and folder writes.
 //! - [`nn`]: shared network blocks in Burn, and `nn::fused`, the hand-written CPU layer library.
 //! - [`backend`]: the one place naming Burn backends (`--backend ndarray|flex|wgpu`).
-//! - [`explore`]: the RND collection run (`fbm collect --agent rnd`): URLB's loop, checkpoints, resume.
+//! - [`collect`]: `fbm collect`: random collection and the RND run (URLB's loop, checkpoints, resume).
 //! - [`env`]: the ExORL DeepMind-Control tasks on MuJoCo 3.17 (physics, observations, rewards, resets,
 //!   occlusions, changed dynamics). Knows MuJoCo, nothing of tensors.
-//! - [`data`]: datasets (Parquet store, ExORL import, collection, occluded views, samplers). Knows episodes
+//! - [`data`]: datasets (Parquet store, ExORL import, occluded views, samplers). Knows episodes
 //!   and windows, nothing of networks.
 //! - [`inspect`]: the JSON replay / relabel harness behind `fbm env`.
 //! - [`render`]: pictures of the simulations by MuJoCo's renderer in an offscreen EGL context, GIF and PNG
@@ -17,20 +17,22 @@
 //! - [`report`]: IQM, stratified bootstrap CIs, the paper's tables and figures from evaluation scores.
 //!   Knows numbers, nothing of Burn.
 //! - [`rollout`]: running policies in environments, episodes in parallel.
-//! - [`train`]: `fbm train` / `fbm eval`: configs, the training loop, evaluation, checkpoints, run files;
-//!   `train::sweep`, experiment grids as cells run by `fbm train` processes, here or as Slurm job arrays.
+//! - [`train`]: `fbm train` / `fbm eval`: configs, the training loop, evaluation, checkpoints, run files.
+//! - [`sweep`]: experiment grids as cells run by `fbm train` processes, here or as Slurm job arrays, and
+//!   their results folders. Sits above `train` and `report`.
 //! - [`bench`]: throughput benchmarks behind `fbm bench`.
 
 pub mod agents;
 pub mod atomic;
 pub mod backend;
 pub mod bench;
+pub mod collect;
 pub mod data;
 pub mod env;
-pub mod explore;
 pub mod inspect;
 pub mod nn;
 pub mod render;
 pub mod report;
 pub mod rollout;
+pub mod sweep;
 pub mod train;

@@ -5,10 +5,11 @@ use common::tmpdir;
 
 use std::path::Path;
 
+use fbm::collect;
 use fbm::data::npy::{NpyArray, NpyData};
 use fbm::data::sampler::*;
 use fbm::data::views::Views;
-use fbm::data::{Dataset, DatasetMeta, collect, exorl, store};
+use fbm::data::{Dataset, DatasetMeta, exorl, store};
 use fbm::env::{Domain, Dynamics, Occlusion, Simulator, Task};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -50,7 +51,7 @@ fn no_partial_files(dir: &Path) {
 #[test]
 fn collect_save_info_load_round_trip_is_exact_and_deterministic() {
     let dir = tmpdir("collect");
-    let ds = collect::collect(
+    let ds = collect::random::collect(
         Domain::Cheetah,
         collect::Collector::Random,
         3,
@@ -91,7 +92,7 @@ fn collect_save_info_load_round_trip_is_exact_and_deterministic() {
         .build()
         .unwrap();
     let again = pool.install(|| {
-        collect::collect(
+        collect::random::collect(
             Domain::Cheetah,
             collect::Collector::Random,
             3,
@@ -102,7 +103,7 @@ fn collect_save_info_load_round_trip_is_exact_and_deterministic() {
         .unwrap()
     });
     assert_eq!(again, ds);
-    let other = collect::collect(
+    let other = collect::random::collect(
         Domain::Cheetah,
         collect::Collector::Random,
         1,
@@ -693,7 +694,7 @@ fn hilp_goal_rows_follow_the_spec_on_a_hand_made_layout() {
 
 #[test]
 fn labelled_samples_are_relabelled_from_physics() {
-    let ds = collect::collect(
+    let ds = collect::random::collect(
         Domain::Walker,
         collect::Collector::Random,
         2,

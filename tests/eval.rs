@@ -13,7 +13,7 @@ use fbm::agents::core::nets::{Archi, Inputs};
 use fbm::agents::fb::FbModel;
 use fbm::agents::fb::policy::FbZeroShot;
 use fbm::agents::{Dims, LabelInput, ZeroShot};
-use fbm::data::collect;
+use fbm::collect;
 use fbm::data::views::Views;
 use fbm::env::{Domain, Dynamics, Env, Environment, Occlusion, Simulator, Task};
 use fbm::rollout::Policy;
@@ -101,7 +101,7 @@ fn recording_fb(domain: Domain) -> Recording {
 #[test]
 fn task_inference_labels_states_as_written_out() {
     let domain = Domain::Walker;
-    let ds = collect::collect(
+    let ds = collect::random::collect(
         domain,
         collect::Collector::Random,
         3,
@@ -225,7 +225,7 @@ fn task_inference_labels_states_as_written_out() {
 #[test]
 fn evaluation_rolls_out_the_scaled_model() {
     let domain = Domain::Walker;
-    let ds = collect::collect(
+    let ds = collect::random::collect(
         domain,
         collect::Collector::Random,
         2,

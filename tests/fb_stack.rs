@@ -6,8 +6,9 @@ use fbm::agents::core::nets::{Archi, Inputs, StackConfig};
 use fbm::agents::core::policy::ActorWindows;
 use fbm::agents::core::step::StepInputs;
 use fbm::agents::fb::{FbAgent, FbConfig};
+use fbm::collect::Collector;
+use fbm::collect::random::collect;
 use fbm::data::Dataset;
-use fbm::data::collect::{Collector, collect};
 use fbm::data::sampler::{
     Padding, TransitionIdx, WindowBatch, WindowSpec, gather_windows, plan_windows,
 };

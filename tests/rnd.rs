@@ -526,11 +526,11 @@ fn bad_collection_settings_end_in_one_sentence() {
     assert!(err.contains("multiple of 1000"), "{err}");
     // an unfinished collection with other settings is refused, not mixed
     std::fs::create_dir_all(dir.join("x.parquet.collecting")).unwrap();
-    let mut spec = fbm::explore::RndCollectSpec {
+    let mut spec = fbm::collect::rnd::RndCollectSpec {
         steps: 6000,
         seed: 9,
         checkpoint_episodes: 1,
-        ..fbm::explore::RndCollectSpec::new(fbm::env::Domain::Walker, out.clone())
+        ..fbm::collect::rnd::RndCollectSpec::new(fbm::env::Domain::Walker, out.clone())
     };
     spec.rnd.hidden = 32;
     std::fs::write(

@@ -10,9 +10,9 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use common::{fbm, fbm_command, ok, strip, tiny_config, tmpdir};
-use fbm::train::sweep::cell::{self, CellState};
-use fbm::train::sweep::slurm::{SlurmOptions, ranges, script};
-use fbm::train::sweep::{Plan, Sweep};
+use fbm::sweep::cell::{self, CellState};
+use fbm::sweep::slurm::{SlurmOptions, ranges, script};
+use fbm::sweep::{Plan, Sweep};
 
 fn repo(p: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
@@ -27,10 +27,7 @@ fn plan_of(file: &str) -> Plan {
     plan
 }
 
-fn count_by<F: Fn(&fbm::train::sweep::PlanCell) -> String>(
-    plan: &Plan,
-    f: F,
-) -> BTreeMap<String, usize> {
+fn count_by<F: Fn(&fbm::sweep::PlanCell) -> String>(plan: &Plan, f: F) -> BTreeMap<String, usize> {
     let mut m = BTreeMap::new();
     for c in &plan.cells {
         *m.entry(f(c)).or_insert(0) += 1;

@@ -19,7 +19,7 @@ pub(crate) struct CollectArgs {
     domain: Option<Domain>,
     /// Behaviour policy: random (uniform actions) or rnd (URLB's RND on DDPG, trained as it collects).
     #[arg(long)]
-    agent: Option<fbm::data::collect::Collector>,
+    agent: Option<fbm::collect::Collector>,
     /// Number of 1000-step episodes (or give --steps).
     #[arg(long)]
     episodes: Option<usize>,
@@ -96,7 +96,7 @@ pub(crate) enum DatasetCommand {
 }
 
 pub(crate) fn collect(a: CollectArgs) -> Result<()> {
-    use fbm::data::collect::Collector;
+    use fbm::collect::Collector;
     let agent = a.agent.unwrap_or(if a.config.is_some() {
         Collector::Rnd
     } else {
@@ -119,7 +119,8 @@ pub(crate) fn collect(a: CollectArgs) -> Result<()> {
     let episodes = episodes_of(a.episodes, a.steps)?;
     let (seed, dynamics) = (a.seed.unwrap_or(0), a.dynamics.unwrap_or_default());
     let bar = progress(episodes as u64, &format!("collecting {domain} (random)"));
-    let ds = fbm::data::collect::collect(domain, agent, episodes, seed, dynamics, &|| bar.inc(1))?;
+    let ds =
+        fbm::collect::random::collect(domain, agent, episodes, seed, dynamics, &|| bar.inc(1))?;
     bar.finish_and_clear();
     fbm::data::store::save(&ds, &out)?;
     eprintln!(
@@ -149,7 +150,7 @@ fn episodes_of(episodes: Option<usize>, steps: Option<usize>) -> Result<usize> {
 }
 
 fn collect_rnd(a: CollectArgs) -> Result<()> {
-    use fbm::explore::{RndCollectSpec, collect_rnd};
+    use fbm::collect::rnd::{RndCollectSpec, collect_rnd};
     let mut spec = match &a.config {
         Some(path) => RndCollectSpec::load(path)?,
         None => RndCollectSpec::new(

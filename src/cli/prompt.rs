@@ -416,10 +416,7 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
             Some(r)
         }
     };
-    let mut log = a
-        .states_out
-        .as_ref()
-        .map(|_| fbm::data::collect::StateLog::new());
+    let mut log = a.states_out.as_ref().map(|_| fbm::collect::StateLog::new());
     let mut watchers: Vec<&mut dyn fbm::rollout::Watcher<_>> = Vec::new();
     if let Some(r) = recorder.as_mut() {
         watchers.push(r);

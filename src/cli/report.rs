@@ -45,7 +45,7 @@ pub(crate) struct ReportArgs {
 fn expand_sweeps(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
     let mut out = Vec::new();
     for p in inputs {
-        if !fbm::train::sweep::is_sweep_dir(p) {
+        if !fbm::sweep::is_sweep_dir(p) {
             match results_runs(p)? {
                 Some(runs) => {
                     eprintln!("results {}: {} runs", p.display(), runs.len());
@@ -55,7 +55,7 @@ fn expand_sweeps(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
             }
             continue;
         }
-        let (runs, missing) = fbm::train::sweep::run_dirs(p)?;
+        let (runs, missing) = fbm::sweep::run_dirs(p)?;
         eprintln!(
             "sweep {}: {} cells with evaluations{}",
             p.display(),

@@ -5,10 +5,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use clap::Subcommand;
 
-use fbm::train::sweep::cell::{self, CellState, Outcome};
-use fbm::train::sweep::results;
-use fbm::train::sweep::slurm::{self, SlurmOptions};
-use fbm::train::sweep::{Plan, Sweep};
+use fbm::sweep::cell::{self, CellState, Outcome};
+use fbm::sweep::results;
+use fbm::sweep::slurm::{self, SlurmOptions};
+use fbm::sweep::{Plan, Sweep};
 
 #[derive(Subcommand, Debug)]
 pub(crate) enum SweepCommand {

@@ -1,11 +1,10 @@
-//! Offline datasets: the native Parquet store, the ExORL import, collection, occluded views and the samplers
-//! FB, HILP and FB-M train on. Knows episodes and windows, nothing of networks.
+//! Offline datasets: the native Parquet store, the ExORL import, occluded views and the samplers (collecting
+//! new data is `crate::collect`) FB, HILP and FB-M train on. Knows episodes and windows, nothing of networks.
 //!
 //! Layout (the ExORL convention, spec §8.2): an episode of T transitions is T + 1 rows; row 0 holds the reset
 //! observation and physics state with a dummy zero action, row k the action applied at step k and the
 //! observation and state it produced.
 
-pub mod collect;
 pub mod coverage;
 pub mod exorl;
 pub mod npy;

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::backend::Compute;
-use crate::data::collect::Collector;
+use crate::collect::Collector;
 use crate::env::{Domain, Dynamics, Occlusion, Task};
 
 pub use crate::agents::Method;

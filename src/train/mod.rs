@@ -4,7 +4,6 @@
 pub mod checkpoint;
 pub mod config;
 pub mod eval;
-pub mod sweep;
 
 use std::fs::OpenOptions;
 use std::io::Write;
@@ -18,13 +17,14 @@ use rand::rngs::StdRng;
 
 use crate::agents::{Agent, Batch, BatchSpec, Dims, Metrics};
 use crate::backend::{BackendTask, dispatch};
+use crate::collect;
 use crate::data::sampler::{
     HilpBatch, HilpWindowBatch, TransitionBatch, WindowBatch, gather_hilp, gather_hilp_windows,
     gather_transitions, gather_windows, plan_hilp_goals, plan_hilp_windows, plan_transitions,
     plan_windows,
 };
 use crate::data::views::Views;
-use crate::data::{Dataset, collect, store};
+use crate::data::{Dataset, store};
 use config::TrainConfig;
 use eval::{EpisodeReturn, EvalSpec};
 
@@ -79,7 +79,7 @@ pub fn prepare_datasets(
                         spec.path.display()
                     );
                 }
-                let ds = collect::collect(
+                let ds = collect::random::collect(
                     cfg.env.domain,
                     c.agent,
                     c.episodes,
@@ -110,7 +110,7 @@ pub fn prepare_datasets(
     Ok(union.expect("validated: at least one dataset"))
 }
 
-/// A missing dataset collected by RND (`explore`), resuming an unfinished collection of the same settings.
+/// A missing dataset collected by RND (`collect::rnd`), resuming an unfinished collection of the same settings.
 fn collect_rnd(
     cfg: &TrainConfig,
     config_path: &Path,
@@ -119,7 +119,7 @@ fn collect_rnd(
     dynamics: crate::env::Dynamics,
     progress: &dyn Progress,
 ) -> Result<()> {
-    use crate::explore::{RndCollectSpec, collect_rnd};
+    use crate::collect::rnd::{RndCollectSpec, collect_rnd};
     let base = match &c.config {
         Some(p) => RndCollectSpec::load(p).with_context(|| {
             format!(

@@ -1,6 +1,6 @@
 //! RND on a DDPG base, the exploration agent that collects reward-free data (URLB's `rnd` agent on states,
 //! environments spec §9). It is not a zero-shot method, so it is not in the method registry: the collection
-//! run (`crate::explore`) drives it through [`Explorer`].
+//! run (`crate::collect::rnd`) drives it through [`Explorer`].
 //!
 //! One update (`rnd_ddpg_step`, top to bottom):
 //! 1. RND: the predictor regresses the frozen random target on batch-normalised, clamped observations s_t;

@@ -48,7 +48,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use super::config::TrainConfig;
+use crate::train::config::TrainConfig;
 
 #[derive(Debug, thiserror::Error)]
 pub enum SweepError {

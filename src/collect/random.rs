@@ -1,42 +1,12 @@
-//! Collecting reward-free datasets in the simulator through the rollout runner (whole episodes in parallel),
-//! deterministic under a seed and free of the thread count.
+//! Random collection (`fbm collect --domain D --episodes N`): uniform random actions through the rollout
+//! runner (whole episodes in parallel), deterministic under a seed and free of the thread count; and
+//! [`StateLog`], the visited physics states of any rollout in the dataset layout (`fbm prompt --states-out`).
 
-use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
-
-use super::{DataError, Dataset, DatasetMeta};
+use super::Collector;
+use crate::data::{DataError, Dataset, DatasetMeta};
 use crate::env::{Domain, Dynamics, EPISODE_STEPS, Env, Environment, Task, mujoco_version};
 use crate::rollout::{RandomPolicy, episode_seeds};
-
-/// The behaviour policy that collects the data.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Collector {
-    /// Uniform random actions in [-1, 1].
-    Random,
-    /// RND on DDPG (URLB defaults, spec §9): arrives with the agents, which it needs.
-    Rnd,
-}
-
-impl std::str::FromStr for Collector {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "random" => Ok(Collector::Random),
-            "rnd" => Ok(Collector::Rnd),
-            _ => Err(format!("unknown collector '{s}': expected random or rnd")),
-        }
-    }
-}
-
-impl Collector {
-    pub fn name(self) -> &'static str {
-        match self {
-            Collector::Random => "random",
-            Collector::Rnd => "rnd",
-        }
-    }
-}
+use rayon::prelude::*;
 
 struct Episode {
     obs: Vec<f32>,
@@ -92,7 +62,7 @@ pub fn collect(
     if collector == Collector::Rnd {
         return Err(DataError::invalid(
             "--agent rnd",
-            "the RND collector needs the network stack and arrives with the agents issue; use --agent random",
+            "this function collects random data; RND collection is `collect::rnd::collect_rnd` (`fbm collect --agent rnd`)",
         ));
     }
     // a random policy gains nothing from lockstep: whole episodes in parallel keep each simulator's data in
