@@ -11,11 +11,11 @@ use rand::rngs::StdRng;
 use super::fused::FusedFb;
 use super::policy::FbZeroShot;
 use super::{FbAgent, FbConfig, FbMetrics, FbModel, StepInputs, StepNoise};
+use crate::agents::core::agent::ActorCritic;
 use crate::agents::core::nets::{BackwardMap, ForwardMap, Inputs};
 use crate::agents::files::{load_module, load_optim, save_module, save_optim};
 use crate::agents::{
-    Agent, AgentError, Batch, BatchSpec, Dims, Engine, FusedPair, Method, Metrics, ZeroShot,
-    on_engine,
+    Agent, AgentError, Batch, BatchSpec, Dims, Engine, Method, Metrics, ZeroShot, on_engine,
 };
 
 /// `[agent]` of FB, the oracle, FB-stack and FB-M: [`FbConfig`] with unknown keys rejected, defaults written out.
@@ -125,15 +125,17 @@ impl FbMetrics {
     }
 }
 
-impl<B: AutodiffBackend> FbAgent<B> {
-    fn batch_spec_of(&self) -> BatchSpec {
+/// FB's place in the interface: `Agent` and `FusedPair` follow from this (`agents::core::agent`).
+impl<B: AutodiffBackend> ActorCritic for FbAgent<B> {
+    type Inputs = StepInputs;
+    type Engine = FusedFb;
+    fn batch_spec(&self) -> BatchSpec {
         let batch = self.cfg.batch_size;
         match self.model.inputs.window() {
             None => BatchSpec::Transitions { batch },
             Some(window) => BatchSpec::Windows { batch, window },
         }
     }
-
     /// The network inputs of a sampled batch and the step's random draws (drawn after the batch).
     fn prepare(&self, batch: &Batch, rng: &mut StdRng) -> (StepInputs, StepNoise) {
         let (od, ad) = (self.obs_dim, self.act_dim);
@@ -152,7 +154,27 @@ impl<B: AutodiffBackend> FbAgent<B> {
         }
         (inputs, noise)
     }
-
+    fn burn_step(&mut self, x: &StepInputs, noise: &StepNoise) -> Metrics {
+        FbAgent::step(self, x, noise).named()
+    }
+    fn engine_step(engine: &mut FusedFb, x: &StepInputs, noise: &StepNoise) -> Metrics {
+        engine.step(x, noise).named()
+    }
+    fn set_read_metrics(&mut self, on: bool) {
+        self.read_metrics = on;
+    }
+    fn reads_metrics(&self) -> bool {
+        self.read_metrics
+    }
+    fn to_engine(&self) -> FusedFb {
+        FusedFb::from_agent(self)
+    }
+    fn take_from(&mut self, engine: &FusedFb) {
+        engine.export_into(self);
+    }
+    fn save_files(&self, dir: &Path) -> Result<(), AgentError> {
+        save_files(self, dir)
+    }
     fn zero_shot_model(&self) -> Box<dyn ZeroShot> {
         Box::new(FbZeroShot {
             model: self.model.valid().train_mode(false),
@@ -163,41 +185,6 @@ impl<B: AutodiffBackend> FbAgent<B> {
             },
             device: self.device.clone(),
         })
-    }
-}
-
-impl<B: AutodiffBackend> Agent for FbAgent<B> {
-    fn batch_spec(&self) -> BatchSpec {
-        self.batch_spec_of()
-    }
-    fn step(&mut self, batch: &Batch, rng: &mut StdRng) -> Metrics {
-        let (inputs, noise) = self.prepare(batch, rng);
-        let m = FbAgent::step(self, &inputs, &noise);
-        crate::agents::asked_metrics(self.read_metrics, || m.named())
-    }
-    fn read_metrics(&mut self, on: bool) {
-        self.read_metrics = on;
-    }
-    fn save(&mut self, dir: &Path) -> Result<(), AgentError> {
-        save_files(self, dir)
-    }
-    fn zero_shot(&mut self) -> Box<dyn ZeroShot> {
-        self.zero_shot_model()
-    }
-}
-
-/// FB on the fused CPU engine (`FusedBeside`).
-impl<B: AutodiffBackend> FusedPair for FbAgent<B> {
-    type Engine = FusedFb;
-    fn to_engine(&self) -> FusedFb {
-        FusedFb::from_agent(self)
-    }
-    fn step_on(&self, engine: &mut FusedFb, batch: &Batch, rng: &mut StdRng) -> Metrics {
-        let (inputs, noise) = self.prepare(batch, rng);
-        engine.step(&inputs, &noise).named()
-    }
-    fn take_from(&mut self, engine: &FusedFb) {
-        engine.export_into(self);
     }
 }
 

@@ -14,13 +14,14 @@ use super::fused::FusedHilp;
 use super::{
     HilpAgent, HilpConfig, HilpInputs, HilpMetrics, HilpNets, Phi, PhiNets, centred, infer_z,
 };
+use crate::agents::core::agent::ActorCritic;
 use crate::agents::core::nets::{Actor, ForwardMap, Inputs};
 use crate::agents::core::policy::ActorPolicy;
 use crate::agents::core::step::StepNoise;
 use crate::agents::files::{load_module, load_optim, save_module, save_optim};
 use crate::agents::{
-    Agent, AgentError, Batch, BatchSpec, Dims, Engine, FusedPair, LabelInput, Method, Metrics,
-    Policy, ZeroShot, on_engine,
+    Agent, AgentError, Batch, BatchSpec, Dims, Engine, LabelInput, Method, Metrics, Policy,
+    ZeroShot, on_engine,
 };
 use crate::nn::{tensor2, to_vec};
 
@@ -129,8 +130,32 @@ impl HilpMetrics {
 }
 
 impl<B: AutodiffBackend> HilpAgent<B> {
+    fn dims(&self) -> Dims {
+        Dims {
+            obs: self.obs_dim,
+            act: self.act_dim,
+            goal: self.goal_dim,
+        }
+    }
+}
+
+/// HILP's place in the interface: `Agent` and `FusedPair` follow from this (`agents::core::agent`).
+impl<B: AutodiffBackend> ActorCritic for HilpAgent<B> {
+    type Inputs = HilpInputs;
+    type Engine = FusedHilp;
+    fn batch_spec(&self) -> BatchSpec {
+        let (batch, goals) = (self.cfg.batch_size, self.cfg.goals);
+        match self.inputs.window() {
+            None => BatchSpec::Hilp { batch, goals },
+            Some(window) => BatchSpec::HilpWindows {
+                batch,
+                goals,
+                window,
+            },
+        }
+    }
     /// The network inputs of a sampled batch and the step's random draws (drawn after the batch).
-    pub fn prepare(&self, batch: &Batch, rng: &mut StdRng) -> (HilpInputs, StepNoise) {
+    fn prepare(&self, batch: &Batch, rng: &mut StdRng) -> (HilpInputs, StepNoise) {
         let (od, ad, gd) = (self.obs_dim, self.act_dim, self.goal_dim);
         let inputs = match (batch, self.inputs) {
             (Batch::Hilp(b), Inputs::Flat) => HilpInputs::new(b, od, ad),
@@ -150,40 +175,28 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         );
         (inputs, noise)
     }
-
-    fn dims(&self) -> Dims {
-        Dims {
-            obs: self.obs_dim,
-            act: self.act_dim,
-            goal: self.goal_dim,
-        }
+    fn burn_step(&mut self, x: &HilpInputs, noise: &StepNoise) -> Metrics {
+        HilpAgent::step(self, x, noise).named()
     }
-}
-
-impl<B: AutodiffBackend> Agent for HilpAgent<B> {
-    fn batch_spec(&self) -> BatchSpec {
-        let (batch, goals) = (self.cfg.batch_size, self.cfg.goals);
-        match self.inputs.window() {
-            None => BatchSpec::Hilp { batch, goals },
-            Some(window) => BatchSpec::HilpWindows {
-                batch,
-                goals,
-                window,
-            },
-        }
+    fn engine_step(engine: &mut FusedHilp, x: &HilpInputs, noise: &StepNoise) -> Metrics {
+        engine.step(x, noise).named()
     }
-    fn step(&mut self, batch: &Batch, rng: &mut StdRng) -> Metrics {
-        let (inputs, noise) = self.prepare(batch, rng);
-        let m = HilpAgent::step(self, &inputs, &noise);
-        crate::agents::asked_metrics(self.read_metrics, || m.named())
-    }
-    fn read_metrics(&mut self, on: bool) {
+    fn set_read_metrics(&mut self, on: bool) {
         self.read_metrics = on;
     }
-    fn save(&mut self, dir: &Path) -> Result<(), AgentError> {
+    fn reads_metrics(&self) -> bool {
+        self.read_metrics
+    }
+    fn to_engine(&self) -> FusedHilp {
+        FusedHilp::from_agent(self)
+    }
+    fn take_from(&mut self, engine: &FusedHilp) {
+        engine.export_into(self);
+    }
+    fn save_files(&self, dir: &Path) -> Result<(), AgentError> {
         save_files(self, dir)
     }
-    fn zero_shot(&mut self) -> Box<dyn ZeroShot> {
+    fn zero_shot_model(&self) -> Box<dyn ZeroShot> {
         Box::new(HilpZeroShot {
             phi: self.phi.phi1.valid(),
             actor: self.actor.valid(),
@@ -193,21 +206,6 @@ impl<B: AutodiffBackend> Agent for HilpAgent<B> {
             dims: self.dims(),
             device: self.device.clone(),
         })
-    }
-}
-
-/// HILP on the fused CPU engine (`FusedBeside`).
-impl<B: AutodiffBackend> FusedPair for HilpAgent<B> {
-    type Engine = FusedHilp;
-    fn to_engine(&self) -> FusedHilp {
-        FusedHilp::from_agent(self)
-    }
-    fn step_on(&self, engine: &mut FusedHilp, batch: &Batch, rng: &mut StdRng) -> Metrics {
-        let (inputs, noise) = self.prepare(batch, rng);
-        engine.step(&inputs, &noise).named()
-    }
-    fn take_from(&mut self, engine: &FusedHilp) {
-        engine.export_into(self);
     }
 }
 
