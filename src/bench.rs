@@ -594,6 +594,8 @@ impl crate::backend::BackendTask for RndStepBench {
         };
         let agent = RndAgent::<B>::new(cfg.clone(), od, ad, 0, &device);
         let mut engine = on_engine(agent, self.engine);
+        // as the collection loop runs between progress reports: no loss read back
+        engine.read_metrics(false);
         let mut rng = StdRng::seed_from_u64(0);
         // the env: one episode of random actions
         let mut env = Env::new(

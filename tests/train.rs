@@ -632,3 +632,65 @@ fn burn_updates_upload_each_batch_field_once() {
         "HILP's uploads depend on the batch: {hilp:?}"
     );
 }
+
+/// RND on Burn (`fbm collect --agent rnd --backend ndarray|wgpu`) reads its four losses back only when the
+/// collection loop asks (the update before each progress report): one host read per update otherwise, the
+/// prediction errors whose running deviation scales the intrinsic reward (kept on the host in float64, for
+/// both engines); five with the losses. The losses then come back as 0, and the update itself is the same:
+/// the next update's losses agree with those of an agent that read everything.
+#[test]
+fn rnd_updates_read_the_host_once_between_progress_reports() {
+    use fbm::agents::rnd::{
+        Explorer, RndAgent, RndBatch, RndConfig, RndNoise, RunningMeanStd, rnd_ddpg_step,
+    };
+    use fbm::nn::host_reads;
+    use rand::rngs::StdRng;
+    use rand::{Rng, SeedableRng};
+
+    let _serial = common::serial();
+    let (od, ad, n) = (7, 3, 16);
+    let dev = Default::default();
+    let cfg = RndConfig {
+        hidden: 32,
+        rnd_rep_dim: 16,
+        batch: n,
+        ..RndConfig::default()
+    };
+    let mut quiet = RndAgent::<B>::new(cfg.clone(), od, ad, 5, &dev);
+    let mut loud = RndAgent::<B>::new(cfg.clone(), od, ad, 5, &dev);
+    let (mut rms_quiet, mut rms_loud) = (RunningMeanStd::default(), RunningMeanStd::default());
+    let mut rng = StdRng::seed_from_u64(3);
+    for (read, want) in [(false, 1), (false, 1), (true, 5)] {
+        let mut draw =
+            |k: usize| -> Vec<f32> { (0..k).map(|_| rng.random_range(-1.0..1.0)).collect() };
+        let batch = RndBatch {
+            n,
+            obs: draw(n * od),
+            action: draw(n * ad),
+            next_obs: draw(n * od),
+        };
+        let noise = RndNoise::draw(n, ad, &cfg, &mut rng);
+        quiet.read_metrics(read);
+        let before = host_reads();
+        let m = rnd_ddpg_step(&mut quiet, &mut rms_quiet, &cfg, &batch, &noise);
+        let reads = host_reads() - before;
+        eprintln!("rnd: read_metrics {read}: {reads} host reads in one update");
+        assert_eq!(reads, want, "rnd with read_metrics {read}");
+        let full = rnd_ddpg_step(&mut loud, &mut rms_loud, &cfg, &batch, &noise);
+        if read {
+            assert_eq!(
+                m, full,
+                "the same updates, whether or not the losses were read"
+            );
+        } else {
+            assert!(
+                m.rnd_loss == 0.0 && m.critic_loss == 0.0 && m.actor_loss == 0.0 && m.q1 == 0.0
+            );
+            assert!(full.critic_loss > 0.0 && full.rnd_loss > 0.0);
+            assert_eq!(
+                m.reward_std, full.reward_std,
+                "the intrinsic reward's statistics are kept"
+            );
+        }
+    }
+}

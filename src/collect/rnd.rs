@@ -395,6 +395,9 @@ fn run<B: AutodiffBackend>(
             if k >= cfg.seed_steps && k % cfg.update_every == 0 && !replay.episodes.is_empty() {
                 let batch = replay.sample(cfg.batch, cfg.nstep, &mut rng);
                 let noise = RndNoise::draw(cfg.batch, ad, cfg, &mut rng);
+                // losses read back (a Burn engine waits for its queue) only in the update before a progress
+                // report, the last one before the next update falls into the next window of PROGRESS_STEPS
+                agent.read_metrics(k / PROGRESS_STEPS != (k + cfg.update_every) / PROGRESS_STEPS);
                 report.last = rnd_ddpg_step(agent.as_mut(), &mut state.rms, cfg, &batch, &noise);
                 state.updates += 1;
                 if !report.last.rnd_loss.is_finite() || !report.last.critic_loss.is_finite() {

@@ -414,6 +414,11 @@ pub trait Explorer {
     ) -> (f32, f32, f32);
     /// The whole state as Burn checkpoint files in `dir`.
     fn save(&mut self, dir: &Path) -> Result<(), AgentError>;
+    /// Whether the next updates read their losses and mean Q back to the host (on at the start). Off, a
+    /// Burn engine skips those reads (each waits for the device's queue to drain) and reports them as 0;
+    /// the collection loop asks for them in the update before each progress report. The fused engine has
+    /// them on the host anyway.
+    fn read_metrics(&mut self, _on: bool) {}
 }
 
 /// One RND-on-DDPG update (the module docs' steps 1–5) on any engine.
@@ -481,6 +486,10 @@ pub struct RndAgent<B: AutodiffBackend> {
     pub critic_optim: AdamOf<RndCritic<B>, B>,
     pub predictor_optim: AdamOf<Mlp<B>, B>,
     pub device: B::Device,
+    /// Whether an update reads its losses back to the host (four reads; [`Explorer::read_metrics`]). The
+    /// prediction errors are read in every update: the intrinsic reward's running deviation is kept on the
+    /// host in float64, for both engines.
+    pub read_metrics: bool,
 }
 
 impl<B: AutodiffBackend> RndAgent<B> {
@@ -517,6 +526,7 @@ impl<B: AutodiffBackend> RndAgent<B> {
             predictor,
             rnd_target,
             device: device.clone(),
+            read_metrics: true,
         }
     }
 
@@ -551,11 +561,16 @@ impl<B: AutodiffBackend> RndAgent<B> {
             predictor,
             rnd_target,
             device: device.clone(),
+            read_metrics: true,
         })
     }
 }
 
 impl<B: AutodiffBackend> Explorer for RndAgent<B> {
+    fn read_metrics(&mut self, on: bool) {
+        self.read_metrics = on;
+    }
+
     fn act(&mut self, obs: &[f32], noise: &[f32]) -> Vec<f32> {
         let mu = to_vec(self.actor.valid().forward(tensor2(
             obs,
@@ -573,7 +588,11 @@ impl<B: AutodiffBackend> Explorer for RndAgent<B> {
         let rnd_loss = (Tensor::from_inner(target_features.clone()) - prediction)
             .powi_scalar(2)
             .mean();
-        let loss_value = scalar(rnd_loss.clone());
+        let loss_value = if self.read_metrics {
+            scalar(rnd_loss.clone())
+        } else {
+            0.0
+        };
         let grads = GradientsParams::from_grads(rnd_loss.backward(), &self.predictor);
         self.predictor = self
             .predictor_optim
@@ -605,10 +624,17 @@ impl<B: AutodiffBackend> Explorer for RndAgent<B> {
         let target_q = Tensor::<B, 2>::from_inner(target_q); // [N, 1], no gradient
         let obs = self.t(&batch.obs, od);
         let (q1, q2) = self.critic.forward(obs.clone(), self.t(&batch.action, ad));
-        let q1_mean = scalar(q1.clone().mean());
+        let read = |t: &Tensor<B, 1>| {
+            if self.read_metrics {
+                scalar(t.clone())
+            } else {
+                0.0
+            }
+        };
+        let q1_mean = read(&q1.clone().mean());
         let critic_loss =
             (q1 - target_q.clone()).powi_scalar(2).mean() + (q2 - target_q).powi_scalar(2).mean();
-        let critic_loss_value = scalar(critic_loss.clone());
+        let critic_loss_value = read(&critic_loss);
         let grads = GradientsParams::from_grads(critic_loss.backward(), &self.critic);
         self.critic = self.critic_optim.step(cfg.lr, self.critic.clone(), grads);
 
@@ -617,7 +643,7 @@ impl<B: AutodiffBackend> Explorer for RndAgent<B> {
         let action = clamp_straight_through(mu + self.t(&noise.actor_action, ad));
         let (q1_pi, q2_pi) = self.critic.forward(obs, action);
         let actor_loss = q1_pi.min_pair(q2_pi).mean().neg();
-        let actor_loss_value = scalar(actor_loss.clone());
+        let actor_loss_value = read(&actor_loss);
         let grads = GradientsParams::from_grads(actor_loss.backward(), &self.actor);
         self.actor = self.actor_optim.step(cfg.lr, self.actor.clone(), grads);
 
