@@ -561,8 +561,10 @@ fn burn_updates_read_the_host_only_at_log_steps() {
 
 /// A Burn update uploads each batch field once (`nn::host_uploads`: every `tensor2` and `upload`), never per
 /// row or per window: the count is the same at batch 16 and 48, and for FB-M at windows of 2 and 6 steps.
-/// (FB's 16 include three fields uploaded a second time for the actor loss, `fb::actor_loss`, which HILP
-/// shares: next_obs, next_pi and the next (s, a) prefix.)
+/// FB's 13 are what its step reads: the batch's obs, (s, a), next obs, the actor's input at s', the next
+/// (s, a) prefix, B's input at s' and at the goals, the goals' permutation, the z-mixing mask, the z prior,
+/// both smoothing noises and the discounts; the actor loss reuses the next-state rows (`NextRows`) instead
+/// of uploading them again (it did: 16). HILP's 15 are listed at its count below.
 #[test]
 fn burn_updates_upload_each_batch_field_once() {
     use fbm::agents::core::nets::{Inputs, MemoryConfig, MemoryOn};
@@ -612,9 +614,10 @@ fn burn_updates_upload_each_batch_field_once() {
     }
     let fb = counts[0].1;
     assert!(
-        fb > 0 && counts.iter().all(|&(_, c)| c == fb),
+        counts.iter().all(|&(_, c)| c == fb),
         "uploads per update depend on the batch or the window: {counts:?}"
     );
+    assert_eq!(fb, 13, "FB's step reads 13 fields: {counts:?}");
     let mut hilp = Vec::new();
     for n in [16, 48] {
         let cfg = tiny_hilp(n);
@@ -628,9 +631,14 @@ fn burn_updates_upload_each_batch_field_once() {
     }
     eprintln!("hilp: {hilp:?} uploads in one update at batch 16, 48");
     assert!(
-        hilp[0] > 0 && hilp[0] == hilp[1],
+        hilp[0] == hilp[1],
         "HILP's uploads depend on the batch: {hilp:?}"
     );
+    // φ's loss: s, s', the goals, the goal-reached flags (φ_1(s') reuses its s'); ψ's loss: z, the target's
+    // smoothing noise, the next-state rows (obs, actor input, (s, a) prefix), the features, the discounts,
+    // (s, a), obs; the actor loss: z again (mixed on the host) and its smoothing noise. (It was 19: s' and
+    // the three next-state rows were uploaded twice.)
+    assert_eq!(hilp[0], 15, "HILP's step reads 15 fields: {hilp:?}");
 }
 
 /// RND on Burn (`fbm collect --agent rnd --backend ndarray|wgpu`) reads its four losses back only when the

@@ -4,6 +4,7 @@
 //! through an F (FB's F or HILP's ψ).
 
 use burn::prelude::*;
+use burn::tensor::backend::AutodiffBackend;
 use rand::Rng;
 use rand::rngs::StdRng;
 use rand_distr::StandardNormal;
@@ -253,32 +254,61 @@ impl StepNoise {
     }
 }
 
+/// A batch's next-state rows on the device, uploaded once per update: the target's smoothed action and F
+/// read them, and the actor loss reads them again ([`actor_loss`]). On the backend without a graph (a
+/// Burn step's `Inner`); the actor loss lifts them as leaves.
+pub struct NextRows<B: Backend> {
+    /// The next observation s' `[N, obs]` (F's and the actor's (o, z) branch).
+    pub obs: Tensor<B, 2>,
+    /// The actor's input at s' `[N, pi_dim]` (a window under memory).
+    pub pi: Tensor<B, 2>,
+    /// F's (s, a) input at s' without the newest action `[N, sa_dim − act]`.
+    pub sa_prefix: Tensor<B, 2>,
+}
+
+impl<B: Backend> NextRows<B> {
+    /// One upload per field. `(od, ad)` are the data's widths.
+    pub fn upload(
+        batch: &StepInputs,
+        inputs: Inputs,
+        (od, ad): (usize, usize),
+        dev: &B::Device,
+    ) -> Self {
+        let n = batch.discount.len();
+        let (sd, pd) = (inputs.sa_dim(od, ad), inputs.pi_dim(od, ad));
+        NextRows {
+            obs: tensor2(&batch.next_obs, n, od, dev),
+            pi: tensor2(&batch.next_pi, n, pd, dev),
+            sa_prefix: tensor2(&batch.next_sa_prefix, n, sd - ad, dev),
+        }
+    }
+}
+
 /// The actor loss (§2.6): `-mean_i min_k F_k(s'_i, a_i, z_i) · z_i` with `a_i` the smoothed action on the
 /// next observation (bfms-with-memory trains the actor on s'). HILP's actor loss is the same with ψ as F
-/// (§4.6). `(obs_dim, act_dim)` are the data's widths.
+/// (§4.6). `next` holds the batch's next-state rows, already on the device; `act_dim` is the data's.
 #[allow(clippy::too_many_arguments)]
-pub fn actor_loss<B: Backend>(
+pub fn actor_loss<B: AutodiffBackend>(
     f: &ForwardMap<B>,
     actor: &Actor<B>,
-    inputs: Inputs,
-    (od, ad): (usize, usize),
+    act_dim: usize,
     batch: &StepInputs,
+    next: &NextRows<B::InnerBackend>,
     noise: &StepNoise,
     z: Tensor<B, 2>,
     clip: f64,
 ) -> Tensor<B, 1> {
     let (n, dev) = (batch.discount.len(), &z.device());
-    let (sd, pd) = (inputs.sa_dim(od, ad), inputs.pi_dim(od, ad));
-    let next_obs = tensor2::<B>(&batch.next_obs, n, od, dev); // [N, obs]
-    let next_pi = tensor2::<B>(&batch.next_pi, n, pd, dev); // [N, pi_dim]
-    let prefix = tensor2::<B>(&batch.next_sa_prefix, n, sd - ad, dev); // [N, sa_dim - act]
+    let next_obs = Tensor::<B, 2>::from_inner(next.obs.clone()); // [N, obs]
+    let next_pi = Tensor::<B, 2>::from_inner(next.pi.clone()); // [N, pi_dim]
+    let prefix = Tensor::<B, 2>::from_inner(next.sa_prefix.clone()); // [N, sa_dim - act]
     let z = z.detach();
     let next_t = batch.next_t();
     let a = actor.noisy_at(
         next_pi,
         next_obs.clone(),
         z.clone(),
-        tensor2(&noise.actor_noise, n, ad, dev),
+        tensor2(&noise.actor_noise, n, act_dim, dev),
         clip,
         at(&next_t),
     ); // [N, act]

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use crate::agents::core::nets::{
     Actor, Archi, BackwardMap, ForwardMap, Inputs, MemoryConfig, StackConfig, normalize_sqrt_d,
 };
-use crate::agents::core::step::{FlatBatch, StepInputs, StepNoise, actor_loss, at};
+use crate::agents::core::step::{FlatBatch, NextRows, StepInputs, StepNoise, actor_loss, at};
 use crate::nn::fused::kernels::concat_rows;
 use crate::nn::{
     AdamSettings, adam, materialize, polyak, polyak_trainable, scalar, tensor2, to_vec,
@@ -438,19 +438,31 @@ impl<B: AutodiffBackend> FbAgent<B> {
         batch: &StepInputs,
         noise: &StepNoise,
     ) -> (Tensor<B, 1>, FbMetrics, Tensor<B, 2>) {
+        let next = self.next_rows(batch);
+        self.fb_loss_on(batch, &next, noise)
+    }
+
+    /// The batch's next-state rows on the device (one upload per field), for the loss and the actor loss.
+    fn next_rows(&self, batch: &StepInputs) -> NextRows<Inner<B>> {
+        let dims = (self.obs_dim, self.act_dim);
+        NextRows::upload(batch, self.model.inputs, dims, &self.device)
+    }
+
+    /// [`FbAgent::fb_loss`] with the next-state rows already uploaded.
+    fn fb_loss_on(
+        &mut self,
+        batch: &StepInputs,
+        next: &NextRows<Inner<B>>,
+        noise: &StepNoise,
+    ) -> (Tensor<B, 1>, FbMetrics, Tensor<B, 2>) {
         let (n, d, dev) = (batch.discount.len(), self.cfg.archi.z_dim, &self.device);
         let (od, ad, inputs) = (self.obs_dim, self.act_dim, self.model.inputs);
-        let (sd, pd, gd) = (
-            inputs.sa_dim(od, ad),
-            inputs.pi_dim(od, ad),
-            inputs.b_dim(self.goal_dim, ad),
-        );
+        let (sd, gd) = (inputs.sa_dim(od, ad), inputs.b_dim(self.goal_dim, ad));
         assert_eq!(n, self.cfg.batch_size, "batch of the wrong size");
         let obs = tensor2::<B>(&batch.obs, n, od, dev); // [N, obs]
         let sa = tensor2::<B>(&batch.sa, n, sd, dev); // [N, sa_dim]
-        let next_obs = tensor2::<Inner<B>>(&batch.next_obs, n, od, dev); // [N, obs]
-        let next_pi = tensor2::<Inner<B>>(&batch.next_pi, n, pd, dev); // [N, pi_dim]
-        let prefix = tensor2::<Inner<B>>(&batch.next_sa_prefix, n, sd - ad, dev); // [N, sa_dim - act]
+        let (next_obs, next_pi, prefix) =
+            (next.obs.clone(), next.pi.clone(), next.sa_prefix.clone());
         let next_goal = tensor2::<B>(&batch.next_goal, n, gd, dev); // [N, b_dim]
 
         // z: the sphere prior, with masked rows replaced by B (online, no grad) of another batch state g_{P(i)}
@@ -578,10 +590,20 @@ impl<B: AutodiffBackend> FbAgent<B> {
         noise: &StepNoise,
         z: Tensor<B, 2>,
     ) -> Tensor<B, 1> {
-        let dims = (self.obs_dim, self.act_dim);
+        self.actor_loss_on(batch, &self.next_rows(batch), noise, z)
+    }
+
+    /// [`FbAgent::actor_loss`] with the next-state rows already uploaded.
+    fn actor_loss_on(
+        &self,
+        batch: &StepInputs,
+        next: &NextRows<Inner<B>>,
+        noise: &StepNoise,
+        z: Tensor<B, 2>,
+    ) -> Tensor<B, 1> {
         let (f, actor) = (&self.model.nets.f, &self.model.actor);
         let clip = self.cfg.actor_noise_clip;
-        actor_loss(f, actor, self.model.inputs, dims, batch, noise, z, clip)
+        actor_loss(f, actor, self.act_dim, batch, next, noise, z, clip)
     }
 
     /// One training step (§2.7): FB loss and step on F ∪ B; the actor loss with the updated F and a step on the
@@ -607,7 +629,8 @@ impl<B: AutodiffBackend> FbAgent<B> {
             // draws the same masks
             B::seed(&self.device, seed);
         }
-        let (loss, mut metrics, z) = self.fb_loss(batch, noise);
+        let next = self.next_rows(batch);
+        let (loss, mut metrics, z) = self.fb_loss_on(batch, &next, noise);
         let grads = GradientsParams::from_grads(loss.backward(), &self.model.nets);
         let nets = self.model.nets.clone();
         self.model.nets = self.fb_optim.step(lr, nets, grads);
@@ -616,7 +639,7 @@ impl<B: AutodiffBackend> FbAgent<B> {
             self.model.actor = self.model.actor.clone().power_step();
             self.model.nets.f = self.model.nets.f.clone().power_step();
         }
-        let actor_loss = self.actor_loss(batch, noise, z);
+        let actor_loss = self.actor_loss_on(batch, &next, noise, z);
         if self.read_metrics {
             metrics.actor_loss = scalar(actor_loss.clone());
             metrics.q = -metrics.actor_loss;

@@ -18,7 +18,7 @@ use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
 use super::core::nets::{Actor, Archi, ForwardMap, Inputs, MemoryConfig};
-use super::core::step::{FlatBatch, StepInputs, StepNoise, actor_loss, last_step};
+use super::core::step::{FlatBatch, NextRows, StepInputs, StepNoise, actor_loss, last_step};
 use crate::data::sampler::{HilpBatch, HilpGoalSpec, HilpWindowBatch, stack_pairs};
 use crate::nn::linalg::{gram, least_squares, pinv_symmetric, to_sqrt_d};
 use crate::nn::memory::{Encoder, GruEncoder};
@@ -491,9 +491,19 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         }
     }
 
-    /// The Hilbert value loss (§4.3) on the autodiff graph, with its metrics and φ_1(s) (for the running
-    /// mean, without a graph). Targets come from the target φs without a graph.
-    pub fn phi_loss(&self, x: &HilpInputs) -> (Tensor<B, 1>, HilpMetrics, Tensor<Inner<B>, 2>) {
+    /// The Hilbert value loss (§4.3) on the autodiff graph, with its metrics, φ_1(s) (for the running
+    /// mean, without a graph) and the next states s' as uploaded (φ_1(s') reads them again). Targets come
+    /// from the target φs without a graph.
+    #[allow(clippy::type_complexity)]
+    pub fn phi_loss(
+        &self,
+        x: &HilpInputs,
+    ) -> (
+        Tensor<B, 1>,
+        HilpMetrics,
+        Tensor<Inner<B>, 2>,
+        Tensor<Inner<B>, 2>,
+    ) {
         let (n, gd, dev) = (x.reached.len(), self.phi_width(), &self.device);
         let gamma = self.cfg.phi_discount;
         let s = tensor2::<Inner<B>>(&x.fb.goal, n, gd, dev); // [N, g]
@@ -547,7 +557,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
             },
             None => HilpMetrics::default(),
         };
-        (loss, metrics, phi1_s.inner())
+        (loss, metrics, phi1_s.inner(), next_s)
     }
 
     /// Width of φ's input: a goal, or B's window of `(g_k, a_k)` pairs.
@@ -555,20 +565,17 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         self.inputs.b_dim(self.goal_dim, self.act_dim)
     }
 
-    /// φ_1(g) of rows `goals [N·phi_width]` with the current online φ_1, on the device (no graph).
-    pub fn phi1_of(&self, goals: &[f32]) -> Tensor<Inner<B>, 2> {
-        let w = self.phi_width();
-        let n = goals.len() / w;
-        self.phi
-            .phi1
-            .valid()
-            .forward(tensor2(goals, n, w, &self.device))
+    /// φ_1(g) of rows `goals [N, phi_width]` on the device with the current online φ_1 (no graph).
+    pub fn phi1_of(&self, goals: Tensor<Inner<B>, 2>) -> Tensor<Inner<B>, 2> {
+        self.phi.phi1.valid().forward(goals)
     }
 
-    /// The successor-feature TD loss (§4.4) for the z of this batch; `features` are φ(s') − φ̄.
+    /// The successor-feature TD loss (§4.4) for the z of this batch; `features` are φ(s') − φ̄, `next` the
+    /// batch's next-state rows on the device.
     pub fn sf_loss(
         &self,
         x: &HilpInputs,
+        next: &NextRows<Inner<B>>,
         noise: &StepNoise,
         features: &[f32],
         z: &[f32],
@@ -576,17 +583,17 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         let b = &x.fb;
         let (n, d, dev) = (b.discount.len(), self.cfg.archi.z_dim, &self.device);
         let (od, ad) = (self.obs_dim, self.act_dim);
-        let (sd, pd) = (self.inputs.sa_dim(od, ad), self.inputs.pi_dim(od, ad));
+        let sd = self.inputs.sa_dim(od, ad);
         let z_inner = tensor2::<Inner<B>>(z, n, d, dev); // [N, d]
-        let next_obs = tensor2::<Inner<B>>(&b.next_obs, n, od, dev); // [N, obs]
+        let next_obs = next.obs.clone(); // [N, obs]
         let a_next = self.actor.valid().noisy(
-            tensor2(&b.next_pi, n, pd, dev),
+            next.pi.clone(),
             next_obs.clone(),
             z_inner.clone(),
             tensor2(&noise.target_noise, n, ad, dev),
             self.cfg.actor_noise_clip,
         ); // [N, act]
-        let next_sa = Tensor::cat(vec![tensor2(&b.next_sa_prefix, n, sd - ad, dev), a_next], 1);
+        let next_sa = Tensor::cat(vec![next.sa_prefix.clone(), a_next], 1); // [N, sa_dim]
         let (t1, t2) = self.sf_target.forward(next_sa, next_obs, z_inner.clone()); // [N, d] each
         // the head with the smaller ψ̄_k·z, row by row
         let q1 = (t1.clone() * z_inner.clone()).sum_dim(1);
@@ -623,17 +630,19 @@ impl<B: AutodiffBackend> HilpAgent<B> {
     pub fn step(&mut self, x: &HilpInputs, noise: &StepNoise) -> HilpMetrics {
         let (n, d) = (x.reached.len(), self.cfg.archi.z_dim);
         assert_eq!(n, self.cfg.batch_size, "batch of the wrong size");
-        let (phi_loss, mut metrics, phi1_s) = self.phi_loss(x);
+        let (phi_loss, mut metrics, phi1_s, next_s) = self.phi_loss(x);
         // z mixing and the cumulant φ(s') − φ̄ read φ̄ from before this step's update (§4.8); φ_1(s') and
         // φ_1(s) come to the host in one read (the pseudo-inverse and the float64 mean are taken there)
-        let phi1_next = self.phi1_of(&x.fb.next_goal); // [N, d]
+        let phi1_next = self.phi1_of(next_s); // [N, d]
         let both = to_vec(Tensor::cat(vec![phi1_next, phi1_s], 0)); // [2N, d]
         let (phi1_next, phi1_s) = both.split_at(n * d);
         let features = centred(phi1_next, &self.running_mean); // [N, d]
         update_mean(&mut self.running_mean, phi1_s, self.cfg.mean_rate);
         let z = mix_z(&features, noise, d);
 
-        let sf_loss = self.sf_loss(x, noise, &features, &z);
+        let dims = (self.obs_dim, self.act_dim);
+        let next = NextRows::upload(&x.fb, self.inputs, dims, &self.device);
+        let sf_loss = self.sf_loss(x, &next, noise, &features, &z);
         if self.read_metrics {
             metrics.sf_loss = scalar(sf_loss.clone());
         }
@@ -647,14 +656,13 @@ impl<B: AutodiffBackend> HilpAgent<B> {
             .step(self.cfg.phi_lr, self.phi.clone(), grads);
 
         let z = tensor2::<B>(&z, n, d, &self.device);
-        let dims = (self.obs_dim, self.act_dim);
         let clip = self.cfg.actor_noise_clip;
         let loss = actor_loss(
             &self.sf,
             &self.actor,
-            self.inputs,
-            dims,
+            self.act_dim,
             &x.fb,
+            &next,
             noise,
             z,
             clip,
