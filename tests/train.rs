@@ -702,3 +702,60 @@ fn rnd_updates_read_the_host_once_between_progress_reports() {
         }
     }
 }
+
+/// Evaluation's lockstep policy uploads each step's observations once for all its episodes, never per
+/// episode, and z once for the whole rollout: FB 1 upload per step after the first (obs; the first also
+/// z), FB-M with the GRU state carried 2 (the step's (o, a) and the (o, z) branch's o), whether 3 or 12
+/// episodes run in lockstep.
+#[test]
+fn evaluation_policies_upload_each_step_once_for_all_episodes() {
+    use fbm::agents::Agent;
+    use fbm::agents::core::nets::{Inputs, MemoryConfig, MemoryOn};
+    use fbm::agents::fb::FbConfig;
+    use fbm::nn::host_uploads;
+
+    let _serial = common::serial();
+    let (od, ad, d) = (7, 3, 4);
+    let dev = Default::default();
+    let fbm_inputs = Inputs::Memory(MemoryConfig {
+        on: MemoryOn::All,
+        l: 3,
+        l_b: 2,
+        gru_dim: 8,
+        ..MemoryConfig::default()
+    });
+    for (name, inputs, per_step) in [("fb", Inputs::Flat, 1), ("fbm", fbm_inputs, 2)] {
+        let cfg = FbConfig {
+            archi: tiny_archi(),
+            batch_size: 8,
+            ..FbConfig::default()
+        };
+        let mut agent = FbAgent::<B>::with_inputs(cfg, inputs, od, ad, od, 1, &dev);
+        let model = agent.zero_shot();
+        for episodes in [3, 12] {
+            let z: Vec<f32> = (0..episodes * d).map(|i| (i as f32 * 0.37).sin()).collect();
+            let mut policy = model.policy(z);
+            policy.reset();
+            let mut counts = Vec::new();
+            for t in 0..4 {
+                let obs: Vec<f32> = (0..episodes * od)
+                    .map(|i| ((i + t) as f32 * 0.11).cos())
+                    .collect();
+                let before = host_uploads();
+                let a = policy.act(&obs);
+                counts.push(host_uploads() - before);
+                assert_eq!(a.len(), episodes * ad);
+            }
+            eprintln!("{name}, {episodes} episodes: uploads per step {counts:?}");
+            assert_eq!(
+                counts[0],
+                per_step + 1,
+                "{name}: the first step uploads z too"
+            );
+            assert!(
+                counts[1..].iter().all(|&c| c == per_step),
+                "{name}, {episodes} episodes: {counts:?}"
+            );
+        }
+    }
+}

@@ -88,6 +88,8 @@ pub struct ActorPolicy<'a, B: Backend> {
     dims: Dims,
     device: &'a B::Device,
     z: Vec<f32>,
+    /// `z` on the device `[n, d]`, uploaded at the first step (it is the same for the whole episode).
+    z_rows: Option<Tensor<B, 2>>,
     windows: Option<ActorWindows>,
     /// The actor memory's state `[n, H]` after the last step.
     state: Option<Tensor<B, 2>>,
@@ -113,6 +115,7 @@ impl<'a, B: Backend> ActorPolicy<'a, B> {
             dims,
             device,
             z,
+            z_rows: None,
             windows: None,
             state: None,
             state_sz: None,
@@ -120,18 +123,32 @@ impl<'a, B: Backend> ActorPolicy<'a, B> {
         }
     }
 
+    /// The episodes' z on the device `[n, d]`: uploaded once, at the first step.
+    fn z_rows(&mut self, n: usize) -> Tensor<B, 2> {
+        let (z, d, dev) = (&self.z, self.z_dim, self.device);
+        match &self.z_rows {
+            Some(rows) if rows.dims()[0] == n => rows.clone(),
+            _ => {
+                let rows = tensor2::<B>(z, n, d, dev);
+                self.z_rows = Some(rows.clone());
+                rows
+            }
+        }
+    }
+
     /// μ(pi, o, z) for a batch of episodes, whose windows' newest steps are at time `t` (the episodes run
-    /// in lockstep).
-    fn mean(&self, pi: &[f32], pi_dim: usize, obs: &[f32], t: usize) -> Vec<f32> {
+    /// in lockstep); `pi` is `None` where the actor's input is the observation itself (one upload).
+    fn mean(&mut self, pi: Option<(&[f32], usize)>, obs: &[f32], t: usize) -> Vec<f32> {
         let (od, dev) = (self.dims.obs, self.device);
         let n = obs.len() / od;
         let t_last = self.actor.s.reads_positions().then(|| vec![t; n]);
-        to_vec(self.actor.mean_at(
-            tensor2::<B>(pi, n, pi_dim, dev),
-            tensor2::<B>(obs, n, od, dev),
-            tensor2::<B>(&self.z, n, self.z_dim, dev),
-            t_last.as_deref(),
-        ))
+        let obs_rows = tensor2::<B>(obs, n, od, dev);
+        let pi_rows = match pi {
+            Some((pi, pi_dim)) => tensor2::<B>(pi, n, pi_dim, dev),
+            None => obs_rows.clone(),
+        };
+        let z = self.z_rows(n);
+        to_vec(self.actor.mean_at(pi_rows, obs_rows, z, t_last.as_deref()))
     }
 
     /// One step of the actor's memory on `(o_t, a_{t-1})`, `a_{-1} = 0`, then μ.
@@ -139,6 +156,7 @@ impl<'a, B: Backend> ActorPolicy<'a, B> {
         let (actor, dev) = (self.actor, self.device);
         let (od, ad) = (self.dims.obs, self.dims.act);
         let n = obs.len() / od;
+        let z = self.z_rows(n);
         let state = match self.state.take() {
             Some(h) => h,
             None => {
@@ -159,10 +177,7 @@ impl<'a, B: Backend> ActorPolicy<'a, B> {
                 self.state_sz = Some(state_sz);
                 e_sz
             }
-            None => actor.e_sz(
-                tensor2(obs, n, od, dev),
-                tensor2(&self.z, n, self.z_dim, dev),
-            ),
+            None => actor.e_sz(tensor2(obs, n, od, dev), z),
         };
         let (state, e_s) = actor.s.step(tensor2(&x_t, n, od + ad, dev), state);
         self.state = Some(state);
@@ -179,7 +194,8 @@ impl<'a, B: Backend> ActorPolicy<'a, B> {
             Some(w) => w.push(&self.last_actions, obs),
         }
         let w = self.windows.as_ref().expect("set above");
-        let a = self.mean(&w.input(), l * (od + ad), obs, w.t);
+        let (input, t) = (w.input(), w.t);
+        let a = self.mean(Some((&input, l * (od + ad))), obs, t);
         self.last_actions.clone_from(&a);
         a
     }
@@ -196,7 +212,7 @@ impl<B: Backend> Policy for ActorPolicy<'_, B> {
     fn act(&mut self, obs: &[f32]) -> Vec<f32> {
         let inputs = self.inputs;
         let (Some(l), Some(w)) = (inputs.f_steps(), inputs.window()) else {
-            return self.mean(obs, self.dims.obs, obs, 0);
+            return self.mean(None, obs, 0);
         };
         match inputs {
             Inputs::Memory(mem) if mem.eval == MemoryEval::Carried && self.actor.s.recurrent() => {
