@@ -156,7 +156,9 @@ impl FusedHilp {
         ));
     }
 
-    /// One training step, the same as `HilpAgent::step`.
+    /// One training step, the same as `HilpAgent::step` (§4.8's order): φ's value targets and its loss
+    /// gradient, z and the cumulant from φ̄ of before this step, ψ's target and its loss gradient and step,
+    /// φ's target and step, the actor's update through the updated ψ, ψ's target.
     pub fn step(&mut self, x: &HilpInputs, noise: &StepNoise) -> HilpMetrics {
         let cfg = self.cfg;
         let b = &x.fb;
@@ -164,63 +166,14 @@ impl FusedHilp {
         let (od, ad) = (self.obs_dim, self.act_dim);
         let sd = self.inputs.sa_dim(od, ad);
         assert_eq!(n, cfg.batch_size, "batch of the wrong size");
-        let nd = n * d;
         let mut m = HilpMetrics::default();
 
-        // φ's value targets: the target φs over [s; s'; g⁺] in one pass each
-        let gamma_h = cfg.phi_discount as f32;
-        let all = stack(&[&b.goal, &b.next_goal, &x.future_goal]);
-        let target_values = |net: &BNet| {
-            let e = net.output(&self.phi_target, all.clone(), 3 * n, PassOptions::NONE); // [3N, d]
-            let row = |k: usize, i: usize| &e[(k * n + i) * d..(k * n + i + 1) * d];
-            let v_s: Vec<f32> = (0..n).map(|i| value_grad(row(0, i), row(2, i)).0).collect();
-            let v_next: Vec<f32> = (0..n).map(|i| value_grad(row(1, i), row(2, i)).0).collect();
-            (v_s, v_next)
-        };
-        let ((v1_s, v1_next), (v2_s, v2_next)) =
-            rayon::join(|| target_values(&self.phi1), || target_values(&self.phi2));
-        let reward: Vec<f32> = x.reached.iter().map(|e| e - 1.0).collect();
-        let not_done: Vec<f32> = x.reached.iter().map(|e| 1.0 - e).collect();
-        let (mut q1, mut q2, mut weight) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
-        let mut adv_sum = 0.0f64;
-        for i in 0..n {
-            let next_v = v1_next[i].min(v2_next[i]);
-            let q = reward[i] + not_done[i] * next_v * gamma_h;
-            let adv = q - (v1_s[i] + v2_s[i]) * 0.5;
-            adv_sum += adv as f64;
-            weight[i] = expectile_weight(adv, cfg.expectile);
-            q1[i] = reward[i] + not_done[i] * v1_next[i] * gamma_h;
-            q2[i] = reward[i] + not_done[i] * v2_next[i] * gamma_h;
-        }
-        m.phi_adv = (adv_sum / n as f64) as f32;
+        let targets = self.value_targets(x);
+        m.phi_adv = targets.adv_mean;
+        let (phi_loss, phi_v, phi1_s) = self.value_loss_grad(x, &targets);
+        m.phi_loss = phi_loss;
+        m.phi_v = phi_v;
 
-        // the online φs over [s; g⁺]: Σ_k mean_i w_i (q_k,i − V_k(s_i, g⁺_i))², the two side by side
-        let s_goal = stack(&[&b.goal, &x.future_goal]);
-        let weights = &self.phi;
-        let online = |net: &BNet, q: &[f32], g_own: &mut [f32]| {
-            let c = net.forward(weights, s_goal.clone(), 2 * n, PassOptions::NONE);
-            let mut dy = vec![0.0f32; 2 * nd];
-            let (mut loss, mut v_sum) = (0.0f64, 0.0f64);
-            for i in 0..n {
-                let (v, dv_ds) = value_grad(&c.out[i * d..(i + 1) * d], &c.out[nd + i * d..][..d]);
-                let err = q[i] - v;
-                loss += (weight[i] * err * err) as f64;
-                v_sum += v as f64;
-                let dl_dv = -2.0 * weight[i] * err / n as f32;
-                for j in 0..d {
-                    dy[i * d + j] = dl_dv * dv_ds[j];
-                    dy[nd + i * d + j] = -dl_dv * dv_ds[j];
-                }
-            }
-            net.backward_in(weights, g_own, &c, &dy, 2 * n);
-            ((loss / n as f64) as f32, (v_sum / n as f64) as f32, c.out)
-        };
-        let (phi1, phi2) = (&self.phi1, &self.phi2);
-        let (g1, g2) = two_mut(&mut self.phi_g, phi1.range(), phi2.range());
-        let ((loss1, v1, out1), (loss2, _, _)) =
-            rayon::join(|| online(phi1, &q1, g1), || online(phi2, &q2, g2));
-        m.phi_loss = loss1 + loss2;
-        m.phi_v = v1;
         // z mixing and the cumulant φ(s') − φ̄ read φ̄ from before this step's update (§4.8)
         let features = centred(
             &self
@@ -228,11 +181,11 @@ impl FusedHilp {
                 .output(&self.phi, b.next_goal.clone(), n, PassOptions::NONE),
             &self.running_mean,
         ); // [N, d], the online φ_1 before its step
-        update_mean(&mut self.running_mean, &out1[..nd], cfg.mean_rate);
+        update_mean(&mut self.running_mean, &phi1_s, cfg.mean_rate);
         let z = mix_z(&features, noise, d);
 
-        // ψ: target φ(s') + γ ψ̄*(s', a', z), ψ̄* the head with the smaller ψ̄_k·z. The actor is not updated
-        // before its own loss, so its forward pass at (s', z) serves the target action and the actor loss.
+        // ψ. The actor is not updated before its own loss, so its forward pass at (s', z) serves the
+        // target action and the actor loss.
         let clip = cfg.actor_noise_clip as f32;
         let ac = self.actor.forward(
             &self.actor_p,
@@ -242,74 +195,13 @@ impl FusedHilp {
             n,
             PassOptions::NONE,
         );
-        let a_next = smoothed(&ac.mu, &noise.target_noise, clip);
-        let next_sa = cat(&b.next_sa_prefix, sd - ad, &a_next, ad);
-        let tf = self.sf_net.forward(
-            &self.sf_target,
-            next_sa,
-            &b.next_obs,
+        let target = self.sf_target_of(
+            x,
             &z,
-            n,
-            Keep::Nothing,
-            PassOptions::NONE,
+            &features,
+            &smoothed(&ac.mu, &noise.target_noise, clip),
         );
-        let dot = |f: &[f32], i: usize| -> f32 {
-            f[i * d..(i + 1) * d]
-                .iter()
-                .zip(&z[i * d..(i + 1) * d])
-                .map(|(a, b)| a * b)
-                .sum()
-        };
-        let mut target = vec![0.0f32; nd];
-        for i in 0..n {
-            let head = if dot(&tf.h1.out, i) <= dot(&tf.h2.out, i) {
-                &tf.h1.out
-            } else {
-                &tf.h2.out
-            };
-            let g = b.discount[i] * cfg.discount as f32;
-            for j in 0..d {
-                target[i * d + j] = features[i * d + j] + g * head[i * d + j];
-            }
-        }
-        let fc = self.sf_net.forward(
-            &self.sf,
-            b.sa.clone(),
-            &b.obs,
-            &z,
-            n,
-            Keep::All,
-            PassOptions::NONE,
-        );
-        let (mut d1, mut d2) = (vec![0.0f32; nd], vec![0.0f32; nd]);
-        let mut sf_loss = 0.0f64;
-        for (psi, dpsi) in [(&fc.h1.out, &mut d1), (&fc.h2.out, &mut d2)] {
-            if cfg.q_loss {
-                for i in 0..n {
-                    let e = dot(psi, i) - dot(&target, i);
-                    sf_loss += (e * e) as f64 / n as f64;
-                    for j in 0..d {
-                        dpsi[i * d + j] = 2.0 * e * z[i * d + j] / n as f32;
-                    }
-                }
-            } else {
-                for k in 0..nd {
-                    let e = psi[k] - target[k];
-                    sf_loss += (e * e) as f64 / nd as f64;
-                    dpsi[k] = 2.0 * e / nd as f32;
-                }
-            }
-        }
-        m.sf_loss = sf_loss as f32;
-        self.sf_net.backward(
-            &self.sf,
-            Some(&mut self.sf_g),
-            &fc,
-            d1,
-            d2,
-            n,
-            InputGrad::None,
-        );
+        m.sf_loss = self.sf_loss_grad(x, &z, &target);
         self.sf_adam.step(&mut self.sf, &mut self.sf_g);
 
         // φ: targets towards the online φs before the step (the reference updates them inside the loss)
@@ -340,4 +232,179 @@ impl FusedHilp {
         polyak(&mut self.sf_target, &self.sf, cfg.tau as f32);
         m
     }
+
+    /// φ's value targets (§4.3): the target φs over [s; s'; g⁺] in one pass each, the TD targets
+    /// q_k = r + (1 − done) γ_H V̄_k(s', g⁺) and the expectile weights of the advantage
+    /// q − (V̄_1(s, g⁺) + V̄_2(s, g⁺)) / 2 with q from min_k V̄_k(s', g⁺).
+    fn value_targets(&self, x: &HilpInputs) -> ValueTargets {
+        let (b, cfg) = (&x.fb, self.cfg);
+        let (n, d) = (x.reached.len(), cfg.archi.z_dim);
+        let gamma_h = cfg.phi_discount as f32;
+        let all = stack(&[&b.goal, &b.next_goal, &x.future_goal]);
+        let target_values = |net: &BNet| {
+            let e = net.output(&self.phi_target, all.clone(), 3 * n, PassOptions::NONE); // [3N, d]
+            let row = |k: usize, i: usize| &e[(k * n + i) * d..(k * n + i + 1) * d];
+            let v_s: Vec<f32> = (0..n).map(|i| value_grad(row(0, i), row(2, i)).0).collect();
+            let v_next: Vec<f32> = (0..n).map(|i| value_grad(row(1, i), row(2, i)).0).collect();
+            (v_s, v_next)
+        };
+        let ((v1_s, v1_next), (v2_s, v2_next)) =
+            rayon::join(|| target_values(&self.phi1), || target_values(&self.phi2));
+        let reward: Vec<f32> = x.reached.iter().map(|e| e - 1.0).collect();
+        let not_done: Vec<f32> = x.reached.iter().map(|e| 1.0 - e).collect();
+        let (mut q1, mut q2, mut weight) = (vec![0.0; n], vec![0.0; n], vec![0.0; n]);
+        let mut adv_sum = 0.0f64;
+        for i in 0..n {
+            let next_v = v1_next[i].min(v2_next[i]);
+            let q = reward[i] + not_done[i] * next_v * gamma_h;
+            let adv = q - (v1_s[i] + v2_s[i]) * 0.5;
+            adv_sum += adv as f64;
+            weight[i] = expectile_weight(adv, cfg.expectile);
+            q1[i] = reward[i] + not_done[i] * v1_next[i] * gamma_h;
+            q2[i] = reward[i] + not_done[i] * v2_next[i] * gamma_h;
+        }
+        ValueTargets {
+            q1,
+            q2,
+            weight,
+            adv_mean: (adv_sum / n as f64) as f32,
+        }
+    }
+
+    /// The online φs over [s; g⁺], the two side by side: the loss Σ_k mean_i w_i (q_k,i − V_k(s_i, g⁺_i))²
+    /// and its gradient into `phi_g`. Returns (loss, mean V_1, φ_1(s) `[N·d]`).
+    fn value_loss_grad(&mut self, x: &HilpInputs, t: &ValueTargets) -> (f32, f32, Vec<f32>) {
+        let b = &x.fb;
+        let (n, d) = (x.reached.len(), self.cfg.archi.z_dim);
+        let nd = n * d;
+        let s_goal = stack(&[&b.goal, &x.future_goal]);
+        let weights = &self.phi;
+        let weight = &t.weight;
+        let online = |net: &BNet, q: &[f32], g_own: &mut [f32]| {
+            let c = net.forward(weights, s_goal.clone(), 2 * n, PassOptions::NONE);
+            let mut dy = vec![0.0f32; 2 * nd];
+            let (mut loss, mut v_sum) = (0.0f64, 0.0f64);
+            for i in 0..n {
+                let (v, dv_ds) = value_grad(&c.out[i * d..(i + 1) * d], &c.out[nd + i * d..][..d]);
+                let err = q[i] - v;
+                loss += (weight[i] * err * err) as f64;
+                v_sum += v as f64;
+                let dl_dv = -2.0 * weight[i] * err / n as f32;
+                for j in 0..d {
+                    dy[i * d + j] = dl_dv * dv_ds[j];
+                    dy[nd + i * d + j] = -dl_dv * dv_ds[j];
+                }
+            }
+            net.backward_in(weights, g_own, &c, &dy, 2 * n);
+            ((loss / n as f64) as f32, (v_sum / n as f64) as f32, c.out)
+        };
+        let (phi1, phi2) = (&self.phi1, &self.phi2);
+        let (g1, g2) = two_mut(&mut self.phi_g, phi1.range(), phi2.range());
+        let ((loss1, v1, mut out1), (loss2, _, _)) =
+            rayon::join(|| online(phi1, &t.q1, g1), || online(phi2, &t.q2, g2));
+        out1.truncate(nd);
+        (loss1 + loss2, v1, out1)
+    }
+
+    /// ψ's target (§4.4): φ(s') − φ̄ + γ ψ̄*(s', a', z), ψ̄* the target head with the smaller ψ̄_k·z,
+    /// a' the smoothed action `a_next` at (s', z). `[N·d]`.
+    fn sf_target_of(
+        &self,
+        x: &HilpInputs,
+        z: &[f32],
+        features: &[f32],
+        a_next: &[f32],
+    ) -> Vec<f32> {
+        let b = &x.fb;
+        let (n, d) = (x.reached.len(), self.cfg.archi.z_dim);
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        let sd = self.inputs.sa_dim(od, ad);
+        let next_sa = cat(&b.next_sa_prefix, sd - ad, a_next, ad);
+        let tf = self.sf_net.forward(
+            &self.sf_target,
+            next_sa,
+            &b.next_obs,
+            z,
+            n,
+            Keep::Nothing,
+            PassOptions::NONE,
+        );
+        let mut target = vec![0.0f32; n * d];
+        for i in 0..n {
+            let head = if dot_z(&tf.h1.out, z, i, d) <= dot_z(&tf.h2.out, z, i, d) {
+                &tf.h1.out
+            } else {
+                &tf.h2.out
+            };
+            let g = b.discount[i] * self.cfg.discount as f32;
+            for j in 0..d {
+                target[i * d + j] = features[i * d + j] + g * head[i * d + j];
+            }
+        }
+        target
+    }
+
+    /// ψ's loss on (s, a, z) against `target` (`q_loss`: on ψ·z; else on every entry), both heads, and
+    /// its gradient into `sf_g`. Returns the loss.
+    fn sf_loss_grad(&mut self, x: &HilpInputs, z: &[f32], target: &[f32]) -> f32 {
+        let b = &x.fb;
+        let (n, d) = (x.reached.len(), self.cfg.archi.z_dim);
+        let nd = n * d;
+        let fc = self.sf_net.forward(
+            &self.sf,
+            b.sa.clone(),
+            &b.obs,
+            z,
+            n,
+            Keep::All,
+            PassOptions::NONE,
+        );
+        let (mut d1, mut d2) = (vec![0.0f32; nd], vec![0.0f32; nd]);
+        let mut sf_loss = 0.0f64;
+        for (psi, dpsi) in [(&fc.h1.out, &mut d1), (&fc.h2.out, &mut d2)] {
+            if self.cfg.q_loss {
+                for i in 0..n {
+                    let e = dot_z(psi, z, i, d) - dot_z(target, z, i, d);
+                    sf_loss += (e * e) as f64 / n as f64;
+                    for j in 0..d {
+                        dpsi[i * d + j] = 2.0 * e * z[i * d + j] / n as f32;
+                    }
+                }
+            } else {
+                for k in 0..nd {
+                    let e = psi[k] - target[k];
+                    sf_loss += (e * e) as f64 / nd as f64;
+                    dpsi[k] = 2.0 * e / nd as f32;
+                }
+            }
+        }
+        self.sf_net.backward(
+            &self.sf,
+            Some(&mut self.sf_g),
+            &fc,
+            d1,
+            d2,
+            n,
+            InputGrad::None,
+        );
+        sf_loss as f32
+    }
+}
+
+/// φ's TD targets for each head and the expectile weights of one batch ([`FusedHilp::value_targets`]).
+struct ValueTargets {
+    q1: Vec<f32>,
+    q2: Vec<f32>,
+    weight: Vec<f32>,
+    /// The mean advantage (the `hilp/phi_adv` metric).
+    adv_mean: f32,
+}
+
+/// Row `i` of `f [N·d]` dotted with row `i` of `z`.
+fn dot_z(f: &[f32], z: &[f32], i: usize, d: usize) -> f32 {
+    f[i * d..(i + 1) * d]
+        .iter()
+        .zip(&z[i * d..(i + 1) * d])
+        .map(|(a, b)| a * b)
+        .sum()
 }
