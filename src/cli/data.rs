@@ -1,6 +1,6 @@
 //! `fbm collect` and `fbm dataset`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use clap::Subcommand;
@@ -254,144 +254,164 @@ pub(crate) fn dataset_command(c: DatasetCommand) -> Result<()> {
             domain,
             out,
             max_episodes,
-        } => {
-            let mut files = fbm::data::exorl::episode_files(&src)?;
-            files.truncate(max_episodes.unwrap_or(usize::MAX));
-            let bar = progress(files.len() as u64, &format!("importing {domain} episodes"));
-            let ds = fbm::data::exorl::import_files(&src, &files, domain, &|| bar.inc(1))?;
-            bar.finish_and_clear();
-            fbm::data::store::save(&ds, &out)?;
-            eprintln!(
-                "imported {} episodes, {} transitions into {}",
-                ds.episodes(),
-                ds.transitions(),
-                out.display()
-            );
-        }
+        } => import_exorl(&src, domain, &out, max_episodes),
         DatasetCommand::Info {
             path,
             json,
             coverage,
             rewards,
-        } => {
-            let i = fbm::data::store::info(&path)?;
-            let ds = if coverage || rewards {
-                Some(fbm::data::store::load(&path)?)
-            } else {
-                None
-            };
-            let cov = ds
-                .as_ref()
-                .filter(|_| coverage)
-                .map(fbm::data::coverage::coverage);
-            let task_rewards = match ds.as_ref().filter(|_| rewards) {
-                Some(ds) => Some(
-                    fbm::data::coverage::task_rewards(ds)
-                        .with_context(|| format!("relabelling {}", path.display()))?,
-                ),
-                None => None,
-            };
-            if json {
-                let mut v = serde_json::to_value(&i)?;
-                if let Some(c) = &cov {
-                    v["coverage"] = serde_json::to_value(c)?;
-                }
-                if let Some(r) = &task_rewards {
-                    v["rewards"] = serde_json::to_value(r)?;
-                }
-                println!("{}", serde_json::to_string_pretty(&v)?);
-            } else {
-                let m = &i.meta;
-                println!("{}", i.path);
-                println!("  domain        {}", m.domain);
-                println!("  episodes      {}", i.episodes);
-                println!("  transitions   {}", i.transitions);
-                println!(
-                    "  dims          obs {} / act {} / physics {}",
-                    m.obs_dim, m.act_dim, m.physics_dim
-                );
-                println!(
-                    "  collector     {} (seed {})",
-                    m.collector,
-                    m.seed.map_or("unknown".into(), |s| s.to_string())
-                );
-                println!(
-                    "  dynamics      mass ×{} damping ×{}{}",
-                    m.dynamics.mass,
-                    m.dynamics.damping,
-                    if m.dynamics.set_const {
-                        ""
-                    } else {
-                        " (no mj_setConst)"
-                    }
-                );
-                println!("  mujoco        {}", m.mujoco_version);
-                println!(
-                    "  checksums     {}",
-                    if i.checksums {
-                        "every column chunk (verified at each load)"
-                    } else {
-                        "none (written before fbm stored them; add with `fbm dataset verify --repair-checksums`)"
-                    }
-                );
-                println!(
-                    "  size          {:.1} MB on disk, {:.1} MB in memory",
-                    i.file_bytes as f64 / 1e6,
-                    i.array_bytes as f64 / 1e6
-                );
-                if let Some(c) = &cov {
-                    print_coverage(c);
-                }
-                if let Some(r) = &task_rewards {
-                    println!(
-                        "  rewards over {} states (relabelled from physics)",
-                        i.transitions + i.episodes
-                    );
-                    println!(
-                        "    {:<24} {:>8} {:>10} {:>8} {:>8}",
-                        "task", "mean", "share>0.5", "p99", "max"
-                    );
-                    for t in r {
-                        println!(
-                            "    {:<24} {:>8.4} {:>10.4} {:>8.4} {:>8.4}",
-                            t.task, t.mean, t.above_half, t.p99, t.max
-                        );
-                    }
-                }
-            }
-        }
+        } => dataset_info(&path, json, coverage, rewards),
         DatasetCommand::Verify {
             path,
             repair_checksums,
-        } => {
-            let t = std::time::Instant::now();
-            let (ds, stats) = fbm::data::store::load_with_stats(&path)?;
-            let what = format!(
-                "{} episodes, {} transitions, {} columns",
-                ds.episodes(),
-                ds.transitions(),
-                1 + ds.meta.obs_dim + ds.meta.act_dim + ds.meta.physics_dim
-            );
-            if stats.checksums {
-                println!(
-                    "{}: ok ({what}; every column chunk matches its checksum; {:.2} s)",
-                    path.display(),
-                    t.elapsed().as_secs_f64()
-                );
-            } else if repair_checksums {
-                fbm::data::store::rewrite_with_checksums(&ds, &path)?;
-                println!(
-                    "{}: checksums added ({what}); they vouch for the data as it is now, not for any damage done before",
-                    path.display()
-                );
-            } else {
-                println!(
-                    "{}: well-formed ({what}), but it has no checksums (written before fbm stored them), so damage cannot be detected: add them with `fbm dataset verify {} --repair-checksums`",
-                    path.display(),
-                    path.display()
-                );
-            }
+        } => verify(&path, repair_checksums),
+    }
+}
+
+/// `fbm dataset import-exorl`: ExORL's `episode_*.npz` files into the native store.
+fn import_exorl(src: &Path, domain: Domain, out: &Path, max_episodes: Option<usize>) -> Result<()> {
+    let mut files = fbm::data::exorl::episode_files(src)?;
+    files.truncate(max_episodes.unwrap_or(usize::MAX));
+    let bar = progress(files.len() as u64, &format!("importing {domain} episodes"));
+    let ds = fbm::data::exorl::import_files(src, &files, domain, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    fbm::data::store::save(&ds, out)?;
+    eprintln!(
+        "imported {} episodes, {} transitions into {}",
+        ds.episodes(),
+        ds.transitions(),
+        out.display()
+    );
+    Ok(())
+}
+
+/// `fbm dataset info`: the file's metadata, with `--coverage` and `--rewards` over its states.
+fn dataset_info(path: &Path, json: bool, coverage: bool, rewards: bool) -> Result<()> {
+    let i = fbm::data::store::info(path)?;
+    let ds = if coverage || rewards {
+        Some(fbm::data::store::load(path)?)
+    } else {
+        None
+    };
+    let cov = ds
+        .as_ref()
+        .filter(|_| coverage)
+        .map(fbm::data::coverage::coverage);
+    let task_rewards = match ds.as_ref().filter(|_| rewards) {
+        Some(ds) => Some(
+            fbm::data::coverage::task_rewards(ds)
+                .with_context(|| format!("relabelling {}", path.display()))?,
+        ),
+        None => None,
+    };
+    if json {
+        let mut v = serde_json::to_value(&i)?;
+        if let Some(c) = &cov {
+            v["coverage"] = serde_json::to_value(c)?;
         }
+        if let Some(r) = &task_rewards {
+            v["rewards"] = serde_json::to_value(r)?;
+        }
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        print_info(&i, cov.as_ref(), task_rewards.as_deref());
+    }
+    Ok(())
+}
+
+/// The text form of `fbm dataset info`.
+fn print_info(
+    i: &fbm::data::store::DatasetInfo,
+    cov: Option<&fbm::data::coverage::CoverageReport>,
+    task_rewards: Option<&[fbm::data::coverage::TaskRewards]>,
+) {
+    let m = &i.meta;
+    println!("{}", i.path);
+    println!("  domain        {}", m.domain);
+    println!("  episodes      {}", i.episodes);
+    println!("  transitions   {}", i.transitions);
+    println!(
+        "  dims          obs {} / act {} / physics {}",
+        m.obs_dim, m.act_dim, m.physics_dim
+    );
+    println!(
+        "  collector     {} (seed {})",
+        m.collector,
+        m.seed.map_or("unknown".into(), |s| s.to_string())
+    );
+    println!(
+        "  dynamics      mass ×{} damping ×{}{}",
+        m.dynamics.mass,
+        m.dynamics.damping,
+        if m.dynamics.set_const {
+            ""
+        } else {
+            " (no mj_setConst)"
+        }
+    );
+    println!("  mujoco        {}", m.mujoco_version);
+    println!(
+        "  checksums     {}",
+        if i.checksums {
+            "every column chunk (verified at each load)"
+        } else {
+            "none (written before fbm stored them; add with `fbm dataset verify --repair-checksums`)"
+        }
+    );
+    println!(
+        "  size          {:.1} MB on disk, {:.1} MB in memory",
+        i.file_bytes as f64 / 1e6,
+        i.array_bytes as f64 / 1e6
+    );
+    if let Some(c) = cov {
+        print_coverage(c);
+    }
+    if let Some(r) = task_rewards {
+        println!(
+            "  rewards over {} states (relabelled from physics)",
+            i.transitions + i.episodes
+        );
+        println!(
+            "    {:<24} {:>8} {:>10} {:>8} {:>8}",
+            "task", "mean", "share>0.5", "p99", "max"
+        );
+        for t in r {
+            println!(
+                "    {:<24} {:>8.4} {:>10.4} {:>8.4} {:>8.4}",
+                t.task, t.mean, t.above_half, t.p99, t.max
+            );
+        }
+    }
+}
+
+/// `fbm dataset verify`: every column chunk against its checksum (`--repair-checksums` adds missing ones).
+fn verify(path: &Path, repair_checksums: bool) -> Result<()> {
+    let t = std::time::Instant::now();
+    let (ds, stats) = fbm::data::store::load_with_stats(path)?;
+    let what = format!(
+        "{} episodes, {} transitions, {} columns",
+        ds.episodes(),
+        ds.transitions(),
+        1 + ds.meta.obs_dim + ds.meta.act_dim + ds.meta.physics_dim
+    );
+    if stats.checksums {
+        println!(
+            "{}: ok ({what}; every column chunk matches its checksum; {:.2} s)",
+            path.display(),
+            t.elapsed().as_secs_f64()
+        );
+    } else if repair_checksums {
+        fbm::data::store::rewrite_with_checksums(&ds, path)?;
+        println!(
+            "{}: checksums added ({what}); they vouch for the data as it is now, not for any damage done before",
+            path.display()
+        );
+    } else {
+        println!(
+            "{}: well-formed ({what}), but it has no checksums (written before fbm stored them), so damage cannot be detected: add them with `fbm dataset verify {} --repair-checksums`",
+            path.display(),
+            path.display()
+        );
     }
     Ok(())
 }
