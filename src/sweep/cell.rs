@@ -204,28 +204,9 @@ pub fn run_cell(
     let dir = std::path::absolute(dir).map_err(|e| io(dir, e))?;
     let cdir = Plan::cell_dir(&dir, &cell.name);
     std::fs::create_dir_all(&cdir).map_err(|e| io(&cdir, e))?;
-    let lock_path = cdir.join("lock");
-    let lock = OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .write(true)
-        .open(&lock_path)
-        .map_err(|e| io(&lock_path, e))?;
-    // a `status` call holds the lock for an instant: retry briefly before calling the cell busy
-    let mut held = false;
-    for _ in 0..20 {
-        match lock.try_lock() {
-            Ok(()) => {
-                held = true;
-                break;
-            }
-            Err(std::fs::TryLockError::WouldBlock) => std::thread::sleep(Duration::from_millis(50)),
-            Err(std::fs::TryLockError::Error(e)) => return Err(io(&lock_path, e)),
-        }
-    }
-    if !held {
+    let Some(_lock) = lock_cell(&cdir.join("lock"))? else {
         return Ok(Outcome::Busy);
-    }
+    };
     let config = cdir.join("config.toml");
     if !config.is_file() {
         return Err(invalid(
@@ -239,69 +220,9 @@ pub fn run_cell(
         return Ok(Outcome::AlreadyDone);
     }
     let _ = std::fs::remove_file(cdir.join("failed.json"));
-    let mut cmd = Command::new(exe);
-    cmd.current_dir(&plan.cwd);
-    match resumed_from {
-        Some(_) => {
-            // the plan's last step (a sweep re-planned with more steps continues its cells)
-            cmd.arg("train")
-                .arg("--resume")
-                .arg(&run)
-                .arg("--set")
-                .arg(format!("run.steps={}", cell.steps));
-        }
-        None => {
-            // killed before its first checkpoint: nothing to keep
-            if run.exists() {
-                std::fs::remove_dir_all(&run).map_err(|e| io(&run, e))?;
-            }
-            cmd.arg("train")
-                .arg("--config")
-                .arg(&config)
-                .arg("--out")
-                .arg(&run);
-        }
-    }
-    if let Some(n) = threads
-        && std::env::var_os("RAYON_NUM_THREADS").is_none()
-    {
-        cmd.env("RAYON_NUM_THREADS", n.max(1).to_string());
-    }
+    let mut cmd = train_command(exe, plan, cell, &config, &run, resumed_from, threads)?;
     let log_path = cdir.join("train.log");
-    let mut log = OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(&log_path)
-        .map_err(|e| io(&log_path, e))?;
-    let offset = log.metadata().map(|m| m.len()).unwrap_or(0);
-    let what = match resumed_from {
-        Some(s) => format!("resuming from step {s}"),
-        None => "starting".to_string(),
-    };
-    writeln!(
-        log,
-        "== fbm sweep: cell {} {what} (pid {}, unix time {})",
-        cell.name,
-        std::process::id(),
-        now()
-    )
-    .map_err(|e| io(&log_path, e))?;
-    let err = log.try_clone().map_err(|e| io(&log_path, e))?;
-    cmd.stdout(log)
-        .stderr(err)
-        .stdin(std::process::Stdio::null());
-    #[cfg(target_os = "linux")]
-    {
-        use std::os::unix::process::CommandExt;
-        // SAFETY: prctl is async-signal-safe; it only asks the kernel to kill the child with its parent, so
-        // that no training outlives the runner that holds the cell's lock.
-        unsafe {
-            cmd.pre_exec(|| {
-                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
-                Ok(())
-            });
-        }
-    }
+    let offset = log_into(&mut cmd, &log_path, cell, resumed_from)?;
     let t0 = Instant::now();
     let status = cmd.status().map_err(|e| io(exe, e))?;
     let seconds = t0.elapsed().as_secs_f64();
@@ -319,18 +240,7 @@ pub fn run_cell(
                     log_path.display()
                 )
             });
-            let f = Failure {
-                exit_code: code,
-                error: error.clone(),
-                unix_time: now(),
-            };
-            let json = serde_json::to_string_pretty(&f).expect("a failure serialises");
-            let path = cdir.join("failed.json");
-            crate::atomic::write_file(
-                &path,
-                |t| std::fs::write(t, &json).map_err(|e| io(t, e)),
-                io,
-            )?;
+            record_failure(&cdir.join("failed.json"), code, &error)?;
             Ok(Outcome::Failed(error))
         }
         None => {
@@ -341,6 +251,122 @@ pub fn run_cell(
             )))
         }
     }
+}
+
+/// The cell's lock, held while the returned file is open; `None` when another process holds it. A
+/// `status` call holds the lock for an instant: it retries briefly before calling the cell busy.
+fn lock_cell(lock_path: &Path) -> Result<Option<File>, SweepError> {
+    let lock = OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(lock_path)
+        .map_err(|e| io(lock_path, e))?;
+    for _ in 0..20 {
+        match lock.try_lock() {
+            Ok(()) => return Ok(Some(lock)),
+            Err(std::fs::TryLockError::WouldBlock) => std::thread::sleep(Duration::from_millis(50)),
+            Err(std::fs::TryLockError::Error(e)) => return Err(io(lock_path, e)),
+        }
+    }
+    Ok(None)
+}
+
+/// `fbm train --resume RUN --set run.steps=N` where the run has a checkpoint (the plan's last step: a sweep
+/// re-planned with more steps continues its cells), else a fresh `fbm train --config CONFIG --out RUN`
+/// (a run killed before its first checkpoint has nothing to keep, and is removed).
+fn train_command(
+    exe: &Path,
+    plan: &Plan,
+    cell: &PlanCell,
+    config: &Path,
+    run: &Path,
+    resumed_from: Option<u64>,
+    threads: Option<usize>,
+) -> Result<Command, SweepError> {
+    let mut cmd = Command::new(exe);
+    cmd.current_dir(&plan.cwd);
+    match resumed_from {
+        Some(_) => {
+            cmd.arg("train")
+                .arg("--resume")
+                .arg(run)
+                .arg("--set")
+                .arg(format!("run.steps={}", cell.steps));
+        }
+        None => {
+            if run.exists() {
+                std::fs::remove_dir_all(run).map_err(|e| io(run, e))?;
+            }
+            cmd.arg("train")
+                .arg("--config")
+                .arg(config)
+                .arg("--out")
+                .arg(run);
+        }
+    }
+    if let Some(n) = threads
+        && std::env::var_os("RAYON_NUM_THREADS").is_none()
+    {
+        cmd.env("RAYON_NUM_THREADS", n.max(1).to_string());
+    }
+    Ok(cmd)
+}
+
+/// Sends the child's stdout and stderr to the end of `train.log` after a header line, and (on Linux) has
+/// the kernel kill the child with its parent, so that no training outlives the runner that holds the
+/// cell's lock. Returns where this attempt's lines start in the log.
+fn log_into(
+    cmd: &mut Command,
+    log_path: &Path,
+    cell: &PlanCell,
+    resumed_from: Option<u64>,
+) -> Result<u64, SweepError> {
+    let mut log = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log_path)
+        .map_err(|e| io(log_path, e))?;
+    let offset = log.metadata().map(|m| m.len()).unwrap_or(0);
+    let what = match resumed_from {
+        Some(s) => format!("resuming from step {s}"),
+        None => "starting".to_string(),
+    };
+    writeln!(
+        log,
+        "== fbm sweep: cell {} {what} (pid {}, unix time {})",
+        cell.name,
+        std::process::id(),
+        now()
+    )
+    .map_err(|e| io(log_path, e))?;
+    let err = log.try_clone().map_err(|e| io(log_path, e))?;
+    cmd.stdout(log)
+        .stderr(err)
+        .stdin(std::process::Stdio::null());
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::process::CommandExt;
+        // SAFETY: prctl is async-signal-safe; it only asks the kernel to kill the child with its parent.
+        unsafe {
+            cmd.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+                Ok(())
+            });
+        }
+    }
+    Ok(offset)
+}
+
+/// `failed.json`: the exit code and the error line of a failed attempt, written atomically.
+fn record_failure(path: &Path, exit_code: i32, error: &str) -> Result<(), SweepError> {
+    let f = Failure {
+        exit_code,
+        error: error.to_string(),
+        unix_time: now(),
+    };
+    let json = serde_json::to_string_pretty(&f).expect("a failure serialises");
+    crate::atomic::write_file(path, |t| std::fs::write(t, &json).map_err(|e| io(t, e)), io)
 }
 
 /// Runs every runnable cell of a plan here, `jobs` at a time, each as its own `fbm train` process; done
