@@ -328,40 +328,7 @@ fn run<B: AutodiffBackend>(
     };
     let mut coverage = Coverage::new(domain);
 
-    // fresh, or the last checkpoint: its agent, statistics and episodes (the replay and coverage rebuilt)
-    let (mut state, agent) = match open_work_dir(spec)? {
-        Some(state) => {
-            let ck = checkpoint_dir(&dir);
-            let agent = RndAgent::<B>::load(cfg.clone(), od, ad, &ck, device)
-                .map_err(|e| anyhow::anyhow!("{e}; delete {} to start over", dir.display()))?;
-            remove_parts_after(&dir, &state.parts)?;
-            for part in &state.parts {
-                let ds = store::load(&dir.join("episodes").join(part))?;
-                coverage.add_dataset(&ds);
-                for e in 0..ds.episodes() {
-                    let r = ds.episode(e);
-                    replay.push(
-                        ds.obs[r.start * od..r.end * od].to_vec(),
-                        ds.actions[r.start * ad..r.end * ad].to_vec(),
-                    );
-                }
-            }
-            (state, agent)
-        }
-        None => {
-            remove_parts_after(&dir, &[])?;
-            let state = CollectState {
-                episodes: 0,
-                updates: 0,
-                rms: RunningMeanStd::default(),
-                parts: Vec::new(),
-            };
-            (
-                state,
-                RndAgent::<B>::new(cfg.clone(), od, ad, spec.seed, device),
-            )
-        }
-    };
+    let (mut state, agent) = resume_or_start::<B>(spec, &mut replay, &mut coverage, device)?;
     let mut agent = on_engine(agent, spec.backend.engine);
     let resumed_from = state.episodes;
     let (steps_at_start, updates_at_start) = (resumed_from * EPISODE_STEPS, state.updates);
@@ -448,6 +415,52 @@ fn run<B: AutodiffBackend>(
         resumed_from,
         occupied_cells: coverage.occupied(),
         seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// The run's start: fresh, or the last checkpoint's agent, statistics and episodes (the replay and the
+/// coverage rebuilt from its parts; parts written after it removed).
+fn resume_or_start<B: AutodiffBackend>(
+    spec: &RndCollectSpec,
+    replay: &mut Replay,
+    coverage: &mut Coverage,
+    device: &B::Device,
+) -> Result<(CollectState, RndAgent<B>)> {
+    let dir = spec.work_dir();
+    let cfg = &spec.rnd;
+    let (od, ad) = (spec.domain.obs_dim(), spec.domain.act_dim());
+    Ok(match open_work_dir(spec)? {
+        Some(state) => {
+            let ck = checkpoint_dir(&dir);
+            let agent = RndAgent::<B>::load(cfg.clone(), od, ad, &ck, device)
+                .map_err(|e| anyhow::anyhow!("{e}; delete {} to start over", dir.display()))?;
+            remove_parts_after(&dir, &state.parts)?;
+            for part in &state.parts {
+                let ds = store::load(&dir.join("episodes").join(part))?;
+                coverage.add_dataset(&ds);
+                for e in 0..ds.episodes() {
+                    let r = ds.episode(e);
+                    replay.push(
+                        ds.obs[r.start * od..r.end * od].to_vec(),
+                        ds.actions[r.start * ad..r.end * ad].to_vec(),
+                    );
+                }
+            }
+            (state, agent)
+        }
+        None => {
+            remove_parts_after(&dir, &[])?;
+            let state = CollectState {
+                episodes: 0,
+                updates: 0,
+                rms: RunningMeanStd::default(),
+                parts: Vec::new(),
+            };
+            (
+                state,
+                RndAgent::<B>::new(cfg.clone(), od, ad, spec.seed, device),
+            )
+        }
     })
 }
 
