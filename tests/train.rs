@@ -495,6 +495,18 @@ fn tiny_hilp(n: usize) -> fbm::agents::hilp::HilpConfig {
     }
 }
 
+/// FB-M's memory (the GRU on F, B and π) at a tiny size: L = 3, L_B = 2, 8 units.
+fn tiny_fbm_inputs() -> fbm::agents::core::nets::Inputs {
+    use fbm::agents::core::nets::{Inputs, MemoryConfig, MemoryOn};
+    Inputs::Memory(MemoryConfig {
+        on: MemoryOn::All,
+        l: 3,
+        l_b: 2,
+        gru_dim: 8,
+        ..MemoryConfig::default()
+    })
+}
+
 /// A Burn update makes no host read (`nn::host_reads`: every `to_vec` and `scalar` in the project) when
 /// the training loop has not asked for its metrics, the loop's state between log steps: FB and FB-M (the GRU
 /// on F, B and π) none at all, HILP the one its design needs (φ_1(s) for the running mean φ̄ and φ_1(s') for
@@ -502,7 +514,7 @@ fn tiny_hilp(n: usize) -> fbm::agents::hilp::HilpConfig {
 /// five more.
 #[test]
 fn burn_updates_read_the_host_only_at_log_steps() {
-    use fbm::agents::core::nets::{Inputs, MemoryConfig, MemoryOn};
+    use fbm::agents::core::nets::Inputs;
     use fbm::agents::core::step::StepNoise;
     use fbm::agents::fb::FbConfig;
     use fbm::agents::hilp::{HilpAgent, HilpInputs};
@@ -515,13 +527,7 @@ fn burn_updates_read_the_host_only_at_log_steps() {
     let dev = Default::default();
     let archi = tiny_archi();
     let mut rng = StdRng::seed_from_u64(1);
-    let fbm_inputs = Inputs::Memory(MemoryConfig {
-        on: MemoryOn::All,
-        l: 3,
-        l_b: 2,
-        gru_dim: 8,
-        ..MemoryConfig::default()
-    });
+    let fbm_inputs = tiny_fbm_inputs();
     for (name, inputs) in [("fb", Inputs::Flat), ("fbm", fbm_inputs)] {
         let cfg = FbConfig {
             archi,
@@ -710,20 +716,14 @@ fn rnd_updates_read_the_host_once_between_progress_reports() {
 #[test]
 fn evaluation_policies_upload_each_step_once_for_all_episodes() {
     use fbm::agents::Agent;
-    use fbm::agents::core::nets::{Inputs, MemoryConfig, MemoryOn};
+    use fbm::agents::core::nets::Inputs;
     use fbm::agents::fb::FbConfig;
     use fbm::nn::host_uploads;
 
     let _serial = common::serial();
     let (od, ad, d) = (7, 3, 4);
     let dev = Default::default();
-    let fbm_inputs = Inputs::Memory(MemoryConfig {
-        on: MemoryOn::All,
-        l: 3,
-        l_b: 2,
-        gru_dim: 8,
-        ..MemoryConfig::default()
-    });
+    let fbm_inputs = tiny_fbm_inputs();
     for (name, inputs, per_step) in [("fb", Inputs::Flat, 1), ("fbm", fbm_inputs, 2)] {
         let cfg = FbConfig {
             archi: tiny_archi(),

@@ -455,8 +455,20 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
         let ds = log.into_dataset(domain, a.model.seed, a.model.dynamics);
         fbm::data::store::save(&ds, p)?;
     }
+    write_prompt_files(&a, &ckpt, state.step, &out)?;
+    print_prompt(&a, domain, &ckpt, state.step, &out)
+}
+
+/// `--save-z` (the prompted z, its checkpoint and step) and `--labels-out` (a task prompt's labelled rows and
+/// rewards, in the `--rewards` format), each written atomically.
+fn write_prompt_files(
+    a: &PromptArgs,
+    ckpt: &Path,
+    step: u64,
+    out: &fbm::train::PromptOutput,
+) -> Result<()> {
     if let Some(p) = &a.save_z {
-        let json = serde_json::json!({"z": out.z, "checkpoint": ckpt, "step": state.step});
+        let json = serde_json::json!({"z": out.z, "checkpoint": ckpt, "step": step});
         write_atomic(p, &serde_json::to_string_pretty(&json)?)?;
     }
     if let (Some(p), Some((rows, rewards))) = (&a.labels_out, &out.labels) {
@@ -466,6 +478,18 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
         }
         write_atomic(p, &text)?;
     }
+    Ok(())
+}
+
+/// The rollouts' returns on every task of the domain (and the goal distances of a goal prompt), as a table
+/// or, with `--json`, as JSON on stdout.
+fn print_prompt(
+    a: &PromptArgs,
+    domain: fbm::env::Domain,
+    ckpt: &Path,
+    step: u64,
+    out: &fbm::train::PromptOutput,
+) -> Result<()> {
     let names: Vec<String> = domain.tasks().map(|t| t.name()).collect();
     let per_task: Vec<Vec<f64>> = (0..names.len())
         .map(|k| out.returns.iter().map(|r| r[k]).collect())
@@ -477,7 +501,7 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
             .map(|(t, v)| serde_json::json!({"task": t, "mean": mean(v), "iqm": iqm(v), "returns": v}))
             .collect();
         let mut j = serde_json::json!({
-            "checkpoint": ckpt, "step": state.step, "z": out.z, "tasks": tasks
+            "checkpoint": ckpt, "step": step, "z": out.z, "tasks": tasks
         });
         if let Some(d) = &out.goal_distances {
             j["goal_distance"] = serde_json::json!(d
@@ -490,7 +514,7 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
         println!(
             "{} at step {}: {} rollouts of the prompted z, scored on every {domain} task",
             ckpt.display(),
-            state.step,
+            step,
             a.episodes
         );
         println!("{:<26} {:>10} {:>10}", "task", "mean", "IQM");
