@@ -16,8 +16,8 @@
 
 pub mod core;
 pub mod fb;
-pub mod files;
 pub mod hilp;
+pub mod records;
 pub mod rnd;
 
 use std::fmt;

@@ -8,10 +8,9 @@ use burn::prelude::*;
 use super::nets::{Actor, BackwardMap, ForwardMap};
 use super::step::StepInputs;
 use crate::nn::fused::kernels::{add_into, cols, concat_rows as cat, fast_tanh};
-use crate::nn::fused::layers::{
-    Local, Mlp, MlpCache, NormCache, ParamIndex, SqrtDNorm, two_mut, two_mut_at,
-};
+use crate::nn::fused::layers::{Local, NormCache, ParamIndex, SqrtDNorm, two_mut, two_mut_at};
 use crate::nn::fused::memory::{Encoder, EncoderCache, InputGrad, Keep, PassOptions};
+use crate::nn::fused::mlp::{Mlp, MlpCache};
 use crate::nn::fused::optim::Adam;
 
 // ------------------------------------------------------------------------------------------------ F, B, π

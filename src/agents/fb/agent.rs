@@ -13,7 +13,7 @@ use super::policy::FbZeroShot;
 use super::{FbAgent, FbConfig, FbMetrics, FbModel, StepInputs, StepNoise};
 use crate::agents::core::agent::ActorCritic;
 use crate::agents::core::nets::{BackwardMap, ForwardMap, Inputs};
-use crate::agents::files::{load_module, load_optim, save_module, save_optim};
+use crate::agents::records::{load_module, load_optim, save_module, save_optim};
 use crate::agents::{
     Agent, AgentError, Batch, BatchSpec, Dims, Engine, Method, Metrics, ZeroShot, on_engine,
 };

@@ -18,7 +18,7 @@ use crate::agents::core::agent::ActorCritic;
 use crate::agents::core::nets::{Actor, ForwardMap, Inputs};
 use crate::agents::core::policy::ActorPolicy;
 use crate::agents::core::step::StepNoise;
-use crate::agents::files::{load_module, load_optim, save_module, save_optim};
+use crate::agents::records::{load_module, load_optim, save_module, save_optim};
 use crate::agents::{
     Agent, AgentError, Batch, BatchSpec, Dims, Engine, LabelInput, Method, Metrics, Policy,
     ZeroShot, on_engine,

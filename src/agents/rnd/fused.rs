@@ -15,7 +15,8 @@ use crate::agents::AgentError;
 use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, parameters, scatter};
 use crate::nn::fused::kernels::{add_into, cols, concat_rows};
-use crate::nn::fused::layers::{BatchNorm, Layer, LayerNorm, Linear, Mlp, MlpCache, ParamIndex};
+use crate::nn::fused::layers::{BatchNorm, LayerNorm, Linear, ParamIndex};
+use crate::nn::fused::mlp::{Layer, Mlp, MlpCache};
 use crate::nn::fused::optim::{Adam, polyak};
 
 /// The critic's trunk and heads over one buffer (the online critic's or the target's).

@@ -29,7 +29,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use crate::agents::files::{load_module, load_optim, save_module, save_optim};
+use crate::agents::records::{load_module, load_optim, save_module, save_optim};
 use crate::agents::{AgentError, Metrics};
 use crate::nn::{AdamSettings, Mlp, adam, materialize, polyak, scalar, tensor2, to_vec};
 

@@ -3,9 +3,10 @@
 //! training steps (`agents::fb::fused` is FB's) instead of building an autodiff graph.
 //!
 //! - [`kernels`]: the matrix product (`gemm`, AVX-512 kernels when the CPU has them, both cores) and tanh.
-//! - [`layers`]: `Linear`, `LayerNorm`, `Tanh`, `ReLU`, the `Mlp` built from them, the √d normalisation; each
-//!   layer's parameters are offsets into one flat buffer, found by visiting the Burn module it mirrors
+//! - [`layers`]: `Linear`, `LayerNorm`, `Tanh`, `ReLU`, the √d normalisation, batch norm; each layer's
+//!   parameters are offsets into one flat buffer, found by visiting the Burn module it mirrors
 //!   ([`layers::ParamIndex`]), so the architecture is never restated here.
+//! - [`mlp`]: the `Mlp` built from those layers, mirroring `nn::Mlp`.
 //! - [`memory`]: the memory models over windows, one file each as in `nn::memory` (an MLP over the flattened
 //!   window, Enc_GRU with its BPTT, S4d with its convolution kernel's backward pass through the zero-order
 //!   hold, the transformer with σ-reparameterised linears and the newest query's attention), the passes'
@@ -22,4 +23,5 @@ pub mod burn_io;
 pub mod kernels;
 pub mod layers;
 pub mod memory;
+pub mod mlp;
 pub mod optim;

@@ -9,9 +9,8 @@ use std::ops::Range;
 
 use super::pass::{InputGrad, Keep};
 use crate::nn::fused::kernels::{cols, fast_tanh, matmul_serial};
-use crate::nn::fused::layers::{
-    Linear, Mlp, MlpCache, ParamIndex, Spans, relu_backward, relu_forward,
-};
+use crate::nn::fused::layers::{Linear, ParamIndex, Spans, relu_backward, relu_forward};
+use crate::nn::fused::mlp::{Mlp, MlpCache};
 use crate::nn::memory as burn_memory;
 
 pub mod profile {

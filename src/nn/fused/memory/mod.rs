@@ -15,7 +15,8 @@ pub use pass::{InputGrad, Keep, PassOptions, dropout_stream};
 use burn::prelude::*;
 
 use crate::nn::fused::kernels::cols;
-use crate::nn::fused::layers::{Mlp, MlpCache, ParamIndex, Spans};
+use crate::nn::fused::layers::{ParamIndex, Spans};
+use crate::nn::fused::mlp::{Mlp, MlpCache};
 use crate::nn::memory as burn_memory;
 use s4d::{S4dEncoder, S4dEncoderCache};
 use transformer::{TransformerCache, TransformerEncoder};

@@ -17,9 +17,8 @@ use burn::prelude::*;
 
 use super::pass::{InputGrad, Keep};
 use crate::nn::fused::kernels::cols;
-use crate::nn::fused::layers::{
-    Linear, Mlp, MlpCache, ParamIndex, Spans, relu_backward, relu_forward,
-};
+use crate::nn::fused::layers::{Linear, ParamIndex, Spans, relu_backward, relu_forward};
+use crate::nn::fused::mlp::{Mlp, MlpCache};
 use crate::nn::memory as burn_memory;
 
 /// A complex number in f64: just what the zero-order hold needs.

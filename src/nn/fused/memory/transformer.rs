@@ -18,8 +18,9 @@
 use burn::prelude::*;
 
 use super::pass::InputGrad;
-use crate::nn::fused::layers::{LayerNorm, Linear, LnCache, Mlp, MlpCache, ParamIndex, Spans};
+use crate::nn::fused::layers::{LayerNorm, Linear, LnCache, ParamIndex, Spans};
 use crate::nn::fused::layers::{relu_backward, relu_forward};
+use crate::nn::fused::mlp::{Mlp, MlpCache};
 use crate::nn::memory::transformer as burn_tf;
 
 /// LeakyReLU's negative slope in the feed-forward block.

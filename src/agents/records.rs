@@ -1,4 +1,4 @@
-//! An agent's checkpoint files: Burn modules and Adam records in Burn's named MessagePack format at full
+//! The Burn records of an agent's checkpoint files: Burn modules and Adam records in Burn's named MessagePack format at full
 //! precision, one file per part, with errors that name the file. Agents call these from `Agent::save` and
 //! their `load` functions, into and from the folder they are given.
 
