@@ -582,9 +582,7 @@ impl crate::backend::BackendTask for RndStepBench {
         self,
         device: B::Device,
     ) -> Result<RndStepTime, EnvError> {
-        use crate::agents::rnd::{
-            RndAgent, RndBatch, RndConfig, RndNoise, RunningMeanStd, on_engine, rnd_ddpg_step,
-        };
+        use crate::agents::rnd::{RndAgent, RndBatch, RndConfig, RndNoise, on_engine};
         let (od, ad) = (self.domain.obs_dim(), self.domain.act_dim());
         let cfg = RndConfig {
             hidden: self.hidden,
@@ -631,16 +629,18 @@ impl crate::backend::BackendTask for RndStepBench {
             action: draw(n * ad, &mut rng),
             next_obs: draw(n * od, &mut rng),
         };
-        let mut rms = RunningMeanStd::default();
-        let mut update = |rng: &mut StdRng| {
+        let update = |engine: &mut dyn crate::agents::rnd::Explorer, rng: &mut StdRng| {
             let noise = RndNoise::draw(n, ad, &cfg, rng);
-            rnd_ddpg_step(engine.as_mut(), &mut rms, &cfg, &batch, &noise)
+            engine.update(&batch, &noise)
         };
-        update(&mut rng);
+        update(engine.as_mut(), &mut rng);
+        engine.stats();
         let t = Instant::now();
         for _ in 0..self.updates {
-            std::hint::black_box(update(&mut rng));
+            std::hint::black_box(update(engine.as_mut(), &mut rng));
         }
+        // a Burn engine's updates read nothing back: wait for its queue to drain (one read)
+        engine.stats();
         let update_ms = 1e3 * t.elapsed().as_secs_f64() / self.updates as f64;
         let step_ms = env_ms + act_ms + update_ms / cfg.update_every as f64;
         let steps_per_s = 1e3 / step_ms;

@@ -11,7 +11,7 @@ use burn::module::AutodiffModule;
 use burn::nn::{LayerNorm, Linear};
 use fbm::agents::rnd::fused::FusedRnd;
 use fbm::agents::rnd::{
-    Explorer, RndAgent, RndBatch, RndConfig, RndNoise, RunningMeanStd, rnd_ddpg_step, rnd_input,
+    Explorer, RndAgent, RndBatch, RndConfig, RndNoise, RunningMeanStd, rnd_input,
 };
 use fbm::nn::fused::burn_io::parameters;
 use fbm::nn::fused::layers::BatchNorm;
@@ -184,7 +184,6 @@ fn burn_update_matches_the_losses_written_out() {
     let mut agent = RndAgent::<B>::new(cfg.clone(), OD, AD, 3, &dev);
     let mut rng = StdRng::seed_from_u64(5);
     // two updates: the second sees non-trivial Adam states and running statistics
-    let mut rms = RunningMeanStd::default();
     for _ in 0..2 {
         let b = batch(cfg.batch, &mut rng);
         let noise = RndNoise::draw(cfg.batch, AD, &cfg, &mut rng);
@@ -194,8 +193,8 @@ fn burn_update_matches_the_losses_written_out() {
             agent.critic_target.clone(),
             agent.predictor.valid(),
         );
-        let rms0 = rms;
-        let m = rnd_ddpg_step(&mut agent, &mut rms, &cfg, &b, &noise);
+        let rms0 = agent.stats();
+        let m = agent.update(&b, &noise);
 
         let obs = split(&b.obs, OD);
         let x = rnd_input64(&obs);
@@ -265,13 +264,12 @@ fn fused_update_matches_burn_step_by_step() {
     let dev = Default::default();
     let mut burn_agent = RndAgent::<B>::new(cfg.clone(), OD, AD, 11, &dev);
     let mut fused = FusedRnd::from_agent(RndAgent::<B>::new(cfg.clone(), OD, AD, 11, &dev));
-    let (mut rms_burn, mut rms_fused) = (RunningMeanStd::default(), RunningMeanStd::default());
     let mut rng = StdRng::seed_from_u64(2);
     for step in 0..4 {
         let b = batch(cfg.batch, &mut rng);
         let noise = RndNoise::draw(cfg.batch, AD, &cfg, &mut rng);
-        let mb = rnd_ddpg_step(&mut burn_agent, &mut rms_burn, &cfg, &b, &noise);
-        let mf = rnd_ddpg_step(&mut fused, &mut rms_fused, &cfg, &b, &noise);
+        let mb = burn_agent.update(&b, &noise);
+        let mf = fused.update(&b, &noise);
         for ((name, x), (_, y)) in mb.named().0.iter().zip(&mf.named().0) {
             close(&format!("step {step} {name}"), *y as f64, *x as f64, 2e-4);
         }
@@ -325,7 +323,10 @@ fn fused_update_matches_burn_step_by_step() {
             .fold(0.0f32, f32::max);
         assert!(worst < 2e-4, "{what}: largest difference {worst}");
     }
-    assert_eq!(rms_burn.count, rms_fused.count);
+    // Burn keeps them on the device in float32, the fused engine on the host in float64
+    let (rms_burn, rms_fused) = (burn_agent.stats(), fused.stats());
+    close("running count", rms_fused.count, rms_burn.count, 1e-6);
+    close("running mean", rms_fused.mean, rms_burn.mean, 1e-5);
     close("running variance", rms_fused.var, rms_burn.var, 1e-4);
 }
 
@@ -426,14 +427,21 @@ fn initialisation_is_orthogonal_with_zero_biases() {
 // ------------------------------------------------------------------------------------------------ the run
 
 fn collect_args(out: &std::path::Path, seed: &str) -> Vec<String> {
+    collect_args_on(out, seed, "fused", 6000)
+}
+
+fn collect_args_on(out: &std::path::Path, seed: &str, backend: &str, steps: usize) -> Vec<String> {
+    let steps = steps.to_string();
     [
         "collect",
         "--agent",
         "rnd",
+        "--backend",
+        backend,
         "--domain",
         "walker",
         "--steps",
-        "6000",
+        &steps,
         "--hidden",
         "32",
         "--batch",
@@ -457,14 +465,13 @@ fn run_fbm(args: &[String]) -> std::process::Output {
     common::fbm(&a)
 }
 
-#[test]
-fn a_killed_collection_resumes_to_the_same_file() {
-    let dir = common::tmpdir("rnd-resume");
+/// Runs the collection of `args_for(out)` whole and killed (SIGKILL) once two episodes are checkpointed, then
+/// resumed; the two files must be the same bytes.
+fn killed_and_resumed(dir: &std::path::Path, args_for: impl Fn(&std::path::Path) -> Vec<String>) {
     let (whole, cut) = (dir.join("whole.parquet"), dir.join("cut.parquet"));
-    common::ok(&run_fbm(&collect_args(&whole, "3")));
+    common::ok(&run_fbm(&args_for(&whole)));
 
-    // killed (SIGKILL) once two episodes are checkpointed
-    let args = collect_args(&cut, "3");
+    let args = args_for(&cut);
     let a: Vec<&str> = args.iter().map(String::as_str).collect();
     let mut child = common::fbm_command(&a).spawn().unwrap();
     let state = dir.join("cut.parquet.collecting/checkpoint/state.json");
@@ -497,7 +504,7 @@ fn a_killed_collection_resumes_to_the_same_file() {
         fbm::data::store::load(&whole).unwrap(),
         fbm::data::store::load(&cut).unwrap(),
     );
-    assert_eq!(a.episodes(), 6);
+    assert!(a.episodes() > 2);
     assert!(
         a == b,
         "the resumed dataset differs from the uninterrupted one"
@@ -507,6 +514,14 @@ fn a_killed_collection_resumes_to_the_same_file() {
         std::fs::read(&cut).unwrap(),
         "files differ"
     );
+}
+
+#[test]
+fn a_killed_collection_resumes_to_the_same_file() {
+    let dir = common::tmpdir("rnd-resume");
+    killed_and_resumed(&dir, |out| collect_args(out, "3"));
+    let whole = dir.join("whole.parquet");
+    assert_eq!(fbm::data::store::load(&whole).unwrap().episodes(), 6);
 
     // another seed explores differently; an existing output is never overwritten
     let o = run_fbm(&collect_args(&whole, "4"));
@@ -514,13 +529,19 @@ fn a_killed_collection_resumes_to_the_same_file() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("already exists"));
 }
 
+/// On a Burn engine the intrinsic reward's running statistics live on the device between checkpoints: a
+/// resumed ndarray collection must still end with the same file (the checkpoint's `state.json` holds them).
+#[test]
+fn a_killed_burn_collection_resumes_to_the_same_file() {
+    let dir = common::tmpdir("rnd-resume-burn");
+    killed_and_resumed(&dir, |out| collect_args_on(out, "5", "ndarray", 4000));
+}
+
 #[test]
 fn bad_collection_settings_end_in_one_sentence() {
     let dir = common::tmpdir("rnd-bad");
     let out = dir.join("x.parquet");
-    let mut args = collect_args(&out, "0");
-    args[6] = "1500".into(); // --steps
-    let o = run_fbm(&args);
+    let o = run_fbm(&collect_args_on(&out, "0", "fused", 1500));
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("multiple of 1000"), "{err}");

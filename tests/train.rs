@@ -647,16 +647,14 @@ fn burn_updates_upload_each_batch_field_once() {
     assert_eq!(hilp[0], 15, "HILP's step reads 15 fields: {hilp:?}");
 }
 
-/// RND on Burn (`fbm collect --agent rnd --backend ndarray|wgpu`) reads its four losses back only when the
-/// collection loop asks (the update before each progress report): one host read per update otherwise, the
-/// prediction errors whose running deviation scales the intrinsic reward (kept on the host in float64, for
-/// both engines); five with the losses. The losses then come back as 0, and the update itself is the same:
-/// the next update's losses agree with those of an agent that read everything.
+/// RND on Burn (`fbm collect --agent rnd --backend ndarray|wgpu`) reads its metrics back only when the
+/// collection loop asks (the update before each progress report), all six in one read; otherwise none: the
+/// intrinsic reward's running statistics stay on the device. The metrics then come back as 0, and the update
+/// itself is the same: the next update's metrics and the statistics agree with those of an agent that read
+/// everything.
 #[test]
-fn rnd_updates_read_the_host_once_between_progress_reports() {
-    use fbm::agents::rnd::{
-        Explorer, RndAgent, RndBatch, RndConfig, RndNoise, RunningMeanStd, rnd_ddpg_step,
-    };
+fn rnd_updates_read_the_host_only_at_progress_reports() {
+    use fbm::agents::rnd::{Explorer, RndAgent, RndBatch, RndConfig, RndNoise};
     use fbm::nn::host_reads;
     use rand::rngs::StdRng;
     use rand::{Rng, SeedableRng};
@@ -672,9 +670,8 @@ fn rnd_updates_read_the_host_once_between_progress_reports() {
     };
     let mut quiet = RndAgent::<B>::new(cfg.clone(), od, ad, 5, &dev);
     let mut loud = RndAgent::<B>::new(cfg.clone(), od, ad, 5, &dev);
-    let (mut rms_quiet, mut rms_loud) = (RunningMeanStd::default(), RunningMeanStd::default());
     let mut rng = StdRng::seed_from_u64(3);
-    for (read, want) in [(false, 1), (false, 1), (true, 5)] {
+    for (read, want) in [(false, 0), (false, 0), (true, 1)] {
         let mut draw =
             |k: usize| -> Vec<f32> { (0..k).map(|_| rng.random_range(-1.0..1.0)).collect() };
         let batch = RndBatch {
@@ -686,24 +683,23 @@ fn rnd_updates_read_the_host_once_between_progress_reports() {
         let noise = RndNoise::draw(n, ad, &cfg, &mut rng);
         quiet.read_metrics(read);
         let before = host_reads();
-        let m = rnd_ddpg_step(&mut quiet, &mut rms_quiet, &cfg, &batch, &noise);
+        let m = quiet.update(&batch, &noise);
         let reads = host_reads() - before;
         eprintln!("rnd: read_metrics {read}: {reads} host reads in one update");
         assert_eq!(reads, want, "rnd with read_metrics {read}");
-        let full = rnd_ddpg_step(&mut loud, &mut rms_loud, &cfg, &batch, &noise);
+        let full = loud.update(&batch, &noise);
         if read {
             assert_eq!(
                 m, full,
                 "the same updates, whether or not the losses were read"
             );
         } else {
-            assert!(
-                m.rnd_loss == 0.0 && m.critic_loss == 0.0 && m.actor_loss == 0.0 && m.q1 == 0.0
-            );
-            assert!(full.critic_loss > 0.0 && full.rnd_loss > 0.0);
+            assert_eq!(m, fbm::agents::rnd::RndMetrics::default(), "nothing read");
+            assert!(full.critic_loss > 0.0 && full.rnd_loss > 0.0 && full.reward_std > 0.0);
             assert_eq!(
-                m.reward_std, full.reward_std,
-                "the intrinsic reward's statistics are kept"
+                quiet.stats(),
+                loud.stats(),
+                "the intrinsic reward's statistics are kept on the device"
             );
         }
     }

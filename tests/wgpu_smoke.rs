@@ -190,9 +190,7 @@ fn hilp_update_on_wgpu_matches_ndarray() {
 
 #[test]
 fn rnd_update_on_wgpu_matches_ndarray() {
-    use fbm::agents::rnd::{
-        RndAgent, RndBatch, RndConfig, RndNoise, RunningMeanStd, rnd_ddpg_step,
-    };
+    use fbm::agents::rnd::{Explorer, RndAgent, RndBatch, RndConfig, RndNoise};
     use rand::Rng;
     let cfg = RndConfig {
         hidden: 32,
@@ -205,7 +203,6 @@ fn rnd_update_on_wgpu_matches_ndarray() {
     // the weights are drawn on the CPU from the seed: the same on both backends
     let mut cpu = RndAgent::<Autodiff<NdArray>>::new(cfg.clone(), od, ad, 4, &Default::default());
     let mut gpu = RndAgent::<Autodiff<Wgpu>>::new(cfg.clone(), od, ad, 4, &Default::default());
-    let (mut rms_cpu, mut rms_gpu) = (RunningMeanStd::default(), RunningMeanStd::default());
     let mut rng = StdRng::seed_from_u64(0);
     for step in 0..2 {
         let mut draw =
@@ -217,8 +214,8 @@ fn rnd_update_on_wgpu_matches_ndarray() {
             next_obs: draw(cfg.batch * od),
         };
         let noise = RndNoise::draw(cfg.batch, ad, &cfg, &mut rng);
-        let a = rnd_ddpg_step(&mut cpu, &mut rms_cpu, &cfg, &batch, &noise);
-        let b = rnd_ddpg_step(&mut gpu, &mut rms_gpu, &cfg, &batch, &noise);
+        let a = cpu.update(&batch, &noise);
+        let b = gpu.update(&batch, &noise);
         eprintln!("rnd step {step}: ndarray {a:?}\nrnd step {step}: wgpu    {b:?}");
         for ((name, x), (_, y)) in a.named().0.iter().zip(&b.named().0) {
             assert!(

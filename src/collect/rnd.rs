@@ -26,7 +26,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::agents::rnd::{
     Explorer, RndAgent, RndBatch, RndConfig, RndMetrics, RndNoise, RunningMeanStd, acting_noise,
-    on_engine, rnd_ddpg_step, uniform_actions,
+    on_engine, uniform_actions,
 };
 use crate::backend::{BackendTask, Compute, MissingBackend, dispatch};
 use crate::data::coverage::Coverage;
@@ -365,7 +365,7 @@ fn run<B: AutodiffBackend>(
                 // losses read back (a Burn engine waits for its queue) only in the update before a progress
                 // report, the last one before the next update falls into the next window of PROGRESS_STEPS
                 agent.read_metrics(k / PROGRESS_STEPS != (k + cfg.update_every) / PROGRESS_STEPS);
-                report.last = rnd_ddpg_step(agent.as_mut(), &mut state.rms, cfg, &batch, &noise);
+                report.last = agent.update(&batch, &noise);
                 state.updates += 1;
                 if !report.last.rnd_loss.is_finite() || !report.last.critic_loss.is_finite() {
                     bail!(
@@ -432,8 +432,9 @@ fn resume_or_start<B: AutodiffBackend>(
     Ok(match open_work_dir(spec)? {
         Some(state) => {
             let ck = checkpoint_dir(&dir);
-            let agent = RndAgent::<B>::load(cfg.clone(), od, ad, &ck, device)
+            let mut agent = RndAgent::<B>::load(cfg.clone(), od, ad, &ck, device)
                 .map_err(|e| anyhow::anyhow!("{e}; delete {} to start over", dir.display()))?;
+            agent.set_stats(state.rms);
             remove_parts_after(&dir, &state.parts)?;
             for part in &state.parts {
                 let ds = store::load(&dir.join("episodes").join(part))?;
@@ -483,6 +484,7 @@ fn checkpoint(
     state.parts.push(name);
     *pending = Dataset::new(meta.clone());
     let ck = dir.join("checkpoint");
+    state.rms = agent.stats();
     let text = serde_json::to_string_pretty(state)?;
     crate::atomic::replace_dir(
         &ck,

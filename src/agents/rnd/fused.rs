@@ -9,7 +9,8 @@ use burn::optim::Optimizer;
 use burn::tensor::backend::AutodiffBackend;
 
 use super::{
-    BN_EPS, Explorer, RndActor, RndAgent, RndBatch, RndConfig, RndCritic, RndNoise, smoothed_action,
+    BN_EPS, Explorer, RndActor, RndAgent, RndBatch, RndConfig, RndCritic, RndMetrics, RndNoise,
+    RunningMeanStd, intrinsic_reward, smoothed_action,
 };
 use crate::agents::AgentError;
 use crate::nn::adam;
@@ -118,6 +119,8 @@ pub struct FusedRnd<B: AutodiffBackend> {
     predictor_g: Vec<f32>,
     predictor_adam: Adam,
     rnd_target_p: Vec<f32>,
+    /// The intrinsic reward's running statistics (float64, on the host).
+    stats: RunningMeanStd,
     /// The Burn agent it was built from, brought up to date before each save.
     twin: RndAgent<B>,
     actor_ix: ParamIndex,
@@ -126,7 +129,9 @@ pub struct FusedRnd<B: AutodiffBackend> {
 }
 
 impl<B: AutodiffBackend> FusedRnd<B> {
-    pub fn from_agent(twin: RndAgent<B>) -> Self {
+    /// The engine holding `twin`'s state, its running statistics included.
+    pub fn from_agent(mut twin: RndAgent<B>) -> Self {
+        let stats = twin.stats();
         let actor = twin.actor.valid();
         let critic = twin.critic.valid();
         let predictor = twin.predictor.valid();
@@ -172,6 +177,7 @@ impl<B: AutodiffBackend> FusedRnd<B> {
                 s,
             ),
             rnd_target_p: parameters(&twin.rnd_target),
+            stats,
             twin,
             actor_ix,
             critic_ix,
@@ -179,44 +185,9 @@ impl<B: AutodiffBackend> FusedRnd<B> {
         }
     }
 
-    /// The Burn agent holding this engine's current state.
-    pub fn export(&mut self) -> &mut RndAgent<B> {
-        let t = &mut self.twin;
-        let dev = t.device.clone();
-        let s = self.cfg.adam();
-        t.actor = scatter(t.actor.clone(), &self.actor_p);
-        t.critic = scatter(t.critic.clone(), &self.critic_p);
-        t.critic_target = scatter(t.critic_target.clone(), &self.critic_target_p);
-        t.predictor = scatter(t.predictor.clone(), &self.predictor_p);
-        let o = std::mem::replace(&mut t.actor_optim, adam(&s));
-        t.actor_optim = o.load_record(adam_to_burn::<B, RndActor<B>>(
-            &self.actor_adam,
-            &self.actor_ix,
-            &dev,
-        ));
-        let o = std::mem::replace(&mut t.critic_optim, adam(&s));
-        t.critic_optim = o.load_record(adam_to_burn::<B, RndCritic<B>>(
-            &self.critic_adam,
-            &self.critic_ix,
-            &dev,
-        ));
-        let o = std::mem::replace(&mut t.predictor_optim, adam(&s));
-        t.predictor_optim = o.load_record(adam_to_burn::<B, crate::nn::Mlp<B>>(
-            &self.predictor_adam,
-            &self.predictor_ix,
-            &dev,
-        ));
-        t
-    }
-}
-
-impl<B: AutodiffBackend> Explorer for FusedRnd<B> {
-    fn act(&mut self, obs: &[f32], noise: &[f32]) -> Vec<f32> {
-        let n = obs.len() / self.od;
-        smoothed_action(&self.actor.output(&self.actor_p, obs.to_vec(), n), noise)
-    }
-
-    fn rnd_update(&mut self, obs: &[f32], n: usize) -> (f32, Vec<f32>) {
+    /// Step 1: one Adam step of the predictor on `obs`; returns the loss and each row's prediction error
+    /// after the step.
+    fn predictor_step(&mut self, obs: &[f32], n: usize) -> (f32, Vec<f32>) {
         let k = self.cfg.rnd_rep_dim;
         let x = rnd_input(obs, self.od, n); // [n, obs]
         let target_features = self.rnd.output(&self.rnd_target_p, x.clone(), n); // [n, rep]
@@ -244,6 +215,7 @@ impl<B: AutodiffBackend> Explorer for FusedRnd<B> {
         (rnd_loss, row_mse(&target_features, &prediction, k))
     }
 
+    /// Steps 3–5 with the intrinsic rewards `[n]`: (critic loss, mean Q1, actor loss).
     fn ddpg_update(
         &mut self,
         batch: &RndBatch,
@@ -322,6 +294,68 @@ impl<B: AutodiffBackend> Explorer for FusedRnd<B> {
             self.cfg.critic_tau as f32,
         );
         (critic_loss, q1_mean, actor_loss)
+    }
+
+    /// The Burn agent holding this engine's current state.
+    pub fn export(&mut self) -> &mut RndAgent<B> {
+        let t = &mut self.twin;
+        let dev = t.device.clone();
+        let s = self.cfg.adam();
+        t.actor = scatter(t.actor.clone(), &self.actor_p);
+        t.critic = scatter(t.critic.clone(), &self.critic_p);
+        t.critic_target = scatter(t.critic_target.clone(), &self.critic_target_p);
+        t.predictor = scatter(t.predictor.clone(), &self.predictor_p);
+        let o = std::mem::replace(&mut t.actor_optim, adam(&s));
+        t.actor_optim = o.load_record(adam_to_burn::<B, RndActor<B>>(
+            &self.actor_adam,
+            &self.actor_ix,
+            &dev,
+        ));
+        let o = std::mem::replace(&mut t.critic_optim, adam(&s));
+        t.critic_optim = o.load_record(adam_to_burn::<B, RndCritic<B>>(
+            &self.critic_adam,
+            &self.critic_ix,
+            &dev,
+        ));
+        let o = std::mem::replace(&mut t.predictor_optim, adam(&s));
+        t.predictor_optim = o.load_record(adam_to_burn::<B, crate::nn::Mlp<B>>(
+            &self.predictor_adam,
+            &self.predictor_ix,
+            &dev,
+        ));
+        t.set_stats(self.stats);
+        t
+    }
+}
+
+impl<B: AutodiffBackend> Explorer for FusedRnd<B> {
+    fn act(&mut self, obs: &[f32], noise: &[f32]) -> Vec<f32> {
+        let n = obs.len() / self.od;
+        smoothed_action(&self.actor.output(&self.actor_p, obs.to_vec(), n), noise)
+    }
+
+    /// Steps 1–5: the predictor's step, the rewards over the running deviation (float64), the DDPG update.
+    fn update(&mut self, batch: &RndBatch, noise: &RndNoise) -> RndMetrics {
+        let (rnd_loss, prediction_error) = self.predictor_step(&batch.obs, batch.n);
+        let (reward, reward_var) =
+            intrinsic_reward(&mut self.stats, &prediction_error, self.cfg.rnd_scale);
+        let (critic_loss, q1, actor_loss) = self.ddpg_update(batch, &reward, noise);
+        RndMetrics {
+            rnd_loss,
+            intrinsic_reward: reward.iter().sum::<f32>() / batch.n as f32,
+            reward_std: reward_var.sqrt() as f32,
+            critic_loss,
+            q1,
+            actor_loss,
+        }
+    }
+
+    fn stats(&mut self) -> RunningMeanStd {
+        self.stats
+    }
+
+    fn set_stats(&mut self, stats: RunningMeanStd) {
+        self.stats = stats;
     }
 
     fn save(&mut self, dir: &Path) -> Result<(), AgentError> {

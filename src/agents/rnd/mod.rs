@@ -2,7 +2,7 @@
 //! environments spec §9). It is not a zero-shot method, so it is not in the method registry: the collection
 //! run (`crate::collect::rnd`) drives it through [`Explorer`].
 //!
-//! One update (`rnd_ddpg_step`, top to bottom):
+//! One update ([`Explorer::update`], top to bottom on each engine):
 //! 1. RND: the predictor regresses the frozen random target on batch-normalised, clamped observations s_t;
 //! 2. the intrinsic reward of each sampled s_t: its prediction error after that step over the running standard
 //!    deviation of the errors (Chan's parallel update);
@@ -11,7 +11,10 @@
 //! 5. the target critic's Polyak step.
 //!
 //! The networks live in Burn ([`RndAgent`], any backend) and on the fused CPU engine (`fused::FusedRnd`); both
-//! take the same batch and the same noise, drawn on the CPU from the step's stream.
+//! take the same batch and the same noise, drawn on the CPU from the step's stream. Each engine keeps the
+//! running statistics of step 2 itself: the fused engine on the host in float64 ([`intrinsic_reward`]), Burn
+//! on the device in float32 (the reference's torch buffers), so that a Burn update never waits for the host;
+//! [`Explorer::stats`] reads them for a checkpoint.
 
 pub mod fused;
 
@@ -31,7 +34,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::agents::records::{load_module, load_optim, save_module, save_optim};
 use crate::agents::{AgentError, Metrics};
-use crate::nn::{AdamSettings, Mlp, adam, materialize, polyak, scalar, tensor2, to_vec};
+use crate::nn::{AdamSettings, Mlp, adam, materialize, polyak, tensor2, to_vec};
 
 type Inner<B> = <B as AutodiffBackend>::InnerBackend;
 
@@ -335,7 +338,8 @@ pub fn smoothed_action(mu: &[f32], noise: &[f32]) -> Vec<f32> {
 }
 
 /// The running mean and variance of the prediction errors (URLB's `RMS`: M = 0, S = 1, n = 1e-4 at the start;
-/// each batch merged with Chan's parallel update from its mean and unbiased variance). Float64 here.
+/// each batch merged with Chan's parallel update from its mean and unbiased variance). Float64 here, as the
+/// fused engine keeps them; a Burn engine runs the same update on the device in float32.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RunningMeanStd {
     pub mean: f64,
@@ -397,54 +401,38 @@ impl RndMetrics {
     }
 }
 
-/// An engine that holds the RND agent's networks (Burn's [`RndAgent`] or the fused engine): the parts of
-/// the update that touch them, which [`rnd_ddpg_step`] composes.
+/// An engine that holds the RND agent's networks and the running statistics of its intrinsic reward (Burn's
+/// [`RndAgent`] or the fused engine).
 pub trait Explorer {
     /// The actions `clip(μ(s) + noise)` for observations `[n·obs]` and noise `[n·act]` (σε, unclipped).
     fn act(&mut self, obs: &[f32], noise: &[f32]) -> Vec<f32>;
-    /// Step 1: one Adam step of the predictor on `obs`; returns the loss and each row's prediction error
-    /// after the step.
-    fn rnd_update(&mut self, obs: &[f32], n: usize) -> (f32, Vec<f32>);
-    /// Steps 3–5 with the intrinsic rewards `[n]`: (critic loss, mean Q1, actor loss).
-    fn ddpg_update(
-        &mut self,
-        batch: &RndBatch,
-        reward: &[f32],
-        noise: &RndNoise,
-    ) -> (f32, f32, f32);
-    /// The whole state as Burn checkpoint files in `dir`.
+    /// One RND-on-DDPG update (the module docs' steps 1–5). Where the metrics are not read
+    /// ([`Explorer::read_metrics`]), a Burn engine reports them as 0 and reads nothing back.
+    fn update(&mut self, batch: &RndBatch, noise: &RndNoise) -> RndMetrics;
+    /// The intrinsic reward's running statistics after the last update (a Burn engine: one read).
+    fn stats(&mut self) -> RunningMeanStd;
+    /// Replaces them: a resumed collection's, from its checkpoint.
+    fn set_stats(&mut self, stats: RunningMeanStd);
+    /// The whole state but the statistics as Burn checkpoint files in `dir`.
     fn save(&mut self, dir: &Path) -> Result<(), AgentError>;
-    /// Whether the next updates read their losses and mean Q back to the host (on at the start). Off, a
-    /// Burn engine skips those reads (each waits for the device's queue to drain) and reports them as 0;
-    /// the collection loop asks for them in the update before each progress report. The fused engine has
-    /// them on the host anyway.
+    /// Whether the next updates read their metrics back to the host (on at the start). Off, a Burn engine
+    /// skips that read (it waits for the device's queue to drain) and reports them as 0; the collection
+    /// loop asks for them in the update before each progress report. The fused engine has them on the host
+    /// anyway.
     fn read_metrics(&mut self, _on: bool) {}
 }
 
-/// One RND-on-DDPG update (the module docs' steps 1–5) on any engine.
-pub fn rnd_ddpg_step(
-    engine: &mut dyn Explorer,
-    rms: &mut RunningMeanStd,
-    cfg: &RndConfig,
-    batch: &RndBatch,
-    noise: &RndNoise,
-) -> RndMetrics {
-    let (rnd_loss, prediction_error) = engine.rnd_update(&batch.obs, batch.n);
-    let reward_var = rms.update(&prediction_error);
-    let scale = cfg.rnd_scale as f64 / (reward_var.sqrt() + 1e-8);
-    let intrinsic_reward: Vec<f32> = prediction_error
-        .iter()
-        .map(|&e| (e as f64 * scale) as f32)
-        .collect();
-    let (critic_loss, q1, actor_loss) = engine.ddpg_update(batch, &intrinsic_reward, noise);
-    RndMetrics {
-        rnd_loss,
-        intrinsic_reward: intrinsic_reward.iter().sum::<f32>() / batch.n as f32,
-        reward_std: reward_var.sqrt() as f32,
-        critic_loss,
-        q1,
-        actor_loss,
-    }
+/// Step 2 on the host: merges the prediction errors `[n]` into `stats` and returns each row's intrinsic
+/// reward `rnd_scale · e / (σ + 1e-8)` (σ the merged running deviation, in float64) and σ².
+pub fn intrinsic_reward(
+    stats: &mut RunningMeanStd,
+    errors: &[f32],
+    rnd_scale: f32,
+) -> (Vec<f32>, f64) {
+    let reward_var = stats.update(errors);
+    let scale = rnd_scale as f64 / (reward_var.sqrt() + 1e-8);
+    let reward = errors.iter().map(|&e| (e as f64 * scale) as f32).collect();
+    (reward, reward_var)
 }
 
 /// The acting noise σε `[n·act]` (unclipped).
@@ -486,10 +474,18 @@ pub struct RndAgent<B: AutodiffBackend> {
     pub critic_optim: AdamOf<RndCritic<B>, B>,
     pub predictor_optim: AdamOf<Mlp<B>, B>,
     pub device: B::Device,
-    /// Whether an update reads its losses back to the host (four reads; [`Explorer::read_metrics`]). The
-    /// prediction errors are read in every update: the intrinsic reward's running deviation is kept on the
-    /// host in float64, for both engines.
+    /// Whether an update reads its metrics back to the host (one read; [`Explorer::read_metrics`]).
     pub read_metrics: bool,
+    /// The intrinsic reward's running statistics: on the host until the first update, then on the device.
+    stats: Stats<Inner<B>>,
+}
+
+/// Where a Burn engine's running statistics are: as given (fresh, or set from a checkpoint) until the first
+/// update uploads them, then `[mean, var, count]` on the device in float32.
+#[derive(Clone, Debug)]
+enum Stats<B: Backend> {
+    Host(RunningMeanStd),
+    Device(Tensor<B, 1>),
 }
 
 impl<B: AutodiffBackend> RndAgent<B> {
@@ -527,6 +523,7 @@ impl<B: AutodiffBackend> RndAgent<B> {
             rnd_target,
             device: device.clone(),
             read_metrics: true,
+            stats: Stats::Host(RunningMeanStd::default()),
         }
     }
 
@@ -562,7 +559,121 @@ impl<B: AutodiffBackend> RndAgent<B> {
             rnd_target,
             device: device.clone(),
             read_metrics: true,
+            stats: Stats::Host(RunningMeanStd::default()),
         })
+    }
+
+    /// Step 1: one Adam step of the predictor on `obs`; returns the loss (a graph-free scalar) and each row's
+    /// prediction error after the step `[N, 1]`.
+    fn predictor_step(
+        &mut self,
+        obs: &[f32],
+        n: usize,
+    ) -> (Tensor<Inner<B>, 1>, Tensor<Inner<B>, 2>) {
+        let x = rnd_input(tensor2::<Inner<B>>(obs, n, self.obs_dim, &self.device)); // [N, obs]
+        let target_features = self.rnd_target.forward(x.clone()); // [N, rep]
+        let prediction = self.predictor.forward(Tensor::from_inner(x.clone()));
+        let rnd_loss = (Tensor::from_inner(target_features.clone()) - prediction)
+            .powi_scalar(2)
+            .mean();
+        let loss_value = rnd_loss.clone().inner();
+        let grads = GradientsParams::from_grads(rnd_loss.backward(), &self.predictor);
+        self.predictor = self
+            .predictor_optim
+            .step(self.cfg.lr, self.predictor.clone(), grads);
+        let prediction_error = (target_features - self.predictor.valid().forward(x))
+            .powi_scalar(2)
+            .mean_dim(1); // [N, 1]
+        (loss_value, prediction_error)
+    }
+
+    /// Step 2 on the device: merges the errors `[N, 1]` into the statistics (Chan's parallel update, as
+    /// [`RunningMeanStd::update`], in float32) and returns the rewards `rnd_scale · e / (σ + 1e-8)` `[N, 1]`
+    /// and σ `[1]`.
+    fn intrinsic_reward(
+        &mut self,
+        errors: Tensor<Inner<B>, 2>,
+    ) -> (Tensor<Inner<B>, 2>, Tensor<Inner<B>, 1>) {
+        let n = errors.dims()[0] as f64;
+        let stats = match &self.stats {
+            Stats::Device(t) => t.clone(),
+            Stats::Host(h) => {
+                Tensor::from_floats([h.mean as f32, h.var as f32, h.count as f32], &self.device)
+            }
+        };
+        let (mean, var, count) = (
+            stats.clone().slice([0..1]),
+            stats.clone().slice([1..2]),
+            stats.slice([2..3]),
+        );
+        let e = errors.clone().reshape([errors.dims()[0]]);
+        let batch_mean = e.clone().mean(); // [1]
+        let batch_var = (e - batch_mean.clone())
+            .powi_scalar(2)
+            .sum()
+            .div_scalar(n - 1.0);
+        let delta = batch_mean - mean.clone();
+        let total = count.clone().add_scalar(n);
+        let m2 = var * count.clone()
+            + batch_var.mul_scalar(n)
+            + delta.clone().powi_scalar(2) * count.mul_scalar(n) / total.clone();
+        let mean = mean + delta.mul_scalar(n) / total.clone();
+        let var = m2 / total.clone();
+        let sigma = var.clone().sqrt();
+        self.stats = Stats::Device(Tensor::cat(vec![mean, var, total], 0));
+        let scale = sigma
+            .clone()
+            .add_scalar(1e-8)
+            .recip()
+            .mul_scalar(self.cfg.rnd_scale);
+        (errors * scale.reshape([1, 1]), sigma)
+    }
+
+    /// Steps 3–5 with the intrinsic rewards `[N, 1]`: the critic, the actor, the target critic; returns the
+    /// critic loss, mean Q1 and the actor loss as graph-free scalars.
+    fn ddpg_update(
+        &mut self,
+        batch: &RndBatch,
+        reward: Tensor<Inner<B>, 2>,
+        noise: &RndNoise,
+    ) -> [Tensor<Inner<B>, 1>; 3] {
+        let (od, ad) = (self.obs_dim, self.act_dim);
+        let cfg = &self.cfg;
+        // the critic: n-step target with the intrinsic reward, the online actor's smoothed next action
+        let next_obs = self.t(&batch.next_obs, od).inner();
+        let next_mu = self.actor.valid().forward(next_obs.clone());
+        let next_action =
+            (next_mu + self.t(&noise.next_action, ad).inner()).clamp(-ACTION_BOUND, ACTION_BOUND);
+        let (q1_next_target, q2_next_target) = self.critic_target.forward(next_obs, next_action);
+        let target_q = reward
+            + q1_next_target
+                .min_pair(q2_next_target)
+                .mul_scalar(cfg.discount());
+        let target_q = Tensor::<B, 2>::from_inner(target_q); // [N, 1], no gradient
+        let obs = self.t(&batch.obs, od);
+        let (q1, q2) = self.critic.forward(obs.clone(), self.t(&batch.action, ad));
+        let q1_mean = q1.clone().mean().inner();
+        let critic_loss =
+            (q1 - target_q.clone()).powi_scalar(2).mean() + (q2 - target_q).powi_scalar(2).mean();
+        let critic_loss_value = critic_loss.clone().inner();
+        let grads = GradientsParams::from_grads(critic_loss.backward(), &self.critic);
+        self.critic = self.critic_optim.step(cfg.lr, self.critic.clone(), grads);
+
+        // the actor: through the updated critic; the critic's gradients from this loss are dropped
+        let mu = self.actor.forward(obs.clone());
+        let action = clamp_straight_through(mu + self.t(&noise.actor_action, ad));
+        let (q1_pi, q2_pi) = self.critic.forward(obs, action);
+        let actor_loss = q1_pi.min_pair(q2_pi).mean().neg();
+        let actor_loss_value = actor_loss.clone().inner();
+        let grads = GradientsParams::from_grads(actor_loss.backward(), &self.actor);
+        self.actor = self.actor_optim.step(cfg.lr, self.actor.clone(), grads);
+
+        self.critic_target = polyak(
+            self.critic_target.clone(),
+            &self.critic.valid(),
+            cfg.critic_tau,
+        );
+        [critic_loss_value, q1_mean, actor_loss_value]
     }
 }
 
@@ -581,78 +692,45 @@ impl<B: AutodiffBackend> Explorer for RndAgent<B> {
         smoothed_action(&mu, noise)
     }
 
-    fn rnd_update(&mut self, obs: &[f32], n: usize) -> (f32, Vec<f32>) {
-        let x = rnd_input(tensor2::<Inner<B>>(obs, n, self.obs_dim, &self.device)); // [N, obs]
-        let target_features = self.rnd_target.forward(x.clone()); // [N, rep]
-        let prediction = self.predictor.forward(Tensor::from_inner(x.clone()));
-        let rnd_loss = (Tensor::from_inner(target_features.clone()) - prediction)
-            .powi_scalar(2)
-            .mean();
-        let loss_value = if self.read_metrics {
-            scalar(rnd_loss.clone())
-        } else {
-            0.0
-        };
-        let grads = GradientsParams::from_grads(rnd_loss.backward(), &self.predictor);
-        self.predictor = self
-            .predictor_optim
-            .step(self.cfg.lr, self.predictor.clone(), grads);
-        let prediction_error = (target_features - self.predictor.valid().forward(x))
-            .powi_scalar(2)
-            .mean_dim(1); // [N, 1]
-        (loss_value, to_vec(prediction_error))
+    /// Steps 1–5 with every metric kept on the device until one read at the end (where read).
+    fn update(&mut self, batch: &RndBatch, noise: &RndNoise) -> RndMetrics {
+        let (rnd_loss, errors) = self.predictor_step(&batch.obs, batch.n);
+        let (intrinsic_reward, sigma) = self.intrinsic_reward(errors);
+        let mean_reward = intrinsic_reward.clone().mean();
+        let [critic_loss, q1, actor_loss] = self.ddpg_update(batch, intrinsic_reward, noise);
+        if !self.read_metrics {
+            return RndMetrics::default();
+        }
+        let all = to_vec(Tensor::cat(
+            vec![rnd_loss, mean_reward, sigma, critic_loss, q1, actor_loss],
+            0,
+        ));
+        RndMetrics {
+            rnd_loss: all[0],
+            intrinsic_reward: all[1],
+            reward_std: all[2],
+            critic_loss: all[3],
+            q1: all[4],
+            actor_loss: all[5],
+        }
     }
 
-    fn ddpg_update(
-        &mut self,
-        batch: &RndBatch,
-        reward: &[f32],
-        noise: &RndNoise,
-    ) -> (f32, f32, f32) {
-        let (od, ad) = (self.obs_dim, self.act_dim);
-        let cfg = &self.cfg;
-        // the critic: n-step target with the intrinsic reward, the online actor's smoothed next action
-        let next_obs = self.t(&batch.next_obs, od).inner();
-        let next_mu = self.actor.valid().forward(next_obs.clone());
-        let next_action =
-            (next_mu + self.t(&noise.next_action, ad).inner()).clamp(-ACTION_BOUND, ACTION_BOUND);
-        let (q1_next_target, q2_next_target) = self.critic_target.forward(next_obs, next_action);
-        let target_q = self.t(reward, 1).inner()
-            + q1_next_target
-                .min_pair(q2_next_target)
-                .mul_scalar(cfg.discount());
-        let target_q = Tensor::<B, 2>::from_inner(target_q); // [N, 1], no gradient
-        let obs = self.t(&batch.obs, od);
-        let (q1, q2) = self.critic.forward(obs.clone(), self.t(&batch.action, ad));
-        let read = |t: &Tensor<B, 1>| {
-            if self.read_metrics {
-                scalar(t.clone())
-            } else {
-                0.0
+    fn stats(&mut self) -> RunningMeanStd {
+        match &self.stats {
+            Stats::Host(h) => *h,
+            Stats::Device(t) => {
+                let v = to_vec(t.clone());
+                RunningMeanStd {
+                    mean: v[0] as f64,
+                    var: v[1] as f64,
+                    count: v[2] as f64,
+                }
             }
-        };
-        let q1_mean = read(&q1.clone().mean());
-        let critic_loss =
-            (q1 - target_q.clone()).powi_scalar(2).mean() + (q2 - target_q).powi_scalar(2).mean();
-        let critic_loss_value = read(&critic_loss);
-        let grads = GradientsParams::from_grads(critic_loss.backward(), &self.critic);
-        self.critic = self.critic_optim.step(cfg.lr, self.critic.clone(), grads);
+        }
+    }
 
-        // the actor: through the updated critic; the critic's gradients from this loss are dropped
-        let mu = self.actor.forward(obs.clone());
-        let action = clamp_straight_through(mu + self.t(&noise.actor_action, ad));
-        let (q1_pi, q2_pi) = self.critic.forward(obs, action);
-        let actor_loss = q1_pi.min_pair(q2_pi).mean().neg();
-        let actor_loss_value = read(&actor_loss);
-        let grads = GradientsParams::from_grads(actor_loss.backward(), &self.actor);
-        self.actor = self.actor_optim.step(cfg.lr, self.actor.clone(), grads);
-
-        self.critic_target = polyak(
-            self.critic_target.clone(),
-            &self.critic.valid(),
-            cfg.critic_tau,
-        );
-        (critic_loss_value, q1_mean, actor_loss_value)
+    fn set_stats(&mut self, stats: RunningMeanStd) {
+        self.stats = Stats::Host(stats);
     }
 
     /// `actor`, `critic`, `critic_target`, `predictor`, `rnd_target` and the three optimisers' `.mpk` files.
