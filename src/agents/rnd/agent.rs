@@ -112,17 +112,13 @@ impl<B: AutodiffBackend> RndAgent<B> {
             actor_optim: load_optim(fresh.actor_optim, dir, "actor_optim", device)?,
             critic_optim: load_optim(fresh.critic_optim, dir, "critic_optim", device)?,
             predictor_optim: load_optim(fresh.predictor_optim, dir, "predictor_optim", device)?,
-            cfg: fresh.cfg,
-            obs_dim,
-            act_dim,
             actor,
             critic,
             critic_target,
             predictor,
             rnd_target,
-            device: device.clone(),
-            read_metrics: true,
-            stats: Stats::Host(RunningMeanStd::default()),
+            // the configuration, dimensions, device, metric flag and fresh statistics as `new` made them
+            ..fresh
         })
     }
 
