@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Table 3-mini's report from the cells committed under results/table3_mini (docs/results.md): `fbm report`
-# over them, P(FB-M > X) for each baseline that has cells, and the aggregate figure copied to
+# over them beside the paper's numbers (results/paper/table3.csv), P(FB-M > X) for each baseline that has
+# cells, and the aggregate figure copied to
 # docs/figures/table3_mini_aggregate.png. Usage: scripts/table3_mini_report.sh [OUT] (default
 # reports/table3_mini; extra `fbm report` options after it).
 set -euo pipefail
@@ -16,6 +17,6 @@ if compgen -G "$results/*method=fbm" > /dev/null; then
     compgen -G "$results/*method=$m" > /dev/null && poi+=(--poi "fbm:$m")
   done
 fi
-"$fbm" report "$results" --out "$out" "${poi[@]}" "$@"
+"$fbm" report "$results" --out "$out" --reference results/paper/table3.csv "${poi[@]}" "$@"
 mkdir -p docs/figures
 cp "$out/aggregate.png" docs/figures/table3_mini_aggregate.png

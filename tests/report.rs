@@ -87,7 +87,7 @@ fn protocol_selects_steps_and_aggregates_as_specified() {
             .any(|r| r.method == "fbm" && r.group == "walker/noisy")
     );
     // the table: mean ± std (population) over seeds, best in bold
-    let md = report::tables_md(&results, &rows, None);
+    let md = report::tables_md(&results, &rows, None, None);
     assert!(
         md.contains("| walker | noisy | stand | 200.0 ± 100.0 | **500.0 ± 100.0** |"),
         "{md}"
@@ -300,6 +300,121 @@ fn bad_input_names_file_and_line() {
     ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("seed 1 has no evaluation of task run"));
+}
+
+/// One score per (method, setting): four equal episodes, so every mean, std, IQM and CI is the value itself.
+fn one_task_csv(cells: &[(&str, &str, f64)]) -> String {
+    let mut s = String::from("method,domain,setting,task,seed,step,episode,return\n");
+    for (m, setting, v) in cells {
+        for e in 0..4 {
+            s += &format!("{m},walker,{setting},stand,0,10,{e},{v}\n");
+        }
+    }
+    s
+}
+
+#[test]
+fn reference_means_stand_beside_the_cells_in_the_papers_column_order() {
+    let dir = tmpdir("reference");
+    let f = dir.join("scores.csv");
+    let cells = [
+        ("mdp", "none", 900.0),
+        ("zeta", "noisy", 50.0),
+        ("fbm", "noisy", 400.0),
+        ("fb_stack", "noisy", 300.0),
+        ("hilp", "noisy", 200.0),
+        ("fb", "noisy", 100.0),
+    ];
+    std::fs::write(&f, one_task_csv(&cells)).unwrap();
+    let reference = dir.join("paper.csv");
+    std::fs::write(
+        &reference,
+        "method,domain,setting,task,mean,std\nfb,walker,noisy,stand,339,47\nfbm,walker,noisy,stand,434.5,\n\
+         fbm,walker,noisy,overall,711,21\nmdp,walker,none,stand,871,43\nhilp,cheetah,noisy,run,5,1\n",
+    )
+    .unwrap();
+    let out = dir.join("report");
+    let o = fbm_cmd(&[
+        "report",
+        "--scores",
+        f.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--reps",
+        "200",
+        "--no-figures",
+        "--reference",
+        reference.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("4 of its 5 published cells"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    for want in [
+        "| environment | setting | task | fb | hilp | fb_stack | fbm | zeta | mdp |",
+        "| walker | noisy | stand | 100.0 ± 0.0 (339) | 200.0 ± 0.0 | 300.0 ± 0.0 | **400.0 ± 0.0** (434.5) | 50.0 ± 0.0 | – |",
+        "| walker | none | stand | – | – | – | – | – | **900.0 ± 0.0** (871) |",
+        "| walker | noisy | **IQM (95% CI)** | 100.0 [100.0, 100.0] | 200.0 [200.0, 200.0] | 300.0 [300.0, 300.0] | **400.0 [400.0, 400.0]** (711) | 50.0 [50.0, 50.0] | – |",
+        "paper.csv`",
+    ] {
+        assert!(md.contains(want), "missing {want:?} in\n{md}");
+    }
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(meta["reference"], reference.to_str().unwrap());
+    // bad reference files, and a reference beside normalised scores, are refused before any folder is made
+    let bad = [
+        (
+            "nan_mean.csv",
+            "method,domain,setting,task,mean\nfb,walker,noisy,stand,abc\n",
+            "nan_mean.csv:2: mean 'abc' is not a finite number",
+            false,
+        ),
+        (
+            "twice.csv",
+            "method,domain,setting,task,mean\nfb,walker,noisy,stand,1\nfb,walker,noisy,stand,2\n",
+            "twice.csv:3: fb walker noisy stand is given a second time",
+            false,
+        ),
+        (
+            "nomean.csv",
+            "method,domain,setting,task\nfb,walker,noisy,stand\n",
+            "nomean.csv:1: missing column 'mean'",
+            false,
+        ),
+        (
+            "fine.csv",
+            "method,domain,setting,task,mean\nfb,walker,noisy,stand,1\n",
+            "cannot stand beside scores normalised by mdp",
+            true,
+        ),
+    ];
+    for (name, body, want, normalise) in bad {
+        let r = dir.join(name);
+        std::fs::write(&r, body).unwrap();
+        let out = dir.join(format!("out_{name}"));
+        let mut args = vec![
+            "report",
+            "--scores",
+            f.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--no-figures",
+            "--reference",
+            r.to_str().unwrap(),
+        ];
+        if normalise {
+            args.extend(["--normalise-by", "mdp"]);
+        }
+        let o = fbm_cmd(&args);
+        assert_eq!(o.status.code(), Some(1), "{name}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(want), "{name}: {err}");
+        assert!(!out.exists(), "{name}: no report folder on failure");
+    }
 }
 
 /// Two run directories of the same run (a sweep re-run, or one run on two backends) are refused, naming both;

@@ -32,6 +32,10 @@ pub(crate) struct ReportArgs {
     /// Probability of improvement of method A over method B, as `A:B` (repeatable).
     #[arg(long)]
     poi: Vec<String>,
+    /// A published table to set beside this one in tables.md: columns method,domain,setting,task,mean[,std]
+    /// (task `overall` for a group's all-task score), e.g. results/paper/table3.csv, the paper's Table 3.
+    #[arg(long)]
+    reference: Option<PathBuf>,
     /// Skip the figures.
     #[arg(long)]
     no_figures: bool,
@@ -119,13 +123,25 @@ pub(crate) fn report(a: ReportArgs) -> Result<()> {
         poi_reps: a.poi_reps,
         poi,
         figures: !a.no_figures,
+        reference: a
+            .reference
+            .as_deref()
+            .map(report::read_reference_csv)
+            .transpose()?,
     };
     let report::ReportOutput {
         summary,
         poi,
         files: written,
         stats_s,
+        reference_cited,
     } = report::write_report(&records, &a.out, &options)?;
+    if let (Some(path), Some((n, of))) = (&a.reference, reference_cited) {
+        eprintln!(
+            "reference {}: {n} of its {of} published cells stand beside this report's in tables.md",
+            path.display()
+        );
+    }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {

@@ -21,7 +21,7 @@ pub struct Record {
     pub ret: f64,
 }
 
-fn input(path: &Path, line: usize, msg: impl Into<String>) -> ReportError {
+pub(super) fn input(path: &Path, line: usize, msg: impl Into<String>) -> ReportError {
     ReportError::Input {
         path: path.to_path_buf(),
         line,
@@ -35,7 +35,7 @@ fn read_csv(path: &Path, columns: &[&str]) -> Result<Vec<(usize, Vec<String>)>, 
 }
 
 /// As [`read_csv`], plus optional columns (`None` where the header lacks them).
-fn read_csv_opt(
+pub(super) fn read_csv_opt(
     path: &Path,
     columns: &[&str],
     optional: &[&str],

@@ -8,7 +8,9 @@
 
 pub mod load;
 pub mod plots;
+pub mod reference;
 pub mod stats;
+mod tables;
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -16,7 +18,9 @@ use std::path::{Path, PathBuf};
 use serde::Serialize;
 
 pub use load::{Record, read_run_dirs, read_scores_csv};
+pub use reference::{Reference, read_reference_csv};
 use stats::{Bootstrap, Interval};
+pub use tables::tables_md;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -319,13 +323,26 @@ fn strata<'a>(results: impl Iterator<Item = &'a GroupResult>) -> (Vec<Vec<f64>>,
     (cols, runs)
 }
 
+/// The paper's column order of its own methods, the oracle last.
+const PAPER_ORDER: [&str; 4] = ["fb", "hilp", "fb_stack", "fbm"];
+const ORACLE: &str = "mdp";
+
+/// The methods in `results` in the paper's column order: FB, HILP, FB-stack, FB-M, then any other method
+/// (ablation labels) alphabetically, and the MDP oracle last.
 pub fn methods(results: &[GroupResult]) -> Vec<String> {
-    results
+    let rank = |m: &str| match PAPER_ORDER.iter().position(|p| *p == m) {
+        Some(i) => (0, i),
+        None if m == ORACLE => (2, 0),
+        None => (1, 0),
+    };
+    let mut ms: Vec<String> = results
         .iter()
         .map(|r| r.method.clone())
         .collect::<BTreeSet<_>>()
         .into_iter()
-        .collect()
+        .collect();
+    ms.sort_by(|a, b| rank(a).cmp(&rank(b)).then_with(|| a.cmp(b)));
+    ms
 }
 
 /// IQM and CI per method, for `all` and for every `domain/setting`.
@@ -415,101 +432,6 @@ pub fn improvement(
     })
 }
 
-/// The layout of the paper's Tables 3 and 4: environment × setting × task rows, one column per method
-/// (mean ± std over seeds at the selected step), the best mean of each row in bold, then the IQM rows.
-pub fn tables_md(
-    results: &[GroupResult],
-    summary: &[SummaryRow],
-    normalised: Option<&str>,
-) -> String {
-    let ms = methods(results);
-    let mut out = String::new();
-    out += &match normalised {
-        Some(o) => format!(
-            "Scores normalised by {o} (its per-task mean at its selected step); mean ± std over seeds.\n\n"
-        ),
-        None => "Returns (mean ± std over seeds) at each method's selected step.\n\n".to_string(),
-    };
-    out += &format!("| environment | setting | task | {} |\n", ms.join(" | "));
-    out += &format!("|---|---|---|{}\n", "---|".repeat(ms.len()));
-    let groups: BTreeSet<(String, String)> = results
-        .iter()
-        .map(|r| (r.domain.clone(), r.setting.clone()))
-        .collect();
-    let fmt = |x: f64| {
-        if normalised.is_some() {
-            format!("{x:.2}")
-        } else {
-            format!("{x:.1}")
-        }
-    };
-    for (d, s) in &groups {
-        let tasks: BTreeSet<String> = results
-            .iter()
-            .filter(|r| &r.domain == d && &r.setting == s)
-            .flat_map(|r| r.task_scores.keys().cloned())
-            .collect();
-        for t in &tasks {
-            let cells: Vec<Option<(f64, f64)>> = ms
-                .iter()
-                .map(|m| {
-                    results
-                        .iter()
-                        .find(|r| &r.method == m && &r.domain == d && &r.setting == s)
-                        .and_then(|r| r.task_scores.get(t))
-                        .map(|v| (stats::mean(v), stats::std(v)))
-                })
-                .collect();
-            let best = cells
-                .iter()
-                .flatten()
-                .map(|c| c.0)
-                .fold(f64::NEG_INFINITY, f64::max);
-            let cells: Vec<String> = cells
-                .iter()
-                .map(|c| match c {
-                    Some((m, sd)) if *m == best => format!("**{} ± {}**", fmt(*m), fmt(*sd)),
-                    Some((m, sd)) => format!("{} ± {}", fmt(*m), fmt(*sd)),
-                    None => "–".into(),
-                })
-                .collect();
-            out += &format!("| {d} | {s} | {t} | {} |\n", cells.join(" | "));
-        }
-    }
-    let mut groups_in_summary: Vec<String> = summary
-        .iter()
-        .map(|r| r.group.clone())
-        .collect::<BTreeSet<_>>()
-        .into_iter()
-        .collect();
-    groups_in_summary.retain(|g| g != "all");
-    groups_in_summary.push("all".into());
-    for g in groups_in_summary {
-        let cells: Vec<Option<&SummaryRow>> = ms
-            .iter()
-            .map(|m| summary.iter().find(|r| &r.method == m && r.group == g))
-            .collect();
-        let best = cells
-            .iter()
-            .flatten()
-            .map(|r| r.iqm)
-            .fold(f64::NEG_INFINITY, f64::max);
-        let cells: Vec<String> = cells
-            .iter()
-            .map(|c| match c {
-                Some(r) => {
-                    let s = format!("{} [{}, {}]", fmt(r.iqm), fmt(r.ci_low), fmt(r.ci_high));
-                    if r.iqm == best { format!("**{s}**") } else { s }
-                }
-                None => "–".into(),
-            })
-            .collect();
-        let (d, s) = g.split_once('/').unwrap_or(("all", "all"));
-        out += &format!("| {d} | {s} | **IQM (95% CI)** | {} |\n", cells.join(" | "));
-    }
-    out
-}
-
 pub fn summary_csv(rows: &[SummaryRow]) -> String {
     let mut s = String::from("method,group,iqm,ci_low,ci_high,n_runs\n");
     for r in rows {
@@ -548,6 +470,8 @@ pub struct ReportOptions<'a> {
     /// `(A, B)`: the probability that A improves on B.
     pub poi: Vec<(String, String)>,
     pub figures: bool,
+    /// A published table whose means `tables.md` sets beside this report's (raw returns only).
+    pub reference: Option<Reference>,
 }
 
 /// A written report.
@@ -558,6 +482,25 @@ pub struct ReportOutput {
     pub files: Vec<String>,
     /// Seconds spent on the statistics.
     pub stats_s: f64,
+    /// With a reference: how many of its cells `tables.md` cites, and how many it has.
+    pub reference_cited: Option<(usize, usize)>,
+}
+
+/// How many of `reference`'s cells name a (method, domain, setting) of `results` and one of its tasks (or
+/// `overall`), that is, appear in `tables.md`.
+fn cited(results: &[GroupResult], reference: &Reference) -> usize {
+    reference
+        .cells
+        .keys()
+        .filter(|(m, d, s, t)| {
+            results.iter().any(|r| {
+                &r.method == m
+                    && &r.domain == d
+                    && &r.setting == s
+                    && (t == reference::OVERALL || r.task_scores.contains_key(t))
+            })
+        })
+        .count()
 }
 
 /// The whole report from `records` into the folder `out` (tables.md, summary.csv / .json, report.json and
@@ -567,6 +510,13 @@ pub fn write_report(
     out: &Path,
     o: &ReportOptions,
 ) -> Result<ReportOutput, ReportError> {
+    if let (Some(o), Some(r)) = (o.normalise_by, &o.reference) {
+        return Err(ReportError::Protocol(format!(
+            "--reference {} holds published returns, which cannot stand beside scores normalised by {o}: \
+             give one of --reference and --normalise-by",
+            r.label
+        )));
+    }
     let t = std::time::Instant::now();
     let scores = Scores::from_records(records);
     let results = evaluate(&scores, o.normalise_by)?;
@@ -594,7 +544,7 @@ pub fn write_report(
             write_file(
                 tmp,
                 "tables.md",
-                tables_md(&results, &summary, norm).as_bytes(),
+                tables_md(&results, &summary, norm, o.reference.as_ref()).as_bytes(),
             )?;
             write_file(tmp, "summary.csv", summary_csv(&summary).as_bytes())?;
             write_file(tmp, "summary.json", pretty(&summary).as_bytes())?;
@@ -606,6 +556,7 @@ pub fn write_report(
                 "bootstrap": {"method": "percentile", "ci": o.boot.ci, "reps": o.boot.reps, "seed": o.boot.seed, "stratified_over": "runs within each (domain, setting, task)"},
                 "curve_reps": o.curve_reps, "normalised_by": norm, "records": records.len(), "groups": selected,
                 "probability_of_improvement": poi,
+                "reference": o.reference.as_ref().map(|r| &r.label),
             });
             write_file(tmp, "report.json", pretty(&meta).as_bytes())?;
             let mut files: Vec<String> =
@@ -629,6 +580,10 @@ pub fn write_report(
         io_err,
     )?;
     Ok(ReportOutput {
+        reference_cited: o
+            .reference
+            .as_ref()
+            .map(|r| (cited(&results, r), r.cells.len())),
         summary,
         poi,
         files,

@@ -1,0 +1,82 @@
+//! A published table to set beside a report's (`fbm report --reference FILE`): the paper's Table 3 is
+//! `results/paper/table3.csv`.
+//!
+//! File: a CSV with a header holding (in any order) `method,domain,setting,task,mean`, optionally `std`, one
+//! row per published cell. `task` is a registry task name (`walker_stand`), or `overall` for the group's
+//! all-task score, which goes beside the group's IQM row. An oracle on true states has setting `none`, as
+//! fbm's own MDP runs do.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use super::ReportError;
+use super::load::{input, read_csv_opt};
+
+/// A published cell: its mean and, where given, its standard deviation over seeds.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Published {
+    pub mean: f64,
+    pub std: Option<f64>,
+}
+
+/// A published table, keyed by (method, domain, setting, task).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Reference {
+    /// The file as given, printed above the table that cites it.
+    pub label: String,
+    pub cells: BTreeMap<(String, String, String, String), Published>,
+}
+
+impl Reference {
+    pub fn get(&self, method: &str, domain: &str, setting: &str, task: &str) -> Option<Published> {
+        self.cells
+            .get(&(method.into(), domain.into(), setting.into(), task.into()))
+            .copied()
+    }
+}
+
+/// The task name of a group's all-task score in a reference file.
+pub const OVERALL: &str = "overall";
+
+fn finite(path: &Path, line: usize, what: &str, s: &str) -> Result<f64, ReportError> {
+    match s.parse::<f64>() {
+        Ok(x) if x.is_finite() => Ok(x),
+        _ => Err(input(
+            path,
+            line,
+            format!("{what} '{s}' is not a finite number"),
+        )),
+    }
+}
+
+/// Reads a reference file; refuses a cell given twice.
+pub fn read_reference_csv(path: &Path) -> Result<Reference, ReportError> {
+    let rows = read_csv_opt(
+        path,
+        &["method", "domain", "setting", "task", "mean"],
+        &["std"],
+    )?;
+    let mut cells = BTreeMap::new();
+    for (line, f, opt) in rows {
+        let mean = finite(path, line, "mean", &f[4])?;
+        let std = match opt[0].as_deref() {
+            None | Some("") => None,
+            Some(s) => Some(finite(path, line, "std", s)?),
+        };
+        let key = (f[0].clone(), f[1].clone(), f[2].clone(), f[3].clone());
+        if cells.insert(key, Published { mean, std }).is_some() {
+            return Err(input(
+                path,
+                line,
+                format!(
+                    "{} {} {} {} is given a second time (one row per published cell)",
+                    f[0], f[1], f[2], f[3]
+                ),
+            ));
+        }
+    }
+    Ok(Reference {
+        label: path.display().to_string(),
+        cells,
+    })
+}

@@ -1,0 +1,120 @@
+//! `tables.md`: the paper's Tables 3 and 4 in markdown, optionally beside a published table.
+
+use std::collections::BTreeSet;
+
+use super::reference::{OVERALL, Reference};
+use super::{GroupResult, SummaryRow, methods, stats};
+
+/// The layout of the paper's Tables 3 and 4: environment × setting × task rows, one column per method in
+/// the paper's order (mean ± std over seeds at the selected step), the best mean of each row in bold, then
+/// the IQM rows. With a `reference`, each cell the reference also has ends with its published mean in
+/// parentheses (a task's mean beside a task cell, the group's `overall` score beside its IQM row); the bold
+/// still marks this report's best.
+pub fn tables_md(
+    results: &[GroupResult],
+    summary: &[SummaryRow],
+    normalised: Option<&str>,
+    reference: Option<&Reference>,
+) -> String {
+    let ms = methods(results);
+    let mut out = String::new();
+    out += &match normalised {
+        Some(o) => format!(
+            "Scores normalised by {o} (its per-task mean at its selected step); mean ± std over seeds.\n\n"
+        ),
+        None => "Returns (mean ± std over seeds) at each method's selected step.\n\n".to_string(),
+    };
+    if let Some(r) = reference {
+        out += &format!(
+            "In parentheses: the published mean of the same cell (`{}`).\n\n",
+            r.label
+        );
+    }
+    out += &format!("| environment | setting | task | {} |\n", ms.join(" | "));
+    out += &format!("|---|---|---|{}\n", "---|".repeat(ms.len()));
+    let groups: BTreeSet<(String, String)> = results
+        .iter()
+        .map(|r| (r.domain.clone(), r.setting.clone()))
+        .collect();
+    let fmt = |x: f64| {
+        if normalised.is_some() {
+            format!("{x:.2}")
+        } else {
+            format!("{x:.1}")
+        }
+    };
+    let published =
+        |m: &str, d: &str, s: &str, t: &str| match reference.and_then(|r| r.get(m, d, s, t)) {
+            Some(p) => format!(" ({})", p.mean),
+            None => String::new(),
+        };
+    for (d, s) in &groups {
+        let tasks: BTreeSet<String> = results
+            .iter()
+            .filter(|r| &r.domain == d && &r.setting == s)
+            .flat_map(|r| r.task_scores.keys().cloned())
+            .collect();
+        for t in &tasks {
+            let cells: Vec<Option<(f64, f64)>> = ms
+                .iter()
+                .map(|m| {
+                    results
+                        .iter()
+                        .find(|r| &r.method == m && &r.domain == d && &r.setting == s)
+                        .and_then(|r| r.task_scores.get(t))
+                        .map(|v| (stats::mean(v), stats::std(v)))
+                })
+                .collect();
+            let best = cells
+                .iter()
+                .flatten()
+                .map(|c| c.0)
+                .fold(f64::NEG_INFINITY, f64::max);
+            let cells: Vec<String> = cells
+                .iter()
+                .zip(&ms)
+                .map(|(c, m)| match c {
+                    Some((x, sd)) if *x == best => {
+                        format!("**{} ± {}**{}", fmt(*x), fmt(*sd), published(m, d, s, t))
+                    }
+                    Some((x, sd)) => format!("{} ± {}{}", fmt(*x), fmt(*sd), published(m, d, s, t)),
+                    None => "–".into(),
+                })
+                .collect();
+            out += &format!("| {d} | {s} | {t} | {} |\n", cells.join(" | "));
+        }
+    }
+    let mut groups_in_summary: Vec<String> = summary
+        .iter()
+        .map(|r| r.group.clone())
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect();
+    groups_in_summary.retain(|g| g != "all");
+    groups_in_summary.push("all".into());
+    for g in groups_in_summary {
+        let (d, s) = g.split_once('/').unwrap_or(("all", "all"));
+        let cells: Vec<Option<&SummaryRow>> = ms
+            .iter()
+            .map(|m| summary.iter().find(|r| &r.method == m && r.group == g))
+            .collect();
+        let best = cells
+            .iter()
+            .flatten()
+            .map(|r| r.iqm)
+            .fold(f64::NEG_INFINITY, f64::max);
+        let cells: Vec<String> = cells
+            .iter()
+            .map(|c| match c {
+                Some(r) => {
+                    let x = format!("{} [{}, {}]", fmt(r.iqm), fmt(r.ci_low), fmt(r.ci_high));
+                    let x = if r.iqm == best { format!("**{x}**") } else { x };
+                    x + &published(&r.method, d, s, OVERALL)
+                }
+                None => "–".into(),
+            })
+            .collect();
+        out += &format!("| {d} | {s} | **IQM (95% CI)** | {} |\n", cells.join(" | "));
+    }
+    out
+}
