@@ -111,13 +111,14 @@ fn int(path: &Path, line: usize, what: &str, s: &str) -> Result<u64, ReportError
     })
 }
 
-fn number(path: &Path, line: usize, s: &str) -> Result<f64, ReportError> {
+/// `s` as a finite number; otherwise an error naming the file, the line and `what` the field is.
+pub(super) fn finite(path: &Path, line: usize, what: &str, s: &str) -> Result<f64, ReportError> {
     match s.parse::<f64>() {
         Ok(x) if x.is_finite() => Ok(x),
         _ => Err(input(
             path,
             line,
-            format!("return '{s}' is not a finite number"),
+            format!("{what} '{s}' is not a finite number"),
         )),
     }
 }
@@ -140,7 +141,7 @@ pub fn read_scores_csv(path: &Path) -> Result<Vec<Record>, ReportError> {
                     seed: int(path, line, "seed", &f[4])?,
                     step: int(path, line, "step", &f[5])?,
                     episode: int(path, line, "episode", &f[6])?,
-                    ret: number(path, line, &f[7])?,
+                    ret: finite(path, line, "return", &f[7])?,
                 },
             ))
         })
@@ -235,7 +236,7 @@ pub fn read_run_dirs(dirs: &[impl AsRef<Path>]) -> Result<Vec<Record>, ReportErr
                     seed: m.seed,
                     step: int(&eval, line, "step", &f[0])?,
                     episode: int(&eval, line, "episode", &f[2])?,
-                    ret: number(&eval, line, &f[3])?,
+                    ret: finite(&eval, line, "return", &f[3])?,
                 },
             ));
         }

@@ -10,7 +10,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use super::ReportError;
-use super::load::{input, read_csv_opt};
+use super::load::{finite, input, read_csv_opt};
 
 /// A published cell: its mean and, where given, its standard deviation over seeds.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -37,17 +37,6 @@ impl Reference {
 
 /// The task name of a group's all-task score in a reference file.
 pub const OVERALL: &str = "overall";
-
-fn finite(path: &Path, line: usize, what: &str, s: &str) -> Result<f64, ReportError> {
-    match s.parse::<f64>() {
-        Ok(x) if x.is_finite() => Ok(x),
-        _ => Err(input(
-            path,
-            line,
-            format!("{what} '{s}' is not a finite number"),
-        )),
-    }
-}
 
 /// Reads a reference file; refuses a cell given twice.
 pub fn read_reference_csv(path: &Path) -> Result<Reference, ReportError> {
