@@ -2,8 +2,8 @@
 """FB's, FB-stack's, FB-M's (GRU in F, B and π) and HILP's training updates in PyTorch (float64), from
 fbm's initial weights, batches and draws.
 
-Reads tests/fixtures/step_inputs_{fb,fb_stack,fbm,hilp}.json (written by fbm: `cargo test --release --test step_golden
--- --ignored write_step_inputs`) and writes tests/fixtures/step_golden_{fb,fb_stack,fbm,hilp}.json, which
+Reads tests/fixtures/step_inputs_{fb,fb_stack,fbm,hilp}.json (written by fbm: `cargo test --release --test suite
+step_golden::write_step_inputs -- --ignored`) and writes tests/fixtures/step_golden_{fb,fb_stack,fbm,hilp}.json, which
 tests/step_golden.rs compares both fbm engines against. FB-stack is the same update on stacked windows: F's
 (s, a) input, the actor's s input and B's input are windows of (o, a) steps, F's and the actor's (s, z) input
 the window's last observation, and its B ends in a ReLU before the normalisation.

@@ -1,6 +1,6 @@
 //! The command line: bad input ends in one clear error and a non-zero exit; the main job runs.
 
-mod common;
+use crate::common;
 
 use std::path::PathBuf;
 use std::process::Output;
@@ -8,7 +8,7 @@ use std::process::Output;
 use common::fbm;
 
 fn temp(name: &str, body: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("fbm-test-cli-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!("fbm-cli-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let p = dir.join(name);
     std::fs::write(&p, body).unwrap();

@@ -1,6 +1,6 @@
 //! Datasets: round trips with exact values, bad input, and every sampler against a naive reference.
 
-mod common;
+use crate::common;
 use common::tmpdir;
 
 use std::path::Path;

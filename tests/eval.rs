@@ -5,7 +5,7 @@
 use std::cell::RefCell;
 use std::path::Path;
 
-mod common;
+use crate::common;
 use common::{fbm, ok, tiny_config, tmpdir};
 
 use burn::backend::NdArray;
@@ -100,6 +100,7 @@ fn recording_fb(domain: Domain) -> Recording {
 /// FB's z is √d · normalise(mean_k r_k B(label_k)), written out here from B's outputs.
 #[test]
 fn task_inference_labels_states_as_written_out() {
+    let _serial = common::serial();
     let domain = Domain::Walker;
     let ds = collect::random::collect(
         domain,
@@ -224,6 +225,7 @@ fn task_inference_labels_states_as_written_out() {
 /// model's; the nominal env's trajectory differs.
 #[test]
 fn evaluation_rolls_out_the_scaled_model() {
+    let _serial = common::serial();
     let domain = Domain::Walker;
     let ds = collect::random::collect(
         domain,
@@ -294,6 +296,7 @@ fn evaluation_rolls_out_the_scaled_model() {
 /// rollouts' occlusion are `none` for `mdp`, and as asked for every other method.
 #[test]
 fn the_oracle_sees_true_states_whatever_the_occlusion() {
+    let _serial = common::serial();
     use fbm::train::config::TrainConfig;
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/smoke.toml");
     for method in ["mdp", "fb", "fbm", "hilp"] {
@@ -353,6 +356,7 @@ fn json(o: &std::process::Output) -> serde_json::Value {
 /// on all four tasks. Bad prompt files are one sentence naming the file, exit 1, and write nothing.
 #[test]
 fn prompts_by_task_rewards_and_z_agree_with_eval() {
+    let _serial = common::serial();
     let dir = tmpdir("prompt");
     let cfg = dir.join("c.toml");
     std::fs::write(&cfg, tiny_config(&dir, 20, 20)).unwrap();
@@ -505,6 +509,7 @@ fn prompts_by_task_rewards_and_z_agree_with_eval() {
 /// rollouts report their distance to the goal; bad goal files are one sentence.
 #[test]
 fn goal_prompts_are_one_labelled_state_with_reward_one() {
+    let _serial = common::serial();
     let dir = tmpdir("goal");
     let cfg = dir.join("c.toml");
     std::fs::write(&cfg, tiny_config(&dir, 20, 20)).unwrap();
@@ -669,6 +674,7 @@ fn goal_prompts_are_one_labelled_state_with_reward_one() {
 /// loses this margin: a random z is what such a z amounts to.
 #[test]
 fn goal_prompts_on_a_trained_oracle_beat_a_random_z() {
+    let _serial = common::serial();
     let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/cheetah_oracle");
     let goals: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(fixture.join("goals.json")).unwrap())

@@ -13,7 +13,7 @@ use fbm::nn::polyak;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-mod common;
+use crate::common;
 use common::{direct_losses, dot, rows};
 
 type B = Autodiff<NdArray>;
@@ -44,6 +44,7 @@ fn sa(obs: &[f32], act: &[f32], od: usize, ad: usize) -> Tensor<I, 2> {
 
 #[test]
 fn losses_equal_a_direct_computation() {
+    let _serial = common::serial();
     let (n, od, ad) = (7, 5, 3);
     let cfg = small_cfg(n);
     let dev = Default::default();
@@ -187,6 +188,7 @@ fn losses_equal_a_direct_computation() {
 /// `k = (s' - s - 1) mod n`, and FB's fixed point is `F(s, a, z)ᵀ B(s') = M(s, s') / ρ(s') = n M(s, s')`.
 #[test]
 fn tabular_chain_successor_measure() {
+    let _serial = common::serial();
     let (n_states, gamma) = (6usize, 0.8f64);
     let bsz = 64;
     let cfg = FbConfig {
@@ -281,6 +283,7 @@ fn tabular_chain_successor_measure() {
 /// (Burn initialises parameters lazily; an unmaterialised clone would draw other values).
 #[test]
 fn targets_start_as_copies_and_records_round_trip() {
+    let _serial = common::serial();
     let (n, od, ad) = (5, 4, 2);
     let cfg = small_cfg(n);
     let dev = Default::default();

@@ -1,6 +1,8 @@
 //! FB-stack (algorithms §3): the stacked network inputs against a direct per-index construction from the
 //! dataset, and the evaluation's sliding windows against the training windows at the same time step.
 
+use crate::common;
+
 use burn::backend::{Autodiff, NdArray};
 use fbm::agents::core::nets::{Archi, Inputs, StackConfig};
 use fbm::agents::core::policy::ActorWindows;
@@ -67,6 +69,7 @@ fn window(
 
 #[test]
 fn stacked_inputs_match_a_direct_construction() {
+    let _serial = common::serial();
     let ds = dataset();
     let views = Views::new(
         &ds,
@@ -143,6 +146,7 @@ fn stacked_inputs_match_a_direct_construction() {
 /// actor input that training built for the window ending at o_τ.
 #[test]
 fn evaluation_windows_are_the_training_windows() {
+    let _serial = common::serial();
     let ds = dataset();
     let views = Views::truth();
     let (od, ad) = (ds.meta.obs_dim, ds.meta.act_dim);
@@ -191,6 +195,7 @@ fn evaluation_windows_are_the_training_windows() {
 /// An FB-stack update runs and learns something: the FB loss falls on a fixed batch of real windows.
 #[test]
 fn fb_stack_updates_reduce_the_loss_on_a_fixed_batch() {
+    let _serial = common::serial();
     let ds = dataset();
     let views = Views::truth();
     let (od, ad) = (ds.meta.obs_dim, ds.meta.act_dim);

@@ -26,7 +26,7 @@ use fbm::nn::polyak;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-mod common;
+use crate::common;
 use common::{assert_close, direct_losses, dot, param_grads, random, rows, t, vals};
 
 type B = Autodiff<NdArray>;
@@ -59,6 +59,7 @@ fn floats(v: &serde_json::Value, key: &str) -> Vec<f32> {
 /// and its gradients, to f32 rounding.
 #[test]
 fn gru_matches_pytorch() {
+    let _serial = common::serial();
     let g = fixture();
     let u = |k: &str| g[k].as_u64().unwrap() as usize;
     let (n, l, i, h) = (u("n"), u("l"), u("input"), u("hidden"));
@@ -127,6 +128,7 @@ fn gru_matches_pytorch() {
 /// PyTorch's U(±1/√H).
 #[test]
 fn gru_equals_a_per_gate_loop() {
+    let _serial = common::serial();
     let (n, l, i, h) = (4, 6, 5, 7);
     let dev = Default::default();
     let gru = Gru::<B>::new(i, h, &dev);
@@ -198,6 +200,7 @@ fn gru_equals_a_per_gate_loop() {
 /// gradient, and the newest step's input gradient alone.
 #[test]
 fn fused_gru_encoder_equals_burn_autodiff() {
+    let _serial = common::serial();
     // one part of the batch on one thread, and three parts on a pool of three threads (`fused::Parts`)
     encoder_equals_burn_autodiff(5, 1);
     encoder_equals_burn_autodiff(40, 3);
@@ -344,6 +347,7 @@ fn zero_padded_windows(
 /// refuse the option in one sentence.
 #[test]
 fn actor_obs_z_memory_trains_on_burn_and_is_refused_elsewhere() {
+    let _serial = common::serial();
     let ds = two_cheetah_episodes();
     let views = Views::new(&ds, Occlusion::None, Occlusion::Flickering { p: 0.3 }, 3);
     let (od, ad) = (ds.meta.obs_dim, ds.meta.act_dim);
@@ -413,6 +417,7 @@ fn actor_obs_z_memory_trains_on_burn_and_is_refused_elsewhere() {
 /// fused engine (the config is checked with the flag's backend).
 #[test]
 fn fbm_with_actor_obs_z_trains_evaluates_and_is_refused_by_fused() {
+    let _serial = common::serial();
     let set = [
         "run.method=fbm",
         "agent.memory.actor_obs_z=true",
@@ -441,6 +446,7 @@ fn fbm_with_actor_obs_z_trains_evaluates_and_is_refused_by_fused() {
 /// the actor loss at the s' windows.
 #[test]
 fn fbm_losses_equal_a_direct_computation() {
+    let _serial = common::serial();
     let ds = two_cheetah_episodes();
     let views = Views::new(
         &ds,
@@ -577,6 +583,7 @@ fn fbm_losses_equal_a_direct_computation() {
 /// for two episodes in lockstep; after `reset`, the same actions again.
 #[test]
 fn carried_state_actions_equal_rerunning_the_prefix() {
+    let _serial = common::serial();
     policy_equals_rerunning(MemoryModel::Gru, 1e-5, false);
     policy_equals_rerunning(MemoryModel::S4d, 1e-5, false);
 }
@@ -586,6 +593,7 @@ fn carried_state_actions_equal_rerunning_the_prefix() {
 /// out here, for the GRU, S4d and (sliding window) the transformer.
 #[test]
 fn actor_obs_z_memory_equals_rerunning_the_prefix() {
+    let _serial = common::serial();
     policy_equals_rerunning(MemoryModel::Gru, 1e-5, true);
     policy_equals_rerunning(MemoryModel::S4d, 1e-5, true);
     policy_equals_rerunning(MemoryModel::Transformer, 1e-6, true);
@@ -595,6 +603,7 @@ fn actor_obs_z_memory_equals_rerunning_the_prefix() {
 /// staggered pairs, zero-padded like training, at positions τ − L + 1 … τ.
 #[test]
 fn transformer_slides_a_window_at_the_env_step_positions() {
+    let _serial = common::serial();
     policy_equals_rerunning(MemoryModel::Transformer, 1e-6, false);
 }
 
@@ -1047,6 +1056,7 @@ fn cue_success(inputs: Inputs, steps: usize) -> (f64, f64) {
 /// `CUE_GRU` sets the memories' GRU width (32).
 #[test]
 fn fbm_remembers_a_cue_that_fb_cannot() {
+    let _serial = common::serial();
     let default_steps = if cue::graded() { 15_000 } else { 5_000 };
     let steps: usize = std::env::var("CUE_STEPS").map_or(default_steps, |s| s.parse().unwrap());
     let only = std::env::var("CUE_ONLY").unwrap_or_default();

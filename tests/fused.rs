@@ -14,7 +14,7 @@ use fbm::nn::memory::{Power, TransformerConfig};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 
-mod common;
+use crate::common;
 
 type B = Autodiff<NdArray>;
 
@@ -265,6 +265,7 @@ fn fused_step_equals_burn_fbm_memory_locations() {
 /// about 7 f32 ulps near ±1), odd, saturating.
 #[test]
 fn fast_tanh_is_accurate() {
+    let _serial = common::serial();
     let mut worst = 0.0f64;
     for i in -2_000_000..=2_000_000 {
         let x = i as f32 * 1e-5;
@@ -286,6 +287,7 @@ fn fast_tanh_is_accurate() {
 /// overlapping ones; `Local` rebases a sub-network to its own slice.
 #[test]
 fn two_mut_and_local_views_name_the_right_slices() {
+    let _serial = common::serial();
     use fbm::nn::fused::layers::{Linear, Local, two_mut, two_mut_at};
     let mut g: Vec<f32> = (0..20).map(|v| v as f32).collect();
     for (a, b) in [(2..5, 9..12), (9..12, 2..5)] {

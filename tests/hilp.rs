@@ -2,7 +2,7 @@
 //! direct computation written out here, the fused step against Burn's autodiff step, φ's temporal distances
 //! on a chain whose distances are known, least-squares task inference, and exact resume through the CLI.
 
-mod common;
+use crate::common;
 
 use burn::backend::{Autodiff, NdArray};
 use burn::module::AutodiffModule;
@@ -58,6 +58,7 @@ fn max_diff(a: &[f64], b: &[f64]) -> f64 {
 /// Moore–Penrose conditions; least squares recovers the weights of an exactly linear target.
 #[test]
 fn pseudo_inverse_and_least_squares_match_closed_forms() {
+    let _serial = common::serial();
     let mut rng = StdRng::seed_from_u64(0);
     let d = 7;
     // full rank: a = xᵀx + I
@@ -487,6 +488,7 @@ fn fused_step_equals_burn_hilp_m() {
 /// zero-padded before the episode start, exactly as a window written out by hand here.
 #[test]
 fn hilp_m_goal_windows_end_at_the_goal() {
+    let _serial = common::serial();
     use fbm::data::sampler::{
         HilpWindowBatch, WindowSpec, gather_hilp_windows, hilp_goal_row, plan_hilp_windows,
     };
@@ -712,6 +714,7 @@ fn hilp_task_inference_recovers_linear_rewards() {
 /// interrupted at N, on Burn and on the fused engine; `fbm eval` runs the checkpoint.
 #[test]
 fn hilp_resume_continues_exactly() {
+    let _serial = common::serial();
     for (method, backend) in [
         ("hilp", "ndarray"),
         ("hilp", "fused"),
@@ -773,6 +776,7 @@ fn hilp_resume_continues_exactly() {
 /// Bad `[agent]` input for HILP and HILP-M is one sentence naming the key, and exit 1.
 #[test]
 fn hilp_bad_agent_keys_are_one_clear_error() {
+    let _serial = common::serial();
     let cfg = concat!(
         env!("CARGO_MANIFEST_DIR"),
         "/configs/hilp_m/walker_flickering.toml"

@@ -2,7 +2,7 @@
 //! trained or evaluated on. Every case is a seeded corruption of a real file: bit flips, zeroed ranges,
 //! truncations and swapped blocks or files.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 

@@ -3,7 +3,7 @@
 //! them, `MUJOCO_GL=egl`, on the GL implementation states.json names), frames change as an episode runs, the
 //! GIF holds the frames and size asked for, and a machine without EGL gets one sentence and no file.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 

@@ -4,7 +4,7 @@
 //! collection run's exact resume after a real kill (`fbm collect` killed, rerun, the same file as an
 //! uninterrupted run).
 
-mod common;
+use crate::common;
 
 use burn::backend::{Autodiff, NdArray};
 use burn::module::AutodiffModule;
@@ -332,6 +332,7 @@ fn fused_update_matches_burn_step_by_step() {
 
 #[test]
 fn fused_batch_norm_matches_autodiff() {
+    let _serial = common::serial();
     let (n, d) = (9, 4);
     let mut rng = StdRng::seed_from_u64(1);
     let x: Vec<f32> = (0..n * d)
@@ -359,6 +360,7 @@ fn fused_batch_norm_matches_autodiff() {
 
 #[test]
 fn running_statistics_follow_chan_from_the_prior() {
+    let _serial = common::serial();
     let mut rms = RunningMeanStd::default();
     let a = [1.0f32, 2.0, 4.0];
     let b = [0.5f32, 0.5, 3.0, 7.0];
@@ -518,6 +520,7 @@ fn killed_and_resumed(dir: &std::path::Path, args_for: impl Fn(&std::path::Path)
 
 #[test]
 fn a_killed_collection_resumes_to_the_same_file() {
+    let _serial = common::serial();
     let dir = common::tmpdir("rnd-resume");
     killed_and_resumed(&dir, |out| collect_args(out, "3"));
     let whole = dir.join("whole.parquet");
@@ -533,12 +536,14 @@ fn a_killed_collection_resumes_to_the_same_file() {
 /// resumed ndarray collection must still end with the same file (the checkpoint's `state.json` holds them).
 #[test]
 fn a_killed_burn_collection_resumes_to_the_same_file() {
+    let _serial = common::serial();
     let dir = common::tmpdir("rnd-resume-burn");
     killed_and_resumed(&dir, |out| collect_args_on(out, "5", "ndarray", 4000));
 }
 
 #[test]
 fn bad_collection_settings_end_in_one_sentence() {
+    let _serial = common::serial();
     let dir = common::tmpdir("rnd-bad");
     let out = dir.join("x.parquet");
     let o = run_fbm(&collect_args_on(&out, "0", "fused", 1500));
@@ -579,6 +584,7 @@ fn bad_collection_settings_end_in_one_sentence() {
 
 #[test]
 fn training_collects_a_missing_rnd_dataset_first() {
+    let _serial = common::serial();
     let dir = common::tmpdir("rnd-train");
     let collect_cfg = dir.join("collect.toml");
     std::fs::write(

@@ -12,7 +12,7 @@ use fbm::nn::memory::{S4d, S4dEncoder};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-mod common;
+use crate::common;
 use common::{memory_end_to_end, t, vals};
 
 type I = NdArray;
@@ -86,6 +86,7 @@ fn recurrence(layer: &S4d<I>, u: &[Vec<Vec<f64>>]) -> Vec<Vec<Vec<f64>>> {
 
 #[test]
 fn s4d_convolution_and_step_modes_equal_the_explicit_recurrence() {
+    let _serial = common::serial();
     let (n, l, h, m) = (2, 64, 3, 16);
     let dev = Default::default();
     I::seed(&dev, 5);
@@ -146,6 +147,7 @@ fn s4d_convolution_and_step_modes_equal_the_explicit_recurrence() {
 
 #[test]
 fn s4d_encoder_carried_state_equals_reencoding_the_prefix() {
+    let _serial = common::serial();
     let (n, step_dim, p, m, out, l) = (3, 5, 8, 4, 6, 20);
     let dev = Default::default();
     I::seed(&dev, 1);
@@ -176,6 +178,7 @@ fn s4d_encoder_carried_state_equals_reencoding_the_prefix() {
 
 #[test]
 fn s4d_gradients_reach_every_parameter() {
+    let _serial = common::serial();
     let (n, step_dim, p, m, out, l) = (4, 3, 6, 4, 5, 10);
     let dev = Default::default();
     B::seed(&dev, 4);
@@ -211,6 +214,7 @@ fn s4d_gradients_reach_every_parameter() {
 
 #[test]
 fn fbm_with_s4d_memory_trains_and_evaluates_on_ndarray_and_fused() {
+    let _serial = common::serial();
     let set = [
         "run.method=fbm",
         "agent.memory.model=\"s4d\"",
@@ -228,6 +232,7 @@ fn fbm_with_s4d_memory_trains_and_evaluates_on_ndarray_and_fused() {
 /// and the linears), the input gradient, and the newest step's input gradient for each `Keep`.
 #[test]
 fn fused_s4d_encoder_equals_burn_autodiff() {
+    let _serial = common::serial();
     use burn::module::AutodiffModule;
     use fbm::nn::fused::burn_io::parameters;
     use fbm::nn::fused::layers::ParamIndex;

@@ -5,7 +5,7 @@
 //! §1–§5), and by both fbm engines (Burn's autodiff and the fused CPU step).
 //!
 //! `tests/fixtures/step_inputs_*.json` (weights, batches, draws) are written by fbm (`cargo test --release
-//! --test step_golden -- --ignored write_`); the script reads them and writes
+//! --test suite step_golden::write_ -- --ignored`); the script reads them and writes
 //! `tests/fixtures/step_golden_*.json` (the losses, F ∪ B's FB-loss gradients before the ±1 clamp, and every
 //! weight after each update: F, B, the actor and both targets; for HILP φ₁, φ₂, ψ, the actor, their targets
 //! and φ̄).
@@ -28,7 +28,7 @@ use rand::SeedableRng;
 use rand::rngs::StdRng;
 use serde_json::{Value, json};
 
-mod common;
+use crate::common;
 
 type B = Autodiff<NdArray>;
 
@@ -151,6 +151,7 @@ fn draws(inputs: Inputs, rng: &mut StdRng) -> (StepInputs, StepNoise) {
 #[test]
 #[ignore = "writes tests/fixtures/step_inputs_*.json; run by hand before scripts/make_step_golden.py"]
 fn write_step_inputs() {
+    let _serial = common::serial();
     let dev = Default::default();
     let c = cfg();
     for (name, inputs) in cases() {
@@ -378,13 +379,13 @@ fn fbm_memory_on_b_update_matches_pytorch() {
 /// made (f32 here, by the other tests), so the float64 graph runs in a child process of this test binary
 /// ([`float64_gradients_child`]), which checks that its tensors really are float64.
 fn float64_gradients(name: &str) -> f32 {
+    // the child's test name: this module's path inside the test crate (`step_golden::…` in the suite)
+    let child = match module_path!().split_once("::") {
+        Some((_, module)) => format!("{module}::float64_gradients_child"),
+        None => "float64_gradients_child".to_string(),
+    };
     let out = std::process::Command::new(std::env::current_exe().unwrap())
-        .args([
-            "--exact",
-            "float64_gradients_child",
-            "--ignored",
-            "--nocapture",
-        ])
+        .args(["--exact", &child, "--ignored", "--nocapture"])
         .env("FBM_STEP_GOLDEN_CASE", name)
         .output()
         .unwrap();
@@ -402,6 +403,7 @@ fn float64_gradients(name: &str) -> f32 {
 #[test]
 #[ignore = "run by float64_gradients in a process of its own"]
 fn float64_gradients_child() {
+    let _serial = common::serial();
     type B64 = Autodiff<NdArray<f64>>;
     let Ok(name) = std::env::var("FBM_STEP_GOLDEN_CASE") else {
         return;
@@ -533,6 +535,7 @@ fn hilp_draws(inputs: Inputs, rng: &mut StdRng) -> (HilpInputs, StepNoise) {
 #[test]
 #[ignore = "writes tests/fixtures/step_inputs_hilp*.json; run by hand before scripts/make_step_golden.py"]
 fn write_hilp_step_inputs() {
+    let _serial = common::serial();
     let dev = Default::default();
     let c = hilp_cfg();
     for (name, inputs) in hilp_cases() {

@@ -3,7 +3,7 @@
 //! every cell once, with the same files as an uninterrupted sweep; failed and unbuildable cells never block
 //! the others; the Slurm array script. (The real Slurm cluster test is scripts/test_slurm.sh.)
 
-mod common;
+use crate::common;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

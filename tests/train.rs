@@ -1,6 +1,6 @@
 //! `fbm train` / `fbm eval` end to end: the smoke config, exact resume, bad input, flat memory.
 
-mod common;
+use crate::common;
 
 use burn::module::AutodiffModule;
 use std::path::{Path, PathBuf};
@@ -30,6 +30,7 @@ fn load_agent(dir: &Path) -> (FbAgent<B>, u64) {
 
 #[test]
 fn smoke_config_trains_evaluates_and_reports() {
+    let _serial = common::serial();
     let dir = tmpdir("smoke");
     let run = dir.join("run");
     let o = fbm(&[
@@ -90,18 +91,21 @@ fn smoke_config_trains_evaluates_and_reports() {
 /// Same weights after N + M steps whether or not the run was interrupted at N.
 #[test]
 fn resume_continues_exactly() {
+    let _serial = common::serial();
     resume_check("fb", "ndarray");
 }
 
 /// FB-stack too (windows, stacked inputs, sliding-window evaluation).
 #[test]
 fn fb_stack_resume_continues_exactly() {
+    let _serial = common::serial();
     resume_check("fb_stack", "ndarray");
 }
 
 /// The hand-written CPU step: its state goes through the Burn agent at each checkpoint and comes back exactly.
 #[test]
 fn fused_backend_resume_continues_exactly() {
+    let _serial = common::serial();
     resume_check("fb", "fused");
     resume_check("fb_stack", "fused");
 }
@@ -109,6 +113,7 @@ fn fused_backend_resume_continues_exactly() {
 /// FB-M (GRU memory on F, B and π; carried-state evaluation), on Burn and on the fused engine.
 #[test]
 fn fbm_resume_continues_exactly() {
+    let _serial = common::serial();
     resume_check("fbm", "ndarray");
     resume_check("fbm", "fused");
 }
@@ -117,6 +122,7 @@ fn fbm_resume_continues_exactly() {
 /// (its own masks, from each update's dropout seed); and S4d on the fused engine.
 #[test]
 fn fbm_transformer_resume_continues_exactly() {
+    let _serial = common::serial();
     resume_check("fbm:transformer", "ndarray");
     resume_check("fbm:transformer", "fused");
     resume_check("fbm:s4d", "fused");
@@ -184,6 +190,7 @@ fn resume_check(method: &str, backend: &str) {
 
 #[test]
 fn bad_input_is_one_clear_error_and_leaves_no_run_directory() {
+    let _serial = common::serial();
     let dir = tmpdir("bad");
     let run = dir.join("run");
     let write = |name: &str, text: String| {
@@ -318,6 +325,7 @@ fn bad_input_is_one_clear_error_and_leaves_no_run_directory() {
 /// weights and CSVs of an uninterrupted run.
 #[test]
 fn killed_run_resumes_from_its_last_checkpoint_exactly() {
+    let _serial = common::serial();
     use rand::{Rng, SeedableRng};
     let dir = tmpdir("kill");
     let cfg = dir.join("c.toml");
@@ -401,6 +409,7 @@ fn killed_run_resumes_from_its_last_checkpoint_exactly() {
 /// refuses loops and missing bases with the file named.
 #[test]
 fn configs_resolve_through_their_bases() {
+    let _serial = common::serial();
     use fbm::train::config::TrainConfig;
     let mut n = 0;
     for folder in [

@@ -18,7 +18,7 @@ use fbm::nn::memory::{Positions, TransformerConfig, TransformerEncoder};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-mod common;
+use crate::common;
 use common::{fbm, memory_end_to_end, t, vals};
 
 type I = NdArray;
@@ -215,6 +215,7 @@ fn small_encoder<Bk: Backend>(
 
 #[test]
 fn transformer_equals_a_direct_computation_at_every_position() {
+    let _serial = common::serial();
     let (n, step_dim, out, l) = (3, 4, 5, 7);
     let enc =
         small_encoder::<I>(step_dim, out, 0.0, 1).map(&mut Randomize(StdRng::seed_from_u64(2)));
@@ -275,6 +276,7 @@ fn transformer_equals_a_direct_computation_at_every_position() {
 
 #[test]
 fn sinusoidal_positions_and_window_positions() {
+    let _serial = common::serial();
     let pos = [0.0f32, 1.0, -3.0, 500.0];
     let pe = vals(sinusoidal::<I>(&pos, 6, &Default::default()));
     for (r, &p) in pos.iter().enumerate() {
@@ -300,6 +302,7 @@ fn sinusoidal_positions_and_window_positions() {
 
 #[test]
 fn power_iteration_step_and_convergence() {
+    let _serial = common::serial();
     let dev = Default::default();
     I::seed(&dev, 5);
     let (i, o) = (5, 4);
@@ -360,6 +363,7 @@ fn power_iteration_step_and_convergence() {
 
 #[test]
 fn transformer_gradients_reach_every_parameter_and_not_u_v() {
+    let _serial = common::serial();
     let (n, step_dim, out, l) = (4, 3, 5, 6);
     let enc = small_encoder::<B>(step_dim, out, 0.05, 4);
     let mut rng = StdRng::seed_from_u64(8);
@@ -423,6 +427,7 @@ fn transformer_gradients_reach_every_parameter_and_not_u_v() {
 
 #[test]
 fn fbm_with_transformer_memory_trains_and_evaluates_on_ndarray_and_fused() {
+    let _serial = common::serial();
     let set = [
         "run.method=fbm",
         "agent.memory.model=\"transformer\"",
@@ -456,6 +461,7 @@ fn fbm_with_transformer_memory_trains_and_evaluates_on_ndarray_and_fused() {
 /// gradient and the newest step's; its power iteration on the buffer equals the Burn model's.
 #[test]
 fn fused_transformer_encoder_equals_burn_autodiff() {
+    let _serial = common::serial();
     use burn::module::AutodiffModule;
     use fbm::nn::fused::burn_io::parameters;
     use fbm::nn::fused::layers::ParamIndex;
@@ -641,6 +647,7 @@ fn stepped(
 /// v alone. fbm's earlier schedule: one step of the online networks, u and v averaged into the targets.
 #[test]
 fn training_runs_the_power_schedule_asked_for() {
+    let _serial = common::serial();
     use fbm::agents::fb::FbAgent;
     use fbm::nn::memory::Power;
     let (n, od, ad) = (8, 5, 2);
@@ -731,6 +738,7 @@ fn training_runs_the_power_schedule_asked_for() {
 /// the graph (none on a plain backend).
 #[test]
 fn train_mode_copies_apply_dropout_off_the_graph() {
+    let _serial = common::serial();
     use fbm::agents::fb::FbAgent;
     let (n, step_dim, out, l) = (4, 3, 5, 6);
     let enc = small_encoder::<I>(step_dim, out, 0.5, 1);

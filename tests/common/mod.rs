@@ -7,17 +7,21 @@ use std::process::{Command, Output};
 use fbm::agents::core::nets::Archi;
 use fbm::agents::fb::FbConfig;
 
-/// Burn's ndarray backend draws initial weights from one process-wide generator (`B::seed`), and the
-/// harness runs a crate's tests in parallel: tests that build agents hold this lock, so each starts from the
-/// same weights in every run.
+/// Burn's ndarray backend draws initial weights and dropout masks from one process-wide generator
+/// (`B::seed`), and the harness runs the suite's tests in parallel: every test that builds or trains a Burn
+/// module in this process holds this lock, so each starts from the same weights in every run. (Tests that
+/// only run the `fbm` binary need not.)
 pub fn serial() -> std::sync::MutexGuard<'static, ()> {
     static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
     SERIAL.lock().unwrap_or_else(|e| e.into_inner())
 }
 
-/// A fresh, empty folder under the system temp dir, unique to this test process.
+/// A fresh, empty folder under the system temp dir, unique to this call: the tests of every module share one
+/// process, and two of them may ask for the same name.
 pub fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("fbm-test-{name}-{}", std::process::id()));
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let k = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let d = std::env::temp_dir().join(format!("fbm-test-{name}-{}-{k}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
