@@ -355,9 +355,9 @@ fn reference_means_stand_beside_the_cells_in_the_papers_column_order() {
     let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
     for want in [
         "| environment | setting | task | fb | hilp | fb_stack | fbm | zeta | mdp |",
-        "| walker | noisy | stand | 100.0 ± 0.0 (339) | 200.0 ± 0.0 | 300.0 ± 0.0 | **400.0 ± 0.0** (434.5) | 50.0 ± 0.0 | – |",
-        "| walker | none | stand | – | – | – | – | – | **900.0 ± 0.0** (871) |",
-        "| walker | noisy | **IQM (95% CI)** | 100.0 [100.0, 100.0] | 200.0 [200.0, 200.0] | 300.0 [300.0, 300.0] | **400.0 [400.0, 400.0]** (711) | 50.0 [50.0, 50.0] | – |",
+        "| walker | noisy | stand | 100.0 ± 0.0 (339 ± 47) | 200.0 ± 0.0 | 300.0 ± 0.0 | **400.0 ± 0.0** (434.5) | 50.0 ± 0.0 | – |",
+        "| walker | none | stand | – | – | – | – | – | **900.0 ± 0.0** (871 ± 43) |",
+        "| walker | noisy | **IQM (95% CI)** | 100.0 [100.0, 100.0] | 200.0 [200.0, 200.0] | 300.0 [300.0, 300.0] | **400.0 [400.0, 400.0]** (711 ± 21) | 50.0 [50.0, 50.0] | – |",
         "paper.csv`",
     ] {
         assert!(md.contains(want), "missing {want:?} in\n{md}");

@@ -486,23 +486,6 @@ pub struct ReportOutput {
     pub reference_cited: Option<(usize, usize)>,
 }
 
-/// How many of `reference`'s cells name a (method, domain, setting) of `results` and one of its tasks (or
-/// `overall`), that is, appear in `tables.md`.
-fn cited(results: &[GroupResult], reference: &Reference) -> usize {
-    reference
-        .cells
-        .keys()
-        .filter(|(m, d, s, t)| {
-            results.iter().any(|r| {
-                &r.method == m
-                    && &r.domain == d
-                    && &r.setting == s
-                    && (t == reference::OVERALL || r.task_scores.contains_key(t))
-            })
-        })
-        .count()
-}
-
 /// The whole report from `records` into the folder `out` (tables.md, summary.csv / .json, report.json and
 /// the figures), which appears complete or not at all.
 pub fn write_report(
@@ -537,15 +520,12 @@ pub fn write_report(
         })
         .collect::<Result<Vec<_>, _>>()?;
     let stats_s = t.elapsed().as_secs_f64();
+    let norm = o.normalise_by;
+    let (tables, cited) = tables::tables_md_citing(&results, &summary, norm, o.reference.as_ref());
     let files = crate::atomic::replace_dir(
         out,
         |tmp| -> Result<Vec<String>, ReportError> {
-            let norm = o.normalise_by;
-            write_file(
-                tmp,
-                "tables.md",
-                tables_md(&results, &summary, norm, o.reference.as_ref()).as_bytes(),
-            )?;
+            write_file(tmp, "tables.md", tables.as_bytes())?;
             write_file(tmp, "summary.csv", summary_csv(&summary).as_bytes())?;
             write_file(tmp, "summary.json", pretty(&summary).as_bytes())?;
             let selected: Vec<_> = results
@@ -580,10 +560,7 @@ pub fn write_report(
         io_err,
     )?;
     Ok(ReportOutput {
-        reference_cited: o
-            .reference
-            .as_ref()
-            .map(|r| (cited(&results, r), r.cells.len())),
+        reference_cited: o.reference.as_ref().map(|r| (cited, r.cells.len())),
         summary,
         poi,
         files,

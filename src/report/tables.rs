@@ -1,5 +1,6 @@
 //! `tables.md`: the paper's Tables 3 and 4 in markdown, optionally beside a published table.
 
+use std::cell::RefCell;
 use std::collections::BTreeSet;
 
 use super::reference::{OVERALL, Reference};
@@ -8,14 +9,24 @@ use super::{GroupResult, SummaryRow, methods, stats};
 /// The layout of the paper's Tables 3 and 4: environment × setting × task rows, one column per method in
 /// the paper's order (mean ± std over seeds at the selected step), the best mean of each row in bold, then
 /// the IQM rows. With a `reference`, each cell the reference also has ends with its published mean in
-/// parentheses (a task's mean beside a task cell, the group's `overall` score beside its IQM row); the bold
-/// still marks this report's best.
+/// parentheses (a task's mean beside a task cell, the group's `overall` score beside its IQM row), with its
+/// standard deviation where the reference gives one; the bold still marks this report's best.
 pub fn tables_md(
     results: &[GroupResult],
     summary: &[SummaryRow],
     normalised: Option<&str>,
     reference: Option<&Reference>,
 ) -> String {
+    tables_md_citing(results, summary, normalised, reference).0
+}
+
+/// [`tables_md`], and how many of the reference's cells the table cites.
+pub fn tables_md_citing(
+    results: &[GroupResult],
+    summary: &[SummaryRow],
+    normalised: Option<&str>,
+    reference: Option<&Reference>,
+) -> (String, usize) {
     let ms = methods(results);
     let mut out = String::new();
     out += &match normalised {
@@ -26,7 +37,7 @@ pub fn tables_md(
     };
     if let Some(r) = reference {
         out += &format!(
-            "In parentheses: the published mean of the same cell (`{}`).\n\n",
+            "In parentheses: the published mean (± std over its seeds, where given) of the same cell (`{}`).\n\n",
             r.label
         );
     }
@@ -43,11 +54,22 @@ pub fn tables_md(
             format!("{x:.1}")
         }
     };
-    let published =
-        |m: &str, d: &str, s: &str, t: &str| match reference.and_then(|r| r.get(m, d, s, t)) {
-            Some(p) => format!(" ({})", p.mean),
-            None => String::new(),
-        };
+    // the reference cells printed, so that the count fbm report prints is the table's own
+    let cited = RefCell::new(BTreeSet::new());
+    let published = |m: &str, d: &str, s: &str, t: &str| match reference
+        .and_then(|r| r.get(m, d, s, t))
+    {
+        Some(p) => {
+            cited
+                .borrow_mut()
+                .insert((m.to_string(), d.to_string(), s.to_string(), t.to_string()));
+            match p.std {
+                Some(sd) => format!(" ({} ± {sd})", p.mean),
+                None => format!(" ({})", p.mean),
+            }
+        }
+        None => String::new(),
+    };
     for (d, s) in &groups {
         let tasks: BTreeSet<String> = results
             .iter()
@@ -116,5 +138,6 @@ pub fn tables_md(
             .collect();
         out += &format!("| {d} | {s} | **IQM (95% CI)** | {} |\n", cells.join(" | "));
     }
-    out
+    let n = cited.borrow().len();
+    (out, n)
 }
