@@ -96,6 +96,14 @@ fn protocol_selects_steps_and_aggregates_as_specified() {
         md.contains("| walker | noisy | run | 60.0 ± 10.0 | **70.0 ± 10.0** |"),
         "{md}"
     );
+    // the learning curves, from the all-task scores worked out above: fb selects 20, fbm 10
+    for want in [
+        "| environment | setting | method | seeds | 10 | 20 |",
+        "| walker | noisy | fb | 2 | 85.0 | **130.0** |",
+        "| walker | noisy | fbm | 2 | **285.0** | 220.0 |",
+    ] {
+        assert!(md.contains(want), "missing {want:?} in\n{md}");
+    }
     // normalised by fb: fb's per-task means at its step are stand 200, run 60
     let norm = evaluate(&Scores::from_records(&records), Some("fb")).unwrap();
     let fbm_n = norm.iter().find(|r| r.method == "fbm").unwrap();

@@ -138,6 +138,48 @@ pub fn tables_md_citing(
             .collect();
         out += &format!("| {d} | {s} | **IQM (95% CI)** | {} |\n", cells.join(" | "));
     }
+    out += &curves_md(results, &ms, fmt);
     let n = cited.borrow().len();
     (out, n)
+}
+
+/// The learning curves as a table: per group, the all-task score (mean over tasks, then seeds) at every
+/// evaluated step, the selected step's in bold. It shows what the selection rule (the step with the highest
+/// all-task score) chose from: an early peak that later steps lose, or a curve still rising at the end.
+fn curves_md(results: &[GroupResult], ms: &[String], fmt: impl Fn(f64) -> String) -> String {
+    let steps: BTreeSet<u64> = results
+        .iter()
+        .flat_map(|r| r.curve.keys().copied())
+        .collect();
+    let mut out = String::from(
+        "\nAll-task score (mean over tasks, then seeds) at each evaluated step; the selected step's in bold.\n\n",
+    );
+    out += "| environment | setting | method | seeds |";
+    for st in &steps {
+        out += &format!(" {st} |");
+    }
+    out += &format!("\n|---|---|---|---|{}\n", "---|".repeat(steps.len()));
+    let mut rows: Vec<&GroupResult> = results.iter().collect();
+    let rank = |m: &str| ms.iter().position(|x| x == m);
+    rows.sort_by(|a, b| {
+        (&a.domain, &a.setting, rank(&a.method)).cmp(&(&b.domain, &b.setting, rank(&b.method)))
+    });
+    for r in rows {
+        out += &format!(
+            "| {} | {} | {} | {} |",
+            r.domain,
+            r.setting,
+            r.method,
+            r.seeds.len()
+        );
+        for st in &steps {
+            out += &match r.curve.get(st) {
+                Some(x) if *st == r.selected_step => format!(" **{}** |", fmt(*x)),
+                Some(x) => format!(" {} |", fmt(*x)),
+                None => " – |".into(),
+            };
+        }
+        out += "\n";
+    }
+    out
 }
