@@ -87,7 +87,7 @@ fn protocol_selects_steps_and_aggregates_as_specified() {
             .any(|r| r.method == "fbm" && r.group == "walker/noisy")
     );
     // the table: mean ± std (population) over seeds, best in bold
-    let md = report::tables_md(&results, &rows, None, None);
+    let (md, _) = report::tables_md(&results, &rows, None, None);
     assert!(
         md.contains("| walker | noisy | stand | 200.0 ± 100.0 | **500.0 ± 100.0** |"),
         "{md}"

@@ -521,7 +521,7 @@ pub fn write_report(
         .collect::<Result<Vec<_>, _>>()?;
     let stats_s = t.elapsed().as_secs_f64();
     let norm = o.normalise_by;
-    let (tables, cited) = tables::tables_md_citing(&results, &summary, norm, o.reference.as_ref());
+    let (tables, cited) = tables_md(&results, &summary, norm, o.reference.as_ref());
     let files = crate::atomic::replace_dir(
         out,
         |tmp| -> Result<Vec<String>, ReportError> {

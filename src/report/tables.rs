@@ -10,18 +10,9 @@ use super::{GroupResult, SummaryRow, methods, stats};
 /// the paper's order (mean ± std over seeds at the selected step), the best mean of each row in bold, then
 /// the IQM rows. With a `reference`, each cell the reference also has ends with its published mean in
 /// parentheses (a task's mean beside a task cell, the group's `overall` score beside its IQM row), with its
-/// standard deviation where the reference gives one; the bold still marks this report's best.
+/// standard deviation where the reference gives one; the bold still marks this report's best. Returns the
+/// markdown and how many of the reference's cells it cites.
 pub fn tables_md(
-    results: &[GroupResult],
-    summary: &[SummaryRow],
-    normalised: Option<&str>,
-    reference: Option<&Reference>,
-) -> String {
-    tables_md_citing(results, summary, normalised, reference).0
-}
-
-/// [`tables_md`], and how many of the reference's cells the table cites.
-pub fn tables_md_citing(
     results: &[GroupResult],
     summary: &[SummaryRow],
     normalised: Option<&str>,
