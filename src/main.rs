@@ -70,8 +70,19 @@ fn keep_freed_memory() {
     }
 }
 
+/// Writing to a closed pipe (`fbm sweep status DIR | head`) ends the process quietly, as it does for other
+/// Unix tools, instead of Rust's default of ignoring SIGPIPE and panicking in `println!`.
+fn die_quietly_on_closed_pipe() {
+    #[cfg(unix)]
+    // SAFETY: restores the default disposition of one signal, once, before any other thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() {
     keep_freed_memory();
+    die_quietly_on_closed_pipe();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Rollout(a) => rollout(a),

@@ -93,6 +93,37 @@ fn replay_and_relabel_reject_bad_input() {
     );
 }
 
+/// Unix convention: a program whose reader has gone (`fbm ... | head`) is ended by SIGPIPE, silently; it
+/// must not panic with "failed printing to stdout" (Rust's default ignores SIGPIPE).
+#[cfg(unix)]
+#[test]
+fn a_closed_stdout_pipe_ends_the_process_quietly() {
+    use std::os::fd::{FromRawFd, OwnedFd};
+    use std::os::unix::process::ExitStatusExt;
+    let mut fds = [0; 2];
+    // SAFETY: pipe writes two new descriptors into fds; each is owned by exactly one OwnedFd below.
+    assert_eq!(unsafe { libc::pipe(fds.as_mut_ptr()) }, 0);
+    let (read_end, write_end) =
+        unsafe { (OwnedFd::from_raw_fd(fds[0]), OwnedFd::from_raw_fd(fds[1])) };
+    drop(read_end);
+    let out = common::fbm_command(&["env", "tasks"])
+        .stdout(std::process::Stdio::from(write_end))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !stderr.contains("panicked"),
+        "fbm panicked on a closed pipe: {stderr}"
+    );
+    assert_eq!(
+        out.status.signal(),
+        Some(libc::SIGPIPE),
+        "{:?}, stderr: {stderr}",
+        out.status
+    );
+    assert!(stderr.is_empty(), "stderr: {stderr}");
+}
+
 #[test]
 fn bad_arguments_are_rejected() {
     let out = fbm(&["rollout", "--occlusion", "foggy"]);
