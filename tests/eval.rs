@@ -682,6 +682,20 @@ fn goal_prompts_on_a_trained_oracle_beat_a_random_z() {
     let goals = goals["goals"].as_array().unwrap();
     assert_eq!(goals.len(), 8);
     let dir = tmpdir("goal_oracle");
+    // the fixture's dataset, collected as its README says (its config names the path it was made at)
+    let dataset = dir.join("cheetah_random_20.parquet");
+    let ds = dataset.to_str().unwrap();
+    common::ok(&fbm(&[
+        "collect",
+        "--domain",
+        "cheetah",
+        "--episodes",
+        "20",
+        "--seed",
+        "0",
+        "--out",
+        ds,
+    ]));
     // per goal: (final, closest, mean) averaged over the episodes, for the goal's z and a random z
     let mut goal_z = Vec::new();
     let mut random_z = Vec::new();
@@ -703,6 +717,8 @@ fn goal_prompts_on_a_trained_oracle_beat_a_random_z() {
                 "2",
                 "--seed",
                 "1",
+                "--dataset",
+                ds,
                 "--json",
             ];
             if random {

@@ -344,7 +344,11 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
         kind,
         dataset,
         views,
-    } = super::train::load_for_eval(&a.model.checkpoint, a.model.backend)?;
+    } = super::train::load_for_eval(
+        &a.model.checkpoint,
+        a.model.backend,
+        a.model.dataset.as_deref(),
+    )?;
     let f = cfg.views().0;
     let domain = cfg.env.domain;
     let task: Task = match &a.task {

@@ -216,7 +216,7 @@ fn checkpoint_clips(a: &RenderArgs) -> Result<Clips> {
             kind,
             dataset,
             views,
-        } = super::train::load_for_eval(path, a.backend)?;
+        } = super::train::load_for_eval(path, a.backend, None)?;
         let d = cfg.env.domain;
         if let Some(first) = domain
             && first != d

@@ -60,6 +60,10 @@ pub(crate) struct ModelArgs {
     /// Labelled samples for task inference.
     #[arg(long)]
     pub(crate) labels: Option<usize>,
+    /// The run's dataset where it lies elsewhere on this machine (default: the path in the run's config;
+    /// for a run trained on one dataset).
+    #[arg(long)]
+    pub(crate) dataset: Option<PathBuf>,
     /// Occlusion of the rollouts' observations (default: the run's F/π occlusion).
     #[arg(long)]
     pub(crate) occlusion: Option<Occlusion>,
@@ -223,20 +227,32 @@ pub(crate) struct Loaded {
 }
 
 /// Resolves a checkpoint (or a run directory's latest) and loads the dataset task inference reads.
+/// `dataset` replaces the path of the run's one dataset.
 pub(crate) fn load_for_eval(
     checkpoint: &std::path::Path,
     backend: Option<fbm::backend::Compute>,
+    dataset: Option<&std::path::Path>,
 ) -> Result<Loaded> {
     use fbm::train;
     let ckpt = train::checkpoint::resolve(checkpoint)?;
-    let (state, cfg) = train::checkpoint::read_state(&ckpt)?;
+    let (state, mut cfg) = train::checkpoint::read_state(&ckpt)?;
+    if let Some(path) = dataset {
+        anyhow::ensure!(
+            cfg.data.datasets.len() == 1,
+            "{}: the run trained on {} datasets; --dataset replaces the path of a run's one dataset",
+            ckpt.display(),
+            cfg.data.datasets.len()
+        );
+        cfg.data.datasets[0].path = path.to_path_buf();
+        cfg.data.datasets[0].collect = None;
+    }
     // evaluation runs on a Burn backend (the fused engine trains only)
     let kind = backend.unwrap_or(cfg.run.backend).backend;
     anyhow::ensure!(kind.compiled(), fbm::backend::MissingBackend(kind));
     let mut missing = cfg.data.datasets.iter().filter(|d| !d.path.exists());
     if let Some(d) = missing.next() {
         anyhow::bail!(
-            "{}: the run's dataset {} is missing; task inference needs its labelled states",
+            "{}: the run's dataset {} is missing; task inference needs its labelled states (`--dataset PATH` of `fbm eval` or `fbm prompt` names where it lies on this machine)",
             ckpt.display(),
             d.path.display()
         );
@@ -263,7 +279,11 @@ pub(crate) fn evaluate(a: EvalArgs) -> Result<()> {
         kind,
         dataset,
         views,
-    } = load_for_eval(&a.model.checkpoint, a.model.backend)?;
+    } = load_for_eval(
+        &a.model.checkpoint,
+        a.model.backend,
+        a.model.dataset.as_deref(),
+    )?;
     let f = cfg.views().0;
     let tasks = if a.tasks.is_empty() {
         cfg.tasks().map_err(anyhow::Error::msg)?
