@@ -646,6 +646,10 @@ fn goal_prompts_are_one_labelled_state_with_reward_one() {
             "found 2 `phys_` columns, but a cheetah physics state has 18",
         ),
         (vec!["--goal-row", "99999999"], "past the dataset"),
+        (
+            vec!["--goal-row", "0", "--dataset", "/nonexistent/moved.parquet"],
+            "the run's dataset /nonexistent/moved.parquet is missing",
+        ),
     ] {
         let mut a = vec![
             "prompt",
