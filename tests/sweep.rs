@@ -108,10 +108,12 @@ fn the_other_paper_sweeps_plan_their_cells() {
     assert!(t4.cells.iter().all(|c| c.invalid.is_none()));
     for c in &t4.cells {
         let cfg = c.config.as_ref().unwrap();
-        assert!(
-            cfg.contains("mass = 0.5") && cfg.contains("mass = 1.5") && cfg.contains("mass = 2.0")
-        );
+        assert!(cfg.contains("mass = 2.0"), "{}", c.name);
+        // the methods train on the ×0.5/×1.5 union; the oracle on its own ×2.0 data
+        let union = cfg.contains("mass = 0.5") && cfg.contains("mass = 1.5");
+        assert_eq!(union, c.method != "mdp", "{}", c.name);
     }
+    assert_oracles_train_where_they_are_evaluated(&t4, 1000, 5);
 
     let loc = plan_of("sweeps/memory_location.toml");
     assert_eq!(loc.cells.len(), 2 * 2 * 3 * 5);
@@ -576,16 +578,16 @@ variant = [
 }
 
 #[test]
-fn table3_mini_plans_54_cells_of_one_size() {
+fn table3_mini_plans_81_cells_of_one_size() {
     let plan = plan_of("sweeps/table3_mini.toml");
-    assert_eq!(plan.cells.len(), 2 * 2 * 4 * 3 + 2 * 3);
+    assert_eq!(plan.cells.len(), 3 * 2 * 4 * 3 + 3 * 3);
     assert!(
         plan.cells.iter().all(|c| c.invalid.is_none()),
         "{:?}",
         plan.cells.iter().find(|c| c.invalid.is_some())
     );
     for method in ["fb", "hilp", "fb_stack", "fbm"] {
-        for domain in ["walker", "quadruped"] {
+        for domain in ["walker", "quadruped", "cheetah"] {
             for setting in ["noisy", "flickering"] {
                 let seeds: Vec<u64> = plan
                     .cells
@@ -603,10 +605,21 @@ fn table3_mini_plans_54_cells_of_one_size() {
         .filter(|c| c.method == "mdp")
         .map(|c| (c.domain.clone(), c.setting.clone(), c.seed))
         .collect();
-    assert_eq!(oracle.len(), 6);
+    assert_eq!(oracle.len(), 9);
     assert!(oracle.iter().all(|(_, s, _)| s == "none"));
-    // the seed axis is the slowest: the first 18 cells are seed 0's whole table
-    assert!(plan.cells[..18].iter().all(|c| c.seed == 0));
+    // the seed axis is the slowest: the first 27 cells are seed 0's whole table
+    assert!(plan.cells[..27].iter().all(|c| c.seed == 0));
+    // the 54 committed cells keep their names
+    let committed = std::fs::read_dir(repo("results/table3_mini"))
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().is_dir())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect::<Vec<_>>();
+    assert_eq!(committed.len(), 54);
+    for name in &committed {
+        assert!(plan.cells.iter().any(|c| &c.name == name), "{name}");
+    }
     for c in &plan.cells {
         let cfg = fbm::train::config::TrainConfig::parse(
             c.config.as_ref().unwrap(),
@@ -659,12 +672,14 @@ fn table3_mini_plans_54_cells_of_one_size() {
             "fb_stack" => assert!(text.contains("[agent.stack]\nb_relu = false\nl = 4\nl_b = 4")),
             "hilp" => {
                 assert!(text.contains("phi_hidden = 128"), "{}", c.name);
-                let per_domain = if c.domain == "walker" {
-                    "phi_discount = 0.96"
-                } else {
-                    "q_loss = true"
+                // the paper's per-domain settings: walker γ_H 0.96, quadruped the Q-loss, cheetah the defaults
+                let (discount, q_loss) = match c.domain.as_str() {
+                    "walker" => ("phi_discount = 0.96", "q_loss = false"),
+                    "quadruped" => ("phi_discount = 0.98", "q_loss = true"),
+                    _ => ("phi_discount = 0.98", "q_loss = false"),
                 };
-                assert!(text.contains(per_domain), "{}", c.name);
+                assert!(text.contains(discount), "{}", c.name);
+                assert!(text.contains(q_loss), "{}", c.name);
             }
             _ => {}
         }
@@ -799,4 +814,116 @@ fn exported_results_are_reported_and_skipped_by_a_later_run() {
         ]
     );
     let _ = std::fs::remove_dir_all(&tmp);
+}
+
+/// Every oracle cell of a changed-dynamics sweep trains on one dataset of its own, collected at the dynamics
+/// it is evaluated at (×2.0), `episodes` long, and is evaluated there alone, once per seed and domain; every
+/// other cell trains on the ×0.5/×1.5 union and is evaluated at ×1.0 and ×2.0 (the paper's Table 4).
+fn assert_oracles_train_where_they_are_evaluated(plan: &Plan, episodes: usize, seeds: usize) {
+    let two = fbm::env::Dynamics {
+        mass: 2.0,
+        damping: 2.0,
+        set_const: true,
+    };
+    let mut oracles = 0;
+    for c in &plan.cells {
+        let cfg = fbm::train::config::TrainConfig::parse(
+            c.config.as_ref().unwrap(),
+            Path::new("cell"),
+            &[],
+        )
+        .unwrap();
+        let data: Vec<(f64, f64)> = cfg
+            .data
+            .datasets
+            .iter()
+            .map(|d| {
+                let dy = d.dynamics.expect("a changed-dynamics dataset names its dynamics");
+                (dy.mass, dy.damping)
+            })
+            .collect();
+        let evaluated: Vec<(f64, f64)> = cfg.eval.dynamics.iter().map(|d| (d.mass, d.damping)).collect();
+        if c.method == "mdp" {
+            oracles += 1;
+            assert_eq!(data, [(2.0, 2.0)], "{}", c.name);
+            assert_eq!(evaluated, [(2.0, 2.0)], "{}", c.name);
+            assert_eq!(cfg.setting(&two), "dynamics_2x", "{}", c.name);
+            let d = &cfg.data.datasets[0];
+            assert!(d.path.to_string_lossy().contains("mass2.0"), "{}", c.name);
+            let collect = d.collect.as_ref().expect("the oracle's data is collected when missing");
+            assert_eq!(collect.episodes, episodes, "{}", c.name);
+        } else {
+            assert_eq!(data, [(0.5, 0.5), (1.5, 1.5)], "{}", c.name);
+            assert_eq!(evaluated, [(1.0, 1.0), (2.0, 2.0)], "{}", c.name);
+        }
+    }
+    assert_eq!(oracles, 3 * seeds);
+}
+
+#[test]
+fn table4_mini_plans_45_cells_and_its_oracle_trains_at_2x() {
+    let plan = plan_of("sweeps/table4_mini.toml");
+    assert_eq!(plan.cells.len(), 4 * 3 * 3 + 3 * 3);
+    assert!(
+        plan.cells.iter().all(|c| c.invalid.is_none()),
+        "{:?}",
+        plan.cells.iter().find(|c| c.invalid.is_some())
+    );
+    assert_oracles_train_where_they_are_evaluated(&plan, 200, 3);
+    assert!(plan.cells[..15].iter().all(|c| c.seed == 0));
+    for c in &plan.cells {
+        let cfg = fbm::train::config::TrainConfig::parse(
+            c.config.as_ref().unwrap(),
+            Path::new("cell"),
+            &[],
+        )
+        .unwrap();
+        // Table 3-mini's size and protocol in every cell
+        assert_eq!(
+            (cfg.run.steps, cfg.eval.every, cfg.eval.episodes, cfg.eval.labels),
+            (100_000, 20_000, 5, 10_000),
+            "{}",
+            c.name
+        );
+        let text = c.config.as_ref().unwrap();
+        for line in ["batch_size = 128\n", "z_dim = 50\n", "forward_hidden = 128\n", "gru_dim = 128\n"] {
+            assert!(text.contains(line), "{}: no `{line}`", c.name);
+        }
+        for d in &cfg.data.datasets {
+            assert_eq!(d.collect.as_ref().unwrap().episodes, 200, "{}", c.name);
+            assert_eq!(d.collect.as_ref().unwrap().seed, 0, "{}", c.name);
+        }
+    }
+}
+
+#[test]
+fn the_scale_probe_changes_one_factor_at_a_time() {
+    let plan = plan_of("sweeps/scale_probe.toml");
+    assert_eq!(plan.cells.len(), 2 * 2 * 4);
+    assert!(plan.cells.iter().all(|c| c.invalid.is_none() && c.method == "mdp"));
+    // seed 0's four walker cells come first
+    assert!(plan.cells[..4].iter().all(|c| c.seed == 0 && c.domain == "walker"));
+    for c in &plan.cells {
+        let text = c.config.as_ref().unwrap();
+        let factor = &c.labels.iter().find(|(a, _)| a == "factor").unwrap().1;
+        let cfg = fbm::train::config::TrainConfig::parse(text, Path::new("cell"), &[]).unwrap();
+        // the paper's evaluation in every cell
+        assert_eq!((cfg.eval.every, cfg.eval.episodes, cfg.eval.labels), (20_000, 10, 10_000));
+        let steps = if matches!(factor.as_str(), "budget" | "data") { 300_000 } else { 100_000 };
+        assert_eq!(cfg.run.steps, steps, "{}", c.name);
+        let batch = if factor == "batch" { 512 } else { 128 };
+        assert!(text.contains(&format!("batch_size = {batch}\n")), "{}", c.name);
+        let width = if factor == "widths" { 256 } else { 128 };
+        for key in ["preprocessor_dim", "forward_hidden", "backward_hidden", "actor_hidden"] {
+            assert!(text.contains(&format!("{key} = {width}\n")), "{}: {key}", c.name);
+        }
+        assert!(text.contains("z_dim = 50\n"), "{}", c.name);
+        let episodes = if factor == "data" { 1000 } else { 200 };
+        assert_eq!(cfg.data.datasets.len(), 1);
+        assert!(
+            text.contains(&format!("path = \"datasets/{}_rnd_{episodes}.parquet\"", c.domain)),
+            "{}",
+            c.name
+        );
+    }
 }
