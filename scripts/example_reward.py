@@ -5,16 +5,20 @@
 (observation 14) above 1.2 m earns up to 1, scaled down by the torso's forward speed (physics state entry 9,
 qvel[0]):  r = clip((h − 0.8) / 0.4, 0, 1) · exp(−|v_x|).
 
-  example_reward.py label DATASET.parquet OUT.csv [--rows 10000]   labelled dataset rows (`row,reward`)
+  example_reward.py label DATASET.parquet OUT.csv [--rows 10000]   labelled dataset rows (`row,reward`; at
+                                                                    most as many rows as the dataset has)
   example_reward.py score STATES.parquet                            the reward summed over each episode of
                                                                     `fbm prompt --states-out` (steps 1..T)
-Needs pyarrow (pip install pyarrow).
+Needs pyarrow to read Parquet (`pip install pyarrow`); nothing else beyond the standard library.
 """
 import argparse
 import math
 import random
 
-import pyarrow.parquet as pq
+try:
+    import pyarrow.parquet as pq
+except ImportError:
+    raise SystemExit("example_reward.py needs pyarrow to read Parquet: pip install pyarrow")
 
 
 def reward(height, vx):
@@ -35,7 +39,12 @@ def main():
     if args.cmd == "label":
         t = pq.read_table(args.dataset, columns=["obs_14", "phys_9"])
         h, v = t.column("obs_14").to_pylist(), t.column("phys_9").to_pylist()
-        rows = random.Random(args.seed).sample(range(len(h)), args.rows)
+        if args.rows < 1:
+            ap.error("--rows must be at least 1")
+        n = min(args.rows, len(h))
+        if n < args.rows:
+            print(f"{args.dataset}: {len(h)} rows, so all of them are labelled (--rows {args.rows})")
+        rows = random.Random(args.seed).sample(range(len(h)), n)
         with open(args.out, "w") as f:
             f.write("row,reward\n")
             for r in rows:

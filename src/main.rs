@@ -31,8 +31,8 @@ enum Command {
     Config(ConfigArgs),
     /// Evaluate a checkpoint zero-shot: infer z per task from labelled dataset states, roll out, print returns.
     Eval(EvalArgs),
-    /// Prompt a checkpoint zero-shot (by task, by rewards over dataset states, or by a stored z), roll the
-    /// policy out and print the rollouts' returns on every task of the domain.
+    /// Prompt a checkpoint zero-shot (by task, rewards over dataset or physics states, a goal state or dataset
+    /// row, or a stored z), roll the policy out and print the rollouts' returns on every task of the domain.
     Prompt(PromptArgs),
     /// Draw rollouts with MuJoCo's renderer (offscreen EGL) as an animated GIF or PNG frames: a checkpoint
     /// prompted by a task (several side by side), random actions, or a dataset episode replayed.
@@ -44,7 +44,7 @@ enum Command {
     Env(EnvCommand),
     /// Collect a reward-free dataset in the simulator (episodes in parallel, deterministic under --seed).
     Collect(CollectArgs),
-    /// Datasets: import ExORL data, show what a dataset holds.
+    /// Datasets: import ExORL data, show what a dataset holds, verify it, take its first episodes.
     #[command(subcommand)]
     Dataset(DatasetCommand),
     /// Reports from evaluation scores: IQM with stratified bootstrap CIs, the paper's tables, figures.

@@ -386,6 +386,7 @@ fn prompts_by_task_rewards_and_z_agree_with_eval() {
         "--labels-out",
         &d("labels.csv"),
     ])));
+    // prompt's default seed is 1; eval's is training's evaluation seed, so name it
     let eval = json(&fbm(&[
         "eval",
         "--checkpoint",
@@ -396,6 +397,8 @@ fn prompts_by_task_rewards_and_z_agree_with_eval() {
         "2",
         "--labels",
         "300",
+        "--seed",
+        "1",
         "--json",
     ]));
     let returns = |v: &serde_json::Value, task: &str| -> Vec<f64> {
@@ -648,7 +651,7 @@ fn goal_prompts_are_one_labelled_state_with_reward_one() {
         (vec!["--goal-row", "99999999"], "past the dataset"),
         (
             vec!["--goal-row", "0", "--dataset", "/nonexistent/moved.parquet"],
-            "the run's dataset /nonexistent/moved.parquet is missing",
+            "/nonexistent/moved.parquet: no such dataset file",
         ),
     ] {
         let mut a = vec![

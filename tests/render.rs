@@ -282,7 +282,7 @@ fn bad_render_arguments_are_one_sentence() {
         ),
         (vec!["--random"], "--random needs --task"),
         (
-            vec!["--dataset", "/nonexistent/d.parquet", "--episode", "0"],
+            vec!["--replay", "/nonexistent/d.parquet", "--episode", "0"],
             "/nonexistent/d.parquet",
         ),
     ] {

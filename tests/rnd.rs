@@ -625,3 +625,69 @@ fn training_collects_a_missing_rnd_dataset_first() {
     ]));
     assert!(fbm::data::store::load(&direct).unwrap() == ds);
 }
+
+/// `fbm dataset head`: the first episodes of an RND collection — finished, or still in its working folder —
+/// are byte for byte the file a shorter collection of the same settings writes (every draw of env step k is
+/// seeded by (seed, k), and nothing depends on the run's length), so a 200-episode dataset is the head of a
+/// 1000-episode one.
+#[test]
+fn the_head_of_a_long_collection_is_the_short_collection() {
+    let _serial = common::serial();
+    let dir = common::tmpdir("rnd-head");
+    let (short, long) = (dir.join("short.parquet"), dir.join("long.parquet"));
+    common::ok(&run_fbm(&collect_args_on(&short, "6", "fused", 3000)));
+
+    // the long one, killed once its working folder holds at least 4 checkpointed episodes
+    let args = collect_args_on(&long, "6", "fused", 6000);
+    let a: Vec<&str> = args.iter().map(String::as_str).collect();
+    let mut child = common::fbm_command(&a).spawn().unwrap();
+    let work = dir.join("long.parquet.collecting");
+    let state = work.join("checkpoint/state.json");
+    let t0 = std::time::Instant::now();
+    while std::fs::read_to_string(&state)
+        .ok()
+        .and_then(|s| serde_json::from_str::<serde_json::Value>(&s).ok())
+        .and_then(|v| v["episodes"].as_u64())
+        .unwrap_or(0)
+        < 4
+    {
+        assert!(t0.elapsed().as_secs() < 120, "no checkpoint after 120 s");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let head = |src: &std::path::Path, n: &str, out: &std::path::Path| {
+        common::fbm(&[
+            "dataset",
+            "head",
+            src.to_str().unwrap(),
+            "--episodes",
+            n,
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
+    let from_work = dir.join("from_work.parquet");
+    common::ok(&head(&work, "3", &from_work));
+    let want = std::fs::read(&short).unwrap();
+    assert_eq!(std::fs::read(&from_work).unwrap(), want, "head of the working folder");
+
+    // finished, the long collection's head is the same file again
+    common::ok(&run_fbm(&args));
+    let from_file = dir.join("from_file.parquet");
+    common::ok(&head(&long, "3", &from_file));
+    assert_eq!(std::fs::read(&from_file).unwrap(), want, "head of the finished file");
+    assert_eq!(fbm::data::store::load(&long).unwrap().episodes(), 6);
+
+    // more episodes than there are, zero, or the source as its own output: one sentence, no file
+    let o = head(&long, "7", &dir.join("seven.parquet"));
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("holds 6 episodes, fewer than the 7"), "{err}");
+    assert!(!dir.join("seven.parquet").exists());
+    assert_eq!(head(&long, "0", &dir.join("zero.parquet")).status.code(), Some(2));
+    let o = head(&long, "2", &long);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("names the source itself"));
+    assert_eq!(fbm::data::store::load(&long).unwrap().episodes(), 6);
+}

@@ -14,6 +14,7 @@ mod eval;
 mod fb;
 mod fb_stack;
 mod fbm;
+mod first_hour;
 mod fused;
 mod golden;
 mod hilp;

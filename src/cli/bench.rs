@@ -35,7 +35,7 @@ pub(crate) struct FbArgs {
     #[arg(long, value_delimiter = ',')]
     backends: Vec<fbm::backend::Compute>,
     /// Timed updates per size.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, value_parser = super::positive, default_value_t = 10)]
     steps: usize,
     /// Sizes to time: paper, small (default: both).
     #[arg(long, value_delimiter = ',')]
@@ -73,7 +73,7 @@ pub(crate) struct ReportArgs {
 #[derive(clap::Args, Debug)]
 pub(crate) struct DataArgs {
     /// Episodes of 1000 transitions (1000 = 1M transitions).
-    #[arg(long, default_value_t = 1000)]
+    #[arg(long, value_parser = super::positive, default_value_t = 1000)]
     episodes: usize,
     /// Folder for the temporary dataset file.
     #[arg(long, default_value = "datasets")]
@@ -107,7 +107,7 @@ pub(crate) struct RndArgs {
 #[derive(clap::Args, Debug)]
 pub(crate) struct EnvArgs {
     /// Control steps timed per round and domain.
-    #[arg(long, default_value_t = 20_000)]
+    #[arg(long, value_parser = super::positive, default_value_t = 20_000)]
     steps: usize,
     /// Rounds (raw and env interleaved); the best of each is reported.
     #[arg(long, default_value_t = 3)]

@@ -21,10 +21,10 @@ pub(crate) struct CollectArgs {
     #[arg(long)]
     agent: Option<fbm::collect::Collector>,
     /// Number of 1000-step episodes (or give --steps).
-    #[arg(long)]
+    #[arg(long, value_parser = super::positive)]
     episodes: Option<usize>,
     /// Env steps in all, a multiple of 1000 (or give --episodes).
-    #[arg(long)]
+    #[arg(long, value_parser = super::positive)]
     steps: Option<usize>,
     /// Output dataset file (Parquet); written atomically.
     #[arg(long)]
@@ -48,7 +48,7 @@ pub(crate) struct CollectArgs {
     #[arg(long)]
     seed_steps: Option<usize>,
     /// RND: episodes between checkpoints (a killed collection resumes from the last one when rerun).
-    #[arg(long)]
+    #[arg(long, value_parser = super::positive)]
     checkpoint_episodes: Option<usize>,
 }
 
@@ -65,7 +65,7 @@ pub(crate) enum DatasetCommand {
         #[arg(long)]
         out: PathBuf,
         /// Import only the first N episodes (sorted by index).
-        #[arg(long)]
+        #[arg(long, value_parser = super::positive)]
         max_episodes: Option<usize>,
     },
     /// Episodes, transitions, dimensions, provenance and size of a dataset.
@@ -83,6 +83,19 @@ pub(crate) enum DatasetCommand {
         /// whole file): the mean, the fraction of states above 0.5, the 99th percentile and the maximum.
         #[arg(long)]
         rewards: bool,
+    },
+    /// The first episodes of a dataset, or of an unfinished RND collection (its `<out>.collecting` folder),
+    /// as a dataset of their own: `fbm dataset head datasets/walker_rnd_1000.parquet --episodes 200 --out
+    /// datasets/walker_rnd_200.parquet` gives the file a 200-episode collection of the same config writes.
+    Head {
+        /// Dataset file, or an RND collection's working folder (`<out>.collecting`).
+        src: PathBuf,
+        /// Episodes to keep (there must be at least that many).
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+        episodes: u64,
+        /// Output dataset file (Parquet); written atomically.
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Check a dataset in full: every column chunk against its checksums, the schema, the episode index and
     /// every value's finiteness. Exit 1 when anything is wrong.
@@ -119,8 +132,16 @@ pub(crate) fn collect(a: CollectArgs) -> Result<()> {
     let episodes = episodes_of(a.episodes, a.steps)?;
     let (seed, dynamics) = (a.seed.unwrap_or(0), a.dynamics.unwrap_or_default());
     let bar = progress(episodes as u64, &format!("collecting {domain} (random)"));
-    let ds =
-        fbm::collect::random::collect(domain, agent, episodes, seed, dynamics, &|| bar.inc(1))?;
+    let lines = super::LogLines::new();
+    lines.start();
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let ds = fbm::collect::random::collect(domain, agent, episodes, seed, dynamics, &|| {
+        bar.inc(1);
+        let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        if lines.due() {
+            eprintln!("collecting {domain} (random): {n}/{episodes} episodes");
+        }
+    })?;
     bar.finish_and_clear();
     fbm::data::store::save(&ds, &out)?;
     eprintln!(
@@ -223,7 +244,13 @@ fn collect_rnd(a: CollectArgs) -> Result<()> {
             p.occupied_cells
         );
         if lines && p.episodes % spec.checkpoint_episodes == 0 && p.episodes != last_line {
-            eprintln!("{status} | {} env steps", p.env_steps);
+            let eta = (spec.steps - p.env_steps.min(spec.steps)) as f64 / p.env_steps_per_s.max(1e-9);
+            eprintln!(
+                "{status} | {}/{} env steps | eta {}",
+                p.env_steps,
+                spec.steps,
+                super::human_duration(eta)
+            );
             last_line = p.episodes;
         }
         bar.set_position(p.env_steps as u64);
@@ -261,6 +288,7 @@ pub(crate) fn dataset_command(c: DatasetCommand) -> Result<()> {
             coverage,
             rewards,
         } => dataset_info(&path, json, coverage, rewards),
+        DatasetCommand::Head { src, episodes, out } => head(&src, episodes as usize, &out),
         DatasetCommand::Verify {
             path,
             repair_checksums,
@@ -280,6 +308,36 @@ fn import_exorl(src: &Path, domain: Domain, out: &Path, max_episodes: Option<usi
         "imported {} episodes, {} transitions into {}",
         ds.episodes(),
         ds.transitions(),
+        out.display()
+    );
+    Ok(())
+}
+
+/// `fbm dataset head`: the first `episodes` episodes of a dataset or of an unfinished collection.
+fn head(src: &Path, episodes: usize, out: &Path) -> Result<()> {
+    let ds = if src.is_dir() {
+        fbm::collect::rnd::collected_so_far(src)?
+    } else {
+        fbm::data::store::load(src)?
+    };
+    anyhow::ensure!(
+        ds.episodes() >= episodes,
+        "{}: holds {} episodes, fewer than the {episodes} asked for",
+        src.display(),
+        ds.episodes()
+    );
+    anyhow::ensure!(
+        std::fs::canonicalize(src).ok() != std::fs::canonicalize(out).ok(),
+        "{}: --out names the source itself; give another file",
+        out.display()
+    );
+    let ds = ds.head(episodes);
+    fbm::data::store::save(&ds, out)?;
+    eprintln!(
+        "wrote the first {} episodes ({} transitions) of {} to {}",
+        ds.episodes(),
+        ds.transitions(),
+        src.display(),
         out.display()
     );
     Ok(())

@@ -16,7 +16,7 @@ pub(crate) struct RolloutArgs {
     #[arg(long, default_value = "walker")]
     domain: Domain,
     /// Number of 1000-step episodes (run in parallel over the available cores).
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, value_parser = super::positive, default_value_t = 10)]
     episodes: usize,
     /// Seed of the reset, occlusion and policy streams.
     #[arg(long, default_value_t = 0)]

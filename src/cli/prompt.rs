@@ -40,10 +40,11 @@ pub(crate) struct PromptArgs {
     #[arg(long)]
     save_z: Option<PathBuf>,
     /// With --task: write the labelled rows and their rewards as a `row,reward` CSV (a --rewards file).
-    #[arg(long, requires = "task")]
+    // (`requires = "task"` alone lets another member of the `prompt` group stand in for --task)
+    #[arg(long, requires = "task", conflicts_with_all = ["rewards", "z", "goal", "goal_row"])]
     labels_out: Option<PathBuf>,
     /// Rollouts of the prompted policy.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, value_parser = super::positive, default_value_t = 5)]
     episodes: usize,
     /// Draw the rollouts (one after another) into this animated GIF with MuJoCo's renderer (offscreen EGL);
     /// the picture options are `fbm render`'s.
@@ -337,14 +338,14 @@ fn write_atomic(path: &Path, text: &str) -> Result<()> {
 
 pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
     use fbm::train::{self, PromptSource, PromptTask};
-    let super::train::Loaded {
+    let fbm::train::Loaded {
         ckpt,
         state,
         cfg,
         kind,
         dataset,
         views,
-    } = super::train::load_for_eval(
+    } = fbm::train::load_for_eval(
         &a.model.checkpoint,
         a.model.backend,
         a.model.dataset.as_deref(),
@@ -415,7 +416,21 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
     let mut recorder = match (&a.render, &a.pictures.frames_dir) {
         (None, None) => None,
         _ => {
-            let mut r = fbm::render::Recorder::new(a.pictures.spec(domain, title)?, task.name());
+            // the caption names what was asked; the return shown is the scoring task's
+            let asked = match (&a.task, &a.rewards, &a.z, &a.goal, &a.goal_row) {
+                (Some(_), ..) => task.name(),
+                (_, Some(p), ..) => format!("rewards {} (return: {task})", file_name(p)),
+                (_, _, Some(p), ..) => format!("z {} (return: {task})", file_name(p)),
+                (_, _, _, Some(p), _) => format!("goal {} (return: {task})", file_name(p)),
+                (.., Some(r)) => format!("goal row {r} (return: {task})"),
+                _ => task.name(),
+            };
+            let asked = if a.random_z {
+                format!("random z (return: {task})")
+            } else {
+                asked
+            };
+            let mut r = fbm::render::Recorder::new(a.pictures.spec(domain, title)?, asked);
             r.open_for(domain, a.model.dynamics)?;
             Some(r)
         }
@@ -440,8 +455,8 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
             labels: a.model.labels.unwrap_or(cfg.eval.labels),
             occlusion: a.model.occlusion.unwrap_or(f),
             dynamics: a.model.dynamics,
-            seed: a.model.seed,
-            random_z: a.random_z.then_some(a.model.seed),
+            seed: a.model.seed.unwrap_or(1),
+            random_z: a.random_z.then_some(a.model.seed.unwrap_or(1)),
             watchers,
         },
     )?;
@@ -456,11 +471,17 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
         eprintln!("{done}");
     }
     if let (Some(p), Some(log)) = (&a.states_out, log) {
-        let ds = log.into_dataset(domain, a.model.seed, a.model.dynamics);
+        let ds = log.into_dataset(domain, a.model.seed.unwrap_or(1), a.model.dynamics);
         fbm::data::store::save(&ds, p)?;
     }
     write_prompt_files(&a, &ckpt, state.step, &out)?;
     print_prompt(&a, domain, &ckpt, state.step, &out)
+}
+
+/// A path's last component, for captions.
+fn file_name(p: &Path) -> String {
+    p.file_name()
+        .map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned())
 }
 
 /// `--save-z` (the prompted z, its checkpoint and step) and `--labels-out` (a task prompt's labelled rows and
@@ -534,7 +555,8 @@ fn print_prompt(
                 "episode", "final", "closest", "mean"
             );
             for (e, (last, closest, avg)) in d.iter().enumerate() {
-                println!("{:<10} {last:>10.3} {closest:>10.3} {avg:>10.3}", e + 1);
+                // episodes count from 0, as in eval.csv, `--states-out` and `fbm render --episode`
+                println!("{e:<10} {last:>10.3} {closest:>10.3} {avg:>10.3}");
             }
         }
     }

@@ -14,13 +14,13 @@ use fbm::rollout::{RandomPolicy, Watcher, episode_seeds};
 #[derive(clap::Args, Debug, Clone)]
 pub(crate) struct PictureArgs {
     /// Frames per episode: the reset state, then one every `--every` control steps.
-    #[arg(long, default_value_t = 250)]
+    #[arg(long, value_parser = super::positive, default_value_t = 250)]
     frames: usize,
     /// Control steps between frames.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, value_parser = super::positive, default_value_t = 1)]
     every: usize,
     /// Frames per second of the GIF (GIF stores delays in 1/100 s).
-    #[arg(long, default_value_t = 30.0)]
+    #[arg(long, value_parser = super::positive_f64, default_value_t = 30.0)]
     fps: f64,
     /// Picture size, WIDTHxHEIGHT.
     #[arg(long, default_value = "480x360", value_parser = parse_size)]
@@ -35,6 +35,19 @@ pub(crate) struct PictureArgs {
     /// No text over the frames.
     #[arg(long)]
     no_overlay: bool,
+}
+
+/// Whether the overlay can be read at `size`; below `render::OVERLAY_MIN` it is left off, saying so.
+fn overlay_fits(size: (usize, usize)) -> bool {
+    let (w, h) = fbm::render::OVERLAY_MIN;
+    let fits = size.0 >= w && size.1 >= h;
+    if !fits {
+        eprintln!(
+            "{}x{}: too small for the overlay's text (it needs {w}x{h}), so the frames have none",
+            size.0, size.1
+        );
+    }
+    fits
 }
 
 fn parse_size(s: &str) -> Result<(usize, usize), String> {
@@ -68,14 +81,14 @@ impl PictureArgs {
                 .unwrap_or_else(|| Camera::default_for(domain)),
             frames: self.frames,
             every: self.every,
-            overlay: !self.no_overlay,
+            overlay: !self.no_overlay && overlay_fits(self.size),
             title,
         })
     }
 }
 
 #[derive(clap::Args, Debug)]
-#[command(group(clap::ArgGroup::new("source").required(true).args(["checkpoint", "random", "dataset"])))]
+#[command(group(clap::ArgGroup::new("source").required(true).args(["checkpoint", "random", "replay"])))]
 pub(crate) struct RenderArgs {
     /// A checkpoint or run directory, prompted by `--task` as `fbm eval` prompts it. Give it twice (or more)
     /// to lay the runs side by side in one GIF, each on the same episodes (seed, occlusion, dynamics).
@@ -86,10 +99,14 @@ pub(crate) struct RenderArgs {
     random: bool,
     /// Replay a stored episode (`--episode K`) of this dataset from its physics states.
     #[arg(long)]
-    dataset: Option<PathBuf>,
-    /// The dataset episode to replay (0-based).
-    #[arg(long, requires = "dataset")]
+    replay: Option<PathBuf>,
+    /// The dataset episode to replay (0-based, as `fbm dataset info` and `--states-out` count them).
+    #[arg(long, requires = "replay")]
     episode: Option<usize>,
+    /// With --checkpoint: the run's dataset where it lies elsewhere on this machine (as `fbm eval
+    /// --dataset`; default: where the run recorded it, `datasets.json`).
+    #[arg(long, requires = "checkpoint")]
+    dataset: Option<PathBuf>,
     /// The task: the checkpoint's z is inferred for it, and its reward is the overlay's return (default: the
     /// domain's first task).
     #[arg(long)]
@@ -101,7 +118,7 @@ pub(crate) struct RenderArgs {
     #[arg(long, required_unless_present = "frames_dir")]
     out: Option<PathBuf>,
     /// Episodes, one after another in the GIF.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, value_parser = super::positive, default_value_t = 1)]
     episodes: usize,
     /// Occlusion of the observations the policy acts on (default: the run's; none for --random).
     #[arg(long)]
@@ -113,9 +130,10 @@ pub(crate) struct RenderArgs {
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Labelled samples for task inference (default: the run's).
-    #[arg(long)]
+    #[arg(long, value_parser = super::positive)]
     labels: Option<usize>,
-    /// Backend of the policy's forward passes (default: the run's).
+    /// Backend of the policy's forward passes: fused or ndarray (both on Burn's ndarray), flex, wgpu or cuda,
+    /// where compiled in (default: the run's).
     #[arg(long)]
     backend: Option<fbm::backend::Compute>,
     #[command(flatten)]
@@ -209,14 +227,14 @@ fn checkpoint_clips(a: &RenderArgs) -> Result<Clips> {
     let (mut gl, mut seconds, mut rendered) = (String::new(), 0.0, 0);
     let mut domain = None;
     for path in &a.checkpoint {
-        let super::train::Loaded {
+        let fbm::train::Loaded {
             ckpt,
             state,
             cfg,
             kind,
             dataset,
             views,
-        } = super::train::load_for_eval(path, a.backend, None)?;
+        } = fbm::train::load_for_eval(path, a.backend, a.dataset.as_deref())?;
         let d = cfg.env.domain;
         if let Some(first) = domain
             && first != d
@@ -228,7 +246,8 @@ fn checkpoint_clips(a: &RenderArgs) -> Result<Clips> {
         }
         domain = Some(d);
         let task = task_of(a.task.as_deref(), d)?;
-        let label = format!("{} step {}", cfg.run.method, state.step);
+        // side by side, two runs of one method and step are told apart by their run directories
+        let label = format!("{} step {} ({})", cfg.run.method, state.step, run_name(&ckpt));
         let mut recorder = Recorder::new(a.pictures.spec(d, label.clone())?, task.name());
         recorder.open_for(d, a.dynamics)?;
         let out = fbm::train::run_prompt_task(
@@ -330,10 +349,20 @@ fn random_clip(a: &RenderArgs) -> Result<Clips> {
     ))
 }
 
+/// A checkpoint's run directory name (`RUN/checkpoints/latest` → `RUN`), or its own name.
+fn run_name(ckpt: &Path) -> String {
+    let name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().into_owned());
+    let parent = ckpt.parent();
+    match parent.and_then(|p| (name(p).as_deref() == Some("checkpoints")).then_some(p)) {
+        Some(c) => c.parent().and_then(name).unwrap_or_default(),
+        None => name(ckpt).unwrap_or_default(),
+    }
+}
+
 fn dataset_clip(a: &RenderArgs) -> Result<Clips> {
-    let path = a.dataset.as_ref().expect("clap requires a source");
+    let path = a.replay.as_ref().expect("clap requires a source");
     let Some(k) = a.episode else {
-        bail!("--dataset needs --episode K (the episode to replay, 0-based)");
+        bail!("--replay needs --episode K (the episode to replay, 0-based)");
     };
     let ds = fbm::data::store::load(path)?;
     ensure!(
@@ -365,13 +394,15 @@ fn dataset_clip(a: &RenderArgs) -> Result<Clips> {
         if t % spec.every != 0 || frames.len() >= spec.frames {
             continue;
         }
-        let overlay = spec.overlay.then(|| Overlay {
-            lines: vec![
-                spec.title.clone(),
+        let overlay = spec.overlay.then(|| {
+            Overlay::fitted(
+                spec.width,
+                spec.height,
+                &spec.title,
                 format!("{task} (relabelled)"),
                 format!("step {t}  return {ret:.1}"),
-            ],
-            mark: None,
+                None,
+            )
         });
         let s = std::time::Instant::now();
         frames.push(renderer.render(&sim, overlay.as_ref()));

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 
 use fbm::env::{Dynamics, Occlusion, Task};
 use fbm::report::stats::{iqm, mean};
@@ -44,8 +44,8 @@ pub(crate) struct EvalArgs {
     /// Tasks to evaluate (comma-separated; default: the run's).
     #[arg(long, value_delimiter = ',')]
     tasks: Vec<String>,
-    /// Rollouts per task.
-    #[arg(long)]
+    /// Rollouts per task (default: the run's eval.episodes).
+    #[arg(long, value_parser = super::positive)]
     episodes: Option<usize>,
     #[command(flatten)]
     pub(crate) model: ModelArgs,
@@ -57,8 +57,8 @@ pub(crate) struct ModelArgs {
     /// A checkpoint directory, or a run directory (its checkpoints/latest).
     #[arg(long)]
     pub(crate) checkpoint: PathBuf,
-    /// Labelled samples for task inference.
-    #[arg(long)]
+    /// Labelled samples for task inference (default: the run's eval.labels).
+    #[arg(long, value_parser = super::positive)]
     pub(crate) labels: Option<usize>,
     /// The run's dataset where it lies elsewhere on this machine (default: the path in the run's config;
     /// for a run trained on one dataset).
@@ -70,10 +70,12 @@ pub(crate) struct ModelArgs {
     /// Dynamics of the rollouts and of the task labels' relabelling.
     #[arg(long, default_value = "1.0")]
     pub(crate) dynamics: Dynamics,
-    /// Seed of the labels, resets and occlusion.
-    #[arg(long, default_value_t = 1)]
-    pub(crate) seed: u64,
-    /// Backend: ndarray, flex or wgpu (default: the run's).
+    /// Seed of the labels, resets and occlusion (fbm eval's default: the seed of training's evaluation at the
+    /// checkpoint's step, so that it prints that evaluation's returns; fbm prompt's default: 1).
+    #[arg(long)]
+    pub(crate) seed: Option<u64>,
+    /// Backend of the forward passes: fused or ndarray (both evaluate on Burn's ndarray: the fused engine
+    /// only trains), flex, wgpu or cuda, where compiled in (default: the run's).
     #[arg(long)]
     pub(crate) backend: Option<fbm::backend::Compute>,
     /// Print JSON on stdout.
@@ -81,10 +83,40 @@ pub(crate) struct ModelArgs {
     pub(crate) json: bool,
 }
 
-/// Progress bars for `fbm train`, on stderr, hidden when it is not a terminal.
+/// Progress bars for `fbm train`, on stderr; when it is not a terminal, where the bars hide, a plain line
+/// every `FBM_PROGRESS_SECONDS` (30 s) and one at each evaluation instead.
 pub(crate) struct Bars {
     collect: std::sync::Mutex<Option<ProgressBar>>,
     train: std::sync::Mutex<Option<ProgressBar>>,
+    lines: super::LogLines,
+    /// The training's first step, its last, and when it started (for the lines' rate and ETA).
+    span: std::sync::Mutex<(u64, u64, std::time::Instant)>,
+    collected: std::sync::atomic::AtomicUsize,
+}
+
+impl Bars {
+    pub(crate) fn new() -> Bars {
+        Bars {
+            collect: Default::default(),
+            train: Default::default(),
+            lines: super::LogLines::new(),
+            span: std::sync::Mutex::new((0, 0, std::time::Instant::now())),
+            collected: Default::default(),
+        }
+    }
+
+    /// `step 12000/100000 (12%) | 55.2 steps/s | eta 26 min 35 s`.
+    fn line_head(&self, step: u64) -> String {
+        let (start, total, t0) = *self.span.lock().unwrap();
+        let rate = (step - start.min(step)) as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+        let eta = total.saturating_sub(step) as f64 / rate.max(1e-9);
+        format!(
+            "step {step}/{total} ({:.0}%) | {} steps/s | eta {}",
+            100.0 * step as f64 / total.max(1) as f64,
+            super::rounded_rate(rate),
+            super::human_duration(eta)
+        )
+    }
 }
 
 impl fbm::train::Progress for Bars {
@@ -93,10 +125,19 @@ impl fbm::train::Progress for Bars {
             episodes as u64,
             &format!("collecting {}", path.display()),
         ));
+        self.collected.store(0, std::sync::atomic::Ordering::Relaxed);
+        if self.lines.on {
+            eprintln!("collecting {} ({episodes} episodes)", path.display());
+            self.lines.start();
+        }
     }
     fn collect_tick(&self) {
+        let n = self.collected.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
         if let Some(b) = &*self.collect.lock().unwrap() {
             b.inc(1);
+            if self.lines.due() {
+                eprintln!("collecting: {n}/{} episodes", b.length().unwrap_or(0));
+            }
         }
     }
     fn collect_end(&self) {
@@ -106,26 +147,49 @@ impl fbm::train::Progress for Bars {
     }
     fn train_start(&self, start: u64, steps: u64) {
         let bar = progress(steps, "training");
-        bar.set_style(
-            ProgressStyle::with_template("{msg} [{bar:25}] {pos}/{len} {per_sec} eta {eta}")
-                .unwrap()
-                .progress_chars("=> "),
-        );
+        bar.set_style(super::bar_style(
+            "{msg} [{bar:25}] {pos}/{len} {rate} eta {eta}",
+        ));
         bar.set_position(start);
         *self.train.lock().unwrap() = Some(bar);
+        *self.span.lock().unwrap() = (start, steps, std::time::Instant::now());
+        if self.lines.on {
+            self.lines.start();
+        }
     }
     fn train_tick(&self, step: u64, m: &fbm::agents::Metrics, last_eval: Option<f64>) {
+        let due = self.lines.due();
+        if step % 10 != 0 && !due {
+            if let Some(b) = &*self.train.lock().unwrap() {
+                b.set_position(step);
+            }
+            return;
+        }
+        let ev = last_eval.map_or("–".to_string(), |x| format!("{x:.1}"));
+        // the agent's losses, by name
+        let losses: Vec<String> =
+            m.0.iter()
+                .filter_map(|(n, v)| n.strip_suffix("/loss").map(|n| format!("{n} {v:.2}")))
+                .collect();
+        if due {
+            eprintln!(
+                "{} | {} | last eval {ev}",
+                self.line_head(step),
+                losses.join(" ")
+            );
+        }
         if let Some(b) = &*self.train.lock().unwrap() {
             b.set_position(step);
-            if step % 10 == 0 {
-                let ev = last_eval.map_or("–".to_string(), |x| format!("{x:.1}"));
-                // the agent's losses, by name
-                let losses: Vec<String> =
-                    m.0.iter()
-                        .filter_map(|(n, v)| n.strip_suffix("/loss").map(|n| format!("{n} {v:.2}")))
-                        .collect();
-                b.set_message(format!("{} | eval {ev}", losses.join(" ")));
-            }
+            b.set_message(format!("{} | eval {ev}", losses.join(" ")));
+        }
+    }
+    fn eval_end(&self, step: u64, all_task: f64) {
+        if self.lines.on {
+            eprintln!(
+                "{} | evaluated: all-task mean return {all_task:.1}",
+                self.line_head(step)
+            );
+            self.lines.start();
         }
     }
     fn checkpoint(&self, step: u64) {
@@ -181,10 +245,7 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
         cfg.run.backend.compiled(),
         fbm::backend::MissingBackend(cfg.run.backend.backend)
     );
-    let bars = Bars {
-        collect: Default::default(),
-        train: Default::default(),
-    };
+    let bars = Bars::new();
     let dataset = train::prepare_datasets(&cfg, &config_path, &bars)?;
     let (f, b) = cfg.views();
     let views = fbm::data::views::Views::new(&dataset, f, b, cfg.run.seed);
@@ -208,78 +269,32 @@ pub(crate) fn train(a: TrainArgs) -> Result<()> {
         resume,
         progress: &bars,
     })?;
-    print_scores(
-        &format!("final evaluation ({})", run_dir.display()),
-        &scores,
-    );
+    if scores.is_empty() {
+        // a resumed run that had already reached run.steps
+        eprintln!(
+            "{}: the run had already reached its last step; nothing was trained (`--set run.steps=N` with a larger N continues it; `fbm eval --checkpoint {}` evaluates it)",
+            run_dir.display(),
+            run_dir.display()
+        );
+    } else {
+        print_scores(
+            &format!("final evaluation ({})", run_dir.display()),
+            &scores,
+        );
+    }
     Ok(())
-}
-
-/// What evaluating a checkpoint needs: the checkpoint, its state and config, the Burn backend to run on
-/// (`backend`, or the run's), and the run's dataset with its views.
-pub(crate) struct Loaded {
-    pub ckpt: PathBuf,
-    pub state: fbm::train::checkpoint::CheckpointState,
-    pub cfg: fbm::train::config::TrainConfig,
-    pub kind: fbm::backend::BackendKind,
-    pub dataset: fbm::data::Dataset,
-    pub views: fbm::data::views::Views,
-}
-
-/// Resolves a checkpoint (or a run directory's latest) and loads the dataset task inference reads.
-/// `dataset` replaces the path of the run's one dataset.
-pub(crate) fn load_for_eval(
-    checkpoint: &std::path::Path,
-    backend: Option<fbm::backend::Compute>,
-    dataset: Option<&std::path::Path>,
-) -> Result<Loaded> {
-    use fbm::train;
-    let ckpt = train::checkpoint::resolve(checkpoint)?;
-    let (state, mut cfg) = train::checkpoint::read_state(&ckpt)?;
-    if let Some(path) = dataset {
-        anyhow::ensure!(
-            cfg.data.datasets.len() == 1,
-            "{}: the run trained on {} datasets; --dataset replaces the path of a run's one dataset",
-            ckpt.display(),
-            cfg.data.datasets.len()
-        );
-        cfg.data.datasets[0].path = path.to_path_buf();
-        cfg.data.datasets[0].collect = None;
-    }
-    // evaluation runs on a Burn backend (the fused engine trains only)
-    let kind = backend.unwrap_or(cfg.run.backend).backend;
-    anyhow::ensure!(kind.compiled(), fbm::backend::MissingBackend(kind));
-    let mut missing = cfg.data.datasets.iter().filter(|d| !d.path.exists());
-    if let Some(d) = missing.next() {
-        anyhow::bail!(
-            "{}: the run's dataset {} is missing; task inference needs its labelled states (`--dataset PATH` of `fbm eval` or `fbm prompt` names where it lies on this machine)",
-            ckpt.display(),
-            d.path.display()
-        );
-    }
-    let dataset = train::prepare_datasets(&cfg, &ckpt.join("config.toml"), &train::NoProgress)?;
-    let (f, b) = cfg.views();
-    let views = fbm::data::views::Views::new(&dataset, f, b, cfg.run.seed);
-    Ok(Loaded {
-        ckpt,
-        state,
-        cfg,
-        kind,
-        dataset,
-        views,
-    })
 }
 
 pub(crate) fn evaluate(a: EvalArgs) -> Result<()> {
     use fbm::train;
-    let Loaded {
+    let fbm::train::Loaded {
         ckpt,
         state,
         cfg,
         kind,
         dataset,
         views,
-    } = load_for_eval(
+    } = fbm::train::load_for_eval(
         &a.model.checkpoint,
         a.model.backend,
         a.model.dataset.as_deref(),
@@ -299,6 +314,20 @@ pub(crate) fn evaluate(a: EvalArgs) -> Result<()> {
             cfg.env.domain
         );
     }
+    // by default the draws of training's evaluation at this step, which this evaluation then reproduces
+    let seed = a
+        .model
+        .seed
+        .unwrap_or_else(|| train::eval_seed(cfg.run.seed, state.step));
+    if !a.model.json {
+        match a.model.seed {
+            None => eprintln!(
+                "seed {seed}: the draws of training's evaluation at step {} (its returns, if the options match the run's; --seed N for other draws)",
+                state.step
+            ),
+            Some(_) => eprintln!("seed {seed}"),
+        }
+    }
     let task = train::EvalTask {
         checkpoint: ckpt.clone(),
         dataset: &dataset,
@@ -309,7 +338,7 @@ pub(crate) fn evaluate(a: EvalArgs) -> Result<()> {
         labels: a.model.labels.unwrap_or(cfg.eval.labels),
         occlusion: a.model.occlusion.unwrap_or(f),
         dynamics: a.model.dynamics,
-        seed: a.model.seed,
+        seed,
     };
     let returns = train::run_eval_task(kind, task)?;
     let mut rows: Vec<(String, String, Vec<f64>)> = Vec::new();
@@ -327,7 +356,7 @@ pub(crate) fn evaluate(a: EvalArgs) -> Result<()> {
         println!(
             "{}",
             serde_json::to_string_pretty(
-                &serde_json::json!({"checkpoint": ckpt, "step": state.step, "tasks": v})
+                &serde_json::json!({"checkpoint": ckpt, "step": state.step, "seed": seed, "tasks": v})
             )?
         );
     } else {

@@ -418,6 +418,32 @@ fn run<B: AutodiffBackend>(
     })
 }
 
+/// The episodes an unfinished RND collection has checkpointed so far, read from its working folder
+/// (`<out>.collecting/`: the parts its last checkpoint names, in order). Because every draw of env step `k` is
+/// seeded by `(seed, k)` and nothing depends on the run's length, these are the first episodes of any
+/// collection with the same settings, whatever its `steps` (`fbm dataset head`).
+pub fn collected_so_far(dir: &Path) -> Result<Dataset> {
+    let state_path = checkpoint_dir(dir).join("state.json");
+    let text = std::fs::read_to_string(&state_path).with_context(|| {
+        format!(
+            "{}: not an RND collection's working folder with a checkpoint (no {})",
+            dir.display(),
+            state_path.display()
+        )
+    })?;
+    let state: CollectState = serde_json::from_str(&text)
+        .with_context(|| format!("{}: corrupt checkpoint", state_path.display()))?;
+    let mut parts = state.parts.iter();
+    let first = parts
+        .next()
+        .with_context(|| format!("{}: the checkpoint names no episodes yet", state_path.display()))?;
+    let mut ds = store::load(&dir.join("episodes").join(first))?;
+    for part in parts {
+        ds.extend(&store::load(&dir.join("episodes").join(part))?);
+    }
+    Ok(ds)
+}
+
 /// The run's start: fresh, or the last checkpoint's agent, statistics and episodes (the replay and the
 /// coverage rebuilt from its parts; parts written after it removed).
 fn resume_or_start<B: AutodiffBackend>(

@@ -174,6 +174,20 @@ impl Dataset {
         }
     }
 
+    /// The first `n` episodes (all of them when there are fewer), with the same metadata.
+    pub fn head(&self, n: usize) -> Dataset {
+        let n = n.min(self.episodes());
+        let rows = self.episode_starts[n];
+        let m = &self.meta;
+        Dataset {
+            meta: m.clone(),
+            obs: self.obs[..rows * m.obs_dim].to_vec(),
+            actions: self.actions[..rows * m.act_dim].to_vec(),
+            physics: self.physics[..rows * m.physics_dim].to_vec(),
+            episode_starts: self.episode_starts[..=n].to_vec(),
+        }
+    }
+
     /// Checks dimensions against the domain and every value for NaN / inf; `path` names the source in errors.
     pub fn validate(&self, path: &std::path::Path) -> Result<(), DataError> {
         let m = &self.meta;

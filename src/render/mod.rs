@@ -1,6 +1,7 @@
 //! Pictures of the simulations, drawn by MuJoCo's own renderer (`mjv_updateScene`, `mjr_render`,
 //! `mjr_readPixels`) in an offscreen EGL context, with the call sequence of dm_control's `physics.render`:
-//! a scene of at least 1000 geoms, a context at font scale 150, MuJoCo's default visual options and
+//! a scene of at least 1000 geoms, a context at font scale 150 (smaller under 360 pixels tall: [`font_scale`]),
+//! MuJoCo's default visual options and
 //! perturbation, the offscreen framebuffer, and the picture flipped to top-down rows. Camera -1 is MuJoCo's
 //! default free camera, as in dm_control; the others are the model's fixed cameras, by index or name.
 //!
@@ -101,6 +102,41 @@ pub struct Overlay {
     pub mark: Option<String>,
 }
 
+impl Overlay {
+    /// The overlay of a `width` × `height` picture: the title, the task line and the step line from 240
+    /// pixels tall up; below, where the smallest font still takes about 17 pixels a line, two lines (the
+    /// title, or the task line without one, then the step line), each cut to the picture's width, so that
+    /// the text keeps to the top third of the frame.
+    pub fn fitted(
+        width: usize,
+        height: usize,
+        title: &str,
+        task_line: String,
+        step_line: String,
+        mark: Option<String>,
+    ) -> Overlay {
+        let lines = if height >= 240 {
+            let mut l = Vec::new();
+            if !title.is_empty() {
+                l.push(title.to_string());
+            }
+            l.extend([task_line, step_line]);
+            l
+        } else {
+            // about 7 pixels a character at the smallest font
+            let fit = |s: String| s.chars().take((width / 7).max(4)).collect::<String>();
+            let first = if title.is_empty() {
+                task_line
+            } else {
+                title.to_string()
+            };
+            vec![fit(first), fit(step_line)]
+        };
+        let mark = mark.map(|m| if height >= 240 { m } else { "dropped".to_string() });
+        Overlay { lines, mark }
+    }
+}
+
 /// One RGB picture, rows top to bottom, 3 bytes per pixel.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Frame {
@@ -151,6 +187,22 @@ fn boxed_zeroed<T>() -> Box<T> {
     unsafe { Box::new(std::mem::zeroed()) }
 }
 
+/// The overlay's font scale for a picture `height` pixels tall: dm_control's 150 from 360 pixels up (the
+/// default 480×360), 100 from 240, 50 below, so that the overlay's three lines keep to the top of a small
+/// picture (the scale changes only the text, not the scene's pixels).
+pub fn font_scale(height: usize) -> i32 {
+    let scale = match height {
+        360.. => ffi::mjtFontScale_::mjFONTSCALE_150,
+        240..360 => ffi::mjtFontScale_::mjFONTSCALE_100,
+        _ => ffi::mjtFontScale_::mjFONTSCALE_50,
+    };
+    scale as i32
+}
+
+/// The smallest picture an overlay is drawn on: below it the text at the smallest font scale would cover
+/// most of the frame.
+pub const OVERLAY_MIN: (usize, usize) = (128, 96);
+
 impl Renderer {
     /// A renderer of `width × height` pictures of `sim`'s domain from `camera`.
     pub fn new(
@@ -180,11 +232,7 @@ impl Renderer {
             ffi::mjv_defaultScene(scene.as_mut());
             ffi::mjv_makeScene(m, scene.as_mut(), max_geom(&*m));
             ffi::mjr_defaultContext(context.as_mut());
-            ffi::mjr_makeContext(
-                m,
-                context.as_mut(),
-                ffi::mjtFontScale_::mjFONTSCALE_150 as i32,
-            );
+            ffi::mjr_makeContext(m, context.as_mut(), font_scale(height));
             let (w, h) = (context.offWidth as usize, context.offHeight as usize);
             if width > w || height > h {
                 // a larger picture than the model's <global offwidth offheight>: grow the offscreen buffer

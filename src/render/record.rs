@@ -89,16 +89,15 @@ impl Recorder {
         let overlay = self.spec.overlay.then(|| {
             let dropped = matches!(env.occlusion(), Occlusion::Flickering { .. })
                 && obs.iter().all(|&x| x == 0.0);
-            let mut lines = Vec::new();
-            if !self.spec.title.is_empty() {
-                lines.push(self.spec.title.clone());
-            }
-            lines.push(format!("{}  episode {}", self.task, i + 1));
-            lines.push(format!("step {t}  return {:.1}", self.returns[i]));
-            Overlay {
-                lines,
-                mark: dropped.then(|| "observation dropped".to_string()),
-            }
+            // episodes count from 0, as in eval.csv, `--states-out` and `fbm render --episode`
+            Overlay::fitted(
+                self.spec.width,
+                self.spec.height,
+                &self.spec.title,
+                format!("{}  episode {i}", self.task),
+                format!("step {t}  return {:.1}", self.returns[i]),
+                dropped.then(|| "observation dropped".to_string()),
+            )
         });
         let start = std::time::Instant::now();
         let r = self.renderer.as_mut().expect("opened above");

@@ -7,7 +7,10 @@ pub mod config;
 pub mod eval;
 pub mod tasks;
 
-pub use tasks::{EvalTask, PromptOutput, PromptSource, PromptTask, run_eval_task, run_prompt_task};
+pub use tasks::{
+    EvalTask, Loaded, PromptOutput, PromptSource, PromptTask, load_for_eval, run_eval_task,
+    run_prompt_task,
+};
 
 use std::fs::OpenOptions;
 use std::io::Write;
@@ -42,6 +45,8 @@ pub trait Progress: Sync {
     fn checkpoint(&self, _step: u64) {}
     fn train_end(&self) {}
     fn eval_start(&self, _step: u64) {}
+    /// After the evaluation at `step`: its all-task mean return.
+    fn eval_end(&self, _step: u64, _all_task: f64) {}
 }
 
 pub struct NoProgress;
@@ -275,6 +280,13 @@ impl BackendTask for TrainTask<'_> {
     }
 }
 
+/// The seed of training's evaluation at `step` (its labels, resets and occlusion draws): each evaluation of a
+/// run draws anew, and `fbm eval` of the checkpoint saved at `step` uses the same seed by default, so that it
+/// reproduces that evaluation's returns.
+pub fn eval_seed(run_seed: u64, step: u64) -> u64 {
+    run_seed ^ step.wrapping_mul(0x2545_F491_4F6C_DD1D)
+}
+
 fn run_eval(agent: &mut dyn Agent, plan: &RunPlan, step: u64) -> Result<EvalScores> {
     let cfg = &plan.cfg;
     plan.progress.eval_start(step);
@@ -290,7 +302,7 @@ fn run_eval(agent: &mut dyn Agent, plan: &RunPlan, step: u64) -> Result<EvalScor
             labels: cfg.eval.labels,
             occlusion: cfg.views().0,
             dynamics: d,
-            seed: cfg.run.seed ^ step.wrapping_mul(0x2545_F491_4F6C_DD1D),
+            seed: eval_seed(cfg.run.seed, step),
         };
         let returns: Vec<EpisodeReturn> = eval::evaluate(model.as_ref(), &spec)?;
         let setting = cfg.setting(&d);
@@ -445,6 +457,7 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
         if eval_now {
             last = run_eval(agent.as_mut(), &plan, done)?;
             last_score = Some(all_task(&last));
+            plan.progress.eval_end(done, all_task(&last));
             checkpoint::save(
                 agent.as_mut(),
                 &cfg,
@@ -547,5 +560,29 @@ pub fn init_run_dir(cfg: &TrainConfig, dir: &Path) -> Result<()> {
     let setting = cfg.setting(&cfg.eval_dynamics()[0]);
     let run = serde_json::json!({"method": cfg.run.method.name(), "domain": cfg.env.domain.name(), "setting": setting, "seed": cfg.run.seed});
     std::fs::write(dir.join("run.json"), serde_json::to_string_pretty(&run)?)?;
-    Ok(())
+    write_dataset_record(cfg, dir)
+}
+
+/// `datasets.json` of a run directory: where this machine held the run's datasets when training began (the
+/// directory training ran in, and each dataset's absolute path), so that `fbm eval`, `prompt` and `render`
+/// find them from any directory (`tasks::locate_datasets`). Machine-specific: `fbm sweep export` leaves it.
+pub const DATASET_RECORD: &str = "datasets.json";
+
+fn write_dataset_record(cfg: &TrainConfig, dir: &Path) -> Result<()> {
+    let cwd = std::env::current_dir().context("cannot read the current directory")?;
+    let datasets: Vec<serde_json::Value> = cfg
+        .data
+        .datasets
+        .iter()
+        .map(|d| {
+            let abs = std::fs::canonicalize(&d.path).unwrap_or_else(|_| cwd.join(&d.path));
+            serde_json::json!({"path": d.path, "absolute": abs})
+        })
+        .collect();
+    let record = serde_json::json!({"cwd": cwd, "datasets": datasets});
+    std::fs::write(
+        dir.join(DATASET_RECORD),
+        serde_json::to_string_pretty(&record)?,
+    )
+    .with_context(|| format!("cannot write {}", dir.join(DATASET_RECORD).display()))
 }

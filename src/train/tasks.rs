@@ -15,6 +15,112 @@ use crate::backend::{BackendTask, dispatch};
 use crate::data::Dataset;
 use crate::data::views::Views;
 
+/// What evaluating a checkpoint needs (`fbm eval`, `prompt` and `render`): the checkpoint, its state and config,
+/// the Burn backend to run on, and the run's dataset with its views.
+pub struct Loaded {
+    pub ckpt: PathBuf,
+    pub state: checkpoint::CheckpointState,
+    pub cfg: TrainConfig,
+    pub kind: crate::backend::BackendKind,
+    pub dataset: Dataset,
+    pub views: Views,
+}
+
+/// Resolves a checkpoint (or a run directory's latest) and loads the dataset task inference reads, found by
+/// [`locate_datasets`]; `dataset` names where the run's one dataset lies instead. Evaluation runs on a Burn
+/// backend: `backend`, or the run's (the fused engine's runs evaluate on ndarray).
+pub fn load_for_eval(
+    checkpoint: &std::path::Path,
+    backend: Option<crate::backend::Compute>,
+    dataset: Option<&std::path::Path>,
+) -> Result<Loaded> {
+    let ckpt = checkpoint::resolve(checkpoint)?;
+    let (state, mut cfg) = checkpoint::read_state(&ckpt)?;
+    if let Some(path) = dataset {
+        anyhow::ensure!(
+            cfg.data.datasets.len() == 1,
+            "{}: the run trained on {} datasets; --dataset replaces the path of a run's one dataset",
+            ckpt.display(),
+            cfg.data.datasets.len()
+        );
+        anyhow::ensure!(
+            path.is_file(),
+            "{}: no such dataset file (--dataset names where the run's dataset lies on this machine)",
+            path.display()
+        );
+        cfg.data.datasets[0].path = path.to_path_buf();
+        cfg.data.datasets[0].collect = None;
+    } else {
+        locate_datasets(&mut cfg, &ckpt)?;
+    }
+    let kind = backend.unwrap_or(cfg.run.backend).backend;
+    anyhow::ensure!(kind.compiled(), crate::backend::MissingBackend(kind));
+    let dataset = super::prepare_datasets(&cfg, &ckpt.join("config.toml"), &super::NoProgress)?;
+    let (f, b) = cfg.views();
+    let views = Views::new(&dataset, f, b, cfg.run.seed);
+    Ok(Loaded {
+        ckpt,
+        state,
+        cfg,
+        kind,
+        dataset,
+        views,
+    })
+}
+
+/// The run directory of a checkpoint directory (`RUN/checkpoints/<name>`), if it is one.
+fn run_dir_of(ckpt: &std::path::Path) -> Option<PathBuf> {
+    let parent = ckpt.parent()?;
+    (parent.file_name()? == "checkpoints").then(|| parent.parent().map(PathBuf::from))?
+}
+
+/// Points each of the config's dataset paths at the file on this machine, trying in order: the path as the
+/// config gives it (relative to the current directory), the absolute path the run recorded when training
+/// began (`datasets.json` in its run directory), and the path under each folder above the run directory
+/// (a run inside the repository it was trained from, evaluated from elsewhere or after the repository
+/// moved). A dataset found nowhere is an error naming where it was looked for and `--dataset`.
+pub fn locate_datasets(cfg: &mut TrainConfig, ckpt: &std::path::Path) -> Result<()> {
+    let run = run_dir_of(ckpt);
+    let record: Option<serde_json::Value> = run
+        .as_ref()
+        .and_then(|r| std::fs::read_to_string(r.join(super::DATASET_RECORD)).ok())
+        .and_then(|t| serde_json::from_str(&t).ok());
+    for (i, d) in cfg.data.datasets.iter_mut().enumerate() {
+        if d.path.exists() {
+            continue;
+        }
+        let mut tried = vec![d.path.clone()];
+        let recorded = record
+            .as_ref()
+            .and_then(|r| r["datasets"][i]["absolute"].as_str())
+            .map(PathBuf::from);
+        let mut candidates: Vec<PathBuf> = recorded.into_iter().collect();
+        if d.path.is_relative()
+            && let Some(r) = run.as_ref().and_then(|r| std::fs::canonicalize(r).ok())
+        {
+            candidates.extend(r.ancestors().skip(1).map(|a| a.join(&d.path)));
+        }
+        match candidates.iter().find(|c| c.is_file()) {
+            Some(found) => {
+                d.path = found.clone();
+                // found: never collect it again
+                d.collect = None;
+            }
+            None => {
+                tried.extend(candidates.into_iter().take(2));
+                let tried: Vec<String> = tried.iter().map(|p| p.display().to_string()).collect();
+                anyhow::bail!(
+                    "{}: the run's dataset {} is missing (looked for {}); task inference needs its labelled states: `--dataset PATH` names where it lies on this machine",
+                    ckpt.display(),
+                    d.path.display(),
+                    tried.join(", ")
+                );
+            }
+        }
+    }
+    Ok(())
+}
+
 /// `fbm eval`: the model alone, fresh labels and rollouts.
 pub struct EvalTask<'a> {
     pub checkpoint: PathBuf,
@@ -127,6 +233,21 @@ impl BackendTask for PromptTask<'_> {
             seed: self.seed,
         };
         let mut goal = None;
+        // what a degenerate z says of its source
+        let zero_why = match &self.source {
+            PromptSource::Task => format!(
+                "every one of the {} labelled states has reward 0 for {}, so z = E[r·B] has no direction (try more --labels or another --seed)",
+                self.labels, self.task
+            ),
+            PromptSource::Rows { path, .. } | PromptSource::States { path, .. } => format!(
+                "{}: the rewards give z no direction (they are all 0, or they cancel); give rewards that are not all zero",
+                path.display()
+            ),
+            PromptSource::Z { path, .. } => format!("{}: the stored z is all zeros", path.display()),
+            PromptSource::GoalRow { what, .. } | PromptSource::GoalState { what, .. } => {
+                format!("{what}: the goal's z is all zeros")
+            }
+        };
         let (z, labels) = match self.source {
             PromptSource::Task => {
                 // the labels evaluation draws for the task, relabelled once, and z from them as eval infers it
@@ -191,6 +312,7 @@ impl BackendTask for PromptTask<'_> {
                 (z, None)
             }
         };
+        check_z(&z, &zero_why)?;
         let z = match self.random_z {
             None => z,
             Some(seed) => {
@@ -219,6 +341,19 @@ impl BackendTask for PromptTask<'_> {
             goal_distances: goal.map(|g| g.summary()),
         })
     }
+}
+
+/// A prompt's z before its rollouts: finite, and not the zero vector (which a method's normalisation leaves at
+/// zero when the vector it normalises is zero, e.g. all-zero rewards); `zero_why` says why it would be zero.
+fn check_z(z: &[f32], zero_why: &str) -> Result<()> {
+    if let Some(i) = z.iter().position(|x| !x.is_finite()) {
+        anyhow::bail!(
+            "z is not finite (z[{i}] = {}): the model or its inputs hold NaN or infinity",
+            z[i]
+        );
+    }
+    anyhow::ensure!(z.iter().any(|&x| x != 0.0), "{zero_why}");
+    Ok(())
 }
 
 pub fn run_prompt_task(
