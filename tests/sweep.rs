@@ -717,7 +717,7 @@ fn exported_results_are_reported_and_skipped_by_a_later_run() {
         files.sort();
         assert_eq!(
             files,
-            ["config.toml", "eval.csv", "run.json", "train.csv"],
+            ["config.toml", "eval.csv", "run.json", "timing.csv", "train.csv"],
             "{c}"
         );
     }

@@ -57,6 +57,17 @@ fn smoke_config_trains_evaluates_and_reports() {
     let eval = std::fs::read_to_string(run.join("eval.csv")).unwrap();
     // steps 0, 100, 200 × 2 tasks × 2 episodes
     assert_eq!(eval.lines().count(), 1 + 3 * 2 * 2);
+    // the wall time at each evaluation, rising, with the sitting's worker threads
+    let timing = std::fs::read_to_string(run.join("timing.csv")).unwrap();
+    let rows: Vec<Vec<f64>> = timing
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|x| x.parse().unwrap()).collect())
+        .collect();
+    assert!(timing.starts_with("step,seconds,threads\n"), "{timing}");
+    assert_eq!(rows.iter().map(|r| r[0]).collect::<Vec<_>>(), [0.0, 100.0, 200.0], "{timing}");
+    assert!(rows.windows(2).all(|w| w[1][1] >= w[0][1]) && rows[2][1] > 0.0, "{timing}");
+    assert!(rows.iter().all(|r| r[2] >= 1.0), "{timing}");
     let o = fbm(&[
         "eval",
         "--checkpoint",

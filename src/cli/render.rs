@@ -89,6 +89,7 @@ impl PictureArgs {
 
 #[derive(clap::Args, Debug)]
 #[command(group(clap::ArgGroup::new("source").required(true).args(["checkpoint", "random", "replay"])))]
+#[command(group(clap::ArgGroup::new("output").required(true).multiple(true).args(["out", "frames_dir"])))]
 pub(crate) struct RenderArgs {
     /// A checkpoint or run directory, prompted by `--task` as `fbm eval` prompts it. Give it twice (or more)
     /// to lay the runs side by side in one GIF, each on the same episodes (seed, occlusion, dynamics).
@@ -114,8 +115,8 @@ pub(crate) struct RenderArgs {
     /// The domain of a `--random` rollout without `--task`.
     #[arg(long)]
     domain: Option<Domain>,
-    /// The animated GIF to write.
-    #[arg(long, required_unless_present = "frames_dir")]
+    /// The animated GIF to write (and/or PNG frames with --frames-dir).
+    #[arg(long)]
     out: Option<PathBuf>,
     /// Episodes, one after another in the GIF.
     #[arg(long, value_parser = super::positive, default_value_t = 1)]

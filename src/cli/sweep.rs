@@ -24,7 +24,8 @@ pub(crate) enum SweepCommand {
     Status(StatusArgs),
     /// `fbm report` over the cells that have evaluations.
     Report(SweepReportArgs),
-    /// Copy each done cell's small files (config.toml, run.json, eval.csv, train.csv; no checkpoints) to
+    /// Copy each done cell's small files (config.toml, run.json, eval.csv, train.csv, and timing.csv where the
+    /// run has one; no checkpoints) to
     /// `<results>/<cell>/`, for committing; `fbm report <results>` reads them and `fbm sweep run --results`
     /// skips them.
     Export(ExportArgs),

@@ -14,6 +14,10 @@ use super::{Plan, PlanCell, SweepError, io};
 /// The files of a run directory that results keep (no checkpoints): what a report and a rerun need.
 pub const SMALL_FILES: [&str; 4] = ["config.toml", "run.json", "eval.csv", "train.csv"];
 
+/// Small files copied when the run has them: `timing.csv` (wall time per evaluation step; runs from before
+/// it have none).
+pub const OPTIONAL_FILES: [&str; 1] = [crate::train::TIMING_CSV];
+
 /// The largest step of an `eval.csv` (its `step` column), if it has rows.
 fn last_eval_step(eval_csv: &Path) -> Option<u64> {
     let text = std::fs::read_to_string(eval_csv).ok()?;
@@ -61,7 +65,8 @@ pub fn export(dir: &Path, plan: &Plan, results: &Path) -> Result<Exported, Sweep
         }
         let to = results.join(&c.name);
         let mut changed = false;
-        for f in SMALL_FILES {
+        let present = OPTIONAL_FILES.into_iter().filter(|f| run.join(f).is_file());
+        for f in SMALL_FILES.into_iter().chain(present) {
             let src = run.join(f);
             let bytes = std::fs::read(&src).map_err(|e| io(&src, e))?;
             let dst = to.join(f);

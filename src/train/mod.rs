@@ -196,6 +196,25 @@ pub fn step_rng(seed: u64, step: u64) -> StdRng {
 }
 
 /// Appends a line to a CSV, writing the header first when the file is new.
+/// `timing.csv` of a run directory: at each evaluation, the wall seconds the run's trainings have taken so
+/// far (summed over resumed sittings, evaluations included; measured beside whatever else the machine ran)
+/// and the worker threads of the sitting. Not part of any result's bytes: a rerun's other files are equal.
+pub const TIMING_CSV: &str = "timing.csv";
+const TIMING_HEADER: &str = "step,seconds,threads";
+
+/// The seconds of `timing.csv`'s last row (0 without one).
+fn last_timing_seconds(path: &Path) -> f64 {
+    std::fs::read_to_string(path)
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .skip(1)
+                .filter_map(|l| l.split(',').nth(1)?.parse::<f64>().ok())
+                .last()
+        })
+        .unwrap_or(0.0)
+}
+
 fn append_csv(path: &Path, header: &str, line: &str) -> Result<()> {
     let new = !path.exists();
     let mut f = OpenOptions::new()
@@ -391,6 +410,7 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
             crate::atomic::remove_partials(&plan.run_dir.join("checkpoints"));
             truncate_csv(&plan.run_dir.join("train.csv"), state.step)?;
             truncate_csv(&plan.run_dir.join("eval.csv"), state.step)?;
+            truncate_csv(&plan.run_dir.join(TIMING_CSV), state.step)?;
             (agent, state.step)
         }
         None => (
@@ -411,9 +431,25 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
     let all_task = |s: &EvalScores| -> f64 {
         crate::report::stats::all_task_score(s.iter().map(|(_, _, v)| v.as_slice()))
     };
+    // the wall time of this run's trainings so far (earlier sittings' from timing.csv), for `timing.csv`
+    let timing = plan.run_dir.join(TIMING_CSV);
+    let earlier = last_timing_seconds(&timing);
+    let t0 = Instant::now();
+    let record_time = |step: u64| {
+        append_csv(
+            &timing,
+            TIMING_HEADER,
+            &format!(
+                "{step},{:.1},{}",
+                earlier + t0.elapsed().as_secs_f64(),
+                rayon::current_num_threads()
+            ),
+        )
+    };
     if start == 0 && cfg.eval.every > 0 {
         last = run_eval(agent.as_mut(), &plan, 0)?;
         last_score = Some(all_task(&last));
+        record_time(0)?;
     }
     plan.progress.train_start(start, cfg.run.steps);
     let train_csv = plan.run_dir.join("train.csv");
@@ -458,6 +494,7 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
             last = run_eval(agent.as_mut(), &plan, done)?;
             last_score = Some(all_task(&last));
             plan.progress.eval_end(done, all_task(&last));
+            record_time(done)?;
             checkpoint::save(
                 agent.as_mut(),
                 &cfg,
