@@ -39,26 +39,160 @@ fn degenerate_inputs_are_refused_before_any_work() {
     std::fs::write(&zeros, "row,reward\n10,0\n20,0\n30,0\n").unwrap();
     let z = zeros.to_str().unwrap();
     let cases: Vec<(Vec<&str>, i32, &str)> = vec![
-        (vec!["eval", "--checkpoint", r, "--episodes", "0"], 2, "--episodes"),
-        (vec!["eval", "--checkpoint", r, "--labels", "0"], 2, "--labels"),
-        (vec!["prompt", "--checkpoint", r, "--task", "walker_run", "--episodes", "0"], 2, "--episodes"),
-        (vec!["prompt", "--checkpoint", r, "--task", "walker_run", "--labels", "0"], 2, "--labels"),
-        (vec!["render", "--random", "--task", "walker_walk", "--frames", "0", "--out", o], 2, "--frames"),
-        (vec!["render", "--random", "--task", "walker_walk", "--every", "0", "--out", o], 2, "--every"),
-        (vec!["render", "--random", "--task", "walker_walk", "--fps", "0", "--out", o], 2, "--fps"),
-        (vec!["render", "--random", "--task", "walker_walk", "--episodes", "0", "--out", o], 2, "--episodes"),
-        (vec!["collect", "--domain", "walker", "--episodes", "0", "--out", o], 2, "--episodes"),
-        (vec!["collect", "--agent", "rnd", "--domain", "walker", "--steps", "0", "--out", o], 2, "--steps"),
-        (vec!["rollout", "--domain", "walker", "--episodes", "0"], 2, "--episodes"),
-        (vec!["prompt", "--checkpoint", r, "--z", z, "--labels-out", o], 2, "--labels-out"),
-        (vec!["prompt", "--checkpoint", r, "--rewards", z, "--labels-out", o], 2, "--labels-out"),
-        (vec!["prompt", "--checkpoint", r, "--rewards", z, "--save-z", o], 1, "zeros.csv: the rewards give z no direction"),
+        (
+            vec!["eval", "--checkpoint", r, "--episodes", "0"],
+            2,
+            "--episodes",
+        ),
+        (
+            vec!["eval", "--checkpoint", r, "--labels", "0"],
+            2,
+            "--labels",
+        ),
+        (
+            vec![
+                "prompt",
+                "--checkpoint",
+                r,
+                "--task",
+                "walker_run",
+                "--episodes",
+                "0",
+            ],
+            2,
+            "--episodes",
+        ),
+        (
+            vec![
+                "prompt",
+                "--checkpoint",
+                r,
+                "--task",
+                "walker_run",
+                "--labels",
+                "0",
+            ],
+            2,
+            "--labels",
+        ),
+        (
+            vec![
+                "render",
+                "--random",
+                "--task",
+                "walker_walk",
+                "--frames",
+                "0",
+                "--out",
+                o,
+            ],
+            2,
+            "--frames",
+        ),
+        (
+            vec![
+                "render",
+                "--random",
+                "--task",
+                "walker_walk",
+                "--every",
+                "0",
+                "--out",
+                o,
+            ],
+            2,
+            "--every",
+        ),
+        (
+            vec![
+                "render",
+                "--random",
+                "--task",
+                "walker_walk",
+                "--fps",
+                "0",
+                "--out",
+                o,
+            ],
+            2,
+            "--fps",
+        ),
+        (
+            vec![
+                "render",
+                "--random",
+                "--task",
+                "walker_walk",
+                "--episodes",
+                "0",
+                "--out",
+                o,
+            ],
+            2,
+            "--episodes",
+        ),
+        (
+            vec![
+                "collect",
+                "--domain",
+                "walker",
+                "--episodes",
+                "0",
+                "--out",
+                o,
+            ],
+            2,
+            "--episodes",
+        ),
+        (
+            vec![
+                "collect", "--agent", "rnd", "--domain", "walker", "--steps", "0", "--out", o,
+            ],
+            2,
+            "--steps",
+        ),
+        (
+            vec!["rollout", "--domain", "walker", "--episodes", "0"],
+            2,
+            "--episodes",
+        ),
+        (
+            vec!["prompt", "--checkpoint", r, "--z", z, "--labels-out", o],
+            2,
+            "--labels-out",
+        ),
+        (
+            vec![
+                "prompt",
+                "--checkpoint",
+                r,
+                "--rewards",
+                z,
+                "--labels-out",
+                o,
+            ],
+            2,
+            "--labels-out",
+        ),
+        (
+            vec!["prompt", "--checkpoint", r, "--rewards", z, "--save-z", o],
+            1,
+            "zeros.csv: the rewards give z no direction",
+        ),
     ];
     let x = dir.join("x");
     let xs = x.to_str().unwrap();
     let mut cases = cases;
     cases.push((
-        vec!["train", "--config", "configs/smoke.toml", "--set", "run.bogus=1", "--out", xs],
+        vec![
+            "train",
+            "--config",
+            "configs/smoke.toml",
+            "--set",
+            "run.bogus=1",
+            "--out",
+            xs,
+        ],
         1,
         "--set run.bogus=1: unknown field `bogus`",
     ));
@@ -114,10 +248,15 @@ fn eval_reproduces_the_last_training_evaluation() {
     // equal to the last digit eval.csv prints (serde_json's parser may miss the last bit of a float64)
     let same = |a: &[(String, f64)], b: &[(String, f64)]| {
         a.len() == b.len()
-            && a.iter().zip(b).all(|(x, y)| x.0 == y.0 && (x.1 - y.1).abs() <= 1e-12 * y.1.abs().max(1.0))
+            && a.iter()
+                .zip(b)
+                .all(|(x, y)| x.0 == y.0 && (x.1 - y.1).abs() <= 1e-12 * y.1.abs().max(1.0))
     };
     let default = returns_of(&[]);
-    assert!(same(&default, &trained), "fbm eval's default draws are training's: {default:?} vs {trained:?}");
+    assert!(
+        same(&default, &trained),
+        "fbm eval's default draws are training's: {default:?} vs {trained:?}"
+    );
     let other = returns_of(&["--seed", "1"]);
     assert_eq!(other.len(), 4);
     assert!(!same(&other, &trained), "another seed draws other episodes");
@@ -165,7 +304,7 @@ fn off_a_terminal_training_writes_progress_lines() {
     assert!(periodic >= 1, "no periodic line: {err}");
     // rates are rounded for reading
     let rate = err.lines().next_back().unwrap_or_default();
-    assert!(!rate.contains("steps/s.") , "{rate}");
+    assert!(!rate.contains("steps/s."), "{rate}");
 
     let again = fbm(&["train", "--resume", run.to_str().unwrap()]);
     ok(&again);
@@ -196,8 +335,22 @@ fn a_runs_dataset_is_found_from_any_directory() {
     let run = smoke_run(&dir);
     let r = run.to_str().unwrap();
     let elsewhere = tmpdir("first-hour-elsewhere");
-    ok(&in_dir(&elsewhere, &["eval", "--checkpoint", r, "--episodes", "1"]));
-    ok(&in_dir(&elsewhere, &["prompt", "--checkpoint", r, "--task", "walker_run", "--episodes", "1"]));
+    ok(&in_dir(
+        &elsewhere,
+        &["eval", "--checkpoint", r, "--episodes", "1"],
+    ));
+    ok(&in_dir(
+        &elsewhere,
+        &[
+            "prompt",
+            "--checkpoint",
+            r,
+            "--task",
+            "walker_run",
+            "--episodes",
+            "1",
+        ],
+    ));
 
     // without the record, a run outside the repository names the way out
     std::fs::remove_file(run.join("datasets.json")).unwrap();
@@ -212,15 +365,28 @@ fn a_runs_dataset_is_found_from_any_directory() {
     assert_eq!(err.trim().lines().count(), 1, "{err}");
     let data = repo().join("datasets/smoke_walker_random.parquet");
     let d = data.to_str().unwrap();
-    ok(&in_dir(&elsewhere, &["eval", "--checkpoint", r, "--episodes", "1", "--dataset", d]));
+    ok(&in_dir(
+        &elsewhere,
+        &["eval", "--checkpoint", r, "--episodes", "1", "--dataset", d],
+    ));
 
     // a run inside the repository, with no record, is found from its folders above
-    let inside = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("first-hour-{}", std::process::id()));
+    let inside = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("first-hour-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&inside);
     std::fs::create_dir_all(&inside).unwrap();
     common::copy_dir(&run, &inside.join("run"));
     let i = inside.join("run");
-    ok(&in_dir(&elsewhere, &["eval", "--checkpoint", i.to_str().unwrap(), "--episodes", "1"]));
+    ok(&in_dir(
+        &elsewhere,
+        &[
+            "eval",
+            "--checkpoint",
+            i.to_str().unwrap(),
+            "--episodes",
+            "1",
+        ],
+    ));
     let _ = std::fs::remove_dir_all(&inside);
     let _ = std::fs::remove_dir_all(&elsewhere);
     let _ = std::fs::remove_dir_all(&dir);
@@ -234,7 +400,9 @@ fn backend_help_lists_what_the_option_accepts() {
         ok(&o);
         let help = String::from_utf8_lossy(&o.stdout);
         // the option's paragraph: from `--backend` to the next option
-        let start = help.find("--backend").unwrap_or_else(|| panic!("{cmd}: no --backend"));
+        let start = help
+            .find("--backend")
+            .unwrap_or_else(|| panic!("{cmd}: no --backend"));
         let rest = &help[start..];
         let end = rest[2..].find("\n  -").map_or(rest.len(), |e| e + 2);
         let paragraph = &rest[..end];
@@ -253,7 +421,10 @@ fn backend_help_lists_what_the_option_accepts() {
     assert!(help.contains("default: the run's eval.episodes"), "{help}");
     let o = fbm(&["--help"]);
     let help = String::from_utf8_lossy(&o.stdout);
-    let prompt = help.lines().find(|l| l.trim_start().starts_with("prompt")).unwrap();
+    let prompt = help
+        .lines()
+        .find(|l| l.trim_start().starts_with("prompt"))
+        .unwrap();
     assert!(prompt.contains("goal"), "{prompt}");
 }
 
@@ -291,7 +462,10 @@ fn the_readme_first_run_runs_as_written() {
         .arg(&script)
         .current_dir(repo())
         // where `export PATH=$PWD/target/release:$PATH` points in a plain checkout; this build's own folder
-        .env("PATH", format!("{}:{}", bin.display(), std::env::var("PATH").unwrap()))
+        .env(
+            "PATH",
+            format!("{}:{}", bin.display(), std::env::var("PATH").unwrap()),
+        )
         .output()
         .unwrap();
     println!("{}", String::from_utf8_lossy(&o.stdout));
@@ -315,8 +489,18 @@ fn the_overlay_reads_at_small_and_default_sizes() {
     let frames = |size: &str, overlay: bool| -> (std::process::Output, PathBuf) {
         let out = dir.join(format!("{size}-{overlay}"));
         let mut a = vec![
-            "render", "--random", "--task", "walker_walk", "--frames", "3", "--every", "10", "--size", size,
-            "--frames-dir", out.to_str().unwrap(),
+            "render",
+            "--random",
+            "--task",
+            "walker_walk",
+            "--frames",
+            "3",
+            "--every",
+            "10",
+            "--size",
+            size,
+            "--frames-dir",
+            out.to_str().unwrap(),
         ];
         if !overlay {
             a.push("--no-overlay");
@@ -330,17 +514,20 @@ fn the_overlay_reads_at_small_and_default_sizes() {
         ok(&o);
         let (w, h, a) = png_rgb(&with.join("frame_00002.png"));
         let (_, _, b) = png_rgb(&without.join("frame_00002.png"));
-        let changed = a
-            .chunks(3)
-            .zip(b.chunks(3))
-            .filter(|(p, q)| p != q)
-            .count() as f64
-            / (w * h) as f64;
-        println!("{size}: the overlay changes {:.1}% of the pixels", 100.0 * changed);
+        let changed =
+            a.chunks(3).zip(b.chunks(3)).filter(|(p, q)| p != q).count() as f64 / (w * h) as f64;
+        println!(
+            "{size}: the overlay changes {:.1}% of the pixels",
+            100.0 * changed
+        );
         assert!(changed > 0.01 && changed < most, "{size}: {changed}");
     }
     let (o, _) = frames("96x64", true);
     ok(&o);
-    assert!(stderr(&o).contains("96x64: too small for the overlay's text"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("96x64: too small for the overlay's text"),
+        "{}",
+        stderr(&o)
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

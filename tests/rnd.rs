@@ -670,13 +670,21 @@ fn the_head_of_a_long_collection_is_the_short_collection() {
     let from_work = dir.join("from_work.parquet");
     common::ok(&head(&work, "3", &from_work));
     let want = std::fs::read(&short).unwrap();
-    assert_eq!(std::fs::read(&from_work).unwrap(), want, "head of the working folder");
+    assert_eq!(
+        std::fs::read(&from_work).unwrap(),
+        want,
+        "head of the working folder"
+    );
 
     // finished, the long collection's head is the same file again
     common::ok(&run_fbm(&args));
     let from_file = dir.join("from_file.parquet");
     common::ok(&head(&long, "3", &from_file));
-    assert_eq!(std::fs::read(&from_file).unwrap(), want, "head of the finished file");
+    assert_eq!(
+        std::fs::read(&from_file).unwrap(),
+        want,
+        "head of the finished file"
+    );
     assert_eq!(fbm::data::store::load(&long).unwrap().episodes(), 6);
 
     // more episodes than there are, zero, or the source as its own output: one sentence, no file
@@ -685,7 +693,10 @@ fn the_head_of_a_long_collection_is_the_short_collection() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("holds 6 episodes, fewer than the 7"), "{err}");
     assert!(!dir.join("seven.parquet").exists());
-    assert_eq!(head(&long, "0", &dir.join("zero.parquet")).status.code(), Some(2));
+    assert_eq!(
+        head(&long, "0", &dir.join("zero.parquet")).status.code(),
+        Some(2)
+    );
     let o = head(&long, "2", &long);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("names the source itself"));

@@ -27,6 +27,12 @@ fn plan_of(file: &str) -> Plan {
     plan
 }
 
+/// A planned cell's resolved config, parsed back.
+fn cell_config(c: &fbm::sweep::PlanCell) -> fbm::train::config::TrainConfig {
+    fbm::train::config::TrainConfig::parse(c.config.as_ref().unwrap(), Path::new("cell"), &[])
+        .unwrap_or_else(|e| panic!("{}: {e}", c.name))
+}
+
 fn count_by<F: Fn(&fbm::sweep::PlanCell) -> String>(plan: &Plan, f: F) -> BTreeMap<String, usize> {
     let mut m = BTreeMap::new();
     for c in &plan.cells {
@@ -75,12 +81,7 @@ fn table3_plans_the_papers_cells() {
     );
     // the paper's protocol in every cell: 1M updates, an evaluation every 20k steps, 10 rollouts
     for c in &plan.cells {
-        let cfg = fbm::train::config::TrainConfig::parse(
-            c.config.as_ref().unwrap(),
-            Path::new("cell"),
-            &[],
-        )
-        .unwrap();
+        let cfg = cell_config(c);
         assert_eq!(
             (cfg.run.steps, cfg.eval.every, cfg.eval.episodes),
             (1_000_000, 20_000, 10)
@@ -621,12 +622,7 @@ fn table3_mini_plans_81_cells_of_one_size() {
         assert!(plan.cells.iter().any(|c| &c.name == name), "{name}");
     }
     for c in &plan.cells {
-        let cfg = fbm::train::config::TrainConfig::parse(
-            c.config.as_ref().unwrap(),
-            Path::new("cell"),
-            &[],
-        )
-        .unwrap();
+        let cfg = cell_config(c);
         let text = c.config.as_ref().unwrap();
         // one size, data, budget and protocol for every method and domain
         assert_eq!(
@@ -717,7 +713,13 @@ fn exported_results_are_reported_and_skipped_by_a_later_run() {
         files.sort();
         assert_eq!(
             files,
-            ["config.toml", "eval.csv", "run.json", "timing.csv", "train.csv"],
+            [
+                "config.toml",
+                "eval.csv",
+                "run.json",
+                "timing.csv",
+                "train.csv"
+            ],
             "{c}"
         );
     }
@@ -827,22 +829,24 @@ fn assert_oracles_train_where_they_are_evaluated(plan: &Plan, episodes: usize, s
     };
     let mut oracles = 0;
     for c in &plan.cells {
-        let cfg = fbm::train::config::TrainConfig::parse(
-            c.config.as_ref().unwrap(),
-            Path::new("cell"),
-            &[],
-        )
-        .unwrap();
+        let cfg = cell_config(c);
         let data: Vec<(f64, f64)> = cfg
             .data
             .datasets
             .iter()
             .map(|d| {
-                let dy = d.dynamics.expect("a changed-dynamics dataset names its dynamics");
+                let dy = d
+                    .dynamics
+                    .expect("a changed-dynamics dataset names its dynamics");
                 (dy.mass, dy.damping)
             })
             .collect();
-        let evaluated: Vec<(f64, f64)> = cfg.eval.dynamics.iter().map(|d| (d.mass, d.damping)).collect();
+        let evaluated: Vec<(f64, f64)> = cfg
+            .eval
+            .dynamics
+            .iter()
+            .map(|d| (d.mass, d.damping))
+            .collect();
         if c.method == "mdp" {
             oracles += 1;
             assert_eq!(data, [(2.0, 2.0)], "{}", c.name);
@@ -850,7 +854,10 @@ fn assert_oracles_train_where_they_are_evaluated(plan: &Plan, episodes: usize, s
             assert_eq!(cfg.setting(&two), "dynamics_2x", "{}", c.name);
             let d = &cfg.data.datasets[0];
             assert!(d.path.to_string_lossy().contains("mass2.0"), "{}", c.name);
-            let collect = d.collect.as_ref().expect("the oracle's data is collected when missing");
+            let collect = d
+                .collect
+                .as_ref()
+                .expect("the oracle's data is collected when missing");
             assert_eq!(collect.episodes, episodes, "{}", c.name);
         } else {
             assert_eq!(data, [(0.5, 0.5), (1.5, 1.5)], "{}", c.name);
@@ -872,21 +879,26 @@ fn table4_mini_plans_45_cells_and_its_oracle_trains_at_2x() {
     assert_oracles_train_where_they_are_evaluated(&plan, 200, 3);
     assert!(plan.cells[..15].iter().all(|c| c.seed == 0));
     for c in &plan.cells {
-        let cfg = fbm::train::config::TrainConfig::parse(
-            c.config.as_ref().unwrap(),
-            Path::new("cell"),
-            &[],
-        )
-        .unwrap();
+        let cfg = cell_config(c);
         // Table 3-mini's size and protocol in every cell
         assert_eq!(
-            (cfg.run.steps, cfg.eval.every, cfg.eval.episodes, cfg.eval.labels),
+            (
+                cfg.run.steps,
+                cfg.eval.every,
+                cfg.eval.episodes,
+                cfg.eval.labels
+            ),
             (100_000, 20_000, 5, 10_000),
             "{}",
             c.name
         );
         let text = c.config.as_ref().unwrap();
-        for line in ["batch_size = 128\n", "z_dim = 50\n", "forward_hidden = 128\n", "gru_dim = 128\n"] {
+        for line in [
+            "batch_size = 128\n",
+            "z_dim = 50\n",
+            "forward_hidden = 128\n",
+            "gru_dim = 128\n",
+        ] {
             assert!(text.contains(line), "{}: no `{line}`", c.name);
         }
         for d in &cfg.data.datasets {
@@ -900,28 +912,59 @@ fn table4_mini_plans_45_cells_and_its_oracle_trains_at_2x() {
 fn the_scale_probe_changes_one_factor_at_a_time() {
     let plan = plan_of("sweeps/scale_probe.toml");
     assert_eq!(plan.cells.len(), 2 * 2 * 4);
-    assert!(plan.cells.iter().all(|c| c.invalid.is_none() && c.method == "mdp"));
+    assert!(
+        plan.cells
+            .iter()
+            .all(|c| c.invalid.is_none() && c.method == "mdp")
+    );
     // seed 0's four walker cells come first
-    assert!(plan.cells[..4].iter().all(|c| c.seed == 0 && c.domain == "walker"));
+    assert!(
+        plan.cells[..4]
+            .iter()
+            .all(|c| c.seed == 0 && c.domain == "walker")
+    );
     for c in &plan.cells {
         let text = c.config.as_ref().unwrap();
         let factor = &c.labels.iter().find(|(a, _)| a == "factor").unwrap().1;
-        let cfg = fbm::train::config::TrainConfig::parse(text, Path::new("cell"), &[]).unwrap();
+        let cfg = cell_config(c);
         // the paper's evaluation in every cell
-        assert_eq!((cfg.eval.every, cfg.eval.episodes, cfg.eval.labels), (20_000, 10, 10_000));
-        let steps = if matches!(factor.as_str(), "budget" | "data") { 300_000 } else { 100_000 };
+        assert_eq!(
+            (cfg.eval.every, cfg.eval.episodes, cfg.eval.labels),
+            (20_000, 10, 10_000)
+        );
+        let steps = if matches!(factor.as_str(), "budget" | "data") {
+            300_000
+        } else {
+            100_000
+        };
         assert_eq!(cfg.run.steps, steps, "{}", c.name);
         let batch = if factor == "batch" { 512 } else { 128 };
-        assert!(text.contains(&format!("batch_size = {batch}\n")), "{}", c.name);
+        assert!(
+            text.contains(&format!("batch_size = {batch}\n")),
+            "{}",
+            c.name
+        );
         let width = if factor == "widths" { 256 } else { 128 };
-        for key in ["preprocessor_dim", "forward_hidden", "backward_hidden", "actor_hidden"] {
-            assert!(text.contains(&format!("{key} = {width}\n")), "{}: {key}", c.name);
+        for key in [
+            "preprocessor_dim",
+            "forward_hidden",
+            "backward_hidden",
+            "actor_hidden",
+        ] {
+            assert!(
+                text.contains(&format!("{key} = {width}\n")),
+                "{}: {key}",
+                c.name
+            );
         }
         assert!(text.contains("z_dim = 50\n"), "{}", c.name);
         let episodes = if factor == "data" { 1000 } else { 200 };
         assert_eq!(cfg.data.datasets.len(), 1);
         assert!(
-            text.contains(&format!("path = \"datasets/{}_rnd_{episodes}.parquet\"", c.domain)),
+            text.contains(&format!(
+                "path = \"datasets/{}_rnd_{episodes}.parquet\"",
+                c.domain
+            )),
             "{}",
             c.name
         );

@@ -65,8 +65,15 @@ fn smoke_config_trains_evaluates_and_reports() {
         .map(|l| l.split(',').map(|x| x.parse().unwrap()).collect())
         .collect();
     assert!(timing.starts_with("step,seconds,threads\n"), "{timing}");
-    assert_eq!(rows.iter().map(|r| r[0]).collect::<Vec<_>>(), [0.0, 100.0, 200.0], "{timing}");
-    assert!(rows.windows(2).all(|w| w[1][1] >= w[0][1]) && rows[2][1] > 0.0, "{timing}");
+    assert_eq!(
+        rows.iter().map(|r| r[0]).collect::<Vec<_>>(),
+        [0.0, 100.0, 200.0],
+        "{timing}"
+    );
+    assert!(
+        rows.windows(2).all(|w| w[1][1] >= w[0][1]) && rows[2][1] > 0.0,
+        "{timing}"
+    );
     assert!(rows.iter().all(|r| r[2] >= 1.0), "{timing}");
     let o = fbm(&[
         "eval",

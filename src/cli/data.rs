@@ -134,12 +134,13 @@ pub(crate) fn collect(a: CollectArgs) -> Result<()> {
     let bar = progress(episodes as u64, &format!("collecting {domain} (random)"));
     let lines = super::LogLines::new();
     lines.start();
-    let done = std::sync::atomic::AtomicUsize::new(0);
     let ds = fbm::collect::random::collect(domain, agent, episodes, seed, dynamics, &|| {
         bar.inc(1);
-        let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
         if lines.due() {
-            eprintln!("collecting {domain} (random): {n}/{episodes} episodes");
+            eprintln!(
+                "collecting {domain} (random): {}/{episodes} episodes",
+                bar.position()
+            );
         }
     })?;
     bar.finish_and_clear();
@@ -244,7 +245,8 @@ fn collect_rnd(a: CollectArgs) -> Result<()> {
             p.occupied_cells
         );
         if lines && p.episodes % spec.checkpoint_episodes == 0 && p.episodes != last_line {
-            let eta = (spec.steps - p.env_steps.min(spec.steps)) as f64 / p.env_steps_per_s.max(1e-9);
+            let eta =
+                (spec.steps - p.env_steps.min(spec.steps)) as f64 / p.env_steps_per_s.max(1e-9);
             eprintln!(
                 "{status} | {}/{} env steps | eta {}",
                 p.env_steps,

@@ -352,6 +352,8 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
     )?;
     let f = cfg.views().0;
     let domain = cfg.env.domain;
+    // prompt's default seed (fbm eval's is training's evaluation seed)
+    let seed = a.model.seed.unwrap_or(1);
     let task: Task = match &a.task {
         Some(t) => t.parse()?,
         None => domain.tasks().next().expect("a domain has tasks"),
@@ -455,8 +457,8 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
             labels: a.model.labels.unwrap_or(cfg.eval.labels),
             occlusion: a.model.occlusion.unwrap_or(f),
             dynamics: a.model.dynamics,
-            seed: a.model.seed.unwrap_or(1),
-            random_z: a.random_z.then_some(a.model.seed.unwrap_or(1)),
+            seed,
+            random_z: a.random_z.then_some(seed),
             watchers,
         },
     )?;
@@ -471,7 +473,7 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
         eprintln!("{done}");
     }
     if let (Some(p), Some(log)) = (&a.states_out, log) {
-        let ds = log.into_dataset(domain, a.model.seed.unwrap_or(1), a.model.dynamics);
+        let ds = log.into_dataset(domain, seed, a.model.dynamics);
         fbm::data::store::save(&ds, p)?;
     }
     write_prompt_files(&a, &ckpt, state.step, &out)?;
@@ -480,8 +482,10 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
 
 /// A path's last component, for captions.
 fn file_name(p: &Path) -> String {
-    p.file_name()
-        .map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned())
+    p.file_name().map_or_else(
+        || p.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    )
 }
 
 /// `--save-z` (the prompted z, its checkpoint and step) and `--labels-out` (a task prompt's labelled rows and

@@ -248,7 +248,12 @@ fn checkpoint_clips(a: &RenderArgs) -> Result<Clips> {
         domain = Some(d);
         let task = task_of(a.task.as_deref(), d)?;
         // side by side, two runs of one method and step are told apart by their run directories
-        let label = format!("{} step {} ({})", cfg.run.method, state.step, run_name(&ckpt));
+        let label = format!(
+            "{} step {} ({})",
+            cfg.run.method,
+            state.step,
+            run_name(&ckpt)
+        );
         let mut recorder = Recorder::new(a.pictures.spec(d, label.clone())?, task.name());
         recorder.open_for(d, a.dynamics)?;
         let out = fbm::train::run_prompt_task(
@@ -352,12 +357,10 @@ fn random_clip(a: &RenderArgs) -> Result<Clips> {
 
 /// A checkpoint's run directory name (`RUN/checkpoints/latest` → `RUN`), or its own name.
 fn run_name(ckpt: &Path) -> String {
-    let name = |p: &Path| p.file_name().map(|n| n.to_string_lossy().into_owned());
-    let parent = ckpt.parent();
-    match parent.and_then(|p| (name(p).as_deref() == Some("checkpoints")).then_some(p)) {
-        Some(c) => c.parent().and_then(name).unwrap_or_default(),
-        None => name(ckpt).unwrap_or_default(),
-    }
+    let dir = fbm::train::tasks::run_dir_of(ckpt).unwrap_or_else(|| ckpt.to_path_buf());
+    dir.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default()
 }
 
 fn dataset_clip(a: &RenderArgs) -> Result<Clips> {

@@ -91,7 +91,6 @@ pub(crate) struct Bars {
     lines: super::LogLines,
     /// The training's first step, its last, and when it started (for the lines' rate and ETA).
     span: std::sync::Mutex<(u64, u64, std::time::Instant)>,
-    collected: std::sync::atomic::AtomicUsize,
 }
 
 impl Bars {
@@ -101,7 +100,6 @@ impl Bars {
             train: Default::default(),
             lines: super::LogLines::new(),
             span: std::sync::Mutex::new((0, 0, std::time::Instant::now())),
-            collected: Default::default(),
         }
     }
 
@@ -125,18 +123,20 @@ impl fbm::train::Progress for Bars {
             episodes as u64,
             &format!("collecting {}", path.display()),
         ));
-        self.collected.store(0, std::sync::atomic::Ordering::Relaxed);
         if self.lines.on {
             eprintln!("collecting {} ({episodes} episodes)", path.display());
             self.lines.start();
         }
     }
     fn collect_tick(&self) {
-        let n = self.collected.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
         if let Some(b) = &*self.collect.lock().unwrap() {
             b.inc(1);
             if self.lines.due() {
-                eprintln!("collecting: {n}/{} episodes", b.length().unwrap_or(0));
+                eprintln!(
+                    "collecting: {}/{} episodes",
+                    b.position(),
+                    b.length().unwrap_or(0)
+                );
             }
         }
     }

@@ -434,9 +434,12 @@ pub fn collected_so_far(dir: &Path) -> Result<Dataset> {
     let state: CollectState = serde_json::from_str(&text)
         .with_context(|| format!("{}: corrupt checkpoint", state_path.display()))?;
     let mut parts = state.parts.iter();
-    let first = parts
-        .next()
-        .with_context(|| format!("{}: the checkpoint names no episodes yet", state_path.display()))?;
+    let first = parts.next().with_context(|| {
+        format!(
+            "{}: the checkpoint names no episodes yet",
+            state_path.display()
+        )
+    })?;
     let mut ds = store::load(&dir.join("episodes").join(first))?;
     for part in parts {
         ds.extend(&store::load(&dir.join("episodes").join(part))?);

@@ -115,7 +115,8 @@ impl Overlay {
         step_line: String,
         mark: Option<String>,
     ) -> Overlay {
-        let lines = if height >= 240 {
+        let compact = height < 240;
+        let lines = if !compact {
             let mut l = Vec::new();
             if !title.is_empty() {
                 l.push(title.to_string());
@@ -132,7 +133,7 @@ impl Overlay {
             };
             vec![fit(first), fit(step_line)]
         };
-        let mark = mark.map(|m| if height >= 240 { m } else { "dropped".to_string() });
+        let mark = mark.map(|m| if compact { "dropped".to_string() } else { m });
         Overlay { lines, mark }
     }
 }

@@ -270,22 +270,24 @@ impl TrainConfig {
         for o in overrides {
             apply_override(&mut table, o).map_err(|m| invalid(path, m))?;
         }
-        let mut cfg: TrainConfig = toml::Value::Table(table).try_into().map_err(
-            |e: toml::de::Error| {
-                // a file that reads without the overrides: the fault is in one of them, so name it
-                let file_ok = unset.is_some_and(|t| {
-                    toml::Value::Table(t).try_into::<TrainConfig>().is_ok()
-                });
-                match overrides {
-                    [o] if file_ok => invalid(Path::new(&format!("--set {o}")), e.message().to_string()),
-                    _ if file_ok => invalid(
-                        Path::new(&format!("--set ({})", overrides.join(", "))),
-                        e.message().to_string(),
-                    ),
-                    _ => invalid(path, e.message().to_string()),
-                }
-            },
-        )?;
+        let mut cfg: TrainConfig =
+            toml::Value::Table(table)
+                .try_into()
+                .map_err(|e: toml::de::Error| {
+                    // a file that reads without the overrides: the fault is in one of them, so name it
+                    let file_ok = unset
+                        .is_some_and(|t| toml::Value::Table(t).try_into::<TrainConfig>().is_ok());
+                    match overrides {
+                        [o] if file_ok => {
+                            invalid(Path::new(&format!("--set {o}")), e.message().to_string())
+                        }
+                        _ if file_ok => invalid(
+                            Path::new(&format!("--set ({})", overrides.join(", "))),
+                            e.message().to_string(),
+                        ),
+                        _ => invalid(path, e.message().to_string()),
+                    }
+                })?;
         cfg.agent = crate::agents::resolve_config(cfg.run.method, &cfg.agent)
             .map_err(|m| invalid(path, m))?;
         cfg.validate(path)?;

@@ -195,7 +195,6 @@ pub fn step_rng(seed: u64, step: u64) -> StdRng {
     )
 }
 
-/// Appends a line to a CSV, writing the header first when the file is new.
 /// `timing.csv` of a run directory: at each evaluation, the wall seconds the run's trainings have taken so
 /// far (summed over resumed sittings, evaluations included; measured beside whatever else the machine ran)
 /// and the worker threads of the sitting. Not part of any result's bytes: a rerun's other files are equal.
@@ -215,6 +214,7 @@ fn last_timing_seconds(path: &Path) -> f64 {
         .unwrap_or(0.0)
 }
 
+/// Appends a line to a CSV, writing the header first when the file is new.
 fn append_csv(path: &Path, header: &str, line: &str) -> Result<()> {
     let new = !path.exists();
     let mut f = OpenOptions::new()
@@ -492,8 +492,9 @@ fn run_loop<B: AutodiffBackend>(plan: RunPlan, device: &B::Device) -> Result<Eva
         let eval_now = (cfg.eval.every > 0 && done % cfg.eval.every == 0) || done == cfg.run.steps;
         if eval_now {
             last = run_eval(agent.as_mut(), &plan, done)?;
-            last_score = Some(all_task(&last));
-            plan.progress.eval_end(done, all_task(&last));
+            let score = all_task(&last);
+            last_score = Some(score);
+            plan.progress.eval_end(done, score);
             record_time(done)?;
             checkpoint::save(
                 agent.as_mut(),

@@ -69,7 +69,7 @@ pub fn load_for_eval(
 }
 
 /// The run directory of a checkpoint directory (`RUN/checkpoints/<name>`), if it is one.
-fn run_dir_of(ckpt: &std::path::Path) -> Option<PathBuf> {
+pub fn run_dir_of(ckpt: &std::path::Path) -> Option<PathBuf> {
     let parent = ckpt.parent()?;
     (parent.file_name()? == "checkpoints").then(|| parent.parent().map(PathBuf::from))?
 }
@@ -243,7 +243,9 @@ impl BackendTask for PromptTask<'_> {
                 "{}: the rewards give z no direction (they are all 0, or they cancel); give rewards that are not all zero",
                 path.display()
             ),
-            PromptSource::Z { path, .. } => format!("{}: the stored z is all zeros", path.display()),
+            PromptSource::Z { path, .. } => {
+                format!("{}: the stored z is all zeros", path.display())
+            }
             PromptSource::GoalRow { what, .. } | PromptSource::GoalState { what, .. } => {
                 format!("{what}: the goal's z is all zeros")
             }
