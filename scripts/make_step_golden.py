@@ -8,7 +8,7 @@ tests/step_golden.rs compares both fbm engines against. FB-stack is the same upd
 (s, a) input, the actor's s input and B's input are windows of (o, a) steps, F's and the actor's (s, z) input
 the window's last observation, and its B ends in a ReLU before the normalisation.
 
-The update is written here from the spec (algorithms §1–§2), with torch.nn layers, autograd and
+The update is written here from docs/algorithms.md (algorithms §1–§2), with torch.nn layers, autograd and
 torch.optim.Adam; nothing of fbm's is imported:
   - F(s, a, z): [pre_sa(s, a), pre_sz(s, z)] -> two heads Linear -> ReLU -> Linear; a preprocessor is
     Linear -> LayerNorm -> Tanh -> Linear -> ReLU. B(g): Linear -> LN -> Tanh -> Linear -> ReLU -> Linear,
@@ -39,7 +39,7 @@ FIXTURES = os.path.join(HERE, "..", "tests", "fixtures")
 
 def preprocessor(i, p, depth=1):
     """Linear -> LN -> Tanh, depth - 1 blocks Linear -> ReLU, then Linear -> ReLU (algorithms §1.2; FB-stack's
-    window encoders have depth 3, §3)."""
+    window encoders have depth 3, algorithms §3)."""
     blocks = [m for _ in range(depth - 1) for m in (nn.Linear(p, p), nn.ReLU())]
     return nn.Sequential(nn.Linear(i, p), nn.LayerNorm(p, eps=1e-5), nn.Tanh(), *blocks, nn.Linear(p, p), nn.ReLU())
 
@@ -285,7 +285,7 @@ def clamped_step(opt, params, clamp):
 
 
 def hilp_golden(name="hilp"):
-    """HILP's update (algorithms §4.3-§4.8, in §4.8's order): the value loss on the two φs with targets from
+    """HILP's update (algorithms §4.3-§4.8, in algorithms §4.8's order): the value loss on the two φs with targets from
     the target φs; the cumulant φ_1(s') − φ̄ with φ̄ from before this update, then φ̄'s update with φ_1(s); z
     mixing by the features' pseudo-inverse second moment; the ψ loss and step; the φ targets' Polyak step, then
     φ's step; the actor loss through the updated ψ and its step; ψ's target's Polyak step."""
@@ -322,7 +322,7 @@ def hilp_golden(name="hilp"):
         reached = torch.tensor(s["reached"]).reshape(n, 1)
         gamma = inp["discount"] * torch.tensor(s["discount"]).reshape(n, 1)
 
-        # the value loss (§4.3)
+        # the value loss (algorithms §4.3)
         with torch.no_grad():
             reward, not_done = reached - 1, 1 - reached
             v_s, v_next = [], []
@@ -339,7 +339,7 @@ def hilp_golden(name="hilp"):
         v2 = value(phi2(g_s), phi2(g_plus))
         phi_loss = (weight * (q_k[0] - v1).pow(2)).mean() + (weight * (q_k[1] - v2).pow(2)).mean()
 
-        # cumulant, running mean, z (§4.4, §4.5, §4.8)
+        # cumulant, running mean, z (algorithms §4.4, §4.5, §4.8)
         with torch.no_grad():
             features = phi1(g_next) - mean
             mean = (1 - inp["mean_rate"]) * mean + inp["mean_rate"] * phi1_s.mean(0)
@@ -350,7 +350,7 @@ def hilp_golden(name="hilp"):
                     w = features[s["perm"][i]] @ pinv
                     z[i] = math.sqrt(d) * w / w.norm().clamp_min(1e-12)
 
-        # the ψ loss (§4.4): the target head with the smaller ψ̄·z, row by row
+        # the ψ loss (algorithms §4.4): the target head with the smaller ψ̄·z, row by row
         with torch.no_grad():
             a_next = smooth(actor(next_pi, next_obs, z), t("target_noise", ad), clip)
             t1, t2 = psi_t(torch.cat([prefix, a_next], 1), next_obs, z)

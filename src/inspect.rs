@@ -95,7 +95,7 @@ pub fn replay(path: &Path) -> Result<ReplayOutput> {
     Ok(ReplayOutput { steps })
 }
 
-/// Relabels every stored state with every task's reward (spec §7) and returns the observation there too.
+/// Relabels every stored state with every task's reward (environments §7) and returns the observation there too.
 pub fn relabel(path: &Path) -> Result<RelabelOutput> {
     let input: RelabelInput = read_json(path)?;
     let mut sim = simulator(&input.domain, path)?;

@@ -362,7 +362,7 @@ fn dynamics_scaling_with_and_without_set_const() {
         for b in 0..p0.body_mass().len() {
             assert_eq!(p1.body_mass()[b], k * p0.body_mass()[b]);
             assert_eq!(p2.body_mass()[b], k * p0.body_mass()[b]);
-            // with mj_setConst the subtree masses follow; without it they are stale (spec §10)
+            // with mj_setConst the subtree masses follow; without it they are stale (environments §10)
             assert!((p1.body_subtreemass()[b] - k * p0.body_subtreemass()[b]).abs() < 1e-9);
             assert_eq!(p2.body_subtreemass()[b], p0.body_subtreemass()[b]);
         }

@@ -603,7 +603,7 @@ fn hilp_goals_match_the_naive_reference_and_mix_as_specified() {
         } else {
             fut += 1;
             offsets += d.offset as f64;
-            // §4.2: the future index j + k clipped to the episode length T, the goal o_{future-1}
+            // algorithms §4.2: the future index j + k clipped to the episode length T, the goal o_{future-1}
             let future = (d.at.j + d.offset).min(t);
             start + future - 1
         };
@@ -620,7 +620,7 @@ fn hilp_goals_match_the_naive_reference_and_mix_as_specified() {
     assert!((mean - 100.0).abs() < 3.0, "mean offset {mean}");
 }
 
-/// The §4.2 rule on a hand-made layout, the expected rows written out: episode 0 has T = 3 transitions
+/// The algorithms §4.2 rule on a hand-made layout, the expected rows written out: episode 0 has T = 3 transitions
 /// (rows 0..=3, o_0..o_3), episode 1 has T = 5 (rows 4..=9, o_0..o_5). For s = o_{j-1}, s' = o_j and a
 /// geometric offset k ≥ 1 the future index is min(j + k, T) and the goal is o_{future-1}: s' when k = 1
 /// and j < T, o_{T-1} at the latest, s itself when j = T. Random goals are o_0..o_{T-1} of a random episode.

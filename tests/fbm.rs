@@ -1,6 +1,6 @@
 //! FB-M (algorithms §5): the GRU against `torch.nn.GRU` (golden vectors from `scripts/make_gru_golden.py`)
 //! and against a per-gate loop written here, forward and gradients; the fused Enc_GRU's hand-written BPTT
-//! against Burn's autodiff; the FB-M losses on sampled §5.2 windows against a direct computation that builds
+//! against Burn's autodiff; the FB-M losses on sampled algorithms §5.2 windows against a direct computation that builds
 //! every window here; carried-state evaluation against re-running the memory over the whole prefix (GRU and
 //! S4d).
 
@@ -324,7 +324,7 @@ fn two_cheetah_episodes() -> fbm::data::Dataset {
     .unwrap()
 }
 
-/// The §5.2 windows (zero-padded) of the sampled transitions `plan`.
+/// The algorithms §5.2 windows (zero-padded) of the sampled transitions `plan`.
 fn zero_padded_windows(
     ds: &fbm::data::Dataset,
     views: &Views,
@@ -439,7 +439,7 @@ fn fbm_with_actor_obs_z_trains_evaluates_and_is_refused_by_fused() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// The FB-M losses of §5.4 on windows sampled from a real (noisy / flickering) dataset equal a direct
+/// The FB-M losses of algorithms §5.4 on windows sampled from a real (noisy / flickering) dataset equal a direct
 /// computation that builds every window here from the sampler's histories: z mixed from B of the permuted
 /// goal windows; the target action from the actor on the staggered s' windows `(o_{k+1}, a_k)`; F̄ on the
 /// s' windows with the action window shifted and a' in its last slot; B̄ and B on the next-goal windows;

@@ -219,7 +219,7 @@ fn direct_check(cfg: HilpConfig) {
         v1_sum += v1;
     }
 
-    // features with φ̄ from before the step (§4.8), then the running mean's update, z
+    // features with φ̄ from before the step (algorithms §4.8), then the running mean's update, z
     let before: Vec<f64> = agent.running_mean.iter().map(|&m| m as f64).collect();
     let mean: Vec<f64> = (0..d)
         .map(|j| {

@@ -1,4 +1,4 @@
-//! The RND collector (spec §9): the Burn update against the losses written out in float64 from the
+//! The RND collector (environments §9): the Burn update against the losses written out in float64 from the
 //! networks' weights, the fused engine's update against Burn's step by step, the fused BatchNorm's backward
 //! against autodiff, the running statistics against Chan's formula, orthogonal initialisation, and the
 //! collection run's exact resume after a real kill (`fbm collect` killed, rerun, the same file as an

@@ -1,8 +1,8 @@
 //! The training update against PyTorch for FB, FB-stack, FB-M (GRU on F, B and π; on F and π; on B), HILP
 //! and HILP-M (GRU on φ, ψ and π):
 //! two updates from the same weights, batches and random draws, computed by `scripts/make_step_golden.py`
-//! with torch.nn layers, torch.nn.GRU, autograd and torch.optim.Adam in float64 from the spec (algorithms
-//! §1–§5), and by both fbm engines (Burn's autodiff and the fused CPU step).
+//! with torch.nn layers, torch.nn.GRU, autograd and torch.optim.Adam in float64 from docs/algorithms.md (algorithms
+//! algorithms §1–§5), and by both fbm engines (Burn's autodiff and the fused CPU step).
 //!
 //! `tests/fixtures/step_inputs_*.json` (weights, batches, draws) are written by fbm (`cargo test --release
 //! --test suite step_golden::write_ -- --ignored`); the script reads them and writes

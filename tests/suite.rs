@@ -10,6 +10,7 @@ mod common;
 mod cli;
 mod conformance;
 mod data;
+mod docs;
 mod eval;
 mod fb;
 mod fb_stack;

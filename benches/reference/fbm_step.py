@@ -2,12 +2,12 @@
 """The FB-M update step of algorithms §5.4 in PyTorch (torch.nn.GRU), timed on the CPU (or a CUDA GPU): the reference for
 `fbm bench fb --methods fbm`.
 
-Enc_GRU as §5.3 (per-step preprocessor Linear → LayerNorm → Tanh → Linear → ReLU, a 1-layer GRU from h0 = 0,
+Enc_GRU as algorithms §5.3 (per-step preprocessor Linear → LayerNorm → Tanh → Linear → ReLU, a 1-layer GRU from h0 = 0,
 the final hidden state, Linear → ReLU; B to d without the ReLU, normalised to √d) for F, B and π, with target
-copies of F and B; the §5.4 losses (F at the s windows, the target from the s' windows with a' in the last
+copies of F and B; the algorithms §5.4 losses (F at the s windows, the target from the s' windows with a' in the last
 action slot, the actor at the s' windows), element-wise gradient clamp ±1, Adam (eps 1e-8), Polyak 0.01.
 Random windows of walker's widths (obs 24, act 6). Prints JSON: ms per step at the paper's size (widths as
-§5.3, batch 512, L = L_B = 32) and at the small size (widths 256, batch 256, L = L_B = 8).
+algorithms §5.3, batch 512, L = L_B = 32) and at the small size (widths 256, batch 256, L = L_B = 8).
 
 Usage: benches/reference/fbm_step.py [--steps 5] [--threads 2] [--device cpu|cuda] [--serve paper|small]   (needs `pip install torch`;
 --serve: one size's steps timed one at a time for benches/paired.py)

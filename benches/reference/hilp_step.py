@@ -48,7 +48,7 @@ def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False, timer=None):
 
     def step():
         nonlocal mean
-        # φ: expectile value loss on temporal distance (§4.3)
+        # φ: expectile value loss on temporal distance (algorithms §4.3)
         with torch.no_grad():
             reached = ((goal - fgoal).norm(dim=1) < 1e-6).float()
             r, m = reached - 1, 1 - reached
@@ -64,14 +64,14 @@ def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False, timer=None):
         with torch.no_grad():
             mean = 0.995 * mean + 0.005 * phi1_s.mean(0)
             feat = phi1(ngoal) - mean
-            # z mixing with the pseudo-inverse of the features' covariance (§4.5)
+            # z mixing with the pseudo-inverse of the features' covariance (algorithms §4.5)
             z = math.sqrt(d) * F.normalize(torch.randn(n, d), dim=1)
             mix = torch.rand(n) < 0.5
             pinv = torch.linalg.pinv(feat.T @ feat / n)
             z[mix] = (math.sqrt(d) * F.normalize(feat[torch.randperm(n)] @ pinv, dim=1))[mix]
         if lean:
             mu = actor.mu(nobs, z)
-        # ψ: TD on the centred cumulant with the min-Q target head (§4.4)
+        # ψ: TD on the centred cumulant with the min-Q target head (algorithms §4.4)
         with torch.no_grad():
             a_next = smooth(mu.detach(), 0.2 * torch.randn(n, ad)) if lean else actor(nobs, z, 0.2 * torch.randn(n, ad))
             t1, t2 = sf_t(nobs, a_next, z)
@@ -86,7 +86,7 @@ def bench(od, ad, d, p, fh, bh, ah, n, steps, lean=False, timer=None):
         opt_phi.zero_grad(set_to_none=True)
         phi_loss.backward()
         clamped_step(opt_phi, phi_params)
-        # actor (§4.6)
+        # actor (algorithms §4.6)
         a = smooth(mu, 0.2 * torch.randn(n, ad)) if lean else actor(nobs, z, 0.2 * torch.randn(n, ad))
         if lean:
             sf.requires_grad_(False)

@@ -257,7 +257,7 @@ pub enum Method {
     Fbm,
     /// HILP: Hilbert representations with successor features (algorithms §4).
     Hilp,
-    /// HILP-M: HILP with FB-M's memory models on φ, ψ and π (`[agent.memory]`; beyond the reference, §5.10).
+    /// HILP-M: HILP with FB-M's memory models on φ, ψ and π (`[agent.memory]`; beyond the reference, algorithms §5.10).
     HilpM,
 }
 

@@ -15,7 +15,7 @@ pub use random::StateLog;
 pub enum Collector {
     /// Uniform random actions in [-1, 1].
     Random,
-    /// RND on DDPG (URLB defaults, spec §9): arrives with the agents, which it needs.
+    /// RND on DDPG (URLB defaults, environments §9): arrives with the agents, which it needs.
     Rnd,
 }
 

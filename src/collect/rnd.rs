@@ -1,4 +1,4 @@
-//! The RND collection run (`fbm collect --agent rnd`): URLB's reward-free pre-training loop (spec §9) that
+//! The RND collection run (`fbm collect --agent rnd`): URLB's reward-free pre-training loop (environments §9) that
 //! writes every finished episode into the native store, checkpointed with the data so that a killed run
 //! resumes from its last checkpoint and ends with the same file as an uninterrupted one.
 //!

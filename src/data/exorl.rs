@@ -1,4 +1,4 @@
-//! Import of ExORL's `buffer/` folders (`episode_{index:06d}_{length}.npz`, `np.savez_compressed`; spec §8.2)
+//! Import of ExORL's `buffer/` folders (`episode_{index:06d}_{length}.npz`, `np.savez_compressed`; environments §8.2)
 //! into the native store.
 
 use std::fs::File;

@@ -1,7 +1,7 @@
 //! Offline datasets: the native Parquet store, the ExORL import, occluded views and the samplers (collecting
 //! new data is `crate::collect`) FB, HILP and FB-M train on. Knows episodes and windows, nothing of networks.
 //!
-//! Layout (the ExORL convention, spec §8.2): an episode of T transitions is T + 1 rows; row 0 holds the reset
+//! Layout (the ExORL convention, environments §8.2): an episode of T transitions is T + 1 rows; row 0 holds the reset
 //! observation and physics state with a dummy zero action, row k the action applied at step k and the
 //! observation and state it produced.
 

@@ -1,5 +1,5 @@
 //! Batch samplers: transitions (FB, HILP), trajectory windows (FB-M, algorithms §5.2), frame stacks
-//! (FB-stack, §3), HILP goals (§4.2) and relabelled samples for zero-shot task inference (§2.8, §5.6).
+//! (FB-stack, algorithms §3), HILP goals (algorithms §4.2) and relabelled samples for zero-shot task inference (algorithms §2.8, §5.6).
 //!
 //! Every sampler is split in two: a *plan* that draws the random indices (seeded), and a deterministic
 //! *gather* that copies rows into row-major batch arrays. Tests check each gather index by index against a
@@ -310,7 +310,7 @@ pub fn plan_hilp_goals(
     draw_hilp_goals(ds, at, spec, rng)
 }
 
-/// The goal draws of §4.2 for given transitions.
+/// The goal draws of algorithms §4.2 for given transitions.
 pub fn draw_hilp_goals(
     ds: &Dataset,
     at: Vec<TransitionIdx>,
@@ -323,7 +323,7 @@ pub fn draw_hilp_goals(
             let offset = geom.sample(rng) as usize + 1;
             let u_cur = rng.random::<f64>();
             let u_rand = rng.random::<f64>();
-            // a uniformly random state o_0..o_{T-1} of a uniformly random episode (§4.2: every goal is a state
+            // a uniformly random state o_0..o_{T-1} of a uniformly random episode (algorithms §4.2: every goal is a state
             // some transition starts from)
             let e = rng.random_range(0..ds.episodes());
             let random_row = ds.episode_starts[e] + rng.random_range(0..ds.episode_len(e));
@@ -385,8 +385,8 @@ pub fn gather_hilp(
     }
 }
 
-/// HILP-M's batch: the §5.2 windows, and per row B's window of `(g_k, a_k)` pairs ending at its goal g⁺
-/// (every goal of §4.2 is some `o_k` with `k ≤ T - 1`, so its action exists, as for every B window).
+/// HILP-M's batch: the algorithms §5.2 windows, and per row B's window of `(g_k, a_k)` pairs ending at its goal g⁺
+/// (every goal of algorithms §4.2 is some `o_k` with `k ≤ T - 1`, so its action exists, as for every B window).
 #[derive(Clone, Debug, Default)]
 pub struct HilpWindowBatch {
     pub windows: WindowBatch,
@@ -395,7 +395,7 @@ pub struct HilpWindowBatch {
     pub future_goal_act_hist: Vec<f32>,
 }
 
-/// HILP goals for windows: the window plan (`j ∈ [1, T - 1]`), then the goal draws of §4.2.
+/// HILP goals for windows: the window plan (`j ∈ [1, T - 1]`), then the goal draws of algorithms §4.2.
 pub fn plan_hilp_windows(
     ds: &Dataset,
     n: usize,
@@ -439,7 +439,7 @@ pub fn gather_hilp_windows(
     out.future_goal_act_hist = a;
 }
 
-/// Rewards of `task` at dataset rows, relabelled from their physics states (spec §7) under `dynamics`, in
+/// Rewards of `task` at dataset rows, relabelled from their physics states (environments §7) under `dynamics`, in
 /// parallel (one simulator per chunk). Float64 rewards stored as float32, as ExORL does.
 pub fn relabel_rows(
     ds: &Dataset,

@@ -193,7 +193,7 @@ impl FromStr for Task {
     }
 }
 
-/// Body-mass and dof-damping multipliers for changed-dynamics experiments (spec §10).
+/// Body-mass and dof-damping multipliers for changed-dynamics experiments (environments §10).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Dynamics {
@@ -384,7 +384,7 @@ impl Simulator {
         &mut self.physics
     }
 
-    /// dm_control's `Environment.reset()` (spec §1.2): reset and forward without actuation, the task's
+    /// dm_control's `Environment.reset()` (environments §1.2): reset and forward without actuation, the task's
     /// initialisation, and forward without actuation again.
     pub fn reset(&mut self, rng: &mut dyn ResetSampler) -> Result<(), EnvError> {
         let p = &mut self.physics;
@@ -399,14 +399,14 @@ impl Simulator {
         Ok(())
     }
 
-    /// One control step: map the normalised action to ctrl, then the legacy step over `n_sub_steps` (§1.3, §1.4).
+    /// One control step: map the normalised action to ctrl, then the legacy step over `n_sub_steps` (environments §1.3, §1.4).
     pub fn step(&mut self, action: &[f32]) -> Result<(), EnvError> {
         self.set_ctrl(action)?;
         self.physics.legacy_step(self.domain.n_sub_steps());
         Ok(())
     }
 
-    /// Writes `ctrl` from a normalised action exactly as ExORL's wrapper stack does (spec §1.4).
+    /// Writes `ctrl` from a normalised action exactly as ExORL's wrapper stack does (environments §1.4).
     pub fn set_ctrl(&mut self, action: &[f32]) -> Result<(), EnvError> {
         if action.len() != self.ctrl_lo.len() {
             return Err(EnvError::ActionLength {
@@ -460,7 +460,7 @@ impl Simulator {
     pub fn state(&self) -> Vec<f64> {
         self.physics.state()
     }
-    /// Imposes a stored physics state with the relabelling semantics of spec §7.
+    /// Imposes a stored physics state with the relabelling semantics of environments §7.
     pub fn set_state(&mut self, state: &[f64]) -> Result<(), EnvError> {
         self.physics.set_state_reset_context(state)
     }

@@ -3,7 +3,7 @@
 //! `noisy` adds i.i.d. Gaussian noise (σ is the standard deviation) to every observation entry; `flickering`
 //! replaces the whole observation by zeros with probability p; `sensors` (the reference code's other
 //! observation model, algorithms §6) zeroes each entry independently with probability p; `occluded` (the
-//! reference's fourth, §6) removes the velocities: walker keeps its orientations and height, cheetah its
+//! reference's fourth, environments §6) removes the velocities: walker keeps its orientations and height, cheetah its
 //! positions, quadruped its egocentric state, torso upright and force/torque ([`Domain::velocities`]). Each
 //! draws from its own seeded stream, so the physics and the reset stream are untouched by the occlusion.
 //!

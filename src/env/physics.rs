@@ -180,7 +180,7 @@ impl Physics {
         unsafe { std::slice::from_raw_parts(self.m().dof_damping, self.nv) }
     }
 
-    /// Multiplies every body mass by `mass` and every dof damping by `damping` (spec §10). With `set_const`,
+    /// Multiplies every body mass by `mass` and every dof damping by `damping` (environments §10). With `set_const`,
     /// `mj_setConst` then recomputes the derived constants (subtree masses, invweight0, ...); without it the
     /// published behaviour (stale constants) is reproduced.
     pub fn scale_dynamics(&mut self, mass: f64, damping: f64, set_const: bool) {
@@ -329,7 +329,7 @@ impl Physics {
         }
     }
     /// dm_control's legacy `physics.step(n)`: `mj_step2`, `mj_step × (n-1)`, `mj_step1`, so that position- and
-    /// velocity-stage quantities describe the new state (spec §1.3).
+    /// velocity-stage quantities describe the new state (environments §1.3).
     pub fn legacy_step(&mut self, n: usize) {
         assert!(n >= 1);
         self.step2();
@@ -337,7 +337,7 @@ impl Physics {
         self.step1();
     }
 
-    /// Imposes a stored state with the relabelling semantics of spec §7 (dm_control's `reset_context` around
+    /// Imposes a stored state with the relabelling semantics of environments §7 (dm_control's `reset_context` around
     /// `set_state`): reset, forward, write `qpos | qvel | act`, forward, all with actuation disabled.
     pub fn set_state_reset_context(&mut self, state: &[f64]) -> Result<(), EnvError> {
         if state.len() != self.state_dim() {
@@ -371,7 +371,7 @@ impl Drop for Physics {
 }
 
 /// Routes MuJoCo's messages to stderr instead of stdout and `MUJOCO_LOG.TXT`, once per process, before the first
-/// model is loaded. The known deprecation warning for cheetah.xml's `settotalmass` (spec §5.1) is dropped.
+/// model is loaded. The known deprecation warning for cheetah.xml's `settotalmass` (environments §5.1) is dropped.
 pub(crate) fn install_log_handler() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     fn handler(msg: &mujoco_rs::prelude::MjLogMessage) {

@@ -29,7 +29,7 @@ pub const VELOCITIES: &[std::ops::Range<usize>] = &[44..47, 48..54];
 
 const WALLS: [&str; 4] = ["wall_px", "wall_py", "wall_nx", "wall_ny"];
 
-/// Loads `quadruped.xml` and trims it as `make_model(floor_size=10)` does (spec §6.1): walls, ball, target
+/// Loads `quadruped.xml` and trims it as `make_model(floor_size=10)` does (environments §6.1): walls, ball, target
 /// site, terrain geom and all rangefinder sensors removed (the hfield asset and rangefinder sites stay).
 pub fn load_model(path: &Path) -> Result<MjModel, EnvError> {
     let err = |e: &dyn std::fmt::Display| EnvError::Model(format!("{}: {e}", path.display()));
@@ -149,7 +149,7 @@ impl Quadruped {
         )
     }
 
-    /// A uniformly random orientation, then the lowest contact-free height on a 1 cm grid (spec §6.2).
+    /// A uniformly random orientation, then the lowest contact-free height on a 1 cm grid (environments §6.2).
     pub fn initialize_episode(
         &self,
         p: &mut Physics,

@@ -1,4 +1,4 @@
-//! dm_control's `rewards.tolerance`, in float64 with exactly its formulas (spec §2), so rewards match bit for bit.
+//! dm_control's `rewards.tolerance`, in float64 with exactly its formulas (environments §2), so rewards match bit for bit.
 
 /// The shape of the fall-off outside the bounds. `S(0) = 1` and `S(1) = value_at_margin`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]

@@ -1,7 +1,7 @@
 //! Small dense linear algebra on the CPU in float64 (d × d with d ≈ 50): the symmetric eigen-decomposition
 //! (Householder tridiagonalisation and QL), the Moore–Penrose pseudo-inverse of a symmetric matrix, and least
 //! squares through it. HILP uses them for its z sampling (the pseudo-inverse of φ's covariance, algorithms §4.5) and its task
-//! inference (`torch.linalg.lstsq`, §4.7).
+//! inference (`torch.linalg.lstsq`, algorithms §4.7).
 
 /// Eigenvalues and eigenvectors of a symmetric `a [n·n]` (row-major): `(values [n], vectors [n·n])` with
 /// eigenvector k in column k. Householder reduction to tridiagonal form, then the implicit QL iteration with

@@ -24,7 +24,7 @@ pub fn normalize_sqrt_d<B: Backend>(x: Tensor<B, 2>) -> Tensor<B, 2> {
     x.div(norm).mul_scalar(d.sqrt())
 }
 
-/// An MLP trunk (§1.1): `Linear → LN → Tanh` (or `Linear → ReLU` without LN), `n - 1` blocks of
+/// An MLP trunk (algorithms §1.1): `Linear → LN → Tanh` (or `Linear → ReLU` without LN), `n - 1` blocks of
 /// `Linear → ReLU`, a final `Linear`, and an optional final ReLU. Weights and biases U(±1/√fan_in) (PyTorch's
 /// default, which is Burn's `LinearConfig` default too).
 #[derive(Module, Debug)]

@@ -1,4 +1,4 @@
-//! Reports from evaluation scores: the paper's protocol (§5.1), IQM aggregates with stratified bootstrap CIs,
+//! Reports from evaluation scores: the paper's protocol (paper §5.1), IQM aggregates with stratified bootstrap CIs,
 //! Tables 3–4 in markdown, a summary in CSV and JSON, and figures. Knows numbers, nothing of Burn.
 //!
 //! Protocol: per (run, task, step) the IQM over evaluation episodes is the score; per (method, domain,

@@ -1,4 +1,4 @@
-//! rliable's statistics (spec `statistics.md`): the interquartile mean, stratified bootstrap confidence
+//! rliable's statistics: the interquartile mean, stratified bootstrap confidence
 //! intervals with percentile intervals and numpy's linear interpolation, and the probability of improvement.
 //!
 //! Scores come as *strata*: one column per task (or (domain, setting, task) cell), each holding that column's

@@ -381,7 +381,7 @@ impl ActorNet {
     }
 }
 
-/// `clamp(μ + clamp(noise, ±c), ±(1 - 1e-6))` (§1.3; the gradient passes straight through the outer clamp).
+/// `clamp(μ + clamp(noise, ±c), ±(1 - 1e-6))` (algorithms §1.3; the gradient passes straight through the outer clamp).
 pub(crate) fn smoothed(mu: &[f32], noise: &[f32], clip: f32) -> Vec<f32> {
     mu.iter()
         .zip(noise)
@@ -389,7 +389,7 @@ pub(crate) fn smoothed(mu: &[f32], noise: &[f32], clip: f32) -> Vec<f32> {
         .collect()
 }
 
-/// The actor's update (§2.6) through an F (FB's F or HILP's ψ): `-mean_i min_k F_k(s'_i, a_i, z_i)·z_i` with
+/// The actor's update (algorithms §2.6) through an F (FB's F or HILP's ψ): `-mean_i min_k F_k(s'_i, a_i, z_i)·z_i` with
 /// the smoothed action of the actor's forward pass `ac` at (s', z); the loss back-propagates through F to
 /// the action only (F's weight gradients would be discarded), then through the actor, and Adam steps it.
 pub(crate) struct ActorStep<'a> {

@@ -47,8 +47,8 @@ impl Default for Archi {
     }
 }
 
-/// A preprocessor (§1.2) of depth 1: `Linear(in→p) → LN → Tanh → Linear(p→p) → ReLU`. FB-stack's MLP
-/// encoder (§3) is depth 3: two more `Linear(p→p) → ReLU` (its second encoder layer and its postprocessor).
+/// A preprocessor (algorithms §1.2) of depth 1: `Linear(in→p) → LN → Tanh → Linear(p→p) → ReLU`. FB-stack's MLP
+/// encoder (algorithms §3) is depth 3: two more `Linear(p→p) → ReLU` (its second encoder layer and its postprocessor).
 fn preprocessor<B: Backend>(input: usize, p: usize, depth: usize, device: &B::Device) -> Mlp<B> {
     Mlp::new(input, p, depth, p, true, true, device)
 }
@@ -58,7 +58,7 @@ fn preprocessor<B: Backend>(input: usize, p: usize, depth: usize, device: &B::De
 /// `l` (F, π) or `l_b` (B) most recent pairs flattened time-major (`data::sampler::stack_pairs`): F the
 /// aligned pairs `(o_k, a_k)`, the actor the staggered pairs `(o_k, a_{k-1})`, B `(g_k, a_k)`, through depth-3
 /// encoders (B keeps its FB trunk). `Memory` is FB-M: the same windows (of the components that have memory;
-/// the others read the current step as FB does) through a memory model (§5.3). The (s, z) preprocessors read
+/// the others read the current step as FB does) through a memory model (algorithms §5.3). The (s, z) preprocessors read
 /// the last observation only.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Inputs {
@@ -108,11 +108,11 @@ impl Default for StackConfig {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum MemoryModel {
-    /// Enc_GRU (§5.3).
+    /// Enc_GRU (algorithms §5.3).
     Gru,
-    /// One diagonal S4 layer (§5.9): H = the preprocessor width, `s4d_modes` complex modes per channel.
+    /// One diagonal S4 layer (algorithms §5.9): H = the preprocessor width, `s4d_modes` complex modes per channel.
     S4d,
-    /// One NormFormer transformer layer (§5.8) over the steps and their positions (`[agent.memory.transformer]`).
+    /// One NormFormer transformer layer (algorithms §5.8) over the steps and their positions (`[agent.memory.transformer]`).
     Transformer,
 }
 
@@ -176,7 +176,7 @@ pub struct MemoryConfig {
     pub l_b: usize,
     /// Entries before the episode start: `zeros` (the paper) or `repeat_first`.
     pub padding: Padding,
-    /// The reference's ReLU on recurrent B's output before the √d normalisation (off; §9 item 8).
+    /// The reference's ReLU on recurrent B's output before the √d normalisation (off; algorithms §9 item 8).
     pub b_relu: bool,
     /// Hidden width H of each GRU (the paper: 512).
     pub gru_dim: usize,
@@ -582,7 +582,7 @@ impl<B: Backend> Actor<B> {
         linears.last().expect("the head has layers").weight.dims()[1]
     }
 
-    /// The smoothed action of §1.3: `x = μ + clamp(σ ε, -c, c)`, clamped to ±(1 - 1e-6) with a straight-through
+    /// The smoothed action of algorithms §1.3: `x = μ + clamp(σ ε, -c, c)`, clamped to ±(1 - 1e-6) with a straight-through
     /// gradient (`x + stopgrad(clamp(x) - x)`). `noise` is `σ ε` drawn by the caller, `[N, act]`.
     pub fn noisy(
         &self,

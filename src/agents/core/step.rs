@@ -1,5 +1,5 @@
 //! What the actor-critic zero-shot methods (FB and its variants, HILP) share in a training step: the
-//! batch's rows as the networks read them ([`StepInputs`], from transitions or the §5.2 windows), the
+//! batch's rows as the networks read them ([`StepInputs`], from transitions or the algorithms §5.2 windows), the
 //! update's random draws ([`StepNoise`]: the z prior, z mixing, policy smoothing), and the actor loss
 //! through an F (FB's F or HILP's ψ).
 
@@ -142,7 +142,7 @@ impl StepInputs {
         }
     }
 
-    /// FB-stack and FB-M (algorithms §3, §5.4) from the §5.2 windows: F reads `(o_k, a_k)` ending at s; at s'
+    /// FB-stack and FB-M (algorithms §3, §5.4) from the algorithms §5.2 windows: F reads `(o_k, a_k)` ending at s; at s'
     /// F reads `(o_{t-L+2}, a_{t-L+2}) … (o_t, a_t), (o_{t+1}, a')`, the actor `(o_{k+1}, a_k)` ending at
     /// `(o_{t+1}, a_t)`; B reads `(g_k, a_k)` windows ending at s and at s'. A component without windows
     /// (`inputs.f_steps()` or `b_steps()` is `None`; the sampler then drew windows of one) reads the last step
@@ -284,9 +284,9 @@ impl<B: Backend> NextRows<B> {
     }
 }
 
-/// The actor loss (§2.6): `-mean_i min_k F_k(s'_i, a_i, z_i) · z_i` with `a_i` the smoothed action on the
+/// The actor loss (algorithms §2.6): `-mean_i min_k F_k(s'_i, a_i, z_i) · z_i` with `a_i` the smoothed action on the
 /// next observation (bfms-with-memory trains the actor on s'). HILP's actor loss is the same with ψ as F
-/// (§4.6). `next` holds the batch's next-state rows, already on the device; `act_dim` is the data's.
+/// (algorithms §4.6). `next` holds the batch's next-state rows, already on the device; `act_dim` is the data's.
 #[allow(clippy::too_many_arguments)]
 pub fn actor_loss<B: AutodiffBackend>(
     f: &ForwardMap<B>,

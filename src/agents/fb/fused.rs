@@ -151,7 +151,7 @@ impl FusedFb {
         ));
     }
 
-    /// One training step (§2.7), the same as `FbAgent::step`.
+    /// One training step (algorithms §2.7), the same as `FbAgent::step`.
     pub fn step(&mut self, x: &StepInputs, noise: &StepNoise) -> FbMetrics {
         let cfg = self.cfg;
         let (n, d) = (x.discount.len(), cfg.archi.z_dim);
@@ -371,7 +371,7 @@ impl FusedFb {
     }
 }
 
-/// The FB loss of each of F's heads against the target (§2.4): `M = F Bᵀ`, loss `½ mean_{i≠j} (M − M̄)² −
+/// The FB loss of each of F's heads against the target (algorithms §2.3): `M = F Bᵀ`, loss `½ mean_{i≠j} (M − M̄)² −
 /// mean_i M_ii`, summed over the heads into `m`. Returns each head's `dF = dM B` and `dB = Σ_k dM_kᵀ F_k`,
 /// with `dM = (M − M̄)∘off / P − I / N` (P = N(N − 1) pairs).
 fn fb_loss_grad(
@@ -417,7 +417,7 @@ fn fb_loss_grad(
     ([d1, d2], db)
 }
 
-/// B's orthonormality loss (§2.5) `mean_{i≠j} C_ij² − 2 mean_i C_ii` with `C = B Bᵀ`, into `m`, and its
+/// B's orthonormality loss (algorithms §2.4) `mean_{i≠j} C_ij² − 2 mean_i C_ii` with `C = B Bᵀ`, into `m`, and its
 /// gradient with weight `lam` added to `db`: `dC = 2 C∘off / P − 2 I / N`, `dB += λ 2 dC B`.
 fn ortho_grad(b: &[f32], n: usize, d: usize, lam: f32, db: &mut [f32], m: &mut FbMetrics) {
     let pairs = (n * (n - 1)) as f32;

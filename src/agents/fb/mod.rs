@@ -197,7 +197,7 @@ impl<B: Backend> FbModel<B> {
         )
     }
 
-    /// Zero-shot task inference (§2.8): `z_R = normalize_sqrt_d(mean_k r_k B(g_k))`, over chunks of goals so that
+    /// Zero-shot task inference (algorithms §2.8): `z_R = normalize_sqrt_d(mean_k r_k B(g_k))`, over chunks of goals so that
     /// large K fits in memory. `goals [K·g]`, `rewards [K]` -> `[d]`.
     pub fn infer_z(
         &self,
@@ -409,7 +409,7 @@ impl<B: AutodiffBackend> FbAgent<B> {
         let n = cfg.batch_size;
         let eye = Tensor::<B, 2>::eye(n, device);
         let off = eye.clone().neg().add_scalar(1.0);
-        // the reference's train mode: dropout in every training pass, the targets' included (§9 item 21)
+        // the reference's train mode: dropout in every training pass, the targets' included (algorithms §9 item 21)
         let train = model
             .inputs
             .transformer()
@@ -431,7 +431,7 @@ impl<B: AutodiffBackend> FbAgent<B> {
         }
     }
 
-    /// The FB measure loss and the orthonormality loss (§2.3, §2.4) for one batch, on the autodiff graph.
+    /// The FB measure loss and the orthonormality loss (algorithms §2.3, §2.4) for one batch, on the autodiff graph.
     /// Returns (total, metrics-so-far, z used).
     pub fn fb_loss(
         &mut self,
@@ -583,7 +583,7 @@ impl<B: AutodiffBackend> FbAgent<B> {
         (fb + ortho.mul_scalar(self.cfg.ortho_coef), metrics, z)
     }
 
-    /// The actor loss (§2.6) through this agent's F.
+    /// The actor loss (algorithms §2.6) through this agent's F.
     pub fn actor_loss(
         &self,
         batch: &StepInputs,
@@ -606,7 +606,7 @@ impl<B: AutodiffBackend> FbAgent<B> {
         actor_loss(f, actor, self.act_dim, batch, next, noise, z, clip)
     }
 
-    /// One training step (§2.7): FB loss and step on F ∪ B; the actor loss with the updated F and a step on the
+    /// One training step (algorithms §2.7): FB loss and step on F ∪ B; the actor loss with the updated F and a step on the
     /// actor alone; Polyak updates of the targets.
     pub fn update(&mut self, batch: &FlatBatch, noise: &StepNoise) -> FbMetrics {
         assert_eq!(

@@ -156,7 +156,7 @@ impl FusedHilp {
         ));
     }
 
-    /// One training step, the same as `HilpAgent::step` (§4.8's order): φ's value targets and its loss
+    /// One training step, the same as `HilpAgent::step` (algorithms §4.8's order): φ's value targets and its loss
     /// gradient, z and the cumulant from φ̄ of before this step, ψ's target and its loss gradient and step,
     /// φ's target and step, the actor's update through the updated ψ, ψ's target.
     pub fn step(&mut self, x: &HilpInputs, noise: &StepNoise) -> HilpMetrics {
@@ -174,7 +174,7 @@ impl FusedHilp {
         m.phi_loss = phi_loss;
         m.phi_v = phi_v;
 
-        // z mixing and the cumulant φ(s') − φ̄ read φ̄ from before this step's update (§4.8)
+        // z mixing and the cumulant φ(s') − φ̄ read φ̄ from before this step's update (algorithms §4.8)
         let features = centred(
             &self
                 .phi1
@@ -233,7 +233,7 @@ impl FusedHilp {
         m
     }
 
-    /// φ's value targets (§4.3): the target φs over [s; s'; g⁺] in one pass each, the TD targets
+    /// φ's value targets (algorithms §4.3): the target φs over [s; s'; g⁺] in one pass each, the TD targets
     /// q_k = r + (1 − done) γ_H V̄_k(s', g⁺) and the expectile weights of the advantage
     /// q − (V̄_1(s, g⁺) + V̄_2(s, g⁺)) / 2 with q from min_k V̄_k(s', g⁺).
     fn value_targets(&self, x: &HilpInputs) -> ValueTargets {
@@ -306,7 +306,7 @@ impl FusedHilp {
         (loss1 + loss2, v1, out1)
     }
 
-    /// ψ's target (§4.4): φ(s') − φ̄ + γ ψ̄*(s', a', z), ψ̄* the target head with the smaller ψ̄_k·z,
+    /// ψ's target (algorithms §4.4): φ(s') − φ̄ + γ ψ̄*(s', a', z), ψ̄* the target head with the smaller ψ̄_k·z,
     /// a' the smoothed action `a_next` at (s', z). `[N·d]`.
     fn sf_target_of(
         &self,

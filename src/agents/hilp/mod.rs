@@ -63,7 +63,7 @@ pub struct HilpConfig {
     pub actor_noise_clip: f64,
     /// Minibatch size N.
     pub batch_size: usize,
-    /// Goal sampling of the φ loss (§4.2).
+    /// Goal sampling of the φ loss (algorithms §4.2).
     pub goals: HilpGoalSpec,
     /// The reference's "q_loss" form of the ψ loss, on ψ·z instead of ψ (its quadruped setting).
     pub q_loss: bool,
@@ -285,7 +285,7 @@ pub fn reached(s: &[f32], g: &[f32], dim: usize) -> Vec<f32> {
 
 // ------------------------------------------------------------------------------------------ shared maths
 
-/// The z of a training batch (§4.5): the sphere prior, with the mixed rows replaced by
+/// The z of a training batch (algorithms §4.5): the sphere prior, with the mixed rows replaced by
 /// `normalize_sqrt_d(φ_{P(i)} Σ⁺)`, Σ = φᵀφ / N the features' second moment over the batch. `features
 /// [N·d]` are the centred features φ(g') − φ̄ of the batch's next states.
 pub fn mix_z(features: &[f32], noise: &StepNoise, d: usize) -> Vec<f32> {
@@ -329,7 +329,7 @@ pub fn centred(phi: &[f32], mean: &[f32]) -> Vec<f32> {
         .collect()
 }
 
-/// Task inference (§4.7): the least-squares z of `Φ z ≈ r` over K labelled features `[K·d]`, normalised to √d.
+/// Task inference (algorithms §4.7): the least-squares z of `Φ z ≈ r` over K labelled features `[K·d]`, normalised to √d.
 pub fn infer_z(features: &[f32], rewards: &[f32], d: usize) -> Vec<f32> {
     to_sqrt_d(&least_squares(features, rewards, d))
 }
@@ -382,7 +382,7 @@ pub struct HilpAgent<B: AutodiffBackend> {
     pub running_mean: Vec<f32>,
     /// Whether [`HilpAgent::step`] reads its metrics back to the host (five reads). Two reads per update
     /// remain whatever it says: φ_1(s) for the running mean φ̄ and the features φ_1(s') − φ̄ for z mixing,
-    /// whose pseudo-inverse is taken on the host in float64 (§4.5).
+    /// whose pseudo-inverse is taken on the host in float64 (algorithms §4.5).
     pub read_metrics: bool,
     pub obs_dim: usize,
     pub act_dim: usize,
@@ -491,7 +491,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         }
     }
 
-    /// The Hilbert value loss (§4.3) on the autodiff graph, with its metrics, φ_1(s) (for the running
+    /// The Hilbert value loss (algorithms §4.3) on the autodiff graph, with its metrics, φ_1(s) (for the running
     /// mean, without a graph) and the next states s' as uploaded (φ_1(s') reads them again). Targets come
     /// from the target φs without a graph.
     #[allow(clippy::type_complexity)]
@@ -570,7 +570,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         self.phi.phi1.valid().forward(goals)
     }
 
-    /// The successor-feature TD loss (§4.4) for the z of this batch; `features` are φ(s') − φ̄, `next` the
+    /// The successor-feature TD loss (algorithms §4.4) for the z of this batch; `features` are φ(s') − φ̄, `next` the
     /// batch's next-state rows on the device.
     pub fn sf_loss(
         &self,
@@ -623,7 +623,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         }
     }
 
-    /// One training step (§4.8, bfms' order): the φ loss (its targets Polyak-averaged towards the online φs
+    /// One training step (algorithms §4.8, bfms' order): the φ loss (its targets Polyak-averaged towards the online φs
     /// before φ steps, as the reference does inside the loss), the features φ(s') − φ̄ with the φ̄ of before
     /// this step, the running mean's update, z, the ψ loss and step, the
     /// φ step, the actor loss with the updated ψ and its step, the Polyak update of ψ's target.
@@ -631,7 +631,7 @@ impl<B: AutodiffBackend> HilpAgent<B> {
         let (n, d) = (x.reached.len(), self.cfg.archi.z_dim);
         assert_eq!(n, self.cfg.batch_size, "batch of the wrong size");
         let (phi_loss, mut metrics, phi1_s, next_s) = self.phi_loss(x);
-        // z mixing and the cumulant φ(s') − φ̄ read φ̄ from before this step's update (§4.8); φ_1(s') and
+        // z mixing and the cumulant φ(s') − φ̄ read φ̄ from before this step's update (algorithms §4.8); φ_1(s') and
         // φ_1(s) come to the host in one read (the pseudo-inverse and the float64 mean are taken there)
         let phi1_next = self.phi1_of(next_s); // [N, d]
         let both = to_vec(Tensor::cat(vec![phi1_next, phi1_s], 0)); // [2N, d]

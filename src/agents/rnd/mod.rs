@@ -1,5 +1,5 @@
 //! RND on a DDPG base, the exploration agent that collects reward-free data (URLB's `rnd` agent on states,
-//! environments spec §9). It is not a zero-shot method, so it is not in the method registry: the collection
+//! environments §9). It is not a zero-shot method, so it is not in the method registry: the collection
 //! run (`crate::collect::rnd`) drives it through [`Explorer`].
 //!
 //! One update ([`Explorer::update`], top to bottom on each engine):
@@ -36,7 +36,7 @@ use serde::{Deserialize, Serialize};
 use crate::agents::{AgentError, Metrics};
 use crate::nn::{AdamSettings, Mlp};
 
-/// The agent's hyper-parameters; the defaults are URLB's (spec §9), the ExORL scale.
+/// The agent's hyper-parameters; the defaults are URLB's (environments §9), the ExORL scale.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RndConfig {
@@ -184,7 +184,7 @@ impl<B: Backend> ModuleMapper<B> for OrthogonalInit<'_> {
     }
 }
 
-/// The actor (spec §9): `Linear → LayerNorm → tanh → Linear → ReLU → Linear → tanh`, giving μ(s).
+/// The actor (environments §9): `Linear → LayerNorm → tanh → Linear → ReLU → Linear → tanh`, giving μ(s).
 #[derive(Module, Debug)]
 pub struct RndActor<B: Backend> {
     pub l1: Linear<B>,
@@ -217,7 +217,7 @@ impl<B: Backend> RndActor<B> {
     }
 }
 
-/// The twin critic (spec §9): a shared `Linear → LayerNorm → tanh` trunk on `[s, a]`, then two heads
+/// The twin critic (environments §9): a shared `Linear → LayerNorm → tanh` trunk on `[s, a]`, then two heads
 /// `Linear → ReLU → Linear`.
 #[derive(Module, Debug)]
 pub struct RndCritic<B: Backend> {

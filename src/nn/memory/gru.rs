@@ -106,7 +106,7 @@ impl<B: Backend> Gru<B> {
     }
 }
 
-/// `Enc_GRU(in; out)` of §5.3 over windows flattened time-major.
+/// `Enc_GRU(in; out)` of algorithms §5.3 over windows flattened time-major.
 #[derive(Module, Debug)]
 pub struct GruEncoder<B: Backend> {
     /// The per-step preprocessor `Linear(in→p) → LN → Tanh → Linear(p→p) → ReLU`.

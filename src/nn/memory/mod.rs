@@ -45,9 +45,9 @@ pub enum Encoder<B: Backend> {
     Mlp(Mlp<B>),
     /// Enc_GRU: the final hidden state of a GRU over the preprocessed steps.
     Gru(GruEncoder<B>),
-    /// S4d (§5.9): one diagonal S4 layer over the preprocessed steps, its last position.
+    /// S4d (algorithms §5.9): one diagonal S4 layer over the preprocessed steps, its last position.
     S4d(S4dEncoder<B>),
-    /// The transformer (§5.8): one NormFormer layer over the preprocessed steps and their positions, its
+    /// The transformer (algorithms §5.8): one NormFormer layer over the preprocessed steps and their positions, its
     /// last position (no step mode: evaluation slides a window).
     Transformer(TransformerEncoder<B>),
 }

@@ -176,7 +176,7 @@ impl<B: Backend> S4d<B> {
     }
 }
 
-/// `Enc_S4d(in; out)` of §5.9 over windows flattened time-major.
+/// `Enc_S4d(in; out)` of algorithms §5.9 over windows flattened time-major.
 #[derive(Module, Debug)]
 pub struct S4dEncoder<B: Backend> {
     /// The per-step preprocessor `Linear(in→p) → LN → Tanh → Linear(p→p) → ReLU`.

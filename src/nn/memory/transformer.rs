@@ -20,7 +20,7 @@
 //! the same in training and in evaluation's sliding window); `window` puts step i at i whatever the time
 //! (order within the window only). The reference's offset indices (algorithms §5.8: every window of a
 //! training sample at `j + i` with j one past the newest step of s, evaluation at the env step) are not
-//! offered: the spec calls them a quirk, and no option here reproduced them.
+//! offered: algorithms §9 item 17 calls them a quirk, and no option here reproduces them.
 //! Pooling reads the last position only, so training computes the attention of that one query against the
 //! window's L keys; [`TransformerEncoder::forward_all`] computes every position under the causal mask.
 //! Dropout (p = `dropout`) is Burn's, active only on an autodiff backend (forwards followed by `backward()`),
@@ -42,7 +42,7 @@ use crate::nn::Mlp;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Positions {
-    /// Step i of a window ending at time t is at `t − (L − 1) + i` (the spec's cleaner choice).
+    /// Step i of a window ending at time t is at `t − (L − 1) + i` (the cleaner choice, algorithms §5.8).
     Absolute,
     /// Step i of every window is at position i: the order within the window, no time index (an fbm
     /// option beyond the references, to test what the time index does; README, "memory models").
@@ -77,7 +77,7 @@ pub struct TransformerConfig {
     pub positions: Positions,
     pub power: Power,
     /// Dropout in every forward pass of a training update, the target networks' and the passes without a
-    /// gradient (z mixing's B, the target action) included: the reference's train mode (§9 item 21).
+    /// gradient (z mixing's B, the target action) included: the reference's train mode (algorithms §9 item 21).
     /// `false`: only in the passes that back-propagate, as fbm did before.
     pub train_mode_dropout: bool,
 }
@@ -241,7 +241,7 @@ fn dropout<B: Backend, const D: usize>(d: &Dropout, train: bool, x: Tensor<B, D>
     x * keep * (1.0 / (1.0 - d.prob))
 }
 
-/// The NormFormer layer of §5.8.
+/// The NormFormer layer of algorithms §5.8.
 #[derive(Module, Debug)]
 pub struct NormFormerLayer<B: Backend> {
     pub ln1: LayerNorm<B>,
@@ -348,7 +348,7 @@ impl<B: Backend> NormFormerLayer<B> {
     }
 }
 
-/// `Enc_Transformer(in; out)` of §5.8 over windows flattened time-major.
+/// `Enc_Transformer(in; out)` of algorithms §5.8 over windows flattened time-major.
 #[derive(Module, Debug)]
 pub struct TransformerEncoder<B: Backend> {
     /// The per-step preprocessor `Linear(in→p) → LN → Tanh → Linear(p→p) → ReLU`.
@@ -420,7 +420,7 @@ impl<B: Backend> TransformerEncoder<B> {
         if self.relu_out { relu(out) } else { out }
     }
 
-    /// The encoding at each window's last position (the pooling of §5.8).
+    /// The encoding at each window's last position (the pooling of algorithms §5.8).
     /// # Shapes
     /// x `[N, L·in]` (oldest step first), t_last `[N]` -> `[N, out]`
     pub fn forward(&self, x: Tensor<B, 2>, t_last: &[usize]) -> Tensor<B, 2> {
