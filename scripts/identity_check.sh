@@ -24,6 +24,7 @@ cp "$data" "$out/collect_random.parquet"
 
 memory=(--set agent.memory.l=3 --set agent.memory.l_b=2 --set agent.memory.gru_dim=16)
 s4d=(--set 'agent.memory.model="s4d"' --set agent.memory.l=3 --set agent.memory.l_b=2)
+transformer=(--set 'agent.memory.model="transformer"' --set agent.memory.l=3 --set agent.memory.l_b=2)
 # name | extra --set flags
 runs=(
   "fb|"
@@ -32,6 +33,7 @@ runs=(
   "fbm_gru_all|--set run.method=\"fbm\" ${memory[*]}"
   "fbm_gru_f_pi|--set run.method=\"fbm\" ${memory[*]} --set agent.memory.on=\"f_pi\""
   "fbm_s4d|--set run.method=\"fbm\" ${s4d[*]}"
+  "fbm_transformer|--set run.method=\"fbm\" ${transformer[*]}"
   "hilp|--set run.method=\"hilp\""
   "hilp_m|--set run.method=\"hilp_m\" ${memory[*]}"
 )

@@ -385,9 +385,42 @@ pub const FB_SIZES: [(&str, crate::agents::core::nets::Archi, usize, usize, usiz
     ),
 ];
 
-/// The methods `fbm bench fb` times: FB (flat inputs), FB-M (GRU memory on F, B and π) and HILP (φ as wide
-/// as B, ψ as F).
-pub const FB_METHODS: [&str; 3] = ["fb", "fbm", "hilp"];
+/// Which step `fbm bench fb` times for a method, read from its registry row: the FB family's step with
+/// the inputs its networks read (FB and the oracle flat, FB-stack its 4 stacked pairs, FB-M a memory of
+/// `model` over windows of `l`), or HILP's (φ as wide as B, ψ as F). `None` for a method without a step benchmark (HILP-M).
+/// The benchmark builds the agent's networks directly rather than through `agents::build_agent`: it times
+/// the bare update on fixed random inputs, without the batch sampling and preparation of a training step.
+pub fn step_kind(
+    method: crate::agents::Method,
+    l: usize,
+    gru_dim: usize,
+    model: crate::agents::core::nets::MemoryModel,
+) -> Option<StepKind> {
+    use crate::agents::core::nets::{Inputs, MemoryConfig, StackConfig};
+    use crate::agents::{Family, Reads};
+    let e = method.entry();
+    match (e.family, e.reads) {
+        (Family::Fb, Reads::Flat) => Some(StepKind::Fb(Inputs::Flat)),
+        // the paper's frame stacking is 4 at every size
+        (Family::Fb, Reads::Stack) => Some(StepKind::Fb(Inputs::Stack(StackConfig::default()))),
+        (Family::Fb, Reads::Memory) => Some(StepKind::Fb(Inputs::Memory(MemoryConfig {
+            l,
+            l_b: l,
+            gru_dim,
+            model,
+            ..MemoryConfig::default()
+        }))),
+        (Family::Hilp, Reads::Flat) => Some(StepKind::Hilp),
+        (Family::Hilp, Reads::Stack | Reads::Memory) => None,
+    }
+}
+
+/// The step [`step_kind`] chose.
+#[derive(Clone, Copy, Debug)]
+pub enum StepKind {
+    Fb(crate::agents::core::nets::Inputs),
+    Hilp,
+}
 
 /// One row of `fbm bench fb`.
 #[derive(Clone, Debug, serde::Serialize)]

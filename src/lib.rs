@@ -1,8 +1,9 @@
 //! fbm: zero-shot reinforcement learning under partial observability.
 //!
 //! Module map (see `docs/architecture.md` for the data flow and the dependency rules):
-//! - [`agents`]: the agent interface (`Agent`, `ZeroShot`, `Policy`), the method registry and the agents
-//!   (FB, FB-stack, the oracle), each on Burn and on the fused CPU engine. Knows tensors and batches.
+//! - [`agents`]: the agent interface (`Agent`, `ZeroShot`, `Policy`), the method registry
+//!   (`agents::REGISTRY`) and the agents (FB, the oracle, FB-stack, FB-M, HILP, HILP-M, and RND for
+//!   collection), each on Burn and on the fused CPU engine. Knows tensors and batches.
 //! - [`atomic`]: atomic file and folder writes.
 //! - [`nn`]: shared network blocks in Burn, and `nn::fused`, the hand-written CPU layer library.
 //! - [`backend`]: the one place naming Burn backends (`--backend ndarray|flex|wgpu`).

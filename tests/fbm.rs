@@ -394,21 +394,23 @@ fn actor_obs_z_memory_trains_on_burn_and_is_refused_elsewhere() {
         "the unused (o, z) preprocessor"
     );
 
-    use fbm::agents::{Engine, Method, check_engine, resolve_config};
+    use fbm::agents::{AgentConfig, Engine, Method, check_engine};
     let section: toml::Table = toml::from_str("[memory]\nactor_obs_z = true").unwrap();
-    assert!(resolve_config(Method::Fbm, &section).is_ok());
-    assert!(check_engine(Method::Fbm, &section, Engine::Burn).is_ok());
-    let fused = check_engine(Method::Fbm, &section, Engine::Fused).expect_err("fused refuses it");
+    let cfg = AgentConfig::parse(Method::Fbm, &section).unwrap();
+    assert!(check_engine(Method::Fbm, &cfg, Engine::Burn).is_ok());
+    let fused = check_engine(Method::Fbm, &cfg, Engine::Fused).expect_err("fused refuses it");
     assert!(
         fused.contains("agent.memory.actor_obs_z") && fused.contains("ndarray"),
         "{fused}"
     );
-    for method in [Method::Fb, Method::HilpM] {
-        let e = resolve_config(method, &section).expect_err("only FB-M has it");
-        assert!(e.contains("agent.memory.actor_obs_z"), "{method:?}: {e}");
-    }
+    // HILP-M reads [agent.memory] and has no (o, z) memory; FB reads no [agent.memory] and drops it
+    let e = AgentConfig::parse(Method::HilpM, &section).expect_err("HILP-M's actor has none");
+    assert!(e.contains("agent.memory.actor_obs_z"), "{e}");
+    let fb = AgentConfig::parse(Method::Fb, &section).unwrap();
+    assert_eq!(fb.as_fb().unwrap().memory, None);
+    assert!(!fb.to_table().unwrap().contains_key("memory"));
     let on_b: toml::Table = toml::from_str("[memory]\nactor_obs_z = true\non = \"b\"").unwrap();
-    let e = resolve_config(Method::Fbm, &on_b).expect_err("no actor memory to pair it with");
+    let e = AgentConfig::parse(Method::Fbm, &on_b).expect_err("no actor memory to pair it with");
     assert!(e.contains("agent.memory.on"), "{e}");
 }
 

@@ -79,17 +79,17 @@ fn batch(inputs: Inputs, n: usize, od: usize, ad: usize, rng: &mut StdRng) -> St
 }
 
 fn close_metrics(a: &FbMetrics, b: &FbMetrics, ctx: &str) {
-    let c = |x: f32, y: f32| (x - y).abs() <= 2e-4 * x.abs().max(1.0);
-    for (name, x, y) in [
-        ("fb_loss", a.fb_loss, b.fb_loss),
-        ("fb_diag", a.fb_diag, b.fb_diag),
-        ("fb_offdiag", a.fb_offdiag, b.fb_offdiag),
-        ("ortho_loss", a.ortho_loss, b.ortho_loss),
-        ("ortho_offdiag", a.ortho_offdiag, b.ortho_offdiag),
-        ("actor_loss", a.actor_loss, b.actor_loss),
-    ] {
-        assert!(c(x, y), "{ctx} {name}: burn {x} vs fused {y}");
-    }
+    common::close_metric_pairs(
+        ctx,
+        &[
+            ("fb_loss", a.fb_loss, b.fb_loss),
+            ("fb_diag", a.fb_diag, b.fb_diag),
+            ("fb_offdiag", a.fb_offdiag, b.fb_offdiag),
+            ("ortho_loss", a.ortho_loss, b.ortho_loss),
+            ("ortho_offdiag", a.ortho_offdiag, b.ortho_offdiag),
+            ("actor_loss", a.actor_loss, b.actor_loss),
+        ],
+    );
 }
 
 /// Adam's ε in these checks: Adam divides each gradient by its own running scale, so at the default 1e-8 a
@@ -108,10 +108,7 @@ const ADAM_EPSILON: f32 = 1e-3;
 /// gradients gives 2.0 lr.
 fn close_params(agent: &FbAgent<B>, other: &FbAgent<B>, lr: f32, ctx: &str) {
     let (a, b) = (&all_params(agent), &all_params(other));
-    assert_eq!(a.len(), b.len());
-    let (worst_at, worst) = (0..a.len())
-        .map(|i| (i, (a[i] - b[i]).abs()))
-        .fold((0, 0.0f32), |w, x| if x.1 > w.1 { x } else { w });
+    let (worst_at, worst) = common::worst_difference(a, b);
     eprintln!(
         "{ctx}: {} parameters, worst difference {worst:e} = {:.4} lr ({})",
         a.len(),
@@ -324,4 +321,55 @@ fn two_mut_and_local_views_name_the_right_slices() {
         local.net.forward(local.of_buf(&buf), &x, 1),
         lin.forward(&buf, &x, 1)
     );
+}
+
+/// The fused engine's matrix product against the product written out, for every operand layout and both
+/// writes: `c (+)= op(a) · op(b)` with `op(a) [m, k]`, `op(b) [k, n]`, transposed operands stored transposed.
+#[test]
+fn matmul_equals_the_product_written_out_for_every_layout() {
+    use fbm::nn::fused::kernels::{Product, matmul, matmul_serial};
+    let (m, k, n) = (5, 7, 3);
+    let mut rng = StdRng::seed_from_u64(4);
+    let a = common::random(m * k, &mut rng); // op(a) row-major [m, k]
+    let b = common::random(k * n, &mut rng); // op(b) row-major [k, n]
+    let transpose = |x: &[f32], r: usize, c: usize| -> Vec<f32> {
+        (0..c * r).map(|i| x[(i % r) * c + i / r]).collect()
+    };
+    let c0 = common::random(m * n, &mut rng);
+    let mut want = vec![0.0f32; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            want[i * n + j] = (0..k).map(|l| a[i * k + l] * b[l * n + j]).sum();
+        }
+    }
+    for (ta, tb, add) in (0..8).map(|x| (x & 1 == 1, x & 2 == 2, x & 4 == 4)) {
+        let mut p = Product::new(m, k, n);
+        let sa = if ta {
+            p = p.a_t();
+            transpose(&a, m, k)
+        } else {
+            a.clone()
+        };
+        let sb = if tb {
+            p = p.b_t();
+            transpose(&b, k, n)
+        } else {
+            b.clone()
+        };
+        if add {
+            p = p.add();
+        }
+        for serial in [false, true] {
+            let mut c = c0.clone();
+            if serial {
+                matmul_serial(&mut c, &sa, &sb, p);
+            } else {
+                matmul(&mut c, &sa, &sb, p);
+            }
+            let expect: Vec<f32> = (0..m * n)
+                .map(|i| want[i] + if add { c0[i] } else { 0.0 })
+                .collect();
+            common::assert_close(&c, &expect, 1e-5, &format!("{p:?} serial {serial}"));
+        }
+    }
 }

@@ -334,16 +334,16 @@ fn all_params(a: &HilpAgent<B>) -> Vec<f32> {
 }
 
 fn close_metrics(a: &HilpMetrics, b: &HilpMetrics, ctx: &str) {
-    let c = |x: f32, y: f32| (x - y).abs() <= 2e-4 * x.abs().max(1.0);
-    for (name, x, y) in [
-        ("phi_loss", a.phi_loss, b.phi_loss),
-        ("phi_v", a.phi_v, b.phi_v),
-        ("phi_adv", a.phi_adv, b.phi_adv),
-        ("sf_loss", a.sf_loss, b.sf_loss),
-        ("actor_loss", a.actor_loss, b.actor_loss),
-    ] {
-        assert!(c(x, y), "{ctx} {name}: burn {x} vs fused {y}");
-    }
+    common::close_metric_pairs(
+        ctx,
+        &[
+            ("phi_loss", a.phi_loss, b.phi_loss),
+            ("phi_v", a.phi_v, b.phi_v),
+            ("phi_adv", a.phi_adv, b.phi_adv),
+            ("sf_loss", a.sf_loss, b.sf_loss),
+            ("actor_loss", a.actor_loss, b.actor_loss),
+        ],
+    );
 }
 
 /// The state in groups: (name, values, the learning rate that moves them).
@@ -365,10 +365,7 @@ fn groups(a: &HilpAgent<B>) -> Vec<(&'static str, Vec<f32>, f32)> {
 /// φ(s) − φ(g), where they cancel) moves its parameter by ±lr in whichever direction rounding picks.
 fn close_params(a: &HilpAgent<B>, b: &HilpAgent<B>, ctx: &str) {
     for ((name, x, lr), (_, y, _)) in groups(a).into_iter().zip(groups(b)) {
-        assert_eq!(x.len(), y.len());
-        let (at, worst) = (0..x.len())
-            .map(|i| (i, (x[i] - y[i]).abs()))
-            .fold((0, 0.0f32), |w, v| if v.1 > w.1 { v } else { w });
+        let (at, worst) = common::worst_difference(&x, &y);
         eprintln!(
             "{ctx} {name}: {} values, worst difference {worst:e} = {:.4} lr (value {at})",
             x.len(),
@@ -753,7 +750,8 @@ fn hilp_resume_continues_exactly() {
                 goal: 17,
             };
             let m: fbm::agents::Method = method.parse().unwrap();
-            load_hilp_agent::<B>(m, &section, dims, &ck, &Default::default()).unwrap()
+            let cfg = fbm::agents::AgentConfig::parse(m, &section).unwrap();
+            load_hilp_agent::<B>(cfg.as_hilp().unwrap(), dims, &ck, &Default::default()).unwrap()
         };
         assert_eq!(
             all_params(&load(&a)),

@@ -7,6 +7,7 @@
 
 mod common;
 
+mod agents;
 mod cli;
 mod conformance;
 mod data;

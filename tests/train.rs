@@ -18,8 +18,7 @@ type B = Autodiff<NdArray>;
 fn load_agent(dir: &Path) -> (FbAgent<B>, u64) {
     let (state, cfg) = checkpoint::read_state(dir).unwrap();
     let agent = fbm::agents::fb::agent::load_fb_agent::<B>(
-        cfg.run.method,
-        &cfg.agent,
+        cfg.agent.as_fb().expect("an FB checkpoint"),
         state.dims(),
         dir,
         &Default::default(),
@@ -460,7 +459,7 @@ fn configs_resolve_through_their_bases() {
     assert_eq!(noisy.env.occlusion_f.to_string(), "noisy:0.2");
     assert_eq!(noisy.run.steps, 1_000_000);
     assert_eq!(noisy.eval.every, 20_000);
-    assert_eq!(noisy.agent["lr"].as_float(), Some(3e-4));
+    assert_eq!(noisy.agent.to_table().unwrap()["lr"].as_float(), Some(3e-4));
     let dir = tmpdir("extends");
     let write = |name: &str, text: &str| {
         let p = dir.join(name);
@@ -480,10 +479,19 @@ fn configs_resolve_through_their_bases() {
     );
     let c = TrainConfig::load(&child, &[]).unwrap();
     assert_eq!((c.run.steps, c.run.seed), (77, 3), "run merged key by key");
-    assert_eq!(c.agent["lr"].as_float(), Some(0.25));
-    assert_eq!(c.agent["batch_size"].as_integer(), Some(32));
-    assert_eq!(c.agent["archi"]["z_dim"].as_integer(), Some(4));
-    assert_eq!(c.agent["archi"]["forward_hidden"].as_integer(), Some(32));
+    assert_eq!(c.agent.to_table().unwrap()["lr"].as_float(), Some(0.25));
+    assert_eq!(
+        c.agent.to_table().unwrap()["batch_size"].as_integer(),
+        Some(32)
+    );
+    assert_eq!(
+        c.agent.to_table().unwrap()["archi"]["z_dim"].as_integer(),
+        Some(4)
+    );
+    assert_eq!(
+        c.agent.to_table().unwrap()["archi"]["forward_hidden"].as_integer(),
+        Some(32)
+    );
     assert_eq!(
         c.eval.tasks,
         vec!["cheetah_walk".to_string()],

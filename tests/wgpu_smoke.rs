@@ -40,8 +40,17 @@ fn agents(
         loaded,
     );
     let valid = burn::module::AutodiffModule::valid(&model.nets);
-    let gpu =
-        FbAgent::<Autodiff<Wgpu>>::assemble(cfg, model, valid.f, valid.b, od, ad, od, &gpu_dev);
+    let gpu = FbAgent::<Autodiff<Wgpu>>::assemble(
+        cfg,
+        model,
+        (valid.f, valid.b),
+        fbm::agents::Dims {
+            obs: od,
+            act: ad,
+            goal: od,
+        },
+        &gpu_dev,
+    );
     let valid = burn::module::AutodiffModule::valid(&cpu.model.nets);
     cpu.f_target = valid.f;
     cpu.b_target = valid.b;

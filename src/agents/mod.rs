@@ -7,9 +7,10 @@
 //! - [`ZeroShot`]: the inference side (Meta Motivo's split): infer z from labelled samples, and a per-episode
 //!   [`Policy`] (`reset`, `act`) that holds whatever the agent needs of the past (FB-stack's sliding window,
 //!   FB-M's recurrent state).
-//! - The method registry (the end of this file): the one place that maps a method name to its agent.
-//!   Adding an agent is a folder here plus, in this file, its `mod` line, a [`Method`] variant and the arms
-//!   that the compiler's exhaustiveness checks then ask for.
+//! - The method registry ([`registry`]): one row per method and the typed `[agent]` section; the one place
+//!   that maps a method name to its agent. Adding an agent is a folder here plus its `mod` line, a
+//!   [`Method`] variant and a registry row (a new family: an [`AgentConfig`] variant and the registry's arms
+//!   that the compiler's exhaustiveness checks then ask for; `docs/architecture.md`, "Adding an agent").
 //!
 //! Agents know tensors and batches; they never read datasets or simulators. An agent writes its own files
 //! only into the folder that [`Agent::save`] is given.
@@ -18,14 +19,11 @@ pub mod core;
 pub mod fb;
 pub mod hilp;
 pub mod records;
+pub mod registry;
 pub mod rnd;
 
-use std::fmt;
 use std::path::Path;
-use std::str::FromStr;
 
-use burn::prelude::Backend;
-use burn::tensor::backend::AutodiffBackend;
 use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
@@ -34,6 +32,10 @@ use crate::data::sampler::{
 };
 
 pub use crate::rollout::Policy;
+pub use registry::{
+    AgentConfig, Entry, Family, Method, REGISTRY, Reads, build_agent, check_engine, load_agent,
+    load_zero_shot,
+};
 
 /// Named scalars of one update, namespaced `component/quantity` (`fb/loss`, `ortho/loss`, `actor/loss`), so
 /// that agents' columns cannot clash. The order is the agent's: the training CSV keeps it.
@@ -235,155 +237,6 @@ impl AgentError {
         AgentError::File {
             path: path.to_path_buf(),
             msg: msg.into(),
-        }
-    }
-}
-
-// ------------------------------------------------------------------------------------------------ registry
-// Every function below matches on `Method` without a catch-all arm, so a new method is a compile error in
-// exactly these matches until its agent is filled in.
-
-/// Which agent and which observations (`run.method`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Method {
-    /// FB on the (occluded) observations (algorithms §2).
-    Fb,
-    /// The oracle: FB trained and evaluated on the true states (no occlusion anywhere).
-    Mdp,
-    /// FB on windows of the most recent observation-action pairs (`[agent.stack]`, algorithms §3).
-    FbStack,
-    /// FB-M: FB with memory models (`[agent.memory]`, algorithms §5), the paper's method.
-    Fbm,
-    /// HILP: Hilbert representations with successor features (algorithms §4).
-    Hilp,
-    /// HILP-M: HILP with FB-M's memory models on φ, ψ and π (`[agent.memory]`; beyond the reference, algorithms §5.10).
-    HilpM,
-}
-
-impl Method {
-    pub const ALL: [Method; 6] = [
-        Method::Fb,
-        Method::Mdp,
-        Method::FbStack,
-        Method::Fbm,
-        Method::Hilp,
-        Method::HilpM,
-    ];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Method::Fb => "fb",
-            Method::Mdp => "mdp",
-            Method::FbStack => "fb_stack",
-            Method::Fbm => "fbm",
-            Method::Hilp => "hilp",
-            Method::HilpM => "hilp_m",
-        }
-    }
-
-    /// Whether the method sees the true states everywhere (an oracle), whatever the occlusion.
-    pub fn oracle(self) -> bool {
-        match self {
-            Method::Mdp => true,
-            Method::Fb | Method::FbStack | Method::Fbm | Method::Hilp | Method::HilpM => false,
-        }
-    }
-}
-
-impl fmt::Display for Method {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl FromStr for Method {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        Method::ALL
-            .into_iter()
-            .find(|m| m.name() == s)
-            .ok_or_else(|| {
-                let names: Vec<&str> = Method::ALL.iter().map(|m| m.name()).collect();
-                format!("unknown method '{s}': this fbm has {}", names.join(", "))
-            })
-    }
-}
-
-/// The method's own `[agent]` section, checked (unknown keys are errors) and resolved (every default
-/// written out, so a run directory's config says everything).
-pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Table, String> {
-    match method {
-        Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
-            fb::agent::resolve_config(method, section)
-        }
-        Method::Hilp | Method::HilpM => hilp::agent::resolve_config(method, section),
-    }
-}
-
-/// Whether `engine` can train the method as configured (the fused engine lacks some memory models): checked
-/// with the config, before a run directory is made.
-pub fn check_engine(method: Method, section: &toml::Table, engine: Engine) -> Result<(), String> {
-    match method {
-        Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
-            fb::agent::check_engine(method, section, engine)
-        }
-        Method::Hilp | Method::HilpM => Ok(()),
-    }
-}
-
-/// A freshly initialised training agent (seeded by `seed`).
-pub fn build_agent<B: AutodiffBackend>(
-    method: Method,
-    section: &toml::Table,
-    dims: Dims,
-    engine: Engine,
-    seed: u64,
-    device: &B::Device,
-) -> Result<Box<dyn Agent>, AgentError> {
-    match method {
-        Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
-            fb::agent::build::<B>(method, section, dims, engine, seed, device)
-        }
-        Method::Hilp | Method::HilpM => {
-            hilp::agent::build::<B>(method, section, dims, engine, seed, device)
-        }
-    }
-}
-
-/// A training agent from the folder an [`Agent::save`] wrote.
-pub fn load_agent<B: AutodiffBackend>(
-    method: Method,
-    section: &toml::Table,
-    dims: Dims,
-    engine: Engine,
-    dir: &Path,
-    device: &B::Device,
-) -> Result<Box<dyn Agent>, AgentError> {
-    match method {
-        Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
-            fb::agent::load::<B>(method, section, dims, engine, dir, device)
-        }
-        Method::Hilp | Method::HilpM => {
-            hilp::agent::load::<B>(method, section, dims, engine, dir, device)
-        }
-    }
-}
-
-/// The inference side alone from the folder an [`Agent::save`] wrote (what `fbm eval` needs).
-pub fn load_zero_shot<B: Backend>(
-    method: Method,
-    section: &toml::Table,
-    dims: Dims,
-    dir: &Path,
-    device: &B::Device,
-) -> Result<Box<dyn ZeroShot>, AgentError> {
-    match method {
-        Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
-            fb::agent::load_zero_shot::<B>(method, section, dims, dir, device)
-        }
-        Method::Hilp | Method::HilpM => {
-            hilp::agent::load_zero_shot::<B>(method, section, dims, dir, device)
         }
     }
 }

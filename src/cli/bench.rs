@@ -28,9 +28,9 @@ pub(crate) enum BenchCommand {
 /// The options of `fbm bench fb`.
 #[derive(clap::Args, Debug)]
 pub(crate) struct FbArgs {
-    /// Methods to time: fb, fbm, hilp (default: fb).
+    /// Methods to time (registry names): fb, mdp, fb_stack, fbm, hilp (default: fb).
     #[arg(long, value_delimiter = ',')]
-    methods: Vec<String>,
+    methods: Vec<fbm::agents::Method>,
     /// Backends to time (those compiled in; default: all compiled).
     #[arg(long, value_delimiter = ',')]
     backends: Vec<fbm::backend::Compute>,
@@ -141,7 +141,7 @@ fn bench_fb(args: FbArgs) -> Result<()> {
         serve,
         metrics_every_step,
     } = args;
-    use fbm::agents::core::nets::{Inputs, MemoryConfig, MemoryModel};
+    use fbm::agents::core::nets::{Inputs, MemoryModel};
     anyhow::ensure!(
         !serve
             || (methods.len() == 1 && backends.len() == 1 && only.len() == 1 && memory.len() <= 1),
@@ -152,15 +152,16 @@ fn bench_fb(args: FbArgs) -> Result<()> {
     } else {
         memory
     };
+    use fbm::agents::Method;
     let methods = if methods.is_empty() {
-        vec!["fb".to_string()]
+        vec![Method::Fb]
     } else {
         methods
     };
-    for m in &methods {
+    for &m in &methods {
         anyhow::ensure!(
-            fbm::bench::FB_METHODS.contains(&m.as_str()),
-            "unknown method '{m}' for --methods: expected fb, fbm or hilp"
+            fbm::bench::step_kind(m, 1, 1, MemoryModel::Gru).is_some(),
+            "{m} has no step benchmark: --methods takes fb, mdp, fb_stack, fbm or hilp"
         );
     }
     use fbm::backend::Compute;
@@ -177,12 +178,12 @@ fn bench_fb(args: FbArgs) -> Result<()> {
             "unknown size '{s}' for --sizes: expected paper or small"
         );
     }
-    // (method, memory model) pairs: the models apply to FB-M only
-    let mut runs: Vec<(&str, MemoryModel)> = Vec::new();
-    for m in &methods {
-        match m.as_str() {
-            "fbm" => runs.extend(memory.iter().map(|&k| ("fbm", k))),
-            other => runs.push((other, MemoryModel::Gru)),
+    // (method, memory model) pairs: the models apply to the memory methods only
+    let mut runs: Vec<(Method, MemoryModel)> = Vec::new();
+    for &m in &methods {
+        match m.entry().reads {
+            fbm::agents::Reads::Memory => runs.extend(memory.iter().map(|&k| (m, k))),
+            _ => runs.push((m, MemoryModel::Gru)),
         }
     }
     for b in backends {
@@ -192,18 +193,10 @@ fn bench_fb(args: FbArgs) -> Result<()> {
                 .filter(|(n, ..)| only.is_empty() || only.iter().any(|s| s == n))
             {
                 let fused = b.engine == fbm::agents::Engine::Fused;
-                let inputs = match method {
-                    "fbm" => Inputs::Memory(MemoryConfig {
-                        l,
-                        l_b: l,
-                        gru_dim,
-                        model,
-                        ..MemoryConfig::default()
-                    }),
-                    _ => Inputs::Flat,
-                };
-                let t = if method == "hilp" {
-                    fbm::backend::dispatch(
+                let kind = fbm::bench::step_kind(method, l, gru_dim, model)
+                    .expect("checked with the arguments");
+                let t = match kind {
+                    fbm::bench::StepKind::Hilp => fbm::backend::dispatch(
                         b.backend,
                         fbm::bench::HilpStepBench {
                             archi,
@@ -213,9 +206,8 @@ fn bench_fb(args: FbArgs) -> Result<()> {
                             serve,
                             metrics_every_step,
                         },
-                    )?
-                } else {
-                    fbm::backend::dispatch(
+                    )?,
+                    fbm::bench::StepKind::Fb(inputs) => fbm::backend::dispatch(
                         b.backend,
                         fbm::bench::FbStepBench {
                             archi,
@@ -226,7 +218,7 @@ fn bench_fb(args: FbArgs) -> Result<()> {
                             serve,
                             metrics_every_step,
                         },
-                    )?
+                    )?,
                 };
                 if serve {
                     return Ok(());
@@ -239,19 +231,23 @@ fn bench_fb(args: FbArgs) -> Result<()> {
                         ),
                         _ => String::new(),
                     };
-                    let label = match method {
-                        "fbm" => format!("fbm/{}", model.name()),
-                        m => m.to_string(),
+                    let memory = method.entry().reads == fbm::agents::Reads::Memory;
+                    let label = match memory {
+                        true => format!("{method}/{}", model.name()),
+                        false => method.to_string(),
                     };
                     println!(
                         "{:<8} {:<15} {:<6} batch {:>4}: {:>8.1} ms/step{split}",
                         b, label, name, batch, t.ms_per_step
                     );
                 }
-                let window = (method == "fbm").then_some(l);
-                let memory = (method == "fbm").then(|| model.name());
+                let (window, memory) = match kind {
+                    fbm::bench::StepKind::Fb(Inputs::Stack(s)) => (Some(s.l), None),
+                    fbm::bench::StepKind::Fb(Inputs::Memory(m)) => (Some(m.l), Some(model.name())),
+                    _ => (None, None),
+                };
                 rows.push(serde_json::json!({
-                    "method": method, "memory": memory, "backend": b.name(), "size": name, "batch": batch,
+                    "method": method.name(), "memory": memory, "backend": b.name(), "size": name, "batch": batch,
                     "l": window, "ms_per_step": t.ms_per_step,
                     "gru_forward_ms": t.gru_forward_ms, "gru_backward_ms": t.gru_backward_ms,
                     "metrics_every_step": metrics_every_step && !fused,

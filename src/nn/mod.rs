@@ -35,16 +35,47 @@ pub struct Mlp<B: Backend> {
     relu_out: bool,
 }
 
+/// An [`Mlp`]'s first-layer normalisation and output activation, by name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MlpOptions {
+    /// `Linear → LayerNorm → Tanh` first (else `Linear → ReLU`).
+    pub layer_norm: bool,
+    /// A ReLU after the last linear.
+    pub relu_out: bool,
+}
+
+impl MlpOptions {
+    /// A preprocessor (algorithms §1.2): LayerNorm first, ReLU at the end.
+    pub const PREPROCESSOR: MlpOptions = MlpOptions {
+        layer_norm: true,
+        relu_out: true,
+    };
+    /// LayerNorm first, a linear output (B's and φ's trunk).
+    pub const LAYER_NORM: MlpOptions = MlpOptions {
+        layer_norm: true,
+        relu_out: false,
+    };
+    /// ReLU hidden layers and a linear output (F's and the actor's heads).
+    pub const PLAIN: MlpOptions = MlpOptions {
+        layer_norm: false,
+        relu_out: false,
+    };
+}
+
 impl<B: Backend> Mlp<B> {
+    /// `input → hidden` (`n_hidden` hidden layers) `→ output`, shaped by `options`.
     pub fn new(
         input: usize,
         hidden: usize,
         n_hidden: usize,
         output: usize,
-        ln: bool,
-        relu_out: bool,
+        options: MlpOptions,
         device: &B::Device,
     ) -> Self {
+        let MlpOptions {
+            layer_norm: ln,
+            relu_out,
+        } = options;
         assert!(n_hidden >= 1);
         let mut layers = vec![LinearConfig::new(input, hidden).init(device)];
         for _ in 1..n_hidden {

@@ -323,16 +323,12 @@ fn strata<'a>(results: impl Iterator<Item = &'a GroupResult>) -> (Vec<Vec<f64>>,
     (cols, runs)
 }
 
-/// The paper's column order of its own methods, the oracle last.
-const PAPER_ORDER: [&str; 4] = ["fb", "hilp", "fb_stack", "fbm"];
-const ORACLE: &str = "mdp";
-
-/// The methods in `results` in the paper's column order: FB, HILP, FB-stack, FB-M, then any other method
-/// (ablation labels) alphabetically, and the MDP oracle last.
+/// The methods in `results` in the paper's column order (the registry's `paper_column`: FB, HILP,
+/// FB-stack, FB-M), then any other method or ablation label alphabetically, and the oracle last.
 pub fn methods(results: &[GroupResult]) -> Vec<String> {
-    let rank = |m: &str| match PAPER_ORDER.iter().position(|p| *p == m) {
-        Some(i) => (0, i),
-        None if m == ORACLE => (2, 0),
+    let rank = |m: &str| match crate::agents::Method::named(m).map(|m| m.entry()) {
+        Some(e) if e.oracle => (2, 0),
+        Some(e) => e.paper_column.map_or((1, 0), |c| (0, c)),
         None => (1, 0),
     };
     let mut ms: Vec<String> = results

@@ -124,7 +124,7 @@ impl Plan {
             let cdir = Self::cell_dir(dir, &c.name);
             let path = cdir.join("config.toml");
             if let Ok(old) = std::fs::read_to_string(&path)
-                && &old != config
+                && !crate::train::config::same_config(&old, config)
                 && cdir.join("run").exists()
                 && !only_more_steps(&old, config)
             {
@@ -184,7 +184,11 @@ fn only_more_steps(old: &str, new: &str) -> bool {
             .remove("steps")?
             .as_integer()
     };
-    match (old.parse::<toml::Table>(), new.parse::<toml::Table>()) {
+    let resolved = |t: &str| crate::train::config::normalized(t).unwrap_or_else(|| t.to_string());
+    match (
+        resolved(old).parse::<toml::Table>(),
+        resolved(new).parse::<toml::Table>(),
+    ) {
         (Ok(mut a), Ok(mut b)) => match (steps(&mut a), steps(&mut b)) {
             (Some(x), Some(y)) => y >= x && a == b,
             _ => false,

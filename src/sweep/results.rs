@@ -2,9 +2,10 @@
 //! that outlasts a machine keeps what it finished in the repository, `fbm report <results>` reads it, and a
 //! later `fbm sweep run --results <results>` runs only the cells missing there.
 //!
-//! A cell counts as committed when `<results>/<cell>/config.toml` is the cell's resolved config (the same
-//! text the plan gives it, so results of another config never stand in for it) and its `eval.csv` holds an
-//! evaluation at the cell's last step.
+//! A cell counts as committed when `<results>/<cell>/config.toml` is the cell's resolved config (the text the
+//! plan gives it, or a text that resolves to it in this fbm: a config written by an earlier fbm, whose
+//! `[agent]` kept other methods' sections; results of another config never stand in for it) and its
+//! `eval.csv` holds an evaluation at the cell's last step.
 
 use std::path::Path;
 
@@ -34,7 +35,8 @@ pub fn committed(results: &Path, cell: &PlanCell) -> bool {
         return false;
     };
     let dir = results.join(&cell.name);
-    let same_config = std::fs::read_to_string(dir.join("config.toml")).is_ok_and(|c| &c == config);
+    let same_config = std::fs::read_to_string(dir.join("config.toml"))
+        .is_ok_and(|c| crate::train::config::same_config(&c, config));
     same_config
         && SMALL_FILES.iter().all(|f| dir.join(f).is_file())
         && last_eval_step(&dir.join("eval.csv")) == Some(cell.steps)

@@ -8,13 +8,14 @@ use crate::backend::Compute;
 use crate::collect::Collector;
 use crate::env::{Domain, Dynamics, Occlusion, Task};
 
+use crate::agents::AgentConfig;
 pub use crate::agents::Method;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunSection {
-    /// Agent: `fb`, `mdp` (the oracle on true states) or `fb_stack` (the registry in `agents`); its own
-    /// hyper-parameters are the `[agent]` section.
+    /// The method, a row of `agents::REGISTRY`: `fb`, `mdp` (the oracle on true states), `fb_stack`, `fbm`,
+    /// `hilp` or `hilp_m`; its own hyper-parameters are the `[agent]` section.
     pub method: Method,
     /// Seed of initialisation, sampling, noise and evaluation.
     #[serde(default)]
@@ -124,16 +125,40 @@ fn default_labels() -> usize {
 
 /// The whole configuration.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(try_from = "RawTrainConfig")]
 pub struct TrainConfig {
     pub run: RunSection,
     pub env: EnvSection,
     pub data: DataSection,
-    /// The method's own hyper-parameters (defaults: the paper's), checked and resolved by the method's entry
-    /// in the registry of `agents` (FB, the oracle and FB-stack: `agents::fb::FbConfig`).
-    #[serde(default)]
-    pub agent: toml::Table,
+    /// The method's own hyper-parameters (defaults: the paper's), parsed once for `run.method` by the
+    /// registry (`agents::AgentConfig`): only the keys the method reads.
+    pub agent: AgentConfig,
     pub eval: EvalSection,
+}
+
+/// A config as written, before `[agent]` is parsed for its method.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawTrainConfig {
+    run: RunSection,
+    env: EnvSection,
+    data: DataSection,
+    #[serde(default)]
+    agent: toml::Table,
+    eval: EvalSection,
+}
+
+impl TryFrom<RawTrainConfig> for TrainConfig {
+    type Error = String;
+    fn try_from(raw: RawTrainConfig) -> Result<TrainConfig, String> {
+        Ok(TrainConfig {
+            agent: AgentConfig::parse(raw.run.method, &raw.agent)?,
+            run: raw.run,
+            env: raw.env,
+            data: raw.data,
+            eval: raw.eval,
+        })
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -270,7 +295,7 @@ impl TrainConfig {
         for o in overrides {
             apply_override(&mut table, o).map_err(|m| invalid(path, m))?;
         }
-        let mut cfg: TrainConfig =
+        let cfg: TrainConfig =
             toml::Value::Table(table)
                 .try_into()
                 .map_err(|e: toml::de::Error| {
@@ -288,8 +313,6 @@ impl TrainConfig {
                         _ => invalid(path, e.message().to_string()),
                     }
                 })?;
-        cfg.agent = crate::agents::resolve_config(cfg.run.method, &cfg.agent)
-            .map_err(|m| invalid(path, m))?;
         cfg.validate(path)?;
         Ok(cfg)
     }
@@ -382,4 +405,18 @@ impl TrainConfig {
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("a config serialises")
     }
+}
+
+/// A resolved config's text as this fbm resolves it (`None` when it does not resolve): a config written by an
+/// earlier fbm, whose `[agent]` kept the sections of other methods, reads to the text this one writes.
+pub fn normalized(text: &str) -> Option<String> {
+    TrainConfig::parse(text, Path::new("config.toml"), &[])
+        .ok()
+        .map(|c| c.to_toml())
+}
+
+/// Whether two resolved configs describe the same run: the same text, or the same once each is resolved
+/// again by this fbm ([`normalized`]).
+pub fn same_config(a: &str, b: &str) -> bool {
+    a == b || normalized(a).is_some_and(|x| normalized(b).is_some_and(|y| x == y))
 }

@@ -350,7 +350,18 @@ fn run_eval(agent: &mut dyn Agent, plan: &RunPlan, step: u64) -> Result<EvalScor
 
 /// Samples the batch an agent asks for, reusing the previous batch's buffers.
 fn sample(spec: BatchSpec, plan: &RunPlan, rng: &mut StdRng, spare: &mut Option<Batch>) -> Batch {
-    let ds = &plan.dataset;
+    sample_batch(spec, &plan.dataset, &plan.views, rng, spare)
+}
+
+/// Samples the batch `spec` asks for from `ds` under `views` with `rng` (the training loop's step stream), in
+/// the buffers of `spare` when it holds a batch of the same kind.
+pub fn sample_batch(
+    spec: BatchSpec,
+    ds: &Dataset,
+    views: &Views,
+    rng: &mut StdRng,
+    spare: &mut Option<Batch>,
+) -> Batch {
     match spec {
         BatchSpec::Transitions { batch } => {
             let mut out = match spare.take() {
@@ -358,7 +369,7 @@ fn sample(spec: BatchSpec, plan: &RunPlan, rng: &mut StdRng, spare: &mut Option<
                 _ => TransitionBatch::default(),
             };
             let p = plan_transitions(ds, batch, 0, rng);
-            gather_transitions(ds, &plan.views, &p, &mut out);
+            gather_transitions(ds, views, &p, &mut out);
             Batch::Transitions(out)
         }
         BatchSpec::Windows { batch, window } => {
@@ -367,7 +378,7 @@ fn sample(spec: BatchSpec, plan: &RunPlan, rng: &mut StdRng, spare: &mut Option<
                 _ => WindowBatch::default(),
             };
             let p = plan_windows(ds, batch, rng);
-            gather_windows(ds, &plan.views, window, &p, &mut out);
+            gather_windows(ds, views, window, &p, &mut out);
             Batch::Windows(out)
         }
         BatchSpec::Hilp { batch, goals } => {
@@ -376,7 +387,7 @@ fn sample(spec: BatchSpec, plan: &RunPlan, rng: &mut StdRng, spare: &mut Option<
                 _ => HilpBatch::default(),
             };
             let p = plan_hilp_goals(ds, batch, goals, rng);
-            gather_hilp(ds, &plan.views, goals, &p, &mut out);
+            gather_hilp(ds, views, goals, &p, &mut out);
             Batch::Hilp(out)
         }
         BatchSpec::HilpWindows {
@@ -389,7 +400,7 @@ fn sample(spec: BatchSpec, plan: &RunPlan, rng: &mut StdRng, spare: &mut Option<
                 _ => HilpWindowBatch::default(),
             };
             let p = plan_hilp_windows(ds, batch, goals, rng);
-            gather_hilp_windows(ds, &plan.views, window, goals, &p, &mut out);
+            gather_hilp_windows(ds, views, window, goals, &p, &mut out);
             Batch::HilpWindows(out)
         }
     }

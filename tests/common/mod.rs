@@ -411,3 +411,22 @@ pub fn last_cols(x: &[f32], width: usize, s: usize) -> Vec<f32> {
         .flat_map(|r| r[width - s..].to_vec())
         .collect()
 }
+
+/// The index and size of the largest element-wise difference of two equally long vectors.
+pub fn worst_difference(a: &[f32], b: &[f32]) -> (usize, f32) {
+    assert_eq!(a.len(), b.len(), "vectors of different lengths");
+    (0..a.len())
+        .map(|i| (i, (a[i] - b[i]).abs()))
+        .fold((0, 0.0f32), |w, x| if x.1 > w.1 { x } else { w })
+}
+
+/// Each named `(name, burn, fused)` value pair of one step equal within 2e-4 relative (absolute below 1): the
+/// engines' metrics after the same update.
+pub fn close_metric_pairs(ctx: &str, pairs: &[(&str, f32, f32)]) {
+    for &(name, x, y) in pairs {
+        assert!(
+            (x - y).abs() <= 2e-4 * x.abs().max(1.0),
+            "{ctx} {name}: burn {x} vs fused {y}"
+        );
+    }
+}

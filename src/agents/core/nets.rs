@@ -11,7 +11,7 @@ use crate::nn::memory::{Encoder, GruEncoder, S4dEncoder, TransformerConfig, Tran
 
 /// The transformer memory, as the `map_transformers` methods see it.
 type Tf<B> = TransformerEncoder<B>;
-pub use crate::nn::{Mlp, normalize_sqrt_d};
+pub use crate::nn::{Mlp, MlpOptions, normalize_sqrt_d};
 
 /// Widths of the networks; the defaults are the paper's (F (1024, 1024), B (512, 512), preprocessors
 /// (512, 512), d = 50).
@@ -50,7 +50,7 @@ impl Default for Archi {
 /// A preprocessor (algorithms §1.2) of depth 1: `Linear(in→p) → LN → Tanh → Linear(p→p) → ReLU`. FB-stack's MLP
 /// encoder (algorithms §3) is depth 3: two more `Linear(p→p) → ReLU` (its second encoder layer and its postprocessor).
 fn preprocessor<B: Backend>(input: usize, p: usize, depth: usize, device: &B::Device) -> Mlp<B> {
-    Mlp::new(input, p, depth, p, true, true, device)
+    Mlp::new(input, p, depth, p, MlpOptions::PREPROCESSOR, device)
 }
 
 /// What the networks see of the past (algorithms §2 and §3). `Flat` is FB: F's (s, a) preprocessor reads
@@ -365,8 +365,10 @@ impl Inputs {
                 a.backward_hidden,
                 2,
                 a.z_dim,
-                true,
-                relu,
+                MlpOptions {
+                    layer_norm: true,
+                    relu_out: relu,
+                },
                 device,
             )),
         }
@@ -394,8 +396,22 @@ impl<B: Backend> ForwardMap<B> {
         ForwardMap {
             sa: inputs.s_encoder(obs_dim, act_dim, p, false, device),
             sz: preprocessor(obs_dim + a.z_dim, p, 1, device),
-            head1: Mlp::new(2 * p, a.forward_hidden, 1, a.z_dim, false, false, device),
-            head2: Mlp::new(2 * p, a.forward_hidden, 1, a.z_dim, false, false, device),
+            head1: Mlp::new(
+                2 * p,
+                a.forward_hidden,
+                1,
+                a.z_dim,
+                MlpOptions::PLAIN,
+                device,
+            ),
+            head2: Mlp::new(
+                2 * p,
+                a.forward_hidden,
+                1,
+                a.z_dim,
+                MlpOptions::PLAIN,
+                device,
+            ),
         }
     }
 
@@ -514,7 +530,7 @@ impl<B: Backend> Actor<B> {
         Actor {
             s: inputs.s_encoder(obs_dim, act_dim, p, true, device),
             sz: preprocessor(obs_dim + a.z_dim, p, 1, device),
-            head: Mlp::new(2 * p, a.actor_hidden, 1, act_dim, false, false, device),
+            head: Mlp::new(2 * p, a.actor_hidden, 1, act_dim, MlpOptions::PLAIN, device),
             sz_mem: inputs
                 .f_memory()
                 .filter(|m| m.actor_obs_z)

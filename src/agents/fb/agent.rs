@@ -12,65 +12,64 @@ use super::fused::FusedFb;
 use super::policy::FbZeroShot;
 use super::{FbAgent, FbConfig, FbMetrics, FbModel, StepInputs, StepNoise};
 use crate::agents::core::agent::ActorCritic;
-use crate::agents::core::nets::{BackwardMap, ForwardMap, Inputs};
+use crate::agents::core::nets::{BackwardMap, ForwardMap, Inputs, MemoryModel, MemoryOn};
 use crate::agents::records::{load_module, load_optim, save_module, save_optim};
+use crate::agents::registry::Reads;
 use crate::agents::{
     Agent, AgentError, Batch, BatchSpec, Dims, Engine, Method, Metrics, ZeroShot, on_engine,
 };
 
-/// `[agent]` of FB, the oracle, FB-stack and FB-M: [`FbConfig`] with unknown keys rejected, defaults written out.
-pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Table, String> {
-    let cfg = parse(section)?;
-    let s = cfg.stack;
-    if method == Method::FbStack && (s.l == 0 || s.l_b == 0) {
+/// `[agent]` of FB, the oracle, FB-stack and FB-M as `method` reads it: [`FbConfig`] with unknown keys
+/// rejected and defaults filled in, `stack` set for FB-stack alone and `memory` for FB-M alone (another
+/// method's section, as a sweep's shared base config gives, is dropped), then checked.
+pub fn parse_config(method: Method, section: &toml::Table) -> Result<FbConfig, String> {
+    let mut cfg: FbConfig = toml::Value::Table(section.clone())
+        .try_into()
+        .map_err(|e: toml::de::Error| format!("[agent]: {}", e.message()))?;
+    let reads = method.entry().reads;
+    cfg.stack = (reads == Reads::Stack).then(|| cfg.stack.unwrap_or_default());
+    cfg.memory = (reads == Reads::Memory).then(|| cfg.memory.unwrap_or_default());
+    if let Some(s) = cfg.stack
+        && (s.l == 0 || s.l_b == 0)
+    {
         return Err("agent.stack.l and agent.stack.l_b must be at least 1".into());
     }
-    let m = cfg.memory;
-    if method == Method::Fbm && (m.l == 0 || m.l_b == 0 || m.gru_dim == 0 || m.s4d_modes == 0) {
-        return Err(
-            "agent.memory.l, agent.memory.l_b, agent.memory.gru_dim and agent.memory.s4d_modes must be at least 1"
-                .into(),
-        );
-    }
-    if method == Method::Fbm && m.model == crate::agents::core::nets::MemoryModel::Transformer {
-        m.transformer.check()?;
-    }
-    if m.actor_obs_z && !(method == Method::Fbm && m.on != crate::agents::core::nets::MemoryOn::B) {
-        return Err(
-            "agent.memory.actor_obs_z is FB-M's (o, z) memory of the actor: it needs run.method = \"fbm\" with agent.memory.on = \"all\" or \"f_pi\""
-                .into(),
-        );
+    if let Some(m) = cfg.memory {
+        if m.l == 0 || m.l_b == 0 || m.gru_dim == 0 || m.s4d_modes == 0 {
+            return Err(
+                "agent.memory.l, agent.memory.l_b, agent.memory.gru_dim and agent.memory.s4d_modes must be at least 1"
+                    .into(),
+            );
+        }
+        if m.model == MemoryModel::Transformer {
+            m.transformer.check()?;
+        }
+        if m.actor_obs_z && m.on == MemoryOn::B {
+            return Err(
+                "agent.memory.actor_obs_z is the actor's (o, z) memory: it needs agent.memory.on = \"all\" or \"f_pi\", where the actor has memory"
+                    .into(),
+            );
+        }
     }
     if cfg.batch_size < 2 {
         return Err("agent.batch_size must be at least 2".into());
     }
-    // through text, so that f32 fields are written as f32s (1e-8, not 9.99999993922529e-9)
-    let text = toml::to_string(&cfg).map_err(|e| format!("[agent]: {e}"))?;
-    toml::from_str(&text).map_err(|e| format!("[agent]: {e}"))
+    Ok(cfg)
 }
 
-fn parse(section: &toml::Table) -> Result<FbConfig, String> {
-    toml::Value::Table(section.clone())
-        .try_into()
-        .map_err(|e: toml::de::Error| format!("[agent]: {}", e.message()))
-}
-
-/// What the networks read: FB-stack's windows, FB-M's memory, or flat transitions (FB and the oracle; the
-/// registry sends only these four methods here).
-pub fn inputs(method: Method, cfg: &FbConfig) -> Inputs {
-    match method {
-        Method::Fb | Method::Mdp => Inputs::Flat,
-        Method::FbStack => Inputs::Stack(cfg.stack),
-        Method::Fbm => Inputs::Memory(cfg.memory),
-        Method::Hilp | Method::HilpM => {
-            unreachable!("the registry sends {method:?} to agents::hilp")
-        }
+/// What the networks read: FB-stack's windows, FB-M's memory, or flat transitions (FB and the oracle), as
+/// the resolved config says ([`parse_config`] sets at most one of the two).
+pub fn inputs(cfg: &FbConfig) -> Inputs {
+    match (cfg.stack, cfg.memory) {
+        (Some(s), _) => Inputs::Stack(s),
+        (None, Some(m)) => Inputs::Memory(m),
+        (None, None) => Inputs::Flat,
     }
 }
 
 /// The fused engine has every memory model (GRU, S4d, transformer) but not the actor's (o, z) memory.
-fn engine_supports(method: Method, cfg: &FbConfig, engine: Engine) -> Result<(), String> {
-    if engine == Engine::Fused && method == Method::Fbm && cfg.memory.actor_obs_z {
+pub fn engine_supports(cfg: &FbConfig, engine: Engine) -> Result<(), String> {
+    if engine == Engine::Fused && cfg.memory.is_some_and(|m| m.actor_obs_z) {
         return Err(
             "the fused engine has no (o, z) memory for the actor (agent.memory.actor_obs_z): train it with run.backend = \"ndarray\" or \"wgpu\" (--backend)"
                 .into(),
@@ -79,28 +78,17 @@ fn engine_supports(method: Method, cfg: &FbConfig, engine: Engine) -> Result<(),
     Ok(())
 }
 
-/// [`engine_supports`] of an `[agent]` section (the registry's `check_engine`).
-pub fn check_engine(method: Method, section: &toml::Table, engine: Engine) -> Result<(), String> {
-    engine_supports(method, &parse(section)?, engine)
-}
-
-fn config(section: &toml::Table) -> Result<FbConfig, AgentError> {
-    parse(section).map_err(AgentError::Config)
-}
-
 pub fn build<B: AutodiffBackend>(
-    method: Method,
-    section: &toml::Table,
+    cfg: &FbConfig,
     dims: Dims,
     engine: Engine,
     seed: u64,
     device: &B::Device,
 ) -> Result<Box<dyn Agent>, AgentError> {
-    let cfg = config(section)?;
-    engine_supports(method, &cfg, engine).map_err(AgentError::Config)?;
+    engine_supports(cfg, engine).map_err(AgentError::Config)?;
     let agent = FbAgent::<B>::with_inputs(
-        cfg,
-        inputs(method, &cfg),
+        *cfg,
+        inputs(cfg),
         dims.obs,
         dims.act,
         dims.goal,
@@ -200,7 +188,6 @@ fn save_files<B: AutodiffBackend>(agent: &FbAgent<B>, dir: &Path) -> Result<(), 
 }
 
 fn load_model<B: Backend>(
-    method: Method,
     cfg: &FbConfig,
     dims: Dims,
     dir: &Path,
@@ -211,22 +198,20 @@ fn load_model<B: Backend>(
         dims.act,
         dims.goal,
         &cfg.archi,
-        inputs(method, cfg),
+        inputs(cfg),
         device,
     );
     load_module(fresh, dir, "model", device)
 }
 
 pub fn load_zero_shot<B: Backend>(
-    method: Method,
-    section: &toml::Table,
+    cfg: &FbConfig,
     dims: Dims,
     dir: &Path,
     device: &B::Device,
 ) -> Result<Box<dyn ZeroShot>, AgentError> {
-    let cfg = config(section)?;
     Ok(Box::new(FbZeroShot {
-        model: load_model::<B>(method, &cfg, dims, dir, device)?,
+        model: load_model::<B>(cfg, dims, dir, device)?,
         dims,
         device: device.clone(),
     }))
@@ -234,38 +219,34 @@ pub fn load_zero_shot<B: Backend>(
 
 /// The Burn training agent of a checkpoint (weights, targets, both Adam states).
 pub fn load_fb_agent<B: AutodiffBackend>(
-    method: Method,
-    section: &toml::Table,
+    cfg: &FbConfig,
     dims: Dims,
     dir: &Path,
     device: &B::Device,
 ) -> Result<FbAgent<B>, AgentError> {
-    let cfg = config(section)?;
-    let model = load_model::<B>(method, &cfg, dims, dir, device)?;
-    let (a, inp) = (&cfg.archi, inputs(method, &cfg));
+    let cfg = *cfg;
+    let model = load_model::<B>(&cfg, dims, dir, device)?;
+    let (a, inp) = (&cfg.archi, inputs(&cfg));
     let f_target = ForwardMap::<B::InnerBackend>::new(dims.obs, dims.act, a, inp, device);
     let f_target = load_module(f_target, dir, "f_target", device)?;
     let b_target = BackwardMap::<B::InnerBackend>::new(dims.goal, dims.act, a, inp, device);
     let b_target = load_module(b_target, dir, "b_target", device)?;
-    let mut agent = FbAgent::assemble(
-        cfg, model, f_target, b_target, dims.obs, dims.act, dims.goal, device,
-    );
+    let mut agent = FbAgent::assemble(cfg, model, (f_target, b_target), dims, device);
     agent.fb_optim = load_optim(agent.fb_optim, dir, "fb_optim", device)?;
     agent.actor_optim = load_optim(agent.actor_optim, dir, "actor_optim", device)?;
     Ok(agent)
 }
 
 pub fn load<B: AutodiffBackend>(
-    method: Method,
-    section: &toml::Table,
+    cfg: &FbConfig,
     dims: Dims,
     engine: Engine,
     dir: &Path,
     device: &B::Device,
 ) -> Result<Box<dyn Agent>, AgentError> {
-    engine_supports(method, &config(section)?, engine).map_err(AgentError::Config)?;
+    engine_supports(cfg, engine).map_err(AgentError::Config)?;
     Ok(on_engine(
-        load_fb_agent::<B>(method, section, dims, dir, device)?,
+        load_fb_agent::<B>(cfg, dims, dir, device)?,
         engine,
     ))
 }

@@ -20,7 +20,7 @@ use crate::agents::core::nets::{Actor, Inputs};
 use crate::agents::core::step::{StepInputs, StepNoise, at};
 use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, buffer, parameters, scatter};
-use crate::nn::fused::kernels::{concat_rows as cat, matmul};
+use crate::nn::fused::kernels::{Product, concat_rows as cat, matmul};
 use crate::nn::fused::layers::{ParamIndex, two_mut};
 use crate::nn::fused::memory::{InputGrad, Keep, PassOptions, dropout_stream};
 use crate::nn::fused::optim::{Adam, polyak, polyak_except};
@@ -356,8 +356,8 @@ impl FusedFb {
             || self.b.output(&self.target, x.next_goal.clone(), n, b_pass),
         );
         let (mut t1, mut t2) = (vec![0.0; n * n], vec![0.0; n * n]);
-        matmul(&mut t1, &tf.h1.out, &tb, n, d, n, false, true, false);
-        matmul(&mut t2, &tf.h2.out, &tb, n, d, n, false, true, false);
+        matmul(&mut t1, &tf.h1.out, &tb, Product::new(n, d, n).b_t());
+        matmul(&mut t2, &tf.h2.out, &tb, Product::new(n, d, n).b_t());
         let gamma: Vec<f32> = x
             .discount
             .iter()
@@ -387,7 +387,7 @@ fn fb_loss_grad(
     let mut df = Vec::new();
     for fo in heads {
         let mut mm = vec![0.0; n * n];
-        matmul(&mut mm, fo, b, n, d, n, false, true, false);
+        matmul(&mut mm, fo, b, Product::new(n, d, n).b_t());
         let (mut off, mut diag) = (0.0f64, 0.0f64);
         // dM = (M - T)∘off / P - I / N
         for i in 0..n {
@@ -408,8 +408,8 @@ fn fb_loss_grad(
         m.fb_diag += diag as f32;
         m.fb_loss += (off - diag) as f32;
         let mut dfk = vec![0.0; n * d];
-        matmul(&mut dfk, &mm, b, n, n, d, false, false, false); // dF = dM B
-        matmul(&mut db, &mm, fo, n, n, d, true, false, true); // dB += dMᵀ F
+        matmul(&mut dfk, &mm, b, Product::new(n, n, d)); // dF = dM B
+        matmul(&mut db, &mm, fo, Product::new(n, n, d).a_t().add()); // dB += dMᵀ F
         df.push(dfk);
     }
     let d2 = df.pop().expect("two heads");
@@ -422,7 +422,7 @@ fn fb_loss_grad(
 fn ortho_grad(b: &[f32], n: usize, d: usize, lam: f32, db: &mut [f32], m: &mut FbMetrics) {
     let pairs = (n * (n - 1)) as f32;
     let mut c = vec![0.0; n * n];
-    matmul(&mut c, b, b, n, d, n, false, true, false);
+    matmul(&mut c, b, b, Product::new(n, d, n).b_t());
     let (mut c_off, mut c_diag) = (0.0f64, 0.0f64);
     for i in 0..n {
         for j in 0..n {
@@ -438,5 +438,5 @@ fn ortho_grad(b: &[f32], n: usize, d: usize, lam: f32, db: &mut [f32], m: &mut F
     }
     m.ortho_offdiag = (c_off / pairs as f64) as f32;
     m.ortho_loss = (c_off / pairs as f64 - 2.0 * c_diag / n as f64) as f32;
-    matmul(db, &c, b, n, n, d, false, false, true);
+    matmul(db, &c, b, Product::new(n, n, d).add());
 }

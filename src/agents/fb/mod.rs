@@ -51,10 +51,12 @@ pub struct FbConfig {
     pub actor_noise_clip: f64,
     /// Minibatch size N.
     pub batch_size: usize,
-    /// FB-stack's windows (used when `run.method = "fb_stack"`).
-    pub stack: StackConfig,
-    /// FB-M's memory (used when `run.method = "fbm"`).
-    pub memory: MemoryConfig,
+    /// FB-stack's windows (`[agent.stack]`): set for `run.method = "fb_stack"` only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stack: Option<StackConfig>,
+    /// FB-M's memory (`[agent.memory]`): set for `run.method = "fbm"` only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub memory: Option<MemoryConfig>,
 }
 
 impl FbConfig {
@@ -89,8 +91,8 @@ impl Default for FbConfig {
             actor_noise_std: 0.2,
             actor_noise_clip: 0.3,
             batch_size: 512,
-            stack: StackConfig::default(),
-            memory: MemoryConfig::default(),
+            stack: None,
+            memory: None,
         }
     }
 }
@@ -389,23 +391,23 @@ impl<B: AutodiffBackend> FbAgent<B> {
         B::seed(device, seed);
         let model = FbModel::with_inputs(obs_dim, act_dim, goal_dim, &cfg.archi, inputs, device);
         let valid = model.nets.valid();
-        Self::assemble(
-            cfg, model, valid.f, valid.b, obs_dim, act_dim, goal_dim, device,
-        )
+        let dims = crate::agents::Dims {
+            obs: obs_dim,
+            act: act_dim,
+            goal: goal_dim,
+        };
+        Self::assemble(cfg, model, (valid.f, valid.b), dims, device)
     }
 
     /// Builds an agent from its parts (a checkpoint's modules), with fresh optimisers.
-    #[allow(clippy::too_many_arguments)]
     pub fn assemble(
         cfg: FbConfig,
         model: FbModel<B>,
-        f_target: ForwardMap<Inner<B>>,
-        b_target: BackwardMap<Inner<B>>,
-        obs_dim: usize,
-        act_dim: usize,
-        goal_dim: usize,
+        (f_target, b_target): (ForwardMap<Inner<B>>, BackwardMap<Inner<B>>),
+        dims: crate::agents::Dims,
         device: &B::Device,
     ) -> Self {
+        let (obs_dim, act_dim, goal_dim) = (dims.obs, dims.act, dims.goal);
         let n = cfg.batch_size;
         let eye = Tensor::<B, 2>::eye(n, device);
         let off = eye.clone().neg().add_scalar(1.0);

@@ -15,42 +15,50 @@ use super::{
     HilpAgent, HilpConfig, HilpInputs, HilpMetrics, HilpNets, Phi, PhiNets, centred, infer_z,
 };
 use crate::agents::core::agent::ActorCritic;
-use crate::agents::core::nets::{Actor, ForwardMap, Inputs};
+use crate::agents::core::nets::{Actor, ForwardMap, Inputs, MemoryModel};
 use crate::agents::core::policy::ActorPolicy;
 use crate::agents::core::step::StepNoise;
 use crate::agents::records::{load_module, load_optim, save_module, save_optim};
+use crate::agents::registry::Reads;
 use crate::agents::{
     Agent, AgentError, Batch, BatchSpec, Dims, Engine, LabelInput, Method, Metrics, Policy,
     ZeroShot, on_engine,
 };
 use crate::nn::{tensor2, to_vec};
 
-/// `[agent]` of HILP and HILP-M: [`HilpConfig`] with unknown keys rejected, defaults written out.
-pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Table, String> {
-    let cfg = parse(section)?;
-    let m = cfg.memory;
-    if method == Method::HilpM && (m.l == 0 || m.l_b == 0 || m.gru_dim == 0) {
-        return Err(
-            "agent.memory.l, agent.memory.l_b and agent.memory.gru_dim must be at least 1".into(),
-        );
-    }
-    if method == Method::HilpM && m.model != crate::agents::core::nets::MemoryModel::Gru {
-        return Err(format!(
-            "agent.memory.model = {:?}: HILP-M has the GRU memory only",
-            m.model
-        ));
-    }
-    if m.actor_obs_z {
-        return Err(
-            "agent.memory.actor_obs_z is FB-M's (o, z) memory of the actor; HILP-M's actor has none: remove it"
-                .into(),
-        );
-    }
-    if m.b_relu {
-        return Err(
-            "agent.memory.b_relu is FB-M's ReLU before B's normalisation; HILP-M's φ has none: remove it"
-                .into(),
-        );
+/// `[agent]` of HILP and HILP-M as `method` reads it: [`HilpConfig`] with unknown keys rejected and
+/// defaults filled in, `memory` set for HILP-M alone (HILP drops another method's `[agent.memory]`), then
+/// checked.
+pub fn parse_config(method: Method, section: &toml::Table) -> Result<HilpConfig, String> {
+    let mut cfg: HilpConfig = toml::Value::Table(section.clone())
+        .try_into()
+        .map_err(|e: toml::de::Error| format!("[agent]: {}", e.message()))?;
+    cfg.memory = (method.entry().reads == Reads::Memory).then(|| cfg.memory.unwrap_or_default());
+    if let Some(m) = cfg.memory {
+        if m.l == 0 || m.l_b == 0 || m.gru_dim == 0 {
+            return Err(
+                "agent.memory.l, agent.memory.l_b and agent.memory.gru_dim must be at least 1"
+                    .into(),
+            );
+        }
+        if m.model != MemoryModel::Gru {
+            return Err(format!(
+                "agent.memory.model = {:?}: HILP-M has the GRU memory only",
+                m.model
+            ));
+        }
+        if m.actor_obs_z {
+            return Err(
+                "agent.memory.actor_obs_z is FB-M's (o, z) memory of the actor; HILP-M's actor has none: remove it"
+                    .into(),
+            );
+        }
+        if m.b_relu {
+            return Err(
+                "agent.memory.b_relu is FB-M's ReLU before B's normalisation; HILP-M's φ has none: remove it"
+                    .into(),
+            );
+        }
     }
     if cfg.batch_size < 2 {
         return Err("agent.batch_size must be at least 2".into());
@@ -69,43 +77,27 @@ pub fn resolve_config(method: Method, section: &toml::Table) -> Result<toml::Tab
     if !(0.0..=1.0).contains(&cfg.expectile) {
         return Err("agent.expectile must be in [0, 1]".into());
     }
-    let text = toml::to_string(&cfg).map_err(|e| format!("[agent]: {e}"))?;
-    toml::from_str(&text).map_err(|e| format!("[agent]: {e}"))
+    Ok(cfg)
 }
 
-fn parse(section: &toml::Table) -> Result<HilpConfig, String> {
-    toml::Value::Table(section.clone())
-        .try_into()
-        .map_err(|e: toml::de::Error| format!("[agent]: {}", e.message()))
-}
-
-fn config(section: &toml::Table) -> Result<HilpConfig, AgentError> {
-    parse(section).map_err(AgentError::Config)
-}
-
-/// What the networks read: HILP-M's memory, or flat transitions (the registry sends only these two methods).
-pub fn inputs(method: Method, cfg: &HilpConfig) -> Inputs {
-    match method {
-        Method::Hilp => Inputs::Flat,
-        Method::HilpM => Inputs::Memory(cfg.memory),
-        Method::Fb | Method::Mdp | Method::FbStack | Method::Fbm => {
-            unreachable!("the registry sends {method:?} to agents::fb")
-        }
+/// What the networks read: HILP-M's memory, or flat transitions, as the resolved config says.
+pub fn inputs(cfg: &HilpConfig) -> Inputs {
+    match cfg.memory {
+        Some(m) => Inputs::Memory(m),
+        None => Inputs::Flat,
     }
 }
 
 pub fn build<B: AutodiffBackend>(
-    method: Method,
-    section: &toml::Table,
+    cfg: &HilpConfig,
     dims: Dims,
     engine: Engine,
     seed: u64,
     device: &B::Device,
 ) -> Result<Box<dyn Agent>, AgentError> {
-    let cfg = config(section)?;
     let agent = HilpAgent::<B>::with_inputs(
-        cfg,
-        inputs(method, &cfg),
+        *cfg,
+        inputs(cfg),
         dims.obs,
         dims.act,
         dims.goal,
@@ -312,14 +304,13 @@ fn load_state(dir: &Path, d: usize) -> Result<Vec<f32>, AgentError> {
 }
 
 pub fn load_zero_shot<B: Backend>(
-    method: Method,
-    section: &toml::Table,
+    cfg: &HilpConfig,
     dims: Dims,
     dir: &Path,
     device: &B::Device,
 ) -> Result<Box<dyn ZeroShot>, AgentError> {
-    let cfg = config(section)?;
-    let inputs = inputs(method, &cfg);
+    let cfg = *cfg;
+    let inputs = inputs(&cfg);
     let nets = HilpNets::<B>::new(&cfg, inputs, (dims.obs, dims.act, dims.goal), device);
     let phi = load_module(nets.phi, dir, "phi", device)?;
     Ok(Box::new(HilpZeroShot {
@@ -335,14 +326,13 @@ pub fn load_zero_shot<B: Backend>(
 
 /// The Burn training agent of a checkpoint (weights, targets, the three Adam states, φ̄).
 pub fn load_hilp_agent<B: AutodiffBackend>(
-    method: Method,
-    section: &toml::Table,
+    cfg: &HilpConfig,
     dims: Dims,
     dir: &Path,
     device: &B::Device,
 ) -> Result<HilpAgent<B>, AgentError> {
-    let cfg = config(section)?;
-    let inputs = inputs(method, &cfg);
+    let cfg = *cfg;
+    let inputs = inputs(&cfg);
     let widths = (dims.obs, dims.act, dims.goal);
     let fresh = HilpNets::<B>::new(&cfg, inputs, widths, device);
     let nets = HilpNets {
@@ -371,15 +361,14 @@ pub fn load_hilp_agent<B: AutodiffBackend>(
 }
 
 pub fn load<B: AutodiffBackend>(
-    method: Method,
-    section: &toml::Table,
+    cfg: &HilpConfig,
     dims: Dims,
     engine: Engine,
     dir: &Path,
     device: &B::Device,
 ) -> Result<Box<dyn Agent>, AgentError> {
     Ok(on_engine(
-        load_hilp_agent::<B>(method, section, dims, dir, device)?,
+        load_hilp_agent::<B>(cfg, dims, dir, device)?,
         engine,
     ))
 }

@@ -23,7 +23,8 @@ use crate::data::sampler::{HilpBatch, HilpGoalSpec, HilpWindowBatch, stack_pairs
 use crate::nn::linalg::{gram, least_squares, pinv_symmetric, to_sqrt_d};
 use crate::nn::memory::{Encoder, GruEncoder};
 use crate::nn::{
-    AdamSettings, Mlp, adam, materialize, normalize_sqrt_d, polyak, scalar, tensor2, to_vec,
+    AdamSettings, Mlp, MlpOptions, adam, materialize, normalize_sqrt_d, polyak, scalar, tensor2,
+    to_vec,
 };
 
 /// HILP's hyper-parameters; the defaults are algorithms §4 and §7 (bfms-with-memory's HILP, with the
@@ -69,9 +70,10 @@ pub struct HilpConfig {
     pub q_loss: bool,
     /// bfms-with-memory's φ normalised to radius √d (off: original HILP; algorithms §9 item 14).
     pub phi_norm: bool,
-    /// HILP-M's memory (used when `run.method = "hilp_m"`): FB-M's `[agent.memory]`, with φ in B's place
+    /// HILP-M's memory (`[agent.memory]`, set for `run.method = "hilp_m"` only): FB-M's, with φ in B's place
     /// (`on = "b"`: φ alone; `"f_pi"`: ψ and the actor).
-    pub memory: MemoryConfig,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub memory: Option<MemoryConfig>,
 }
 
 impl HilpConfig {
@@ -116,7 +118,7 @@ impl Default for HilpConfig {
             goals: HilpGoalSpec::default(),
             q_loss: false,
             phi_norm: false,
-            memory: MemoryConfig::default(),
+            memory: None,
         }
     }
 }
@@ -149,7 +151,7 @@ impl<B: Backend> Phi<B> {
                 false,
                 device,
             )),
-            _ => Encoder::Mlp(Mlp::new(goal_dim, h, 2, d, true, false, device)),
+            _ => Encoder::Mlp(Mlp::new(goal_dim, h, 2, d, MlpOptions::LAYER_NORM, device)),
         };
         Phi {
             enc,

@@ -34,7 +34,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::agents::{AgentError, Metrics};
-use crate::nn::{AdamSettings, Mlp};
+use crate::nn::{AdamSettings, Mlp, MlpOptions};
 
 /// The agent's hyper-parameters; the defaults are URLB's (environments §9), the ExORL scale.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -266,7 +266,14 @@ pub fn rnd_mlp<B: Backend>(
     rng: &mut StdRng,
     device: &B::Device,
 ) -> Mlp<B> {
-    let m = Mlp::new(obs, cfg.hidden, 2, cfg.rnd_rep_dim, false, false, device);
+    let m = Mlp::new(
+        obs,
+        cfg.hidden,
+        2,
+        cfg.rnd_rep_dim,
+        MlpOptions::PLAIN,
+        device,
+    );
     m.map(&mut OrthogonalInit(rng))
 }
 

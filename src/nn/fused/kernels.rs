@@ -5,53 +5,85 @@ use gemm::{Parallelism, gemm};
 /// Rows per rayon task in the element-wise passes (both cores on the paper's batch, one task on tiny ones).
 pub const ROWS: usize = 64;
 
-/// `c (+)= op(a) · op(b)`, all row-major: `op(a)` is `[m, k]` (stored `[k, m]` when `ta`), `op(b)` is
-/// `[k, n]` (stored `[n, k]` when `tb`), `c` is `[m, n]`; `acc` adds to `c` instead of overwriting it.
-#[allow(clippy::too_many_arguments)]
-pub fn matmul(
-    c: &mut [f32],
-    a: &[f32],
-    b: &[f32],
-    m: usize,
-    k: usize,
-    n: usize,
-    ta: bool,
-    tb: bool,
-    acc: bool,
-) {
-    matmul_with(c, a, b, m, k, n, ta, tb, acc, Parallelism::Rayon(0))
+/// How a [`matmul`] operand is stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Layout {
+    /// As the product reads it: `a` is `[m, k]`, `b` is `[k, n]`.
+    AsIs,
+    /// Transposed: `a` is stored `[k, m]`, `b` `[n, k]`.
+    Transposed,
+}
+
+/// What a [`matmul`] does with `c`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Write {
+    Overwrite,
+    /// Adds the product to `c`.
+    Accumulate,
+}
+
+/// A matrix product's shape and operands: `c [m, n] (+)= op(a) [m, k] · op(b) [k, n]`, all row-major.
+/// Built as `Product::new(m, k, n)`, then `.a_t()` / `.b_t()` for a transposed operand and `.add()` to
+/// accumulate: `Product::new(n, n, d).a_t().add()` is `c += aᵀ b`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Product {
+    pub m: usize,
+    pub k: usize,
+    pub n: usize,
+    pub a: Layout,
+    pub b: Layout,
+    pub write: Write,
+}
+
+impl Product {
+    /// `c = a · b` with `a [m, k]`, `b [k, n]`.
+    pub const fn new(m: usize, k: usize, n: usize) -> Product {
+        Product {
+            m,
+            k,
+            n,
+            a: Layout::AsIs,
+            b: Layout::AsIs,
+            write: Write::Overwrite,
+        }
+    }
+    /// `a` stored transposed (`[k, m]`).
+    pub const fn a_t(self) -> Product {
+        Product {
+            a: Layout::Transposed,
+            ..self
+        }
+    }
+    /// `b` stored transposed (`[n, k]`).
+    pub const fn b_t(self) -> Product {
+        Product {
+            b: Layout::Transposed,
+            ..self
+        }
+    }
+    /// Add the product to `c` instead of overwriting it.
+    pub const fn add(self) -> Product {
+        Product {
+            write: Write::Accumulate,
+            ..self
+        }
+    }
+}
+
+/// `c (+)= op(a) · op(b)` as `p` says, on rayon's threads.
+pub fn matmul(c: &mut [f32], a: &[f32], b: &[f32], p: Product) {
+    matmul_with(c, a, b, p, Parallelism::Rayon(0))
 }
 
 /// [`matmul`] on the calling thread alone: for callers that already run one task per thread (the GRU's
 /// recursion over a part of the batch).
-#[allow(clippy::too_many_arguments)]
-pub fn matmul_serial(
-    c: &mut [f32],
-    a: &[f32],
-    b: &[f32],
-    m: usize,
-    k: usize,
-    n: usize,
-    ta: bool,
-    tb: bool,
-    acc: bool,
-) {
-    matmul_with(c, a, b, m, k, n, ta, tb, acc, Parallelism::None)
+pub fn matmul_serial(c: &mut [f32], a: &[f32], b: &[f32], p: Product) {
+    matmul_with(c, a, b, p, Parallelism::None)
 }
 
-#[allow(clippy::too_many_arguments)]
-fn matmul_with(
-    c: &mut [f32],
-    a: &[f32],
-    b: &[f32],
-    m: usize,
-    k: usize,
-    n: usize,
-    ta: bool,
-    tb: bool,
-    acc: bool,
-    parallelism: Parallelism,
-) {
+fn matmul_with(c: &mut [f32], a: &[f32], b: &[f32], p: Product, parallelism: Parallelism) {
+    let Product { m, k, n, .. } = p;
+    let acc = p.write == Write::Accumulate;
     assert!(
         c.len() == m * n && a.len() == m * k && b.len() == k * n,
         "matmul shapes"
@@ -65,8 +97,14 @@ fn matmul_with(
         }
         return;
     }
-    let (a_rs, a_cs) = if ta { (1, m as isize) } else { (k as isize, 1) };
-    let (b_rs, b_cs) = if tb { (1, k as isize) } else { (n as isize, 1) };
+    let (a_rs, a_cs) = match p.a {
+        Layout::Transposed => (1, m as isize),
+        Layout::AsIs => (k as isize, 1),
+    };
+    let (b_rs, b_cs) = match p.b {
+        Layout::Transposed => (1, k as isize),
+        Layout::AsIs => (n as isize, 1),
+    };
     // SAFETY: the slices hold exactly the strided extents above (checked lengths), and `c` does not alias.
     unsafe {
         gemm(

@@ -10,7 +10,7 @@ use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::prelude::*;
 use rayon::prelude::*;
 
-use super::kernels::{ROWS, fast_tanh, matmul, matmul_serial};
+use super::kernels::{Product, ROWS, fast_tanh, matmul, matmul_serial};
 
 /// Every float parameter of a Burn module in visit order: its offset in the flat buffer and its shape.
 #[derive(Clone, Debug, Default)]
@@ -182,7 +182,7 @@ impl Linear {
             y.extend_from_slice(bias);
         }
         let w = &p[self.w..self.w + self.i * self.o];
-        matmul(&mut y, x, w, n, self.i, self.o, false, false, true);
+        matmul(&mut y, x, w, Product::new(n, self.i, self.o).add());
         y
     }
 
@@ -194,7 +194,7 @@ impl Linear {
             row.copy_from_slice(bias);
         }
         let w = &p[self.w..self.w + self.i * self.o];
-        matmul_serial(y, x, w, n, self.i, self.o, false, false, true);
+        matmul_serial(y, x, w, Product::new(n, self.i, self.o).add());
     }
 
     /// From `dy` `[n, o]` and the forward input `x`: `dW += xᵀ dy`, `db += Σ dy` into `g` when given;
@@ -226,12 +226,7 @@ impl Linear {
             &mut g[self.w..self.w + i * o],
             x,
             dy,
-            i,
-            n,
-            o,
-            true,
-            false,
-            true,
+            Product::new(i, n, o).a_t().add(),
         );
         // Σ over rows, in fixed blocks of rows summed in order (the same sums on any number of threads)
         let partial: Vec<Vec<f32>> = dy
@@ -257,12 +252,7 @@ impl Linear {
             dx,
             dy,
             &p[self.w..self.w + i * o],
-            n,
-            o,
-            i,
-            false,
-            true,
-            false,
+            Product::new(n, o, i).b_t(),
         );
     }
 }

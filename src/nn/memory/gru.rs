@@ -12,7 +12,7 @@ use burn::prelude::*;
 use burn::tensor::TensorData;
 use burn::tensor::activation::{relu, sigmoid, tanh};
 
-use crate::nn::Mlp;
+use crate::nn::{Mlp, MlpOptions};
 
 /// A one-layer GRU with PyTorch's gate equations and layout (weights stored transposed, `[in, 3H]`, as
 /// Burn's `Linear` keeps them).
@@ -132,7 +132,7 @@ impl<B: Backend> GruEncoder<B> {
         device: &B::Device,
     ) -> Self {
         GruEncoder {
-            pre: Mlp::new(step_dim, p, 1, p, true, true, device),
+            pre: Mlp::new(step_dim, p, 1, p, MlpOptions::PREPROCESSOR, device),
             gru: Gru::new(p, hidden, device),
             post: LinearConfig::new(hidden, out).init(device),
             step_dim,

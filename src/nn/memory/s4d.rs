@@ -14,7 +14,7 @@ use burn::prelude::*;
 use burn::tensor::Distribution;
 use burn::tensor::activation::{glu, relu};
 
-use crate::nn::Mlp;
+use crate::nn::{Mlp, MlpOptions};
 
 /// One diagonal S4 layer: H channels of M complex modes.
 #[derive(Module, Debug)]
@@ -204,7 +204,7 @@ impl<B: Backend> S4dEncoder<B> {
         device: &B::Device,
     ) -> Self {
         S4dEncoder {
-            pre: Mlp::new(step_dim, p, 1, p, true, true, device),
+            pre: Mlp::new(step_dim, p, 1, p, MlpOptions::PREPROCESSOR, device),
             s4: S4d::new(p, modes, device),
             mix: LinearConfig::new(p, 2 * p).init(device),
             post: LinearConfig::new(p, out).init(device),

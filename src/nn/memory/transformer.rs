@@ -36,7 +36,7 @@ use burn::tensor::activation::{leaky_relu, relu, softmax};
 use burn::tensor::{Distribution, TensorData};
 use serde::{Deserialize, Serialize};
 
-use crate::nn::Mlp;
+use crate::nn::{Mlp, MlpOptions};
 
 /// Where a window's steps sit in time (`agent.memory.transformer.positions`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -384,7 +384,7 @@ impl<B: Backend> TransformerEncoder<B> {
         cfg.check()
             .expect("transformer sizes checked with the config");
         TransformerEncoder {
-            pre: Mlp::new(step_dim, p, 1, p, true, true, device),
+            pre: Mlp::new(step_dim, p, 1, p, MlpOptions::PREPROCESSOR, device),
             embed: LinearConfig::new(p, cfg.dim).init(device),
             dropout: DropoutConfig::new(cfg.dropout).init(),
             layer: NormFormerLayer::new(cfg, device),

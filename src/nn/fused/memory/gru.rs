@@ -8,7 +8,7 @@ use rayon::prelude::*;
 use std::ops::Range;
 
 use super::pass::{InputGrad, Keep};
-use crate::nn::fused::kernels::{cols, fast_tanh, matmul_serial};
+use crate::nn::fused::kernels::{Product, cols, fast_tanh, matmul_serial};
 use crate::nn::fused::layers::{Linear, ParamIndex, Spans, relu_backward, relu_forward};
 use crate::nn::fused::mlp::{Mlp, MlpCache};
 use crate::nn::memory as burn_memory;
@@ -200,14 +200,11 @@ pub struct GruCache {
 /// baseline x86-64; the gate loop measured 7.5 ns per element as built, 3.0 on AVX-512), else as built.
 macro_rules! multiversion {
     ($name:ident => $generic:ident ($($arg:ident: $ty:ty),*)) => {
-        #[allow(clippy::too_many_arguments)]
         fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
-                #[allow(clippy::too_many_arguments)]
                 #[target_feature(enable = "avx512f")]
                 unsafe fn avx512($($arg: $ty),*) { $generic($($arg),*) }
-                #[allow(clippy::too_many_arguments)]
                 #[target_feature(enable = "avx2,fma")]
                 unsafe fn avx2($($arg: $ty),*) { $generic($($arg),*) }
                 if std::arch::is_x86_feature_detected!("avx512f") {
@@ -226,44 +223,46 @@ macro_rules! multiversion {
     };
 }
 
+/// What the gates keep of a step for the backward pass, `[rows · H]` each: the reset and update gates r and
+/// z, the candidate n and `gh`'s n block (written by the forward pass, read by the backward pass).
+struct Kept<S> {
+    r: S,
+    z: S,
+    cand: S,
+    ghn: S,
+}
+
+impl<S> Kept<S> {
+    /// The same rows of every kept array.
+    #[inline(always)]
+    fn map<'a, T>(&'a mut self, f: impl Fn(&'a mut S) -> T) -> Kept<T> {
+        Kept {
+            r: f(&mut self.r),
+            z: f(&mut self.z),
+            cand: f(&mut self.cand),
+            ghn: f(&mut self.ghn),
+        }
+    }
+}
+
 multiversion!(gate_forward => gate_forward_rows(
-    hd: usize, gi: &[f32], gh: &[f32], h: &mut [f32], r: &mut [f32], z: &mut [f32], cand: &mut [f32],
-    ghn: &mut [f32]
+    hd: usize, gi: &[f32], gh: &[f32], h: &mut [f32], kept: Kept<&mut [f32]>
 ));
 multiversion!(gate_backward => gate_backward_rows(
-    hd: usize, dh: &mut [f32], dgi: &mut [f32], dgh: &mut [f32], h_prev: &[f32], r: &[f32], z: &[f32],
-    cand: &[f32], ghn: &[f32]
+    hd: usize, dh: &mut [f32], dgi: &mut [f32], dgh: &mut [f32], h_prev: &[f32], kept: Kept<&[f32]>
 ));
 
 /// [`gate_forward_row`] over every row of a chunk.
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn gate_forward_rows(
-    hd: usize,
-    gi: &[f32],
-    gh: &[f32],
-    h: &mut [f32],
-    r: &mut [f32],
-    z: &mut [f32],
-    cand: &mut [f32],
-    ghn: &mut [f32],
-) {
+fn gate_forward_rows(hd: usize, gi: &[f32], gh: &[f32], h: &mut [f32], mut kept: Kept<&mut [f32]>) {
     for row in 0..h.len() / hd {
         let (a, b) = (row * hd..(row + 1) * hd, row * 3 * hd..(row + 1) * 3 * hd);
-        gate_forward_row(
-            &gi[b.clone()],
-            &gh[b],
-            &mut h[a.clone()],
-            &mut r[a.clone()],
-            &mut z[a.clone()],
-            &mut cand[a.clone()],
-            &mut ghn[a],
-        );
+        let rows = kept.map(|x| &mut x[a.clone()]);
+        gate_forward_row(&gi[b.clone()], &gh[b], &mut h[a], rows);
     }
 }
 
 /// [`gate_backward_row`] over every row of a chunk.
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn gate_backward_rows(
     hd: usize,
@@ -271,22 +270,17 @@ fn gate_backward_rows(
     dgi: &mut [f32],
     dgh: &mut [f32],
     h_prev: &[f32],
-    r: &[f32],
-    z: &[f32],
-    cand: &[f32],
-    ghn: &[f32],
+    mut kept: Kept<&[f32]>,
 ) {
     for row in 0..dh.len() / hd {
         let (a, b) = (row * hd..(row + 1) * hd, row * 3 * hd..(row + 1) * 3 * hd);
+        let rows = kept.map(|x| &x[a.clone()]);
         gate_backward_row(
             &mut dh[a.clone()],
             &mut dgi[b.clone()],
             &mut dgh[b],
-            &h_prev[a.clone()],
-            &r[a.clone()],
-            &z[a.clone()],
-            &cand[a.clone()],
-            &ghn[a],
+            &h_prev[a],
+            rows,
         );
     }
 }
@@ -295,15 +289,8 @@ fn gate_backward_rows(
 /// and `h` (`[H]`, overwritten with h'), keeping r, z, n and `gh`'s n block. Slices of exact lengths, so the
 /// loop vectorises.
 #[inline(always)]
-fn gate_forward_row(
-    gi: &[f32],
-    gh: &[f32],
-    h: &mut [f32],
-    r: &mut [f32],
-    z: &mut [f32],
-    cand: &mut [f32],
-    ghn: &mut [f32],
-) {
+fn gate_forward_row(gi: &[f32], gh: &[f32], h: &mut [f32], kept: Kept<&mut [f32]>) {
+    let Kept { r, z, cand, ghn } = kept;
     let hd = h.len();
     let (gi_r, gi_z, gi_n) = (&gi[..hd], &gi[hd..2 * hd], &gi[2 * hd..3 * hd]);
     let (gh_r, gh_z, gh_n) = (&gh[..hd], &gh[hd..2 * hd], &gh[2 * hd..3 * hd]);
@@ -322,18 +309,15 @@ fn gate_forward_row(
 
 /// One row of the gates, backward: from `dh` (`[H]`, the gradient of h', overwritten with its direct part
 /// `dh ⊙ z` towards h), the pre-activation gradients of `gi` and `gh` (`[3H]` each).
-#[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn gate_backward_row(
     dh: &mut [f32],
     dgi: &mut [f32],
     dgh: &mut [f32],
     h_prev: &[f32],
-    r: &[f32],
-    z: &[f32],
-    cand: &[f32],
-    ghn: &[f32],
+    kept: Kept<&[f32]>,
 ) {
+    let Kept { r, z, cand, ghn } = kept;
     let hd = dh.len();
     let (dgi_r, rest) = dgi[..3 * hd].split_at_mut(hd);
     let (dgi_z, dgi_n) = rest.split_at_mut(hd);
@@ -448,7 +432,7 @@ impl Gru {
                 let (cand, ghn) = rest.split_at_mut(m * hd);
                 (r, z, cand, ghn)
             };
-            gate_forward(hd, &gi, &gh, h, r, z, cand, ghn);
+            gate_forward(hd, &gi, &gh, h, Kept { r, z, cand, ghn });
         }
         c
     }
@@ -536,13 +520,15 @@ impl Gru {
                 dgi,
                 dgh,
                 &c.h_prev[block.clone()],
-                &c.r[block.clone()],
-                &c.z[block.clone()],
-                &c.c[block.clone()],
-                &c.ghn[block],
+                Kept {
+                    r: &c.r[block.clone()],
+                    z: &c.z[block.clone()],
+                    cand: &c.c[block.clone()],
+                    ghn: &c.ghn[block],
+                },
             );
             if s > 0 {
-                matmul_serial(dh, dgh, w_hh, m, 3 * hd, hd, false, true, true);
+                matmul_serial(dh, dgh, w_hh, Product::new(m, 3 * hd, hd).b_t().add());
             }
         }
         (dgi_all, dgh_all)

@@ -15,6 +15,7 @@
 //! ([`DropoutMasks`], entries 0 or 1/(1 − p)); without masks the layer is deterministic, as Burn's is off
 //! its autodiff backend or with p = 0.
 
+use crate::nn::fused::kernels::{Product, matmul};
 use burn::prelude::*;
 
 use super::pass::InputGrad;
@@ -109,7 +110,7 @@ impl SigmaLinear {
             Some(b) => p[b..b + self.o].repeat(n),
             None => vec![0.0; n * self.o],
         };
-        crate::nn::fused::kernels::matmul(&mut y, x, &w_eff, n, self.i, self.o, false, false, true);
+        matmul(&mut y, x, &w_eff, Product::new(n, self.i, self.o).add());
         (y, SigmaCache { sigma, w_eff })
     }
 
@@ -129,7 +130,7 @@ impl SigmaLinear {
         let (i, o) = (self.i, self.o);
         if let Some(g) = g {
             let mut g_eff = vec![0.0f32; i * o]; // ∂L/∂W_eff = xᵀ dy
-            crate::nn::fused::kernels::matmul(&mut g_eff, x, dy, i, n, o, true, false, false);
+            matmul(&mut g_eff, x, dy, Product::new(i, n, o).a_t());
             let w = self.weight(p);
             let gamma = p[self.gamma];
             let inner: f32 = g_eff.iter().zip(w).map(|(a, b)| a * b).sum();
@@ -153,7 +154,7 @@ impl SigmaLinear {
         }
         want_dx.then(|| {
             let mut dx = vec![0.0f32; n * i];
-            crate::nn::fused::kernels::matmul(&mut dx, dy, &c.w_eff, n, o, i, false, true, false);
+            matmul(&mut dx, dy, &c.w_eff, Product::new(n, o, i).b_t());
             dx
         })
     }
