@@ -611,3 +611,85 @@ fn stratified_bootstrap_intervals_equal_the_enumerated_distribution() {
         "{got:?}, exact [{lo}, {hi}]"
     );
 }
+
+/// `--rename` puts Table 4-mini's two oracles in one column: the ×2.0-trained `mdp_2x` cells become `mdp`,
+/// and Table 3-mini's `mdp` cells (setting `none`) become the interpolation setting `dynamics_1x`, while
+/// another method's `none` is untouched (the `@mdp` filter reads the label before renaming); a rename that
+/// matches nothing is refused, naming it.
+#[test]
+fn rename_relabels_methods_and_settings_before_the_statistics() {
+    let dir = tmpdir("rename");
+    let f = dir.join("scores.csv");
+    let cells = [
+        ("mdp", "none", 900.0),
+        ("mdp_2x", "dynamics_2x", 500.0),
+        ("fb", "dynamics_1x", 100.0),
+        ("fb", "none", 50.0),
+    ];
+    std::fs::write(&f, one_task_csv(&cells)).unwrap();
+    let run = |extra: &[&str], name: &str| {
+        let out = dir.join(name);
+        let mut args = vec![
+            "report",
+            "--scores",
+            f.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--reps",
+            "200",
+            "--no-figures",
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        fbm_cmd(&args)
+    };
+    let o = run(
+        &[
+            "--rename",
+            "method:mdp_2x=mdp",
+            "--rename",
+            "setting@mdp:none=dynamics_1x",
+        ],
+        "ok",
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let groups = |m: &str| -> Vec<(String, f64)> {
+        rows.as_array()
+            .unwrap()
+            .iter()
+            .filter(|r| r["method"] == m && r["group"] != "all")
+            .map(|r| {
+                (
+                    r["group"].as_str().unwrap().to_string(),
+                    r["iqm"].as_f64().unwrap(),
+                )
+            })
+            .collect()
+    };
+    assert_eq!(
+        groups("mdp"),
+        [
+            ("walker/dynamics_1x".to_string(), 900.0),
+            ("walker/dynamics_2x".to_string(), 500.0)
+        ]
+    );
+    assert!(groups("mdp_2x").is_empty());
+    assert_eq!(
+        groups("fb"),
+        [
+            ("walker/dynamics_1x".to_string(), 100.0),
+            ("walker/none".to_string(), 50.0)
+        ]
+    );
+    for (bad, want) in [
+        ("method:mdp_3x=mdp", "no record has method 'mdp_3x'"),
+        ("colour:a=b", "expected FIELD:FROM=TO"),
+        ("setting@:none=x", "expected FIELD:FROM=TO"),
+    ] {
+        let o = run(&["--rename", bad], "bad");
+        assert!(!o.status.success(), "{bad}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(want), "{bad}: {err}");
+    }
+}

@@ -643,11 +643,17 @@ fn table3_mini_plans_81_cells_of_one_size() {
             "backward_hidden = 128",
             "actor_hidden = 128",
             "preprocessor_dim = 128",
-            "gru_dim = 128",
             &format!("path = \"datasets/{}_rnd_200.parquet\"", c.domain),
         ] {
             assert!(text.contains(line), "{}: no `{line}`", c.name);
         }
+        // the memory's sizes only where the method has a memory (resolved configs keep what the method reads)
+        assert_eq!(
+            text.contains("gru_dim = 128"),
+            c.method == "fbm",
+            "{}: gru_dim",
+            c.name
+        );
         let occlusion = match c.setting.as_str() {
             "noisy" => "noisy:0.2",
             "flickering" => "flickering:0.2",
@@ -897,10 +903,15 @@ fn table4_mini_plans_45_cells_and_its_oracle_trains_at_2x() {
             "batch_size = 128\n",
             "z_dim = 50\n",
             "forward_hidden = 128\n",
-            "gru_dim = 128\n",
         ] {
             assert!(text.contains(line), "{}: no `{line}`", c.name);
         }
+        assert_eq!(
+            text.contains("gru_dim = 128\n"),
+            c.method == "fbm",
+            "{}: gru_dim",
+            c.name
+        );
         for d in &cfg.data.datasets {
             assert_eq!(d.collect.as_ref().unwrap().episodes, 200, "{}", c.name);
             assert_eq!(d.collect.as_ref().unwrap().seed, 0, "{}", c.name);

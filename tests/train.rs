@@ -246,11 +246,6 @@ fn bad_input_is_one_clear_error_and_leaves_no_run_directory() {
             vec![],
             "unknown occlusion 'foggy'",
         ),
-        (
-            write("ok.toml", base.clone()),
-            vec!["--set", "agent.nonsense=1"],
-            "unknown field `nonsense`",
-        ),
     ];
     for (cfg, extra, want) in cases {
         let mut args = vec![
@@ -270,6 +265,24 @@ fn bad_input_is_one_clear_error_and_leaves_no_run_directory() {
         );
         assert!(!run.exists(), "no run directory after a bad config");
     }
+    // a bad --set on a good file names the --set (the file reads without it)
+    let ok_cfg = write("ok.toml", base.clone());
+    let o = fbm(&[
+        "train",
+        "--config",
+        ok_cfg.to_str().unwrap(),
+        "--set",
+        "agent.nonsense=1",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--set agent.nonsense=1") && err.contains("unknown field `nonsense`"),
+        "{err}"
+    );
+    assert!(!run.exists(), "no run directory after a bad --set");
     // a dataset of another domain
     let other = dir.join("walker.parquet");
     ok(&fbm(&[

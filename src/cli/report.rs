@@ -36,6 +36,11 @@ pub(crate) struct ReportArgs {
     /// (task `overall` for a group's all-task score), e.g. results/paper/table3.csv, the paper's Table 3.
     #[arg(long)]
     reference: Option<PathBuf>,
+    /// Relabel records before the statistics, as `FIELD:FROM=TO` or `FIELD@METHOD:FROM=TO` with FIELD `method`
+    /// or `setting` (repeatable, applied in order): Table 4-mini puts its oracles in one column with
+    /// `--rename method:mdp_2x=mdp --rename setting@mdp:none=dynamics_1x`.
+    #[arg(long)]
+    rename: Vec<fbm::report::Rename>,
     /// Skip the figures.
     #[arg(long)]
     no_figures: bool,
@@ -97,11 +102,26 @@ fn results_runs(dir: &std::path::Path) -> Result<Option<Vec<PathBuf>>> {
 
 pub(crate) fn report(a: ReportArgs) -> Result<()> {
     use fbm::report::{self, stats::Bootstrap};
-    let records = match (&a.scores, a.runs.is_empty()) {
+    let mut records = match (&a.scores, a.runs.is_empty()) {
         (Some(f), _) => report::read_scores_csv(f)?,
         (None, false) => report::read_run_dirs(&expand_sweeps(&a.runs)?)?,
         (None, true) => anyhow::bail!("give run directories or --scores FILE.csv"),
     };
+    for (n, changed) in a.rename.iter().zip(report::rename(&mut records, &a.rename)) {
+        anyhow::ensure!(
+            changed > 0,
+            "--rename: no record has {} '{}'{}: check the label (fbm report without --rename lists the methods and groups)",
+            match n.field {
+                report::Field::Method => "method",
+                report::Field::Setting => "setting",
+            },
+            n.from,
+            n.method
+                .as_ref()
+                .map(|m| format!(" for method {m}"))
+                .unwrap_or_default()
+        );
+    }
     let poi = a
         .poi
         .iter()

@@ -246,3 +246,77 @@ pub fn read_run_dirs(dirs: &[impl AsRef<Path>]) -> Result<Vec<Record>, ReportErr
     }
     Ok(out)
 }
+
+/// Which label of a record a [`Rename`] changes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Field {
+    Method,
+    Setting,
+}
+
+/// `fbm report --rename FIELD:FROM=TO`: every record whose `field` is `from` gets `to`, optionally only the
+/// records of one method (`setting@mdp:none=dynamics_1x`). Table 4-mini's report uses it to put its two
+/// oracles in the paper's one MDP column: the ×2.0-trained oracle's cells (`mdp_2x`) and Table 3-mini's
+/// ×1.0-trained oracle (`mdp`, setting `none`), which is the interpolation oracle (`dynamics_1x`).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Rename {
+    pub field: Field,
+    /// Only the records of this method (before any renaming).
+    pub method: Option<String>,
+    pub from: String,
+    pub to: String,
+}
+
+impl std::str::FromStr for Rename {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Rename, String> {
+        let bad = || {
+            format!(
+                "--rename '{s}': expected FIELD:FROM=TO or FIELD@METHOD:FROM=TO with FIELD method or setting (e.g. method:mdp_2x=mdp, setting@mdp:none=dynamics_1x)"
+            )
+        };
+        let (head, pair) = s.split_once(':').ok_or_else(bad)?;
+        let (from, to) = pair.split_once('=').ok_or_else(bad)?;
+        let (field, method) = match head.split_once('@') {
+            Some((f, m)) if !m.is_empty() => (f, Some(m.to_string())),
+            Some(_) => return Err(bad()),
+            None => (head, None),
+        };
+        let field = match field {
+            "method" => Field::Method,
+            "setting" => Field::Setting,
+            _ => return Err(bad()),
+        };
+        if from.is_empty() || to.is_empty() {
+            return Err(bad());
+        }
+        Ok(Rename {
+            field,
+            method,
+            from: from.to_string(),
+            to: to.to_string(),
+        })
+    }
+}
+
+/// Applies each rename to every record it matches, in order; returns how many records each changed.
+pub fn rename(records: &mut [Record], renames: &[Rename]) -> Vec<usize> {
+    let mut changed = vec![0; renames.len()];
+    for r in records.iter_mut() {
+        let method = r.method.clone();
+        for (k, n) in renames.iter().enumerate() {
+            if n.method.as_ref().is_some_and(|m| *m != method) {
+                continue;
+            }
+            let label = match n.field {
+                Field::Method => &mut r.method,
+                Field::Setting => &mut r.setting,
+            };
+            if *label == n.from {
+                *label = n.to.clone();
+                changed[k] += 1;
+            }
+        }
+    }
+    changed
+}

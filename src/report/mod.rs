@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-pub use load::{Record, read_run_dirs, read_scores_csv};
+pub use load::{Field, Record, Rename, read_run_dirs, read_scores_csv, rename};
 pub use reference::{Reference, read_reference_csv};
 use stats::{Bootstrap, Interval};
 pub use tables::tables_md;
