@@ -615,7 +615,7 @@ fn stratified_bootstrap_intervals_equal_the_enumerated_distribution() {
 /// `--rename` puts Table 4-mini's two oracles in one column: the ×2.0-trained `mdp_2x` cells become `mdp`,
 /// and Table 3-mini's `mdp` cells (setting `none`) become the interpolation setting `dynamics_1x`, while
 /// another method's `none` is untouched (the `@mdp` filter reads the label before renaming); a rename that
-/// matches nothing is refused, naming it.
+/// matches nothing is said on stderr; a malformed one is refused.
 #[test]
 fn rename_relabels_methods_and_settings_before_the_statistics() {
     let dir = tmpdir("rename");
@@ -682,8 +682,15 @@ fn rename_relabels_methods_and_settings_before_the_statistics() {
             ("walker/none".to_string(), 50.0)
         ]
     );
+    // a rename that matches nothing is said, and the report is written without it
+    let o = run(&["--rename", "method:mdp_3x=mdp"], "unmatched");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--rename matched nothing: no record has method 'mdp_3x'"),
+        "{err}"
+    );
     for (bad, want) in [
-        ("method:mdp_3x=mdp", "no record has method 'mdp_3x'"),
         ("colour:a=b", "expected FIELD:FROM=TO"),
         ("setting@:none=x", "expected FIELD:FROM=TO"),
     ] {

@@ -38,7 +38,8 @@ pub(crate) struct ReportArgs {
     reference: Option<PathBuf>,
     /// Relabel records before the statistics, as `FIELD:FROM=TO` or `FIELD@METHOD:FROM=TO` with FIELD `method`
     /// or `setting` (repeatable, applied in order): Table 4-mini puts its oracles in one column with
-    /// `--rename method:mdp_2x=mdp --rename setting@mdp:none=dynamics_1x`.
+    /// `--rename method:mdp_2x=mdp --rename setting@mdp:none=dynamics_1x`. A rename that matches no record is
+    /// said on stderr.
     #[arg(long)]
     rename: Vec<fbm::report::Rename>,
     /// Skip the figures.
@@ -107,20 +108,20 @@ pub(crate) fn report(a: ReportArgs) -> Result<()> {
         (None, false) => report::read_run_dirs(&expand_sweeps(&a.runs)?)?,
         (None, true) => anyhow::bail!("give run directories or --scores FILE.csv"),
     };
+    // a rename that matches nothing is said (a mistyped label, or a sweep whose cells of it have not run yet)
     for (n, changed) in a.rename.iter().zip(report::rename(&mut records, &a.rename)) {
-        anyhow::ensure!(
-            changed > 0,
-            "--rename: no record has {} '{}'{}: check the label (fbm report without --rename lists the methods and groups)",
-            match n.field {
+        if changed == 0 {
+            let field = match n.field {
                 report::Field::Method => "method",
                 report::Field::Setting => "setting",
-            },
-            n.from,
-            n.method
-                .as_ref()
-                .map(|m| format!(" for method {m}"))
-                .unwrap_or_default()
-        );
+            };
+            let of = n.method.as_ref().map(|m| format!(" for method {m}"));
+            eprintln!(
+                "report: --rename matched nothing: no record has {field} '{}'{} (fbm report without --rename lists the methods and groups)",
+                n.from,
+                of.unwrap_or_default()
+            );
+        }
     }
     let poi = a
         .poi
