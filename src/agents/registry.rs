@@ -202,11 +202,6 @@ impl AgentConfig {
         }
     }
 
-    /// The section for the method's defaults alone (the paper's sizes).
-    pub fn default_for(method: Method) -> AgentConfig {
-        AgentConfig::parse(method, &toml::Table::new()).expect("the defaults resolve")
-    }
-
     /// The family's section, as the registry reads every family's.
     fn section(&self) -> &dyn AgentSection {
         match self {
@@ -222,11 +217,6 @@ impl AgentConfig {
             .to_text()
             .map_err(|e| format!("[agent]: {e}"))?;
         toml::from_str(&text).map_err(|e| format!("[agent]: {e}"))
-    }
-
-    /// The minibatch size of an update.
-    pub fn batch_size(&self) -> usize {
-        self.section().batch_size()
     }
 
     /// The latent dimension d.
@@ -257,16 +247,12 @@ impl AgentConfig {
 pub trait AgentSection {
     /// The struct as TOML text.
     fn to_text(&self) -> Result<String, toml::ser::Error>;
-    fn batch_size(&self) -> usize;
     fn z_dim(&self) -> usize;
 }
 
 impl AgentSection for FbConfig {
     fn to_text(&self) -> Result<String, toml::ser::Error> {
         toml::to_string(self)
-    }
-    fn batch_size(&self) -> usize {
-        self.batch_size
     }
     fn z_dim(&self) -> usize {
         self.archi.z_dim
@@ -276,9 +262,6 @@ impl AgentSection for FbConfig {
 impl AgentSection for HilpConfig {
     fn to_text(&self) -> Result<String, toml::ser::Error> {
         toml::to_string(self)
-    }
-    fn batch_size(&self) -> usize {
-        self.batch_size
     }
     fn z_dim(&self) -> usize {
         self.archi.z_dim
@@ -297,14 +280,7 @@ pub fn check_engine(method: Method, cfg: &AgentConfig, engine: Engine) -> Result
     }
 }
 
-fn family_mismatch(method: Method) -> AgentError {
-    AgentError::Config(format!(
-        "the [agent] section is not {method}'s ({:?} family)",
-        method.entry().family
-    ))
-}
-
-/// A freshly initialised training agent (seeded by `seed`).
+/// A freshly initialised training agent (seeded by `seed`), once `check_engine` allows it.
 pub fn build_agent<B: AutodiffBackend>(
     method: Method,
     cfg: &AgentConfig,
@@ -314,16 +290,13 @@ pub fn build_agent<B: AutodiffBackend>(
     device: &B::Device,
 ) -> Result<Box<dyn Agent>, AgentError> {
     check_engine(method, cfg, engine).map_err(AgentError::Config)?;
-    match (method.entry().family, cfg) {
-        (Family::Fb, AgentConfig::Fb(c)) => fb::agent::build::<B>(c, dims, engine, seed, device),
-        (Family::Hilp, AgentConfig::Hilp(c)) => {
-            hilp::agent::build::<B>(c, dims, engine, seed, device)
-        }
-        (Family::Fb | Family::Hilp, _) => Err(family_mismatch(method)),
+    match cfg {
+        AgentConfig::Fb(c) => fb::agent::build::<B>(c, dims, engine, seed, device),
+        AgentConfig::Hilp(c) => hilp::agent::build::<B>(c, dims, engine, seed, device),
     }
 }
 
-/// A training agent from the folder an [`Agent::save`] wrote.
+/// A training agent from the folder an [`Agent::save`] wrote, once `check_engine` allows it.
 pub fn load_agent<B: AutodiffBackend>(
     method: Method,
     cfg: &AgentConfig,
@@ -333,28 +306,22 @@ pub fn load_agent<B: AutodiffBackend>(
     device: &B::Device,
 ) -> Result<Box<dyn Agent>, AgentError> {
     check_engine(method, cfg, engine).map_err(AgentError::Config)?;
-    match (method.entry().family, cfg) {
-        (Family::Fb, AgentConfig::Fb(c)) => fb::agent::load::<B>(c, dims, engine, dir, device),
-        (Family::Hilp, AgentConfig::Hilp(c)) => {
-            hilp::agent::load::<B>(c, dims, engine, dir, device)
-        }
-        (Family::Fb | Family::Hilp, _) => Err(family_mismatch(method)),
+    match cfg {
+        AgentConfig::Fb(c) => fb::agent::load::<B>(c, dims, engine, dir, device),
+        AgentConfig::Hilp(c) => hilp::agent::load::<B>(c, dims, engine, dir, device),
     }
 }
 
-/// The inference side alone from the folder an [`Agent::save`] wrote (what `fbm eval` needs).
+/// The inference side alone from the folder an [`Agent::save`] wrote (what `fbm eval` needs); the config's
+/// family says which agent folder reads it.
 pub fn load_zero_shot<B: Backend>(
-    method: Method,
     cfg: &AgentConfig,
     dims: Dims,
     dir: &Path,
     device: &B::Device,
 ) -> Result<Box<dyn ZeroShot>, AgentError> {
-    match (method.entry().family, cfg) {
-        (Family::Fb, AgentConfig::Fb(c)) => fb::agent::load_zero_shot::<B>(c, dims, dir, device),
-        (Family::Hilp, AgentConfig::Hilp(c)) => {
-            hilp::agent::load_zero_shot::<B>(c, dims, dir, device)
-        }
-        (Family::Fb | Family::Hilp, _) => Err(family_mismatch(method)),
+    match cfg {
+        AgentConfig::Fb(c) => fb::agent::load_zero_shot::<B>(c, dims, dir, device),
+        AgentConfig::Hilp(c) => hilp::agent::load_zero_shot::<B>(c, dims, dir, device),
     }
 }

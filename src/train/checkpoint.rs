@@ -330,8 +330,7 @@ pub fn load_zero_shot<B: Backend>(
     device: &B::Device,
 ) -> Result<(Box<dyn ZeroShot>, CheckpointState, TrainConfig), CheckpointError> {
     let (state, cfg) = read_state(dir)?;
-    let zs =
-        crate::agents::load_zero_shot::<B>(cfg.run.method, &cfg.agent, state.dims(), dir, device)?;
+    let zs = crate::agents::load_zero_shot::<B>(&cfg.agent, state.dims(), dir, device)?;
     Ok((zs, state, cfg))
 }
 

@@ -67,7 +67,8 @@ pub fn inputs(cfg: &FbConfig) -> Inputs {
     }
 }
 
-/// The fused engine has every memory model (GRU, S4d, transformer) but not the actor's (o, z) memory.
+/// The fused engine has every memory model (GRU, S4d, transformer) but not the actor's (o, z) memory (the
+/// registry's `check_engine` asks before it builds or loads an agent).
 pub fn engine_supports(cfg: &FbConfig, engine: Engine) -> Result<(), String> {
     if engine == Engine::Fused && cfg.memory.is_some_and(|m| m.actor_obs_z) {
         return Err(
@@ -85,7 +86,6 @@ pub fn build<B: AutodiffBackend>(
     seed: u64,
     device: &B::Device,
 ) -> Result<Box<dyn Agent>, AgentError> {
-    engine_supports(cfg, engine).map_err(AgentError::Config)?;
     let agent = FbAgent::<B>::with_inputs(
         *cfg,
         inputs(cfg),
@@ -244,7 +244,6 @@ pub fn load<B: AutodiffBackend>(
     dir: &Path,
     device: &B::Device,
 ) -> Result<Box<dyn Agent>, AgentError> {
-    engine_supports(cfg, engine).map_err(AgentError::Config)?;
     Ok(on_engine(
         load_fb_agent::<B>(cfg, dims, dir, device)?,
         engine,
