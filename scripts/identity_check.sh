@@ -34,6 +34,7 @@ runs=(
   "fbm_gru_f_pi|--set run.method=\"fbm\" ${memory[*]} --set agent.memory.on=\"f_pi\""
   "fbm_s4d|--set run.method=\"fbm\" ${s4d[*]}"
   "fbm_transformer|--set run.method=\"fbm\" ${transformer[*]}"
+  "fbm_transformer_per_update|--set run.method=\"fbm\" ${transformer[*]} --set agent.memory.transformer.power=\"per_update\" --set agent.memory.transformer.train_mode_dropout=false"
   "hilp|--set run.method=\"hilp\""
   "hilp_m|--set run.method=\"hilp_m\" ${memory[*]}"
 )

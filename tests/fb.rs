@@ -5,7 +5,7 @@ use burn::backend::{Autodiff, NdArray};
 use burn::module::AutodiffModule;
 use burn::prelude::*;
 use burn::tensor::TensorData;
-use fbm::agents::core::nets::Archi;
+use fbm::agents::core::nets::{Archi, Rows};
 use fbm::agents::core::step::{FlatBatch, StepInputs};
 use fbm::agents::fb::{FbAgent, FbConfig};
 use fbm::nn::fused::kernels::concat_rows;
@@ -187,7 +187,8 @@ fn losses_equal_a_direct_computation() {
 /// the successor measure of any policy is `M(s, s') = Σ_{t≥0} γ^t 1[s_{t+1} = s'] = γ^k / (1 - γ^n)` with
 /// `k = (s' - s - 1) mod n`, and FB's fixed point is `F(s, a, z)ᵀ B(s') = M(s, s') / ρ(s') = n M(s, s')`.
 #[test]
-fn tabular_chain_successor_measure() {
+#[ignore = "slow (about 26 s): scripts/test.sh runs it; by hand: cargo test --release -- --ignored slow_"]
+fn slow_tabular_chain_successor_measure() {
     let _serial = common::serial();
     let (n_states, gamma) = (6usize, 0.8f64);
     let bsz = 64;
@@ -252,11 +253,11 @@ fn tabular_chain_successor_measure() {
     let mut rewards = Vec::new();
     for k in 0..600 {
         let g = onehot(k % n_states);
-        let bg = m.backward(&g, n_states, &dev);
+        let bg = m.backward(Rows::new(&g, n_states), &dev);
         rewards.push(bg.iter().zip(&w).map(|(a, b)| a * b).sum::<f32>());
         goals.extend(g);
     }
-    let z = m.infer_z(&goals, n_states, &rewards, &dev);
+    let z = m.infer_z(Rows::new(&goals, n_states), &rewards, &dev);
     let norm = |v: &[f32]| v.iter().map(|x| x * x).sum::<f32>().sqrt();
     assert!(
         (norm(&z) - (n_states as f32).sqrt()).abs() < 1e-3,
@@ -266,7 +267,7 @@ fn tabular_chain_successor_measure() {
     eprintln!("z inference: cosine(z, w) = {cos:.4}");
     assert!(cos > 0.95, "cosine {cos}");
     // and infer_z is exactly normalize(mean r B)
-    let bs = m.backward(&goals, n_states, &dev);
+    let bs = m.backward(Rows::new(&goals, n_states), &dev);
     let mut mean = vec![0.0f64; n_states];
     for (row, r) in bs.chunks(n_states).zip(&rewards) {
         for (a, x) in mean.iter_mut().zip(row) {
@@ -319,8 +320,8 @@ fn targets_start_as_copies_and_records_round_trip() {
     .unwrap();
     let obs = &batch.obs;
     assert_eq!(
-        agent.model.valid().act(obs, od, &z, &dev),
-        back.valid().act(obs, od, &z, &dev)
+        agent.model.valid().act(Rows::new(obs, od), obs, &z, &dev),
+        back.valid().act(Rows::new(obs, od), obs, &z, &dev)
     );
     let _ = std::fs::remove_file(path.with_extension("mpk"));
 }

@@ -9,6 +9,7 @@ use burn::backend::{Autodiff, NdArray};
 use common::{
     fbm, fbm_command, interrupted_and_whole_runs, ok, strip, tiny_config, tmpdir, train_output,
 };
+use fbm::agents::core::nets::Rows;
 use fbm::agents::fb::FbAgent;
 use fbm::train::checkpoint;
 
@@ -138,7 +139,8 @@ fn fbm_resume_continues_exactly() {
 /// The transformer's dropout masks and power-iteration vectors resume too, on Burn and on the fused engine
 /// (its own masks, from each update's dropout seed); and S4d on the fused engine.
 #[test]
-fn fbm_transformer_resume_continues_exactly() {
+#[ignore = "slow (about 22 s): scripts/test.sh runs it; by hand: cargo test --release -- --ignored slow_"]
+fn slow_fbm_transformer_resume_continues_exactly() {
     let _serial = common::serial();
     resume_check("fbm:transformer", "ndarray");
     resume_check("fbm:transformer", "fused");
@@ -182,14 +184,14 @@ fn resume_check(method: &str, backend: &str) {
     let pi: Vec<f32> = (0..pd * 3).map(|i| (i as f32 * 0.21).sin()).collect();
     let t3 = [0, 7, 500];
     assert_eq!(
-        ma.act_windows(&pi, pd, &obs, 17, &z, Some(&t3), &dev),
-        mb.act_windows(&pi, pd, &obs, 17, &z, Some(&t3), &dev)
+        ma.act(Rows::new(&pi, pd).at(Some(&t3)), &obs, &z, &dev),
+        mb.act(Rows::new(&pi, pd).at(Some(&t3)), &obs, &z, &dev)
     );
     let goals: Vec<f32> = (0..gd * 4).map(|i| (i as f32 * 0.05).cos()).collect();
     let times = [0, 5, 100, 998];
     assert_eq!(
-        ma.backward_at(&goals, gd, Some(&times), &dev),
-        mb.backward_at(&goals, gd, Some(&times), &dev)
+        ma.backward(Rows::new(&goals, gd).at(Some(&times)), &dev),
+        mb.backward(Rows::new(&goals, gd).at(Some(&times)), &dev)
     );
     // fbm eval runs the checkpoint (FB-stack: sliding windows; FB-M: the carried state)
     let o = fbm(&[

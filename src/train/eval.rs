@@ -45,7 +45,7 @@ pub fn infer_task_z(
     task: Task,
 ) -> Result<Vec<f32>, DataError> {
     let (rows, rewards) = task_labels(model, spec, task)?;
-    Ok(infer_z_at(
+    Ok(infer_z_of_plan(
         model,
         spec,
         &plan_of_rows(spec.dataset, &rows),
@@ -103,7 +103,12 @@ pub fn infer_z_from_rows(
     if let Some(why) = rows.iter().find_map(|&r| label_row_error(ds, model, r)) {
         return Err(why);
     }
-    Ok(infer_z_at(model, spec, &plan_of_rows(ds, rows), rewards))
+    Ok(infer_z_of_plan(
+        model,
+        spec,
+        &plan_of_rows(ds, rows),
+        rewards,
+    ))
 }
 
 /// Dataset rows as labelled states s' = o_j: their episodes and time indices.
@@ -120,7 +125,7 @@ fn plan_of_rows(ds: &Dataset, rows: &[usize]) -> Vec<TransitionIdx> {
 }
 
 /// The model's z from labelled states `plan` (s' = o_j) and their rewards.
-fn infer_z_at(
+fn infer_z_of_plan(
     model: &dyn ZeroShot,
     spec: &EvalSpec,
     plan: &[TransitionIdx],

@@ -7,7 +7,9 @@ use burn::tensor::activation::tanh;
 use serde::{Deserialize, Serialize};
 
 use crate::data::sampler::{Padding, WindowSpec};
-use crate::nn::memory::{Encoder, GruEncoder, S4dEncoder, TransformerConfig, TransformerEncoder};
+use crate::nn::memory::{
+    Encoder, GruEncoder, PowerIterated, S4dEncoder, TransformerConfig, TransformerEncoder, Windows,
+};
 
 /// The transformer memory, as the `map_transformers` methods see it.
 type Tf<B> = TransformerEncoder<B>;
@@ -416,15 +418,18 @@ impl<B: Backend> ForwardMap<B> {
     }
 
     /// # Shapes
-    /// sa `[N, sa_dim]` (`[o, a]`, or FB-stack's window), obs `[N, obs]` (the last observation), z `[N, d]`
-    /// -> (F1 `[N, d]`, F2 `[N, d]`)
-    pub fn forward(
+    /// sa `[N, sa_dim]` (`[o, a]`, or FB-stack's and FB-M's windows, with their newest time indices for the
+    /// transformer), obs `[N, obs]` (the last observation), z `[N, d]` -> (F1 `[N, d]`, F2 `[N, d]`)
+    pub fn forward<'a>(
         &self,
-        sa: Tensor<B, 2>,
+        sa: impl Into<Windows<'a, B>>,
         obs: Tensor<B, 2>,
         z: Tensor<B, 2>,
     ) -> (Tensor<B, 2>, Tensor<B, 2>) {
-        self.forward_at(sa, obs, z, None)
+        let e_sa = self.sa.forward(sa); // [N, p]
+        let e_sz = self.sz.forward(Tensor::cat(vec![obs, z], 1)); // [N, p]
+        let h = Tensor::cat(vec![e_sa, e_sz], 1); // [N, 2p]
+        (self.head1.forward(h.clone()), self.head2.forward(h))
     }
 
     /// `f` applied to the memory's transformer (none without one).
@@ -433,30 +438,63 @@ impl<B: Backend> ForwardMap<B> {
         self
     }
 
-    /// One power-iteration step of the memory's σ-reparameterised transformer weights.
-    pub fn power_step(self) -> Self {
-        self.map_transformers(&Tf::power_step)
-    }
-
     /// A copy whose transformer applies dropout in every forward pass (`on`: a training copy) or only on the
     /// autodiff graph.
     pub fn train_mode(self, on: bool) -> Self {
         self.map_transformers(&|t| t.train_mode(on))
     }
+}
 
-    /// [`ForwardMap::forward`] with the (s, a) windows' newest time indices `t_last [N]` (the transformer's
-    /// positions).
-    pub fn forward_at(
-        &self,
-        sa: Tensor<B, 2>,
-        obs: Tensor<B, 2>,
-        z: Tensor<B, 2>,
-        t_last: Option<&[usize]>,
-    ) -> (Tensor<B, 2>, Tensor<B, 2>) {
-        let e_sa = self.sa.forward_at(sa, t_last); // [N, p]
-        let e_sz = self.sz.forward(Tensor::cat(vec![obs, z], 1)); // [N, p]
-        let h = Tensor::cat(vec![e_sa, e_sz], 1); // [N, 2p]
-        (self.head1.forward(h.clone()), self.head2.forward(h))
+/// Host rows for an inference model: `data [n·width]` and, for windows, each window's newest time index
+/// (the transformer's positions; `None` for flat rows and for memories that read none).
+#[derive(Clone, Copy, Debug)]
+pub struct Rows<'a> {
+    pub data: &'a [f32],
+    pub width: usize,
+    pub t_last: Option<&'a [usize]>,
+}
+
+impl<'a> Rows<'a> {
+    /// Rows of `width` values, without positions.
+    pub fn new(data: &'a [f32], width: usize) -> Self {
+        assert_eq!(data.len() % width, 0, "whole rows of width {width}");
+        Rows {
+            data,
+            width,
+            t_last: None,
+        }
+    }
+
+    /// The same rows with their windows' newest time indices `t_last [n]`.
+    pub fn at(self, t_last: Option<&'a [usize]>) -> Self {
+        if let Some(t) = t_last {
+            assert_eq!(t.len(), self.n(), "one time index per row");
+        }
+        Rows { t_last, ..self }
+    }
+
+    pub fn n(&self) -> usize {
+        self.data.len() / self.width
+    }
+
+    /// Consecutive groups of at most `rows` rows (with their time indices).
+    pub fn chunks(self, rows: usize) -> impl Iterator<Item = Rows<'a>> {
+        let (width, t_last) = (self.width, self.t_last);
+        self.data
+            .chunks(rows * width)
+            .enumerate()
+            .map(move |(i, data)| {
+                let t = t_last.map(|t| &t[i * rows..i * rows + data.len() / width]);
+                Rows::new(data, width).at(t)
+            })
+    }
+
+    /// The rows on a device, as windows for the networks.
+    pub fn tensor<B: Backend>(&self, device: &B::Device) -> Windows<'a, B> {
+        Windows::at(
+            crate::nn::tensor2::<B>(self.data, self.n(), self.width, device),
+            self.t_last,
+        )
     }
 }
 
@@ -481,9 +519,10 @@ impl<B: Backend> BackwardMap<B> {
     }
 
     /// # Shapes
-    /// goal `[N, b_dim]` -> `[N, d]`, every row of norm √d
-    pub fn forward(&self, goal: Tensor<B, 2>) -> Tensor<B, 2> {
-        self.forward_at(goal, None)
+    /// goal `[N, b_dim]` (goal rows, or windows with their newest time indices for the transformer) ->
+    /// `[N, d]`, every row of norm √d
+    pub fn forward<'a>(&self, goal: impl Into<Windows<'a, B>>) -> Tensor<B, 2> {
+        normalize_sqrt_d(self.enc.forward(goal))
     }
 
     /// `f` applied to the memory's transformer (none without one).
@@ -492,19 +531,9 @@ impl<B: Backend> BackwardMap<B> {
         self
     }
 
-    /// One power-iteration step of the memory's σ-reparameterised transformer weights.
-    pub fn power_step(self) -> Self {
-        self.map_transformers(&Tf::power_step)
-    }
-
     /// See [`ForwardMap::train_mode`].
     pub fn train_mode(self, on: bool) -> Self {
         self.map_transformers(&|t| t.train_mode(on))
-    }
-
-    /// With the goal windows' newest time indices `t_last [N]`.
-    pub fn forward_at(&self, goal: Tensor<B, 2>, t_last: Option<&[usize]>) -> Tensor<B, 2> {
-        normalize_sqrt_d(self.enc.forward_at(goal, t_last))
     }
 }
 
@@ -540,10 +569,24 @@ impl<B: Backend> Actor<B> {
 
     /// The deterministic action μ.
     /// # Shapes
-    /// pi `[N, pi_dim]` (the observation, or FB-stack's staggered window), obs `[N, obs]` (the last
-    /// observation), z `[N, d]` -> `[N, act]` in (-1, 1)
-    pub fn mean(&self, pi: Tensor<B, 2>, obs: Tensor<B, 2>, z: Tensor<B, 2>) -> Tensor<B, 2> {
-        self.mean_at(pi, obs, z, None)
+    /// pi `[N, pi_dim]` (the observation, or FB-stack's staggered windows and FB-M's windows, with their
+    /// newest time indices for the transformer), obs `[N, obs]` (the last observation), z `[N, d]` ->
+    /// `[N, act]` in (-1, 1)
+    pub fn mean<'a>(
+        &self,
+        pi: impl Into<Windows<'a, B>>,
+        obs: Tensor<B, 2>,
+        z: Tensor<B, 2>,
+    ) -> Tensor<B, 2> {
+        let Windows { x: pi, t_last } = pi.into();
+        let e_sz = match &self.sz_mem {
+            Some(enc) => {
+                let step = obs.dims()[1] + self.act_dim(); // (o_k, a_{k-1})
+                enc.forward(Windows::at(with_z_per_step(pi.clone(), step, z), t_last))
+            }
+            None => self.e_sz(obs, z),
+        }; // [N, p]
+        self.mean_from(self.s.forward(Windows::at(pi, t_last)), e_sz)
     }
 
     /// `f` applied to the memories' transformers (none without one).
@@ -553,32 +596,9 @@ impl<B: Backend> Actor<B> {
         self
     }
 
-    /// One power-iteration step of the memories' σ-reparameterised transformer weights.
-    pub fn power_step(self) -> Self {
-        self.map_transformers(&Tf::power_step)
-    }
-
     /// See [`ForwardMap::train_mode`].
     pub fn train_mode(self, on: bool) -> Self {
         self.map_transformers(&|t| t.train_mode(on))
-    }
-
-    /// μ with the actor windows' newest time indices `t_last [N]`.
-    pub fn mean_at(
-        &self,
-        pi: Tensor<B, 2>,
-        obs: Tensor<B, 2>,
-        z: Tensor<B, 2>,
-        t_last: Option<&[usize]>,
-    ) -> Tensor<B, 2> {
-        let e_sz = match &self.sz_mem {
-            Some(enc) => {
-                let step = obs.dims()[1] + self.act_dim(); // (o_k, a_{k-1})
-                enc.forward_at(with_z_per_step(pi.clone(), step, z), t_last)
-            }
-            None => self.e_sz(obs, z),
-        }; // [N, p]
-        self.mean_from(self.s.forward_at(pi, t_last), e_sz)
     }
 
     /// μ from the s encoder's output `e_s [N, p]` and the (o, z) branch's `e_sz [N, p]` (the carried-state
@@ -600,28 +620,15 @@ impl<B: Backend> Actor<B> {
 
     /// The smoothed action of algorithms §1.3: `x = μ + clamp(σ ε, -c, c)`, clamped to ±(1 - 1e-6) with a straight-through
     /// gradient (`x + stopgrad(clamp(x) - x)`). `noise` is `σ ε` drawn by the caller, `[N, act]`.
-    pub fn noisy(
+    pub fn noisy<'a>(
         &self,
-        pi: Tensor<B, 2>,
+        pi: impl Into<Windows<'a, B>>,
         obs: Tensor<B, 2>,
         z: Tensor<B, 2>,
         noise: Tensor<B, 2>,
         clip: f64,
     ) -> Tensor<B, 2> {
-        self.noisy_at(pi, obs, z, noise, clip, None)
-    }
-
-    /// The smoothed action with the actor windows' newest time indices `t_last [N]`.
-    pub fn noisy_at(
-        &self,
-        pi: Tensor<B, 2>,
-        obs: Tensor<B, 2>,
-        z: Tensor<B, 2>,
-        noise: Tensor<B, 2>,
-        clip: f64,
-        t_last: Option<&[usize]>,
-    ) -> Tensor<B, 2> {
-        let x = self.mean_at(pi, obs, z, t_last) + noise.clamp(-clip, clip); // [N, act]
+        let x = self.mean(pi, obs, z) + noise.clamp(-clip, clip); // [N, act]
         let clamped = x.clone().clamp(-1.0 + 1e-6, 1.0 - 1e-6);
         x.clone() + (clamped - x).detach()
     }
@@ -640,4 +647,24 @@ pub fn with_z_per_step<B: Backend>(
     let steps = window.reshape([n, l, step]);
     let zs = z.unsqueeze_dim::<3>(1).repeat_dim(1, l); // [N, L, d]
     Tensor::cat(vec![steps, zs], 2).reshape([n, l * (step + d)])
+}
+
+/// One power-iteration step of the memories' σ-reparameterised transformer weights (the identity without a
+/// transformer).
+impl<B: Backend> PowerIterated for ForwardMap<B> {
+    fn power_step(self) -> Self {
+        self.map_transformers(&Tf::power_step)
+    }
+}
+
+impl<B: Backend> PowerIterated for BackwardMap<B> {
+    fn power_step(self) -> Self {
+        self.map_transformers(&Tf::power_step)
+    }
+}
+
+impl<B: Backend> PowerIterated for Actor<B> {
+    fn power_step(self) -> Self {
+        self.map_transformers(&Tf::power_step)
+    }
 }

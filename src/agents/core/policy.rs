@@ -9,6 +9,7 @@ use super::nets::{Actor, Inputs, MemoryEval};
 use crate::agents::{Dims, Policy};
 use crate::data::sampler::{Padding, stack_pairs};
 use crate::nn::fused::kernels::concat_rows;
+use crate::nn::memory::Windows;
 use crate::nn::{tensor2, to_vec};
 
 /// The actor's sliding window during rollouts (algorithms §3, §5.7 with a sliding window): per episode the
@@ -148,7 +149,10 @@ impl<'a, B: Backend> ActorPolicy<'a, B> {
             None => obs_rows.clone(),
         };
         let z = self.z_rows(n);
-        to_vec(self.actor.mean_at(pi_rows, obs_rows, z, t_last.as_deref()))
+        to_vec(
+            self.actor
+                .mean(Windows::at(pi_rows, t_last.as_deref()), obs_rows, z),
+        )
     }
 
     /// One step of the actor's memory on `(o_t, a_{t-1})`, `a_{-1} = 0`, then μ.

@@ -12,6 +12,7 @@ use rand_distr::StandardNormal;
 use super::nets::{Actor, ForwardMap, Inputs};
 use crate::data::sampler::{TransitionBatch, WindowBatch, stack_pairs};
 use crate::nn::fused::kernels::concat_rows;
+use crate::nn::memory::Windows;
 use crate::nn::tensor2;
 
 /// `n` samples of the z prior: uniform on the sphere of radius √d. `[n·d]` row-major.
@@ -304,16 +305,15 @@ pub fn actor_loss<B: AutodiffBackend>(
     let prefix = Tensor::<B, 2>::from_inner(next.sa_prefix.clone()); // [N, sa_dim - act]
     let z = z.detach();
     let next_t = batch.next_t();
-    let a = actor.noisy_at(
-        next_pi,
+    let a = actor.noisy(
+        Windows::at(next_pi, at(&next_t)),
         next_obs.clone(),
         z.clone(),
         tensor2(&noise.actor_noise, n, act_dim, dev),
         clip,
-        at(&next_t),
     ); // [N, act]
     let sa = Tensor::cat(vec![prefix, a], 1); // [N, sa_dim]
-    let (f1, f2) = f.forward_at(sa, next_obs, z.clone(), at(&next_t)); // [N, d] each
+    let (f1, f2) = f.forward(Windows::at(sa, at(&next_t)), next_obs, z.clone()); // [N, d] each
     let q = (f1 * z.clone()).sum_dim(1).min_pair((f2 * z).sum_dim(1)); // [N, 1]
     q.mean().neg()
 }

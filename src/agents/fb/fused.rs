@@ -22,9 +22,9 @@ use crate::nn::adam;
 use crate::nn::fused::burn_io::{adam_from_burn, adam_to_burn, buffer, parameters, scatter};
 use crate::nn::fused::kernels::{Product, concat_rows as cat, matmul};
 use crate::nn::fused::layers::{ParamIndex, two_mut};
-use crate::nn::fused::memory::{InputGrad, Keep, PassOptions, dropout_stream};
-use crate::nn::fused::optim::{Adam, polyak, polyak_except};
-use crate::nn::memory::Power;
+use crate::nn::fused::memory::{InputGrad, Keep, PassOptions};
+use crate::nn::fused::optim::Adam;
+use crate::nn::memory::{Pass, Schedule};
 
 // ------------------------------------------------------------------------------------------------ engine
 
@@ -51,11 +51,6 @@ pub struct FusedFb {
     actor_g: Vec<f32>,
     nets_adam: Adam,
     actor_adam: Adam,
-    /// The transformer's power iteration before every forward pass, each network's u and v its own
-    /// (algorithms §5.8), rather than once per update.
-    power_every_forward: bool,
-    /// Dropout in the training passes off the graph too (the reference's train mode).
-    train_mode_dropout: bool,
     /// `(offset, length)` in `nets` (and `target`) of the parameters without gradients (u and v).
     frozen: Vec<(usize, usize)>,
 }
@@ -88,11 +83,8 @@ impl FusedFb {
             .filter(|(id, _, _)| trainable.frozen.contains(id))
             .map(|(_, offset, shape)| (*offset, shape.iter().product()))
             .collect();
-        let tf = agent.model.inputs.transformer();
         FusedFb {
             cfg,
-            power_every_forward: tf.is_some_and(|t| t.power == Power::EveryForward),
-            train_mode_dropout: tf.is_some_and(|t| t.train_mode_dropout),
             frozen,
             inputs: agent.model.inputs,
             obs_dim: agent.obs_dim,
@@ -159,77 +151,69 @@ impl FusedFb {
         let sd = self.inputs.sa_dim(od, ad);
         assert_eq!(n, cfg.batch_size, "batch of the wrong size");
         let clip = cfg.actor_noise_clip as f32;
-        // the transformer memory's power iteration: before each network's every forward pass (the
-        // reference), or once per update before the losses; the same schedule as Burn's step
-        let every = self.power_every_forward;
-        if !every {
+        // the memory's schedule: a transformer's power steps (each network's own buffers in `nets`,
+        // `target`, `actor_p`), how the targets follow, and each pass's dropout masks
+        let schedule = Schedule::new(self.inputs.transformer(), noise.dropout_seed);
+        schedule.per_update_with(|| {
             self.f.power_step(&mut self.nets);
             self.b.power_step(&mut self.nets);
             self.actor.power_step(&mut self.actor_p);
-        }
-        // time indices: s windows end at t, s' windows at t + 1; dropout in the training forward passes
-        // (each with its own masks) when the update has a dropout seed, off the graph too in train mode
+        });
+        // time indices: s windows end at t, s' windows at t + 1
         let next_t = x.next_t();
         let (t, next_t) = (at(&x.t), at(&next_t));
-        let drop = |stream: u64| noise.dropout_seed.map(|s| dropout_stream(s, stream));
-        let train_mode = self.train_mode_dropout;
-        let drop_off_graph = |stream: u64| drop(stream).filter(|_| train_mode);
+        // a pass over s windows (`at_s`) or s' windows (`at_next`), with its dropout stream
+        let at_s = |pass: Pass| PassOptions {
+            t_last: t,
+            dropout: schedule.dropout(pass),
+        };
+        let at_next = |pass: Pass| PassOptions {
+            t_last: next_t,
+            dropout: schedule.dropout(pass),
+        };
 
         // z: the prior, with mixed rows replaced by B (online) of the permuted batch goals
-        if every {
-            self.b.power_step(&mut self.nets);
-        }
-        let z = self.mix_z(x, noise, t, drop_off_graph(5));
+        schedule.before_pass_with(|| self.b.power_step(&mut self.nets));
+        let z = self.mix_z(x, noise, t, schedule.dropout(Pass::MixB));
 
         // target M̄ = γ_i min_k F̄_k(s', a', z) B̄(g')ᵀ. The actor is not updated before its own loss, so its
-        // forward pass at (s', z) serves both the target action and the actor loss (but with dropout, which
-        // the loss's pass has and the target's has not in fbm's earlier mode, or with a power step between
-        // the two).
-        if every {
+        // forward pass at (s', z) serves both the target action and the actor loss (unless the schedule
+        // makes the loss's pass distinct: its own masks, or a power step between the two).
+        schedule.before_pass_with(|| {
             self.actor.power_step(&mut self.actor_p);
             self.f.power_step(&mut self.target);
             self.b.power_step(&mut self.target);
-        }
-        let at_next = |dropout: Option<u64>| PassOptions {
-            t_last: next_t,
-            dropout,
-        };
+        });
         let ac = self.actor.forward(
             &self.actor_p,
             x.next_pi.clone(),
             &x.next_obs,
             &z,
             n,
-            at_next(drop_off_graph(6)),
+            at_next(Pass::TargetActor),
         );
         let a_next = smoothed(&ac.mu, &noise.target_noise, clip);
         let target = self.target_measure(
             x,
             &z,
             &a_next,
-            at_next(drop_off_graph(7)),
-            at_next(drop_off_graph(8)),
+            at_next(Pass::TargetF),
+            at_next(Pass::TargetB),
         );
 
         // online F(s, a, z), B(g')
-        if every {
+        schedule.before_pass_with(|| {
             self.f.power_step(&mut self.nets);
             self.b.power_step(&mut self.nets);
-        }
+        });
         let (fc, bc) = rayon::join(
             || {
-                let win = PassOptions {
-                    t_last: t,
-                    dropout: drop(1),
-                };
+                let win = at_s(Pass::OnlineF);
                 self.f
                     .forward(&self.nets, x.sa.clone(), &x.obs, &z, n, Keep::All, win)
             },
             || {
-                let win = PassOptions {
-                    t_last: next_t,
-                    dropout: drop(2),
-                };
+                let win = at_next(Pass::OnlineB);
                 self.b.forward(&self.nets, x.next_goal.clone(), n, win)
             },
         );
@@ -248,10 +232,10 @@ impl FusedFb {
         self.nets_adam.step(&mut self.nets, &mut self.nets_g);
 
         // actor: -mean min_k F_k(s', a, z)·z with the updated F; gradients reach the actor only
-        if every {
+        schedule.before_pass_with(|| {
             self.actor.power_step(&mut self.actor_p);
             self.f.power_step(&mut self.nets);
-        }
+        });
         let parts = ActorStep {
             f: &self.f,
             f_weights: &self.nets,
@@ -259,14 +243,10 @@ impl FusedFb {
             sa_dim: sd,
             act_dim: ad,
             clip,
-            f_pass: PassOptions {
-                t_last: next_t,
-                dropout: drop(4),
-            },
+            f_pass: at_next(Pass::ActorLossF),
         };
-        // a pass of its own when its masks or its power step make it differ from the target action's
-        let ac_loss = (every || drop(3).is_some()).then(|| {
-            let win = at_next(drop(3));
+        let ac_loss = schedule.distinct(Pass::ActorLoss).then(|| {
+            let win = at_next(Pass::ActorLoss);
             self.actor
                 .forward(&self.actor_p, x.next_pi.clone(), &x.next_obs, &z, n, win)
         });
@@ -281,12 +261,8 @@ impl FusedFb {
         );
         m.q = -m.actor_loss;
 
-        if every {
-            // u and v are each network's own buffers: the targets keep theirs
-            polyak_except(&mut self.target, &self.nets, cfg.tau as f32, &self.frozen);
-        } else {
-            polyak(&mut self.target, &self.nets, cfg.tau as f32);
-        }
+        let tau = cfg.tau as f32;
+        schedule.follow_fused(&mut self.target, &self.nets, tau, &self.frozen);
         m
     }
 }

@@ -19,13 +19,13 @@ use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
 use crate::agents::core::nets::{
-    Actor, Archi, BackwardMap, ForwardMap, Inputs, MemoryConfig, StackConfig, normalize_sqrt_d,
+    Actor, Archi, BackwardMap, ForwardMap, Inputs, MemoryConfig, Rows, StackConfig,
+    normalize_sqrt_d,
 };
 use crate::agents::core::step::{FlatBatch, NextRows, StepInputs, StepNoise, actor_loss, at};
 use crate::nn::fused::kernels::concat_rows;
-use crate::nn::{
-    AdamSettings, adam, materialize, polyak, polyak_trainable, scalar, tensor2, to_vec,
-};
+use crate::nn::memory::{PowerIterated, Schedule, Windows};
+use crate::nn::{AdamSettings, adam, materialize, scalar, tensor2, to_vec};
 
 /// FB hyper-parameters; the defaults are the paper's (algorithms §7).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -149,15 +149,6 @@ impl<B: Backend> FbModel<B> {
         model
     }
 
-    /// One power-iteration step of every memory's σ-reparameterised weights (F's, B's and the actor's; the
-    /// identity without a transformer).
-    pub fn power_step(mut self) -> Self {
-        self.nets.f = self.nets.f.power_step();
-        self.nets.b = self.nets.b.power_step();
-        self.actor = self.actor.power_step();
-        self
-    }
-
     /// A copy whose transformers apply dropout in every forward pass (`on`: the training agent's model) or
     /// only on the autodiff graph (inference).
     pub fn train_mode(mut self, on: bool) -> Self {
@@ -178,58 +169,20 @@ impl<B: Backend> FbModel<B> {
         to_vec(normalize_sqrt_d(tensor2::<B>(z, n, self.z_dim, device)))
     }
 
-    /// B of goals (B's inputs: goal rows, or FB-stack's goal windows of width `goal_dim`). `goals [n·g] -> [n·d]`.
-    pub fn backward(&self, goals: &[f32], goal_dim: usize, device: &B::Device) -> Vec<f32> {
-        self.backward_at(goals, goal_dim, None, device)
+    /// B of goals: goal rows, or FB-stack's and FB-M's goal windows (with their newest time indices for the
+    /// transformer). `goals [n·g] -> [n·d]`.
+    pub fn backward(&self, goals: Rows, device: &B::Device) -> Vec<f32> {
+        to_vec(self.nets.b.forward(goals.tensor::<B>(device)))
     }
 
-    /// B of goal windows with their newest time indices `t_last [n]` (the transformer's positions).
-    pub fn backward_at(
-        &self,
-        goals: &[f32],
-        goal_dim: usize,
-        t_last: Option<&[usize]>,
-        device: &B::Device,
-    ) -> Vec<f32> {
-        let n = goals.len() / goal_dim;
-        to_vec(
-            self.nets
-                .b
-                .forward_at(tensor2::<B>(goals, n, goal_dim, device), t_last),
-        )
-    }
-
-    /// Zero-shot task inference (algorithms §2.8): `z_R = normalize_sqrt_d(mean_k r_k B(g_k))`, over chunks of goals so that
-    /// large K fits in memory. `goals [K·g]`, `rewards [K]` -> `[d]`.
-    pub fn infer_z(
-        &self,
-        goals: &[f32],
-        goal_dim: usize,
-        rewards: &[f32],
-        device: &B::Device,
-    ) -> Vec<f32> {
-        self.infer_z_at(goals, goal_dim, None, rewards, device)
-    }
-
-    /// [`FbModel::infer_z`] of goal windows whose newest steps have time indices `t_last [K]`.
-    pub fn infer_z_at(
-        &self,
-        goals: &[f32],
-        goal_dim: usize,
-        t_last: Option<&[usize]>,
-        rewards: &[f32],
-        device: &B::Device,
-    ) -> Vec<f32> {
+    /// Zero-shot task inference (algorithms §2.8): `z_R = normalize_sqrt_d(mean_k r_k B(g_k))`, over chunks
+    /// of goals so that large K fits in memory. `goals [K·g]`, `rewards [K]` -> `[d]`.
+    pub fn infer_z(&self, goals: Rows, rewards: &[f32], device: &B::Device) -> Vec<f32> {
         let k = rewards.len();
-        assert_eq!(goals.len(), k * goal_dim);
+        assert_eq!(goals.n(), k, "one reward per goal");
         let mut acc = vec![0.0f64; self.z_dim];
-        for (i, (g, r)) in goals
-            .chunks(4096 * goal_dim)
-            .zip(rewards.chunks(4096))
-            .enumerate()
-        {
-            let t = t_last.map(|t| &t[i * 4096..i * 4096 + r.len()]);
-            let b = self.backward_at(g, goal_dim, t, device); // [chunk·d]
+        for (g, r) in goals.chunks(4096).zip(rewards.chunks(4096)) {
+            let b = self.backward(g, device); // [chunk·d]
             for (row, &w) in b.chunks_exact(self.z_dim).zip(r) {
                 for (a, x) in acc.iter_mut().zip(row) {
                     *a += w as f64 * *x as f64;
@@ -240,35 +193,15 @@ impl<B: Backend> FbModel<B> {
         self.project_z(&mean, device)
     }
 
-    /// The deterministic action μ(o, z) of FB (flat inputs) for a batch. `obs [n·o]`, `z [n·d]` -> `[n·a]`.
-    pub fn act(&self, obs: &[f32], obs_dim: usize, z: &[f32], device: &B::Device) -> Vec<f32> {
-        assert!(
-            self.inputs.f_steps().is_none(),
-            "FB-stack and FB-M act on windows: use act_windows"
-        );
-        self.act_windows(obs, obs_dim, obs, obs_dim, z, None, device)
-    }
-
-    /// μ(π input, o_last, z) for a batch: `pi [n·pi_dim]` (FB-stack's staggered windows), `obs [n·o]` the
-    /// last observations, `z [n·d]`, the windows' newest time indices `t_last [n]` (the transformer's
-    /// positions) -> `[n·a]`.
-    #[allow(clippy::too_many_arguments)]
-    pub fn act_windows(
-        &self,
-        pi: &[f32],
-        pi_dim: usize,
-        obs: &[f32],
-        obs_dim: usize,
-        z: &[f32],
-        t_last: Option<&[usize]>,
-        device: &B::Device,
-    ) -> Vec<f32> {
-        let n = obs.len() / obs_dim;
-        to_vec(self.actor.mean_at(
-            tensor2::<B>(pi, n, pi_dim, device),
-            tensor2::<B>(obs, n, obs_dim, device),
+    /// The deterministic action μ(π input, o_last, z) for a batch: `pi` the actor's input rows (the
+    /// observations for FB, FB-stack's staggered windows, FB-M's windows with their newest time indices),
+    /// `obs [n·o]` the last observations, `z [n·d]` -> `[n·a]`.
+    pub fn act(&self, pi: Rows, obs: &[f32], z: &[f32], device: &B::Device) -> Vec<f32> {
+        let n = pi.n();
+        to_vec(self.actor.mean(
+            pi.tensor::<B>(device),
+            tensor2::<B>(obs, n, obs.len() / n, device),
             tensor2::<B>(z, n, self.z_dim, device),
-            t_last,
         ))
     }
 
@@ -329,6 +262,17 @@ impl<B: Backend> FbModel<B> {
             .b
             .forward(tensor2::<B>(goals, m, goal_dim, device));
         to_vec(f1.matmul(b.transpose()))
+    }
+}
+
+/// One power-iteration step of every memory's σ-reparameterised weights (F's, B's and the actor's; the
+/// identity without a transformer).
+impl<B: Backend> PowerIterated for FbModel<B> {
+    fn power_step(mut self) -> Self {
+        self.nets.f = self.nets.f.power_step();
+        self.nets.b = self.nets.b.power_step();
+        self.actor = self.actor.power_step();
+        self
     }
 }
 
@@ -441,7 +385,13 @@ impl<B: AutodiffBackend> FbAgent<B> {
         noise: &StepNoise,
     ) -> (Tensor<B, 1>, FbMetrics, Tensor<B, 2>) {
         let next = self.next_rows(batch);
-        self.fb_loss_on(batch, &next, noise)
+        let schedule = self.schedule(noise);
+        self.fb_loss_on(batch, &next, noise, &schedule)
+    }
+
+    /// The memory's schedule for an update drawn with `noise` (its power steps, targets and dropout).
+    fn schedule(&self, noise: &StepNoise) -> Schedule {
+        Schedule::new(self.model.inputs.transformer(), noise.dropout_seed)
     }
 
     /// The batch's next-state rows on the device (one upload per field), for the loss and the actor loss.
@@ -450,12 +400,14 @@ impl<B: AutodiffBackend> FbAgent<B> {
         NextRows::upload(batch, self.model.inputs, dims, &self.device)
     }
 
-    /// [`FbAgent::fb_loss`] with the next-state rows already uploaded.
+    /// [`FbAgent::fb_loss`] with the next-state rows already uploaded, under the memory's `schedule` (which
+    /// may refresh a network's weights before its pass: hence `&mut self`).
     fn fb_loss_on(
         &mut self,
         batch: &StepInputs,
         next: &NextRows<Inner<B>>,
         noise: &StepNoise,
+        schedule: &Schedule,
     ) -> (Tensor<B, 1>, FbMetrics, Tensor<B, 2>) {
         let (n, d, dev) = (batch.discount.len(), self.cfg.archi.z_dim, &self.device);
         let (od, ad, inputs) = (self.obs_dim, self.act_dim, self.model.inputs);
@@ -480,11 +432,13 @@ impl<B: AutodiffBackend> FbAgent<B> {
             .map(|t| noise.perm.iter().map(|&i| t[i]).collect())
             .unwrap_or_default();
         let next_t = batch.next_t();
-        let every = self.power_every_forward();
-        if every {
-            self.model.nets.b = self.model.nets.b.clone().power_step();
-        }
-        let b_mix = self.model.nets.b.valid().forward_at(goal, at(&t_perm)); // [N, d]
+        schedule.before_pass(&mut self.model.nets.b);
+        let b_mix = self
+            .model
+            .nets
+            .b
+            .valid()
+            .forward(Windows::at(goal, at(&t_perm))); // [N, d]
         let mask: Tensor<Inner<B>, 2, Bool> = crate::nn::upload(
             TensorData::new(
                 noise
@@ -499,27 +453,22 @@ impl<B: AutodiffBackend> FbAgent<B> {
         let z_inner = tensor2::<Inner<B>>(&noise.z_prior, n, d, dev).mask_where(mask, b_mix); // [N, d]
 
         // target: M̄ = min_k F̄_k(s', a', z) B̄(g')ᵀ with a' ~ π(s', z) smoothed, all without a graph
-        if every {
-            self.model.actor = self.model.actor.clone().power_step();
-            self.f_target = self.f_target.clone().power_step();
-            self.b_target = self.b_target.clone().power_step();
-        }
-        let actor = self.model.actor.valid();
-        let a_next = actor.noisy_at(
-            next_pi,
+        schedule.before_pass(&mut self.model.actor);
+        schedule.before_pass(&mut self.f_target);
+        schedule.before_pass(&mut self.b_target);
+        let at_next = |x| Windows::at(x, at(&next_t));
+        let a_next = self.model.actor.valid().noisy(
+            at_next(next_pi),
             next_obs.clone(),
             z_inner.clone(),
             tensor2(&noise.target_noise, n, ad, dev),
             self.cfg.actor_noise_clip,
-            at(&next_t),
         ); // [N, act]
         let next_sa = Tensor::cat(vec![prefix, a_next], 1); // [N, sa_dim]
         let (tf1, tf2) = self
             .f_target
-            .forward_at(next_sa, next_obs, z_inner.clone(), at(&next_t)); // [N, d] each
-        let tb = self
-            .b_target
-            .forward_at(next_goal.clone().inner(), at(&next_t)); // [N, d]
+            .forward(at_next(next_sa), next_obs, z_inner.clone()); // [N, d] each
+        let tb = self.b_target.forward(at_next(next_goal.clone().inner())); // [N, d]
         let m_bar = tf1
             .matmul(tb.clone().transpose())
             .min_pair(tf2.matmul(tb.transpose())); // [N, N]
@@ -532,17 +481,14 @@ impl<B: AutodiffBackend> FbAgent<B> {
         let target = Tensor::<B, 2>::from_inner(target);
 
         // online
-        if every {
-            self.model.nets.f = self.model.nets.f.clone().power_step();
-            self.model.nets.b = self.model.nets.b.clone().power_step();
-        }
+        schedule.before_pass(&mut self.model.nets.f);
+        schedule.before_pass(&mut self.model.nets.b);
         let z = Tensor::<B, 2>::from_inner(z_inner);
-        let (f1, f2) = self
-            .model
-            .nets
+        let nets = &self.model.nets;
+        let (f1, f2) = nets
             .f
-            .forward_at(sa, obs, z.clone(), at(&batch.t)); // [N, d] each
-        let b_next = self.model.nets.b.forward_at(next_goal, at(&next_t)); // [N, d]
+            .forward(Windows::at(sa, at(&batch.t)), obs, z.clone()); // [N, d] each
+        let b_next = nets.b.forward(Windows::at(next_goal, at(&next_t))); // [N, d]
         let pairs = (n * (n - 1)) as f64;
         let mut fb = Tensor::<B, 1>::zeros([1], dev);
         let (mut diag_sum, mut off_sum) = (0.0f32, 0.0f32);
@@ -619,28 +565,22 @@ impl<B: AutodiffBackend> FbAgent<B> {
         self.step(&StepInputs::flat(batch, self.obs_dim, self.act_dim), noise)
     }
 
-    /// [`FbAgent::update`] on prepared network inputs (FB or FB-stack).
+    /// [`FbAgent::update`] on prepared network inputs (FB, FB-stack or FB-M's windows). The memory's
+    /// `schedule` says when a transformer's weights take a power step and how the targets follow; for any
+    /// other memory its calls do nothing.
     pub fn step(&mut self, batch: &StepInputs, noise: &StepNoise) -> FbMetrics {
         let lr = self.cfg.lr;
-        let every = self.power_every_forward();
-        if !every {
-            self.model = self.model.clone().power_step();
-        }
-        if let Some(seed) = noise.dropout_seed {
-            // the transformer's dropout draws from Burn's generator: seeded per update, so that a resumed run
-            // draws the same masks
-            B::seed(&self.device, seed);
-        }
+        let schedule = self.schedule(noise);
+        schedule.per_update(&mut self.model);
+        schedule.seed_burn_dropout::<B>(&self.device);
         let next = self.next_rows(batch);
-        let (loss, mut metrics, z) = self.fb_loss_on(batch, &next, noise);
+        let (loss, mut metrics, z) = self.fb_loss_on(batch, &next, noise, &schedule);
         let grads = GradientsParams::from_grads(loss.backward(), &self.model.nets);
         let nets = self.model.nets.clone();
         self.model.nets = self.fb_optim.step(lr, nets, grads);
 
-        if every {
-            self.model.actor = self.model.actor.clone().power_step();
-            self.model.nets.f = self.model.nets.f.clone().power_step();
-        }
+        schedule.before_pass(&mut self.model.actor);
+        schedule.before_pass(&mut self.model.nets.f);
         let actor_loss = self.actor_loss_on(batch, &next, noise, z);
         if self.read_metrics {
             metrics.actor_loss = scalar(actor_loss.clone());
@@ -651,25 +591,9 @@ impl<B: AutodiffBackend> FbAgent<B> {
         let actor = self.model.actor.clone();
         self.model.actor = self.actor_optim.step(lr, actor, grads);
 
-        if every {
-            // u and v are each network's own buffers: the targets keep theirs
-            let nets = &self.model.nets;
-            self.f_target = polyak_trainable(self.f_target.clone(), &nets.f, self.cfg.tau);
-            self.b_target = polyak_trainable(self.b_target.clone(), &nets.b, self.cfg.tau);
-        } else {
-            let valid = self.model.nets.valid();
-            self.f_target = polyak(self.f_target.clone(), &valid.f, self.cfg.tau);
-            self.b_target = polyak(self.b_target.clone(), &valid.b, self.cfg.tau);
-        }
+        let (nets, tau) = (&self.model.nets, self.cfg.tau);
+        self.f_target = schedule.follow(self.f_target.clone(), &nets.f, tau);
+        self.b_target = schedule.follow(self.b_target.clone(), &nets.b, tau);
         metrics
-    }
-
-    /// Whether the transformer's power iteration runs before every forward pass (algorithms §5.8) rather
-    /// than once per update.
-    fn power_every_forward(&self) -> bool {
-        self.model
-            .inputs
-            .transformer()
-            .is_some_and(|t| t.power == crate::nn::memory::Power::EveryForward)
     }
 }

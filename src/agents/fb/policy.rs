@@ -5,6 +5,7 @@
 use burn::prelude::Backend;
 
 use super::FbModel;
+use crate::agents::core::nets::Rows;
 use crate::agents::core::policy::ActorPolicy;
 use crate::agents::{Dims, LabelInput, Policy, ZeroShot};
 
@@ -27,8 +28,8 @@ impl<B: Backend> ZeroShot for FbZeroShot<B> {
     fn infer_z(&self, labels: &[f32], t_last: &[usize], rewards: &[f32]) -> Vec<f32> {
         let width = self.model.inputs.b_dim(self.dims.goal, self.dims.act);
         let t = self.model.nets.b.enc.reads_positions().then_some(t_last);
-        self.model
-            .infer_z_at(labels, width, t, rewards, &self.device)
+        let goals = Rows::new(labels, width).at(t);
+        self.model.infer_z(goals, rewards, &self.device)
     }
 
     fn infer_goal_z(&self, label: &[f32], t_last: usize) -> Vec<f32> {
@@ -36,7 +37,9 @@ impl<B: Backend> ZeroShot for FbZeroShot<B> {
         assert_eq!(label.len(), width, "one goal");
         let t = [t_last];
         let t = self.model.nets.b.enc.reads_positions().then_some(&t[..]);
-        let b = self.model.backward_at(label, width, t, &self.device);
+        let b = self
+            .model
+            .backward(Rows::new(label, width).at(t), &self.device);
         self.model.project_z(&b, &self.device)
     }
 

@@ -11,6 +11,7 @@
 
 pub mod gru;
 pub mod s4d;
+pub mod schedule;
 pub mod transformer;
 
 use burn::module::Module;
@@ -18,6 +19,7 @@ use burn::prelude::*;
 
 pub use gru::{Gru, GruEncoder};
 pub use s4d::{S4d, S4dEncoder};
+pub use schedule::{Pass, PowerIterated, Schedule};
 pub use transformer::{Positions, Power, TransformerConfig, TransformerEncoder};
 
 use crate::nn::Mlp;
@@ -56,18 +58,31 @@ pub enum Encoder<B: Backend> {
 /// `[N, 2·H·M]` (real parts, then imaginary).
 pub type EncoderState<B> = Tensor<B, 2>;
 
-impl<B: Backend> Encoder<B> {
-    /// An encoder that reads no positions (every kind but the transformer).
-    /// # Shapes
-    /// x `[N, L·in]` -> `[N, out]`
-    pub fn forward(&self, x: Tensor<B, 2>) -> Tensor<B, 2> {
-        self.forward_at(x, None)
-    }
+/// A batch of windows `[N, L·in]` and, for the encoders that read positions, each window's newest time index
+/// `t_last [N]`. A plain tensor is a batch of windows without positions.
+pub struct Windows<'a, B: Backend> {
+    pub x: Tensor<B, 2>,
+    pub t_last: Option<&'a [usize]>,
+}
 
-    /// With each window's newest time index `t_last [N]` (required by the transformer).
+impl<'a, B: Backend> Windows<'a, B> {
+    /// Windows whose newest steps have time indices `t_last` (`None`: positions not known or not read).
+    pub fn at(x: Tensor<B, 2>, t_last: Option<&'a [usize]>) -> Self {
+        Windows { x, t_last }
+    }
+}
+
+impl<B: Backend> From<Tensor<B, 2>> for Windows<'_, B> {
+    fn from(x: Tensor<B, 2>) -> Self {
+        Windows { x, t_last: None }
+    }
+}
+
+impl<B: Backend> Encoder<B> {
     /// # Shapes
-    /// x `[N, L·in]` -> `[N, out]`
-    pub fn forward_at(&self, x: Tensor<B, 2>, t_last: Option<&[usize]>) -> Tensor<B, 2> {
+    /// x `[N, L·in]` (with `t_last [N]` for the transformer) -> `[N, out]`
+    pub fn forward<'a>(&self, x: impl Into<Windows<'a, B>>) -> Tensor<B, 2> {
+        let Windows { x, t_last } = x.into();
         match self {
             Encoder::Mlp(m) => m.forward(x),
             Encoder::Gru(g) => g.forward(x),
@@ -75,7 +90,7 @@ impl<B: Backend> Encoder<B> {
             Encoder::Transformer(t) => t.forward(
                 x,
                 t_last.expect(
-                    "the transformer memory reads each window's time index: call forward_at",
+                    "the transformer memory reads each window's time index: pass Windows::at(x, t_last)",
                 ),
             ),
         }
@@ -86,7 +101,7 @@ impl<B: Backend> Encoder<B> {
         matches!(self, Encoder::Gru(_) | Encoder::S4d(_))
     }
 
-    /// Whether [`Encoder::forward_at`] needs `t_last`.
+    /// Whether [`Encoder::forward`] needs `t_last`.
     pub fn reads_positions(&self) -> bool {
         matches!(self, Encoder::Transformer(_))
     }
