@@ -700,3 +700,47 @@ fn rename_relabels_methods_and_settings_before_the_statistics() {
         assert!(err.contains(want), "{bad}: {err}");
     }
 }
+
+/// A `--poi` pair naming a method with no record (a sweep whose cells of it have not run yet) is said on
+/// stderr and left out of the report, while the other pairs are computed: here fb beats hilp in every
+/// column, so P(fb > hilp) is 1.
+#[test]
+fn a_poi_pair_without_records_is_said_and_left_out() {
+    let dir = tmpdir("poi_missing");
+    let f = dir.join("scores.csv");
+    std::fs::write(
+        &f,
+        one_task_csv(&[("fb", "none", 100.0), ("hilp", "none", 50.0)]),
+    )
+    .unwrap();
+    let out = dir.join("out");
+    let o = fbm_cmd(&[
+        "report",
+        "--scores",
+        f.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--reps",
+        "200",
+        "--no-figures",
+        "--poi",
+        "fbm:fb",
+        "--poi",
+        "fb:hilp",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.contains("--poi fbm:fb left out: no record has method 'fbm'"),
+        "{err}"
+    );
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let poi = meta["probability_of_improvement"].as_array().unwrap();
+    assert_eq!(poi.len(), 1, "{poi:?}");
+    assert_eq!(
+        (poi[0]["a"].as_str(), poi[0]["b"].as_str()),
+        (Some("fb"), Some("hilp"))
+    );
+    assert_eq!(poi[0]["probability"].as_f64(), Some(1.0));
+}

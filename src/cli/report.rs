@@ -29,7 +29,8 @@ pub(crate) struct ReportArgs {
     /// Seed of the bootstrap.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Probability of improvement of method A over method B, as `A:B` (repeatable).
+    /// Probability of improvement of method A over method B, as `A:B` (repeatable). A pair naming a method
+    /// with no record is said on stderr and left out.
     #[arg(long)]
     poi: Vec<String>,
     /// A published table to set beside this one in tables.md: columns method,domain,setting,task,mean[,std]
@@ -132,6 +133,22 @@ pub(crate) fn report(a: ReportArgs) -> Result<()> {
                 .with_context(|| format!("--poi '{p}': expected METHOD_A:METHOD_B"))
         })
         .collect::<Result<Vec<_>>>()?;
+    // a pair naming a method with no record is said and left out, like an unmatched --rename (a sweep
+    // whose cells of that method have not run yet, or a mistyped name)
+    let has = |m: &str| records.iter().any(|r| r.method == m);
+    let poi: Vec<_> = poi
+        .into_iter()
+        .filter(|(x, y)| {
+            let missing: Vec<&str> = [x, y].into_iter().filter(|m| !has(m)).map(|m| m.as_str()).collect();
+            if !missing.is_empty() {
+                eprintln!(
+                    "report: --poi {x}:{y} left out: no record has method '{}' (fbm report without --poi lists the methods)",
+                    missing.join("' or '")
+                );
+            }
+            missing.is_empty()
+        })
+        .collect();
     anyhow::ensure!(a.out.file_name().is_some(), "--out must name a folder");
     let options = report::ReportOptions {
         normalise_by: a.normalise_by.as_deref(),
