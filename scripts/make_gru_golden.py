@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Golden vectors of torch.nn.GRU for tests/fbm.rs: weights in PyTorch's layout, an input window, the final
+"""Golden vectors of torch.nn.GRU for tests/memory_models/gru.rs: weights in PyTorch's layout, an input window, the final
 hidden state, and the gradients of a fixed linear function of it with respect to every weight and the input.
 
 Usage: .venv-torch/bin/python scripts/make_gru_golden.py > tests/fixtures/gru_torch.json

@@ -1,4 +1,4 @@
-//! The hand-written CPU step (`agents::fused`) against Burn's autodiff step (`FbAgent`, itself checked
+//! The hand-written CPU step (`agents::fb::fused`) against Burn's autodiff step (`FbAgent`, itself checked
 //! against direct loss computations in tests/fb.rs): the same metrics and the same weights, targets and Adam
 //! states after several steps, for FB, FB-stack and FB-M (every memory location; the GRU, S4d and transformer memories), and a lossless round trip through an `FbAgent`.
 

@@ -9,7 +9,8 @@ use burn::backend::NdArray;
 
 /// 5,000 updates: resident memory grows by less than 5% after warm-up (no autodiff graph kept alive).
 #[test]
-fn memory_stays_flat_over_5000_updates() {
+#[ignore = "slow (about 196 s): scripts/test.sh runs it; by hand: cargo test --release -- --ignored slow_"]
+fn slow_memory_stays_flat_over_5000_updates() {
     use burn::backend::Autodiff;
     use fbm::agents::core::nets::Archi;
     use fbm::agents::core::step::FlatBatch;

@@ -14,7 +14,8 @@ use rand::SeedableRng;
 /// 2,000 FB-M updates (GRU memory on F, B and π, L = L_B = 8): resident memory grows by less than 5% after
 /// 500 updates of warm-up, on Burn's autodiff and on the fused engine.
 #[test]
-fn fbm_memory_stays_flat_over_2000_updates() {
+#[ignore = "slow (about 200 s): scripts/test.sh runs it; by hand: cargo test --release -- --ignored slow_"]
+fn slow_fbm_memory_stays_flat_over_2000_updates() {
     let (n, od, ad) = (32, 17, 6);
     let cfg = FbConfig {
         archi: Archi {

@@ -1,6 +1,6 @@
 //! The integration suite as one test binary: each file under `tests/` is a module here, so Burn's generic
 //! code is compiled and linked once instead of once per file (`cargo test --release --test suite [FILTER]`;
-//! a module's tests: `--test suite fbm::`). The memory tests (`tests/memory.rs`, `tests/memory_fbm.rs`)
+//! a module's tests: `--test suite fbm::`). The resident-memory tests (`tests/rss.rs`, `tests/rss_fbm.rs`)
 //! stay binaries of their own, so that no other test's allocations share their process, and so does
 //! `tests/wgpu_smoke.rs` (built with `--features wgpu`). Tests that build or train Burn modules in this
 //! process hold `common::serial()`: Burn's ndarray backend seeds one process-wide generator.
@@ -21,11 +21,10 @@ mod fused;
 mod golden;
 mod hilp;
 mod integrity;
+mod memory_models;
 mod render;
 mod report;
 mod rnd;
-mod s4d;
 mod step_golden;
 mod sweep;
 mod train;
-mod transformer;

@@ -367,7 +367,8 @@ fn sweep_run(sweep: &str, out: &Path, more: &[&str]) -> std::process::Command {
 }
 
 #[test]
-fn a_local_sweep_killed_midway_and_run_again_finishes_every_cell_once() {
+#[ignore = "slow (about 73 s): scripts/test.sh runs it; by hand: cargo test --release -- --ignored slow_"]
+fn slow_a_local_sweep_killed_midway_and_run_again_finishes_every_cell_once() {
     let tmp = tmpdir("sweep-local");
     let whole = tmp.join("whole");
     let cut = tmp.join("cut");
@@ -691,7 +692,8 @@ fn table3_mini_plans_81_cells_of_one_size() {
 /// The long-sweep workflow: export the finished cells' small files, report from them, and a later run on
 /// another folder runs only the cells missing there, to the same evaluations.
 #[test]
-fn exported_results_are_reported_and_skipped_by_a_later_run() {
+#[ignore = "slow (about 45 s): scripts/test.sh runs it; by hand: cargo test --release -- --ignored slow_"]
+fn slow_exported_results_are_reported_and_skipped_by_a_later_run() {
     let tmp = tmpdir("sweep-results");
     let first = tmp.join("first");
     let results = tmp.join("results");

@@ -14,7 +14,7 @@ use burn::nn::{LayerNorm, Linear};
 use burn::prelude::*;
 use burn::tensor::TensorData;
 use fbm::nn::memory::transformer::{SigmaLinear, sinusoidal, window_positions};
-use fbm::nn::memory::{Positions, TransformerConfig, TransformerEncoder};
+use fbm::nn::memory::{Positions, TransformerConfig, TransformerEncoder, Windows};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
@@ -773,7 +773,7 @@ fn train_mode_copies_apply_dropout_off_the_graph() {
             vals(
                 agent
                     .b_target
-                    .forward_at(t(&goals, [4, 21]), Some(&[3, 4, 5, 6])),
+                    .forward(Windows::at(t(&goals, [4, 21]), Some(&[3, 4, 5, 6]))),
             )
         };
         assert_eq!(
