@@ -744,3 +744,73 @@ fn a_poi_pair_without_records_is_said_and_left_out() {
     );
     assert_eq!(poi[0]["probability"].as_f64(), Some(1.0));
 }
+
+/// The scale probe's figure: probe cells are the oracle in settings named after the factor changed, so
+/// `curves_walker` draws one curve per (method, setting), and with `--reference` every curve figure of the
+/// domain draws the paper's oracle (its `none` row) as a dashed line labelled with its value, on a y axis
+/// that reaches it (the scores stay below 300; the axis's labels then run past 600). No reference, no line.
+#[test]
+fn curve_figures_draw_the_published_score_and_one_per_domain_figure() {
+    let dir = tmpdir("reference_lines");
+    let f = dir.join("scores.csv");
+    let mut csv = String::from("method,domain,setting,task,seed,step,episode,return\n");
+    for (setting, base) in [("batch", 200.0), ("widths", 150.0)] {
+        for seed in 0..2 {
+            for (step, gain) in [(0, 0.0), (10, 80.0)] {
+                for task in ["walker_stand", "walker_walk"] {
+                    for e in 0..3 {
+                        let v = base + gain + 10.0 * seed as f64 + e as f64;
+                        csv += &format!("mdp,walker,{setting},{task},{seed},{step},{e},{v}\n");
+                    }
+                }
+            }
+        }
+    }
+    std::fs::write(&f, csv).unwrap();
+    let reference = dir.join("paper.csv");
+    std::fs::write(
+        &reference,
+        "method,domain,setting,task,mean,std\nmdp,walker,none,overall,637,60\nmdp,walker,none,walker_stand,871,43\nfb,walker,none,overall,500,10\n",
+    )
+    .unwrap();
+    let report = |extra: &[&str], name: &str| {
+        let out = dir.join(name);
+        let mut args = vec![
+            "report",
+            "--scores",
+            f.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--reps",
+            "100",
+            "--curve-reps",
+            "100",
+        ];
+        args.extend_from_slice(extra);
+        let o = fbm_cmd(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        out
+    };
+    let out = report(&["--reference", reference.to_str().unwrap()], "with");
+    let domain = std::fs::read_to_string(out.join("curves_walker.svg")).unwrap();
+    assert!(is_png(&out.join("curves_walker.png")));
+    for label in ["mdp / batch", "mdp / widths", "paper: mdp / none (637)"] {
+        assert!(domain.contains(label), "curves_walker.svg lacks {label}");
+    }
+    assert!(!domain.contains("paper: fb"), "fb is not in the figure");
+    assert!(top_y_label(&domain) >= 600.0, "the axis reaches the line");
+    let one = std::fs::read_to_string(out.join("curves_walker_batch.svg")).unwrap();
+    assert!(one.contains("paper: mdp / none (637)"));
+    let out = report(&[], "without");
+    let plain = std::fs::read_to_string(out.join("curves_walker.svg")).unwrap();
+    assert!(plain.contains("mdp / batch") && !plain.contains("paper:"));
+    assert!(top_y_label(&plain) < 400.0, "without a line the axis ends near the scores");
+}
+
+/// The largest y-axis label of a plotters SVG (the right-aligned labels, one number per text element).
+fn top_y_label(svg: &str) -> f64 {
+    svg.split("<text")
+        .filter(|t| t.contains("text-anchor=\"end\""))
+        .filter_map(|t| t.split('>').nth(1)?.split('<').next()?.trim().parse::<f64>().ok())
+        .fold(f64::NEG_INFINITY, f64::max)
+}

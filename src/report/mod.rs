@@ -549,6 +549,7 @@ pub fn write_report(
                         reps: o.curve_reps.max(1),
                         ..o.boot
                     },
+                    o.reference.as_ref(),
                 )?);
             }
             Ok(files)

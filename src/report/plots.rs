@@ -1,5 +1,6 @@
 //! Figures as SVG and PNG (plotters): IQM learning curves with bootstrap CI bands, and aggregate interval
-//! plots in the manner of the paper's Figures 3 and 4.
+//! plots in the manner of the paper's Figures 3 and 4. With a reference (`--reference`), each curve figure
+//! draws the published all-task score of each method it shows as a dashed line.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -9,6 +10,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::FontStyle;
 
+use super::reference::{OVERALL, Reference};
 use super::stats::{self, Bootstrap};
 use super::{GroupResult, ReportError, SummaryRow, methods};
 
@@ -79,11 +81,15 @@ fn plot_err<E: std::fmt::Debug>(e: E) -> ReportError {
     ReportError::Plot(format!("drawing failed: {e:?}"))
 }
 
+/// A published score drawn across a curve figure: its label and value.
+type Line = (String, f64);
+
 fn draw_curves<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     title: &str,
     y_desc: &str,
     curves: &[(String, Curve)],
+    lines: &[Line],
 ) -> Result<(), ReportError> {
     root.fill(&WHITE).map_err(plot_err)?;
     let pts = curves.iter().flat_map(|(_, c)| c.iter());
@@ -101,6 +107,10 @@ fn draw_curves<DB: DrawingBackend>(
     }
     if !x0.is_finite() {
         return Ok(());
+    }
+    for (_, y) in lines {
+        y0 = y0.min(*y);
+        y1 = y1.max(*y);
     }
     if x1 <= x0 {
         x1 = x0 + 1.0;
@@ -152,6 +162,19 @@ fn draw_curves<DB: DrawingBackend>(
         chart
             .draw_series(c.iter().map(|p| Circle::new((p.0, p.1), 3, color.filled())))
             .map_err(plot_err)?;
+    }
+    for (i, (name, y)) in lines.iter().enumerate() {
+        let color = RGBColor(60, 60, 60).mix(1.0 - 0.25 * (i % 3) as f64);
+        let style = ShapeStyle {
+            color,
+            filled: false,
+            stroke_width: 2,
+        };
+        chart
+            .draw_series(DashedLineSeries::new([(x0, *y), (x1, *y)], 10, 6, style))
+            .map_err(plot_err)?
+            .label(name.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 24, y)], style));
     }
     chart
         .configure_series_labels()
@@ -260,7 +283,25 @@ fn draw_intervals<DB: DrawingBackend>(
     root.present().map_err(plot_err)
 }
 
-/// Writes `curves_all`, `curves_<domain>_<setting>` and `aggregate` figures (SVG and PNG) into `dir`.
+/// The published all-task score of `method` on `domain` in `setting`: the reference's `overall` row, else the
+/// mean of its task rows.
+fn published(r: &Reference, method: &str, domain: &str, setting: &str) -> Option<f64> {
+    if let Some(p) = r.get(method, domain, setting, OVERALL) {
+        return Some(p.mean);
+    }
+    let tasks: Vec<f64> = r
+        .cells
+        .iter()
+        .filter(|((m, d, s, t), _)| m == method && d == domain && s == setting && t != OVERALL)
+        .map(|(_, p)| p.mean)
+        .collect();
+    (!tasks.is_empty()).then(|| tasks.iter().sum::<f64>() / tasks.len() as f64)
+}
+
+/// Writes `curves_all`, `curves_<domain>_<setting>`, `curves_<domain>` (a domain with two or more settings:
+/// one curve per method and setting) and `aggregate` figures (SVG and PNG) into `dir`. With `reference`,
+/// a curve figure of one domain draws, for each method it shows, the published all-task score in each of
+/// its settings and in `none` (the paper's true-state MDP, where its oracle sits) as a dashed line.
 /// Returns the files written.
 pub fn write_figures(
     dir: &Path,
@@ -268,6 +309,7 @@ pub fn write_figures(
     summary: &[SummaryRow],
     normalised: bool,
     curve_boot: Bootstrap,
+    reference: Option<&Reference>,
 ) -> Result<Vec<String>, ReportError> {
     ensure_font()?;
     let ms = methods(results);
@@ -283,7 +325,29 @@ pub fn write_figures(
             .or_default()
             .push(r);
     }
-    let mut figures: Vec<(String, String, Vec<(String, Curve)>)> = Vec::new();
+    // the published lines of one domain's figure: each shown method in each of `settings` and in `none`
+    let lines = |domain: &str, shown: &[&GroupResult]| -> Vec<Line> {
+        let Some(r) = reference.filter(|_| !normalised) else {
+            return Vec::new();
+        };
+        let mut keys: Vec<(String, String)> = shown
+            .iter()
+            .flat_map(|g| {
+                [
+                    (g.method.clone(), g.setting.clone()),
+                    (g.method.clone(), "none".into()),
+                ]
+            })
+            .collect();
+        keys.sort();
+        keys.dedup();
+        keys.into_iter()
+            .filter_map(|(m, s)| {
+                published(r, &m, domain, &s).map(|y| (format!("paper: {m} / {s} ({y:.0})"), y))
+            })
+            .collect()
+    };
+    let mut figures: Vec<(String, String, Vec<(String, Curve)>, Vec<Line>)> = Vec::new();
     let all: Vec<(String, Curve)> = ms
         .iter()
         .map(|m| {
@@ -299,7 +363,12 @@ pub fn write_figures(
             )
         })
         .collect();
-    figures.push(("curves_all".into(), "All domains and settings".into(), all));
+    figures.push((
+        "curves_all".into(),
+        "All domains and settings".into(),
+        all,
+        Vec::new(),
+    ));
     for (key, rs) in &groups {
         let curves = ms
             .iter()
@@ -310,16 +379,46 @@ pub fn write_figures(
             })
             .collect();
         let (d, s) = (rs[0].domain.clone(), rs[0].setting.clone());
-        figures.push((format!("curves_{key}"), format!("{d} / {s}"), curves));
+        let published = lines(&d, rs);
+        figures.push((format!("curves_{key}"), format!("{d} / {s}"), curves, published));
+    }
+    let domains: BTreeSet<&str> = results.iter().map(|r| r.domain.as_str()).collect();
+    for d in domains {
+        let rs: Vec<&GroupResult> = results.iter().filter(|r| r.domain == d).collect();
+        let settings: BTreeSet<&str> = rs.iter().map(|r| r.setting.as_str()).collect();
+        if settings.len() < 2 {
+            continue;
+        }
+        let mut curves = Vec::new();
+        for m in &ms {
+            for s in &settings {
+                let mine: Vec<&GroupResult> = rs
+                    .iter()
+                    .copied()
+                    .filter(|r| &r.method == m && r.setting == *s)
+                    .collect();
+                if !mine.is_empty() {
+                    curves.push((format!("{m} / {s}"), iqm_curve(&mine, curve_boot)));
+                }
+            }
+        }
+        let published = lines(d, &rs);
+        figures.push((
+            format!("curves_{d}"),
+            format!("{d}: every setting"),
+            curves,
+            published,
+        ));
     }
     let mut written = Vec::new();
-    for (name, title, curves) in &figures {
+    for (name, title, curves, published) in &figures {
         let svg = dir.join(format!("{name}.svg"));
         draw_curves(
             SVGBackend::new(&svg, (900, 560)).into_drawing_area(),
             title,
             y_desc,
             curves,
+            published,
         )?;
         let png = dir.join(format!("{name}.png"));
         draw_curves(
@@ -327,6 +426,7 @@ pub fn write_figures(
             title,
             y_desc,
             curves,
+            published,
         )?;
         written.push(format!("{name}.svg"));
         written.push(format!("{name}.png"));
