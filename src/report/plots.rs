@@ -81,8 +81,9 @@ fn plot_err<E: std::fmt::Debug>(e: E) -> ReportError {
     ReportError::Plot(format!("drawing failed: {e:?}"))
 }
 
-/// A published score drawn across a curve figure: its label and value.
-type Line = (String, f64);
+/// A published score drawn across a curve figure: its label, its value and the method it belongs to (drawn in
+/// that method's colour).
+type Line = (String, f64, String);
 
 fn draw_curves<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
@@ -108,7 +109,7 @@ fn draw_curves<DB: DrawingBackend>(
     if !x0.is_finite() {
         return Ok(());
     }
-    for (_, y) in lines {
+    for (_, y, _) in lines {
         y0 = y0.min(*y);
         y1 = y1.max(*y);
     }
@@ -163,10 +164,13 @@ fn draw_curves<DB: DrawingBackend>(
             .draw_series(c.iter().map(|p| Circle::new((p.0, p.1), 3, color.filled())))
             .map_err(plot_err)?;
     }
-    for (i, (name, y)) in lines.iter().enumerate() {
-        let color = RGBColor(60, 60, 60).mix(1.0 - 0.25 * (i % 3) as f64);
+    for (name, y, method) in lines {
+        // the colour of the method's first curve (named `method`, or `method / setting`)
+        let own = curves.iter().position(|(c, _)| {
+            c == method || c.strip_prefix(method.as_str()).is_some_and(|r| r.starts_with(" / "))
+        });
         let style = ShapeStyle {
-            color,
+            color: own.map_or(BLACK, palette).mix(1.0),
             filled: false,
             stroke_width: 2,
         };
@@ -343,7 +347,7 @@ pub fn write_figures(
         keys.dedup();
         keys.into_iter()
             .filter_map(|(m, s)| {
-                published(r, &m, domain, &s).map(|y| (format!("paper: {m} / {s} ({y:.0})"), y))
+                published(r, &m, domain, &s).map(|y| (format!("paper: {m} / {s} ({y:.0})"), y, m))
             })
             .collect()
     };
