@@ -804,13 +804,24 @@ fn curve_figures_draw_the_published_score_and_one_per_domain_figure() {
     let out = report(&[], "without");
     let plain = std::fs::read_to_string(out.join("curves_walker.svg")).unwrap();
     assert!(plain.contains("mdp / batch") && !plain.contains("paper:"));
-    assert!(top_y_label(&plain) < 400.0, "without a line the axis ends near the scores");
+    assert!(
+        top_y_label(&plain) < 400.0,
+        "without a line the axis ends near the scores"
+    );
 }
 
 /// The largest y-axis label of a plotters SVG (the right-aligned labels, one number per text element).
 fn top_y_label(svg: &str) -> f64 {
     svg.split("<text")
         .filter(|t| t.contains("text-anchor=\"end\""))
-        .filter_map(|t| t.split('>').nth(1)?.split('<').next()?.trim().parse::<f64>().ok())
+        .filter_map(|t| {
+            t.split('>')
+                .nth(1)?
+                .split('<')
+                .next()?
+                .trim()
+                .parse::<f64>()
+                .ok()
+        })
         .fold(f64::NEG_INFINITY, f64::max)
 }

@@ -167,7 +167,9 @@ fn draw_curves<DB: DrawingBackend>(
     for (name, y, method) in lines {
         // the colour of the method's first curve (named `method`, or `method / setting`)
         let own = curves.iter().position(|(c, _)| {
-            c == method || c.strip_prefix(method.as_str()).is_some_and(|r| r.starts_with(" / "))
+            c == method
+                || c.strip_prefix(method.as_str())
+                    .is_some_and(|r| r.starts_with(" / "))
         });
         let style = ShapeStyle {
             color: own.map_or(BLACK, palette).mix(1.0),
@@ -384,7 +386,12 @@ pub fn write_figures(
             .collect();
         let (d, s) = (rs[0].domain.clone(), rs[0].setting.clone());
         let published = lines(&d, rs);
-        figures.push((format!("curves_{key}"), format!("{d} / {s}"), curves, published));
+        figures.push((
+            format!("curves_{key}"),
+            format!("{d} / {s}"),
+            curves,
+            published,
+        ));
     }
     let domains: BTreeSet<&str> = results.iter().map(|r| r.domain.as_str()).collect();
     for d in domains {
