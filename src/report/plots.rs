@@ -375,22 +375,26 @@ pub fn write_figures(
         all,
         Vec::new(),
     ));
+    // each (domain, setting, method) group's curve, computed once: the figure of its setting and the
+    // figure of its domain both draw it
+    let curve_of: BTreeMap<(&str, &str, &str), Curve> = results
+        .iter()
+        .map(|r| {
+            let key = (r.domain.as_str(), r.setting.as_str(), r.method.as_str());
+            (key, iqm_curve(&[r], curve_boot))
+        })
+        .collect();
     for (key, rs) in &groups {
+        let (d, s) = (rs[0].domain.as_str(), rs[0].setting.as_str());
         let curves = ms
             .iter()
-            .filter_map(|m| {
-                let mine: Vec<&GroupResult> =
-                    rs.iter().copied().filter(|r| &r.method == m).collect();
-                (!mine.is_empty()).then(|| (m.clone(), iqm_curve(&mine, curve_boot)))
-            })
+            .filter_map(|m| Some((m.clone(), curve_of.get(&(d, s, m.as_str()))?.clone())))
             .collect();
-        let (d, s) = (rs[0].domain.clone(), rs[0].setting.clone());
-        let published = lines(&d, rs);
         figures.push((
             format!("curves_{key}"),
             format!("{d} / {s}"),
             curves,
-            published,
+            lines(d, rs),
         ));
     }
     let domains: BTreeSet<&str> = results.iter().map(|r| r.domain.as_str()).collect();
@@ -400,25 +404,21 @@ pub fn write_figures(
         if settings.len() < 2 {
             continue;
         }
-        let mut curves = Vec::new();
-        for m in &ms {
-            for s in &settings {
-                let mine: Vec<&GroupResult> = rs
-                    .iter()
-                    .copied()
-                    .filter(|r| &r.method == m && r.setting == *s)
-                    .collect();
-                if !mine.is_empty() {
-                    curves.push((format!("{m} / {s}"), iqm_curve(&mine, curve_boot)));
-                }
-            }
-        }
-        let published = lines(d, &rs);
+        let curves = ms
+            .iter()
+            .flat_map(|m| settings.iter().map(move |s| (m, *s)))
+            .filter_map(|(m, s)| {
+                Some((
+                    format!("{m} / {s}"),
+                    curve_of.get(&(d, s, m.as_str()))?.clone(),
+                ))
+            })
+            .collect();
         figures.push((
             format!("curves_{d}"),
             format!("{d}: every setting"),
             curves,
-            published,
+            lines(d, &rs),
         ));
     }
     let mut written = Vec::new();
