@@ -15,7 +15,7 @@
 //!   ([`Pass`]); the passes on the autodiff graph always, those off it (z mixing, the target) only in the
 //!   reference's train mode ([`Schedule::dropout`]).
 
-use burn::module::{AutodiffModule, Module};
+use burn::module::AutodiffModule;
 use burn::prelude::Backend;
 use burn::tensor::backend::AutodiffBackend;
 
@@ -128,7 +128,6 @@ impl Schedule {
     where
         B: AutodiffBackend,
         M: AutodiffModule<B>,
-        M::InnerModule: Module<B::InnerBackend>,
     {
         if self.every_pass() {
             polyak_trainable(target, online, tau)
