@@ -612,6 +612,23 @@ fn stratified_bootstrap_intervals_equal_the_enumerated_distribution() {
     );
 }
 
+/// `fbm report --scores SCORES --out OUT` with `extra` arguments.
+fn report_scores(
+    scores: &std::path::Path,
+    out: &std::path::Path,
+    extra: &[&str],
+) -> std::process::Output {
+    let mut args = vec![
+        "report",
+        "--scores",
+        scores.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    fbm_cmd(&args)
+}
+
 /// `--rename` puts Table 4-mini's two oracles in one column: the ×2.0-trained `mdp_2x` cells become `mdp`,
 /// and Table 3-mini's `mdp` cells (setting `none`) become the interpolation setting `dynamics_1x`, while
 /// another method's `none` is untouched (the `@mdp` filter reads the label before renaming); a rename that
@@ -628,20 +645,8 @@ fn rename_relabels_methods_and_settings_before_the_statistics() {
     ];
     std::fs::write(&f, one_task_csv(&cells)).unwrap();
     let run = |extra: &[&str], name: &str| {
-        let out = dir.join(name);
-        let mut args = vec![
-            "report",
-            "--scores",
-            f.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--reps",
-            "200",
-            "--no-figures",
-            "--json",
-        ];
-        args.extend_from_slice(extra);
-        fbm_cmd(&args)
+        let args = [&["--reps", "200", "--no-figures", "--json"], extra].concat();
+        report_scores(&f, &dir.join(name), &args)
     };
     let o = run(
         &[
@@ -714,20 +719,19 @@ fn a_poi_pair_without_records_is_said_and_left_out() {
     )
     .unwrap();
     let out = dir.join("out");
-    let o = fbm_cmd(&[
-        "report",
-        "--scores",
-        f.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--reps",
-        "200",
-        "--no-figures",
-        "--poi",
-        "fbm:fb",
-        "--poi",
-        "fb:hilp",
-    ]);
+    let o = report_scores(
+        &f,
+        &out,
+        &[
+            "--reps",
+            "200",
+            "--no-figures",
+            "--poi",
+            "fbm:fb",
+            "--poi",
+            "fb:hilp",
+        ],
+    );
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     assert!(
@@ -775,19 +779,8 @@ fn curve_figures_draw_the_published_score_and_one_per_domain_figure() {
     .unwrap();
     let report = |extra: &[&str], name: &str| {
         let out = dir.join(name);
-        let mut args = vec![
-            "report",
-            "--scores",
-            f.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--reps",
-            "100",
-            "--curve-reps",
-            "100",
-        ];
-        args.extend_from_slice(extra);
-        let o = fbm_cmd(&args);
+        let args = [&["--reps", "100", "--curve-reps", "100"], extra].concat();
+        let o = report_scores(&f, &out, &args);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         out
     };

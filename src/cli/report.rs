@@ -38,9 +38,9 @@ pub(crate) struct ReportArgs {
     #[arg(long)]
     reference: Option<PathBuf>,
     /// Relabel records before the statistics, as `FIELD:FROM=TO` or `FIELD@METHOD:FROM=TO` with FIELD `method`
-    /// or `setting` (repeatable, applied in order): Table 4-mini puts its oracles in one column with
-    /// `--rename method:mdp_2x=mdp --rename setting@mdp:none=dynamics_1x`. A rename that matches no record is
-    /// said on stderr.
+    /// or `setting` (repeatable, applied in order): Table 4-mini sets Table 3-mini's oracle cells beside its
+    /// own as the interpolation oracle with `--rename setting@mdp:none=dynamics_1x`. A rename that matches no
+    /// record is said on stderr.
     #[arg(long)]
     rename: Vec<fbm::report::Rename>,
     /// Skip the figures.
