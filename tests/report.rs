@@ -373,38 +373,29 @@ fn reference_means_stand_beside_the_cells_in_the_papers_column_order() {
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(meta["reference"], reference.to_str().unwrap());
-    // bad reference files, and a reference beside normalised scores, are refused before any folder is made
+    // bad reference files are refused before any folder is made
     let bad = [
         (
             "nan_mean.csv",
             "method,domain,setting,task,mean\nfb,walker,noisy,stand,abc\n",
             "nan_mean.csv:2: mean 'abc' is not a finite number",
-            false,
         ),
         (
             "twice.csv",
             "method,domain,setting,task,mean\nfb,walker,noisy,stand,1\nfb,walker,noisy,stand,2\n",
             "twice.csv:3: fb walker noisy stand is given a second time",
-            false,
         ),
         (
             "nomean.csv",
             "method,domain,setting,task\nfb,walker,noisy,stand\n",
             "nomean.csv:1: missing column 'mean'",
-            false,
-        ),
-        (
-            "fine.csv",
-            "method,domain,setting,task,mean\nfb,walker,noisy,stand,1\n",
-            "cannot stand beside scores normalised by mdp",
-            true,
         ),
     ];
-    for (name, body, want, normalise) in bad {
+    for (name, body, want) in bad {
         let r = dir.join(name);
         std::fs::write(&r, body).unwrap();
         let out = dir.join(format!("out_{name}"));
-        let mut args = vec![
+        let args = [
             "report",
             "--scores",
             f.to_str().unwrap(),
@@ -414,15 +405,87 @@ fn reference_means_stand_beside_the_cells_in_the_papers_column_order() {
             "--reference",
             r.to_str().unwrap(),
         ];
-        if normalise {
-            args.extend(["--normalise-by", "mdp"]);
-        }
         let o = fbm_cmd(&args);
         assert_eq!(o.status.code(), Some(1), "{name}");
         let err = String::from_utf8_lossy(&o.stderr);
         assert!(err.contains(want), "{name}: {err}");
         assert!(!out.exists(), "{name}: no report folder on failure");
     }
+}
+
+/// The paper's figures show scores divided by its oracle's: with `--normalise-by mdp`, each published cell
+/// is divided by the published oracle's mean on the same task (here its one setting, `none`, as the report
+/// matches its own groups), its std by the same mean, an `overall` row by the oracle's `overall`; a cell
+/// with no published oracle is left out of the count. The figures carry the same ratios: a dashed line per
+/// method on the curves, a diamond per interval on the aggregate figure.
+#[test]
+fn a_normalised_report_divides_the_reference_by_its_oracle() {
+    let dir = tmpdir("reference_normalised");
+    let f = dir.join("scores.csv");
+    std::fs::write(
+        &f,
+        one_task_csv(&[("mdp", "none", 900.0), ("fb", "noisy", 450.0)]),
+    )
+    .unwrap();
+    let reference = dir.join("paper.csv");
+    std::fs::write(
+        &reference,
+        "method,domain,setting,task,mean,std\nmdp,walker,none,stand,800,40\nmdp,walker,none,overall,600,\n\
+         fb,walker,noisy,stand,200,40\nfb,walker,noisy,overall,300,\nhilp,cheetah,noisy,run,5,1\n",
+    )
+    .unwrap();
+    let out = dir.join("report");
+    let o = report_scores(
+        &f,
+        &out,
+        &[
+            "--reps",
+            "100",
+            "--curve-reps",
+            "50",
+            "--normalise-by",
+            "mdp",
+            "--reference",
+            reference.to_str().unwrap(),
+        ],
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("4 of its 4 published cells"), "{err}");
+    let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    for want in [
+        "| walker | noisy | stand | **0.50 ± 0.00** (0.25 ± 0.05) | – |",
+        "| walker | none | stand | – | **1.00 ± 0.00** (1.00 ± 0.05) |",
+        "| walker | noisy | **IQM (95% CI)** | **0.50 [0.50, 0.50]** (0.50) | – |",
+        "over the published oracle's",
+    ] {
+        assert!(md.contains(want), "missing {want:?} in\n{md}");
+    }
+    let curves = std::fs::read_to_string(out.join("curves_walker_noisy.svg")).unwrap();
+    assert!(curves.contains("paper: fb / noisy (0.50)"), "{curves}");
+    // a diamond (a polyline) on each of the two (method, group) intervals the reference has, and one in
+    // the legend; none without a reference
+    let legend = |svg: &str| svg.lines().any(|l| l.trim() == "paper");
+    let polylines = |svg: &str| svg.matches("<polyline").count();
+    let aggregate = std::fs::read_to_string(out.join("aggregate.svg")).unwrap();
+    assert!(legend(&aggregate));
+    let plain = dir.join("plain");
+    let o = report_scores(
+        &f,
+        &plain,
+        &[
+            "--reps",
+            "100",
+            "--curve-reps",
+            "50",
+            "--normalise-by",
+            "mdp",
+        ],
+    );
+    assert!(o.status.success());
+    let without = std::fs::read_to_string(plain.join("aggregate.svg")).unwrap();
+    assert!(!legend(&without));
+    assert_eq!(polylines(&aggregate), polylines(&without) + 3);
 }
 
 /// Two run directories of the same run (a sweep re-run, or one run on two backends) are refused, naming both;

@@ -33,8 +33,10 @@ pub(crate) struct ReportArgs {
     /// with no record is said on stderr and left out.
     #[arg(long)]
     poi: Vec<String>,
-    /// A published table to set beside this one in tables.md: columns method,domain,setting,task,mean[,std]
-    /// (task `overall` for a group's all-task score), e.g. results/paper/table3.csv, the paper's Table 3.
+    /// A published table to set beside this one in tables.md, as dashed lines on the curve figures and as
+    /// diamonds on the aggregate figure: columns method,domain,setting,task,mean[,std] (task `overall` for a
+    /// group's all-task score), e.g. results/paper/table3.csv, the paper's Table 3. With --normalise-by, each
+    /// published score is divided by the published oracle's (the paper's figures' units).
     #[arg(long)]
     reference: Option<PathBuf>,
     /// Relabel records before the statistics, as `FIELD:FROM=TO` or `FIELD@METHOD:FROM=TO` with FIELD `method`

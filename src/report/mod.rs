@@ -466,7 +466,8 @@ pub struct ReportOptions<'a> {
     /// `(A, B)`: the probability that A improves on B.
     pub poi: Vec<(String, String)>,
     pub figures: bool,
-    /// A published table whose means `tables.md` sets beside this report's (raw returns only).
+    /// A published table whose means `tables.md` and the figures set beside this report's (divided by its own
+    /// oracle's when the report is normalised).
     pub reference: Option<Reference>,
 }
 
@@ -489,13 +490,11 @@ pub fn write_report(
     out: &Path,
     o: &ReportOptions,
 ) -> Result<ReportOutput, ReportError> {
-    if let (Some(o), Some(r)) = (o.normalise_by, &o.reference) {
-        return Err(ReportError::Protocol(format!(
-            "--reference {} holds published returns, which cannot stand beside scores normalised by {o}: \
-             give one of --reference and --normalise-by",
-            r.label
-        )));
-    }
+    // normalised scores stand beside the published table in the same units
+    let reference = match (o.normalise_by, &o.reference) {
+        (Some(n), Some(r)) => Some(r.normalised_by(n)),
+        (_, r) => r.clone(),
+    };
     let t = std::time::Instant::now();
     let scores = Scores::from_records(records);
     let results = evaluate(&scores, o.normalise_by)?;
@@ -517,7 +516,7 @@ pub fn write_report(
         .collect::<Result<Vec<_>, _>>()?;
     let stats_s = t.elapsed().as_secs_f64();
     let norm = o.normalise_by;
-    let (tables, cited) = tables_md(&results, &summary, norm, o.reference.as_ref());
+    let (tables, cited) = tables_md(&results, &summary, norm, reference.as_ref());
     let files = crate::atomic::replace_dir(
         out,
         |tmp| -> Result<Vec<String>, ReportError> {
@@ -549,7 +548,7 @@ pub fn write_report(
                         reps: o.curve_reps.max(1),
                         ..o.boot
                     },
-                    o.reference.as_ref(),
+                    reference.as_ref(),
                 )?);
             }
             Ok(files)
@@ -557,7 +556,7 @@ pub fn write_report(
         io_err,
     )?;
     Ok(ReportOutput {
-        reference_cited: o.reference.as_ref().map(|r| (cited, r.cells.len())),
+        reference_cited: reference.as_ref().map(|r| (cited, r.cells.len())),
         summary,
         poi,
         files,

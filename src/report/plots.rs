@@ -1,6 +1,8 @@
 //! Figures as SVG and PNG (plotters): IQM learning curves with bootstrap CI bands, and aggregate interval
 //! plots in the manner of the paper's Figures 3 and 4. With a reference (`--reference`), each curve figure
-//! draws the published all-task score of each method it shows as a dashed line.
+//! draws the published all-task score of each method it shows as a dashed line, and the aggregate figure
+//! marks each (method, domain/setting) interval with the published score as a diamond; a normalised report
+//! gets the reference already divided by its oracle (`Reference::normalised_by`).
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -193,11 +195,15 @@ fn draw_curves<DB: DrawingBackend>(
     root.present().map_err(plot_err)
 }
 
+/// A published score marked on the aggregate figure: its method, its group (`domain/setting`) and value.
+type Mark = (String, String, f64);
+
 fn draw_intervals<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     x_desc: &str,
     rows: &[SummaryRow],
     methods: &[String],
+    marks: &[Mark],
 ) -> Result<(), ReportError> {
     root.fill(&WHITE).map_err(plot_err)?;
     let mut groups: Vec<String> = rows
@@ -216,6 +222,7 @@ fn draw_intervals<DB: DrawingBackend>(
     let hi = rows
         .iter()
         .map(|r| r.ci_high)
+        .chain(marks.iter().map(|m| m.2))
         .fold(f64::NEG_INFINITY, f64::max);
     let span = (hi - lo).max(1e-6);
     let n = groups.len() as f64;
@@ -247,9 +254,11 @@ fn draw_intervals<DB: DrawingBackend>(
         .draw()
         .map_err(plot_err)?;
     let k = methods.len().max(1) as f64;
+    // the height of method `mi`'s row in group `gi` ("all" on top)
+    let row_y = |gi: usize, mi: usize| (n - 1.0 - gi as f64) + 0.35 - 0.7 * (mi as f64 + 0.5) / k;
     for (mi, m) in methods.iter().enumerate() {
         let color = palette(mi);
-        let offset = |gi: usize| (n - 1.0 - gi as f64) + 0.35 - 0.7 * (mi as f64 + 0.5) / k;
+        let offset = |gi: usize| row_y(gi, mi);
         let mine: Vec<(usize, &SummaryRow)> = rows
             .iter()
             .filter(|r| &r.method == m)
@@ -277,6 +286,29 @@ fn draw_intervals<DB: DrawingBackend>(
                 PathElement::new(vec![(r.iqm, y - h), (r.iqm, y + h)], BLACK.stroke_width(2))
             }))
             .map_err(plot_err)?;
+    }
+    // the published scores: a hollow black diamond on each method's row of its group
+    let at: Vec<(f64, f64)> = marks
+        .iter()
+        .filter_map(|(m, g, x)| {
+            let mi = methods.iter().position(|c| c == m)?;
+            let gi = groups.iter().position(|c| c == g)?;
+            Some((*x, row_y(gi, mi)))
+        })
+        .collect();
+    if !at.is_empty() {
+        let diamond = |r: i32| vec![(0, -r), (r, 0), (0, r), (-r, 0), (0, -r)];
+        chart
+            .draw_series(
+                at.into_iter().map(|p| {
+                    EmptyElement::at(p) + PathElement::new(diamond(7), BLACK.stroke_width(2))
+                }),
+            )
+            .map_err(plot_err)?
+            .label("paper")
+            .legend(move |(x, y)| {
+                EmptyElement::at((x + 10, y)) + PathElement::new(diamond(6), BLACK.stroke_width(2))
+            });
     }
     chart
         .configure_series_labels()
@@ -307,8 +339,9 @@ fn published(r: &Reference, method: &str, domain: &str, setting: &str) -> Option
 /// Writes `curves_all`, `curves_<domain>_<setting>`, `curves_<domain>` (a domain with two or more settings:
 /// one curve per method and setting) and `aggregate` figures (SVG and PNG) into `dir`. With `reference`,
 /// a curve figure of one domain draws, for each method it shows, the published all-task score in each of
-/// its settings and in `none` (the paper's true-state MDP, where its oracle sits) as a dashed line.
-/// Returns the files written.
+/// its settings and in `none` (the paper's true-state MDP, where its oracle sits) as a dashed line, and the
+/// aggregate figure a diamond at the published score of each (method, domain/setting) it shows. Returns the
+/// files written.
 pub fn write_figures(
     dir: &Path,
     results: &[GroupResult],
@@ -333,7 +366,7 @@ pub fn write_figures(
     }
     // the published lines of one domain's figure: each shown method in each of `settings` and in `none`
     let lines = |domain: &str, shown: &[&GroupResult]| -> Vec<Line> {
-        let Some(r) = reference.filter(|_| !normalised) else {
+        let Some(r) = reference else {
             return Vec::new();
         };
         let mut keys: Vec<(String, String)> = shown
@@ -349,7 +382,14 @@ pub fn write_figures(
         keys.dedup();
         keys.into_iter()
             .filter_map(|(m, s)| {
-                published(r, &m, domain, &s).map(|y| (format!("paper: {m} / {s} ({y:.0})"), y, m))
+                published(r, &m, domain, &s).map(|y| {
+                    let v = if normalised {
+                        format!("{y:.2}")
+                    } else {
+                        format!("{y:.0}")
+                    };
+                    (format!("paper: {m} / {s} ({v})"), y, m)
+                })
             })
             .collect()
     };
@@ -453,17 +493,32 @@ pub fn write_figures(
     } else {
         "return"
     };
+    // the published score beside each (method, domain/setting) interval
+    let marks: Vec<Mark> = reference
+        .map(|r| {
+            summary
+                .iter()
+                .filter_map(|row| {
+                    let (d, st) = row.group.split_once('/')?;
+                    let x = published(r, &row.method, d, st)?;
+                    Some((row.method.clone(), row.group.clone(), x))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
     draw_intervals(
         SVGBackend::new(&dir.join("aggregate.svg"), size).into_drawing_area(),
         x_desc,
         summary,
         &ms,
+        &marks,
     )?;
     draw_intervals(
         BitMapBackend::new(&dir.join("aggregate.png"), size).into_drawing_area(),
         x_desc,
         summary,
         &ms,
+        &marks,
     )?;
     written.push("aggregate.svg".into());
     written.push("aggregate.png".into());

@@ -33,6 +33,49 @@ impl Reference {
             .get(&(method.into(), domain.into(), setting.into(), task.into()))
             .copied()
     }
+
+    /// The reference in the units of a report normalised by `oracle` (`--normalise-by`): each published
+    /// cell divided by the published oracle's mean of the same domain and task, in the same setting or, where
+    /// the oracle has one setting on that domain (the paper's Table 3: `none`), in that one, as the report
+    /// matches its own groups; a group's `overall` row by the oracle's `overall`. A standard deviation is
+    /// divided by the same mean. Cells without a published oracle counterpart are left out. The paper
+    /// aggregates normalised task scores by an IQM over seeds and tasks, which its table does not hold, so an
+    /// `overall` ratio is its all-task score over its oracle's, not that IQM.
+    pub fn normalised_by(&self, oracle: &str) -> Reference {
+        let mut oracle_settings: BTreeMap<&str, Vec<&str>> = BTreeMap::new();
+        for (m, d, s, _) in self.cells.keys() {
+            if m == oracle {
+                let v = oracle_settings.entry(d.as_str()).or_default();
+                if !v.contains(&s.as_str()) {
+                    v.push(s.as_str());
+                }
+            }
+        }
+        let divisor = |d: &str, s: &str, t: &str| -> Option<f64> {
+            let own = self.get(oracle, d, s, t);
+            let only = match oracle_settings.get(d).map(Vec::as_slice) {
+                Some([one]) => self.get(oracle, d, one, t),
+                _ => None,
+            };
+            own.or(only).map(|p| p.mean).filter(|m| *m > 0.0)
+        };
+        let cells = self
+            .cells
+            .iter()
+            .filter_map(|((m, d, s, t), p)| {
+                let o = divisor(d, s, t)?;
+                let q = Published {
+                    mean: p.mean / o,
+                    std: p.std.map(|sd| sd / o),
+                };
+                Some(((m.clone(), d.clone(), s.clone(), t.clone()), q))
+            })
+            .collect();
+        Reference {
+            label: format!("{}, divided by its {oracle}", self.label),
+            cells,
+        }
+    }
 }
 
 /// The task name of a group's all-task score in a reference file.

@@ -28,8 +28,13 @@ pub fn tables_md(
     };
     if let Some(r) = reference {
         out += &format!(
-            "In parentheses: the published mean (± std over its seeds, where given) of the same cell (`{}`).\n\n",
-            r.label
+            "In parentheses: the published mean (± std over its seeds, where given) of the same cell (`{}`{}).\n\n",
+            r.label,
+            if normalised.is_some() {
+                "; a task's published mean over the published oracle's on that task, an IQM row's published all-task score over the oracle's"
+            } else {
+                ""
+            }
         );
     }
     out += &format!("| environment | setting | task | {} |\n", ms.join(" | "));
@@ -55,6 +60,9 @@ pub fn tables_md(
                 .borrow_mut()
                 .insert((m.to_string(), d.to_string(), s.to_string(), t.to_string()));
             match p.std {
+                // a published return as published; a ratio to two places, as the report's own
+                Some(sd) if normalised.is_some() => format!(" ({:.2} ± {sd:.2})", p.mean),
+                None if normalised.is_some() => format!(" ({:.2})", p.mean),
                 Some(sd) => format!(" ({} ± {sd})", p.mean),
                 None => format!(" ({})", p.mean),
             }
