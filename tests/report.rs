@@ -121,6 +121,7 @@ fn protocol_selects_steps_and_aggregates_as_specified() {
         &results,
         "fbm",
         "fb",
+        None,
         Bootstrap {
             reps: 500,
             ci: 0.95,
@@ -810,6 +811,64 @@ fn a_poi_pair_without_records_is_said_and_left_out() {
         (Some("fb"), Some("hilp"))
     );
     assert_eq!(poi[0]["probability"].as_f64(), Some(1.0));
+}
+
+/// Table 4 reads P(A > B) per dynamics setting: a pair whose methods share two settings gets, after the
+/// pooled value, one per setting over that setting's columns. Here fb beats hilp in every episode at ×1.0
+/// and loses in every one at ×2.0, so the two are 1 and 0 and the pooled one (two columns) 0.5.
+#[test]
+fn a_poi_pair_is_also_given_per_setting() {
+    let dir = tmpdir("poi_settings");
+    let f = dir.join("scores.csv");
+    std::fs::write(
+        &f,
+        one_task_csv(&[
+            ("fb", "dynamics_1x", 100.0),
+            ("hilp", "dynamics_1x", 50.0),
+            ("fb", "dynamics_2x", 50.0),
+            ("hilp", "dynamics_2x", 100.0),
+        ]),
+    )
+    .unwrap();
+    let out = dir.join("out");
+    let o = report_scores(
+        &f,
+        &out,
+        &["--reps", "200", "--no-figures", "--poi", "fb:hilp"],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("P(fb > hilp) in dynamics_2x = 0.000"),
+        "{stdout}"
+    );
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let got: Vec<(Option<&str>, Option<f64>, Option<u64>)> = meta["probability_of_improvement"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| {
+            (
+                p["setting"].as_str(),
+                p["probability"].as_f64(),
+                p["columns"].as_u64(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        got,
+        [
+            (None, Some(0.5), Some(2)),
+            (Some("dynamics_1x"), Some(1.0), Some(1)),
+            (Some("dynamics_2x"), Some(0.0), Some(1)),
+        ]
+    );
+    let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    assert!(
+        md.contains("| fb | hilp | dynamics_1x | 1.000 [1.000, 1.000] | 1 |"),
+        "{md}"
+    );
 }
 
 /// The scale probe's figure: probe cells are the oracle in settings named after the factor changed, so

@@ -29,7 +29,8 @@ pub(crate) struct ReportArgs {
     /// Seed of the bootstrap.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Probability of improvement of method A over method B, as `A:B` (repeatable). A pair naming a method
+    /// Probability of improvement of method A over method B, as `A:B` (repeatable): over every task column
+    /// both have, and over each setting's where they share two or more settings. A pair naming a method
     /// with no record is said on stderr and left out.
     #[arg(long)]
     poi: Vec<String>,
@@ -200,8 +201,12 @@ pub(crate) fn report(a: ReportArgs) -> Result<()> {
             );
         }
         for p in &poi {
+            let within = p
+                .setting
+                .as_ref()
+                .map_or(String::new(), |s| format!(" in {s}"));
             println!(
-                "P({} > {}) = {:.3} [{:.3}, {:.3}] over {} task columns",
+                "P({} > {}){within} = {:.3} [{:.3}, {:.3}] over {} task columns",
                 p.a, p.b, p.probability, p.ci_low, p.ci_high, p.columns
             );
         }

@@ -381,11 +381,13 @@ pub fn summary(results: &[GroupResult], b: Bootstrap) -> Vec<SummaryRow> {
     rows
 }
 
-/// P(A > B) over every (domain, setting, task) column both methods have, with a 2,000-replicate interval.
+/// P(A > B) over every (domain, setting, task) column both methods have, with a 2,000-replicate interval;
+/// with `setting`, over that setting's columns only (every domain's).
 #[derive(Clone, Debug, Serialize)]
 pub struct Improvement {
     pub a: String,
     pub b: String,
+    pub setting: Option<String>,
     pub probability: f64,
     pub ci_low: f64,
     pub ci_high: f64,
@@ -396,10 +398,12 @@ pub fn improvement(
     results: &[GroupResult],
     a: &str,
     b_name: &str,
+    setting: Option<&str>,
     b: Bootstrap,
 ) -> Result<Improvement, ReportError> {
     let (mut xa, mut xb) = (Vec::new(), Vec::new());
-    for ra in results.iter().filter(|r| r.method == a) {
+    let in_setting = |r: &&GroupResult| setting.is_none_or(|s| r.setting == s);
+    for ra in results.iter().filter(|r| r.method == a).filter(in_setting) {
         if let Some(rb) = results
             .iter()
             .find(|r| r.method == b_name && r.domain == ra.domain && r.setting == ra.setting)
@@ -414,18 +418,37 @@ pub fn improvement(
     }
     if xa.is_empty() {
         return Err(ReportError::Protocol(format!(
-            "probability of improvement: methods '{a}' and '{b_name}' share no task"
+            "probability of improvement: methods '{a}' and '{b_name}' share no task{}",
+            setting.map_or(String::new(), |s| format!(" in setting {s}"))
         )));
     }
     let i = stats::probability_of_improvement_ci(&xa, &xb, b);
     Ok(Improvement {
         a: a.into(),
         b: b_name.into(),
+        setting: setting.map(String::from),
         probability: i.point,
         ci_low: i.low,
         ci_high: i.high,
         columns: xa.len(),
     })
+}
+
+/// The settings in which both methods have a group on the same domain.
+fn shared_settings(results: &[GroupResult], a: &str, b: &str) -> Vec<String> {
+    let of = |m: &str| -> BTreeSet<(&str, &str)> {
+        results
+            .iter()
+            .filter(|r| r.method == m)
+            .map(|r| (r.domain.as_str(), r.setting.as_str()))
+            .collect()
+    };
+    of(a)
+        .intersection(&of(b))
+        .map(|(_, s)| s.to_string())
+        .collect::<BTreeSet<_>>()
+        .into_iter()
+        .collect()
 }
 
 pub fn summary_csv(rows: &[SummaryRow]) -> String {
@@ -499,24 +522,26 @@ pub fn write_report(
     let scores = Scores::from_records(records);
     let results = evaluate(&scores, o.normalise_by)?;
     let summary = summary(&results, o.boot);
-    let poi = o
-        .poi
-        .iter()
-        .map(|(x, y)| {
-            improvement(
-                &results,
-                x,
-                y,
-                Bootstrap {
-                    reps: o.poi_reps.max(1),
-                    ..o.boot
-                },
-            )
-        })
-        .collect::<Result<Vec<_>, _>>()?;
+    // each pair over every column both methods share, then, where they share two or more settings, over
+    // each setting's columns (the paper's per-setting reading: Table 4's interpolation and extrapolation)
+    let poi_boot = Bootstrap {
+        reps: o.poi_reps.max(1),
+        ..o.boot
+    };
+    let mut poi = Vec::new();
+    for (x, y) in &o.poi {
+        poi.push(improvement(&results, x, y, None, poi_boot)?);
+        let shared = shared_settings(&results, x, y);
+        if shared.len() >= 2 {
+            for s in &shared {
+                poi.push(improvement(&results, x, y, Some(s), poi_boot)?);
+            }
+        }
+    }
     let stats_s = t.elapsed().as_secs_f64();
     let norm = o.normalise_by;
-    let (tables, cited) = tables_md(&results, &summary, norm, reference.as_ref());
+    let (mut tables, cited) = tables_md(&results, &summary, norm, reference.as_ref());
+    tables += &tables::poi_md(&poi);
     let files = crate::atomic::replace_dir(
         out,
         |tmp| -> Result<Vec<String>, ReportError> {

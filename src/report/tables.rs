@@ -4,7 +4,7 @@ use std::cell::RefCell;
 use std::collections::BTreeSet;
 
 use super::reference::{OVERALL, Reference};
-use super::{GroupResult, SummaryRow, methods, stats};
+use super::{GroupResult, Improvement, SummaryRow, methods, stats};
 
 /// The layout of the paper's Tables 3 and 4: environment × setting × task rows, one column per method in
 /// the paper's order (mean ± std over seeds at the selected step), the best mean of each row in bold, then
@@ -179,6 +179,31 @@ fn curves_md(results: &[GroupResult], ms: &[String], fmt: impl Fn(f64) -> String
             };
         }
         out += "\n";
+    }
+    out
+}
+
+/// The probabilities of improvement (`--poi`), pooled and per setting; empty without any.
+pub fn poi_md(poi: &[Improvement]) -> String {
+    if poi.is_empty() {
+        return String::new();
+    }
+    let mut out = String::from(
+        "\nProbability of improvement P(A > B) at the selected steps, with its 95% stratified-bootstrap CI, over the task \
+         columns (domain, setting, task) both methods have: all of them, then each setting's.\n\n\
+         | A | B | setting | P(A > B) [95% CI] | columns |\n|---|---|---|---|---|\n",
+    );
+    for p in poi {
+        out += &format!(
+            "| {} | {} | {} | {:.3} [{:.3}, {:.3}] | {} |\n",
+            p.a,
+            p.b,
+            p.setting.as_deref().unwrap_or("all"),
+            p.probability,
+            p.ci_low,
+            p.ci_high,
+            p.columns
+        );
     }
     out
 }
