@@ -5,7 +5,8 @@
 # dynamics_2x), beside the paper's Table 4 (results/paper/table4.csv), with P(FB-M > X) per dynamics
 # setting for each baseline; then the same report normalised by each setting's oracle (the units of the
 # paper's Figure for changed dynamics), the paper's scores divided by its own oracle's. The two aggregate
-# figures go to docs/figures/table4_mini_{aggregate,normalised}.png. Usage: scripts/table4_mini_report.sh
+# figures go to docs/figures/table4_mini_{aggregate,normalised}.png, and which of the paper's Table 4
+# statements hold to OUT/statements.md (scripts/table4_statements.py). Usage: scripts/table4_mini_report.sh
 # [OUT] (default reports/table4_mini; extra `fbm report` options after it).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -23,3 +24,5 @@ args=("$results" "${oracles[@]}" --rename setting@mdp:none=dynamics_1x --referen
 mkdir -p docs/figures
 cp "$out/aggregate.png" docs/figures/table4_mini_aggregate.png
 cp "${out}_normalised/aggregate.png" docs/figures/table4_mini_normalised.png
+python3 scripts/table4_statements.py "$out" > "$out/statements.md"
+echo "table4_mini_report: $out, ${out}_normalised, $out/statements.md"

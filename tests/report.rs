@@ -871,6 +871,95 @@ fn a_poi_pair_is_also_given_per_setting() {
     );
 }
 
+/// `scripts/table4_statements.py` reads a report's `summary.csv` and the paper's Table 4 and marks each of
+/// the paper's Table 4 statements per group by disjoint 95% intervals (3 seeds, so no interval is a point).
+/// The fixture puts each verdict in a known place: at ×1.0 FB overlaps the oracle (statement 1 holds),
+/// HILP is below everyone (2 holds), FB-stack is above FB where the paper has it below (3 reversed) and FB-M
+/// below FB-stack (4 reversed); at ×2.0 HILP is above FB (2 reversed), FB-stack above FB as in the paper
+/// (3 holds) and FB-M at or above every baseline (4 holds); on quadruped ×2.0 FB-M is above the oracle
+/// (5 holds); cheetah has no cells (pending), nor does anything have a fourth seed.
+#[test]
+fn table4_statements_are_marked_from_the_intervals() {
+    let dir = tmpdir("statements");
+    let f = dir.join("scores.csv");
+    let mut csv = String::from("method,domain,setting,task,seed,step,episode,return\n");
+    let cells = [
+        ("mdp", "walker", "dynamics_1x", 100.0),
+        ("fb", "walker", "dynamics_1x", 101.0),
+        ("hilp", "walker", "dynamics_1x", 50.0),
+        ("fb_stack", "walker", "dynamics_1x", 200.0),
+        ("fbm", "walker", "dynamics_1x", 150.0),
+        ("mdp", "walker", "dynamics_2x", 100.0),
+        ("fb", "walker", "dynamics_2x", 100.0),
+        ("hilp", "walker", "dynamics_2x", 300.0),
+        ("fb_stack", "walker", "dynamics_2x", 200.0),
+        ("fbm", "walker", "dynamics_2x", 301.0),
+        ("mdp", "quadruped", "dynamics_2x", 100.0),
+        ("fbm", "quadruped", "dynamics_2x", 300.0),
+    ];
+    for (m, d, setting, v) in cells {
+        for seed in 0..3 {
+            for e in 0..4 {
+                let r = v + seed as f64;
+                csv += &format!("{m},{d},{setting},walker_stand,{seed},10,{e},{r}\n");
+            }
+        }
+    }
+    std::fs::write(&f, csv).unwrap();
+    let out = dir.join("report");
+    let o = report_scores(&f, &out, &["--reps", "500", "--no-figures"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let statements = |extra: &[&str]| {
+        let root = env!("CARGO_MANIFEST_DIR");
+        let o = Command::new("python3")
+            .arg(format!("{root}/scripts/table4_statements.py"))
+            .arg(&out)
+            .args(["--reference", &format!("{root}/results/paper/table4.csv")])
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8(o.stdout).unwrap()
+    };
+    let md = statements(&[]);
+    let verdict = |statement: &str, group: &str| -> String {
+        md.lines()
+            .find(|l| {
+                l.starts_with(&format!("| {statement}")) && l.contains(&format!("| {group} |"))
+            })
+            .unwrap_or_else(|| panic!("no row {statement} {group} in\n{md}"))
+            .trim_end_matches(" |")
+            .rsplit(" | ")
+            .next()
+            .unwrap()
+            .to_string()
+    };
+    for (statement, group, want) in [
+        ("1.", "walker/dynamics_1x", "holds"),
+        ("2.", "walker/dynamics_1x", "holds"),
+        ("2.", "walker/dynamics_2x", "reversed"),
+        ("3. FB-stack below FB", "walker/dynamics_1x", "reversed"),
+        ("3. FB-stack above FB", "walker/dynamics_2x", "holds"),
+        ("4.", "walker/dynamics_1x", "reversed"),
+        ("4.", "walker/dynamics_2x", "holds"),
+        ("5.", "quadruped/dynamics_2x", "holds"),
+        (
+            "5.",
+            "cheetah/dynamics_2x",
+            "pending (no FB-M or oracle cells)",
+        ),
+    ] {
+        assert_eq!(verdict(statement, group), want, "{statement} {group}");
+    }
+    // the paper's all-task scores stand beside (FB 637 and the oracle 637 on walker at ×1.0)
+    assert!(md.contains("| FB 637, oracle 637 |"), "{md}");
+    let md = statements(&["--seeds", "4"]);
+    assert!(
+        md.contains("pending (FB 3 of 4 seeds, oracle 3 of 4 seeds)"),
+        "{md}"
+    );
+}
+
 /// The scale probe's figure: probe cells are the oracle in settings named after the factor changed, so
 /// `curves_walker` draws one curve per (method, setting), and with `--reference` every curve figure of the
 /// domain draws the paper's oracle (its `none` row) as a dashed line labelled with its value, on a y axis
