@@ -921,6 +921,60 @@ fn table4_mini_plans_45_cells_and_its_oracle_trains_at_2x() {
     }
 }
 
+/// The combined cells: batch 512 and widths 256 together, 300k updates, on the probe's base data and
+/// evaluation, seed 0, one cell per domain.
+#[test]
+fn the_scale_probe_combined_cells_join_batch_and_widths() {
+    let plan = plan_of("sweeps/scale_probe_combined.toml");
+    assert_eq!(plan.cells.len(), 2);
+    for c in &plan.cells {
+        assert!(
+            c.invalid.is_none() && c.method == "mdp" && c.seed == 0,
+            "{}",
+            c.name
+        );
+        let cfg = cell_config(c);
+        assert_eq!(
+            (
+                cfg.run.steps,
+                cfg.eval.every,
+                cfg.eval.episodes,
+                cfg.eval.labels
+            ),
+            (300_000, 20_000, 10, 10_000),
+            "{}",
+            c.name
+        );
+        assert_eq!(
+            cfg.setting(&cfg.eval_dynamics()[0]),
+            "combined",
+            "{}",
+            c.name
+        );
+        let text = c.config.as_ref().unwrap();
+        let mut want = vec!["batch_size = 512\n".to_string(), "z_dim = 50\n".to_string()];
+        for key in [
+            "preprocessor_dim",
+            "forward_hidden",
+            "backward_hidden",
+            "actor_hidden",
+        ] {
+            want.push(format!("{key} = 256\n"));
+        }
+        want.push(format!("path = \"datasets/{}_rnd_200.parquet\"", c.domain));
+        for line in want {
+            assert!(text.contains(&line), "{}: no `{line}`", c.name);
+        }
+    }
+    assert_eq!(
+        plan.cells
+            .iter()
+            .map(|c| c.domain.as_str())
+            .collect::<Vec<_>>(),
+        ["walker", "quadruped"]
+    );
+}
+
 #[test]
 fn the_scale_probe_changes_one_factor_at_a_time() {
     let plan = plan_of("sweeps/scale_probe.toml");
