@@ -760,3 +760,59 @@ fn goal_prompts_on_a_trained_oracle_beat_a_random_z() {
         );
     }
 }
+
+/// `scripts/label_curve.py` (docs/results.md, the scale probe's evaluation noise) re-evaluates every
+/// checkpoint of a run with more labels. It first checks that `fbm eval` on the first checkpoint, at the
+/// run's own label count, gives the run's `eval.csv` returns exactly, and refuses a run where it does not:
+/// here a tiny run with evaluations at steps 20 and 40, then the same run with one return of its `eval.csv`
+/// changed.
+#[test]
+fn label_curve_reevaluates_each_checkpoint_and_checks_the_first_against_the_run() {
+    let _serial = common::serial();
+    let dir = tmpdir("label_curve");
+    let cfg = dir.join("c.toml");
+    std::fs::write(&cfg, tiny_config(&dir, 40, 20)).unwrap();
+    let run = dir.join("run");
+    common::train(&cfg, &run, &[]);
+    let root = env!("CARGO_MANIFEST_DIR");
+    let curve = |extra: &[&str]| {
+        std::process::Command::new("python3")
+            .arg(format!("{root}/scripts/label_curve.py"))
+            .arg(&run)
+            .args(["--labels", "400", "--fbm", env!("CARGO_BIN_EXE_fbm")])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = dir.join("curve.json");
+    let o = curve(&["--json", out.to_str().unwrap()]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        stdout.contains(
+            "step 20 re-evaluated with the run's labels gives its eval.csv's returns exactly"
+        ),
+        "{stdout}"
+    );
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(j["steps"], serde_json::json!([20, 40]));
+    // the run's own per-task score at step 40 is the IQM of its one episode: that episode's return
+    let csv = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+    let at40: f64 = csv
+        .lines()
+        .find(|l| l.starts_with("40,cheetah_run,0,"))
+        .unwrap()
+        .split(',')
+        .nth(3)
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert_eq!(j["run_iqm"]["40"]["cheetah_run"].as_f64(), Some(at40));
+    // a run whose eval.csv the checkpoint does not reproduce is refused
+    let changed = csv.replacen("20,cheetah_run,0,", "20,cheetah_run,0,1", 1);
+    std::fs::write(run.join("eval.csv"), changed).unwrap();
+    let o = curve(&[]);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("not the run's eval.csv"));
+}
