@@ -487,6 +487,9 @@ fn a_normalised_report_divides_the_reference_by_its_oracle() {
     let without = std::fs::read_to_string(plain.join("aggregate.svg")).unwrap();
     assert!(!legend(&without));
     assert_eq!(polylines(&aggregate), polylines(&without) + 3);
+    // one run per group gives point intervals: each of the four (method, group) rows, "all" included, is
+    // drawn as a dot in its method's colour as well
+    assert_eq!(aggregate.matches("<circle").count(), 4);
 }
 
 /// Two run directories of the same run (a sweep re-run, or one run on two backends) are refused, naming both;

@@ -286,6 +286,14 @@ fn draw_intervals<DB: DrawingBackend>(
                 PathElement::new(vec![(r.iqm, y - h), (r.iqm, y + h)], BLACK.stroke_width(2))
             }))
             .map_err(plot_err)?;
+        // an interval too narrow to see (one seed gives a point) gets a dot in the method's colour
+        chart
+            .draw_series(
+                mine.iter()
+                    .filter(|(_, r)| r.ci_high - r.ci_low < 0.01 * span)
+                    .map(|(gi, r)| Circle::new((r.iqm, offset(*gi)), 5, color.filled())),
+            )
+            .map_err(plot_err)?;
     }
     // the published scores: a hollow black diamond on each method's row of its group
     let at: Vec<(f64, f64)> = marks
