@@ -224,26 +224,24 @@ fn normalise(results: &mut [GroupResult], oracle: &str) -> Result<(), ReportErro
         reference.insert((o.domain.clone(), o.setting.clone()), per_task);
     }
     for r in results.iter_mut() {
-        let key = (r.domain.clone(), r.setting.clone());
-        let per_task = match reference.get(&key) {
-            Some(p) => p,
+        let settings: Vec<&str> = reference
+            .keys()
+            .filter(|(d, _)| *d == r.domain)
+            .map(|(_, s)| s.as_str())
+            .collect();
+        let per_task = match oracle_setting(&settings, &r.setting) {
+            Some(s) => &reference[&(r.domain.clone(), s.to_string())],
+            None if settings.is_empty() => {
+                return Err(ReportError::Protocol(format!(
+                    "--normalise-by {oracle}: no {oracle} runs on {}",
+                    r.domain
+                )));
+            }
             None => {
-                let mut in_domain = reference.iter().filter(|((d, _), _)| *d == r.domain);
-                match (in_domain.next(), in_domain.next()) {
-                    (Some((_, p)), None) => p,
-                    (None, _) => {
-                        return Err(ReportError::Protocol(format!(
-                            "--normalise-by {oracle}: no {oracle} runs on {}",
-                            r.domain
-                        )));
-                    }
-                    _ => {
-                        return Err(ReportError::Protocol(format!(
-                            "--normalise-by {oracle}: {oracle} has several settings on {} but not '{}'",
-                            r.domain, r.setting
-                        )));
-                    }
-                }
+                return Err(ReportError::Protocol(format!(
+                    "--normalise-by {oracle}: {oracle} has several settings on {} but not '{}'",
+                    r.domain, r.setting
+                )));
             }
         };
         for tasks in r
@@ -269,6 +267,17 @@ fn normalise(results: &mut [GroupResult], oracle: &str) -> Result<(), ReportErro
         }
     }
     Ok(())
+}
+
+/// The oracle setting whose scores divide those of `setting` on a domain where the oracle has `settings`:
+/// the same setting, else the domain's only one (Table 3's oracle has only `none`). A normalised report
+/// matches its own groups by it, and its reference's cells (`Reference::normalised_by`).
+pub(crate) fn oracle_setting<'a>(settings: &[&'a str], setting: &str) -> Option<&'a str> {
+    let only = match settings {
+        [one] => Some(*one),
+        _ => None,
+    };
+    settings.iter().copied().find(|s| *s == setting).or(only)
 }
 
 /// The learning curve: per step, the all-task score (mean over tasks per seed, then mean over seeds).

@@ -35,9 +35,9 @@ impl Reference {
     }
 
     /// The reference in the units of a report normalised by `oracle` (`--normalise-by`): each published
-    /// cell divided by the published oracle's mean of the same domain and task, in the same setting or, where
-    /// the oracle has one setting on that domain (the paper's Table 3: `none`), in that one, as the report
-    /// matches its own groups; a group's `overall` row by the oracle's `overall`. A standard deviation is
+    /// cell divided by the published oracle's mean of the same domain and task, in the setting
+    /// `report::oracle_setting` picks (the same one, else the oracle's only one on that domain: the paper's
+    /// Table 3's `none`), as the report matches its own groups; a group's `overall` row by the oracle's `overall`. A standard deviation is
     /// divided by the same mean. Cells without a published oracle counterpart are left out. The paper
     /// aggregates normalised task scores by an IQM over seeds and tasks, which its table does not hold, so an
     /// `overall` ratio is its all-task score over its oracle's, not that IQM.
@@ -52,12 +52,11 @@ impl Reference {
             }
         }
         let divisor = |d: &str, s: &str, t: &str| -> Option<f64> {
-            let own = self.get(oracle, d, s, t);
-            let only = match oracle_settings.get(d).map(Vec::as_slice) {
-                Some([one]) => self.get(oracle, d, one, t),
-                _ => None,
-            };
-            own.or(only).map(|p| p.mean).filter(|m| *m > 0.0)
+            let settings = oracle_settings.get(d).map_or(&[][..], Vec::as_slice);
+            let os = super::oracle_setting(settings, s)?;
+            self.get(oracle, d, os, t)
+                .map(|p| p.mean)
+                .filter(|m| *m > 0.0)
         };
         let cells = self
             .cells
