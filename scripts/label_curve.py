@@ -26,19 +26,21 @@ from collections import defaultdict
 
 
 def iqm(v):
-    """rliable's IQM: the mean of what is left after a quarter of the values (rounded down) is cut from each end."""
+    """rliable's IQM: the mean of what is left after a quarter of the values (rounded down) is cut from each end.
+    Only for the run's own eval.csv, which holds returns alone; checked against `fbm eval`'s on the first
+    checkpoint."""
     v = sorted(v)
     k = int(0.25 * len(v))
     return statistics.fmean(v[k:len(v) - k])
 
 
 def fbm_eval(fbm, ckpt, extra):
-    """(setting, task) -> the episode returns of `fbm eval` on one checkpoint."""
+    """(setting, task) -> (the episode returns, their IQM) of `fbm eval` on one checkpoint."""
     out = subprocess.run([fbm, "eval", "--checkpoint", ckpt, "--json"] + extra, capture_output=True, text=True)
     if out.returncode != 0:
         raise SystemExit(f"fbm eval {ckpt}: {out.stderr.strip()}")
     got = json.loads(out.stdout)
-    return {(t["setting"], t["task"]): t["returns"] for t in got["tasks"]}
+    return {(t["setting"], t["task"]): (t["returns"], t["iqm"]) for t in got["tasks"]}
 
 
 def run_returns(run):
@@ -71,13 +73,16 @@ def main():
         raise SystemExit(f"{a.run}: no checkpoints/step_N folders")
     first = int(ckpts[0].rsplit("_", 1)[1])
     again = fbm_eval(a.fbm, ckpts[0], [])
-    if again != returns[first]:
+    if {k: v for k, (v, _) in again.items()} != returns[first]:
         raise SystemExit(f"{ckpts[0]}: evaluates to {again}, not the run's eval.csv {returns[first]} at step {first}")
+    for k, (v, fbm_iqm) in again.items():
+        if abs(iqm(v) - fbm_iqm) > 1e-9 * max(1.0, abs(fbm_iqm)):
+            raise SystemExit(f"{k}: this script's IQM {iqm(v)} is not fbm eval's {fbm_iqm}")
     base, more = {}, {}
     for c in ckpts:
         step = int(c.rsplit("_", 1)[1])
         base[step] = {k: iqm(v) for k, v in returns[step].items()}
-        more[step] = {k: iqm(v) for k, v in fbm_eval(a.fbm, c, ["--labels", str(a.labels)]).items()}
+        more[step] = {k: q for k, (_, q) in fbm_eval(a.fbm, c, ["--labels", str(a.labels)]).items()}
     steps = sorted(more)
     keys = sorted(more[steps[0]])
     print(f"{a.run}: step {first} re-evaluated with the run's labels gives its eval.csv's returns exactly")
