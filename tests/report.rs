@@ -133,6 +133,90 @@ fn protocol_selects_steps_and_aggregates_as_specified() {
     assert_eq!(p.columns, 2);
 }
 
+/// `--select last` reads each group at its last evaluated step, and the oracle that normalises it too; worked
+/// out by hand from `tidy_csv`'s cells (fbm's best step is 10, its last 20; fb's best and last are both 20).
+#[test]
+fn a_report_read_at_the_last_step_takes_every_group_there() {
+    use fbm::report::{StepRule, evaluate_at};
+    let dir = tmpdir("last");
+    let f = dir.join("scores.csv");
+    std::fs::write(&f, tidy_csv()).unwrap();
+    let records = report::read_scores_csv(&f).unwrap();
+    let scores = Scores::from_records(&records);
+    let last = evaluate_at(&scores, None, StepRule::Last).unwrap();
+    let fbm = last.iter().find(|r| r.method == "fbm").unwrap();
+    assert_eq!(fbm.selected_step, 20);
+    assert_eq!(fbm.task_scores["stand"], vec![300.0, 500.0]);
+    assert_eq!(fbm.task_scores["run"], vec![40.0, 40.0]);
+    let best = evaluate(&scores, None).unwrap();
+    assert_eq!(
+        best.iter()
+            .find(|r| r.method == "fbm")
+            .unwrap()
+            .selected_step,
+        10
+    );
+    // normalised by fbm: at its last step fbm's stand mean is (300 + 500) / 2 = 400, run 40, so fb's stand
+    // at 20 ({300, 100}) becomes {0.75, 0.25} and its run ({50, 70}) {1.25, 1.75}; read at fbm's best step
+    // (stand 500, run 70) they would be {0.6, 0.2} and {0.714.., 1}
+    let norm = evaluate_at(&scores, Some("fbm"), StepRule::Last).unwrap();
+    let fb = norm.iter().find(|r| r.method == "fb").unwrap();
+    assert_eq!(fb.task_scores["stand"], vec![0.75, 0.25]);
+    assert_eq!(fb.task_scores["run"], vec![1.25, 1.75]);
+    // the CLI: the all-task IQM of fbm at step 20 is the IQM of {300, 500, 40, 40} = (40 + 300) / 2 = 170,
+    // the tables say which step rule they used, report.json records it
+    let out = dir.join("report");
+    let o = fbm_cmd(&[
+        "report",
+        "--scores",
+        f.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--reps",
+        "500",
+        "--select",
+        "last",
+        "--json",
+        "--no-figures",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let printed: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let all_fbm = printed
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["method"] == "fbm" && r["group"] == "all")
+        .unwrap();
+    assert_eq!(all_fbm["iqm"], 170.0);
+    let md = std::fs::read_to_string(out.join("tables.md")).unwrap();
+    assert!(md.contains("at each group's last evaluated step"), "{md}");
+    assert!(
+        md.contains("| walker | noisy | fbm | 2 | 285.0 | **220.0** |"),
+        "{md}"
+    );
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(meta["select"], "last");
+    // an unknown rule is refused with the two it knows, and writes nothing
+    let bad = dir.join("bad");
+    let o = fbm_cmd(&[
+        "report",
+        "--scores",
+        f.to_str().unwrap(),
+        "--out",
+        bad.to_str().unwrap(),
+        "--select",
+        "first",
+    ]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("'first': expected `best`") && err.contains("`last`"),
+        "{err}"
+    );
+    assert!(!bad.exists());
+}
+
 fn fbm_cmd(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_fbm"))
         .args(args)

@@ -17,6 +17,11 @@ pub(crate) struct ReportArgs {
     /// Normalise every score by this (oracle, MDP) method's per-task score.
     #[arg(long)]
     normalise_by: Option<String>,
+    /// Which evaluated step each (method, domain, setting) is read at: `best`, the highest all-task score
+    /// (the paper's protocol; optimistic where curves are noisy), or `last`, the last step every run
+    /// evaluated (no selection over evaluations). The oracle that --normalise-by divides by is read the same way.
+    #[arg(long, default_value = "best")]
+    select: fbm::report::StepRule,
     /// Bootstrap replicates of the aggregate CIs.
     #[arg(long, default_value_t = 50_000)]
     reps: usize,
@@ -155,6 +160,7 @@ pub(crate) fn report(a: ReportArgs) -> Result<()> {
     anyhow::ensure!(a.out.file_name().is_some(), "--out must name a folder");
     let options = report::ReportOptions {
         normalise_by: a.normalise_by.as_deref(),
+        select: a.select,
         boot: Bootstrap {
             reps: a.reps.max(1),
             ci: 0.95,

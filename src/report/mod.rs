@@ -3,7 +3,7 @@
 //!
 //! Protocol: per (run, task, step) the IQM over evaluation episodes is the score; per (method, domain,
 //! setting) the selected step is the one where the all-task score (mean over tasks, then mean over seeds) is
-//! highest; task scores are read at that step; tables show mean ± std over seeds; aggregates over tasks,
+//! highest (or, with `StepRule::Last`, the last step every run evaluated); task scores are read at that step; tables show mean ± std over seeds; aggregates over tasks,
 //! domains and settings are IQMs with 95% stratified bootstrap CIs over seeds.
 
 pub mod load;
@@ -87,12 +87,39 @@ impl Scores {
     }
 }
 
+/// Which evaluated step a group's task scores are read at.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StepRule {
+    /// The step with the highest all-task score, ties to the earliest (the paper's protocol, §5.1). With
+    /// noisy curves this picks the luckiest evaluation: an optimistic reading.
+    #[default]
+    Best,
+    /// The last step that every run and task of the group evaluated: no selection over evaluations.
+    Last,
+}
+
+impl std::str::FromStr for StepRule {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "best" => Ok(StepRule::Best),
+            "last" => Ok(StepRule::Last),
+            other => Err(format!(
+                "'{other}': expected `best` (the highest all-task score) or `last` (the last evaluated step)"
+            )),
+        }
+    }
+}
+
 /// What the protocol selected for one group.
 #[derive(Clone, Debug, Serialize)]
 pub struct GroupResult {
     pub method: String,
     pub domain: String,
     pub setting: String,
+    /// The rule that chose `selected_step`.
+    pub rule: StepRule,
     pub selected_step: u64,
     /// task → per-seed scores at the selected step (seed order).
     pub task_scores: BTreeMap<String, Vec<f64>>,
@@ -109,6 +136,15 @@ pub struct GroupResult {
 pub fn evaluate(
     scores: &Scores,
     normalise_by: Option<&str>,
+) -> Result<Vec<GroupResult>, ReportError> {
+    evaluate_at(scores, normalise_by, StepRule::Best)
+}
+
+/// `evaluate` with the step of each group (and of the oracle that normalises it) chosen by `rule`.
+pub fn evaluate_at(
+    scores: &Scores,
+    normalise_by: Option<&str>,
+    rule: StepRule,
 ) -> Result<Vec<GroupResult>, ReportError> {
     // group → run seeds, tasks, steps present per (seed, task)
     let mut groups: BTreeMap<GroupKey, BTreeMap<(u64, String), BTreeMap<u64, f64>>> =
@@ -183,6 +219,7 @@ pub fn evaluate(
             method: g.method.clone(),
             domain: g.domain.clone(),
             setting: g.setting.clone(),
+            rule,
             selected_step: 0,
             task_scores: BTreeMap::new(),
             seeds,
@@ -191,7 +228,7 @@ pub fn evaluate(
         });
     }
     // step selection on raw scores, so that raw and normalised reports agree on the step
-    select(&mut results);
+    select(&mut results, rule);
     if let Some(oracle) = normalise_by {
         normalise(&mut results, oracle)?;
         for r in &mut results {
@@ -294,18 +331,28 @@ fn curve(r: &GroupResult) -> BTreeMap<u64, f64> {
         .collect()
 }
 
-/// Selects each group's step: the highest all-task score, ties to the earliest step.
-fn select(results: &mut [GroupResult]) {
+/// Selects each group's step by `rule`: the highest all-task score, ties to the earliest step, or the last
+/// step (of those every run and task evaluated).
+fn select(results: &mut [GroupResult], rule: StepRule) {
     for r in results {
         r.curve = curve(r);
-        let (best, _) = r
-            .curve
-            .iter()
-            .fold((0u64, f64::NEG_INFINITY), |acc, (s, v)| {
-                if *v > acc.1 { (*s, *v) } else { acc }
-            });
-        r.selected_step = best;
-        r.task_scores = r.per_step[&best].clone();
+        let step = match rule {
+            StepRule::Best => {
+                r.curve
+                    .iter()
+                    .fold((0u64, f64::NEG_INFINITY), |acc, (s, v)| {
+                        if *v > acc.1 { (*s, *v) } else { acc }
+                    })
+                    .0
+            }
+            StepRule::Last => *r
+                .curve
+                .keys()
+                .next_back()
+                .expect("a group has a common step"),
+        };
+        r.selected_step = step;
+        r.task_scores = r.per_step[&step].clone();
     }
 }
 
@@ -491,6 +538,8 @@ pub(crate) fn io_err(path: &Path, error: std::io::Error) -> ReportError {
 pub struct ReportOptions<'a> {
     /// Normalise every score by this (oracle) method's per-task score.
     pub normalise_by: Option<&'a str>,
+    /// Which step each group is read at.
+    pub select: StepRule,
     /// Aggregate CIs, learning-curve bands and probabilities of improvement.
     pub boot: Bootstrap,
     pub curve_reps: usize,
@@ -529,7 +578,7 @@ pub fn write_report(
     };
     let t = std::time::Instant::now();
     let scores = Scores::from_records(records);
-    let results = evaluate(&scores, o.normalise_by)?;
+    let results = evaluate_at(&scores, o.normalise_by, o.select)?;
     let summary = summary(&results, o.boot);
     // each pair over every column both methods share, then, where they share two or more settings, over
     // each setting's columns (the paper's per-setting reading: Table 4's interpolation and extrapolation)
@@ -563,7 +612,7 @@ pub fn write_report(
                 .collect();
             let meta = serde_json::json!({
                 "bootstrap": {"method": "percentile", "ci": o.boot.ci, "reps": o.boot.reps, "seed": o.boot.seed, "stratified_over": "runs within each (domain, setting, task)"},
-                "curve_reps": o.curve_reps, "normalised_by": norm, "records": records.len(), "groups": selected,
+                "curve_reps": o.curve_reps, "normalised_by": norm, "select": o.select, "records": records.len(), "groups": selected,
                 "probability_of_improvement": poi,
                 "reference": o.reference.as_ref().map(|r| &r.label),
             });

@@ -4,7 +4,7 @@ use std::cell::RefCell;
 use std::collections::BTreeSet;
 
 use super::reference::{OVERALL, Reference};
-use super::{GroupResult, Improvement, SummaryRow, methods, stats};
+use super::{GroupResult, Improvement, StepRule, SummaryRow, methods, stats};
 
 /// The layout of the paper's Tables 3 and 4: environment × setting × task rows, one column per method in
 /// the paper's order (mean ± std over seeds at the selected step), the best mean of each row in bold, then
@@ -20,11 +20,15 @@ pub fn tables_md(
 ) -> (String, usize) {
     let ms = methods(results);
     let mut out = String::new();
+    let at = match results.first().map(|r| r.rule) {
+        Some(StepRule::Last) => "last evaluated step (`--select last`)",
+        _ => "selected step (the highest all-task score)",
+    };
     out += &match normalised {
         Some(o) => format!(
-            "Scores normalised by {o} (its per-task mean at its selected step); mean ± std over seeds.\n\n"
+            "Scores normalised by {o} (its per-task mean at its {at}); mean ± std over seeds, at each group's {at}.\n\n"
         ),
-        None => "Returns (mean ± std over seeds) at each method's selected step.\n\n".to_string(),
+        None => format!("Returns (mean ± std over seeds) at each group's {at}.\n\n"),
     };
     if let Some(r) = reference {
         out += &format!(
