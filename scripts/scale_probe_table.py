@@ -34,7 +34,8 @@ def read_report(folder):
     return rows, groups, meta.get("select", "best")
 
 
-def paper_oracle(path="results/paper/table3.csv"):
+def paper_oracle():
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "results", "paper", "table3.csv")
     out = {}
     with open(path) as f:
         for r in csv.DictReader(f):

@@ -1116,3 +1116,108 @@ fn top_y_label(svg: &str) -> f64 {
         })
         .fold(f64::NEG_INFINITY, f64::max)
 }
+
+/// `scripts/scale_probe_table.py` sets a probe report read at the selected step beside the same read at the
+/// last step, with the paper's oracle and each group's cost. Worked out by hand: walker batch, seeds 0 and 1,
+/// walker_stand at steps 0, 10, 20 of 10, 300, 100 and 20, 100, 200 → all-task curve 15, 200, 150, so the
+/// selected step is 10 (IQM of {300, 100} = 200, bootstrap interval over two runs [100, 300]) and the last
+/// 20 (150 [100, 200]); 200 / 637 (the paper's walker oracle) = 0.31; timing.csv's last rows 7,200 s and
+/// 10,800 s → median 2.50 CPU-h. A Table 3-mini oracle run (setting none, relabelled table3_mini, no
+/// timing.csv) costs its train.csv's 3,600 / 1 + 3,600 / 2 = 5,400 s, marked as that estimate (~1.50).
+#[test]
+fn the_scale_probe_table_sets_the_selected_and_last_steps_beside_the_paper() {
+    let dir = tmpdir("probe_table");
+    let probe = dir.join("scale_probe");
+    let mini = dir.join("table3_mini");
+    let run = |folder: &Path, name: &str, setting: &str, seed: u64, values: [f64; 3]| -> PathBuf {
+        let d = folder.join(name);
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(
+            d.join("run.json"),
+            serde_json::json!({"method": "mdp", "domain": "walker", "setting": setting, "seed": seed}).to_string(),
+        )
+        .unwrap();
+        let mut eval = String::from("step,task,episode,return\n");
+        for (step, v) in [0, 10, 20].into_iter().zip(values) {
+            for e in 0..4 {
+                eval += &format!("{step},walker_stand,{e},{v}\n");
+            }
+        }
+        std::fs::write(d.join("eval.csv"), eval).unwrap();
+        d
+    };
+    let b0 = run(
+        &probe,
+        "seed=0__factor=batch",
+        "batch",
+        0,
+        [10.0, 300.0, 100.0],
+    );
+    let b1 = run(
+        &probe,
+        "seed=1__factor=batch",
+        "batch",
+        1,
+        [20.0, 100.0, 200.0],
+    );
+    std::fs::write(
+        b0.join("timing.csv"),
+        "step,seconds,threads\n0,5.0,1\n20,7200.0,1\n",
+    )
+    .unwrap();
+    std::fs::write(
+        b1.join("timing.csv"),
+        "step,seconds,threads\n0,5.0,1\n20,10800.0,1\n",
+    )
+    .unwrap();
+    let m = run(&mini, "seed=0__method=mdp", "none", 0, [50.0, 60.0, 40.0]);
+    std::fs::write(
+        m.join("train.csv"),
+        "step,steps_per_s\n3600,1.0\n7200,2.0\n",
+    )
+    .unwrap();
+    let (best, last) = (dir.join("best"), dir.join("last"));
+    for (out, rule) in [(&best, "best"), (&last, "last")] {
+        let o = fbm_cmd(&[
+            "report",
+            probe.to_str().unwrap(),
+            mini.to_str().unwrap(),
+            "--rename",
+            "setting@mdp:none=table3_mini",
+            "--select",
+            rule,
+            "--reps",
+            "500",
+            "--no-figures",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let table = |a: &Path, b: &Path| {
+        Command::new("python3")
+            .arg(format!(
+                "{}/scripts/scale_probe_table.py",
+                env!("CARGO_MANIFEST_DIR")
+            ))
+            .args([a, b, &probe, &mini])
+            .output()
+            .unwrap()
+    };
+    let o = table(&best, &last);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let md = String::from_utf8(o.stdout).unwrap();
+    let rows: Vec<&str> = md.lines().skip(2).collect();
+    assert_eq!(
+        rows,
+        [
+            "| walker | table3_mini | 1 | 60.0 (one seed) (10) | 40.0 (one seed) (20) | 637 | 0.09 | ~1.50 |",
+            "| walker | batch | 2 | 200.0 [100.0, 300.0] (10) | 150.0 [100.0, 200.0] (20) | 637 | 0.31 | 2.50 |",
+        ],
+        "{md}"
+    );
+    // the two reports in the wrong order are refused
+    let o = table(&last, &best);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--select best"));
+}
