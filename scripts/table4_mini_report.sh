@@ -6,7 +6,8 @@
 # setting for each baseline; then the same report normalised by each setting's oracle (the units of the
 # paper's Figure for changed dynamics), the paper's scores divided by its own oracle's. The two aggregate
 # figures go to docs/figures/table4_mini_{aggregate,normalised}.png, and which of the paper's Table 4
-# statements hold to OUT/statements.md (scripts/table4_statements.py). Usage: scripts/table4_mini_report.sh
+# statements hold to OUT/statements.md (scripts/table4_statements.py); the same report and statements read at
+# each group's last step (`--select last`) to OUT_last. Usage: scripts/table4_mini_report.sh
 # [OUT] (default reports/table4_mini; extra `fbm report` options after it).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -21,8 +22,11 @@ args=("$results" "${oracles[@]}" --rename setting@mdp:none=dynamics_1x --referen
       --poi fbm:fb --poi fbm:hilp --poi fbm:fb_stack --poi fbm:mdp)
 "$fbm" report "${args[@]}" --out "$out" "$@"
 "$fbm" report "${args[@]}" --out "${out}_normalised" --normalise-by mdp "$@"
+# the same read at each group's last step (no maximum over noisy evaluations): do the verdicts depend on it?
+"$fbm" report "${args[@]}" --out "${out}_last" --select last --no-figures "$@"
 mkdir -p docs/figures
 cp "$out/aggregate.png" docs/figures/table4_mini_aggregate.png
 cp "${out}_normalised/aggregate.png" docs/figures/table4_mini_normalised.png
 python3 scripts/table4_statements.py "$out" > "$out/statements.md"
-echo "table4_mini_report: $out, ${out}_normalised, $out/statements.md"
+python3 scripts/table4_statements.py "${out}_last" > "${out}_last/statements.md"
+echo "table4_mini_report: $out, ${out}_normalised, ${out}_last, $out/statements.md, ${out}_last/statements.md"
