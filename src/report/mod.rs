@@ -91,7 +91,7 @@ impl Scores {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum StepRule {
-    /// The step with the highest all-task score, ties to the earliest (the paper's protocol, §5.1). With
+    /// The step with the highest all-task score, ties to the earliest (the paper's protocol, paper §5.1). With
     /// noisy curves this picks the luckiest evaluation: an optimistic reading.
     #[default]
     Best,
