@@ -3,8 +3,9 @@
 //!
 //! Protocol: per (run, task, step) the IQM over evaluation episodes is the score; per (method, domain,
 //! setting) the selected step is the one where the all-task score (mean over tasks, then mean over seeds) is
-//! highest (or, with `StepRule::Last`, the last step every run evaluated); task scores are read at that step; tables show mean ± std over seeds; aggregates over tasks,
-//! domains and settings are IQMs with 95% stratified bootstrap CIs over seeds.
+//! highest (or, with `StepRule::Last`, the last step every run evaluated); task scores are read at that step;
+//! tables show mean ± std over seeds; aggregates over tasks, domains and settings are IQMs with 95%
+//! stratified bootstrap CIs over seeds.
 
 pub mod load;
 pub mod plots;

@@ -20,15 +20,21 @@ pub fn tables_md(
 ) -> (String, usize) {
     let ms = methods(results);
     let mut out = String::new();
-    let at = match results.first().map(|r| r.rule) {
-        Some(StepRule::Last) => "last evaluated step (`--select last`)",
-        _ => "selected step (the highest all-task score)",
+    let (at, rule) = match results.first().map(|r| r.rule) {
+        Some(StepRule::Last) => (
+            "last evaluated step",
+            " (`--select last`: no maximum over evaluations)",
+        ),
+        _ => (
+            "selected step",
+            " (the evaluation with the highest all-task score)",
+        ),
     };
     out += &match normalised {
         Some(o) => format!(
-            "Scores normalised by {o} (its per-task mean at its {at}); mean ± std over seeds, at each group's {at}.\n\n"
+            "Scores normalised by {o}'s per-task mean at its {at}; mean ± std over seeds at each group's {at}{rule}.\n\n"
         ),
-        None => format!("Returns (mean ± std over seeds) at each group's {at}.\n\n"),
+        None => format!("Returns (mean ± std over seeds) at each group's {at}{rule}.\n\n"),
     };
     if let Some(r) = reference {
         out += &format!(
