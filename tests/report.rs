@@ -166,19 +166,18 @@ fn a_report_read_at_the_last_step_takes_every_group_there() {
     // the CLI: the all-task IQM of fbm at step 20 is the IQM of {300, 500, 40, 40} = (40 + 300) / 2 = 170,
     // the tables say which step rule they used, report.json records it
     let out = dir.join("report");
-    let o = fbm_cmd(&[
-        "report",
-        "--scores",
-        f.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--reps",
-        "500",
-        "--select",
-        "last",
-        "--json",
-        "--no-figures",
-    ]);
+    let o = report_scores(
+        &f,
+        &out,
+        &[
+            "--reps",
+            "500",
+            "--select",
+            "last",
+            "--json",
+            "--no-figures",
+        ],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let printed: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let all_fbm = printed
@@ -199,15 +198,7 @@ fn a_report_read_at_the_last_step_takes_every_group_there() {
     assert_eq!(meta["select"], "last");
     // an unknown rule is refused with the two it knows, and writes nothing
     let bad = dir.join("bad");
-    let o = fbm_cmd(&[
-        "report",
-        "--scores",
-        f.to_str().unwrap(),
-        "--out",
-        bad.to_str().unwrap(),
-        "--select",
-        "first",
-    ]);
+    let o = report_scores(&f, &bad, &["--select", "first"]);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
