@@ -671,6 +671,24 @@ fn goal_prompts_are_one_labelled_state_with_reward_one() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The dataset `tests/fixtures/cheetah_oracle` was trained on, collected into `dir` as its README says (its
+/// config names the path it was made at, so callers pass this one with `--dataset`).
+fn oracle_fixture_dataset(dir: &Path) -> std::path::PathBuf {
+    let dataset = dir.join("cheetah_random_20.parquet");
+    common::ok(&fbm(&[
+        "collect",
+        "--domain",
+        "cheetah",
+        "--episodes",
+        "20",
+        "--seed",
+        "0",
+        "--out",
+        dataset.to_str().unwrap(),
+    ]));
+    dataset
+}
+
 /// A goal prompt on a trained oracle gets closer to its goal than a random z does, on the same episodes
 /// (same seed). The model is a committed checkpoint (`tests/fixtures/cheetah_oracle`, its README says how it
 /// was trained: the cheetah oracle, widths 128, batch 256, 20,000 updates on 20 random-action episodes), the
@@ -689,20 +707,8 @@ fn goal_prompts_on_a_trained_oracle_beat_a_random_z() {
     let goals = goals["goals"].as_array().unwrap();
     assert_eq!(goals.len(), 8);
     let dir = tmpdir("goal_oracle");
-    // the fixture's dataset, collected as its README says (its config names the path it was made at)
-    let dataset = dir.join("cheetah_random_20.parquet");
+    let dataset = oracle_fixture_dataset(&dir);
     let ds = dataset.to_str().unwrap();
-    common::ok(&fbm(&[
-        "collect",
-        "--domain",
-        "cheetah",
-        "--episodes",
-        "20",
-        "--seed",
-        "0",
-        "--out",
-        ds,
-    ]));
     // per goal: (final, closest, mean) averaged over the episodes, for the goal's z and a random z
     let mut goal_z = Vec::new();
     let mut random_z = Vec::new();
@@ -815,4 +821,302 @@ fn label_curve_reevaluates_each_checkpoint_and_checks_the_first_against_the_run(
     let o = curve(&[]);
     assert!(!o.status.success());
     assert!(String::from_utf8_lossy(&o.stderr).contains("not the run's eval.csv"));
+}
+
+/// `fbm prompt --values-out` on the trained cheetah oracle (`tests/fixtures/cheetah_oracle`), against the
+/// definitions, from what other outputs of the same prompt record: the rollouts' states (`--states-out`,
+/// whose rewards are relabelled here by the simulator from each physics state), the labelled rows and their
+/// rewards (`--labels-out`) and z (`--save-z`). Per step t of each episode: `reward` is the task reward of
+/// the state the step led to (dataset row t + 1), `return` is Σ_k γ^k r_{t+1+k} summed forwards to the
+/// episode's end, and `q` is min over F's two heads of F(o_t, a_t, z)ᵀ w with o_t the state at row t, a_t
+/// the action that left it (row t + 1 in the dataset layout) and w = mean_k r_k B(s_k) over the labelled
+/// rows, whose √d-normalised direction is z. A HILP run is refused in one sentence naming the checkpoint and
+/// its method, with no file written.
+#[test]
+fn a_prompts_critic_values_are_f_at_the_visited_states_beside_the_returns_earned_from_there() {
+    use burn::backend::Autodiff;
+    use fbm::agents::core::nets::Rows;
+    let _serial = common::serial();
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/cheetah_oracle");
+    let dir = tmpdir("values_out");
+    let dataset = oracle_fixture_dataset(&dir);
+    let (values, states, labels, zfile) = (
+        dir.join("values.csv"),
+        dir.join("states.parquet"),
+        dir.join("labels.csv"),
+        dir.join("z.json"),
+    );
+    let p = |x: &Path| x.to_str().unwrap().to_string();
+    let out = fbm(&[
+        "prompt",
+        "--checkpoint",
+        &p(&fixture),
+        "--task",
+        "cheetah_run",
+        "--episodes",
+        "2",
+        "--labels",
+        "2000",
+        "--dataset",
+        &p(&dataset),
+        "--values-out",
+        &p(&values),
+        "--states-out",
+        &p(&states),
+        "--labels-out",
+        &p(&labels),
+        "--save-z",
+        &p(&zfile),
+        "--json",
+    ]);
+    ok(&out);
+    let j = json(&out);
+    // the run's FB discount, the paper's 0.98 (its config leaves agent.discount at the default)
+    assert_eq!(j["values"]["discount"].as_f64(), Some(0.98));
+    let gamma = 0.98f64;
+    // values.csv: episode,t,q,reward,return
+    let text = std::fs::read_to_string(&values).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("episode,t,q,reward,return"));
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split(',').map(|x| x.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len(), 2 * 1000);
+    let ds = fbm::data::store::load(&states).unwrap();
+    assert_eq!(ds.episodes(), 2);
+    let mut sim = Simulator::new(Domain::Cheetah, Dynamics::default()).unwrap();
+    let k = Domain::Cheetah
+        .task_names()
+        .iter()
+        .position(|t| *t == "run")
+        .unwrap();
+    // the model, loaded here, and w from the labelled rows of the run's dataset (B reads true states)
+    let ck = fixture.join("checkpoints/latest");
+    let cfg_text = std::fs::read_to_string(ck.join("config.toml")).unwrap();
+    let c: toml::Table = toml::from_str(&cfg_text).unwrap();
+    let section = c["agent"].as_table().unwrap().clone();
+    let fb_cfg = fbm::agents::AgentConfig::parse("mdp".parse().unwrap(), &section).unwrap();
+    let dims = Dims {
+        obs: 17,
+        act: 6,
+        goal: 17,
+    };
+    let dev = Default::default();
+    let agent = fbm::agents::fb::agent::load_fb_agent::<Autodiff<I>>(
+        fb_cfg.as_fb().unwrap(),
+        dims,
+        &ck,
+        &dev,
+    )
+    .unwrap();
+    let m = &agent.model;
+    let train_ds = fbm::data::store::load(&dataset).unwrap();
+    let labelled: Vec<(usize, f64)> = std::fs::read_to_string(&labels)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let (r, w) = l.split_once(',').unwrap();
+            (r.parse().unwrap(), w.parse().unwrap())
+        })
+        .collect();
+    assert_eq!(labelled.len(), 2000);
+    let d = m.z_dim;
+    let mut w = vec![0.0f64; d];
+    for &(row, r) in &labelled {
+        let b = m.backward(Rows::new(train_ds.obs_row(row), 17), &dev);
+        for (acc, x) in w.iter_mut().zip(&b) {
+            *acc += r * *x as f64 / labelled.len() as f64;
+        }
+    }
+    let norm = w.iter().map(|x| x * x).sum::<f64>().sqrt();
+    let z: Vec<f32> =
+        serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(&zfile).unwrap())
+            .unwrap()["z"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect();
+    for (zi, wi) in z.iter().zip(&w) {
+        let want = wi * (d as f64).sqrt() / norm;
+        assert!(
+            (*zi as f64 - want).abs() < 1e-4,
+            "z is not √d·w/|w|: {zi} vs {want}"
+        );
+    }
+    let w32: Vec<f32> = w.iter().map(|&x| x as f32).collect();
+    for e in 0..2 {
+        let ep: Vec<&Vec<f64>> = rows.iter().filter(|r| r[0] == e as f64).collect();
+        assert_eq!(ep.len(), 1000);
+        let start = ds.episode(e).start;
+        // rewards from the simulator at each state the steps led to
+        let rewards: Vec<f64> = (0..1000)
+            .map(|t| {
+                sim.set_state(ds.physics_row(start + t + 1)).unwrap();
+                sim.reward(k)
+            })
+            .collect();
+        for t in 0..1000 {
+            assert_eq!(ep[t][1], t as f64);
+            assert!(
+                (ep[t][3] - rewards[t]).abs() < 1e-9,
+                "episode {e} t {t}: reward"
+            );
+        }
+        for t in [0usize, 1, 499, 998, 999] {
+            let g: f64 = (t..1000)
+                .map(|s| gamma.powi((s - t) as i32) * rewards[s])
+                .sum();
+            assert!(
+                (ep[t][4] - g).abs() < 1e-9 * g.max(1.0),
+                "episode {e} t {t}: return {} vs {g}",
+                ep[t][4]
+            );
+            let (o, a) = (ds.obs_row(start + t), ds.action_row(start + t + 1));
+            let (q1, q2) = m.q_values(o, 17, a, 6, &z, &w32, &dev);
+            let q = q1[0].min(q2[0]) as f64;
+            assert!(
+                (ep[t][2] - q).abs() < 1e-4 * q.abs().max(1.0),
+                "episode {e} t {t}: q {} vs F(o_t, a_t, z)·w = {q}",
+                ep[t][2]
+            );
+        }
+        println!(
+            "episode {e}: Q at t = 0 {:.2}, return earned {:.2}",
+            ep[0][2], ep[0][4]
+        );
+    }
+    // a HILP run has no F to read: refused before its rollouts, nothing written
+    let hdir = tmpdir("values_out_hilp");
+    let hcfg = hdir.join("c.toml");
+    let text = tiny_config(&hdir, 10, 0)
+        .replace("method = \"fb\"", "method = \"hilp\"")
+        .replace(
+            "[agent]\nbatch_size = 32",
+            "[agent]\nbatch_size = 32\nphi_hidden = 32",
+        );
+    std::fs::write(&hcfg, text).unwrap();
+    let hrun = hdir.join("run");
+    common::train(&hcfg, &hrun, &[]);
+    let hvalues = hdir.join("values.csv");
+    let o = fbm(&[
+        "prompt",
+        "--checkpoint",
+        &p(&hrun),
+        "--task",
+        "cheetah_run",
+        "--episodes",
+        "1",
+        "--values-out",
+        &p(&hvalues),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("--values-out") && err.contains("hilp") && err.contains(&p(&hrun)),
+        "{err}"
+    );
+    assert!(!hvalues.exists());
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&hdir);
+}
+
+/// `scripts/value_check.py` (docs/results.md, "The critic against the return it earns") over a tiny FB run's
+/// two checkpoints: one row per (checkpoint, task) of the domain, and the row of step 40's `cheetah_run`
+/// equal to the means computed here from `fbm prompt --values-out` on that checkpoint with the same seed,
+/// episodes and labels: Q and G at t = 0 averaged over the episodes, and their per-episode means over
+/// t < 500 averaged again; its score the prompt's mean return of the task.
+#[test]
+fn value_check_sets_each_checkpoints_critic_beside_its_returns() {
+    let _serial = common::serial();
+    let dir = tmpdir("value_check");
+    let cfg = dir.join("c.toml");
+    std::fs::write(&cfg, tiny_config(&dir, 40, 20)).unwrap();
+    let run = dir.join("run");
+    common::train(&cfg, &run, &[]);
+    let root = env!("CARGO_MANIFEST_DIR");
+    let table = dir.join("values.csv");
+    let o = std::process::Command::new("python3")
+        .arg(format!("{root}/scripts/value_check.py"))
+        .arg(&run)
+        .args([
+            "--episodes",
+            "2",
+            "--labels",
+            "300",
+            "--fbm",
+            env!("CARGO_BIN_EXE_fbm"),
+        ])
+        .args(["--csv", table.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = std::fs::read_to_string(&table).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 2 * 4, "two checkpoints × four cheetah tasks");
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let row = rows
+        .iter()
+        .find(|r| r[col("step")] == "40" && r[col("task")] == "cheetah_run")
+        .unwrap();
+    let got = |name: &str| row[col(name)].parse::<f64>().unwrap();
+    // the same prompt by hand
+    let values = dir.join("v.csv");
+    let ck = run.join("checkpoints/step_40");
+    let out = fbm(&[
+        "prompt",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--task",
+        "cheetah_run",
+        "--episodes",
+        "2",
+        "--labels",
+        "300",
+        "--seed",
+        "1",
+        "--values-out",
+        values.to_str().unwrap(),
+        "--json",
+    ]);
+    ok(&out);
+    let score = json(&out)["tasks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["task"] == "cheetah_run")
+        .unwrap()["mean"]
+        .as_f64()
+        .unwrap();
+    let v: Vec<Vec<f64>> = std::fs::read_to_string(&values)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|x| x.parse().unwrap()).collect())
+        .collect();
+    let (mut q0, mut g0, mut qh, mut gh) = (0.0, 0.0, 0.0, 0.0);
+    for e in 0..2 {
+        let ep: Vec<&Vec<f64>> = v.iter().filter(|r| r[0] == e as f64).collect();
+        q0 += ep[0][2] / 2.0;
+        g0 += ep[0][4] / 2.0;
+        let half: Vec<&&Vec<f64>> = ep.iter().filter(|r| r[1] < 500.0).collect();
+        assert_eq!(half.len(), 500);
+        qh += half.iter().map(|r| r[2]).sum::<f64>() / 500.0 / 2.0;
+        gh += half.iter().map(|r| r[4]).sum::<f64>() / 500.0 / 2.0;
+    }
+    let close = |a: f64, b: f64, what: &str| {
+        assert!(
+            (a - b).abs() <= 1e-9 * b.abs().max(1.0),
+            "{what}: {a} vs {b}"
+        )
+    };
+    close(got("score"), score, "score");
+    close(got("q0"), q0, "Q at t = 0");
+    close(got("g0"), g0, "G at t = 0");
+    close(got("q_half"), qh, "Q over t < 500");
+    close(got("g_half"), gh, "G over t < 500");
+    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -219,6 +219,24 @@ pub trait ZeroShot {
     fn infer_goal_z(&self, label: &[f32], t_last: usize) -> Vec<f32>;
     /// A policy for `z.len() / d` episodes stepped in lockstep, episode i acting for `z[i·d..(i+1)·d]`.
     fn policy(&self, z: Vec<f32>) -> Box<dyn Policy + '_>;
+    /// The task vector before its normalisation (FB: `w_R = mean_k r_k B(g_k)`, whose √d-normalised
+    /// direction is z), from the same inputs as [`ZeroShot::infer_z`]: with it the critic's values are in the
+    /// reward's units. `None` for a model without one (HILP: its z is a regression, not a mean of features).
+    fn task_vector(
+        &self,
+        _labels: &[f32],
+        _t_last: &[usize],
+        _rewards: &[f32],
+    ) -> Option<Vec<f32>> {
+        None
+    }
+    /// The actor's critic, `min_k F_k(o, a, z)ᵀ w` per row (the value the actor climbs, in w's units: the
+    /// model's Q of the reward w came from), for rows of observations `obs [n·o]`, actions `[n·a]` and one
+    /// z `[d]`, `w [d]`. `None` where F does not read the current step alone (FB-stack's and FB-M's F read
+    /// windows or a memory) or there is no F (HILP).
+    fn critic(&self, _obs: &[f32], _actions: &[f32], _z: &[f32], _w: &[f32]) -> Option<Vec<f32>> {
+        None
+    }
 }
 
 #[derive(Debug, thiserror::Error)]

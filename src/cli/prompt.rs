@@ -56,6 +56,13 @@ pub(crate) struct PromptArgs {
     /// physics states), for scoring them with one's own reward function.
     #[arg(long)]
     states_out: Option<PathBuf>,
+    /// With --task: write the critic's value of every step of the rollouts beside the discounted return
+    /// earned from there, as a CSV `episode,t,q,reward,return`: q = min_k F_k(o_t, a_t, z)ᵀ w_R with w_R the
+    /// task's vector before its √d normalisation (the model's Q of the task's reward, in its units), reward
+    /// = r_{t+1}, return = Σ_k γ^k r_{t+1+k} to the episode's end (γ: the run's `agent.discount`). FB and
+    /// the oracle (methods fb, mdp) only: their F reads the current step.
+    #[arg(long, requires = "task")]
+    values_out: Option<PathBuf>,
     #[command(flatten)]
     model: super::train::ModelArgs,
 }
@@ -414,6 +421,15 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
             _ => unreachable!("clap requires one of --task, --rewards, --z, --goal, --goal-row"),
         },
     };
+    let values = match (&a.values_out, &cfg.agent) {
+        (None, _) => None,
+        (Some(_), fbm::agents::registry::AgentConfig::Fb(c)) => Some(c.discount),
+        (Some(_), _) => bail!(
+            "--values-out reads the critic F(o, a, z)·w_R of an FB whose F reads the current step alone (methods fb and mdp); {} is a {} run",
+            ckpt.display(),
+            cfg.run.method
+        ),
+    };
     let title = format!("{} step {}", cfg.run.method, state.step);
     let mut recorder = match (&a.render, &a.pictures.frames_dir) {
         (None, None) => None,
@@ -460,8 +476,16 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
             seed,
             random_z: a.random_z.then_some(seed),
             watchers,
+            values,
         },
-    )?;
+    )
+    .map_err(|e| match &a.values_out {
+        // the refusal of a model without a readable critic names the checkpoint and its method
+        Some(_) if e.to_string().starts_with("--values-out") => {
+            anyhow::anyhow!("{}: {e} ({} run)", ckpt.display(), cfg.run.method)
+        }
+        _ => e,
+    })?;
     if let Some(mut r) = recorder {
         r.finish()?;
         let done = format!(
@@ -477,7 +501,23 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
         fbm::data::store::save(&ds, p)?;
     }
     write_prompt_files(&a, &ckpt, state.step, &out)?;
-    print_prompt(&a, domain, &ckpt, state.step, &out)
+    print_prompt(&a, domain, &ckpt, state.step, &out, values)
+}
+
+/// `--values-out`'s summary, means over the episodes: (q, return) at t = 0, and over the first half of the
+/// episode (t < 500, where the cut at the episode's end leaves at most γ^500 / (1 − γ) of the return out:
+/// 0.002 at γ = 0.98).
+fn values_summary(rows: &[fbm::train::eval::ValueRow]) -> ((f64, f64), (f64, f64)) {
+    let half = fbm::env::EPISODE_STEPS / 2;
+    let at = |keep: &dyn Fn(usize) -> bool| {
+        let sel: Vec<_> = rows.iter().filter(|r| keep(r.t)).collect();
+        let n = sel.len().max(1) as f64;
+        (
+            sel.iter().map(|r| r.q).sum::<f64>() / n,
+            sel.iter().map(|r| r.ret).sum::<f64>() / n,
+        )
+    };
+    (at(&|t| t == 0), at(&|t| t < half))
 }
 
 /// A path's last component, for captions.
@@ -500,6 +540,13 @@ fn write_prompt_files(
         let json = serde_json::json!({"z": out.z, "checkpoint": ckpt, "step": step});
         write_atomic(p, &serde_json::to_string_pretty(&json)?)?;
     }
+    if let (Some(p), Some(rows)) = (&a.values_out, &out.values) {
+        let mut text = String::from("episode,t,q,reward,return\n");
+        for r in rows {
+            text += &format!("{},{},{},{},{}\n", r.episode, r.t, r.q, r.reward, r.ret);
+        }
+        write_atomic(p, &text)?;
+    }
     if let (Some(p), Some((rows, rewards))) = (&a.labels_out, &out.labels) {
         let mut text = String::from("row,reward\n");
         for (r, w) in rows.iter().zip(rewards) {
@@ -518,8 +565,10 @@ fn print_prompt(
     ckpt: &Path,
     step: u64,
     out: &fbm::train::PromptOutput,
+    discount: Option<f64>,
 ) -> Result<()> {
     let names: Vec<String> = domain.tasks().map(|t| t.name()).collect();
+    let values = out.values.as_deref().map(values_summary);
     let per_task: Vec<Vec<f64>> = (0..names.len())
         .map(|k| out.returns.iter().map(|r| r[k]).collect())
         .collect();
@@ -538,6 +587,12 @@ fn print_prompt(
                 .map(|(last, closest, avg)| serde_json::json!({"final": last, "closest": closest, "mean": avg}))
                 .collect::<Vec<_>>());
         }
+        if let (Some(((q0, g0), (qh, gh))), Some(p)) = (values, &a.values_out) {
+            j["values"] = serde_json::json!({
+                "file": p, "discount": discount,
+                "t0": {"q": q0, "return": g0}, "first_half": {"q": qh, "return": gh}
+            });
+        }
         println!("{}", serde_json::to_string_pretty(&j)?);
     } else {
         println!(
@@ -549,6 +604,17 @@ fn print_prompt(
         println!("{:<26} {:>10} {:>10}", "task", "mean", "IQM");
         for (t, v) in names.iter().zip(&per_task) {
             println!("{t:<26} {:>10.1} {:>10.1}", mean(v), iqm(v));
+        }
+        if let (Some(((q0, g0), (qh, gh))), Some(p)) = (values, &a.values_out) {
+            println!(
+                "the critic against the discounted return earned (γ = {}, {}; every step in {}):",
+                discount.unwrap_or(f64::NAN),
+                a.task.as_deref().unwrap_or("?"),
+                p.display()
+            );
+            println!("{:<26} {:>10} {:>10}", "", "Q", "return");
+            println!("{:<26} {q0:>10.1} {g0:>10.1}", "t = 0");
+            println!("{:<26} {qh:>10.1} {gh:>10.1}", "t < 500 (mean)");
         }
         if let Some(d) = &out.goal_distances {
             println!(

@@ -135,6 +135,96 @@ fn infer_z_of_plan(
     model.infer_z(&labels, &t_last, rewards)
 }
 
+/// The model's task vector before normalisation ([`ZeroShot::task_vector`]) from labelled dataset rows and
+/// their rewards, read as [`infer_z_from_rows`] reads them; `None` for a model without one.
+pub fn task_vector_of_rows(
+    model: &dyn ZeroShot,
+    spec: &EvalSpec,
+    rows: &[usize],
+    rewards: &[f32],
+) -> Option<Vec<f32>> {
+    let plan = plan_of_rows(spec.dataset, rows);
+    let (labels, t_last) = labels_at(model, spec.dataset, spec.views, &plan);
+    model.task_vector(&labels, &t_last, rewards)
+}
+
+/// A rollout's values against what it earned (`fbm prompt --values-out`): per episode and step t, the
+/// observation the policy saw, the action it took there and the task reward of the step that followed, so
+/// that the critic's prediction `Q(o_t, a_t)` can be set beside the discounted return actually earned from
+/// there, `G_t = Σ_{k ≥ 0} γ^k r_{t+1+k}` (cut at the episode's end).
+pub struct ValueLog {
+    od: usize,
+    /// Per episode: observations `[T·o]`, actions `[T·a]`, rewards `[T]` (r_{t+1} at index t).
+    episodes: Vec<(Vec<f32>, Vec<f32>, Vec<f64>)>,
+    /// The observations of the current step, not yet paired with their action.
+    pending: Vec<f32>,
+}
+
+/// One step of a [`ValueLog`] with the critic's value: episode, t, `Q(o_t, a_t)`, `r_{t+1}`, `G_t`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ValueRow {
+    pub episode: usize,
+    pub t: usize,
+    pub q: f64,
+    pub reward: f64,
+    pub ret: f64,
+}
+
+impl ValueLog {
+    pub fn new(obs_dim: usize) -> ValueLog {
+        ValueLog {
+            od: obs_dim,
+            episodes: Vec::new(),
+            pending: Vec::new(),
+        }
+    }
+
+    /// Every step of every episode with the critic's value (`critic(obs, actions)` over one episode's rows)
+    /// and the discounted return from there. `None` where the model has no critic to read.
+    pub fn rows(
+        &self,
+        discount: f64,
+        critic: impl Fn(&[f32], &[f32]) -> Option<Vec<f32>>,
+    ) -> Option<Vec<ValueRow>> {
+        let mut out = Vec::new();
+        for (e, (obs, actions, rewards)) in self.episodes.iter().enumerate() {
+            let q = critic(obs, actions)?;
+            // G_t = r_{t+1} + γ G_{t+1}, from the episode's end
+            let mut ret = vec![0.0f64; rewards.len()];
+            let mut g = 0.0f64;
+            for t in (0..rewards.len()).rev() {
+                g = rewards[t] + discount * g;
+                ret[t] = g;
+            }
+            out.extend((0..rewards.len()).map(|t| ValueRow {
+                episode: e,
+                t,
+                q: q[t] as f64,
+                reward: rewards[t],
+                ret: ret[t],
+            }));
+        }
+        Some(out)
+    }
+}
+
+impl<E: Environment> Watcher<E> for ValueLog {
+    fn first(&mut self, envs: &[E], obs: &[f32]) {
+        self.episodes = vec![(Vec::new(), Vec::new(), Vec::new()); envs.len()];
+        self.pending = obs.to_vec();
+    }
+    fn step(&mut self, s: &crate::rollout::Step<E>) {
+        let n = self.episodes.len();
+        let ad = s.actions.len() / n.max(1);
+        for (i, (obs, actions, rewards)) in self.episodes.iter_mut().enumerate() {
+            obs.extend_from_slice(&self.pending[i * self.od..(i + 1) * self.od]);
+            actions.extend_from_slice(&s.actions[i * ad..(i + 1) * ad]);
+            rewards.push(s.info[i].reward);
+        }
+        self.pending.copy_from_slice(s.obs);
+    }
+}
+
 /// z for reaching the state at a dataset row (`fbm prompt --goal-row`): the model's label input there (the
 /// B view of the state, or B's window ending there), through [`ZeroShot::infer_goal_z`]. `views` are the
 /// dataset's views under the run's occlusions.

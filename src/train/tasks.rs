@@ -201,6 +201,9 @@ pub struct PromptTask<'a> {
     pub random_z: Option<u64>,
     /// What watches the rollouts besides the scoring (`--render`'s recorder, `--states-out`'s log).
     pub watchers: Vec<&'a mut dyn crate::rollout::Watcher<crate::env::Occluded<crate::env::Env>>>,
+    /// `--values-out` (a task prompt only): the critic's value of every step beside the return earned from
+    /// there, discounted by this factor (the run's `agent.discount`).
+    pub values: Option<f64>,
 }
 
 /// What a prompt used and earned.
@@ -213,6 +216,9 @@ pub struct PromptOutput {
     /// For a goal prompt, per episode: the distance of the true observation to the goal's at the end, at the
     /// closest approach and on average (eval::GoalDistance).
     pub goal_distances: Option<Vec<(f64, f64, f64)>>,
+    /// With [`PromptTask::values`]: every step of every episode, the critic's `Q(o_t, a_t)` for the task's
+    /// reward (in its units) beside the discounted return `G_t` earned from there (eval::ValueLog).
+    pub values: Option<Vec<eval::ValueRow>>,
 }
 
 impl BackendTask for PromptTask<'_> {
@@ -315,6 +321,25 @@ impl BackendTask for PromptTask<'_> {
             }
         };
         check_z(&z, &zero_why)?;
+        // the task's vector w_R before normalisation, so that F·w_R is in the reward's units; refused before the
+        // rollouts for a model whose critic cannot be read so
+        let values = match (self.values, &labels) {
+            (None, _) => None,
+            (Some(discount), Some((rows, rewards))) => {
+                let cannot = "--values-out reads the critic F(o, a, z)·w_R of an FB whose F reads the current step alone (methods fb and mdp); this checkpoint's model has no such critic";
+                let w = eval::task_vector_of_rows(model, &spec, rows, rewards)
+                    .ok_or_else(|| anyhow::anyhow!(cannot))?;
+                let (od, ad) = (self.dataset.meta.obs_dim, self.dataset.meta.act_dim);
+                anyhow::ensure!(
+                    model
+                        .critic(&vec![0.0; od], &vec![0.0; ad], &z, &w)
+                        .is_some(),
+                    cannot
+                );
+                Some((discount, w))
+            }
+            (Some(_), None) => anyhow::bail!("--values-out needs a task prompt (--task)"),
+        };
         let z = match self.random_z {
             None => z,
             Some(seed) => {
@@ -334,13 +359,27 @@ impl BackendTask for PromptTask<'_> {
         if let Some(g) = goal.as_mut() {
             watchers.push(g);
         }
+        let mut value_log = values
+            .as_ref()
+            .map(|_| eval::ValueLog::new(self.dataset.meta.obs_dim));
+        if let Some(v) = value_log.as_mut() {
+            watchers.push(v);
+        }
         let returns = eval::rollout_z(model, &spec, self.task, &z, &mut watchers)?;
         drop(watchers);
+        let values = match (values, value_log) {
+            (Some((discount, w)), Some(log)) => Some(
+                log.rows(discount, |obs, actions| model.critic(obs, actions, &z, &w))
+                    .expect("the critic was read before the rollouts"),
+            ),
+            _ => None,
+        };
         Ok(PromptOutput {
             z,
             labels,
             returns,
             goal_distances: goal.map(|g| g.summary()),
+            values,
         })
     }
 }

@@ -175,9 +175,17 @@ impl<B: Backend> FbModel<B> {
         to_vec(self.nets.b.forward(goals.tensor::<B>(device)))
     }
 
-    /// Zero-shot task inference (algorithms §2.8): `z_R = normalize_sqrt_d(mean_k r_k B(g_k))`, over chunks
-    /// of goals so that large K fits in memory. `goals [K·g]`, `rewards [K]` -> `[d]`.
+    /// Zero-shot task inference (algorithms §2.8): `z_R = normalize_sqrt_d(mean_k r_k B(g_k))`.
+    /// `goals [K·g]`, `rewards [K]` -> `[d]`.
     pub fn infer_z(&self, goals: Rows, rewards: &[f32], device: &B::Device) -> Vec<f32> {
+        self.project_z(&self.task_vector(goals, rewards, device), device)
+    }
+
+    /// The task vector before its normalisation, `w_R = mean_k r_k B(g_k)`, over chunks of goals so that
+    /// large K fits in memory: since `M^π(s, a, ds') ≈ F(s, a, z)ᵀ B(s') ρ(ds')`, `F(s, a, z)ᵀ w_R` is the
+    /// model's Q of reward R in R's own units (`fbm prompt --values-out`). `goals [K·g]`, `rewards [K]` ->
+    /// `[d]`.
+    pub fn task_vector(&self, goals: Rows, rewards: &[f32], device: &B::Device) -> Vec<f32> {
         let k = rewards.len();
         assert_eq!(goals.n(), k, "one reward per goal");
         let mut acc = vec![0.0f64; self.z_dim];
@@ -189,8 +197,7 @@ impl<B: Backend> FbModel<B> {
                 }
             }
         }
-        let mean: Vec<f32> = acc.iter().map(|a| (a / k as f64) as f32).collect();
-        self.project_z(&mean, device)
+        acc.iter().map(|a| (a / k as f64) as f32).collect()
     }
 
     /// The deterministic action μ(π input, o_last, z) for a batch: `pi` the actor's input rows (the
@@ -205,7 +212,9 @@ impl<B: Backend> FbModel<B> {
         ))
     }
 
-    /// `Q_k(s, a, z) = F_k(s, a, z) · z` for both heads (flat inputs). -> `([n], [n])`.
+    /// `Q_k = F_k(s, a, z) · w` for both heads (flat inputs; `w` rows `[n·d]`: `w = z` is training's Q, the
+    /// task vector `w_R` the Q of reward R in R's units). -> `([n], [n])`.
+    #[allow(clippy::too_many_arguments)]
     pub fn q_values(
         &self,
         obs: &[f32],
@@ -213,10 +222,12 @@ impl<B: Backend> FbModel<B> {
         action: &[f32],
         act_dim: usize,
         z: &[f32],
+        w: &[f32],
         device: &B::Device,
     ) -> (Vec<f32>, Vec<f32>) {
         let n = obs.len() / obs_dim;
         let zt = tensor2::<B>(z, n, self.z_dim, device);
+        let wt = tensor2::<B>(w, n, self.z_dim, device);
         let (f1, f2) = self.nets.f.forward(
             tensor2(
                 &concat_rows(obs, obs_dim, action, act_dim),
@@ -225,11 +236,11 @@ impl<B: Backend> FbModel<B> {
                 device,
             ),
             tensor2(obs, n, obs_dim, device),
-            zt.clone(),
+            zt,
         );
         (
-            to_vec((f1 * zt.clone()).sum_dim(1)),
-            to_vec((f2 * zt).sum_dim(1)),
+            to_vec((f1 * wt.clone()).sum_dim(1)),
+            to_vec((f2 * wt).sum_dim(1)),
         )
     }
 

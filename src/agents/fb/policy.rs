@@ -43,6 +43,29 @@ impl<B: Backend> ZeroShot for FbZeroShot<B> {
         self.model.project_z(&b, &self.device)
     }
 
+    fn task_vector(&self, labels: &[f32], t_last: &[usize], rewards: &[f32]) -> Option<Vec<f32>> {
+        let width = self.model.inputs.b_dim(self.dims.goal, self.dims.act);
+        let t = self.model.nets.b.enc.reads_positions().then_some(t_last);
+        let goals = Rows::new(labels, width).at(t);
+        Some(self.model.task_vector(goals, rewards, &self.device))
+    }
+
+    fn critic(&self, obs: &[f32], actions: &[f32], z: &[f32], w: &[f32]) -> Option<Vec<f32>> {
+        if self.model.inputs.f_steps().is_some() {
+            return None;
+        }
+        let (od, ad, d) = (self.dims.obs, self.dims.act, self.model.z_dim);
+        let n = obs.len() / od;
+        assert_eq!(actions.len(), n * ad, "one action per observation");
+        assert_eq!((z.len(), w.len()), (d, d), "one z and one w");
+        let zs: Vec<f32> = (0..n).flat_map(|_| z.iter().copied()).collect();
+        let ws: Vec<f32> = (0..n).flat_map(|_| w.iter().copied()).collect();
+        let (q1, q2) = self
+            .model
+            .q_values(obs, od, actions, ad, &zs, &ws, &self.device);
+        Some(q1.iter().zip(&q2).map(|(a, b)| a.min(*b)).collect())
+    }
+
     fn policy(&self, z: Vec<f32>) -> Box<dyn Policy + '_> {
         let m = &self.model;
         Box::new(ActorPolicy::new(
