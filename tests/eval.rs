@@ -987,39 +987,42 @@ fn a_prompts_critic_values_are_f_at_the_visited_states_beside_the_returns_earned
             ep[0][2], ep[0][4]
         );
     }
-    // a HILP run has no F to read: refused before its rollouts, nothing written
-    let hdir = tmpdir("values_out_hilp");
-    let hcfg = hdir.join("c.toml");
-    let text = tiny_config(&hdir, 10, 0)
-        .replace("method = \"fb\"", "method = \"hilp\"")
-        .replace(
-            "[agent]\nbatch_size = 32",
-            "[agent]\nbatch_size = 32\nphi_hidden = 32",
+    // a HILP run has no F to read, FB-stack's F reads windows: each refused before its rollouts (HILP by its
+    // method, FB-stack once its model is loaded), nothing written
+    for (method, extra) in [("hilp", "\nphi_hidden = 32"), ("fb_stack", "")] {
+        let hdir = tmpdir(&format!("values_out_{method}"));
+        let hcfg = hdir.join("c.toml");
+        let text = tiny_config(&hdir, 10, 0)
+            .replace("method = \"fb\"", &format!("method = \"{method}\""))
+            .replace(
+                "[agent]\nbatch_size = 32",
+                &format!("[agent]\nbatch_size = 32{extra}"),
+            );
+        std::fs::write(&hcfg, text).unwrap();
+        let hrun = hdir.join("run");
+        common::train(&hcfg, &hrun, &[]);
+        let hvalues = hdir.join("values.csv");
+        let o = fbm(&[
+            "prompt",
+            "--checkpoint",
+            &p(&hrun),
+            "--task",
+            "cheetah_run",
+            "--episodes",
+            "1",
+            "--values-out",
+            &p(&hvalues),
+        ]);
+        assert_eq!(o.status.code(), Some(1), "{method}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains("--values-out") && err.contains(method) && err.contains(&p(&hrun)),
+            "{method}: {err}"
         );
-    std::fs::write(&hcfg, text).unwrap();
-    let hrun = hdir.join("run");
-    common::train(&hcfg, &hrun, &[]);
-    let hvalues = hdir.join("values.csv");
-    let o = fbm(&[
-        "prompt",
-        "--checkpoint",
-        &p(&hrun),
-        "--task",
-        "cheetah_run",
-        "--episodes",
-        "1",
-        "--values-out",
-        &p(&hvalues),
-    ]);
-    assert_eq!(o.status.code(), Some(1));
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(
-        err.contains("--values-out") && err.contains("hilp") && err.contains(&p(&hrun)),
-        "{err}"
-    );
-    assert!(!hvalues.exists());
+        assert!(!hvalues.exists(), "{method}");
+        let _ = std::fs::remove_dir_all(&hdir);
+    }
     let _ = std::fs::remove_dir_all(&dir);
-    let _ = std::fs::remove_dir_all(&hdir);
 }
 
 /// `scripts/value_check.py` (docs/results.md, "The critic against the return it earns") over a tiny FB run's
