@@ -17,7 +17,9 @@ The statements (the paper's Section 5.2):
      overlaps FB, HILP and FB-stack; reversed where it is below any of them.
   5. FB-M slightly outperforms the oracle under extrapolation (×2.0) on cheetah and quadruped: holds where
      it is above, reversed where below.
-Anything not disjoint in either direction is "not resolved".
+Anything not disjoint in either direction is "not resolved". Statements 2 and 4 need every comparison of
+their group, so one finished comparison against them settles them as reversed while another still waits
+for seeds ("reversed, whatever the pending comparison gives (...)").
 
   table4_statements.py REPORT [--reference results/paper/table4.csv] [--seeds 3]
 Standard library only.
@@ -72,12 +74,16 @@ def fmt(rows, m, group):
 
 
 def verdict(parts, holds, reversed_):
-    """Combine the comparisons of one statement and group: pending first, then reversed, holds, not resolved."""
+    """Combine the comparisons of one statement and group, which holds only if every comparison does: one
+    finished comparison against it settles it as reversed even while another waits for seeds (said so);
+    otherwise pending first, then holds, then not resolved."""
     pend = [p for p in parts if p.startswith("pending")]
+    if any(reversed_(p) for p in parts if not p.startswith("pending")):
+        if pend:
+            return f"reversed, whatever the pending comparison gives ({pend[0][len('pending ('):-1]})"
+        return "reversed"
     if pend:
         return pend[0]
-    if any(reversed_(p) for p in parts):
-        return "reversed"
     if all(holds(p) for p in parts):
         return "holds"
     return "not resolved"

@@ -955,7 +955,8 @@ fn a_poi_pair_is_also_given_per_setting() {
 /// HILP is below everyone (2 holds), FB-stack is above FB where the paper has it below (3 reversed) and FB-M
 /// below FB-stack (4 reversed); at ×2.0 HILP is above FB (2 reversed), FB-stack above FB as in the paper
 /// (3 holds) and FB-M at or above every baseline (4 holds); on quadruped ×2.0 FB-M is above the oracle
-/// (5 holds); cheetah has no cells (pending), nor does anything have a fourth seed.
+/// (5 holds); cheetah has no cells (pending), nor does anything have a fourth seed. On quadruped at ×1.0 HILP
+/// is above FB with 3 seeds while FB-M has 1: statement 2 is already reversed (said so), statement 4 waits.
 #[test]
 fn table4_statements_are_marked_from_the_intervals() {
     let dir = tmpdir("statements");
@@ -975,8 +976,18 @@ fn table4_statements_are_marked_from_the_intervals() {
         ("mdp", "quadruped", "dynamics_2x", 100.0),
         ("fbm", "quadruped", "dynamics_2x", 300.0),
     ];
-    for (m, d, setting, v) in cells {
-        for seed in 0..3 {
+    let one_seed = [
+        ("hilp", "quadruped", "dynamics_1x", 300.0, 3),
+        ("fb", "quadruped", "dynamics_1x", 100.0, 3),
+        ("fb_stack", "quadruped", "dynamics_1x", 100.0, 3),
+        ("fbm", "quadruped", "dynamics_1x", 100.0, 1),
+    ];
+    let all = cells
+        .iter()
+        .map(|&(m, d, s, v)| (m, d, s, v, 3))
+        .chain(one_seed);
+    for (m, d, setting, v, seeds) in all {
+        for seed in 0..seeds {
             for e in 0..4 {
                 let r = v + seed as f64;
                 csv += &format!("{m},{d},{setting},walker_stand,{seed},10,{e},{r}\n");
@@ -1026,6 +1037,12 @@ fn table4_statements_are_marked_from_the_intervals() {
             "cheetah/dynamics_2x",
             "pending (no FB-M or oracle cells)",
         ),
+        (
+            "2.",
+            "quadruped/dynamics_1x",
+            "reversed, whatever the pending comparison gives (FB-M 1 of 3 seeds)",
+        ),
+        ("4.", "quadruped/dynamics_1x", "pending (FB-M 1 of 3 seeds)"),
     ] {
         assert_eq!(verdict(statement, group), want, "{statement} {group}");
     }
