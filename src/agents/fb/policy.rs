@@ -16,6 +16,15 @@ pub struct FbZeroShot<B: Backend> {
     pub device: B::Device,
 }
 
+impl<B: Backend> FbZeroShot<B> {
+    /// Labelled states as B's input rows (`[K · width]`), with their time indices where B reads positions.
+    fn label_rows<'a>(&self, labels: &'a [f32], t_last: &'a [usize]) -> Rows<'a> {
+        let width = self.model.inputs.b_dim(self.dims.goal, self.dims.act);
+        let t = self.model.nets.b.enc.reads_positions().then_some(t_last);
+        Rows::new(labels, width).at(t)
+    }
+}
+
 impl<B: Backend> ZeroShot for FbZeroShot<B> {
     fn z_dim(&self) -> usize {
         self.model.z_dim
@@ -26,10 +35,8 @@ impl<B: Backend> ZeroShot for FbZeroShot<B> {
     }
 
     fn infer_z(&self, labels: &[f32], t_last: &[usize], rewards: &[f32]) -> Vec<f32> {
-        let width = self.model.inputs.b_dim(self.dims.goal, self.dims.act);
-        let t = self.model.nets.b.enc.reads_positions().then_some(t_last);
-        let goals = Rows::new(labels, width).at(t);
-        self.model.infer_z(goals, rewards, &self.device)
+        self.model
+            .infer_z(self.label_rows(labels, t_last), rewards, &self.device)
     }
 
     fn infer_goal_z(&self, label: &[f32], t_last: usize) -> Vec<f32> {
@@ -44,10 +51,10 @@ impl<B: Backend> ZeroShot for FbZeroShot<B> {
     }
 
     fn task_vector(&self, labels: &[f32], t_last: &[usize], rewards: &[f32]) -> Option<Vec<f32>> {
-        let width = self.model.inputs.b_dim(self.dims.goal, self.dims.act);
-        let t = self.model.nets.b.enc.reads_positions().then_some(t_last);
-        let goals = Rows::new(labels, width).at(t);
-        Some(self.model.task_vector(goals, rewards, &self.device))
+        Some(
+            self.model
+                .task_vector(self.label_rows(labels, t_last), rewards, &self.device),
+        )
     }
 
     fn critic(&self, obs: &[f32], actions: &[f32], z: &[f32], w: &[f32]) -> Option<Vec<f32>> {
