@@ -421,15 +421,6 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
             _ => unreachable!("clap requires one of --task, --rewards, --z, --goal, --goal-row"),
         },
     };
-    let values = match (&a.values_out, &cfg.agent) {
-        (None, _) => None,
-        (Some(_), fbm::agents::registry::AgentConfig::Fb(c)) => Some(c.discount),
-        (Some(_), _) => bail!(
-            "--values-out reads the critic F(o, a, z)·w_R of an FB whose F reads the current step alone (methods fb and mdp); {} is a {} run",
-            ckpt.display(),
-            cfg.run.method
-        ),
-    };
     let title = format!("{} step {}", cfg.run.method, state.step);
     let mut recorder = match (&a.render, &a.pictures.frames_dir) {
         (None, None) => None,
@@ -476,16 +467,9 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
             seed,
             random_z: a.random_z.then_some(seed),
             watchers,
-            values,
+            values: a.values_out.is_some(),
         },
-    )
-    .map_err(|e| match &a.values_out {
-        // the refusal of a model without a readable critic names the checkpoint and its method
-        Some(_) if e.to_string().starts_with("--values-out") => {
-            anyhow::anyhow!("{}: {e} ({} run)", ckpt.display(), cfg.run.method)
-        }
-        _ => e,
-    })?;
+    )?;
     if let Some(mut r) = recorder {
         r.finish()?;
         let done = format!(
@@ -501,7 +485,7 @@ pub(crate) fn prompt(a: PromptArgs) -> Result<()> {
         fbm::data::store::save(&ds, p)?;
     }
     write_prompt_files(&a, &ckpt, state.step, &out)?;
-    print_prompt(&a, domain, &ckpt, state.step, &out, values)
+    print_prompt(&a, domain, &ckpt, state.step, &out)
 }
 
 /// `--values-out`'s summary, means over the episodes: (q, return) at t = 0, and over the first half of the
@@ -540,9 +524,9 @@ fn write_prompt_files(
         let json = serde_json::json!({"z": out.z, "checkpoint": ckpt, "step": step});
         write_atomic(p, &serde_json::to_string_pretty(&json)?)?;
     }
-    if let (Some(p), Some(rows)) = (&a.values_out, &out.values) {
+    if let (Some(p), Some(v)) = (&a.values_out, &out.values) {
         let mut text = String::from("episode,t,q,reward,return\n");
-        for r in rows {
+        for r in &v.rows {
             text += &format!("{},{},{},{},{}\n", r.episode, r.t, r.q, r.reward, r.ret);
         }
         write_atomic(p, &text)?;
@@ -565,10 +549,12 @@ fn print_prompt(
     ckpt: &Path,
     step: u64,
     out: &fbm::train::PromptOutput,
-    discount: Option<f64>,
 ) -> Result<()> {
     let names: Vec<String> = domain.tasks().map(|t| t.name()).collect();
-    let values = out.values.as_deref().map(values_summary);
+    let values = out
+        .values
+        .as_ref()
+        .map(|v| (v.discount, values_summary(&v.rows)));
     let per_task: Vec<Vec<f64>> = (0..names.len())
         .map(|k| out.returns.iter().map(|r| r[k]).collect())
         .collect();
@@ -587,7 +573,7 @@ fn print_prompt(
                 .map(|(last, closest, avg)| serde_json::json!({"final": last, "closest": closest, "mean": avg}))
                 .collect::<Vec<_>>());
         }
-        if let (Some(((q0, g0), (qh, gh))), Some(p)) = (values, &a.values_out) {
+        if let (Some((discount, ((q0, g0), (qh, gh)))), Some(p)) = (values, &a.values_out) {
             j["values"] = serde_json::json!({
                 "file": p, "discount": discount,
                 "t0": {"q": q0, "return": g0}, "first_half": {"q": qh, "return": gh}
@@ -605,10 +591,9 @@ fn print_prompt(
         for (t, v) in names.iter().zip(&per_task) {
             println!("{t:<26} {:>10.1} {:>10.1}", mean(v), iqm(v));
         }
-        if let (Some(((q0, g0), (qh, gh))), Some(p)) = (values, &a.values_out) {
+        if let (Some((discount, ((q0, g0), (qh, gh)))), Some(p)) = (values, &a.values_out) {
             println!(
-                "the critic against the discounted return earned (γ = {}, {}; every step in {}):",
-                discount.unwrap_or(f64::NAN),
+                "the critic against the discounted return earned (γ = {discount}, {}; every step in {}):",
                 a.task.as_deref().unwrap_or("?"),
                 p.display()
             );

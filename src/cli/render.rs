@@ -271,7 +271,7 @@ fn checkpoint_clips(a: &RenderArgs) -> Result<Clips> {
                 seed: a.seed,
                 random_z: None,
                 watchers: vec![&mut recorder],
-                values: None,
+                values: false,
             },
         )?;
         recorder.finish()?;

@@ -8,8 +8,8 @@ pub mod eval;
 pub mod tasks;
 
 pub use tasks::{
-    EvalTask, Loaded, PromptOutput, PromptSource, PromptTask, load_for_eval, run_eval_task,
-    run_prompt_task,
+    EvalTask, Loaded, PromptOutput, PromptSource, PromptTask, PromptValues, load_for_eval,
+    run_eval_task, run_prompt_task,
 };
 
 use std::fs::OpenOptions;

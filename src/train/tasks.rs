@@ -202,8 +202,14 @@ pub struct PromptTask<'a> {
     /// What watches the rollouts besides the scoring (`--render`'s recorder, `--states-out`'s log).
     pub watchers: Vec<&'a mut dyn crate::rollout::Watcher<crate::env::Occluded<crate::env::Env>>>,
     /// `--values-out` (a task prompt only): the critic's value of every step beside the return earned from
-    /// there, discounted by this factor (the run's `agent.discount`).
-    pub values: Option<f64>,
+    /// there, discounted by the run's `agent.discount`.
+    pub values: bool,
+}
+
+/// A prompt's `--values-out`: the discount its returns use and every step of every episode.
+pub struct PromptValues {
+    pub discount: f64,
+    pub rows: Vec<eval::ValueRow>,
 }
 
 /// What a prompt used and earned.
@@ -218,13 +224,13 @@ pub struct PromptOutput {
     pub goal_distances: Option<Vec<(f64, f64, f64)>>,
     /// With [`PromptTask::values`]: every step of every episode, the critic's `Q(o_t, a_t)` for the task's
     /// reward (in its units) beside the discounted return `G_t` earned from there (eval::ValueLog).
-    pub values: Option<Vec<eval::ValueRow>>,
+    pub values: Option<PromptValues>,
 }
 
 impl BackendTask for PromptTask<'_> {
     type Output = Result<PromptOutput>;
     fn run<B: AutodiffBackend>(self, device: B::Device) -> Result<PromptOutput> {
-        let (model, _, _) =
+        let (model, _, cfg) =
             checkpoint::load_zero_shot::<B::InnerBackend>(&self.checkpoint, &device)?;
         let model = model.as_ref();
         let tasks = [self.task];
@@ -324,21 +330,25 @@ impl BackendTask for PromptTask<'_> {
         // the task's vector w_R before normalisation, so that F·w_R is in the reward's units; refused before the
         // rollouts for a model whose critic cannot be read so
         let values = match (self.values, &labels) {
-            (None, _) => None,
-            (Some(discount), Some((rows, rewards))) => {
-                let cannot = "--values-out reads the critic F(o, a, z)·w_R of an FB whose F reads the current step alone (methods fb and mdp); this checkpoint's model has no such critic";
-                let w = eval::task_vector_of_rows(model, &spec, rows, rewards)
-                    .ok_or_else(|| anyhow::anyhow!(cannot))?;
+            (false, _) => None,
+            (true, Some((rows, rewards))) => {
+                let cannot = || {
+                    anyhow::anyhow!(
+                        "{}: --values-out reads the critic F(o, a, z)·w_R of an FB whose F reads the current step alone (methods fb and mdp); this checkpoint is a {} run",
+                        self.checkpoint.display(),
+                        cfg.run.method
+                    )
+                };
+                let discount = cfg.agent.as_fb().ok_or_else(cannot)?.discount;
+                let w =
+                    eval::task_vector_of_rows(model, &spec, rows, rewards).ok_or_else(cannot)?;
                 let (od, ad) = (self.dataset.meta.obs_dim, self.dataset.meta.act_dim);
-                anyhow::ensure!(
-                    model
-                        .critic(&vec![0.0; od], &vec![0.0; ad], &z, &w)
-                        .is_some(),
-                    cannot
-                );
+                model
+                    .critic(&vec![0.0; od], &vec![0.0; ad], &z, &w)
+                    .ok_or_else(cannot)?;
                 Some((discount, w))
             }
-            (Some(_), None) => anyhow::bail!("--values-out needs a task prompt (--task)"),
+            (true, None) => anyhow::bail!("--values-out needs a task prompt (--task)"),
         };
         let z = match self.random_z {
             None => z,
@@ -368,10 +378,12 @@ impl BackendTask for PromptTask<'_> {
         let returns = eval::rollout_z(model, &spec, self.task, &z, &mut watchers)?;
         drop(watchers);
         let values = match (values, value_log) {
-            (Some((discount, w)), Some(log)) => Some(
-                log.rows(discount, |obs, actions| model.critic(obs, actions, &z, &w))
+            (Some((discount, w)), Some(log)) => Some(PromptValues {
+                discount,
+                rows: log
+                    .rows(discount, |obs, actions| model.critic(obs, actions, &z, &w))
                     .expect("the critic was read before the rollouts"),
-            ),
+            }),
             _ => None,
         };
         Ok(PromptOutput {
