@@ -24,23 +24,6 @@ import sys
 import tempfile
 
 
-def read_values(path):
-    with open(path) as f:
-        rows = list(csv.DictReader(f))
-    by_ep = {}
-    for r in rows:
-        by_ep.setdefault(int(r["episode"]), []).append(r)
-    t0_q, t0_g, half_q, half_g = [], [], [], []
-    for ep in by_ep.values():
-        t0_q.append(float(ep[0]["q"]))
-        t0_g.append(float(ep[0]["return"]))
-        half = [r for r in ep if int(r["t"]) < 500]
-        half_q.append(sum(float(r["q"]) for r in half) / len(half))
-        half_g.append(sum(float(r["return"]) for r in half) / len(half))
-    mean = lambda v: sum(v) / len(v)
-    return mean(t0_q), mean(t0_g), mean(half_q), mean(half_g)
-
-
 def checkpoints_of(run):
     root = os.path.join(run, "checkpoints")
     if not os.path.isdir(root):
@@ -89,7 +72,10 @@ def main():
                     raise SystemExit(f"fbm prompt on {ck} ({task}): {out.stderr.strip()}")
                 j = json.loads(out.stdout)
                 score = next(t["mean"] for t in j["tasks"] if t["task"] == task)
-                q0, g0, qh, gh = read_values(values)
+                # prompt's own summary of the file it wrote: means over the episodes
+                v = j["values"]
+                q0, g0 = v["t0"]["q"], v["t0"]["return"]
+                qh, gh = v["first_half"]["q"], v["first_half"]["return"]
                 table.append({"step": step, "task": task, "score": score, "q0": q0, "g0": g0,
                               "q_half": qh, "g_half": gh,
                               "ratio": qh / gh if gh > 0 else float("inf")})
