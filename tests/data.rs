@@ -391,6 +391,89 @@ fn cli_dataset_commands() {
     no_partial_files(&dir);
 }
 
+/// `fbm dataset replay` against MuJoCo itself: walker data collected by the random-policy collector at mass
+/// and damping ×2 (its own rollouts through `Env`) is reached again transition by transition at ×2 and at
+/// no transition at the nominal dynamics; a footer naming other dynamics than the data's is refused in one
+/// sentence naming the file; one velocity altered by 0.01 shows as the two transitions it takes part in.
+#[test]
+fn dataset_replay_tells_which_dynamics_the_data_follows() {
+    let dir = tmpdir("replay");
+    let exe = env!("CARGO_BIN_EXE_fbm");
+    let heavy = dir.join("heavy.parquet");
+    let r = std::process::Command::new(exe)
+        .args([
+            "collect",
+            "--domain",
+            "walker",
+            "--agent",
+            "random",
+            "--episodes",
+            "3",
+            "--seed",
+            "2",
+            "--dynamics",
+            "2.0",
+            "--out",
+        ])
+        .arg(&heavy)
+        .output()
+        .unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let r = std::process::Command::new(exe)
+        .args(["dataset", "replay", "--json", "--against", "1.0"])
+        .arg(&heavy)
+        .output()
+        .unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&r.stdout).unwrap();
+    assert_eq!(v["footer_reproduces"], true);
+    let (at2, at1) = (&v["replays"][0], &v["replays"][1]);
+    assert_eq!(at2["dynamics"]["mass"], 2.0);
+    assert_eq!(at2["transitions"], 3000);
+    assert!(at2["within"].as_u64().unwrap() >= 2997, "{at2}");
+    assert!(at2["median_error"].as_f64().unwrap() < 1e-10, "{at2}");
+    assert_eq!(at1["dynamics"]["mass"], 1.0);
+    assert!(at1["within"].as_u64().unwrap() < 30, "{at1}");
+    assert!(at1["median_error"].as_f64().unwrap() > 1e-3, "{at1}");
+
+    // the same data under a footer that says nominal dynamics: refused, one sentence naming the file
+    let mut ds = store::load(&heavy).unwrap();
+    let two = ds.meta.dynamics;
+    assert_eq!((two.mass, two.damping), (2.0, 2.0));
+    ds.meta.dynamics = Dynamics::default();
+    let lying = dir.join("lying.parquet");
+    store::save(&ds, &lying).unwrap();
+    let r = std::process::Command::new(exe)
+        .args(["dataset", "replay"])
+        .arg(&lying)
+        .output()
+        .unwrap();
+    assert_eq!(r.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(
+        err.starts_with("error: ")
+            && err.contains("lying.parquet")
+            && err.contains("do not follow the dynamics its footer names")
+            && err.trim().lines().count() == 1,
+        "{err}"
+    );
+
+    // one stored velocity altered: the transition into that row and the one out of it no longer replay
+    ds.meta.dynamics = two;
+    let base = fbm::data::replay::replay(&ds, two, None, &|| {}).unwrap();
+    let row = ds.episode(1).start + 500;
+    let nq = 9; // walker: qpos 9, qvel 9
+    let stored = ds.physics[row * ds.meta.physics_dim + nq + 2];
+    ds.physics[row * ds.meta.physics_dim + nq + 2] += 0.01;
+    let altered = fbm::data::replay::replay(&ds, two, None, &|| {}).unwrap();
+    assert_eq!(base.within - altered.within, 2, "{base:?} {altered:?}");
+    assert!(
+        altered.max_error >= 0.01 / (stored + 0.01).abs().max(1.0) * (1.0 - 1e-6),
+        "{altered:?}"
+    );
+    no_partial_files(&dir);
+}
+
 // ---------------------------------------------------------------- samplers vs naive references
 
 /// Naive window: the episode's observations with `l` padding rows prepended, sliced.

@@ -106,6 +106,23 @@ pub(crate) enum DatasetCommand {
         #[arg(long)]
         repair_checksums: bool,
     },
+    /// Replay every stored transition in the simulator (the state of row k − 1 imposed, row k's action applied
+    /// for one control step) and compare the state reached with row k's: at the dynamics the footer names,
+    /// and at each `--against`. Exit 1 when the footer's dynamics do not reproduce the data (more than one
+    /// transition in a thousand off by over 1e-6, scaled as `data::replay` says).
+    Replay {
+        /// Dataset file.
+        path: PathBuf,
+        /// Other dynamics to replay at as well (`mass=K,damping=K` or a bare K), e.g. 1.0 for the nominal ones.
+        #[arg(long)]
+        against: Vec<Dynamics>,
+        /// Replay only the first N episodes.
+        #[arg(long, value_parser = super::positive)]
+        episodes: Option<usize>,
+        /// Print JSON on stdout.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 pub(crate) fn collect(a: CollectArgs) -> Result<()> {
@@ -295,6 +312,12 @@ pub(crate) fn dataset_command(c: DatasetCommand) -> Result<()> {
             path,
             repair_checksums,
         } => verify(&path, repair_checksums),
+        DatasetCommand::Replay {
+            path,
+            against,
+            episodes,
+            json,
+        } => replay(&path, &against, episodes, json),
     }
 }
 
@@ -473,6 +496,87 @@ fn verify(path: &Path, repair_checksums: bool) -> Result<()> {
             path.display()
         );
     }
+    Ok(())
+}
+
+/// `fbm dataset replay`: the stored transitions replayed at the footer's dynamics and at each `--against`.
+fn replay(path: &Path, against: &[Dynamics], episodes: Option<usize>, json: bool) -> Result<()> {
+    use fbm::data::replay::{TOLERANCE, replay};
+    let ds = fbm::data::store::load(path)?;
+    let footer = ds.meta.dynamics;
+    let mut settings = vec![footer];
+    settings.extend(against.iter().copied().filter(|d| *d != footer));
+    let t = std::time::Instant::now();
+    let n = episodes.unwrap_or(usize::MAX).min(ds.episodes());
+    let bar = progress(
+        (n * settings.len()) as u64,
+        &format!(
+            "replaying {n} episodes at {} dynamics settings",
+            settings.len()
+        ),
+    );
+    let stats: Vec<_> = settings
+        .iter()
+        .map(|&d| replay(&ds, d, episodes, &|| bar.inc(1)))
+        .collect::<Result<_, _>>()?;
+    bar.finish_and_clear();
+    let ok = stats[0].reproduces();
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "path": path.display().to_string(),
+                "domain": ds.meta.domain.name(),
+                "tolerance": TOLERANCE,
+                "footer_reproduces": ok,
+                "replays": stats,
+            })
+        );
+    } else {
+        println!(
+            "{}: {} transitions of {} episodes replayed ({}; {:.1} s)",
+            path.display(),
+            stats[0].transitions,
+            n,
+            ds.meta.domain.name(),
+            t.elapsed().as_secs_f64()
+        );
+        println!(
+            "  {:<32} {:>10} {:>10} {:>10} {:>10} {:>19}",
+            "dynamics", "max error", "p99", "median", "max |Δobs|", "over 1e-6"
+        );
+        for (i, s) in stats.iter().enumerate() {
+            let name = format!(
+                "mass ×{} damping ×{}{}{}",
+                s.dynamics.mass,
+                s.dynamics.damping,
+                if s.dynamics.set_const {
+                    ""
+                } else {
+                    " (no setConst)"
+                },
+                if i == 0 { " (footer)" } else { "" }
+            );
+            println!(
+                "  {:<32} {:>10.2e} {:>10.2e} {:>10.2e} {:>10.2e} {:>19}",
+                name,
+                s.max_error,
+                s.p99_error,
+                s.median_error,
+                s.max_obs_error,
+                format!("{} of {}", s.transitions - s.within, s.transitions)
+            );
+        }
+    }
+    anyhow::ensure!(
+        ok,
+        "{}: its transitions do not follow the dynamics its footer names (mass ×{} damping ×{}): {} of {} are off by more than {TOLERANCE:e}, so it was collected at other dynamics or altered since; collect it again (`fbm collect --dynamics K`)",
+        path.display(),
+        footer.mass,
+        footer.damping,
+        stats[0].transitions - stats[0].within,
+        stats[0].transitions
+    );
     Ok(())
 }
 

@@ -8,6 +8,7 @@
 pub mod coverage;
 pub mod exorl;
 pub mod npy;
+pub mod replay;
 pub mod sampler;
 pub mod store;
 pub mod views;
