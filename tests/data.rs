@@ -453,13 +453,32 @@ fn dataset_replay_tells_which_dynamics_the_data_follows() {
     assert!(
         err.starts_with("error: ")
             && err.contains("lying.parquet")
-            && err.contains("do not follow the dynamics its footer names")
+            && err.contains("at the dynamics its footer names (mass ×1 damping ×1)")
+            && err.contains("collected at other dynamics or altered")
+            && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    // made by another simulator (an import's footer says "unknown"): the message says so instead
+    ds.meta.mujoco_version = "unknown".into();
+    let imported = dir.join("imported.parquet");
+    store::save(&ds, &imported).unwrap();
+    let r = std::process::Command::new(exe)
+        .args(["dataset", "replay"])
+        .arg(&imported)
+        .output()
+        .unwrap();
+    assert_eq!(r.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(
+        err.contains("imported.parquet")
+            && err.contains("made by MuJoCo unknown and is replayed by MuJoCo 3.17.0")
             && err.trim().lines().count() == 1,
         "{err}"
     );
 
     // one stored velocity altered: the transition into that row and the one out of it no longer replay
     ds.meta.dynamics = two;
+    ds.meta.mujoco_version = fbm::env::mujoco_version();
     let base = fbm::data::replay::replay(&ds, two, None, &|| {}).unwrap();
     let row = ds.episode(1).start + 500;
     let nq = 9; // walker: qpos 9, qvel 9

@@ -568,15 +568,27 @@ fn replay(path: &Path, against: &[Dynamics], episodes: Option<usize>, json: bool
             );
         }
     }
-    anyhow::ensure!(
-        ok,
-        "{}: its transitions do not follow the dynamics its footer names (mass ×{} damping ×{}): {} of {} are off by more than {TOLERANCE:e}, so it was collected at other dynamics or altered since; collect it again (`fbm collect --dynamics K`)",
-        path.display(),
-        footer.mass,
-        footer.damping,
-        stats[0].transitions - stats[0].within,
-        stats[0].transitions
-    );
+    if !ok {
+        let off = format!(
+            "{} of {} transitions are off by more than {TOLERANCE:e} at the dynamics its footer names (mass ×{} damping ×{})",
+            stats[0].transitions - stats[0].within,
+            stats[0].transitions,
+            footer.mass,
+            footer.damping
+        );
+        let here = fbm::env::mujoco_version();
+        if ds.meta.mujoco_version == here {
+            anyhow::bail!(
+                "{}: {off}, so it was collected at other dynamics or altered since; collect it again (`fbm collect --dynamics K`)",
+                path.display()
+            );
+        }
+        anyhow::bail!(
+            "{}: {off}; it was made by MuJoCo {} and is replayed by MuJoCo {here}, so the simulators differ as well as perhaps the dynamics (`--against K` shows whether other dynamics fit better)",
+            path.display(),
+            ds.meta.mujoco_version
+        );
+    }
     Ok(())
 }
 
