@@ -436,43 +436,39 @@ fn dataset_replay_tells_which_dynamics_the_data_follows() {
     assert!(at1["within"].as_u64().unwrap() < 30, "{at1}");
     assert!(at1["median_error"].as_f64().unwrap() > 1e-3, "{at1}");
 
-    // the same data under a footer that says nominal dynamics: refused, one sentence naming the file
+    // `ds` saved as `name` and replayed: refused (exit 1) in one sentence naming the file, returned
+    let refused = |ds: &Dataset, name: &str| -> String {
+        let path = dir.join(name);
+        store::save(ds, &path).unwrap();
+        let r = std::process::Command::new(exe)
+            .args(["dataset", "replay"])
+            .arg(&path)
+            .output()
+            .unwrap();
+        assert_eq!(r.status.code(), Some(1));
+        let err = String::from_utf8_lossy(&r.stderr).into_owned();
+        assert!(
+            err.starts_with("error: ") && err.contains(name) && err.trim().lines().count() == 1,
+            "{err}"
+        );
+        err
+    };
+    // the same data under a footer that says nominal dynamics
     let mut ds = store::load(&heavy).unwrap();
     let two = ds.meta.dynamics;
     assert_eq!((two.mass, two.damping), (2.0, 2.0));
     ds.meta.dynamics = Dynamics::default();
-    let lying = dir.join("lying.parquet");
-    store::save(&ds, &lying).unwrap();
-    let r = std::process::Command::new(exe)
-        .args(["dataset", "replay"])
-        .arg(&lying)
-        .output()
-        .unwrap();
-    assert_eq!(r.status.code(), Some(1));
-    let err = String::from_utf8_lossy(&r.stderr);
+    let err = refused(&ds, "lying.parquet");
     assert!(
-        err.starts_with("error: ")
-            && err.contains("lying.parquet")
-            && err.contains("at the dynamics its footer names (mass ×1 damping ×1)")
-            && err.contains("collected at other dynamics or altered")
-            && err.trim().lines().count() == 1,
+        err.contains("at the dynamics its footer names (mass ×1 damping ×1)")
+            && err.contains("collected at other dynamics or altered"),
         "{err}"
     );
     // made by another simulator (an import's footer says "unknown"): the message says so instead
     ds.meta.mujoco_version = "unknown".into();
-    let imported = dir.join("imported.parquet");
-    store::save(&ds, &imported).unwrap();
-    let r = std::process::Command::new(exe)
-        .args(["dataset", "replay"])
-        .arg(&imported)
-        .output()
-        .unwrap();
-    assert_eq!(r.status.code(), Some(1));
-    let err = String::from_utf8_lossy(&r.stderr);
+    let err = refused(&ds, "imported.parquet");
     assert!(
-        err.contains("imported.parquet")
-            && err.contains("made by MuJoCo unknown and is replayed by MuJoCo 3.17.0")
-            && err.trim().lines().count() == 1,
+        err.contains("made by MuJoCo unknown and is replayed by MuJoCo 3.17.0"),
         "{err}"
     );
 
