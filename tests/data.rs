@@ -475,12 +475,12 @@ fn dataset_replay_tells_which_dynamics_the_data_follows() {
     // one stored velocity altered: the transition into that row and the one out of it no longer replay
     ds.meta.dynamics = two;
     ds.meta.mujoco_version = fbm::env::mujoco_version();
-    let base = fbm::data::replay::replay(&ds, two, None, &|| {}).unwrap();
+    let base = fbm::data::replay::replay(&ds, two, ds.episodes(), &|| {}).unwrap();
     let row = ds.episode(1).start + 500;
     let nq = 9; // walker: qpos 9, qvel 9
     let stored = ds.physics[row * ds.meta.physics_dim + nq + 2];
     ds.physics[row * ds.meta.physics_dim + nq + 2] += 0.01;
-    let altered = fbm::data::replay::replay(&ds, two, None, &|| {}).unwrap();
+    let altered = fbm::data::replay::replay(&ds, two, ds.episodes(), &|| {}).unwrap();
     assert_eq!(base.within - altered.within, 2, "{base:?} {altered:?}");
     assert!(
         altered.max_error >= 0.01 / (stored + 0.01).abs().max(1.0) * (1.0 - 1e-6),

@@ -422,16 +422,7 @@ fn print_info(
         m.collector,
         m.seed.map_or("unknown".into(), |s| s.to_string())
     );
-    println!(
-        "  dynamics      mass ×{} damping ×{}{}",
-        m.dynamics.mass,
-        m.dynamics.damping,
-        if m.dynamics.set_const {
-            ""
-        } else {
-            " (no mj_setConst)"
-        }
-    );
+    println!("  dynamics      {}", m.dynamics);
     println!("  mujoco        {}", m.mujoco_version);
     println!(
         "  checksums     {}",
@@ -517,7 +508,7 @@ fn replay(path: &Path, against: &[Dynamics], episodes: Option<usize>, json: bool
     );
     let stats: Vec<_> = settings
         .iter()
-        .map(|&d| replay(&ds, d, episodes, &|| bar.inc(1)))
+        .map(|&d| replay(&ds, d, n, &|| bar.inc(1)))
         .collect::<Result<_, _>>()?;
     bar.finish_and_clear();
     let ok = stats[0].reproduces();
@@ -542,23 +533,18 @@ fn replay(path: &Path, against: &[Dynamics], episodes: Option<usize>, json: bool
             t.elapsed().as_secs_f64()
         );
         println!(
-            "  {:<32} {:>10} {:>10} {:>10} {:>10} {:>19}",
-            "dynamics", "max error", "p99", "median", "max |Δobs|", "over 1e-6"
+            "  {:<48} {:>10} {:>10} {:>10} {:>10} {:>19}",
+            "dynamics",
+            "max error",
+            "p99",
+            "median",
+            "max |Δobs|",
+            format!("over {TOLERANCE:e}")
         );
         for (i, s) in stats.iter().enumerate() {
-            let name = format!(
-                "mass ×{} damping ×{}{}{}",
-                s.dynamics.mass,
-                s.dynamics.damping,
-                if s.dynamics.set_const {
-                    ""
-                } else {
-                    " (no setConst)"
-                },
-                if i == 0 { " (footer)" } else { "" }
-            );
+            let name = format!("{}{}", s.dynamics, if i == 0 { " (footer)" } else { "" });
             println!(
-                "  {:<32} {:>10.2e} {:>10.2e} {:>10.2e} {:>10.2e} {:>19}",
+                "  {:<48} {:>10.2e} {:>10.2e} {:>10.2e} {:>10.2e} {:>19}",
                 name,
                 s.max_error,
                 s.p99_error,
@@ -570,11 +556,9 @@ fn replay(path: &Path, against: &[Dynamics], episodes: Option<usize>, json: bool
     }
     if !ok {
         let off = format!(
-            "{} of {} transitions are off by more than {TOLERANCE:e} at the dynamics its footer names (mass ×{} damping ×{})",
+            "{} of {} transitions are off by more than {TOLERANCE:e} at the dynamics its footer names ({footer})",
             stats[0].transitions - stats[0].within,
-            stats[0].transitions,
-            footer.mass,
-            footer.damping
+            stats[0].transitions
         );
         let here = fbm::env::mujoco_version();
         if ds.meta.mujoco_version == here {

@@ -56,15 +56,15 @@ pub fn transition_error(reached: &[f64], stored: &[f64]) -> f64 {
         .fold(0.0, f64::max)
 }
 
-/// Replays every transition of the first `episodes` episodes (all when `None`) at `dynamics`, one simulator
-/// per chunk of episodes, in parallel; `on_episode` is called after each episode (a progress bar).
+/// Replays every transition of the first `episodes` episodes (all of them if it holds fewer) at `dynamics`,
+/// one simulator per chunk of episodes, in parallel; `on_episode` is called after each episode (a progress bar).
 pub fn replay(
     ds: &Dataset,
     dynamics: Dynamics,
-    episodes: Option<usize>,
+    episodes: usize,
     on_episode: &(dyn Fn() + Sync),
 ) -> Result<ReplayStats, DataError> {
-    let n = episodes.unwrap_or(usize::MAX).min(ds.episodes());
+    let n = episodes.min(ds.episodes());
     let eps: Vec<usize> = (0..n).collect();
     let chunk = n.div_ceil(rayon::current_num_threads()).max(1);
     let parts: Vec<(Vec<f64>, f64)> = eps

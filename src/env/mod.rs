@@ -227,6 +227,17 @@ impl Dynamics {
     }
 }
 
+/// `mass ×K damping ×K`, with ` (no mj_setConst)` where the derived constants are left stale.
+impl std::fmt::Display for Dynamics {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "mass ×{} damping ×{}", self.mass, self.damping)?;
+        if !self.set_const {
+            write!(f, " (no mj_setConst)")?;
+        }
+        Ok(())
+    }
+}
+
 impl FromStr for Dynamics {
     type Err = String;
     /// Parses `mass=1.5,damping=1.5[,set_const=false]`; a bare number scales both.
