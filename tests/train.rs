@@ -805,3 +805,65 @@ fn evaluation_policies_upload_each_step_once_for_all_episodes() {
         }
     }
 }
+
+/// Two cells starting together on a fresh machine need the same missing datasets (every Table 4 cell of a
+/// domain needs the same two). While another process collects the first, a cell collects the second instead
+/// of waiting, so both cores collect; the union still comes in the config's order.
+#[test]
+fn a_cell_collects_the_dataset_nobody_else_is_collecting() {
+    let dir = tmpdir("collect_beside");
+    let (a, b) = (dir.join("a.parquet"), dir.join("b.parquet"));
+    let text = tiny_config(&dir, 10, 0).replace(
+        &format!(
+            "path = \"{}\"\ncollect = {{ agent = \"random\", episodes = 2, seed = 1 }}",
+            dir.join("data.parquet").display()
+        ),
+        &format!(
+            "path = \"{}\"\ncollect = {{ agent = \"random\", episodes = 2, seed = 1 }}\n\n\
+             [[data.datasets]]\npath = \"{}\"\ncollect = {{ agent = \"random\", episodes = 3, seed = 2 }}",
+            a.display(),
+            b.display()
+        ),
+    );
+    let cfg_path = dir.join("two.toml");
+    std::fs::write(&cfg_path, &text).unwrap();
+    let cfg = fbm::train::config::TrainConfig::load(&cfg_path, &[]).unwrap();
+    assert_eq!(cfg.data.datasets.len(), 2, "the test config names two datasets");
+
+    // another fbm process collecting a.parquet holds its lock file
+    let held = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(dir.join(".a.parquet.lock"))
+        .unwrap();
+    held.try_lock().unwrap();
+    let union = std::thread::scope(|s| {
+        let cell = s.spawn(|| {
+            fbm::train::prepare_datasets(&cfg, &cfg_path, &fbm::train::NoProgress)
+        });
+        let t0 = std::time::Instant::now();
+        while !b.exists() {
+            assert!(
+                t0.elapsed().as_secs() < 120 && !cell.is_finished(),
+                "b.parquet was not collected while a.parquet's lock was held"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        assert!(!a.exists(), "a.parquet is the other process's to collect");
+        std::thread::sleep(std::time::Duration::from_millis(200));
+        assert!(!cell.is_finished(), "the cell waits for a.parquet");
+        // the other process gives up without writing it: this one collects a.parquet itself
+        drop(held);
+        cell.join().unwrap().unwrap()
+    });
+    let (da, db) = (
+        fbm::data::store::load(&a).unwrap(),
+        fbm::data::store::load(&b).unwrap(),
+    );
+    assert_eq!((da.episodes(), db.episodes()), (2, 3));
+    assert_eq!(union.episodes(), 5);
+    // the config's order: a's rows first
+    assert_eq!(union.obs_row(0), da.obs_row(0));
+    assert_eq!(union.obs_row(da.rows()), db.obs_row(0));
+}

@@ -89,8 +89,8 @@ pub(crate) fn rollout(a: RolloutArgs) -> Result<()> {
         );
     } else {
         println!(
-            "random policy, {} episodes, occlusion {}, mass ×{} damping ×{}",
-            a.episodes, a.occlusion, a.dynamics.mass, a.dynamics.damping
+            "random policy, {} episodes, occlusion {}, {}",
+            a.episodes, a.occlusion, a.dynamics
         );
         println!("{:<26} {:>10} {:>10}", "task", "mean", "IQM");
         for (t, m, i) in rows {

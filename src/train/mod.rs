@@ -52,54 +52,16 @@ pub trait Progress: Sync {
 pub struct NoProgress;
 impl Progress for NoProgress {}
 
-/// Loads (collecting first where the config says how) every dataset and returns their union.
+/// Loads (collecting first where the config says how) every dataset and returns their union, in the
+/// config's order.
 pub fn prepare_datasets(
     cfg: &TrainConfig,
     config_path: &Path,
     progress: &dyn Progress,
 ) -> Result<Dataset> {
+    collect_missing(cfg, config_path, progress)?;
     let mut union: Option<Dataset> = None;
     for spec in &cfg.data.datasets {
-        // sweep cells running at once may share a missing dataset: one collects it, the others wait for it
-        let _collecting = if !spec.path.exists() && spec.collect.is_some() {
-            Some(collection_lock(&spec.path)?)
-        } else {
-            None
-        };
-        if !spec.path.exists() {
-            let Some(c) = &spec.collect else {
-                bail!(
-                    "{}: dataset {} is missing; make it with `fbm collect --domain {} --episodes N --out {}` (or `fbm dataset import-exorl`), or add `collect = {{ agent = \"random\", episodes = 200 }}` to its [[data.datasets]] entry",
-                    config_path.display(),
-                    spec.path.display(),
-                    cfg.env.domain,
-                    spec.path.display()
-                );
-            };
-            progress.collect_start(&spec.path, c.episodes);
-            let dynamics = spec.dynamics.unwrap_or_default();
-            if c.agent == collect::Collector::Rnd {
-                collect_rnd(cfg, config_path, spec, c, dynamics, progress)?;
-            } else {
-                if c.config.is_some() {
-                    bail!(
-                        "{}: `config` in the collect entry of {} belongs to agent = \"rnd\"; remove it",
-                        config_path.display(),
-                        spec.path.display()
-                    );
-                }
-                let ds = collect::random::collect(
-                    cfg.env.domain,
-                    c.agent,
-                    c.episodes,
-                    c.seed,
-                    dynamics,
-                    &|| progress.collect_tick(),
-                )?;
-                store::save(&ds, &spec.path)?;
-            }
-            progress.collect_end();
-        }
         let ds = store::load(&spec.path)?;
         if ds.meta.domain != cfg.env.domain {
             bail!(
@@ -117,6 +79,87 @@ pub fn prepare_datasets(
         }
     }
     Ok(union.expect("validated: at least one dataset"))
+}
+
+/// Collects every missing dataset that has a `collect` entry; refuses, before collecting anything, when one
+/// is missing without it. Sweep cells running at once may share missing datasets (every Table 4 cell of a
+/// domain needs the same two): each process takes one that no other fbm process is collecting, so two
+/// cells collect two files side by side, and waits (with a notice) only when every file still missing is
+/// being collected by another process; a file that appeared meanwhile is not collected again.
+fn collect_missing(cfg: &TrainConfig, config_path: &Path, progress: &dyn Progress) -> Result<()> {
+    if let Some(spec) = cfg
+        .data
+        .datasets
+        .iter()
+        .find(|s| !s.path.exists() && s.collect.is_none())
+    {
+        bail!(
+            "{}: dataset {} is missing; make it with `fbm collect --domain {} --episodes N --out {}` (or `fbm dataset import-exorl`), or add `collect = {{ agent = \"random\", episodes = 200 }}` to its [[data.datasets]] entry",
+            config_path.display(),
+            spec.path.display(),
+            cfg.env.domain,
+            spec.path.display()
+        );
+    }
+    let mut pending: Vec<&config::DatasetSpec> = Vec::new();
+    for spec in cfg.data.datasets.iter().filter(|s| !s.path.exists()) {
+        // the same file named twice is collected once
+        if !pending.iter().any(|p| p.path == spec.path) {
+            pending.push(spec);
+        }
+    }
+    while !pending.is_empty() {
+        let mut free = None;
+        for (i, spec) in pending.iter().enumerate() {
+            if let Some(lock) = try_collection_lock(&spec.path)? {
+                free = Some((i, lock));
+                break;
+            }
+        }
+        let (i, _lock) = match free {
+            Some(f) => f,
+            None => (0, collection_lock(&pending[0].path)?),
+        };
+        let spec = pending.remove(i);
+        if !spec.path.exists() {
+            collect_one(cfg, config_path, spec, progress)?;
+        }
+    }
+    Ok(())
+}
+
+/// Collects one dataset as its `collect` entry says (the caller holds its lock).
+fn collect_one(
+    cfg: &TrainConfig,
+    config_path: &Path,
+    spec: &config::DatasetSpec,
+    progress: &dyn Progress,
+) -> Result<()> {
+    let c = spec.collect.as_ref().expect("checked: a collect entry");
+    progress.collect_start(&spec.path, c.episodes);
+    let dynamics = spec.dynamics.unwrap_or_default();
+    if c.agent == collect::Collector::Rnd {
+        collect_rnd(cfg, config_path, spec, c, dynamics, progress)?;
+    } else {
+        if c.config.is_some() {
+            bail!(
+                "{}: `config` in the collect entry of {} belongs to agent = \"rnd\"; remove it",
+                config_path.display(),
+                spec.path.display()
+            );
+        }
+        let ds = collect::random::collect(
+            cfg.env.domain,
+            c.agent,
+            c.episodes,
+            c.seed,
+            dynamics,
+            &|| progress.collect_tick(),
+        )?;
+        store::save(&ds, &spec.path)?;
+    }
+    progress.collect_end();
+    Ok(())
 }
 
 /// A missing dataset collected by RND (`collect::rnd`), resuming an unfinished collection of the same settings.
@@ -157,9 +200,8 @@ fn collect_rnd(
     Ok(())
 }
 
-/// An exclusive lock on `.NAME.lock` beside a dataset about to be collected, held until dropped; waits (with a
-/// notice) while another fbm process holds it.
-fn collection_lock(path: &Path) -> Result<std::fs::File> {
+/// The lock file `.NAME.lock` beside a dataset, opened (created when missing).
+fn open_collection_lock(path: &Path) -> Result<(std::fs::File, PathBuf)> {
     let name = path
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
@@ -174,15 +216,36 @@ fn collection_lock(path: &Path) -> Result<std::fs::File> {
         .write(true)
         .open(&lock_path)
         .with_context(|| format!("cannot open {}", lock_path.display()))?;
-    if let Err(std::fs::TryLockError::WouldBlock) = f.try_lock() {
-        eprintln!(
-            "waiting for another fbm process collecting {} (it holds {})",
-            path.display(),
-            lock_path.display()
-        );
-        f.lock()
-            .with_context(|| format!("cannot lock {}", lock_path.display()))?;
+    Ok((f, lock_path))
+}
+
+/// The exclusive lock on `.NAME.lock` beside a dataset about to be collected, held until dropped, or `None`
+/// while another fbm process holds it.
+fn try_collection_lock(path: &Path) -> Result<Option<std::fs::File>> {
+    let (f, lock_path) = open_collection_lock(path)?;
+    match f.try_lock() {
+        Ok(()) => Ok(Some(f)),
+        Err(std::fs::TryLockError::WouldBlock) => Ok(None),
+        Err(std::fs::TryLockError::Error(e)) => {
+            Err(e).with_context(|| format!("cannot lock {}", lock_path.display()))
+        }
     }
+}
+
+/// The exclusive lock on `.NAME.lock` beside a dataset about to be collected, held until dropped; waits (with
+/// a notice) while another fbm process holds it.
+fn collection_lock(path: &Path) -> Result<std::fs::File> {
+    if let Some(f) = try_collection_lock(path)? {
+        return Ok(f);
+    }
+    let (f, lock_path) = open_collection_lock(path)?;
+    eprintln!(
+        "waiting for another fbm process collecting {} (it holds {})",
+        path.display(),
+        lock_path.display()
+    );
+    f.lock()
+        .with_context(|| format!("cannot lock {}", lock_path.display()))?;
     Ok(f)
 }
 
