@@ -373,3 +373,162 @@ fn matmul_equals_the_product_written_out_for_every_layout() {
         }
     }
 }
+
+/// gemm's 256-bit matrix-vector product (`gemv::mixed_gemv_rowmajor` on `V3`, AVX2 + FMA):
+/// `dst[r] = a[r, ..] · x` for the rows of a row-major `[m, k]`, plus `dst[r]` when `add`.
+fn gemm_v3_gemv(a: &[f32], x: &[f32], m: usize, k: usize, dst: &mut [f32], add: bool) {
+    let simd = gemm_common::simd::V3::try_new().expect("the test needs AVX2 and FMA");
+    // SAFETY: `a` holds m rows of k, `x` k values, `dst` m values
+    unsafe {
+        gemm_common::gemv::mixed_gemv_rowmajor::<f32, f32, f32, f32, _>(
+            simd,
+            m,
+            1,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            1,
+            a.as_ptr(),
+            1,
+            k as isize,
+            x.as_ptr(),
+            1,
+            1,
+            if add { 1.0 } else { 0.0 },
+            1.0,
+        );
+    }
+}
+
+/// gemm's 256-bit horizontal kernel (gemm-f32's `microkernel::fma::f32::hx1x1`, one output): `x · y`, plus
+/// `dst` when `add`; k ≤ 1,024 (gemm's block).
+fn gemm_v3_hdot(x: &[f32], y: &[f32], dst: f32, add: bool) -> f32 {
+    assert!(x.len() <= 1024);
+    let mut d = dst;
+    // SAFETY: x and y hold k values each; the CPU has FMA (checked by the caller)
+    unsafe {
+        gemm_f32::microkernel::fma::f32::hx1x1(
+            x.len(),
+            &mut d,
+            x.as_ptr(),
+            y.as_ptr(),
+            1,
+            1,
+            x.len() as isize,
+            x.len() as isize,
+            if add { 1.0 } else { 0.0 },
+            1.0,
+            u8::from(add),
+            false,
+            false,
+            false,
+        );
+    }
+    d
+}
+
+/// The fused engine's products that gemm sums as dot products give the same bits on every x86 CPU. gemm
+/// sums those in sixteen lanes on a CPU with AVX-512 and in eight without, which round differently (RND
+/// collections differed by machine); fbm computes them itself in the 256-bit order. Checked bit for bit
+/// against gemm's own 256-bit code (its row-major matrix-vector product and its horizontal kernel) for every
+/// length class (below 8, whole groups of 64, remainders, more than one block of 1,024) and for each shape
+/// that reaches them: `[m, k] · [k, 1]` (either layout of the vector) with m up to 256 (horizontal) and above
+/// (matrix-vector), `[m, k] · [n, k]ᵀ` with m·n ≤ 256, `[1, k] · [n, k]ᵀ` with n > 256, overwrite and
+/// accumulate. On a CPU with AVX-512 these fail with gemm's own dispatch.
+#[test]
+fn dot_products_round_as_gemms_256_bit_code_on_every_cpu() {
+    use fbm::nn::fused::kernels::{Product, dot_v3, hdot_v3, matmul};
+    if !(std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")) {
+        eprintln!("no AVX2 + FMA here: nothing to compare against");
+        return;
+    }
+    let mut rng = StdRng::seed_from_u64(41);
+    let mut draw = |n: usize| -> Vec<f32> {
+        // magnitudes over six decades, so that the order of the sums shows in the last bits
+        (0..n)
+            .map(|_| {
+                let e: f32 = rand::Rng::random_range(&mut rng, -3.0..3.0);
+                let s: f32 = rand::Rng::random_range(&mut rng, -1.0..1.0);
+                s * 10f32.powf(e)
+            })
+            .collect()
+    };
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    let hdots = |a: &[f32], x: &[f32], m: usize, k: usize, c0: &[f32], add: bool| -> Vec<f32> {
+        // gemm's blocks of 1,024: the first block overwrites (or adds), the next ones add
+        (0..m)
+            .map(|r| {
+                let row = &a[r * k..(r + 1) * k];
+                let mut d = c0[r];
+                for (i, (xb, yb)) in row.chunks(1024).zip(x.chunks(1024)).enumerate() {
+                    d = gemm_v3_hdot(xb, yb, d, add || i > 0);
+                }
+                d
+            })
+            .collect()
+    };
+    let mut differs = 0; // where the 256-bit order is not the plain left-to-right sum: the test can tell
+    for k in [1, 2, 3, 5, 8, 9, 17, 63, 64, 65, 71, 127, 128, 129, 200, 256, 300, 513, 1024, 1500] {
+        for m in [1, 3, 64, 256, 257, 300] {
+            let (a, x, c0) = (draw(m * k), draw(k), draw(m));
+            let plain: Vec<f32> = (0..m)
+                .map(|r| (0..k).fold(0f32, |s, i| a[r * k + i].mul_add(x[i], s)))
+                .collect();
+            for add in [false, true] {
+                let want = if m <= 256 {
+                    hdots(&a, &x, m, k, &c0, add)
+                } else if k > 2 {
+                    let mut w = c0.clone();
+                    gemm_v3_gemv(&a, &x, m, k, &mut w, add);
+                    w
+                } else {
+                    continue; // gemm's k ≤ 2 kernel: fused multiply-adds in order on every CPU
+                };
+                if !add && bits(&want) != bits(&plain) {
+                    differs += 1;
+                }
+                if m <= 256 {
+                    let h: Vec<f32> = (0..m)
+                        .map(|r| hdot_v3(&a[r * k..(r + 1) * k], &x, add.then_some(c0[r])))
+                        .collect();
+                    assert_eq!(bits(&h), bits(&want), "hdot_v3, m {m}, k {k}, add {add}");
+                } else if !add {
+                    let d: Vec<f32> = (0..m).map(|r| dot_v3(&a[r * k..(r + 1) * k], &x)).collect();
+                    assert_eq!(bits(&d), bits(&want), "dot_v3, m {m}, k {k}");
+                }
+                for p in [Product::new(m, k, 1), Product::new(m, k, 1).b_t()] {
+                    let p = if add { p.add() } else { p };
+                    let mut c = c0.clone();
+                    matmul(&mut c, &a, &x, p);
+                    assert_eq!(bits(&c), bits(&want), "{p:?}");
+                }
+                // one row times b stored transposed: the same dots, one per row of b (horizontal while
+                // the output has at most 256 entries, then the matrix-vector product)
+                if m > 1 {
+                    let p = Product::new(1, k, m).b_t();
+                    let p = if add { p.add() } else { p };
+                    let mut c = c0.clone();
+                    matmul(&mut c, &x, &a, p);
+                    assert_eq!(bits(&c), bits(&want), "{p:?}");
+                }
+            }
+        }
+    }
+    // a small matrix times one stored transposed (m·n ≤ 256): every entry a horizontal dot
+    for (m, n, k) in [(2, 3, 37), (8, 32, 100), (16, 16, 300), (4, 5, 1100)] {
+        let (a, b, c0) = (draw(m * k), draw(n * k), draw(m * n));
+        for add in [false, true] {
+            let want: Vec<f32> = (0..m * n)
+                .map(|e| {
+                    let (i, j) = (e / n, e % n);
+                    hdots(&a[i * k..(i + 1) * k], &b[j * k..(j + 1) * k], 1, k, &c0[e..e + 1], add)[0]
+                })
+                .collect();
+            let p = Product::new(m, k, n).b_t();
+            let mut c = c0.clone();
+            matmul(&mut c, &a, &b, if add { p.add() } else { p });
+            assert_eq!(bits(&c), bits(&want), "[{m}, {k}] · [{n}, {k}]ᵀ, add {add}");
+        }
+    }
+    assert!(differs > 20, "the 256-bit order differs from a plain sum in {differs} cases only");
+}

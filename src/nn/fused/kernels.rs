@@ -105,6 +105,9 @@ fn matmul_with(c: &mut [f32], a: &[f32], b: &[f32], p: Product, parallelism: Par
         Layout::Transposed => (1, k as isize),
         Layout::AsIs => (n as isize, 1),
     };
+    if dots_in_fixed_order(c, a, b, p, acc) {
+        return;
+    }
     // SAFETY: the slices hold exactly the strided extents above (checked lengths), and `c` does not alias.
     unsafe {
         gemm(
@@ -129,6 +132,130 @@ fn matmul_with(c: &mut [f32], a: &[f32], b: &[f32], p: Product, parallelism: Par
             parallelism,
         );
     }
+}
+
+/// The products gemm computes as dot products, computed here in the order of gemm's 256-bit (AVX2 + FMA)
+/// code, so that their bits do not depend on the CPU. gemm 0.19 sums a dot product in as many lanes as the
+/// CPU's vectors hold: eight without AVX-512, sixteen with it, and the two round differently (fbm's RND
+/// collections, whose critic ends in a product with one output column, differed by machine before this:
+/// `docs/testing.md`, "Bits that do not depend on the CPU"). Its other products sum each output along k in
+/// one fused multiply-add chain whatever the vector width, so they are left to it. gemm (after turning a
+/// product with more than one column around so that its output is column-major) takes
+/// - its horizontal kernel ([`hdot_v3`]) when the left operand's rows and the right one's columns are
+///   contiguous and the output has at most 256 entries: here `c [m, 1] = a [m, k] · b` with m ≤ 256 (or
+///   m = 1), and `c [m, n] = a [m, k] · bᵀ` with b stored `[n, k]` and m·n ≤ 256 (a stored as is, or m = 1);
+/// - otherwise, for k > 2, its row-major matrix-vector product ([`dot_v3`]): `c [m, 1] = a [m, k] · b` with
+///   m > 256, and `c [1, n] = a · bᵀ` with n > 256.
+///
+/// Returns whether `p` was one of them (and `c` written).
+fn dots_in_fixed_order(c: &mut [f32], a: &[f32], b: &[f32], p: Product, acc: bool) -> bool {
+    let Product { m, k, n, .. } = p;
+    let a_rows = p.a == Layout::AsIs || m == 1; // a's rows are contiguous
+    let write = |c: &mut f32, d: f32| *c = if acc { d + *c } else { d };
+    if n == 1 && a_rows && m <= 256 {
+        for (r, c) in c.iter_mut().enumerate() {
+            *c = hdot_v3(&a[r * k..(r + 1) * k], b, acc.then_some(*c));
+        }
+        return true;
+    }
+    if n > 1 && p.b == Layout::Transposed && a_rows && m * n <= 256 {
+        for (i, row) in c.chunks_exact_mut(n).enumerate() {
+            for (j, c) in row.iter_mut().enumerate() {
+                *c = hdot_v3(&a[i * k..(i + 1) * k], &b[j * k..(j + 1) * k], acc.then_some(*c));
+            }
+        }
+        return true;
+    }
+    if k > 2 && n == 1 && p.a == Layout::AsIs {
+        for (r, c) in c.iter_mut().enumerate() {
+            write(c, dot_v3(&a[r * k..(r + 1) * k], b));
+        }
+        return true;
+    }
+    if k > 2 && m == 1 && n > 1 && p.b == Layout::Transposed {
+        for (j, c) in c.iter_mut().enumerate() {
+            write(c, dot_v3(a, &b[j * k..(j + 1) * k]));
+        }
+        return true;
+    }
+    false
+}
+
+/// A dot product in the order of gemm's 256-bit horizontal kernel (gemm-f32 0.19's `microkernel::fma`
+/// `hx1x1`), plus `c` when given: over blocks of 1,024, one accumulator of eight lanes, each lane a fused
+/// multiply-add chain over every 8th element (the last, partial group read with zeros in the missing lanes),
+/// its lanes summed as ((a0 + a4) + (a2 + a6)) + ((a1 + a5) + (a3 + a7)); each block's sum is the output,
+/// then added to it (a fused multiply-add by 1, which rounds as the sum). `tests/fused.rs` checks it bit
+/// for bit against gemm-f32's own kernel.
+pub fn hdot_v3(x: &[f32], y: &[f32], c: Option<f32>) -> f32 {
+    const LANES: usize = 8;
+    assert_eq!(x.len(), y.len(), "dot lengths");
+    let mut out = c;
+    for (xb, yb) in x.chunks(1024).zip(y.chunks(1024)) {
+        let mut a = [0f32; LANES];
+        for (xs, ys) in xb.chunks(LANES).zip(yb.chunks(LANES)) {
+            for (l, v) in a.iter_mut().enumerate() {
+                let (xv, yv) = (xs.get(l).copied(), ys.get(l).copied());
+                *v = xv.unwrap_or(0.0).mul_add(yv.unwrap_or(0.0), *v);
+            }
+        }
+        let s: [f32; 4] = std::array::from_fn(|l| a[l] + a[l + 4]);
+        let r = (s[0] + s[2]) + (s[1] + s[3]);
+        out = Some(match out {
+            None => r,
+            Some(d) => r + d,
+        });
+    }
+    out.unwrap_or_else(|| c.unwrap_or(0.0))
+}
+
+/// A dot product in the order of gemm's 256-bit matrix-vector product (gemm-common 0.19's
+/// `gemv::mixed_gemv_rowmajor` on `V3`): eight accumulators of eight lanes, each lane a fused multiply-add
+/// chain over every 64th element; the accumulators summed pairwise (0+1, 2+3, 4+5, 6+7, then 0+2, 4+6, then
+/// 0+4); the remaining whole groups of eight fused into the first; its lanes summed left to right; the last
+/// k mod 8 elements fused in one by one. `tests/fused.rs` checks it bit for bit against gemm-common's code.
+pub fn dot_v3(x: &[f32], y: &[f32]) -> f32 {
+    const LANES: usize = 8;
+    const GROUP: usize = 8 * LANES;
+    assert_eq!(x.len(), y.len(), "dot lengths");
+    let k = x.len();
+    let (k_group, k_lanes) = (k / GROUP * GROUP, k / LANES * LANES);
+    let mut acc = [[0f32; LANES]; 8];
+    let mut d = 0;
+    while d < k_group {
+        for (j, a) in acc.iter_mut().enumerate() {
+            let at = d + j * LANES;
+            for (l, v) in a.iter_mut().enumerate() {
+                *v = x[at + l].mul_add(y[at + l], *v);
+            }
+        }
+        d += GROUP;
+    }
+    let add = |a: [f32; LANES], b: [f32; LANES]| -> [f32; LANES] {
+        std::array::from_fn(|l| a[l] + b[l])
+    };
+    let (a01, a23, a45, a67) = (
+        add(acc[0], acc[1]),
+        add(acc[2], acc[3]),
+        add(acc[4], acc[5]),
+        add(acc[6], acc[7]),
+    );
+    let mut a = add(add(a01, a23), add(a45, a67));
+    while d < k_lanes {
+        for (l, v) in a.iter_mut().enumerate() {
+            *v = x[d + l].mul_add(y[d + l], *v);
+        }
+        d += LANES;
+    }
+    let mut s = a[0];
+    for v in &a[1..] {
+        s += v;
+    }
+    while d < k {
+        s = x[d].mul_add(y[d], s);
+        d += 1;
+    }
+    s
 }
 
 /// tanh as a rational function of odd degree 13 over even degree 6 (the classic minimax form used by Eigen
