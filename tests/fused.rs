@@ -438,7 +438,8 @@ fn gemm_v3_hdot(x: &[f32], y: &[f32], dst: f32, add: bool) -> f32 {
 #[test]
 fn dot_products_round_as_gemms_256_bit_code_on_every_cpu() {
     use fbm::nn::fused::kernels::{Product, dot_v3, hdot_v3, matmul};
-    if !(std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")) {
+    if !(std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"))
+    {
         eprintln!("no AVX2 + FMA here: nothing to compare against");
         return;
     }
@@ -468,7 +469,9 @@ fn dot_products_round_as_gemms_256_bit_code_on_every_cpu() {
             .collect()
     };
     let mut differs = 0; // where the 256-bit order is not the plain left-to-right sum: the test can tell
-    for k in [1, 2, 3, 5, 8, 9, 17, 63, 64, 65, 71, 127, 128, 129, 200, 256, 300, 513, 1024, 1500] {
+    for k in [
+        1, 2, 3, 5, 8, 9, 17, 63, 64, 65, 71, 127, 128, 129, 200, 256, 300, 513, 1024, 1500,
+    ] {
         for m in [1, 3, 64, 256, 257, 300] {
             let (a, x, c0) = (draw(m * k), draw(k), draw(m));
             let plain: Vec<f32> = (0..m)
@@ -521,7 +524,14 @@ fn dot_products_round_as_gemms_256_bit_code_on_every_cpu() {
             let want: Vec<f32> = (0..m * n)
                 .map(|e| {
                     let (i, j) = (e / n, e % n);
-                    hdots(&a[i * k..(i + 1) * k], &b[j * k..(j + 1) * k], 1, k, &c0[e..e + 1], add)[0]
+                    hdots(
+                        &a[i * k..(i + 1) * k],
+                        &b[j * k..(j + 1) * k],
+                        1,
+                        k,
+                        &c0[e..e + 1],
+                        add,
+                    )[0]
                 })
                 .collect();
             let p = Product::new(m, k, n).b_t();
@@ -530,5 +540,8 @@ fn dot_products_round_as_gemms_256_bit_code_on_every_cpu() {
             assert_eq!(bits(&c), bits(&want), "[{m}, {k}] · [{n}, {k}]ᵀ, add {add}");
         }
     }
-    assert!(differs > 20, "the 256-bit order differs from a plain sum in {differs} cases only");
+    assert!(
+        differs > 20,
+        "the 256-bit order differs from a plain sum in {differs} cases only"
+    );
 }

@@ -828,7 +828,11 @@ fn a_cell_collects_the_dataset_nobody_else_is_collecting() {
     let cfg_path = dir.join("two.toml");
     std::fs::write(&cfg_path, &text).unwrap();
     let cfg = fbm::train::config::TrainConfig::load(&cfg_path, &[]).unwrap();
-    assert_eq!(cfg.data.datasets.len(), 2, "the test config names two datasets");
+    assert_eq!(
+        cfg.data.datasets.len(),
+        2,
+        "the test config names two datasets"
+    );
 
     // another fbm process collecting a.parquet holds its lock file
     let held = std::fs::OpenOptions::new()
@@ -839,9 +843,8 @@ fn a_cell_collects_the_dataset_nobody_else_is_collecting() {
         .unwrap();
     held.try_lock().unwrap();
     let union = std::thread::scope(|s| {
-        let cell = s.spawn(|| {
-            fbm::train::prepare_datasets(&cfg, &cfg_path, &fbm::train::NoProgress)
-        });
+        let cell =
+            s.spawn(|| fbm::train::prepare_datasets(&cfg, &cfg_path, &fbm::train::NoProgress));
         let t0 = std::time::Instant::now();
         while !b.exists() {
             assert!(

@@ -161,7 +161,11 @@ fn dots_in_fixed_order(c: &mut [f32], a: &[f32], b: &[f32], p: Product, acc: boo
     if n > 1 && p.b == Layout::Transposed && a_rows && m * n <= 256 {
         for (i, row) in c.chunks_exact_mut(n).enumerate() {
             for (j, c) in row.iter_mut().enumerate() {
-                *c = hdot_v3(&a[i * k..(i + 1) * k], &b[j * k..(j + 1) * k], acc.then_some(*c));
+                *c = hdot_v3(
+                    &a[i * k..(i + 1) * k],
+                    &b[j * k..(j + 1) * k],
+                    acc.then_some(*c),
+                );
             }
         }
         return true;
@@ -231,9 +235,8 @@ pub fn dot_v3(x: &[f32], y: &[f32]) -> f32 {
         }
         d += GROUP;
     }
-    let add = |a: [f32; LANES], b: [f32; LANES]| -> [f32; LANES] {
-        std::array::from_fn(|l| a[l] + b[l])
-    };
+    let add =
+        |a: [f32; LANES], b: [f32; LANES]| -> [f32; LANES] { std::array::from_fn(|l| a[l] + b[l]) };
     let (a01, a23, a45, a67) = (
         add(acc[0], acc[1]),
         add(acc[2], acc[3]),
