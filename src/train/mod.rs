@@ -223,9 +223,14 @@ fn open_collection_lock(path: &Path) -> Result<(std::fs::File, PathBuf)> {
 /// while another fbm process holds it.
 fn try_collection_lock(path: &Path) -> Result<Option<std::fs::File>> {
     let (f, lock_path) = open_collection_lock(path)?;
+    Ok(take_lock(&f, &lock_path)?.then_some(f))
+}
+
+/// Takes `f`'s exclusive lock without waiting: true when taken, false while another process holds it.
+fn take_lock(f: &std::fs::File, lock_path: &Path) -> Result<bool> {
     match f.try_lock() {
-        Ok(()) => Ok(Some(f)),
-        Err(std::fs::TryLockError::WouldBlock) => Ok(None),
+        Ok(()) => Ok(true),
+        Err(std::fs::TryLockError::WouldBlock) => Ok(false),
         Err(std::fs::TryLockError::Error(e)) => {
             Err(e).with_context(|| format!("cannot lock {}", lock_path.display()))
         }
@@ -235,17 +240,16 @@ fn try_collection_lock(path: &Path) -> Result<Option<std::fs::File>> {
 /// The exclusive lock on `.NAME.lock` beside a dataset about to be collected, held until dropped; waits (with
 /// a notice) while another fbm process holds it.
 fn collection_lock(path: &Path) -> Result<std::fs::File> {
-    if let Some(f) = try_collection_lock(path)? {
-        return Ok(f);
-    }
     let (f, lock_path) = open_collection_lock(path)?;
-    eprintln!(
-        "waiting for another fbm process collecting {} (it holds {})",
-        path.display(),
-        lock_path.display()
-    );
-    f.lock()
-        .with_context(|| format!("cannot lock {}", lock_path.display()))?;
+    if !take_lock(&f, &lock_path)? {
+        eprintln!(
+            "waiting for another fbm process collecting {} (it holds {})",
+            path.display(),
+            lock_path.display()
+        );
+        f.lock()
+            .with_context(|| format!("cannot lock {}", lock_path.display()))?;
+    }
     Ok(f)
 }
 

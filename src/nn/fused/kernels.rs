@@ -97,6 +97,9 @@ fn matmul_with(c: &mut [f32], a: &[f32], b: &[f32], p: Product, parallelism: Par
         }
         return;
     }
+    if dots_in_fixed_order(c, a, b, p, acc) {
+        return;
+    }
     let (a_rs, a_cs) = match p.a {
         Layout::Transposed => (1, m as isize),
         Layout::AsIs => (k as isize, 1),
@@ -105,9 +108,6 @@ fn matmul_with(c: &mut [f32], a: &[f32], b: &[f32], p: Product, parallelism: Par
         Layout::Transposed => (1, k as isize),
         Layout::AsIs => (n as isize, 1),
     };
-    if dots_in_fixed_order(c, a, b, p, acc) {
-        return;
-    }
     // SAFETY: the slices hold exactly the strided extents above (checked lengths), and `c` does not alias.
     unsafe {
         gemm(
@@ -210,7 +210,7 @@ pub fn hdot_v3(x: &[f32], y: &[f32], c: Option<f32>) -> f32 {
             Some(d) => r + d,
         });
     }
-    out.unwrap_or_else(|| c.unwrap_or(0.0))
+    out.unwrap_or(0.0)
 }
 
 /// A dot product in the order of gemm's 256-bit matrix-vector product (gemm-common 0.19's
