@@ -147,8 +147,33 @@ fn matmul_with(c: &mut [f32], a: &[f32], b: &[f32], p: Product, parallelism: Par
 /// - otherwise, for k > 2, its row-major matrix-vector product ([`dot_v3`]): `c [m, 1] = a [m, k] · b` with
 ///   m > 256, and `c [1, n] = a · bᵀ` with n > 256.
 ///
-/// Returns whether `p` was one of them (and `c` written).
+/// Returns whether `p` was one of them (and `c` written). Compiled for AVX2 + FMA where the CPU has them, so
+/// that `mul_add` is one instruction rather than a call to libm's `fmaf`; the lanes are written out in the
+/// code and floating-point operations are never reassociated, so the bits are the same either way.
 fn dots_in_fixed_order(c: &mut [f32], a: &[f32], b: &[f32], p: Product, acc: bool) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn avx2_fma(c: &mut [f32], a: &[f32], b: &[f32], p: Product, acc: bool) -> bool {
+            dots_in_fixed_order_as_built(c, a, b, p, acc)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU has the features `avx2_fma` is compiled for
+            return unsafe { avx2_fma(c, a, b, p, acc) };
+        }
+    }
+    dots_in_fixed_order_as_built(c, a, b, p, acc)
+}
+
+#[inline(always)]
+fn dots_in_fixed_order_as_built(
+    c: &mut [f32],
+    a: &[f32],
+    b: &[f32],
+    p: Product,
+    acc: bool,
+) -> bool {
     let Product { m, k, n, .. } = p;
     let a_rows = p.a == Layout::AsIs || m == 1; // a's rows are contiguous
     let write = |c: &mut f32, d: f32| *c = if acc { d + *c } else { d };
@@ -191,6 +216,7 @@ fn dots_in_fixed_order(c: &mut [f32], a: &[f32], b: &[f32], p: Product, acc: boo
 /// its lanes summed as ((a0 + a4) + (a2 + a6)) + ((a1 + a5) + (a3 + a7)); each block's sum is the output,
 /// then added to it (a fused multiply-add by 1, which rounds as the sum). `tests/fused.rs` checks it bit
 /// for bit against gemm-f32's own kernel.
+#[inline(always)]
 pub fn hdot_v3(x: &[f32], y: &[f32], c: Option<f32>) -> f32 {
     const LANES: usize = 8;
     assert_eq!(x.len(), y.len(), "dot lengths");
@@ -218,6 +244,7 @@ pub fn hdot_v3(x: &[f32], y: &[f32], c: Option<f32>) -> f32 {
 /// chain over every 64th element; the accumulators summed pairwise (0+1, 2+3, 4+5, 6+7, then 0+2, 4+6, then
 /// 0+4); the remaining whole groups of eight fused into the first; its lanes summed left to right; the last
 /// k mod 8 elements fused in one by one. `tests/fused.rs` checks it bit for bit against gemm-common's code.
+#[inline(always)]
 pub fn dot_v3(x: &[f32], y: &[f32]) -> f32 {
     const LANES: usize = 8;
     const GROUP: usize = 8 * LANES;
