@@ -134,6 +134,41 @@ fn matmul_with(c: &mut [f32], a: &[f32], b: &[f32], p: Product, parallelism: Par
     }
 }
 
+/// `$name` = `$generic` compiled for AVX-512, or AVX2 + FMA, where the CPU has them, else as built (the build
+/// targets baseline x86-64, where `mul_add` is a call to libm's `fmaf`). The GRU's gate loops (7.5 ns per
+/// element as built, 3.0 on AVX-512) and the fixed-order dot products below use it.
+macro_rules! multiversion {
+    ($name:ident => $generic:ident ($($arg:ident: $ty:ty),*) $(-> $ret:ty)?) => {
+        fn $name($($arg: $ty),*) $(-> $ret)? {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                unsafe fn avx512($($arg: $ty),*) $(-> $ret)? { $generic($($arg),*) }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2($($arg: $ty),*) $(-> $ret)? { $generic($($arg),*) }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU has the features `avx512` is compiled for
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: as above
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $generic($($arg),*)
+        }
+    };
+}
+
+pub(crate) use multiversion;
+
+// `dots_in_fixed_order`: `dots_in_fixed_order_as_built` compiled for the CPU's vector features.
+multiversion!(dots_in_fixed_order => dots_in_fixed_order_as_built(
+    c: &mut [f32], a: &[f32], b: &[f32], p: Product, acc: bool
+) -> bool);
+
 /// The products gemm computes as dot products, computed here in the order of gemm's 256-bit (AVX2 + FMA)
 /// code, so that their bits do not depend on the CPU. gemm 0.19 sums a dot product in as many lanes as the
 /// CPU's vectors hold: eight without AVX-512, sixteen with it, and the two round differently (fbm's RND
@@ -147,25 +182,10 @@ fn matmul_with(c: &mut [f32], a: &[f32], b: &[f32], p: Product, parallelism: Par
 /// - otherwise, for k > 2, its row-major matrix-vector product ([`dot_v3`]): `c [m, 1] = a [m, k] · b` with
 ///   m > 256, and `c [1, n] = a · bᵀ` with n > 256.
 ///
-/// Returns whether `p` was one of them (and `c` written). Compiled for AVX2 + FMA where the CPU has them, so
-/// that `mul_add` is one instruction rather than a call to libm's `fmaf`; the lanes are written out in the
-/// code and floating-point operations are never reassociated, so the bits are the same either way.
-fn dots_in_fixed_order(c: &mut [f32], a: &[f32], b: &[f32], p: Product, acc: bool) -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2,fma")]
-        unsafe fn avx2_fma(c: &mut [f32], a: &[f32], b: &[f32], p: Product, acc: bool) -> bool {
-            dots_in_fixed_order_as_built(c, a, b, p, acc)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU has the features `avx2_fma` is compiled for
-            return unsafe { avx2_fma(c, a, b, p, acc) };
-        }
-    }
-    dots_in_fixed_order_as_built(c, a, b, p, acc)
-}
-
+/// Returns whether `p` was one of them (and `c` written). Compiled for the CPU's vector features
+/// ([`multiversion`]), so that `mul_add` is one instruction rather than a call to libm's `fmaf`; the lanes are
+/// written out in the code and floating-point operations are never reassociated, so the bits are the same
+/// either way.
 #[inline(always)]
 fn dots_in_fixed_order_as_built(
     c: &mut [f32],

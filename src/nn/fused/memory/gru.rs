@@ -8,7 +8,7 @@ use rayon::prelude::*;
 use std::ops::Range;
 
 use super::pass::{InputGrad, Keep};
-use crate::nn::fused::kernels::{Product, cols, fast_tanh, matmul_serial};
+use crate::nn::fused::kernels::{self, Product, cols, fast_tanh, matmul_serial};
 use crate::nn::fused::layers::{Linear, ParamIndex, Spans, relu_backward, relu_forward};
 use crate::nn::fused::mlp::{Mlp, MlpCache};
 use crate::nn::memory as burn_memory;
@@ -196,33 +196,6 @@ pub struct GruCache {
     parts: Parts,
 }
 
-/// `$name` = `$generic` compiled for AVX-512, or AVX2 + FMA, where the CPU has them (the build targets
-/// baseline x86-64; the gate loop measured 7.5 ns per element as built, 3.0 on AVX-512), else as built.
-macro_rules! multiversion {
-    ($name:ident => $generic:ident ($($arg:ident: $ty:ty),*)) => {
-        fn $name($($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f")]
-                unsafe fn avx512($($arg: $ty),*) { $generic($($arg),*) }
-                #[target_feature(enable = "avx2,fma")]
-                unsafe fn avx2($($arg: $ty),*) { $generic($($arg),*) }
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU has the features `avx512` is compiled for
-                    return unsafe { avx512($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-                {
-                    // SAFETY: as above
-                    return unsafe { avx2($($arg),*) };
-                }
-            }
-            $generic($($arg),*)
-        }
-    };
-}
-
 /// What the gates keep of a step for the backward pass, `[rows · H]` each: the reset and update gates r and
 /// z, the candidate n and `gh`'s n block (written by the forward pass, read by the backward pass).
 struct Kept<S> {
@@ -245,10 +218,10 @@ impl<S> Kept<S> {
     }
 }
 
-multiversion!(gate_forward => gate_forward_rows(
+kernels::multiversion!(gate_forward => gate_forward_rows(
     hd: usize, gi: &[f32], gh: &[f32], h: &mut [f32], kept: Kept<&mut [f32]>
 ));
-multiversion!(gate_backward => gate_backward_rows(
+kernels::multiversion!(gate_backward => gate_backward_rows(
     hd: usize, dh: &mut [f32], dgi: &mut [f32], dgh: &mut [f32], h_prev: &[f32], kept: Kept<&[f32]>
 ));
 
